@@ -1,0 +1,36 @@
+"""solargonio: shape and reflectance from colour image sequences under the moving sun.
+
+A thin face over the compiled kernels (`solargonio._core`) and the Python
+stages. Public names are imported one by one and listed in ``__all__``.
+"""
+
+from solargonio import _core
+from solargonio.errors import DegenerateSceneError, InputError
+
+__version__ = _core.__version__
+
+__all__ = [
+    "__version__",
+    "DegenerateSceneError",
+    "InputError",
+]
+
+# Each area adds its public names in its own block below (keeps merges clean).
+
+# --- separation (issue 2) ---
+
+# --- illuminant (issue 2) ---
+
+# --- io (issue 2) ---
+
+# --- synth (issue 2) ---
+
+# --- sun, geo, camera, timelapse (issue 3) ---
+
+# --- integrate, mesh (issue 4) ---
+
+# --- outdoor (issue 5) ---
+
+# --- indoor (issue 6) ---
+
+# --- capture (issue 7) ---
