@@ -28,6 +28,9 @@ __all__ = [
 # --- sun, geo, camera, timelapse (issue 3) ---
 
 # --- integrate, mesh (issue 4) ---
+from solargonio.integrate import Integration, integrate  # noqa: E402
+
+__all__ += ["Integration", "integrate"]
 
 # --- outdoor (issue 5) ---
 

@@ -1,0 +1,284 @@
+"""Height from normals against analytic surfaces with known height.
+
+Every surface is given by its height h(u, v) toward the camera [pixels] and its
+exact gradients; the normals are n = (-h_u, -h_v, -1) / |.| in the OpenCV frame
+(so that ``h_u = n_x / n_z`` and n_z < 0 faces the camera). Heights are compared after removing the mean, since the
+offset of each component is not observable.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from solargonio.errors import DegenerateSceneError, InputError
+from solargonio.integrate import (
+    FLAG_DISCONTINUITY,
+    FLAG_INVALID_NORMAL,
+    FLAG_ISOLATED,
+    FLAG_OUTSIDE,
+    camera_model,
+    integrate,
+)
+
+H, W = 72, 96
+V, U = np.mgrid[0:H, 0:W].astype(np.float64)
+
+
+def normals_of(hu: np.ndarray, hv: np.ndarray) -> np.ndarray:
+    n = np.stack([-hu, -hv, -np.ones_like(hu)], axis=-1)
+    return (n / np.linalg.norm(n, axis=-1, keepdims=True)).astype(np.float32)
+
+
+def rmse(height: np.ndarray, truth: np.ndarray, where: np.ndarray) -> float:
+    d = height[where].astype(np.float64) - truth[where]
+    return float(np.sqrt(np.mean((d - d.mean()) ** 2)))
+
+
+def sphere_cap(radius=40.0, frac=0.85):
+    cu, cv = W / 2 - 0.5, H / 2 - 0.5
+    r2 = (U - cu) ** 2 + (V - cv) ** 2
+    mask = r2 < (frac * radius) ** 2
+    s = np.sqrt(np.maximum(radius**2 - r2, 1e-9))
+    return s, -(U - cu) / s, -(V - cv) / s, mask
+
+
+SURFACES = {
+    # name: (height, h_u, h_v, mask, bound [px]) -- bounds are ~3x the O(h^2 h''')
+    # trapezoid error measured analytically for each curvature, far below the
+    # errors of a wrong sign or a lost component (tens of pixels).
+    "sphere_cap": (*sphere_cap(), 0.05),
+    "cylinder": (
+        np.sqrt(50.0**2 - (U - W / 2) ** 2),
+        -(U - W / 2) / np.sqrt(50.0**2 - (U - W / 2) ** 2),
+        np.zeros_like(U),
+        np.ones((H, W), bool),
+        0.05,
+    ),
+    "saddle": (
+        ((U - W / 2) ** 2 - (V - H / 2) ** 2) / 80.0,
+        2 * (U - W / 2) / 80.0,
+        -2 * (V - H / 2) / 80.0,
+        np.ones((H, W), bool),
+        # quadratic: the trapezoid rule is exact up to rounding
+        1e-3,
+    ),
+    "plane": (
+        0.3 * U - 0.7 * V,
+        np.full_like(U, 0.3),
+        np.full_like(U, -0.7),
+        np.ones((H, W), bool),
+        1e-3,
+    ),
+}
+
+
+@pytest.mark.parametrize("name", sorted(SURFACES))
+def test_analytic_surfaces(name):
+    h, hu, hv, mask, bound = SURFACES[name]
+    res = integrate(normals_of(hu, hv), mask)
+    assert res.converged
+    assert res.n_components == 1
+    assert np.array_equal(res.valid, mask)
+    assert np.isnan(res.height[~mask]).all()
+    assert rmse(res.height, h, mask) < bound
+    # each component is pinned to mean zero
+    assert abs(float(np.mean(res.height[mask]))) < 1e-3
+
+
+def test_sphere_sign_is_toward_the_camera():
+    h, hu, hv, mask = sphere_cap()
+    res = integrate(normals_of(hu, hv), mask)
+    cv, cu = H // 2, W // 2
+    # centre of a sphere bulging toward the camera is higher than its rim
+    rim = res.height[mask & ((U - cu) ** 2 + (V - cv) ** 2 > 30**2)].mean()
+    assert res.height[cv, cu] - rim > 10.0
+
+
+def test_surface_with_a_hole_and_nan_inside_mask():
+    h, hu, hv, mask = sphere_cap()
+    n = normals_of(hu, hv)
+    hole = (U - 40) ** 2 + (V - 30) ** 2 < 8**2
+    n[hole] = np.nan  # NaN inside the mask = a hole, not an error
+    res = integrate(n, mask)
+    inside = mask & ~hole
+    assert np.array_equal(res.valid, inside)
+    assert np.isnan(res.height[hole]).all()
+    assert (res.flags[hole] & FLAG_INVALID_NORMAL).all()
+    assert (res.flags[~mask] & FLAG_OUTSIDE).all()
+    assert rmse(res.height, h, inside) < 0.05  # as for the full cap
+
+
+def test_two_components_independent_offsets():
+    h = 0.2 * U + 0.1 * V
+    mask = np.zeros((H, W), bool)
+    mask[5:40, 5:40] = True
+    mask[10:60, 60:90] = True
+    # shift the second component's truth by 100: integration cannot see it
+    truth = h + np.where(U >= 50, 100.0, 0.0)
+    res = integrate(normals_of(np.full_like(U, 0.2), np.full_like(U, 0.1)), mask)
+    assert res.n_components == 2
+    assert list(res.component_sizes) == [50 * 30, 35 * 35]
+    for label in (1, 2):
+        comp = res.components == label
+        assert abs(float(res.height[comp].mean())) < 1e-3
+        assert rmse(res.height, truth, comp) < 1e-3
+    assert set(np.unique(res.components)) == {0, 1, 2}
+
+
+def test_one_pixel_component_is_flagged_not_crashing():
+    mask = np.zeros((H, W), bool)
+    mask[10:20, 10:20] = True
+    mask[50, 50] = True  # no neighbour
+    res = integrate(normals_of(np.zeros_like(U), np.zeros_like(U)), mask)
+    assert res.n_components == 1
+    assert np.isnan(res.height[50, 50])
+    assert res.flags[50, 50] & FLAG_ISOLATED
+    assert res.components[50, 50] == 0
+
+
+@pytest.mark.parametrize("case", ["empty", "nan", "single", "away"])
+def test_degenerate_inputs_raise_clear_errors(case):
+    n = normals_of(np.zeros_like(U), np.zeros_like(U))
+    mask = np.ones((H, W), bool)
+    if case == "empty":
+        mask[:] = False
+    elif case == "nan":
+        n[:] = np.nan
+    elif case == "single":
+        mask[:] = False
+        mask[3, 3] = True
+    else:
+        n[..., 2] = 1.0  # every normal faces away from the camera
+    with pytest.raises(DegenerateSceneError) as info:
+        integrate(n, mask)
+    msg = str(info.value)
+    assert "\n" not in msg and len(msg) > 20
+
+
+def test_bad_arguments_are_input_errors():
+    n = normals_of(np.zeros_like(U), np.zeros_like(U))
+    with pytest.raises(InputError, match="normals"):
+        integrate(n[..., :2])
+    with pytest.raises(InputError, match="mask"):
+        integrate(n, np.ones((H, W + 1), bool))
+    with pytest.raises(InputError, match="weights"):
+        integrate(n, weights=-np.ones((H, W)))
+    with pytest.raises(InputError, match="method"):
+        integrate(n, method="fft")
+    with pytest.raises(InputError, match="camera"):
+        integrate(n, camera=(100.0, -1.0, 10.0, 10.0))
+
+
+def test_noisy_normals():
+    h, hu, hv, mask = sphere_cap()
+    rng = np.random.default_rng(1)
+    n = normals_of(hu, hv).astype(np.float64)
+    n += rng.normal(0, np.deg2rad(2.0), n.shape)  # ~2 degrees of normal noise
+    n /= np.linalg.norm(n, axis=-1, keepdims=True)
+    res = integrate(n.astype(np.float32), mask)
+    # gradient noise ~0.035-0.1 per pixel is integrated (low-pass): the height
+    # error stays well below one gradient-noise step times sqrt(log N) ~ 0.3 px
+    assert rmse(res.height, h, mask) < 0.3
+    assert res.residual_rms > 0.02  # the misfit sees the noise
+
+
+def test_relaxation_reaches_the_same_minimum():
+    h, hu, hv, mask = sphere_cap(radius=20, frac=0.8)
+    n = normals_of(hu, hv)
+    fast = integrate(n, mask, method="pcg", tol=1e-9)
+    ref = integrate(n, mask, method="relaxation", tol=1e-9)
+    mg = integrate(n, mask, method="multigrid", tol=1e-9)
+    assert ref.converged and mg.converged
+    assert ref.iterations > 20 * fast.iterations
+    valid = fast.valid
+    np.testing.assert_allclose(ref.height[valid], fast.height[valid], atol=1e-4)
+    np.testing.assert_allclose(mg.height[valid], fast.height[valid], atol=1e-4)
+
+
+def test_weights_suppress_corrupted_normals():
+    h, hu, hv, mask = sphere_cap()
+    n = normals_of(hu, hv)
+    # a disk of wrong normals inside the cap (not cutting it: weights cannot fix
+    # the offset between two parts joined only by down-weighted edges)
+    bad = ((U - 60) ** 2 + (V - 36) ** 2 < 6**2) & mask
+    n[bad] = normals_of(np.full_like(U, 2.0), np.zeros_like(U))[bad]  # 63 deg off
+    plain = integrate(n, mask)
+    w = np.where(bad, 1e-4, 1.0)
+    weighted = integrate(n, mask, weights=w)
+    e_plain, e_w = rmse(plain.height, h, mask), rmse(weighted.height, h, mask)
+    # the weighted solve interpolates across the bad band from the good normals
+    assert e_w < 0.2 < e_plain
+
+
+def test_robust_weights_find_a_step():
+    # A flat surface with a strip of wildly wrong normals (as at an occluding
+    # contour or a failed normal fit): the robust solve should cut them off.
+    h = np.zeros_like(U)
+    hu = np.zeros_like(U)
+    hv = np.zeros_like(U)
+    wrong = (U >= 46) & (U < 50) & (V > 20) & (V < 50)
+    hu[wrong] = 3.0  # outliers: wildly inconsistent normals
+    mask = np.ones((H, W), bool)
+    n = normals_of(hu, hv)
+    plain = integrate(n, mask)
+    robust = integrate(n, mask, robust=True)
+    # truth is flat; the robust solve keeps far less of the outliers' ramp
+    assert rmse(robust.height, h, mask) < 0.5 * rmse(plain.height, h, mask)
+    assert ((robust.flags[wrong] & FLAG_DISCONTINUITY) != 0).mean() > 0.9
+    assert (robust.flags[V < 10] & FLAG_DISCONTINUITY).sum() == 0
+
+
+def test_perspective_sphere_depth():
+    h, w = 64, 80
+    fx = fy = 70.0
+    cx, cy = w / 2 - 0.5, h / 2 - 0.5
+    centre = np.array([0.2, -0.1, 10.0])
+    radius = 3.0
+    v, u = np.mgrid[0:h, 0:w].astype(np.float64)
+    rays = np.stack([(u - cx) / fx, (v - cy) / fy, np.ones_like(u)], -1)
+    # ray-sphere intersection: |t r - c|^2 = R^2, nearest root
+    a = (rays**2).sum(-1)
+    b = -2 * (rays @ centre)
+    c = centre @ centre - radius**2
+    disc = b * b - 4 * a * c
+    hit = disc > 0
+    t = (-b - np.sqrt(np.where(hit, disc, 0))) / (2 * a)
+    points = rays * t[..., None]
+    normals = (points - centre) / radius
+    # keep the sphere up to 70 deg from the view: nearer the rim the log depth has a
+    # square-root singularity that any finite-difference scheme smears over pixels
+    view = -rays / np.linalg.norm(rays, axis=-1, keepdims=True)
+    mask = hit & ((normals * view).sum(-1) > np.cos(np.deg2rad(70)))
+    normals[~mask] = np.nan
+    depth = np.where(mask, t, np.nan)  # rays have z = 1, so t = Z
+    ref = float(np.nanmean(depth))
+    res = integrate(normals.astype(np.float32), mask, camera=(fx, fy, cx, cy), reference_depth=ref)
+    ok = res.valid
+    assert np.array_equal(ok, mask)
+    err = np.abs(res.depth[ok] - depth[ok] * ref / depth[ok].mean())
+    # 3 m sphere at 10 m (relief ~2 m): depth within 0.2% of Z everywhere, i.e. ~2 mm;
+    # a wrong sign or a missed ray factor gives errors of several percent
+    assert err.max() / depth[ok].min() < 2e-3
+    np.testing.assert_allclose(res.height[ok], ref - res.depth[ok], rtol=0, atol=1e-5)
+    # the orthographic formula on the same normals is visibly wrong in shape
+    ortho = integrate(normals.astype(np.float32), mask)
+    assert ortho.residual_rms > 5 * res.residual_rms
+
+
+def test_camera_forms_are_duck_typed():
+    class Cam:
+        width, height = W, H
+        fx, fy, cx, cy = 80.0, 80.0, 47.5, 35.5
+        camera_from_enu = np.eye(3)
+
+    assert camera_model(Cam()).pinhole == (80.0, 80.0, 47.5, 35.5)
+    assert camera_model({"fx": 80, "fy": 81, "cx": 1, "cy": 2}).pinhole == (80.0, 81.0, 1.0, 2.0)
+    ortho = camera_model({"model": "orthographic", "pixel_pitch": 0.01})
+    assert ortho.kind == "orthographic" and ortho.pixel_pitch == 0.01
+    assert camera_model(None).kind == "orthographic"
+
+    class Small(Cam):
+        width = 10
+
+    with pytest.raises(InputError, match="camera"):
+        integrate(normals_of(np.zeros_like(U), np.zeros_like(U)), camera=Small())
