@@ -22,6 +22,23 @@ __all__ = [
 # --- illuminant (issue 2) ---
 
 # --- io (issue 2) ---
+from solargonio.io import (  # noqa: E402
+    list_frames,
+    read_exr,
+    read_image,
+    read_stack,
+    write_exr,
+    write_png_preview,
+)
+
+__all__ += [
+    "list_frames",
+    "read_exr",
+    "read_image",
+    "read_stack",
+    "write_exr",
+    "write_png_preview",
+]
 
 # --- synth (issue 2) ---
 
