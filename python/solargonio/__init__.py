@@ -50,6 +50,10 @@ from solargonio.integrate import Integration, integrate  # noqa: E402
 __all__ += ["Integration", "integrate"]
 
 # --- outdoor (issue 5) ---
+# pipeline
+from solargonio.sky import SkyEstimate, constant_sky, estimate_sky, find_shadow_region  # noqa: E402
+
+__all__ += ["SkyEstimate", "constant_sky", "estimate_sky", "find_shadow_region"]
 
 # --- indoor (issue 6) ---
 

@@ -1,0 +1,214 @@
+"""Tests of solargonio.sky against scenes built here from first principles (not by sky.py).
+
+The scene: a camera looking straight down (orthographic) at a ground plane with a spherical cap
+in the middle, lit by the sun of a real day (pvlib ephemeris) and a uniform sky dome; a box of
+ground is in a permanent cast shadow (a wall out of view). Radiance per channel:
+``albedo * (E_f * sun_rgb * max(n.s, 0) * lit + sky_rgb * a_f * (1 + n.up)/2)`` plus noise.
+"""
+
+from __future__ import annotations
+
+from datetime import datetime, timedelta, timezone
+
+import numpy as np
+import pandas as pd
+import pvlib
+import pytest
+from solargonio import sky
+from solargonio.errors import InputError
+
+H, W = 48, 64
+BOX = (4, 16, 4, 20)  # rows 4..15, cols 4..19: permanent cast shadow
+# Camera looking down, image top = north: x_cam = east, y_cam = south, z_cam = down.
+CAM_FROM_ENU = np.array([[1, 0, 0], [0, -1, 0], [0, 0, -1]], dtype=np.float64)
+UP_CAM = CAM_FROM_ENU @ np.array([0.0, 0.0, 1.0])
+
+
+def _sun(lat=40.0, day=(2026, 6, 21), n=16):
+    t0 = datetime(*day, 5, 0, tzinfo=timezone.utc)
+    times = pd.DatetimeIndex([t0 + timedelta(minutes=40 * k) for k in range(40)])
+    sp = pvlib.solarposition.get_solarposition(times, lat, 0.0)
+    el = sp["apparent_elevation"].to_numpy()
+    az = sp["azimuth"].to_numpy()
+    keep = np.flatnonzero(el > 12.0)
+    keep = keep[np.linspace(0, len(keep) - 1, n).astype(int)]
+    el, az = np.radians(el[keep]), np.radians(az[keep])
+    enu = np.stack([np.cos(el) * np.sin(az), np.cos(el) * np.cos(az), np.sin(el)], axis=1)
+    return enu @ CAM_FROM_ENU.T, np.degrees(el)
+
+
+def _scene(textured=True, sky_on=True, noise=0.002, seed=0):
+    rng = np.random.default_rng(seed)
+    sun_cam, elev = _sun()
+    yy, xx = np.mgrid[0:H, 0:W].astype(np.float64)
+    cy, cx, r = 28.0, 40.0, 16.0
+    d2 = (yy - cy) ** 2 + (xx - cx) ** 2
+    normals = np.zeros((H, W, 3))
+    normals[..., 2] = -1.0  # ground faces up = toward the camera (-z_cam)
+    cap = d2 < (0.95 * r) ** 2
+    nz = np.sqrt(np.maximum(r**2 - d2, 0))
+    normals[cap, 0] = (xx - cx)[cap] / r
+    normals[cap, 1] = (yy - cy)[cap] / r
+    normals[cap, 2] = -nz[cap] / r
+    normals /= np.linalg.norm(normals, axis=-1, keepdims=True)
+    base = np.array([0.55, 0.45, 0.35])
+    if textured:
+        tex = 0.6 + 0.4 * (np.sin(xx / 3.0) * np.cos(yy / 4.0) > 0)
+        albedo = base[None, None] * tex[..., None]
+    else:
+        albedo = np.broadcast_to(base, (H, W, 3)).copy()
+    E = np.sin(np.radians(elev)) ** 0.3  # dimmer low sun
+    sun_rgb = np.array([1.0, 0.95, 0.85])
+    sky_rgb = np.array([0.10, 0.13, 0.20]) if sky_on else np.zeros(3)
+    a = 0.6 + 0.8 * np.sin(np.radians(elev))
+    a = a / a.mean()
+    cos = np.einsum("fk,hwk->fhw", sun_cam, normals)
+    lit = cos > 0
+    lit[:, BOX[0] : BOX[1], BOX[2] : BOX[3]] = False
+    vs = 0.5 * (1 + normals @ UP_CAM)
+    sky_term = albedo * sky_rgb[None, None] * vs[..., None]  # day-mean sky radiance (H, W, 3)
+    frames = (
+        albedo[None]
+        * (E[:, None, None, None] * sun_rgb * np.clip(cos, 0, None)[..., None])
+        * lit[..., None]
+        + sky_term[None] * a[:, None, None, None]
+    )
+    frames = frames + rng.normal(0, noise, frames.shape)
+    return dict(
+        frames=frames.astype(np.float32),
+        normals=normals.astype(np.float32),
+        albedo=albedo.astype(np.float32),
+        sun_cam=sun_cam.astype(np.float32),
+        E=E,
+        a=a,
+        sky_term=sky_term.astype(np.float32),
+        shadow=~lit,
+        attached=cos <= 0,
+    )
+
+
+def test_find_shadow_region_finds_the_permanent_shadow():
+    s = _scene(textured=False)
+    reg = sky.find_shadow_region(s["frames"])
+    assert reg is not None
+    truth = np.zeros((H, W), bool)
+    truth[BOX[0] : BOX[1], BOX[2] : BOX[3]] = True
+    inter = (reg.mask & truth).sum()
+    # Opening trims one-pixel rims: >= 60 % of the box and nothing outside it.
+    assert inter >= 0.6 * truth.sum()
+    assert (reg.mask & ~truth).sum() == 0
+    assert reg.dynamic < 2.0  # the sky's own variation, a_max / a_median ~ 1.3
+
+
+def test_constant_sky_is_the_regions_mean_colour():
+    s = _scene(textured=False)
+    c = sky.constant_sky(s["frames"], region=BOX)
+    truth = s["sky_term"][BOX[0] : BOX[1], BOX[2] : BOX[3]].reshape(-1, 3).mean(axis=0)
+    # Noise 0.002 over 192 px x 16 frames: mean is exact to ~1e-4; 2 % allows for nothing else.
+    np.testing.assert_allclose(c.rgb, truth, rtol=0.02)
+    np.testing.assert_allclose(c.profile[:, 1], s["a"], rtol=0.03)
+
+
+def test_constant_sky_rejects_bad_regions():
+    s = _scene()
+    with pytest.raises(InputError):
+        sky.constant_sky(s["frames"], region=(10, 5, 0, 4))
+    with pytest.raises(InputError):
+        sky.constant_sky(s["frames"], region=np.zeros((H, W), bool))
+
+
+def test_shadow_frames_attached_from_true_normals():
+    s = _scene()
+    sh = sky.shadow_frames(s["normals"], s["sun_cam"], attached_margin_deg=3.0)
+    cos = np.einsum("fk,hwk->fhw", s["sun_cam"], s["normals"])
+    np.testing.assert_array_equal(sh, cos < -np.sin(np.radians(3.0)))
+    # With the frames and true albedo, the permanent cast shadow is found too.
+    # Luminance albedo of the sun-diffuse term (sun colour included), as a normal fit gives it.
+    alb_l = (s["albedo"] * np.array([1.0, 0.95, 0.85])) @ np.array([0.2126, 0.7152, 0.0722])
+    # The sky still in the frames is the region's constant (as the pipeline has it first).
+    const = sky.constant_sky(s["frames"], region=BOX)
+    sky_lum = float(const.rgb @ np.array([0.2126, 0.7152, 0.0722]))
+    sh2 = sky.shadow_frames(
+        s["normals"],
+        s["sun_cam"],
+        frames=s["frames"],
+        albedo=alb_l,
+        irradiance=s["E"],
+        sky_luminance=sky_lum,
+    )
+    box = sh2[:, BOX[0] : BOX[1], BOX[2] : BOX[3]]
+    cos_box = cos[:, BOX[0] : BOX[1], BOX[2] : BOX[3]]
+    assert box[cos_box >= 0.2].all()
+    # No false cast shadows on the lit, unshadowed ground (cos >= 0.2 there is clearly lit).
+    lit_ground = ~s["shadow"] & (cos >= 0.2)
+    assert (sh2 & lit_ground).sum() <= 0.002 * lit_ground.sum()
+
+
+def test_per_pixel_sky_recovers_albedo_visibility_and_profile():
+    s = _scene(textured=True)
+    pp = sky.fit_per_pixel_sky(s["frames"], s["shadow"], min_frames=3)
+    own = np.isfinite(pp.albedo_visibility[..., 0])
+    assert own[BOX[0] : BOX[1], BOX[2] : BOX[3]].all()
+    err = np.abs(pp.albedo_visibility[own] - s["sky_term"][own]) / s["sky_term"][own]
+    # Noise 0.002 on a sky term ~0.02-0.1 averaged over >= 3 frames: median error < 5 %.
+    assert np.median(err) < 0.05
+    np.testing.assert_allclose(pp.profile[:, 2], s["a"], rtol=0.04)
+
+
+@pytest.mark.parametrize(
+    "textured,sky_on,expected",
+    [
+        (False, False, {"none"}),
+        (True, True, {"normal-model", "per-pixel"}),
+    ],
+)
+def test_estimate_sky_chooses_the_model_the_scene_needs(textured, sky_on, expected):
+    s = _scene(textured=textured, sky_on=sky_on)
+    est = sky.estimate_sky(
+        s["frames"],
+        shadow=s["shadow"],
+        normals=s["normals"],
+        albedo=s["albedo"],
+        up_cam=UP_CAM,
+    )
+    assert est.model in expected, (est.model, est.scores)
+    if sky_on:
+        # The chosen term must match the truth on the object, not just fit the shadows.
+        rel = np.abs(est.term - s["sky_term"]) / s["sky_term"]
+        assert np.nanmedian(rel) < 0.06, est.scores
+        assert est.scores["constant"] > 1.2 * est.scores[est.model]
+
+
+def test_estimate_sky_constant_on_uniform_flat_scene():
+    # A uniform flat ground: every pixel's sky is the region's, the constant is enough.
+    s = _scene(textured=False)
+    flat = s["normals"].copy()
+    flat[...] = (0, 0, -1)
+    F = s["frames"].shape[0]
+    albedo = s["albedo"]
+    sky_rgb = np.array([0.10, 0.13, 0.20])
+    cos = np.einsum("fk,hwk->fhw", s["sun_cam"], flat)
+    lit = np.ones((F, H, W), bool)
+    lit[:, BOX[0] : BOX[1], BOX[2] : BOX[3]] = False
+    lit[:, 30:40, 40:60] = np.arange(F)[:, None, None] % 3 == 0  # a moving cast shadow
+    frames = (
+        albedo[None] * (s["E"][:, None, None, None] * cos[..., None] * lit[..., None])
+        + (albedo * sky_rgb)[None] * s["a"][:, None, None, None]
+    )
+    frames += np.random.default_rng(3).normal(0, 0.002, frames.shape)
+    est = sky.estimate_sky(
+        frames.astype(np.float32), shadow=~lit, normals=flat, albedo=albedo, up_cam=UP_CAM
+    )
+    assert est.model == "constant", est.scores
+    np.testing.assert_allclose(est.term[0, 0], albedo[0, 0] * sky_rgb, rtol=0.03)
+
+
+def test_subtract_removes_the_sky():
+    s = _scene(textured=True)
+    est = sky.estimate_sky(
+        s["frames"], shadow=s["shadow"], normals=s["normals"], albedo=s["albedo"], up_cam=UP_CAM
+    )
+    clean = est.subtract(s["frames"])
+    # In shadow only the sky was there: what is left is noise (0.002) plus fit error.
+    left = clean[s["shadow"]]
+    assert np.sqrt(np.mean(left**2)) < 0.006
