@@ -41,6 +41,9 @@ __all__ += [
 ]
 
 # --- synth (issue 2) ---
+from solargonio import synth  # noqa: E402
+
+__all__ += ["synth"]
 
 # --- sun, geo, camera, timelapse (issue 3) ---
 

@@ -1,0 +1,1831 @@
+"""Synthetic scenes: a deterministic, seeded renderer with full ground truth.
+
+Every test, demo and benchmark of solargonio renders its data here. The
+renderer ray-casts analytic primitives (sphere, finite cylinder, convex
+polytope, finite plane) with vectorised NumPy and shades them with the
+simplified Torrance–Sparrow model of the thesis (Sec 3.1, EQ27), per colour
+band m::
+
+    I_m = E_m [ K_D,m cos(theta_i) + K_S,m / cos(theta_r) exp(-alpha^2 / (2 sigma_alpha^2)) ]
+
+with K_S,m = ks * illuminant_m for dielectrics (EQ30) and ks * metal colour *
+illuminant_m for metals (which have no diffuse term).
+
+Two rigs:
+
+* `moving_light_scene` — the thesis's indoor rig (Sec 3.5): a distant point
+  light moving in the camera's x–z plane, direction (sin a, 0, -cos a) in the
+  OpenCV camera frame for light angle a, optionally through a spherical
+  diffuser (EQ37) integrated numerically as an extended source.
+* `sun_path_scene` — the outdoor case (Chapter 6): sun directions from
+  pvlib's SPA for a site and date, plus what real timelapses have and the
+  thesis left out: irradiance and colour that change with air mass, a bluish
+  time-varying sky whose light depends on each pixel's normal and view of the
+  sky, ground bounce lighting vertical faces, cast shadows between objects,
+  reflections of the sky in glossy surfaces.
+
+Both end in the same sensor model: shot + read noise, saturation clipping
+(recorded in ``saturated``), and quantization (12-bit linear or 8-bit sRGB).
+
+Units and frames
+----------------
+* Camera frame: OpenCV (x right, y down, z forward). World frame: ENU
+  (x east, y north, z up) for outdoor scenes; for indoor scenes the world
+  frame *is* the camera frame.
+* Lengths are in pixel units: for the orthographic camera one world unit is
+  one pixel; for the pinhole camera one world unit is one pixel at the
+  distance of the scene's centre.
+* Normals point out of the surface (facing the camera => n_z < 0); light
+  vectors point from the surface toward the light.
+* ``irradiance`` is the light's band-mean irradiance in frame units: band m
+  receives E_m = 3 * irradiance * illuminant_m (so a white light of
+  irradiance E gives I = K_D E cos(theta_i) on a Lambertian surface).
+* Angles are degrees at the API, radians inside (``sigma_alpha`` is in
+  radians, as in the thesis).
+"""
+
+from __future__ import annotations
+
+import csv
+import datetime as _dt
+import io as _io
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from solargonio._atomic import OutputDir, atomic_write
+from solargonio.errors import InputError
+
+__all__ = [
+    "Material",
+    "MATERIALS",
+    "SyntheticScene",
+    "moving_light_scene",
+    "sun_path_scene",
+    "write_timelapse_folder",
+    "write_rig_folder",
+    "diffuser_profile",
+    "diffuser_sigma_deg",
+    "atmosphere",
+    "camera_from_enu",
+]
+
+SHAPES = ("sphere", "cylinder", "plane", "prism", "composite")
+
+_EPS = 1e-4  # ray offset [world units] to leave a surface without hitting it again
+_MIN_COS_R = 0.02  # floor of cos(theta_r) in EQ27's 1/cos(theta_r) (grazing view)
+
+
+# --------------------------------------------------------------------------- materials
+
+
+@dataclass(frozen=True)
+class Material:
+    """Reflectance of one object (simplified Torrance–Sparrow, EQ27).
+
+    Attributes
+    ----------
+    kd : tuple of 3 floats
+        Diffuse (body) reflectance per band [unitless, 0..1]; zeros for metals.
+    ks : float
+        Specular strength K_S [unitless] (peak of the lobe for unit irradiance at
+        normal view).
+    sigma_alpha : float
+        Facet-slope roughness sigma_alpha [rad].
+    metal : bool
+        Metals have no diffuse reflection and a coloured specular reflection.
+    specular_color : tuple of 3 floats
+        Multiplier of the illuminant colour in K_S (ones for dielectrics, EQ30;
+        the metal's colour for metals).
+    """
+
+    kd: tuple[float, float, float]
+    ks: float
+    sigma_alpha: float
+    metal: bool = False
+    specular_color: tuple[float, float, float] = (1.0, 1.0, 1.0)
+
+
+MATERIALS: dict[str, Material] = {
+    # dielectrics: specular colour = illuminant colour
+    "shiny": Material(kd=(0.62, 0.27, 0.14), ks=0.55, sigma_alpha=0.08),
+    "matte": Material(kd=(0.22, 0.52, 0.20), ks=0.12, sigma_alpha=0.30),
+    "plastic_blue": Material(kd=(0.12, 0.22, 0.62), ks=0.45, sigma_alpha=0.10),
+    "lambertian": Material(kd=(0.60, 0.45, 0.30), ks=0.0, sigma_alpha=0.2),
+    # metals: no diffuse, coloured specular (copper-like and aluminium-like)
+    "metal": Material(
+        kd=(0.0, 0.0, 0.0),
+        ks=0.85,
+        sigma_alpha=0.12,
+        metal=True,
+        specular_color=(0.96, 0.64, 0.54),
+    ),
+    "aluminium": Material(
+        kd=(0.0, 0.0, 0.0), ks=0.8, sigma_alpha=0.15, metal=True, specular_color=(0.91, 0.92, 0.92)
+    ),
+    # surroundings
+    "ground": Material(kd=(0.30, 0.27, 0.22), ks=0.02, sigma_alpha=0.45),
+    "backdrop": Material(kd=(0.42, 0.40, 0.37), ks=0.03, sigma_alpha=0.40),
+    "stone": Material(kd=(0.55, 0.50, 0.42), ks=0.06, sigma_alpha=0.35),
+}
+
+# Body colours of multicoloured objects: saturated enough that K_D is never
+# parallel to a white K_S (grey patches would be unseparable by design).
+_PALETTE = np.array(
+    [
+        [0.70, 0.16, 0.10],
+        [0.16, 0.55, 0.20],
+        [0.14, 0.22, 0.66],
+        [0.74, 0.60, 0.10],
+        [0.60, 0.16, 0.50],
+        [0.10, 0.50, 0.56],
+        [0.80, 0.42, 0.12],
+        [0.40, 0.20, 0.70],
+    ]
+)
+
+
+def _material(m: str | Material | dict) -> Material:
+    if isinstance(m, Material):
+        return m
+    if isinstance(m, dict):
+        return Material(**m)
+    if m not in MATERIALS:
+        raise InputError(f"material={m!r}: unknown; use one of {sorted(MATERIALS)} or a Material")
+    return MATERIALS[m]
+
+
+# --------------------------------------------------------------------------- primitives
+# Each primitive answers intersect(o, d) -> (t, n) for N rays at once: the
+# nearest hit distance t > _EPS (inf on a miss) and the outward unit normal there.
+
+
+class _Sphere:
+    def __init__(self, center, radius, material):
+        self.c = np.asarray(center, float)
+        self.r = float(radius)
+        self.material = material
+
+    def intersect(self, o, d):
+        oc = o - self.c
+        b = np.einsum("ij,ij->i", oc, d)
+        cc = np.einsum("ij,ij->i", oc, oc) - self.r**2
+        disc = b * b - cc
+        hit = disc >= 0
+        sq = np.sqrt(np.where(hit, disc, 0.0))
+        t1, t2 = -b - sq, -b + sq
+        t = np.where(t1 > _EPS, t1, np.where(t2 > _EPS, t2, np.inf))
+        t = np.where(hit, t, np.inf)
+        p = o + np.where(np.isfinite(t), t, 0.0)[:, None] * d
+        return t, (p - self.c) / self.r
+
+    def describe(self, r, origin):
+        return {"kind": "sphere", "center": r @ (self.c - origin), "radius": self.r}
+
+
+class _Cylinder:
+    """Finite solid cylinder: side surface plus two caps."""
+
+    def __init__(self, center, axis, radius, half_length, material):
+        self.c = np.asarray(center, float)
+        self.a = np.asarray(axis, float) / np.linalg.norm(axis)
+        self.r = float(radius)
+        self.h = float(half_length)
+        self.material = material
+
+    def intersect(self, o, d):
+        a = self.a
+        oc = o - self.c
+        da, oa = d @ a, oc @ a
+        dp = d - da[:, None] * a
+        op = oc - oa[:, None] * a
+        qa = np.einsum("ij,ij->i", dp, dp)
+        qb = 2 * np.einsum("ij,ij->i", dp, op)
+        qc = np.einsum("ij,ij->i", op, op) - self.r**2
+        disc = qb * qb - 4 * qa * qc
+        ok = (disc >= 0) & (qa > 1e-12)
+        sq = np.sqrt(np.where(ok, disc, 0.0))
+        den = np.where(ok, 2 * qa, 1.0)
+        t_side = np.full(len(o), np.inf)
+        for root in ((-qb - sq) / den, (-qb + sq) / den):
+            good = ok & (root > _EPS) & (np.abs(oa + root * da) <= self.h) & (root < t_side)
+            t_side = np.where(good, root, t_side)
+        t_best, is_cap, cap_sign = t_side, np.zeros(len(o), bool), np.zeros(len(o))
+        safe_da = np.where(np.abs(da) > 1e-12, da, 1.0)
+        for sign in (1.0, -1.0):
+            tc = (sign * self.h - oa) / safe_da
+            pc = op + tc[:, None] * dp
+            good = (
+                (np.abs(da) > 1e-12)
+                & (tc > _EPS)
+                & (np.einsum("ij,ij->i", pc, pc) <= self.r**2)
+                & (tc < t_best)
+            )
+            t_best = np.where(good, tc, t_best)
+            is_cap |= good
+            cap_sign = np.where(good, sign, cap_sign)
+        tt = np.where(np.isfinite(t_best), t_best, 0.0)
+        radial = op + tt[:, None] * dp
+        n_side = radial / self.r
+        n = np.where(is_cap[:, None], cap_sign[:, None] * a, n_side)
+        return t_best, n
+
+    def describe(self, r, origin):
+        return {
+            "kind": "cylinder",
+            "center": r @ (self.c - origin),
+            "axis": r @ self.a,
+            "radius": self.r,
+            "half_length": self.h,
+        }
+
+
+class _Polytope:
+    """Convex polytope {p : n_k . p <= d_k for all k} (prisms, wedges, boxes)."""
+
+    def __init__(self, normals, offsets, material):
+        self.n = np.asarray(normals, float)
+        self.n /= np.linalg.norm(self.n, axis=1, keepdims=True)
+        self.d = np.asarray(offsets, float)
+        self.material = material
+
+    def intersect(self, o, d):
+        den = d @ self.n.T  # (N, K)
+        num = self.d[None, :] - o @ self.n.T
+        with np.errstate(divide="ignore", invalid="ignore"):
+            tk = num / den
+        entering = den < -1e-12
+        exiting = den > 1e-12
+        parallel_out = (~entering & ~exiting) & (num < 0)
+        t_in_k = np.where(entering, tk, -np.inf)
+        t_in = t_in_k.max(axis=1)
+        k_in = t_in_k.argmax(axis=1)
+        t_out = np.where(exiting, tk, np.inf).min(axis=1)
+        hit = (t_in <= t_out) & ~parallel_out.any(axis=1) & (t_in > _EPS)
+        t = np.where(hit, t_in, np.inf)
+        return t, self.n[k_in]
+
+    def describe(self, r, origin):
+        return {"kind": "polytope", "normals": self.n @ r.T, "offsets": self.d - self.n @ origin}
+
+
+class _Rect:
+    """Finite plane patch (two-sided; the normal returned faces the ray)."""
+
+    def __init__(self, center, normal, u_axis, half_u, half_v, material):
+        self.c = np.asarray(center, float)
+        self.nrm = np.asarray(normal, float) / np.linalg.norm(normal)
+        u = np.asarray(u_axis, float)
+        u = u - (u @ self.nrm) * self.nrm
+        self.u = u / np.linalg.norm(u)
+        self.v = np.cross(self.nrm, self.u)
+        self.hu, self.hv = float(half_u), float(half_v)
+        self.material = material
+
+    def intersect(self, o, d):
+        den = d @ self.nrm
+        safe = np.where(np.abs(den) > 1e-12, den, 1.0)
+        t = ((self.c - o) @ self.nrm) / safe
+        p = o + t[:, None] * d - self.c
+        hit = (
+            (np.abs(den) > 1e-12)
+            & (t > _EPS)
+            & (np.abs(p @ self.u) <= self.hu)
+            & (np.abs(p @ self.v) <= self.hv)
+        )
+        n = np.where((den < 0)[:, None], self.nrm, -self.nrm) * np.ones((len(o), 1))
+        return np.where(hit, t, np.inf), n
+
+    def describe(self, r, origin):
+        return {
+            "kind": "rect",
+            "center": r @ (self.c - origin),
+            "normal": r @ self.nrm,
+            "u_axis": r @ self.u,
+            "v_axis": r @ self.v,
+            "half_u": self.hu,
+            "half_v": self.hv,
+        }
+
+
+def _trace(prims, o, d):
+    """Nearest hit over primitives: t (N,), normal (N,3), primitive index (N,) (-1 = miss)."""
+    t_best = np.full(len(o), np.inf)
+    n_best = np.zeros((len(o), 3))
+    idx = np.full(len(o), -1)
+    for k, prim in enumerate(prims):
+        t, n = prim.intersect(o, d)
+        closer = t < t_best
+        t_best = np.where(closer, t, t_best)
+        n_best = np.where(closer[:, None], n, n_best)
+        idx = np.where(closer, k, idx)
+    return t_best, n_best, idx
+
+
+def _occluded(prims, p, d):
+    """True where the ray p + t d (t > 0) hits any primitive (a cast shadow)."""
+    blocked = np.zeros(len(p), bool)
+    for prim in prims:
+        todo = ~blocked
+        if not todo.any():
+            break
+        t, _ = prim.intersect(p[todo], d[todo])
+        blocked[np.flatnonzero(todo)[np.isfinite(t)]] = True
+    return blocked
+
+
+# --------------------------------------------------------------------------- camera
+
+
+def camera_from_enu(azimuth_deg: float, elevation_deg: float, roll_deg: float = 0.0) -> np.ndarray:
+    """Rotation ENU -> OpenCV camera frame for a camera's optical-axis orientation.
+
+    Parameters
+    ----------
+    azimuth_deg : float
+        Optical axis azimuth [degrees], clockwise from true north (0 = north, 90 = east).
+    elevation_deg : float
+        Optical axis elevation above the horizon [degrees] (negative looks down).
+    roll_deg : float
+        Rotation of the camera about its optical axis [degrees], right-handed about
+        the forward axis (positive turns the image's x axis toward its y axis).
+
+    Returns
+    -------
+    (3, 3) ndarray
+        R with v_cam = R @ v_enu; its rows are the camera's x (right), y (down) and
+        z (forward) axes expressed in ENU.
+    """
+    az, el, roll = np.radians([azimuth_deg, elevation_deg, roll_deg])
+    z = np.array([np.sin(az) * np.cos(el), np.cos(az) * np.cos(el), np.sin(el)])
+    x = np.array([np.cos(az), -np.sin(az), 0.0])
+    y = np.cross(z, x)
+    xr = np.cos(roll) * x + np.sin(roll) * y
+    yr = -np.sin(roll) * x + np.cos(roll) * y
+    return np.stack([xr, yr, z])
+
+
+@dataclass
+class _Camera:
+    height: int
+    width: int
+    cam_from_world: np.ndarray  # (3,3)
+    target: np.ndarray  # world point at the image centre
+    fov_deg: float | None  # None = orthographic
+    distance: float  # camera centre to target [world units]
+
+    @property
+    def focal(self) -> float | None:
+        if self.fov_deg is None:
+            return None
+        return (self.width / 2) / math.tan(math.radians(self.fov_deg) / 2)
+
+    def rays(self):
+        """World-frame ray origins and unit directions (H*W, 3), row-major pixels."""
+        v, u = np.mgrid[0 : self.height, 0 : self.width].astype(float)
+        cx, cy = (self.width - 1) / 2, (self.height - 1) / 2
+        r_wc = self.cam_from_world.T
+        fwd = r_wc[:, 2]
+        centre = self.target - self.distance * fwd
+        if self.fov_deg is None:
+            o_cam = np.stack([u - cx, v - cy, np.zeros_like(u)], -1).reshape(-1, 3)
+            d_cam = np.broadcast_to([0.0, 0.0, 1.0], o_cam.shape)
+            o = centre + o_cam @ r_wc.T
+            d = np.ascontiguousarray(d_cam @ r_wc.T)
+        else:
+            f = self.focal
+            d_cam = np.stack([(u - cx) / f, (v - cy) / f, np.ones_like(u)], -1).reshape(-1, 3)
+            d_cam /= np.linalg.norm(d_cam, axis=1, keepdims=True)
+            o = np.broadcast_to(centre, d_cam.shape).copy()
+            d = d_cam @ r_wc.T
+        return o, d
+
+
+# --------------------------------------------------------------------------- scene layout
+
+
+def _layout(
+    shape, size, *, outdoor, up, toward, lateral, mat, ground, prism_facets_deg, plane_tilt_deg
+):
+    """Primitives of a scene in world coordinates and the image-centre target.
+
+    ``up``: normal of the supporting surface (ground/backdrop); ``toward``: unit
+    vector from the scene toward the camera projected off ``axis``; ``lateral``:
+    camera right. Objects with an axis (cylinder, prism) are parallel to
+    ``axis`` = the image-vertical direction (up outdoors, image y indoors).
+    """
+    up, toward, lateral = (np.asarray(a, float) for a in (up, toward, lateral))
+    h_img, w_img = size
+    s = float(min(h_img, w_img))
+    # axis of cylinders/prisms: vertical in the image
+    axis = up if outdoor else np.cross(toward, lateral)  # indoor: image y (down)
+    axis = axis / np.linalg.norm(axis)
+    prims: list = []
+
+    def prism(center, radius, half_len, facets_deg):
+        normals, offsets = [], []
+        for th in np.radians(facets_deg):
+            nk = np.cos(th) * toward + np.sin(th) * lateral
+            normals.append(nk)
+            offsets.append(nk @ center + radius)
+        normals += [-toward, axis, -axis]
+        offsets += [
+            -toward @ center + 0.35 * radius,
+            axis @ center + half_len,
+            -axis @ center + half_len,
+        ]
+        return _Polytope(normals, offsets, mat)
+
+    if shape == "composite":
+        mat_b = MATERIALS["ground" if outdoor else "backdrop"]
+        r1, r2, rc = 0.2 * s, 0.11 * s, 0.13 * s
+        if outdoor:
+            base = np.zeros(3)
+            target = base + 0.2 * s * up
+            prims.append(_Sphere(base - 0.22 * s * lateral + r1 * up, r1, mat))
+            prims.append(
+                _Cylinder(
+                    base + 0.22 * s * lateral + 0.28 * s * up,
+                    up,
+                    rc,
+                    0.28 * s,
+                    MATERIALS["plastic_blue"],
+                )
+            )
+            prims.append(
+                _Sphere(
+                    base + 0.02 * s * lateral + 0.3 * s * toward + r2 * up, r2, MATERIALS["matte"]
+                )
+            )
+            prims.append(_Rect(base, up, lateral, 1.6 * s, 1.6 * s, mat_b))
+        else:
+            back = np.zeros(3)  # backdrop plane through the origin, facing the camera
+            target = back + 0.2 * s * up
+            prims.append(_Sphere(back - 0.2 * s * lateral + r1 * up, r1, mat))
+            prims.append(
+                _Cylinder(
+                    back + 0.24 * s * lateral + rc * up,
+                    axis,
+                    rc,
+                    0.36 * h_img,
+                    MATERIALS["plastic_blue"],
+                )
+            )
+            prims.append(
+                _Sphere(
+                    back - 0.05 * s * lateral + 0.3 * h_img * axis + r2 * up, r2, MATERIALS["matte"]
+                )
+            )
+            prims.append(_Rect(back, up, lateral, 2.0 * w_img, 2.0 * h_img, mat_b))
+        return prims, target
+
+    center = np.zeros(3)
+    if shape == "sphere":
+        r = 0.42 * s
+        if outdoor:
+            center = r * up
+        prims.append(_Sphere(center, r, mat))
+    elif shape == "cylinder":
+        r = 0.3 * s
+        half = (0.34 * s) if outdoor else 0.75 * h_img
+        if outdoor:
+            center = half * up
+        prims.append(_Cylinder(center, axis, r, half, mat))
+    elif shape == "prism":
+        r = 0.3 * s
+        half = (0.34 * s) if outdoor else 0.75 * h_img
+        if outdoor:
+            center = half * up
+        prims.append(prism(center, r, half, prism_facets_deg))
+    elif shape == "plane":
+        ax, ay = np.radians(plane_tilt_deg)
+        nrm = (
+            np.cos(ax) * np.cos(ay) * toward
+            + np.sin(ax) * lateral
+            + np.sin(ay) * np.cross(lateral, toward)
+        )
+        nrm /= np.linalg.norm(nrm)
+        if outdoor:
+            center = 0.3 * s * up
+        prims.append(_Rect(center, nrm, lateral, 0.42 * w_img, 0.42 * h_img, mat))
+    else:
+        raise InputError(f"shape={shape!r}: unknown; use one of {list(SHAPES)}")
+    if ground:
+        g_mat = MATERIALS["ground" if outdoor else "backdrop"]
+        if outdoor:
+            prims.append(_Rect(np.zeros(3), up, lateral, 1.6 * s, 1.6 * s, g_mat))
+        else:
+            behind = -0.45 * s * toward  # backdrop just behind the object
+            prims.append(_Rect(behind, up, lateral, 2.0 * w_img, 2.0 * h_img, g_mat))
+    return prims, center
+
+
+# --------------------------------------------------------------------------- albedo
+
+
+def _smooth_noise(points, scale, rng, n_waves=10):
+    """Smooth band-limited noise on 3D points: a random sum of plane waves, unit std."""
+    k_dir = rng.normal(size=(n_waves, 3))
+    k_dir /= np.linalg.norm(k_dir, axis=1, keepdims=True)
+    k_mag = 2 * np.pi * rng.uniform(1.0, 4.0, n_waves) / scale
+    phase = rng.uniform(0, 2 * np.pi, n_waves)
+    amp = rng.uniform(0.5, 1.0, n_waves) / np.arange(1, n_waves + 1) ** 0.3
+    val = np.sin(points @ (k_dir * k_mag[:, None]).T + phase) @ amp
+    return val / math.sqrt((amp**2).sum() / 2)
+
+
+def _albedo(points, prim_idx, prims, rng, scale, multicolor, texture):
+    """Per-hit K_D (N,3), ks (N,), sigma (N,), specular colour (N,3), metal (N,)."""
+    n = len(points)
+    kd = np.zeros((n, 3))
+    ks = np.zeros(n)
+    sig = np.full(n, np.nan)
+    ksc = np.ones((n, 3))
+    metal = np.zeros(n, bool)
+    for k, prim in enumerate(prims):
+        sel = prim_idx == k
+        m = prim.material
+        kd[sel] = m.kd
+        ks[sel] = m.ks
+        sig[sel] = m.sigma_alpha
+        ksc[sel] = m.specular_color
+        metal[sel] = m.metal
+        is_object = m not in (MATERIALS["ground"], MATERIALS["backdrop"])
+        if multicolor and is_object and not m.metal and sel.sum() > 8:
+            # Voronoi patches in 3D: seeds at random visible points of the object
+            n_patch = 5
+            seeds = points[rng.choice(np.flatnonzero(sel), n_patch, replace=False)]
+            dist = np.linalg.norm(points[sel][:, None, :] - seeds[None], axis=2)
+            colours = _PALETTE[rng.permutation(len(_PALETTE))[:n_patch]]
+            kd[sel] = colours[dist.argmin(axis=1)]
+    if texture:
+        # multiplicative albedo texture fixed to the surface: smooth noise + soft stripes
+        lum = _smooth_noise(points, scale, rng)
+        chroma = np.stack([_smooth_noise(points, scale, rng) for _ in range(3)], -1)
+        stripe_dir = rng.normal(size=3)
+        stripe_dir /= np.linalg.norm(stripe_dir)
+        period = scale * rng.uniform(0.12, 0.2)
+        stripes = 0.5 * (1 + np.tanh(4 * np.sin(2 * np.pi * (points @ stripe_dir) / period)))
+        factor = (1 + 0.22 * lum)[:, None] * (1 + 0.08 * chroma) * (1 - 0.35 * stripes)[:, None]
+        kd = np.clip(kd * np.clip(factor, 0.25, 1.8), 0.0, 0.95)
+    return kd, ks, sig, ksc, metal
+
+
+# --------------------------------------------------------------------------- light sources
+
+
+def diffuser_profile(radius: float, distance: float, n: int = 256):
+    """Angular radiance profile of the thesis's spherical diffuser (EQ37).
+
+    Parameters
+    ----------
+    radius : float
+        Diffuser radius R [any length unit].
+    distance : float
+        Distance H from the point light to the diffuser's surface [same unit].
+    n : int
+        Number of samples over [0, epsilon).
+
+    Returns
+    -------
+    phi : (n,) ndarray
+        Angles from the source's centre direction [rad], up to epsilon = acos(R / (R + H)).
+    radiance : (n,) ndarray
+        L(phi) of EQ37 with C = 1, normalised to L(0) = 1 [unitless].
+    """
+    if not (radius > 0 and distance > 0):
+        raise InputError(f"diffuser radius={radius}, distance={distance}: both must be > 0")
+    r, h = float(radius), float(distance)
+    eps = math.acos(r / (r + h))
+    phi = (np.arange(n) + 0.5) / n * eps
+    num = (r + h) * np.cos(phi) - r
+    den = ((r + h - r * np.cos(phi)) ** 2 + (r * np.sin(phi)) ** 2) ** 1.5
+    lum = np.clip(num, 0, None) / den
+    return phi, lum / lum.max()
+
+
+def diffuser_sigma_deg(radius: float, distance: float) -> float:
+    """Standard deviation sigma_e of the diffuser's profile along one axis [degrees].
+
+    Computed numerically from EQ37 as the second moment of the source's radiance
+    over the disc of directions, projected on one axis (the quantity that adds to
+    the specular lobe's width in EQ38).
+    """
+    phi, lum = diffuser_profile(radius, distance, 2048)
+    w = lum * np.sin(phi)  # solid-angle weight of a ring
+    return math.degrees(math.sqrt(((phi**2) * w).sum() / w.sum() / 2))
+
+
+def _extended_source(center_dir, radius, distance, n_rings=10):
+    """Directions (K,3) and weights (K,) (sum 1) sampling EQ37 around ``center_dir``."""
+    c = np.asarray(center_dir, float)
+    c /= np.linalg.norm(c)
+    helper = np.array([0.0, 1.0, 0.0]) if abs(c[1]) < 0.9 else np.array([1.0, 0.0, 0.0])
+    e1 = np.cross(c, helper)
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(c, e1)
+    r, h = float(radius), float(distance)
+    eps = math.acos(r / (r + h))
+    dirs, weights = [], []
+    edges = np.linspace(0, eps, n_rings + 1)
+    for i in range(n_rings):
+        phi = 0.5 * (edges[i] + edges[i + 1])
+        num = (r + h) * math.cos(phi) - r
+        den = ((r + h - r * math.cos(phi)) ** 2 + (r * math.sin(phi)) ** 2) ** 1.5
+        lum = max(num, 0.0) / den
+        n_az = max(1, 6 * i + 4)
+        ring_w = lum * (math.cos(edges[i]) - math.cos(edges[i + 1])) * 2 * math.pi
+        for j in range(n_az):
+            psi = 2 * math.pi * (j + 0.5 * (i % 2)) / n_az
+            dirs.append(
+                math.cos(phi) * c + math.sin(phi) * (math.cos(psi) * e1 + math.sin(psi) * e2)
+            )
+            weights.append(ring_w / n_az)
+    w = np.array(weights)
+    return np.array(dirs), w / w.sum()
+
+
+# --------------------------------------------------------------------------- atmosphere
+
+# Effective wavelengths of the camera's R, G, B bands [micrometres].
+_BAND_UM = np.array([0.610, 0.540, 0.465])
+# Ozone (Chappuis band) optical depth per band for ~300 DU.
+_OZONE_TAU = np.array([0.035, 0.030, 0.010])
+
+
+def atmosphere(
+    elevation_deg,
+    altitude_m: float = 0.0,
+    aerosol_depth: float = 0.10,
+    angstrom: float = 1.3,
+):
+    """Clear-sky direct sun and sky irradiance per band from air mass.
+
+    A small spectral clear-sky model: Kasten–Young (1989) relative air mass
+    (via pvlib), pressure-corrected for altitude; per band extinction by Rayleigh
+    scattering (tau ~ 0.0088 lambda^-4.05), aerosol (Angstrom law) and ozone.
+    The light scattered out of the beam feeds the sky: half of the Rayleigh
+    part and 72 % of the aerosol part (single-scattering albedo 0.9, 80 %
+    forward) reach the ground, the aerosol half of it as a circumsolar
+    brightening around the sun. The camera is white-balanced to the zenith
+    sun, so the beam at zenith is (1, 1, 1).
+
+    Parameters
+    ----------
+    elevation_deg : array_like
+        Apparent sun elevation [degrees]. Below 0 gives zeros.
+    altitude_m : float
+        Site altitude [m].
+    aerosol_depth : float
+        Aerosol optical depth at 550 nm [unitless] (0.05 very clear .. 0.3 hazy).
+    angstrom : float
+        Angstrom exponent of the aerosol [unitless].
+
+    Returns
+    -------
+    dict of ndarrays, each (N, 3) per band [relative irradiance, zenith beam = 1]:
+        ``beam`` normal-incidence direct sun; ``sky_iso_h`` isotropic sky on a
+        horizontal surface; ``circumsolar_h`` circumsolar sky on a horizontal
+        surface; ``global_h`` total on a horizontal surface; and ``airmass`` (N,).
+    """
+    import pvlib
+
+    el = np.atleast_1d(np.asarray(elevation_deg, float))
+    pressure = pvlib.atmosphere.alt2pres(altitude_m) / 101325.0
+    zen = np.clip(90.0 - el, 0.0, 90.0)
+    am_rel = np.asarray(pvlib.atmosphere.get_relative_airmass(zen, model="kastenyoung1989"), float)
+    am = am_rel * pressure  # absolute air mass (Rayleigh scales with pressure)
+    tau_r = 0.0088 * _BAND_UM**-4.05
+    tau_a = aerosol_depth * (_BAND_UM / 0.55) ** -angstrom
+    tau = tau_r + tau_a + _OZONE_TAU
+    e0 = np.exp(tau)  # white balance: beam at zenith (air mass 1, sea level) = 1
+    trans = np.exp(-tau[None, :] * am[:, None])
+    up = el > 0
+    sin_el = np.where(up, np.sin(np.radians(el)), 0.0)[:, None]
+    beam = np.where(up[:, None], e0 * trans, 0.0)
+    lost = e0 * (1 - trans) * sin_el
+    sky_r = 0.5 * (tau_r / tau) * lost
+    sky_a = 0.72 * (tau_a / tau) * lost
+    sky_iso = sky_r + 0.5 * sky_a
+    circ = 0.5 * sky_a
+    return {
+        "beam": beam,
+        "sky_iso_h": np.where(up[:, None], sky_iso, 0.0),
+        "circumsolar_h": np.where(up[:, None], circ, 0.0),
+        "global_h": beam * sin_el + sky_iso + circ,
+        "airmass": np.where(up, am, np.nan),
+    }
+
+
+def _fibonacci_sphere(n):
+    i = np.arange(n) + 0.5
+    z = 1 - 2 * i / n
+    r = np.sqrt(1 - z * z)
+    phi = np.pi * (3 - math.sqrt(5)) * i
+    return np.stack([r * np.cos(phi), r * np.sin(phi), z], -1)
+
+
+def _sky_view(prims, points, normals, up, n_dirs=192):
+    """Cosine-weighted view factors of the open sky and of the rest, each [sr-weighted].
+
+    Returns (v_sky, v_rest) with v_sky + v_rest = pi: for an unoccluded
+    surface v_sky = pi (1 + n.up) / 2. Occlusion by other primitives is
+    ray-cast over a Fibonacci set of directions and applied as a ratio, so
+    unoccluded pixels get the exact analytic value.
+    """
+    dirs = _fibonacci_sphere(n_dirs)
+    sky_dirs = dirs[dirs @ up > 0]
+    cos_nd = np.clip(normals @ sky_dirs.T, 0, None)  # (N, K)
+    p = points + normals * (10 * _EPS)
+    vis = np.ones_like(cos_nd)
+    for k, d in enumerate(sky_dirs):
+        todo = cos_nd[:, k] > 0
+        if todo.any():
+            idx = np.flatnonzero(todo)
+            vis[idx, k] = ~_occluded(prims, p[idx], np.broadcast_to(d, (len(idx), 3)))
+    total = cos_nd.sum(axis=1)
+    ratio = np.where(total > 0, (cos_nd * vis).sum(axis=1) / np.where(total > 0, total, 1), 1.0)
+    analytic = np.pi * (1 + normals @ up) / 2
+    v_sky = analytic * ratio
+    return v_sky, np.pi - v_sky
+
+
+# --------------------------------------------------------------------------- shading
+
+
+def _shade(n, v, dirs, weights, vis, kd, ks, sig, ksc, metal, band_irr):
+    """Diffuse and specular (N,3) of EQ27 for a set of weighted directional sources.
+
+    n, v: (N,3) unit normal and view (toward the camera); dirs (K,3); weights (K,);
+    vis (N,K) bool (not cast-shadowed); band_irr (3,) per-band irradiance.
+    """
+    cos_i = n @ dirs.T  # (N,K)
+    lit = (cos_i > 0) & vis
+    w = weights[None, :] * lit
+    diffuse = (w * np.clip(cos_i, 0, None)).sum(axis=1)[:, None] * kd * ~metal[:, None]
+    half = dirs[None, :, :] + v[:, None, :]
+    half /= np.linalg.norm(half, axis=2, keepdims=True) + 1e-12
+    cos_a = np.clip(np.einsum("nkc,nc->nk", half, n), -1, 1)
+    alpha = np.arccos(cos_a)
+    lobe = np.exp(-(alpha**2) / (2 * sig[:, None] ** 2))
+    cos_r = np.clip(np.einsum("nc,nc->n", n, v), _MIN_COS_R, None)
+    spec = (w * lobe).sum(axis=1) * ks / cos_r
+    specular = spec[:, None] * ksc
+    return diffuse * band_irr, specular * band_irr
+
+
+# --------------------------------------------------------------------------- sensor
+
+
+def _srgb_encode(x):
+    return np.where(
+        x <= 0.0031308, 12.92 * x, 1.055 * np.power(np.clip(x, 0.0031308, None), 1 / 2.4) - 0.055
+    )
+
+
+def _srgb_decode(y):
+    return np.where(
+        y <= 0.04045, y / 12.92, np.power((np.clip(y, 0.04045, None) + 0.055) / 1.055, 2.4)
+    )
+
+
+def _sensor(clean, rng, *, noise, shot_fraction, saturation, bit_depth, encoding):
+    """Shot + read noise, clipping and quantization. Returns (frames float32, saturated)."""
+    if not 0 <= shot_fraction <= 1:
+        raise InputError(f"shot_fraction={shot_fraction}: must be within [0, 1]")
+    if noise < 0:
+        raise InputError(f"noise={noise}: must be >= 0 (a fraction of the saturation level)")
+    sig0 = noise * saturation
+    var = sig0**2 * (
+        (1 - shot_fraction) + shot_fraction * np.clip(clean, 0, None) / (0.5 * saturation)
+    )
+    raw = clean + np.sqrt(var) * rng.standard_normal(clean.shape)
+    saturated_sample = raw >= saturation
+    raw = np.clip(raw, 0.0, saturation)
+    if encoding == "linear":
+        levels = 2**bit_depth - 1
+        out = np.round(raw / saturation * levels) / levels * saturation
+    elif encoding == "srgb":
+        levels = 2**bit_depth - 1
+        code = np.round(_srgb_encode(raw / saturation) * levels)
+        out = _srgb_decode(code / levels) * saturation
+    else:
+        raise InputError(f"encoding={encoding!r}: use 'linear' or 'srgb'")
+    return out.astype(np.float32), saturated_sample.any(axis=-1)
+
+
+# --------------------------------------------------------------------------- the scene
+
+
+@dataclass
+class SyntheticScene:
+    """A rendered image sequence with its ground truth.
+
+    Shapes: F frames, H x W pixels. Vectors are in the OpenCV camera frame unless
+    said otherwise. Radiance is linear, in frame units (the sensor saturates at
+    ``saturation``).
+
+    Invariant: ``frames ~= exposure * (diffuse + specular + ambient)`` up to noise,
+    clipping and quantization. Outside ``mask`` diffuse and specular are 0 and
+    ``ambient`` holds the background seen directly (the sky outdoors, a black
+    cloth indoors).
+    """
+
+    frames: (
+        np.ndarray
+    )  #: (F,H,W,3) float32 observed linear radiance (noise, quantization, clipping)
+    saturated: np.ndarray  #: (F,H,W) bool: any band clipped at ``saturation``
+    saturation: float  #: sensor saturation level [frame units]
+    mask: np.ndarray  #: (H,W) bool object pixels (False = background)
+    normals: np.ndarray  #: (H,W,3) float32 unit outward normals, camera frame, NaN outside mask
+    height: np.ndarray  #: (H,W) float32 height toward the camera (-z_cam) above the reference plane [pixel units], NaN outside mask
+    kd: (
+        np.ndarray
+    )  #: (H,W,3) float32 diffuse reflectance K_D per band (0 for metals and background)
+    ks: np.ndarray  #: (H,W) float32 specular strength
+    sigma_alpha: np.ndarray  #: (H,W) float32 roughness [rad] (NaN outside mask)
+    illuminant: (
+        np.ndarray
+    )  #: (F,3) float32 direct light's colour, unit sum (K_S direction for dielectrics)
+    irradiance: np.ndarray  #: (F,) float32 direct light's band-mean irradiance [frame units]
+    light_dirs: (
+        np.ndarray
+    )  #: (F,3) float32 unit vectors toward the light (centre of an extended one), camera frame
+    diffuse: (
+        np.ndarray
+    )  #: (F,H,W,3) float32 noiseless diffuse component of the direct light (exposure removed)
+    specular: np.ndarray  #: (F,H,W,3) float32 noiseless specular component of the direct light
+    ambient: (
+        np.ndarray
+    )  #: (F,H,W,3) float32 sky + circumsolar + ground bounce (+ background outside mask)
+    shadow: (
+        np.ndarray
+    )  #: (F,H,W) bool attached or cast shadow of the direct light's centre direction
+    light_angles_deg: np.ndarray | None = (
+        None  #: (F,) indoor rig angles a, light dir (sin a, 0, -cos a)
+    )
+    times: list[_dt.datetime] | None = None  #: outdoor: tz-aware frame times
+    site: tuple[float, float, float] | None = (
+        None  #: outdoor: (latitude [deg], longitude [deg], altitude [m])
+    )
+    sun_enu: np.ndarray | None = None  #: (F,3) outdoor: unit sun vectors, ENU
+    camera_from_enu: np.ndarray | None = None  #: (3,3) outdoor: rotation ENU -> camera
+    # --- additions beyond INTERFACES.md ---
+    ks_color: np.ndarray | None = (
+        None  #: (H,W,3) specular colour multiplier (1 for dielectrics; metal colour)
+    )
+    metal: np.ndarray | None = None  #: (H,W) bool metal pixels (no diffuse)
+    object_id: np.ndarray | None = None  #: (H,W) int16 primitive index per pixel (-1 background)
+    depth: np.ndarray | None = (
+        None  #: (H,W) float32 z_cam of the surface point [pixel units], NaN outside
+    )
+    points: np.ndarray | None = (
+        None  #: (H,W,3) float32 surface points, camera frame (camera at the origin)
+    )
+    view: np.ndarray | None = (
+        None  #: (H,W,3) float32 unit vectors from the surface toward the camera, camera frame
+    )
+    exposure: np.ndarray | None = (
+        None  #: (F,) float32 relative exposure applied to the frames (1 = none)
+    )
+    exposure_s: np.ndarray | None = (
+        None  #: (F,) exposure times [s] written to frames.csv, when varied
+    )
+    primitives: list | None = (
+        None  #: the scene's analytic primitives, camera frame (camera at the origin)
+    )
+    sky_irradiance: np.ndarray | None = (
+        None  #: (F,3) isotropic sky on a horizontal surface [frame units]
+    )
+    ground_irradiance: np.ndarray | None = (
+        None  #: (F,3) global irradiance of the ground [frame units]
+    )
+    camera_azimuth_deg: float | None = None
+    camera_elevation_deg: float | None = None
+    camera_roll_deg: float | None = None
+    fov_deg: float | None = None  #: horizontal field of view [deg]; None = orthographic
+    bit_depth: int = 12
+    encoding: str = "linear"  #: "linear" or "srgb": how the quantized codes relate to radiance
+    diffuser: tuple[float, float] | None = None  #: (radius R, distance H) of EQ37, indoor
+    seed: int = 0
+    params: dict = field(default_factory=dict)  #: every rendering option, for reports
+
+    @property
+    def n_frames(self) -> int:
+        return int(self.frames.shape[0])
+
+    @property
+    def clean(self) -> np.ndarray:
+        """(F,H,W,3) noiseless radiance before clipping, in frame units."""
+        e = 1.0 if self.exposure is None else self.exposure[:, None, None, None]
+        return ((self.diffuse + self.specular + self.ambient) * e).astype(np.float32)
+
+
+def _render(
+    prims,
+    cam: _Camera,
+    frames_light,
+    *,
+    up,
+    rng,
+    multicolor,
+    texture,
+    outdoor_light=None,
+    cast_shadows=True,
+    diffuser=None,
+    progress_desc="render",
+):
+    """Render geometry and per-frame direct (and sky) light. Returns dict of arrays."""
+    from solargonio.progress import progress
+
+    h, w = cam.height, cam.width
+    o, d = cam.rays()
+    t, n, idx = _trace(prims, o, d)
+    hit = idx >= 0
+    pts = o + np.where(hit, t, 0)[:, None] * d
+    v = -d
+    scale = float(min(h, w))
+    kd, ks, sig, ksc, metal = _albedo(pts[hit], idx[hit], prims, rng, scale, multicolor, texture)
+    hn, hp, hv = n[hit], pts[hit], v[hit]
+    p_off = hp + hn * (10 * _EPS * scale)
+    multi = cast_shadows and len(prims) > 1
+    n_f = len(frames_light)
+    diffuse = np.zeros((n_f, h * w, 3), np.float32)
+    specular = np.zeros((n_f, h * w, 3), np.float32)
+    ambient = np.zeros((n_f, h * w, 3), np.float32)
+    shadow = np.zeros((n_f, h * w), bool)
+    if outdoor_light is not None:
+        v_sky, v_rest = _sky_view(prims if multi else [], hp, hn, up)
+        # mirror direction for the sky's reflection in glossy surfaces
+        refl = 2 * (hn * hv).sum(1, keepdims=True) * hn - hv
+        sky_weight = 0.5 * (1 + np.tanh((refl @ up) / 0.08))
+        env_gain = np.minimum(8 * np.pi * sig**2, 2 * np.pi) * ks
+    for f in progress(range(n_f), desc=progress_desc, unit="frame"):
+        s_world, band_irr = frames_light[f]
+        if diffuser is not None:
+            dirs, wts = _extended_source(s_world, *diffuser)
+        else:
+            dirs, wts = s_world[None, :], np.ones(1)
+        if multi:
+            vis = np.ones((len(hn), len(dirs)), bool)
+            # cast shadows from a subset of source directions (all of them for a point source)
+            step = max(1, len(dirs) // 24)
+            for k0 in range(0, len(dirs), step):
+                front = (hn @ dirs[k0]) > 0
+                occ = np.zeros(len(hn), bool)
+                if front.any():
+                    ii = np.flatnonzero(front)
+                    occ[ii] = _occluded(prims, p_off[ii], np.broadcast_to(dirs[k0], (len(ii), 3)))
+                vis[:, k0 : k0 + step] = ~occ[:, None]
+            centre_occ = (
+                ~vis[:, 0]
+                if diffuser is None
+                else _occluded(prims, p_off, np.broadcast_to(s_world, p_off.shape))
+            )
+        else:
+            vis = np.ones((len(hn), len(dirs)), bool)
+            centre_occ = np.zeros(len(hn), bool)
+        dif, spe = _shade(hn, hv, dirs, wts, vis, kd, ks, sig, ksc, metal, band_irr)
+        diffuse[f, hit] = dif
+        specular[f, hit] = spe
+        shadow[f, hit] = (hn @ s_world <= 0) | centre_occ
+        shadow[f, ~hit] = False
+        if outdoor_light is not None:
+            sky = outdoor_light[f]
+            l_sky = sky["sky_iso_h"] / np.pi  # isotropic sky radiance per band
+            l_gnd = sky["ground_albedo"] * sky["global_h"] / np.pi
+            diff_amb = kd * ~metal[:, None] * (v_sky[:, None] * l_sky + v_rest[:, None] * l_gnd)
+            cs_dif, cs_spe = _shade(
+                hn,
+                hv,
+                dirs[:1],
+                np.ones(1),
+                vis[:, :1],
+                kd,
+                ks,
+                sig,
+                ksc,
+                metal,
+                sky["circumsolar_n"],
+            )
+            l_env = sky_weight[:, None] * l_sky + (1 - sky_weight[:, None]) * l_gnd
+            env_spec = env_gain[:, None] * ksc * l_env
+            ambient[f, hit] = diff_amb + cs_dif + cs_spe + env_spec
+            # background: the sky seen directly, brighter toward the sun; ground below the horizon
+            bd = d[~hit]
+            cos_sun = np.clip(bd @ s_world, -1, 1)
+            glow = 1 + 4 * np.exp(-(np.arccos(cos_sun) ** 2) / (2 * 0.25**2))
+            above = (bd @ up > 0)[:, None]
+            # frame units are pi x radiance (a white Lambertian surface under E shows E)
+            ambient[f, ~hit] = np.pi * np.where(
+                above, l_sky * (0.7 + 0.6 * (1 - (bd @ up)[:, None])) * glow[:, None], l_gnd
+            )
+    out = {
+        "hit": hit.reshape(h, w),
+        "normals_world": np.where(hit[:, None], n, np.nan).reshape(h, w, 3),
+        "points_world": np.where(hit[:, None], pts, np.nan).reshape(h, w, 3),
+        "view_world": np.where(hit[:, None], v, np.nan).reshape(h, w, 3),
+        "object_id": idx.reshape(h, w).astype(np.int16),
+        "diffuse": diffuse.reshape(n_f, h, w, 3),
+        "specular": specular.reshape(n_f, h, w, 3),
+        "ambient": ambient.reshape(n_f, h, w, 3),
+        "shadow": shadow.reshape(n_f, h, w),
+    }
+    for name, arr, fill in (
+        ("kd", kd, 0.0),
+        ("ks", ks, 0.0),
+        ("sigma_alpha", sig, np.nan),
+        ("ks_color", ksc, 0.0),
+        ("metal", metal, False),
+    ):
+        full = np.full((h * w,) + arr.shape[1:], fill, dtype=arr.dtype)
+        full[hit] = arr
+        out[name] = full.reshape((h, w) + arr.shape[1:])
+    return out
+
+
+def _finish(
+    geo,
+    cam: _Camera,
+    prims,
+    *,
+    ref_point,
+    rng,
+    noise,
+    shot_fraction,
+    saturation,
+    bit_depth,
+    encoding,
+    exposure,
+):
+    """Camera-frame ground truth and the sensor; returns a dict of SyntheticScene fields."""
+    r = cam.cam_from_world
+    centre = cam.target - cam.distance * r[2]
+    hit = geo["hit"]
+    normals = (geo["normals_world"] @ r.T).astype(np.float32)
+    points = ((geo["points_world"] - centre) @ r.T).astype(np.float32)
+    view = (geo["view_world"] @ r.T).astype(np.float32)
+    depth = points[..., 2]
+    ref_depth = float((ref_point - centre) @ r[2])
+    height = np.where(hit, ref_depth - depth, np.nan).astype(np.float32)
+    n_f = geo["diffuse"].shape[0]
+    expo = np.ones(n_f) if exposure is None else np.asarray(exposure, float)
+    clean = (geo["diffuse"] + geo["specular"] + geo["ambient"]) * expo[:, None, None, None]
+    frames, saturated = _sensor(
+        clean,
+        rng,
+        noise=noise,
+        shot_fraction=shot_fraction,
+        saturation=saturation,
+        bit_depth=bit_depth,
+        encoding=encoding,
+    )
+    return dict(
+        frames=np.ascontiguousarray(frames),
+        saturated=saturated,
+        saturation=float(saturation),
+        mask=hit,
+        normals=normals,
+        height=height,
+        kd=geo["kd"].astype(np.float32),
+        ks=geo["ks"].astype(np.float32),
+        sigma_alpha=geo["sigma_alpha"].astype(np.float32),
+        diffuse=geo["diffuse"],
+        specular=geo["specular"],
+        ambient=geo["ambient"],
+        shadow=geo["shadow"],
+        ks_color=geo["ks_color"].astype(np.float32),
+        metal=geo["metal"],
+        object_id=geo["object_id"],
+        depth=np.where(hit, depth, np.nan).astype(np.float32),
+        points=points,
+        view=view,
+        exposure=expo.astype(np.float32),
+        primitives=[dict(p.describe(r, centre), material=p.material) for p in prims],
+    )
+
+
+def _check_size(size):
+    try:
+        h, w = (int(x) for x in size)
+    except (TypeError, ValueError):
+        raise InputError(f"size={size!r}: give (height, width) in pixels") from None
+    if h < 4 or w < 4:
+        raise InputError(f"size={size!r}: height and width must be >= 4 pixels")
+    return h, w
+
+
+def _colour(c, name):
+    c = np.asarray(c, float).reshape(-1)
+    if c.shape != (3,) or not np.all(np.isfinite(c)) or np.any(c <= 0):
+        raise InputError(f"{name}={c.tolist()}: give three positive numbers R,G,B")
+    return c / c.sum()
+
+
+def moving_light_scene(
+    shape: str = "sphere",
+    size: tuple[int, int] = (64, 64),
+    angles_deg: Sequence[float] | np.ndarray | None = None,
+    *,
+    material: str | Material | dict = "shiny",
+    multicolor: bool = False,
+    texture: bool = False,
+    illuminant: Sequence[float] = (1.0, 1.0, 1.0),
+    irradiance: float = 0.8,
+    diffuser: tuple[float, float] | None = None,
+    fov_deg: float | None = None,
+    ground: bool | None = None,
+    cast_shadows: bool = True,
+    prism_facets_deg: Sequence[float] = (-35.0, 0.0, 30.0),
+    plane_tilt_deg: tuple[float, float] = (20.0, -10.0),
+    noise: float = 0.005,
+    shot_fraction: float = 0.8,
+    saturation: float = 1.0,
+    bit_depth: int = 12,
+    encoding: str = "linear",
+    seed: int = 0,
+) -> SyntheticScene:
+    """Render the thesis's indoor rig: a light moving in the camera's x–z plane (Sec 3.5).
+
+    Parameters
+    ----------
+    shape : {"sphere", "cylinder", "plane", "prism", "composite"}
+        "cylinder" and "prism" have their axis along the image's vertical (camera
+        y) and fill the image's height, as the thesis's objects; "plane" is a
+        tilted rectangle; "composite" is two spheres and a cylinder resting on a
+        backdrop that receives their cast shadows.
+    size : (H, W)
+        Image size [pixels].
+    angles_deg : sequence of float, optional
+        Light angle a per frame [degrees]; the light direction is
+        (sin a, 0, -cos a) in the camera frame (a = 0: light at the camera).
+        Default -70..70 in 5 degree steps (29 frames).
+    material : str or Material
+        A key of `MATERIALS` ("shiny", "matte", "metal", ...) or a Material.
+    multicolor : bool
+        Patches of several body colours (3D Voronoi cells on the surface).
+    texture : bool
+        Albedo texture fixed to the surface: smooth noise and soft stripes.
+    illuminant : (3,) float
+        Light colour (normalised to unit sum).
+    irradiance : float
+        Band-mean irradiance of the light [frame units].
+    diffuser : (R, H), optional
+        Spherical diffuser radius R and light-to-diffuser distance H (EQ37): the
+        light becomes an extended source integrated numerically over its profile.
+    fov_deg : float, optional
+        Horizontal field of view of a pinhole camera [degrees]; default orthographic.
+    ground : bool, optional
+        Add a backdrop behind the object (default: only for "composite").
+    cast_shadows : bool
+        Ray-cast shadows between primitives (scenes of one convex object have none).
+    prism_facets_deg : sequence of float
+        Prism facet normal angles in the x–z plane [degrees], same convention as
+        the light angles.
+    plane_tilt_deg : (tx, ty)
+        Tilt of the plane's normal toward +x and -y [degrees].
+    noise : float
+        Noise std at half the saturation level, as a fraction of ``saturation``;
+        ``shot_fraction`` of that variance is shot noise (proportional to the
+        signal), the rest read noise.
+    saturation : float
+        Sensor saturation level [frame units].
+    bit_depth : int
+        Quantization levels 2**bit_depth - 1 (12 linear, or 8 with "srgb").
+    encoding : {"linear", "srgb"}
+        Code values linear in radiance or sRGB-encoded (PNG/JPEG-like).
+    seed : int
+        Seed of numpy.random.default_rng: same seed, same bytes.
+
+    Returns
+    -------
+    SyntheticScene
+        ``ambient`` is zero; height is measured toward the camera from the plane
+        through the object's centre (from the backdrop for "composite").
+    """
+    h, w = _check_size(size)
+    if angles_deg is None:
+        angles_deg = np.arange(-70.0, 70.1, 5.0)
+    angles = np.asarray(angles_deg, float).reshape(-1)
+    if angles.size == 0 or not np.all(np.isfinite(angles)):
+        raise InputError("angles_deg: give at least one finite light angle in degrees")
+    if not irradiance > 0:
+        raise InputError(f"irradiance={irradiance}: must be > 0")
+    illum = _colour(illuminant, "illuminant")
+    mat = _material(material)
+    rng = np.random.default_rng(seed)
+    if ground is None:
+        ground = shape == "composite"
+    # indoor world frame = camera frame; the supporting surface faces the camera
+    up = np.array([0.0, 0.0, -1.0])
+    prims, target = _layout(
+        shape,
+        (h, w),
+        outdoor=False,
+        up=up,
+        toward=up,
+        lateral=np.array([1.0, 0.0, 0.0]),
+        mat=mat,
+        ground=ground,
+        prism_facets_deg=prism_facets_deg,
+        plane_tilt_deg=plane_tilt_deg,
+    )
+    focal_dist = (w / 2) / math.tan(math.radians(fov_deg) / 2) if fov_deg else 4.0 * max(h, w)
+    cam = _Camera(h, w, np.eye(3), np.zeros(3), fov_deg, focal_dist)
+    a = np.radians(angles)
+    light_dirs = np.stack([np.sin(a), np.zeros_like(a), -np.cos(a)], -1)
+    band_irr = 3 * irradiance * illum
+    geo = _render(
+        prims,
+        cam,
+        [(s, band_irr) for s in light_dirs],
+        up=up,
+        rng=rng,
+        multicolor=multicolor,
+        texture=texture,
+        cast_shadows=cast_shadows,
+        diffuser=diffuser,
+        progress_desc="synth indoor",
+    )
+    ref = np.zeros(3)
+    fields = _finish(
+        geo,
+        cam,
+        prims,
+        ref_point=ref,
+        rng=rng,
+        noise=noise,
+        shot_fraction=shot_fraction,
+        saturation=saturation,
+        bit_depth=bit_depth,
+        encoding=encoding,
+        exposure=None,
+    )
+    n_f = len(angles)
+    return SyntheticScene(
+        **fields,
+        illuminant=np.tile(illum, (n_f, 1)).astype(np.float32),
+        irradiance=np.full(n_f, irradiance, np.float32),
+        light_dirs=light_dirs.astype(np.float32),
+        light_angles_deg=angles.astype(np.float32),
+        fov_deg=fov_deg,
+        bit_depth=bit_depth,
+        encoding=encoding,
+        diffuser=None if diffuser is None else (float(diffuser[0]), float(diffuser[1])),
+        seed=seed,
+        params=dict(shape=shape, material=mat, multicolor=multicolor, texture=texture, noise=noise),
+    )
+
+
+def _parse_dates(date):
+    if isinstance(date, (str, _dt.date)):
+        date = [date]
+    out = []
+    for d in date:
+        if isinstance(d, _dt.datetime):
+            out.append(d.date())
+        elif isinstance(d, _dt.date):
+            out.append(d)
+        else:
+            try:
+                out.append(_dt.date.fromisoformat(str(d)))
+            except ValueError:
+                raise InputError(f"date={d!r}: give an ISO date like 2026-06-21") from None
+    return out
+
+
+def _tzinfo(tz, longitude_deg):
+    if tz is None:
+        # standard time of the site's nominal zone (whole hours from the longitude)
+        return _dt.timezone(_dt.timedelta(hours=round(longitude_deg / 15.0)))
+    if isinstance(tz, _dt.tzinfo):
+        return tz
+    from zoneinfo import ZoneInfo, ZoneInfoNotFoundError
+
+    try:
+        return ZoneInfo(str(tz))
+    except (ZoneInfoNotFoundError, ValueError):
+        raise InputError(
+            f"tz={tz!r}: unknown time zone; use an IANA name like 'Europe/Berlin'"
+        ) from None
+
+
+def _solar_position(times, lat, lon, alt):
+    import pandas as pd
+    import pvlib
+
+    idx = pd.DatetimeIndex(times)
+    sp = pvlib.solarposition.spa_python(idx, lat, lon, altitude=alt)
+    return sp["azimuth"].to_numpy(float), sp["apparent_elevation"].to_numpy(float)
+
+
+def _day_times(day, tz, lat, lon, alt, n_frames, every, min_el):
+    """Frame times of one day with the sun above ``min_el`` [degrees]."""
+    start = _dt.datetime.combine(day, _dt.time(0, 0), tzinfo=tz)
+    grid = [start + _dt.timedelta(minutes=m) for m in range(0, 24 * 60 + 1, 2)]
+    _, el = _solar_position(grid, lat, lon, alt)
+    above = np.flatnonzero(el >= min_el)
+    if above.size == 0:
+        raise InputError(
+            f"date={day.isoformat()}: the sun never rises {min_el} degrees above the horizon at "
+            f"latitude {lat}, longitude {lon}; choose another date or lower min_elevation_deg"
+        )
+
+    # refine the crossing times to the second by interpolation on the 2-minute grid
+    def crossing(i_in, i_out):
+        if i_out < 0 or i_out >= len(grid):
+            return grid[i_in]
+        frac = (min_el - el[i_out]) / (el[i_in] - el[i_out])
+        return grid[i_out] + (grid[i_in] - grid[i_out]) * frac
+
+    t0 = crossing(above[0], above[0] - 1)
+    t1 = crossing(above[-1], above[-1] + 1)
+    t0 = t0 + _dt.timedelta(seconds=30)
+    t1 = t1 - _dt.timedelta(seconds=30)
+    if every is not None:
+        step = every if isinstance(every, _dt.timedelta) else _dt.timedelta(minutes=float(every))
+        if step.total_seconds() <= 0:
+            raise InputError(f"every={every!r}: must be a positive interval")
+        times, t = [], t0
+        while t <= t1:
+            times.append(t)
+            t += step
+    else:
+        span = (t1 - t0).total_seconds()
+        times = [
+            t0 + _dt.timedelta(seconds=span * k / max(n_frames - 1, 1)) for k in range(n_frames)
+        ]
+    return [t.replace(microsecond=0) for t in times]
+
+
+def sun_path_scene(
+    latitude_deg: float = 40.4406,
+    longitude_deg: float = -79.9959,
+    altitude_m: float = 250.0,
+    date: str | _dt.date | Sequence = "2026-06-21",
+    n_frames: int = 24,
+    *,
+    every: _dt.timedelta | float | None = None,
+    tz: str | _dt.tzinfo | None = None,
+    min_elevation_deg: float = 10.0,
+    shape: str = "composite",
+    size: tuple[int, int] = (64, 64),
+    camera_azimuth_deg: float | None = None,
+    camera_elevation_deg: float = -20.0,
+    camera_roll_deg: float = 0.0,
+    fov_deg: float | None = None,
+    material: str | Material | dict = "shiny",
+    multicolor: bool = False,
+    texture: bool = False,
+    ground: bool | None = None,
+    airmass: bool = True,
+    sky: bool = True,
+    ground_bounce: bool = True,
+    cast_shadows: bool = True,
+    ground_albedo: Sequence[float] | float = (0.22, 0.20, 0.17),
+    aerosol_depth: float = 0.10,
+    sun_scale: float = 0.65,
+    auto_exposure: bool = False,
+    base_exposure_s: float = 1 / 500,
+    prism_facets_deg: Sequence[float] = (-50.0, -10.0, 30.0, 70.0),
+    plane_tilt_deg: tuple[float, float] = (20.0, -10.0),
+    noise: float = 0.005,
+    shot_fraction: float = 0.8,
+    saturation: float = 1.0,
+    bit_depth: int = 12,
+    encoding: str = "linear",
+    seed: int = 0,
+) -> SyntheticScene:
+    """Render a timelapse of objects under the moving sun (thesis Chapter 6, and beyond).
+
+    Parameters
+    ----------
+    latitude_deg, longitude_deg : float
+        Site [degrees north, degrees east].
+    altitude_m : float
+        Site altitude [m] (air pressure for refraction and air mass).
+    date : str, date or sequence of them
+        Day(s) of the timelapse; ``n_frames`` frames per day.
+    n_frames : int
+        Frames per day, evenly spaced from when the sun rises above
+        ``min_elevation_deg`` to when it sinks below it (ignored with ``every``).
+    every : timedelta or float, optional
+        Frame interval instead (a float is minutes).
+    tz : str or tzinfo, optional
+        Time zone of the frame times (default: the longitude's whole-hour offset).
+    min_elevation_deg : float
+        Lowest apparent sun elevation of a frame [degrees].
+    shape : str
+        "composite" (default: sphere, small sphere and cylinder on a ground plane,
+        with cast shadows), or "sphere", "cylinder", "prism", "plane" (standing on
+        the ground when ``ground``).
+    size : (H, W)
+        Image size [pixels].
+    camera_azimuth_deg : float, optional
+        Optical axis azimuth, clockwise from north [degrees]. Default: looking away
+        from the noon sun, so the visible faces are sunlit around noon.
+    camera_elevation_deg, camera_roll_deg : float
+        Optical axis above the horizon, rotation about it [degrees].
+    fov_deg : float, optional
+        Pinhole horizontal field of view [degrees]; default orthographic.
+    airmass : bool
+        Sun irradiance and colour from air mass (`atmosphere`); else constant white.
+    sky : bool
+        Isotropic + circumsolar sky light, per pixel by its (occluded) view of the sky.
+    ground_bounce : bool
+        Light reflected by the ground (albedo ``ground_albedo``) from below the horizon.
+    cast_shadows : bool
+        Ray-cast shadows between primitives.
+    aerosol_depth : float
+        Aerosol optical depth at 550 nm (haze).
+    sun_scale : float
+        Frame units of a unit (zenith-sun) beam: sets the exposure.
+    auto_exposure : bool
+        Vary the exposure per frame like a camera in auto mode (steps of 1/3 stop);
+        recorded in ``exposure`` and ``exposure_s``.
+    noise, shot_fraction, saturation, bit_depth, encoding, seed
+        Sensor, as in `moving_light_scene`.
+
+    Returns
+    -------
+    SyntheticScene
+        With ``times``, ``site``, ``sun_enu``, ``camera_from_enu``,
+        ``sky_irradiance`` and ``ground_irradiance``. Height is measured toward
+        the camera from the plane through the scene centre perpendicular to the
+        optical axis.
+
+    Notes
+    -----
+    The sun is treated as a point source (its 0.53 degree disc is far below the
+    specular lobes' widths). Interreflection between objects is approximated:
+    sky directions blocked by another object see ground-like radiance.
+    """
+    h, w = _check_size(size)
+    if not -90 <= latitude_deg <= 90 or not -180 <= longitude_deg <= 180:
+        raise InputError(
+            f"site ({latitude_deg}, {longitude_deg}): latitude in [-90, 90], longitude in [-180, 180]"
+        )
+    if every is None and (int(n_frames) < 1):
+        raise InputError(f"n_frames={n_frames}: must be >= 1")
+    mat = _material(material)
+    rng = np.random.default_rng(seed)
+    tzinfo = _tzinfo(tz, longitude_deg)
+    times: list[_dt.datetime] = []
+    for day in _parse_dates(date):
+        times += _day_times(
+            day,
+            tzinfo,
+            latitude_deg,
+            longitude_deg,
+            altitude_m,
+            int(n_frames),
+            every,
+            min_elevation_deg,
+        )
+    az, el = _solar_position(times, latitude_deg, longitude_deg, altitude_m)
+    azr, elr = np.radians(az), np.radians(el)
+    sun_enu = np.stack([np.sin(azr) * np.cos(elr), np.cos(azr) * np.cos(elr), np.sin(elr)], -1)
+    if camera_azimuth_deg is None:
+        noon = int(np.argmax(el))
+        camera_azimuth_deg = float((az[noon] + 180.0) % 360.0)
+    r_ce = camera_from_enu(camera_azimuth_deg, camera_elevation_deg, camera_roll_deg)
+    up = np.array([0.0, 0.0, 1.0])
+    fwd = r_ce[2]
+    toward = -(fwd - (fwd @ up) * up)
+    toward /= np.linalg.norm(toward)
+    lateral = r_ce[0]
+    if ground is None:
+        ground = shape == "composite"
+    prims, target = _layout(
+        shape,
+        (h, w),
+        outdoor=True,
+        up=up,
+        toward=toward,
+        lateral=lateral,
+        mat=mat,
+        ground=ground,
+        prism_facets_deg=prism_facets_deg,
+        plane_tilt_deg=plane_tilt_deg,
+    )
+    focal_dist = (w / 2) / math.tan(math.radians(fov_deg) / 2) if fov_deg else 6.0 * max(h, w)
+    cam = _Camera(h, w, r_ce, target, fov_deg, focal_dist)
+
+    atm = atmosphere(el, altitude_m, aerosol_depth)
+    if not airmass:
+        atm["beam"] = np.ones_like(atm["beam"])
+    beam = atm["beam"] * sun_scale
+    albedo_g = np.broadcast_to(np.asarray(ground_albedo, float), (3,))
+    sky_h = atm["sky_iso_h"] * sun_scale * sky
+    circ_h = atm["circumsolar_h"] * sun_scale * sky
+    sin_el = np.clip(np.sin(elr), 1e-3, None)[:, None]
+    global_h = beam * sin_el + sky_h + circ_h
+    outdoor = []
+    for f in range(len(times)):
+        outdoor.append(
+            dict(
+                sky_iso_h=sky_h[f],
+                circumsolar_n=circ_h[f] / sin_el[f],
+                global_h=global_h[f],
+                ground_albedo=albedo_g * ground_bounce,
+            )
+        )
+    lights = [(sun_enu[f], beam[f]) for f in range(len(times))]
+    geo = _render(
+        prims,
+        cam,
+        lights,
+        up=up,
+        rng=rng,
+        multicolor=multicolor,
+        texture=texture,
+        outdoor_light=outdoor,
+        cast_shadows=cast_shadows,
+        progress_desc="synth sun path",
+    )
+    exposure = None
+    exposure_s = None
+    if auto_exposure:
+        # meter on the mean global irradiance, in 1/3-stop steps, like a camera's auto mode
+        meter = global_h.mean(axis=1)
+        stops = np.round(3 * np.log2(meter.max() / meter)) / 3
+        exposure = 2.0**stops
+        exposure_s = base_exposure_s * exposure
+    fields = _finish(
+        geo,
+        cam,
+        prims,
+        ref_point=target,
+        rng=rng,
+        noise=noise,
+        shot_fraction=shot_fraction,
+        saturation=saturation,
+        bit_depth=bit_depth,
+        encoding=encoding,
+        exposure=exposure,
+    )
+    irr = beam.mean(axis=1)
+    illum = beam / beam.sum(axis=1, keepdims=True)
+    return SyntheticScene(
+        **fields,
+        illuminant=illum.astype(np.float32),
+        irradiance=irr.astype(np.float32),
+        light_dirs=(sun_enu @ r_ce.T).astype(np.float32),
+        times=times,
+        site=(float(latitude_deg), float(longitude_deg), float(altitude_m)),
+        sun_enu=sun_enu.astype(np.float32),
+        camera_from_enu=r_ce.astype(np.float32),
+        exposure_s=None if exposure_s is None else exposure_s.astype(np.float32),
+        sky_irradiance=sky_h.astype(np.float32),
+        ground_irradiance=global_h.astype(np.float32),
+        camera_azimuth_deg=float(camera_azimuth_deg),
+        camera_elevation_deg=float(camera_elevation_deg),
+        camera_roll_deg=float(camera_roll_deg),
+        fov_deg=fov_deg,
+        bit_depth=bit_depth,
+        encoding=encoding,
+        seed=seed,
+        params=dict(
+            shape=shape,
+            material=mat,
+            multicolor=multicolor,
+            texture=texture,
+            noise=noise,
+            airmass=airmass,
+            sky=sky,
+            ground_bounce=ground_bounce,
+            aerosol_depth=aerosol_depth,
+            sun_azimuth_deg=az,
+            sun_elevation_deg=el,
+        ),
+    )
+
+
+# --------------------------------------------------------------------------- folder writers
+# solargonio.io had not landed when this was written: small private writers
+# (OpenEXR float32 RGB; 16-bit PNG/TIFF; 8-bit sRGB PNG/JPEG via Pillow).
+
+
+def _codes(scene: SyntheticScene, frame: np.ndarray, fmt: str):
+    """Integer code values of a frame and their bit depth.
+
+    JPEG, and PNG/TIFF of an "srgb" scene: 8-bit sRGB codes (the scene's own
+    quantization when it is 8-bit sRGB). Otherwise 16-bit codes linear in
+    radiance, 0..65535 spanning 0..saturation.
+    """
+    x = np.clip(frame / scene.saturation, 0, 1)
+    if fmt == "jpg" or scene.encoding == "srgb":
+        return np.round(_srgb_encode(x) * 255).astype(np.uint8), 8
+    return np.round(x * 65535).astype(np.uint16), 16
+
+
+def _write_frame(path: Path, scene: SyntheticScene, frame: np.ndarray, fmt: str, attrs: dict):
+    with atomic_write(path) as tmp:
+        if fmt == "exr":
+            import OpenEXR
+
+            header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
+            header.update(attrs)
+            with OpenEXR.File(header, {"RGB": np.ascontiguousarray(frame, np.float32)}) as f:
+                f.write(str(tmp))
+        elif fmt == "tiff":
+            import tifffile
+
+            code, _ = _codes(scene, frame, fmt)
+            tifffile.imwrite(tmp, code, photometric="rgb")
+        elif fmt == "png":
+            from PIL import Image
+
+            code, bits = _codes(scene, frame, fmt)
+            if bits == 8:
+                Image.fromarray(code, "RGB").save(tmp, format="PNG")
+            else:
+                # Pillow cannot write 16-bit RGB PNG; write it with the stdlib zlib encoder
+                _write_png16(tmp, code)
+        elif fmt == "jpg":
+            from PIL import Image
+
+            code, _ = _codes(scene, frame, fmt)
+            Image.fromarray(code, "RGB").save(tmp, format="JPEG", quality=95, subsampling=0)
+        else:
+            raise InputError(f"fmt={fmt!r}: use 'exr', 'png', 'tiff' or 'jpg'")
+
+
+def _write_png16(path: Path, rgb16: np.ndarray):
+    """16-bit RGB PNG (Pillow has no 16-bit RGB mode): minimal, standard chunks."""
+    import struct
+    import zlib
+
+    h, w, _ = rgb16.shape
+    raw = b"".join(b"\x00" + rgb16[y].astype(">u2").tobytes() for y in range(h))
+
+    def chunk(tag, data):
+        return (
+            struct.pack(">I", len(data))
+            + tag
+            + data
+            + struct.pack(">I", zlib.crc32(tag + data) & 0xFFFFFFFF)
+        )
+
+    png = b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 16, 2, 0, 0, 0))
+    png += chunk(b"IDAT", zlib.compress(raw, 6)) + chunk(b"IEND", b"")
+    Path(path).write_bytes(png)
+
+
+def _frame_color(scene: SyntheticScene, fmt: str) -> str:
+    if fmt == "exr":
+        return "linear"
+    if fmt == "jpg" or scene.encoding == "srgb":
+        return "srgb"
+    return "linear"
+
+
+def _check_fmt(fmt):
+    fmt = fmt.lower().lstrip(".")
+    fmt = {"tif": "tiff", "jpeg": "jpg"}.get(fmt, fmt)
+    if fmt not in ("exr", "png", "tiff", "jpg"):
+        raise InputError(f"fmt={fmt!r}: use 'exr', 'png', 'tiff' or 'jpg'")
+    return fmt
+
+
+def _toml_value(v):
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, (list, tuple, np.ndarray)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    return repr(float(v)) if isinstance(v, (float, np.floating)) else str(int(v))
+
+
+def _toml(sections: dict) -> str:
+    lines = []
+    for name, table in sections.items():
+        lines.append(f"[{name}]")
+        for k, v in table.items():
+            lines.append(f"{k} = {_toml_value(v)}")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def _write_frames(staging: Path, scene: SyntheticScene, fmt: str, extra_attrs=None):
+    ext = {"exr": "exr", "png": "png", "tiff": "tif", "jpg": "jpg"}[fmt]
+    names = []
+    for f in range(scene.n_frames):
+        name = f"frames/{f:04d}.{ext}"
+        attrs = extra_attrs(f) if (extra_attrs and fmt == "exr") else {}
+        _write_frame(staging / name, scene, scene.frames[f], fmt, attrs)
+        names.append(name)
+    return names
+
+
+def write_timelapse_folder(scene: SyntheticScene, folder, fmt: str = "exr") -> Path:
+    """Write an outdoor scene as a timelapse folder (issue 3 contract), atomically.
+
+    Layout: ``frames/NNNN.ext``; ``frames.csv`` with ``file,time[,exposure_s]``
+    (ISO 8601 times with offset); ``scene.toml`` with [site], [camera]
+    (``fov_deg`` or ``orthographic = true``, ``azimuth_deg``, ``elevation_deg``,
+    ``roll_deg``) and [input] ``color``.
+
+    Parameters
+    ----------
+    scene : SyntheticScene
+        From `sun_path_scene` (needs ``times``, ``site`` and the camera angles).
+    folder : path
+        Output folder (created; replaced files only when everything is written).
+    fmt : {"exr", "png", "tiff", "jpg"}
+        EXR float32 linear (frame units); PNG/TIFF 16-bit linear (or 8-bit sRGB
+        PNG for an "srgb" scene); JPEG 8-bit sRGB, quality 95.
+
+    Returns
+    -------
+    Path
+        The folder.
+    """
+    fmt = _check_fmt(fmt)
+    if scene.times is None or scene.site is None or scene.camera_azimuth_deg is None:
+        raise InputError("scene: write_timelapse_folder needs an outdoor scene from sun_path_scene")
+    folder = Path(folder)
+    with OutputDir(folder) as staging:
+        names = _write_frames(staging, scene, fmt)
+        buf = _io.StringIO()
+        wr = csv.writer(buf, lineterminator="\n")
+        has_exp = scene.exposure_s is not None
+        wr.writerow(["file", "time"] + (["exposure_s"] if has_exp else []))
+        for f, name in enumerate(names):
+            row = [name, scene.times[f].isoformat()]
+            if has_exp:
+                row.append(f"{float(scene.exposure_s[f]):.9g}")
+            wr.writerow(row)
+        (staging / "frames.csv").write_text(buf.getvalue())
+        cam = {}
+        if scene.fov_deg is None:
+            cam["orthographic"] = True
+        else:
+            cam["fov_deg"] = float(scene.fov_deg)
+        cam.update(
+            azimuth_deg=float(scene.camera_azimuth_deg),
+            elevation_deg=float(scene.camera_elevation_deg),
+            roll_deg=float(scene.camera_roll_deg or 0.0),
+        )
+        lat, lon, alt = scene.site
+        text = f"# written by solargonio.synth (synthetic scene, seed {scene.seed})\n"
+        text += _toml(
+            {
+                "site": {"latitude": lat, "longitude": lon, "altitude": alt},
+                "camera": cam,
+                "input": {"color": _frame_color(scene, fmt)},
+            }
+        )
+        (staging / "scene.toml").write_text(text)
+    return folder
+
+
+def write_rig_folder(scene: SyntheticScene, folder, fmt: str = "exr") -> Path:
+    """Write an indoor scene as a rig folder (issue 6 contract), atomically.
+
+    Layout: ``frames/NNNN.ext`` and ``rig.toml`` with [light] ``angles_deg`` and
+    ``illuminant``, [camera] ``orthographic`` (or ``fov_deg``), [input] ``color``
+    and, when the scene has one, [diffuser] ``radius`` and ``distance``.
+
+    Parameters
+    ----------
+    scene : SyntheticScene
+        From `moving_light_scene` (needs ``light_angles_deg``).
+    folder : path
+        Output folder.
+    fmt : {"exr", "png", "tiff", "jpg"}
+        As in `write_timelapse_folder`.
+
+    Returns
+    -------
+    Path
+        The folder.
+    """
+    fmt = _check_fmt(fmt)
+    if scene.light_angles_deg is None:
+        raise InputError("scene: write_rig_folder needs an indoor scene from moving_light_scene")
+    folder = Path(folder)
+    with OutputDir(folder) as staging:
+        _write_frames(staging, scene, fmt)
+        cam = (
+            {"orthographic": True}
+            if scene.fov_deg is None
+            else {"orthographic": False, "fov_deg": float(scene.fov_deg)}
+        )
+        sections = {
+            "light": {
+                "angles_deg": [float(a) for a in scene.light_angles_deg],
+                "illuminant": [float(c) for c in scene.illuminant[0]],
+            },
+            "camera": cam,
+            "input": {"color": _frame_color(scene, fmt)},
+        }
+        if scene.diffuser is not None:
+            sections["diffuser"] = {"radius": scene.diffuser[0], "distance": scene.diffuser[1]}
+        text = f"# written by solargonio.synth (synthetic scene, seed {scene.seed})\n"
+        (staging / "rig.toml").write_text(text + _toml(sections))
+    return folder
