@@ -46,6 +46,27 @@ from solargonio import synth  # noqa: E402
 __all__ += ["synth"]
 
 # --- sun, geo, camera, timelapse (issue 3) ---
+from solargonio.camera import Camera  # noqa: E402
+from solargonio.geo import LookAt, Site, look_at  # noqa: E402
+from solargonio.sun import (  # noqa: E402
+    SunPathGeometry,
+    SunPosition,
+    sun_path_geometry,
+    sun_position,
+    sun_vectors_enu,
+)
+
+__all__ += [
+    "Camera",
+    "LookAt",
+    "Site",
+    "look_at",
+    "SunPathGeometry",
+    "SunPosition",
+    "sun_path_geometry",
+    "sun_position",
+    "sun_vectors_enu",
+]
 
 # --- integrate, mesh (issue 4) ---
 from solargonio.integrate import Integration, integrate  # noqa: E402
