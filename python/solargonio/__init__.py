@@ -70,8 +70,9 @@ __all__ += [
 
 # --- integrate, mesh (issue 4) ---
 from solargonio.integrate import Integration, integrate  # noqa: E402
+from solargonio.mesh import Mesh, adaptive_mesh, grid_mesh  # noqa: E402
 
-__all__ += ["Integration", "integrate"]
+__all__ += ["Integration", "integrate", "Mesh", "adaptive_mesh", "grid_mesh"]
 
 # --- outdoor (issue 5) ---
 # pipeline

@@ -42,5 +42,19 @@ def integrate_normals(
     """
 
 # --- mesh ---
+def grid_mesh_pixels(height: np.ndarray, mask: np.ndarray | None = None) -> dict[str, Any]:
+    """Grid mesh of an (H, W) float32 height map on pixel centres.
+
+    Returns "vertex_pixels" (V,) uint32 flat pixel indices (row * W + col), "faces" (T, 3)
+    uint32 (clockwise in image coordinates = counter-clockwise seen from the camera),
+    "max_error" (0.0) and "covered_pixels". RuntimeError if nothing can be meshed.
+    """
+
+def adaptive_mesh_pixels(
+    height: np.ndarray, mask: np.ndarray | None = None, max_error: float = 0.5
+) -> dict[str, Any]:
+    """Constrained Delaunay mesh of the grid region refined until |height - mesh| <= max_error
+    at every covered valid pixel; same dict as `grid_mesh_pixels`, "max_error" the largest
+    error left."""
 
 # --- indoor ---

@@ -1,1 +1,548 @@
-//! (module under construction)
+//! Triangle meshes from height maps: a full-resolution grid mesh and an
+//! adaptive constrained-Delaunay mesh (spade) refined until the vertical error
+//! is below a bound.
+//!
+//! Both work on pixel centres `(x, y) = (column, row)` and return, per vertex,
+//! the pixel it sits on; the caller turns pixels and heights into world
+//! coordinates (camera model) and looks up per-vertex normals and colours.
+//!
+//! The meshed *region* is the union of the grid triangles: every 2x2 block of
+//! pixels with four valid pixels gives two triangles (split along the diagonal
+//! whose end heights differ least, the better linear fit), a block with three
+//! gives one. The adaptive mesh meshes exactly this region: its boundary edges
+//! (including holes) are inserted as constraint edges, faces outside are
+//! dropped, and the worst-fitting pixel of every face whose vertical error
+//! exceeds the bound is inserted (Garland-Heckbert style greedy insertion,
+//! batched per round) until no face exceeds it. The bound therefore holds at
+//! every valid pixel centre the grid mesh covers.
+//!
+//! Faces are oriented clockwise in image coordinates (rows down), i.e.
+//! counter-clockwise as seen from the camera: with the OpenCV camera frame the
+//! right-hand face normal then points toward the camera, like the normals.
+
+use crate::error::{KernelError, KernelResult};
+use rayon::prelude::*;
+use spade::{ConstrainedDelaunayTriangulation, Point2, Triangulation};
+use std::collections::{HashMap, HashSet};
+
+/// A triangle mesh on pixel centres.
+#[derive(Debug, Clone)]
+pub struct PixelMesh {
+    /// Pixel of each vertex, as the flat index `row * width + column`.
+    pub vertex_pixels: Vec<u32>,
+    /// Triangles (indices into `vertex_pixels`), clockwise in image coordinates.
+    pub faces: Vec<[u32; 3]>,
+    /// Largest |height - mesh| over the valid pixel centres the region covers.
+    pub max_error: f64,
+    /// Valid pixel centres inside the meshed region.
+    pub covered_pixels: usize,
+}
+
+/// Local corner offsets (dx, dy) of a 2x2 block: a, b (right), c (below), d.
+const CORNER: [(usize, usize); 4] = [(0, 0), (1, 0), (0, 1), (1, 1)];
+
+/// Grid triangles of every 2x2 block, as corner triples (a=0, b=1, c=2, d=3).
+struct Region {
+    width: usize,
+    height: usize,
+    /// Per block (top-left pixel index), up to two triangles.
+    blocks: Vec<[Option<[u8; 3]>; 2]>,
+}
+
+impl Region {
+    fn new(h: &[f32], width: usize, height: usize, valid: &[bool]) -> Self {
+        let bw = width.saturating_sub(1);
+        let bh = height.saturating_sub(1);
+        let mut blocks = vec![[None, None]; bw * bh];
+        blocks
+            .par_chunks_mut(bw.max(1))
+            .enumerate()
+            .for_each(|(i, row)| {
+                if i >= bh {
+                    return;
+                }
+                for (j, blk) in row.iter_mut().enumerate() {
+                    let k = i * width + j;
+                    let idx = [k, k + 1, k + width, k + width + 1];
+                    let ok = idx.map(|p| valid[p]);
+                    *blk = match ok {
+                        [true, true, true, true] => {
+                            let dad = (h[idx[0]] - h[idx[3]]).abs();
+                            let dbc = (h[idx[1]] - h[idx[2]]).abs();
+                            if dad <= dbc {
+                                [Some([0, 3, 1]), Some([0, 2, 3])]
+                            } else {
+                                [Some([0, 2, 1]), Some([1, 2, 3])]
+                            }
+                        }
+                        [false, true, true, true] => [Some([1, 2, 3]), None],
+                        [true, false, true, true] => [Some([0, 2, 3]), None],
+                        [true, true, false, true] => [Some([0, 3, 1]), None],
+                        [true, true, true, false] => [Some([0, 2, 1]), None],
+                        _ => [None, None],
+                    };
+                }
+            });
+        Self {
+            width,
+            height,
+            blocks,
+        }
+    }
+
+    fn corner_pixel(&self, block: usize, corner: u8) -> usize {
+        let bw = self.width - 1;
+        let (i, j) = (block / bw, block % bw);
+        let (dx, dy) = CORNER[corner as usize];
+        (i + dy) * self.width + j + dx
+    }
+
+    fn triangles(&self) -> impl Iterator<Item = [usize; 3]> + '_ {
+        self.blocks.iter().enumerate().flat_map(move |(b, tris)| {
+            tris.iter()
+                .flatten()
+                .map(move |t| t.map(|c| self.corner_pixel(b, c)))
+        })
+    }
+
+    /// Whether the point (x, y) lies in a grid triangle (boundary included).
+    fn contains(&self, x: f64, y: f64) -> bool {
+        if self.width < 2 || self.height < 2 {
+            return false;
+        }
+        if x < 0.0 || y < 0.0 || x > (self.width - 1) as f64 || y > (self.height - 1) as f64 {
+            return false;
+        }
+        let j = (x.floor() as usize).min(self.width - 2);
+        let i = (y.floor() as usize).min(self.height - 2);
+        let b = i * (self.width - 1) + j;
+        let (lx, ly) = (x - j as f64, y - i as f64);
+        self.blocks[b].iter().flatten().any(|t| {
+            let p = t.map(|c| {
+                let (dx, dy) = CORNER[c as usize];
+                (dx as f64, dy as f64)
+            });
+            in_triangle(p, lx, ly, 1e-9)
+        })
+    }
+}
+
+fn orient(a: (f64, f64), b: (f64, f64), c: (f64, f64)) -> f64 {
+    (b.0 - a.0) * (c.1 - a.1) - (b.1 - a.1) * (c.0 - a.0)
+}
+
+fn in_triangle(p: [(f64, f64); 3], x: f64, y: f64, eps: f64) -> bool {
+    let area = orient(p[0], p[1], p[2]);
+    if area == 0.0 {
+        return false;
+    }
+    let s = area.signum();
+    let q = (x, y);
+    let tol = -eps * area.abs();
+    s * orient(p[0], p[1], q) >= tol
+        && s * orient(p[1], p[2], q) >= tol
+        && s * orient(p[2], p[0], q) >= tol
+}
+
+fn check_inputs(
+    h: &[f32],
+    width: usize,
+    height: usize,
+    mask: Option<&[bool]>,
+) -> KernelResult<Vec<bool>> {
+    if width == 0 || height == 0 || h.len() != width * height {
+        return Err(KernelError::InvalidInput(format!(
+            "height: expected {} values for a {height}x{width} map, got {}",
+            width * height,
+            h.len()
+        )));
+    }
+    if let Some(m) = mask {
+        if m.len() != h.len() {
+            return Err(KernelError::InvalidInput(format!(
+                "mask: expected shape ({height}, {width}) like the height map, got {} values",
+                m.len()
+            )));
+        }
+    }
+    Ok(h.iter()
+        .enumerate()
+        .map(|(k, v)| v.is_finite() && mask.is_none_or(|m| m[k]))
+        .collect())
+}
+
+fn no_triangle_error() -> KernelError {
+    KernelError::Degenerate(
+        "height: no three mutually neighbouring valid pixels (mask and finite height); nothing to mesh"
+            .into(),
+    )
+}
+
+/// Number of distinct pixels that are vertices of grid triangles.
+fn region_pixels(region: &Region) -> usize {
+    let mut used = vec![false; region.width * region.height];
+    for t in region.triangles() {
+        for p in t {
+            used[p] = true;
+        }
+    }
+    used.iter().filter(|u| **u).count()
+}
+
+/// Compact the used pixels into vertex indices.
+fn compact(faces_px: &[[usize; 3]]) -> (Vec<u32>, Vec<[u32; 3]>) {
+    let mut index: HashMap<usize, u32> = HashMap::with_capacity(faces_px.len());
+    let mut pixels = Vec::new();
+    let faces = faces_px
+        .iter()
+        .map(|t| {
+            t.map(|p| {
+                *index.entry(p).or_insert_with(|| {
+                    pixels.push(p as u32);
+                    (pixels.len() - 1) as u32
+                })
+            })
+        })
+        .collect();
+    (pixels, faces)
+}
+
+/// Full-resolution grid mesh: one vertex per valid pixel that belongs to a
+/// triangle, two triangles per fully valid 2x2 block, one per block with three.
+pub fn grid_mesh(
+    h: &[f32],
+    width: usize,
+    height: usize,
+    mask: Option<&[bool]>,
+) -> KernelResult<PixelMesh> {
+    let valid = check_inputs(h, width, height, mask)?;
+    let region = Region::new(h, width, height, &valid);
+    let tris: Vec<[usize; 3]> = region.triangles().collect();
+    if tris.is_empty() {
+        return Err(no_triangle_error());
+    }
+    let (vertex_pixels, faces) = compact(&tris);
+    let covered = region_pixels(&region);
+    Ok(PixelMesh {
+        vertex_pixels,
+        faces,
+        max_error: 0.0,
+        covered_pixels: covered,
+    })
+}
+
+/// Boundary of the region as constraint segments between lattice points;
+/// straight runs through vertices of boundary degree two are merged.
+fn boundary_segments(region: &Region) -> (Vec<usize>, Vec<[usize; 2]>) {
+    let mut count: HashMap<(usize, usize), u32> = HashMap::new();
+    let mut directed = Vec::new();
+    for t in region.triangles() {
+        for e in 0..3 {
+            let (a, b) = (t[e], t[(e + 1) % 3]);
+            *count.entry((a.min(b), a.max(b))).or_insert(0) += 1;
+            directed.push((a, b));
+        }
+    }
+    let boundary: Vec<(usize, usize)> = directed
+        .into_iter()
+        .filter(|(a, b)| count[&((*a).min(*b), (*a).max(*b))] == 1)
+        .collect();
+    let mut out: HashMap<usize, Vec<usize>> = HashMap::new();
+    let mut inn: HashMap<usize, Vec<usize>> = HashMap::new();
+    for (a, b) in &boundary {
+        out.entry(*a).or_default().push(*b);
+        inn.entry(*b).or_default().push(*a);
+    }
+    let w = region.width as i64;
+    let dir = |a: usize, b: usize| {
+        let (ax, ay) = (a as i64 % w, a as i64 / w);
+        let (bx, by) = (b as i64 % w, b as i64 / w);
+        (bx - ax, by - ay)
+    };
+    let removable = |v: usize| -> bool {
+        match (out.get(&v), inn.get(&v)) {
+            (Some(o), Some(i)) if o.len() == 1 && i.len() == 1 => dir(i[0], v) == dir(v, o[0]),
+            _ => false,
+        }
+    };
+    let mut keep: Vec<usize> = out.keys().copied().filter(|v| !removable(*v)).collect();
+    keep.sort_unstable();
+    let index: HashMap<usize, usize> = keep.iter().enumerate().map(|(i, v)| (*v, i)).collect();
+    let mut segments = Vec::new();
+    for &start in &keep {
+        for &next in &out[&start] {
+            let mut cur = next;
+            // A closed loop cannot be straight throughout, so this ends at a kept vertex.
+            while removable(cur) {
+                cur = out[&cur][0];
+            }
+            segments.push([index[&start], index[&cur]]);
+        }
+    }
+    (keep, segments)
+}
+
+/// Status of a face seen in a refinement round.
+#[derive(Clone, Copy)]
+enum FaceCheck {
+    Outside,
+    Good { error: f64 },
+    Refine { pixel: usize },
+}
+
+fn check_face(
+    p: [(f64, f64); 3],
+    h: &[f32],
+    valid: &[bool],
+    region: &Region,
+    max_error: f64,
+) -> FaceCheck {
+    let cx = (p[0].0 + p[1].0 + p[2].0) / 3.0;
+    let cy = (p[0].1 + p[1].1 + p[2].1) / 3.0;
+    if !region.contains(cx, cy) {
+        return FaceCheck::Outside;
+    }
+    let w = region.width;
+    let hv = p.map(|(x, y)| h[y as usize * w + x as usize] as f64);
+    // Plane z = a x + b y + c through the three vertices.
+    let det = orient(p[0], p[1], p[2]);
+    let (x0, y0) = p[0];
+    let (dx1, dy1, dz1) = (p[1].0 - x0, p[1].1 - y0, hv[1] - hv[0]);
+    let (dx2, dy2, dz2) = (p[2].0 - x0, p[2].1 - y0, hv[2] - hv[0]);
+    let a = (dz1 * dy2 - dz2 * dy1) / det;
+    let b = (dx1 * dz2 - dx2 * dz1) / det;
+    let xmin = p.iter().map(|q| q.0).fold(f64::INFINITY, f64::min) as usize;
+    let xmax = p.iter().map(|q| q.0).fold(f64::NEG_INFINITY, f64::max) as usize;
+    let ymin = p.iter().map(|q| q.1).fold(f64::INFINITY, f64::min) as usize;
+    let ymax = p.iter().map(|q| q.1).fold(f64::NEG_INFINITY, f64::max) as usize;
+    let mut worst = 0.0;
+    let mut worst_px = usize::MAX;
+    for y in ymin..=ymax {
+        for x in xmin..=xmax {
+            let (xf, yf) = (x as f64, y as f64);
+            if !in_triangle(p, xf, yf, 1e-12) {
+                continue;
+            }
+            let k = y * w + x;
+            if !valid[k] {
+                continue;
+            }
+            let e = (h[k] as f64 - (hv[0] + a * (xf - x0) + b * (yf - y0))).abs();
+            if e > worst {
+                worst = e;
+                worst_px = k;
+            }
+        }
+    }
+    if worst > max_error && worst_px != usize::MAX {
+        FaceCheck::Refine { pixel: worst_px }
+    } else {
+        FaceCheck::Good { error: worst }
+    }
+}
+
+/// Adaptive mesh: constrained Delaunay triangulation of the grid region,
+/// refined until every covered valid pixel is within `max_error` of the mesh
+/// (in height units). See the module documentation.
+pub fn adaptive_mesh(
+    h: &[f32],
+    width: usize,
+    height: usize,
+    mask: Option<&[bool]>,
+    max_error: f64,
+) -> KernelResult<PixelMesh> {
+    if !(max_error.is_finite() && max_error >= 0.0) {
+        return Err(KernelError::InvalidInput(format!(
+            "max_error: must be finite and >= 0, got {max_error}"
+        )));
+    }
+    let valid = check_inputs(h, width, height, mask)?;
+    let region = Region::new(h, width, height, &valid);
+    if region.triangles().next().is_none() {
+        return Err(no_triangle_error());
+    }
+    let (keep, segments) = boundary_segments(&region);
+    let points: Vec<Point2<f64>> = keep
+        .iter()
+        .map(|k| Point2::new((k % width) as f64, (k / width) as f64))
+        .collect();
+    let mut conflicts = 0usize;
+    let mut cdt: ConstrainedDelaunayTriangulation<Point2<f64>> =
+        ConstrainedDelaunayTriangulation::try_bulk_load_cdt(points, segments, |_| conflicts += 1)
+            .map_err(|e| KernelError::Degenerate(format!("mesh: triangulation failed ({e:?})")))?;
+    if conflicts > 0 {
+        return Err(KernelError::Degenerate(format!(
+            "mesh: {conflicts} boundary segments of the mask intersect; cannot build a constrained mesh"
+        )));
+    }
+    let key = |p: [(f64, f64); 3]| {
+        let mut k = p.map(|(x, y)| y as u32 * width as u32 + x as u32);
+        k.sort_unstable();
+        k
+    };
+    // Faces already found outside or within the bound keep their status while
+    // their three vertices stay a face (insertions elsewhere do not change them).
+    let mut settled: HashMap<[u32; 3], FaceCheck> = HashMap::new();
+    loop {
+        let faces: Vec<[(f64, f64); 3]> = cdt
+            .inner_faces()
+            .map(|f| f.vertices().map(|v| (v.position().x, v.position().y)))
+            .collect();
+        let todo: Vec<[(f64, f64); 3]> = faces
+            .iter()
+            .filter(|p| !settled.contains_key(&key(**p)))
+            .copied()
+            .collect();
+        let checks: Vec<FaceCheck> = todo
+            .par_iter()
+            .map(|p| check_face(*p, h, &valid, &region, max_error))
+            .collect();
+        let mut inserts: HashSet<usize> = HashSet::new();
+        for (p, c) in todo.iter().zip(&checks) {
+            match c {
+                FaceCheck::Refine { pixel } => {
+                    inserts.insert(*pixel);
+                }
+                other => {
+                    settled.insert(key(*p), *other);
+                }
+            }
+        }
+        if inserts.is_empty() {
+            // Every face is settled: collect the inside ones.
+            let mut faces_px = Vec::new();
+            let mut max_err: f64 = 0.0;
+            for p in &faces {
+                if let Some(FaceCheck::Good { error }) = settled.get(&key(*p)) {
+                    max_err = max_err.max(*error);
+                    let mut t = p.map(|(x, y)| y as usize * width + x as usize);
+                    if orient(p[0], p[1], p[2]) > 0.0 {
+                        t.swap(1, 2);
+                    }
+                    faces_px.push(t);
+                }
+            }
+            let (vertex_pixels, faces) = compact(&faces_px);
+            // The region's lattice points are exactly the grid triangles' vertices.
+            let covered = region_pixels(&region);
+            return Ok(PixelMesh {
+                vertex_pixels,
+                faces,
+                max_error: max_err,
+                covered_pixels: covered,
+            });
+        }
+        let mut inserts: Vec<usize> = inserts.into_iter().collect();
+        inserts.sort_unstable();
+        for k in inserts {
+            cdt.insert(Point2::new((k % width) as f64, (k / width) as f64))
+                .map_err(|e| KernelError::Degenerate(format!("mesh: insertion failed ({e:?})")))?;
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn bump(width: usize, height: usize) -> Vec<f32> {
+        let mut h = vec![0f32; width * height];
+        for i in 0..height {
+            for j in 0..width {
+                let (x, y) = (j as f64 - 30.0, i as f64 - 20.0);
+                h[i * width + j] = (12.0 * (-(x * x + y * y) / 150.0).exp()) as f32;
+            }
+        }
+        h
+    }
+
+    /// Max |h - mesh| over every valid pixel, by rasterising the output faces.
+    fn brute_error(m: &PixelMesh, h: &[f32], width: usize, valid: &[bool]) -> (f64, usize) {
+        let mut worst: f64 = 0.0;
+        let mut seen = HashSet::new();
+        for f in &m.faces {
+            let p = f.map(|v| {
+                let k = m.vertex_pixels[v as usize] as usize;
+                ((k % width) as f64, (k / width) as f64)
+            });
+            assert!(
+                orient(p[0], p[1], p[2]) < 0.0,
+                "face not clockwise in image coords"
+            );
+            let hv = f.map(|v| h[m.vertex_pixels[v as usize] as usize] as f64);
+            let det = orient(p[0], p[1], p[2]);
+            for y in 0..60usize {
+                for x in 0..width {
+                    let q = (x as f64, y as f64);
+                    if !in_triangle(p, q.0, q.1, 1e-12) {
+                        continue;
+                    }
+                    assert!(
+                        valid[y * width + x],
+                        "a face covers the invalid pixel ({x}, {y})"
+                    );
+                    let l0 = orient(p[1], p[2], q) / det;
+                    let l1 = orient(p[2], p[0], q) / det;
+                    let l2 = 1.0 - l0 - l1;
+                    let z = l0 * hv[0] + l1 * hv[1] + l2 * hv[2];
+                    worst = worst.max((z - h[y * width + x] as f64).abs());
+                    seen.insert(y * width + x);
+                }
+            }
+        }
+        (worst, seen.len())
+    }
+
+    #[test]
+    fn grid_mesh_counts() {
+        let (w, h) = (5, 4);
+        let hm = vec![0f32; w * h];
+        let m = grid_mesh(&hm, w, h, None).unwrap();
+        assert_eq!(m.vertex_pixels.len(), 20);
+        assert_eq!(m.faces.len(), 2 * 4 * 3);
+        let mut mask = vec![true; w * h];
+        mask[0] = false;
+        let m = grid_mesh(&hm, w, h, Some(&mask)).unwrap();
+        assert_eq!(m.faces.len(), 23);
+        assert!(grid_mesh(&hm, w, h, Some(&vec![false; w * h])).is_err());
+    }
+
+    #[test]
+    fn adaptive_mesh_respects_bound_and_hole() {
+        let (w, h) = (64, 48);
+        let hm = bump(w, h);
+        let mut mask = vec![true; w * h];
+        for i in 0..h {
+            for j in 0..w {
+                let (x, y) = (j as f64 - 45.0, i as f64 - 30.0);
+                if x * x + y * y < 36.0 {
+                    mask[i * w + j] = false;
+                }
+            }
+        }
+        let bound = 0.05;
+        let m = adaptive_mesh(&hm, w, h, Some(&mask), bound).unwrap();
+        let grid = grid_mesh(&hm, w, h, Some(&mask)).unwrap();
+        assert!(
+            m.faces.len() < grid.faces.len() / 2,
+            "{} vs {}",
+            m.faces.len(),
+            grid.faces.len()
+        );
+        let (err, covered) = brute_error(&m, &hm, w, &mask);
+        assert!(err <= bound + 1e-9, "max error {err}");
+        // Same covered pixels as the grid mesh (its vertices are the covered pixels).
+        assert_eq!(covered, grid.vertex_pixels.len());
+        assert_eq!(m.covered_pixels, covered);
+    }
+
+    #[test]
+    fn flat_region_needs_only_its_boundary() {
+        let (w, h) = (40, 30);
+        let hm = vec![1.5f32; w * h];
+        let m = adaptive_mesh(&hm, w, h, None, 0.01).unwrap();
+        // A rectangle: 4 corners, 2 triangles.
+        assert_eq!(m.vertex_pixels.len(), 4);
+        assert_eq!(m.faces.len(), 2);
+    }
+}
