@@ -282,3 +282,42 @@ def test_camera_forms_are_duck_typed():
 
     with pytest.raises(InputError, match="camera"):
         integrate(normals_of(np.zeros_like(U), np.zeros_like(U)), camera=Small())
+
+
+@pytest.mark.parametrize(
+    "shape, bound",
+    [
+        # full hemisphere to the rim: the last pixels before the silhouette carry
+        # slopes up to 85 deg, whose finite differences dominate the error
+        ("sphere", 0.3),
+        ("cylinder", 0.1),
+        # flat facets are exact; the pixels straddling a crease carry one facet's
+        # normal, an error of up to ~0.5 px along each crease line
+        ("prism", 0.2),
+        ("plane", 1e-3),
+    ],
+)
+def test_synth_scene_height_convention(shape, bound):
+    """synth's ground-truth height uses the same convention (toward the camera, px)."""
+    from solargonio import synth
+
+    scene = synth.moving_light_scene(shape, size=(48, 64), angles_deg=[0.0, 20.0])
+    res = integrate(scene.normals, scene.mask)
+    ok = res.valid & np.isfinite(scene.height)
+    assert ok.sum() > 0.95 * scene.mask.sum()
+    assert rmse(res.height, scene.height.astype(np.float64), ok) < bound
+
+
+def test_accepts_solargonio_camera():
+    from solargonio.camera import Camera
+
+    cam = Camera.pinhole(W, H, fx=80.0)
+    model = camera_model(cam)
+    assert model.pinhole == (80.0, 80.0, (W - 1) / 2, (H - 1) / 2)
+    ortho = camera_model(Camera.orthographic(W, H, pixel_size=0.002))
+    assert ortho.kind == "orthographic" and ortho.pixel_pitch == 0.002
+    n = normals_of(np.full_like(U, 0.1), np.zeros_like(U))
+    # orthographic camera: same heights as no camera
+    a = integrate(n, camera=Camera.orthographic(W, H, pixel_size=0.002))
+    b = integrate(n)
+    np.testing.assert_allclose(a.height, b.height, atol=1e-5)

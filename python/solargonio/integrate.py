@@ -140,7 +140,9 @@ def camera_model(camera: Any) -> CameraModel:
     rot = _get(camera, "camera_from_enu")
     rot = None if rot is None else np.asarray(rot, dtype=np.float64).reshape(3, 3)
     fx = _get(camera, "fx")
-    is_ortho = bool(ortho) or (isinstance(kind, str) and kind.lower().startswith("ortho"))
+    # only a boolean counts: `solargonio.camera.Camera.orthographic` is a constructor
+    ortho = bool(ortho) if isinstance(ortho, (bool, np.bool_)) else False
+    is_ortho = ortho or (isinstance(kind, str) and kind.lower().startswith("ortho"))
     if not is_ortho and fx is None:
         raise InputError(
             "camera: give pinhole intrinsics fx, fy, cx, cy [pixels] or mark it orthographic"
