@@ -199,6 +199,26 @@ def test_sun_directions_match_pvlib():
     np.testing.assert_allclose(s.light_dirs, s.sun_enu @ r.T, atol=1e-6)
 
 
+def test_camera_matches_solargonio_camera_and_formula():
+    s = synth.sun_path_scene(
+        size=(20, 30), n_frames=2, fov_deg=60.0, camera_azimuth_deg=200.0,
+        camera_elevation_deg=-25.0, camera_roll_deg=7.0, noise=0,
+    )  # fmt: skip
+    az, el, roll = np.radians([200.0, -25.0, 7.0])
+    fwd = np.array([np.sin(az) * np.cos(el), np.cos(az) * np.cos(el), np.sin(el)])
+    right0 = np.array([np.cos(az), -np.sin(az), 0.0])
+    down0 = np.cross(fwd, right0)
+    right = np.cos(roll) * right0 + np.sin(roll) * down0
+    np.testing.assert_allclose(s.camera_from_enu[0], right, atol=1e-6)
+    np.testing.assert_allclose(s.camera_from_enu[2], fwd, atol=1e-6)
+    # per-pixel view vectors: the pinhole of solargonio.camera, reversed (surface -> camera)
+    rays = s.camera.view_rays()
+    np.testing.assert_allclose(s.view[s.mask], -rays[s.mask], atol=1e-5)
+    # the points lie on their pixels' rays
+    unit = s.points / np.linalg.norm(s.points, axis=-1, keepdims=True)
+    np.testing.assert_allclose(unit[s.mask], rays[s.mask], atol=1e-5)
+
+
 def test_every_interval_and_timezone():
     s = synth.sun_path_scene(n_frames=0, every=dt.timedelta(hours=1), size=(8, 8), noise=0)
     gaps = {(b - a) for a, b in zip(s.times[:-1], s.times[1:], strict=True)}
@@ -422,10 +442,15 @@ def _read_exr(path):
 
 @pytest.mark.parametrize("fmt", ["exr", "png", "tiff", "jpg"])
 def test_timelapse_folder_round_trip(tmp_path, fmt):
+    import imagecodecs
     import tifffile
     from PIL import Image
+    from solargonio import io
 
-    s = synth.sun_path_scene(size=(24, 32), n_frames=4, fov_deg=50.0, auto_exposure=True)
+    s = synth.sun_path_scene(
+        size=(24, 32), n_frames=4, fov_deg=50.0, auto_exposure=True, sun_scale=1.1, seed=4
+    )
+    assert s.saturated.any()  # the round trip must carry clipped samples too
     out = synth.write_timelapse_folder(s, tmp_path / "tl", fmt=fmt)
     ext = {"tiff": "tif"}.get(fmt, fmt)
     files = sorted((out / "frames").iterdir())
@@ -434,16 +459,23 @@ def test_timelapse_folder_round_trip(tmp_path, fmt):
     for i, path in enumerate(files):
         if fmt == "exr":
             np.testing.assert_array_equal(_read_exr(path), s.frames[i])
+            img = io.read_image(path)  # linear by format; saturationLevel attribute
+            np.testing.assert_array_equal(img.pixels, s.frames[i])
+            np.testing.assert_array_equal(img.saturated, s.saturated[i])
         elif fmt == "tiff":
             np.testing.assert_array_equal(tifffile.imread(path), codes16[i])
         elif fmt == "png":
-            # Pillow decodes 16-bit RGB PNG to 8 bits (the high byte)
-            img = np.asarray(Image.open(path))
-            np.testing.assert_array_equal(img, (codes16[i].astype(np.uint16) >> 8))
+            np.testing.assert_array_equal(imagecodecs.png_decode(path.read_bytes()), codes16[i])
+            assert Image.open(path).info["gamma"] == pytest.approx(1.0)
+            img = io.read_image(path)  # "auto": the gAMA 1.0 chunk says linear
+            np.testing.assert_allclose(img.pixels, s.frames[i], atol=0.51 / 65535)
+            np.testing.assert_array_equal(img.saturated, s.saturated[i])
         else:
-            img = np.asarray(Image.open(path)).astype(float) / 255
-            lin = synth._srgb_decode(img)
-            assert np.abs(lin - s.frames[i]).mean() < 0.01
+            code = np.asarray(Image.open(path)).astype(float)
+            ref = synth._srgb_encode(np.clip(s.frames[i] / s.saturation, 0, 1)) * 255
+            # JPEG at quality 95 smooths the noise: a few codes per sample, no bias
+            assert np.abs(code - ref).mean() < 3.0
+            assert abs((code - ref).mean()) < 0.5
     with open(out / "frames.csv", newline="") as fh:
         rows = list(csv.DictReader(fh))
     assert [r["file"] for r in rows] == [f"frames/{i:04d}.{ext}" for i in range(4)]
@@ -461,6 +493,8 @@ def test_timelapse_folder_round_trip(tmp_path, fmt):
 
 
 def test_rig_folder_round_trip(tmp_path):
+    from solargonio import io
+
     s = synth.moving_light_scene(
         "cylinder",
         (24, 32),
@@ -471,6 +505,8 @@ def test_rig_folder_round_trip(tmp_path):
     out = synth.write_rig_folder(s, tmp_path / "rig", fmt="exr")
     for i in range(3):
         np.testing.assert_array_equal(_read_exr(out / "frames" / f"{i:04d}.exr"), s.frames[i])
+    stack = io.read_stack(out)
+    np.testing.assert_array_equal(stack.frames, s.frames)
     cfg = tomllib.loads((out / "rig.toml").read_text())
     assert cfg["light"]["angles_deg"] == [-40.0, 0.0, 40.0]
     np.testing.assert_allclose(cfg["light"]["illuminant"], np.array([1, 0.9, 0.8]) / 2.7, rtol=1e-6)

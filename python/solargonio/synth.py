@@ -168,6 +168,7 @@ class _Sphere:
         self.c = np.asarray(center, float)
         self.r = float(radius)
         self.material = material
+        self.bound = (self.c, self.r)
 
     def intersect(self, o, d):
         oc = o - self.c
@@ -195,6 +196,7 @@ class _Cylinder:
         self.r = float(radius)
         self.h = float(half_length)
         self.material = material
+        self.bound = (self.c, math.hypot(self.r, self.h))
 
     def intersect(self, o, d):
         a = self.a
@@ -246,11 +248,12 @@ class _Cylinder:
 class _Polytope:
     """Convex polytope {p : n_k . p <= d_k for all k} (prisms, wedges, boxes)."""
 
-    def __init__(self, normals, offsets, material):
+    def __init__(self, normals, offsets, material, bound):
         self.n = np.asarray(normals, float)
         self.n /= np.linalg.norm(self.n, axis=1, keepdims=True)
         self.d = np.asarray(offsets, float)
         self.material = material
+        self.bound = (np.asarray(bound[0], float), float(bound[1]))  # enclosing sphere
 
     def intersect(self, o, d):
         den = d @ self.n.T  # (N, K)
@@ -284,6 +287,7 @@ class _Rect:
         self.v = np.cross(self.nrm, self.u)
         self.hu, self.hv = float(half_u), float(half_v)
         self.material = material
+        self.bound = (self.c, math.hypot(self.hu, self.hv))
 
     def intersect(self, o, d):
         den = d @ self.nrm
@@ -311,29 +315,53 @@ class _Rect:
         }
 
 
+def _may_hit(prim, o, d):
+    """Rays (N,) that pass through the primitive's enclosing sphere (cheap culling)."""
+    c, r = prim.bound
+    oc = o - c
+    b = np.einsum("ij,ij->i", oc, d)
+    cc = np.einsum("ij,ij->i", oc, oc) - (1.001 * r) ** 2
+    return (b * b >= cc) & ((cc <= 0) | (b < 0))
+
+
 def _trace(prims, o, d):
     """Nearest hit over primitives: t (N,), normal (N,3), primitive index (N,) (-1 = miss)."""
     t_best = np.full(len(o), np.inf)
     n_best = np.zeros((len(o), 3))
     idx = np.full(len(o), -1)
     for k, prim in enumerate(prims):
-        t, n = prim.intersect(o, d)
-        closer = t < t_best
-        t_best = np.where(closer, t, t_best)
-        n_best = np.where(closer[:, None], n, n_best)
-        idx = np.where(closer, k, idx)
+        sel = np.flatnonzero(_may_hit(prim, o, d))
+        if sel.size == 0:
+            continue
+        t, n = prim.intersect(o[sel], d[sel])
+        closer = t < t_best[sel]
+        which = sel[closer]
+        t_best[which] = t[closer]
+        n_best[which] = n[closer]
+        idx[which] = k
     return t_best, n_best, idx
 
 
-def _occluded(prims, p, d):
-    """True where the ray p + t d (t > 0) hits any primitive (a cast shadow)."""
+def _occluded(prims, p, d, own=None):
+    """True where the ray p + t d (t > 0) hits any primitive (a cast shadow).
+
+    p (N,3); d (N,3) or one direction (3,); own (N,) index of the primitive each
+    point lies on: every primitive is convex, so it cannot shadow its own points
+    beyond their attached shadow, and is skipped for them.
+    """
     blocked = np.zeros(len(p), bool)
-    for prim in prims:
-        todo = ~blocked
-        if not todo.any():
-            break
-        t, _ = prim.intersect(p[todo], d[todo])
-        blocked[np.flatnonzero(todo)[np.isfinite(t)]] = True
+    for k, prim in enumerate(prims):
+        todo = ~blocked if own is None else ~blocked & (own != k)
+        todo = np.flatnonzero(todo)
+        if todo.size == 0:
+            continue
+        dk = np.broadcast_to(d, (todo.size, 3)) if d.ndim == 1 else d[todo]
+        keep = _may_hit(prim, p[todo], dk)
+        todo, dk = todo[keep], dk[keep]
+        if todo.size == 0:
+            continue
+        t, _ = prim.intersect(p[todo], dk)
+        blocked[todo[np.isfinite(t)]] = True
     return blocked
 
 
@@ -359,13 +387,12 @@ def camera_from_enu(azimuth_deg: float, elevation_deg: float, roll_deg: float = 
         R with v_cam = R @ v_enu; its rows are the camera's x (right), y (down) and
         z (forward) axes expressed in ENU.
     """
-    az, el, roll = np.radians([azimuth_deg, elevation_deg, roll_deg])
-    z = np.array([np.sin(az) * np.cos(el), np.cos(az) * np.cos(el), np.sin(el)])
-    x = np.array([np.cos(az), -np.sin(az), 0.0])
-    y = np.cross(z, x)
-    xr = np.cos(roll) * x + np.sin(roll) * y
-    yr = -np.sin(roll) * x + np.cos(roll) * y
-    return np.stack([xr, yr, z])
+    from solargonio.camera import rotation_from_azimuth_elevation_roll
+
+    # one convention for the whole package: solargonio.camera's
+    return np.asarray(
+        rotation_from_azimuth_elevation_roll(azimuth_deg, elevation_deg, roll_deg), float
+    )
 
 
 @dataclass
@@ -437,7 +464,7 @@ def _layout(
             axis @ center + half_len,
             -axis @ center + half_len,
         ]
-        return _Polytope(normals, offsets, mat)
+        return _Polytope(normals, offsets, mat, (center, math.hypot(3 * radius, half_len)))
 
     if shape == "composite":
         mat_b = MATERIALS["ground" if outdoor else "backdrop"]
@@ -571,6 +598,10 @@ def _albedo(points, prim_idx, prims, rng, scale, multicolor, texture):
         stripes = 0.5 * (1 + np.tanh(4 * np.sin(2 * np.pi * (points @ stripe_dir) / period)))
         factor = (1 + 0.22 * lum)[:, None] * (1 + 0.08 * chroma) * (1 - 0.35 * stripes)[:, None]
         kd = np.clip(kd * np.clip(factor, 0.25, 1.8), 0.0, 0.95)
+        # gloss varies too, more gently (wear, coating thickness)
+        gloss = _smooth_noise(points, scale, rng)
+        ks = ks * np.clip(1 + 0.12 * gloss, 0.6, 1.4)
+        sig = sig * np.clip(1 - 0.08 * gloss, 0.7, 1.3)
     return kd, ks, sig, ksc, metal
 
 
@@ -728,7 +759,7 @@ def _fibonacci_sphere(n):
     return np.stack([r * np.cos(phi), r * np.sin(phi), z], -1)
 
 
-def _sky_view(prims, points, normals, up, n_dirs=192):
+def _sky_view(prims, points, normals, up, own=None, n_dirs=192):
     """Cosine-weighted view factors of the open sky and of the rest, each [sr-weighted].
 
     Returns (v_sky, v_rest) with v_sky + v_rest = pi: for an unoccluded
@@ -745,7 +776,7 @@ def _sky_view(prims, points, normals, up, n_dirs=192):
         todo = cos_nd[:, k] > 0
         if todo.any():
             idx = np.flatnonzero(todo)
-            vis[idx, k] = ~_occluded(prims, p[idx], np.broadcast_to(d, (len(idx), 3)))
+            vis[idx, k] = ~_occluded(prims, p[idx], d, None if own is None else own[idx])
     total = cos_nd.sum(axis=1)
     ratio = np.where(total > 0, (cos_nd * vis).sum(axis=1) / np.where(total > 0, total, 1), 1.0)
     analytic = np.pi * (1 + normals @ up) / 2
@@ -761,7 +792,27 @@ def _shade(n, v, dirs, weights, vis, kd, ks, sig, ksc, metal, band_irr):
 
     n, v: (N,3) unit normal and view (toward the camera); dirs (K,3); weights (K,);
     vis (N,K) bool (not cast-shadowed); band_irr (3,) per-band irradiance.
+    Works in pixel chunks so that memory stays O(chunk x K).
     """
+    chunk = max(1, 2_000_000 // len(dirs))
+    if len(n) > chunk:
+        parts = [
+            _shade(
+                n[i : i + chunk],
+                v[i : i + chunk],
+                dirs,
+                weights,
+                vis[i : i + chunk],
+                kd[i : i + chunk],
+                ks[i : i + chunk],
+                sig[i : i + chunk],
+                ksc[i : i + chunk],
+                metal[i : i + chunk],
+                band_irr,
+            )
+            for i in range(0, len(n), chunk)
+        ]
+        return np.concatenate([a for a, _ in parts]), np.concatenate([b for _, b in parts])
     cos_i = n @ dirs.T  # (N,K)
     lit = (cos_i > 0) & vis
     w = weights[None, :] * lit
@@ -950,6 +1001,7 @@ def _render(
     scale = float(min(h, w))
     kd, ks, sig, ksc, metal = _albedo(pts[hit], idx[hit], prims, rng, scale, multicolor, texture)
     hn, hp, hv = n[hit], pts[hit], v[hit]
+    own = idx[hit]
     p_off = hp + hn * (10 * _EPS * scale)
     multi = cast_shadows and len(prims) > 1
     n_f = len(frames_light)
@@ -958,7 +1010,7 @@ def _render(
     ambient = np.zeros((n_f, h * w, 3), np.float32)
     shadow = np.zeros((n_f, h * w), bool)
     if outdoor_light is not None:
-        v_sky, v_rest = _sky_view(prims if multi else [], hp, hn, up)
+        v_sky, v_rest = _sky_view(prims if multi else [], hp, hn, up, own)
         # mirror direction for the sky's reflection in glossy surfaces
         refl = 2 * (hn * hv).sum(1, keepdims=True) * hn - hv
         sky_weight = 0.5 * (1 + np.tanh((refl @ up) / 0.08))
@@ -978,13 +1030,9 @@ def _render(
                 occ = np.zeros(len(hn), bool)
                 if front.any():
                     ii = np.flatnonzero(front)
-                    occ[ii] = _occluded(prims, p_off[ii], np.broadcast_to(dirs[k0], (len(ii), 3)))
+                    occ[ii] = _occluded(prims, p_off[ii], dirs[k0], own[ii])
                 vis[:, k0 : k0 + step] = ~occ[:, None]
-            centre_occ = (
-                ~vis[:, 0]
-                if diffuser is None
-                else _occluded(prims, p_off, np.broadcast_to(s_world, p_off.shape))
-            )
+            centre_occ = ~vis[:, 0] if diffuser is None else _occluded(prims, p_off, s_world, own)
         else:
             vis = np.ones((len(hn), len(dirs)), bool)
             centre_occ = np.zeros(len(hn), bool)
@@ -1104,7 +1152,18 @@ def _finish(
         points=points,
         view=view,
         exposure=expo.astype(np.float32),
+        camera=_public_camera(cam),
         primitives=[dict(p.describe(r, centre), material=p.material) for p in prims],
+    )
+
+
+def _public_camera(cam: _Camera):
+    from solargonio.camera import Camera
+
+    if cam.fov_deg is None:
+        return Camera.orthographic(cam.width, cam.height, camera_from_enu=cam.cam_from_world)
+    return Camera.pinhole(
+        cam.width, cam.height, fov_deg=cam.fov_deg, camera_from_enu=cam.cam_from_world
     )
 
 
@@ -1486,6 +1545,10 @@ def sun_path_scene(
             min_elevation_deg,
         )
     az, el = _solar_position(times, latitude_deg, longitude_deg, altitude_m)
+    keep = el >= min_elevation_deg - 1e-6  # a daylight window wrapping around local midnight
+    if not keep.all():
+        times = [t for t, k in zip(times, keep, strict=True) if k]
+        az, el = az[keep], el[keep]
     azr, elr = np.radians(az), np.radians(el)
     sun_enu = np.stack([np.sin(azr) * np.cos(elr), np.cos(azr) * np.cos(elr), np.sin(elr)], -1)
     if camera_azimuth_deg is None:
@@ -1605,8 +1668,9 @@ def sun_path_scene(
 
 
 # --------------------------------------------------------------------------- folder writers
-# solargonio.io had not landed when this was written: small private writers
-# (OpenEXR float32 RGB; 16-bit PNG/TIFF; 8-bit sRGB PNG/JPEG via Pillow).
+# EXR through solargonio.io.write_exr; PNG pixels through imagecodecs (Pillow cannot write
+# 16-bit RGB PNG) with a gAMA or sRGB chunk so that readers know the encoding; TIFF through
+# tifffile; JPEG through Pillow.
 
 
 def _codes(scene: SyntheticScene, frame: np.ndarray, fmt: str):
@@ -1622,57 +1686,59 @@ def _codes(scene: SyntheticScene, frame: np.ndarray, fmt: str):
     return np.round(x * 65535).astype(np.uint16), 16
 
 
-def _write_frame(path: Path, scene: SyntheticScene, frame: np.ndarray, fmt: str, attrs: dict):
-    with atomic_write(path) as tmp:
-        if fmt == "exr":
-            import OpenEXR
-
-            header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
-            header.update(attrs)
-            with OpenEXR.File(header, {"RGB": np.ascontiguousarray(frame, np.float32)}) as f:
-                f.write(str(tmp))
-        elif fmt == "tiff":
-            import tifffile
-
-            code, _ = _codes(scene, frame, fmt)
-            tifffile.imwrite(tmp, code, photometric="rgb")
-        elif fmt == "png":
-            from PIL import Image
-
-            code, bits = _codes(scene, frame, fmt)
-            if bits == 8:
-                Image.fromarray(code, "RGB").save(tmp, format="PNG")
-            else:
-                # Pillow cannot write 16-bit RGB PNG; write it with the stdlib zlib encoder
-                _write_png16(tmp, code)
-        elif fmt == "jpg":
-            from PIL import Image
-
-            code, _ = _codes(scene, frame, fmt)
-            Image.fromarray(code, "RGB").save(tmp, format="JPEG", quality=95, subsampling=0)
-        else:
-            raise InputError(f"fmt={fmt!r}: use 'exr', 'png', 'tiff' or 'jpg'")
-
-
-def _write_png16(path: Path, rgb16: np.ndarray):
-    """16-bit RGB PNG (Pillow has no 16-bit RGB mode): minimal, standard chunks."""
+def _png_with_chunk(png: bytes, tag: bytes, payload: bytes) -> bytes:
+    """Insert one ancillary chunk right after IHDR (8-byte signature + 25-byte IHDR)."""
     import struct
     import zlib
 
-    h, w, _ = rgb16.shape
-    raw = b"".join(b"\x00" + rgb16[y].astype(">u2").tobytes() for y in range(h))
+    crc = struct.pack(">I", zlib.crc32(tag + payload) & 0xFFFFFFFF)
+    chunk = struct.pack(">I", len(payload)) + tag + payload + crc
+    return png[:33] + chunk + png[33:]
 
-    def chunk(tag, data):
-        return (
-            struct.pack(">I", len(data))
-            + tag
-            + data
-            + struct.pack(">I", zlib.crc32(tag + data) & 0xFFFFFFFF)
-        )
 
-    png = b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 16, 2, 0, 0, 0))
-    png += chunk(b"IDAT", zlib.compress(raw, 6)) + chunk(b"IEND", b"")
-    Path(path).write_bytes(png)
+def _exr_attributes(scene: SyntheticScene, f: int) -> dict:
+    """OpenEXR standard attributes of frame f (capDate, utcOffset, site, expTime)."""
+    attrs: dict = {"saturationLevel": float(scene.saturation)}
+    if scene.times is not None:
+        t = scene.times[f]
+        attrs["capDate"] = t.strftime("%Y:%m:%d %H:%M:%S")
+        # OpenEXR convention: UTC = local time + utcOffset [s]
+        attrs["utcOffset"] = float(-t.utcoffset().total_seconds())
+    if scene.site is not None:
+        attrs["latitude"], attrs["longitude"], attrs["altitude"] = (float(v) for v in scene.site)
+    if scene.exposure_s is not None:
+        attrs["expTime"] = float(scene.exposure_s[f])
+    return attrs
+
+
+def _write_frame(path: Path, scene: SyntheticScene, f: int, fmt: str):
+    frame = scene.frames[f]
+    if fmt == "exr":
+        from solargonio.io import write_exr
+
+        write_exr(path, np.ascontiguousarray(frame, np.float32), header=_exr_attributes(scene, f))
+        return
+    code, bits = _codes(scene, frame, fmt)
+    with atomic_write(path) as tmp:
+        if fmt == "tiff":
+            import tifffile
+
+            tifffile.imwrite(tmp, code, photometric="rgb")
+        elif fmt == "png":
+            import imagecodecs
+
+            png = bytes(imagecodecs.png_encode(code, level=6))
+            if bits == 16:  # linear codes: gAMA 1.0 (stored as 100000)
+                png = _png_with_chunk(png, b"gAMA", (100000).to_bytes(4, "big"))
+            else:  # sRGB codes: sRGB chunk, perceptual intent
+                png = _png_with_chunk(png, b"sRGB", b"\x00")
+            Path(tmp).write_bytes(png)
+        elif fmt == "jpg":
+            from PIL import Image
+
+            Image.fromarray(code, "RGB").save(tmp, format="JPEG", quality=95, subsampling=0)
+        else:
+            raise InputError(f"fmt={fmt!r}: use 'exr', 'png', 'tiff' or 'jpg'")
 
 
 def _frame_color(scene: SyntheticScene, fmt: str) -> str:
@@ -1711,13 +1777,14 @@ def _toml(sections: dict) -> str:
     return "\n".join(lines)
 
 
-def _write_frames(staging: Path, scene: SyntheticScene, fmt: str, extra_attrs=None):
+def _write_frames(staging: Path, scene: SyntheticScene, fmt: str):
+    from solargonio.progress import progress
+
     ext = {"exr": "exr", "png": "png", "tiff": "tif", "jpg": "jpg"}[fmt]
     names = []
-    for f in range(scene.n_frames):
+    for f in progress(range(scene.n_frames), desc="write frames", unit="frame"):
         name = f"frames/{f:04d}.{ext}"
-        attrs = extra_attrs(f) if (extra_attrs and fmt == "exr") else {}
-        _write_frame(staging / name, scene, scene.frames[f], fmt, attrs)
+        _write_frame(staging / name, scene, f, fmt)
         names.append(name)
     return names
 
