@@ -877,92 +877,108 @@ class SyntheticScene:
 
     Shapes: F frames, H x W pixels. Vectors are in the OpenCV camera frame unless
     said otherwise. Radiance is linear, in frame units (the sensor saturates at
-    ``saturation``).
+    ``saturation``; a white Lambertian surface facing a light of irradiance E
+    shows E, i.e. frame units are pi x radiance).
 
     Invariant: ``frames ~= exposure * (diffuse + specular + ambient)`` up to noise,
-    clipping and quantization. Outside ``mask`` diffuse and specular are 0 and
-    ``ambient`` holds the background seen directly (the sky outdoors, a black
-    cloth indoors).
+    clipping and quantization (`clean` is the right-hand side). Outside ``mask``
+    diffuse and specular are 0 and ``ambient`` holds the background seen directly
+    (the sky outdoors; black indoors).
+
+    For dielectrics the specular colour K_S is ``ks * illuminant``; for metals
+    (``metal``) it is ``ks * ks_color * illuminant`` and ``kd`` is 0.
     """
 
-    frames: (
-        np.ndarray
-    )  #: (F,H,W,3) float32 observed linear radiance (noise, quantization, clipping)
-    saturated: np.ndarray  #: (F,H,W) bool: any band clipped at ``saturation``
-    saturation: float  #: sensor saturation level [frame units]
-    mask: np.ndarray  #: (H,W) bool object pixels (False = background)
-    normals: np.ndarray  #: (H,W,3) float32 unit outward normals, camera frame, NaN outside mask
-    height: np.ndarray  #: (H,W) float32 height toward the camera (-z_cam) above the reference plane [pixel units], NaN outside mask
-    kd: (
-        np.ndarray
-    )  #: (H,W,3) float32 diffuse reflectance K_D per band (0 for metals and background)
-    ks: np.ndarray  #: (H,W) float32 specular strength
-    sigma_alpha: np.ndarray  #: (H,W) float32 roughness [rad] (NaN outside mask)
-    illuminant: (
-        np.ndarray
-    )  #: (F,3) float32 direct light's colour, unit sum (K_S direction for dielectrics)
-    irradiance: np.ndarray  #: (F,) float32 direct light's band-mean irradiance [frame units]
-    light_dirs: (
-        np.ndarray
-    )  #: (F,3) float32 unit vectors toward the light (centre of an extended one), camera frame
-    diffuse: (
-        np.ndarray
-    )  #: (F,H,W,3) float32 noiseless diffuse component of the direct light (exposure removed)
-    specular: np.ndarray  #: (F,H,W,3) float32 noiseless specular component of the direct light
-    ambient: (
-        np.ndarray
-    )  #: (F,H,W,3) float32 sky + circumsolar + ground bounce (+ background outside mask)
-    shadow: (
-        np.ndarray
-    )  #: (F,H,W) bool attached or cast shadow of the direct light's centre direction
-    light_angles_deg: np.ndarray | None = (
-        None  #: (F,) indoor rig angles a, light dir (sin a, 0, -cos a)
-    )
-    times: list[_dt.datetime] | None = None  #: outdoor: tz-aware frame times
-    site: tuple[float, float, float] | None = (
-        None  #: outdoor: (latitude [deg], longitude [deg], altitude [m])
-    )
-    sun_enu: np.ndarray | None = None  #: (F,3) outdoor: unit sun vectors, ENU
-    camera_from_enu: np.ndarray | None = None  #: (3,3) outdoor: rotation ENU -> camera
+    #: (F,H,W,3) float32 observed linear radiance: noise, quantization, clipping.
+    frames: np.ndarray
+    #: (F,H,W) bool: a band of the sample reached ``saturation`` (clipped).
+    saturated: np.ndarray
+    #: Sensor saturation level [frame units].
+    saturation: float
+    #: (H,W) bool object pixels (False = background).
+    mask: np.ndarray
+    #: (H,W,3) float32 unit outward normals, camera frame, NaN outside ``mask``.
+    normals: np.ndarray
+    #: (H,W) float32 height toward the camera (-z_cam) above the scene's reference plane
+    #: [pixel units; pinhole: pixels at the scene centre's distance], NaN outside ``mask``.
+    #: Reference: the object's centre plane (single objects indoors), the backdrop
+    #: (indoor composite) or the plane through the image centre's target (outdoor).
+    height: np.ndarray
+    #: (H,W,3) float32 diffuse reflectance K_D per band (0 for metals and background).
+    kd: np.ndarray
+    #: (H,W) float32 specular strength (0 on background).
+    ks: np.ndarray
+    #: (H,W) float32 roughness sigma_alpha [rad], NaN on background.
+    sigma_alpha: np.ndarray
+    #: (F,3) float32 colour of the direct light, unit sum (K_S direction for dielectrics).
+    illuminant: np.ndarray
+    #: (F,) float32 band-mean irradiance of the direct light [frame units]; band m
+    #: receives 3 * irradiance * illuminant_m.
+    irradiance: np.ndarray
+    #: (F,3) float32 unit vectors toward the light (an extended light's centre), camera frame.
+    light_dirs: np.ndarray
+    #: (F,H,W,3) float32 noiseless diffuse component of the direct light (before exposure).
+    diffuse: np.ndarray
+    #: (F,H,W,3) float32 noiseless specular component of the direct light (before exposure).
+    specular: np.ndarray
+    #: (F,H,W,3) float32 sky + circumsolar + ground bounce incl. their specular
+    #: reflections (zeros indoors); background radiance outside ``mask``.
+    ambient: np.ndarray
+    #: (F,H,W) bool attached or cast shadow of the direct light's (centre) direction.
+    shadow: np.ndarray
+    #: (F,) indoor light angles a [deg]; light direction (sin a, 0, -cos a).
+    light_angles_deg: np.ndarray | None = None
+    #: Outdoor: tz-aware frame times.
+    times: list[_dt.datetime] | None = None
+    #: Outdoor: (latitude [deg N], longitude [deg E], altitude [m]).
+    site: tuple[float, float, float] | None = None
+    #: (F,3) outdoor: unit sun vectors (apparent, refracted), ENU.
+    sun_enu: np.ndarray | None = None
+    #: (3,3) outdoor: rotation ENU -> camera (v_cam = R @ v_enu).
+    camera_from_enu: np.ndarray | None = None
     # --- additions beyond INTERFACES.md ---
-    ks_color: np.ndarray | None = (
-        None  #: (H,W,3) specular colour multiplier (1 for dielectrics; metal colour)
-    )
-    metal: np.ndarray | None = None  #: (H,W) bool metal pixels (no diffuse)
-    object_id: np.ndarray | None = None  #: (H,W) int16 primitive index per pixel (-1 background)
-    depth: np.ndarray | None = (
-        None  #: (H,W) float32 z_cam of the surface point [pixel units], NaN outside
-    )
-    points: np.ndarray | None = (
-        None  #: (H,W,3) float32 surface points, camera frame (camera at the origin)
-    )
-    view: np.ndarray | None = (
-        None  #: (H,W,3) float32 unit vectors from the surface toward the camera, camera frame
-    )
-    exposure: np.ndarray | None = (
-        None  #: (F,) float32 relative exposure applied to the frames (1 = none)
-    )
-    exposure_s: np.ndarray | None = (
-        None  #: (F,) exposure times [s] written to frames.csv, when varied
-    )
-    primitives: list | None = (
-        None  #: the scene's analytic primitives, camera frame (camera at the origin)
-    )
-    sky_irradiance: np.ndarray | None = (
-        None  #: (F,3) isotropic sky on a horizontal surface [frame units]
-    )
-    ground_irradiance: np.ndarray | None = (
-        None  #: (F,3) global irradiance of the ground [frame units]
-    )
+    #: (H,W,3) specular colour multiplier (1 for dielectrics; the metal's colour).
+    ks_color: np.ndarray | None = None
+    #: (H,W) bool metal pixels (no diffuse reflection).
+    metal: np.ndarray | None = None
+    #: (H,W) int16 index of the primitive seen at each pixel (-1 background).
+    object_id: np.ndarray | None = None
+    #: (H,W) float32 z_cam of the surface point [pixel units], NaN outside ``mask``.
+    depth: np.ndarray | None = None
+    #: (H,W,3) float32 surface points, camera frame (camera centre at the origin).
+    points: np.ndarray | None = None
+    #: (H,W,3) float32 unit vectors from the surface toward the camera, camera frame.
+    view: np.ndarray | None = None
+    #: (F,) float32 relative exposure applied to the frames (ones unless auto exposure).
+    exposure: np.ndarray | None = None
+    #: (F,) float32 exposure times [s] (written to frames.csv) when the exposure varies.
+    exposure_s: np.ndarray | None = None
+    #: The scene's analytic primitives (dicts), camera frame, camera centre at the origin.
+    primitives: list | None = None
+    #: solargonio.camera.Camera of the frames (orthographic: 1 world unit per pixel).
+    camera: object | None = None
+    #: (F,3) isotropic sky irradiance on a horizontal surface [frame units].
+    sky_irradiance: np.ndarray | None = None
+    #: (F,3) global irradiance of the (horizontal) ground [frame units].
+    ground_irradiance: np.ndarray | None = None
+    #: Camera optical axis azimuth (clockwise from north) [deg].
     camera_azimuth_deg: float | None = None
+    #: Camera optical axis elevation [deg].
     camera_elevation_deg: float | None = None
+    #: Camera roll about the optical axis [deg].
     camera_roll_deg: float | None = None
-    fov_deg: float | None = None  #: horizontal field of view [deg]; None = orthographic
+    #: Horizontal field of view [deg]; None = orthographic.
+    fov_deg: float | None = None
+    #: Quantization bits of the frames.
     bit_depth: int = 12
-    encoding: str = "linear"  #: "linear" or "srgb": how the quantized codes relate to radiance
-    diffuser: tuple[float, float] | None = None  #: (radius R, distance H) of EQ37, indoor
+    #: "linear" or "srgb": how the quantized codes relate to radiance.
+    encoding: str = "linear"
+    #: (radius R, distance H) of the EQ37 diffuser, indoor.
+    diffuser: tuple[float, float] | None = None
+    #: Seed of the scene's random generator.
     seed: int = 0
-    params: dict = field(default_factory=dict)  #: every rendering option, for reports
+    #: Every rendering option (and the sun's azimuth/elevation outdoors), for reports.
+    params: dict = field(default_factory=dict)
 
     @property
     def n_frames(self) -> int:
