@@ -81,5 +81,8 @@ from solargonio.sky import SkyEstimate, constant_sky, estimate_sky, find_shadow_
 __all__ += ["SkyEstimate", "constant_sky", "estimate_sky", "find_shadow_region"]
 
 # --- indoor (issue 6) ---
+from solargonio.rig import Diffuser, Rig, load_rig, parse_rig  # noqa: E402
+
+__all__ += ["Diffuser", "Rig", "load_rig", "parse_rig"]
 
 # --- capture (issue 7) ---

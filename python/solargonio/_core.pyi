@@ -58,3 +58,51 @@ def adaptive_mesh_pixels(
     error left."""
 
 # --- indoor ---
+# Per-pixel fits of EQ39/EQ40 (rust/src/indoor.rs). Inputs are frame-major
+# (F, N): N pixels, F frames; theta = light angles [rad]. Every function returns
+# a dict of (N,) arrays: angle, angle_std [rad], a1, a1_std, a2, a2_std [rad],
+# b1, b1_std, b2, b2_std [rad], b3, b3_std [rad^2], ks, ks_std, sigma_alpha,
+# sigma_alpha_std [rad] (float64, NaN unknown), n_diffuse, n_specular (uint32),
+# flags (uint16, INDOOR_FLAG_*), material (uint8, INDOOR_MATERIAL_*), leak (float64).
+
+def indoor_fit_separated(
+    theta: np.ndarray,  # (F,) float64 [rad]
+    diffuse: np.ndarray,  # (F, N) float32 separated diffuse magnitude
+    specular: np.ndarray,  # (F, N) float32 separated specular magnitude
+    valid: np.ndarray,  # (F, N) bool usable samples
+    saturated: np.ndarray,  # (F, N) bool (only sets INDOOR_FLAG_SATURATED)
+    *,
+    sigma_e: float = 0.0,  # extended source width [rad]
+    noise_floor: float = 1e-4,
+    detect_sigma: float = 5.0,
+    terminator_margin: float = 0.0873,  # [rad]
+    max_iter: int = 100,
+    ks_gain_power: float = 2.0,
+) -> dict[str, np.ndarray]: ...
+def indoor_fit_joint(
+    theta: np.ndarray,  # (F,) float64 [rad]
+    intensity: np.ndarray,  # (F, N) float32 unseparated intensity
+    valid: np.ndarray,  # (F, N) bool
+    saturated: np.ndarray,  # (F, N) bool
+    *,
+    sigma_e: float = 0.0,
+    noise_floor: float = 1e-4,
+    detect_sigma: float = 5.0,
+    terminator_margin: float = 0.0873,
+    max_iter: int = 100,
+    ks_gain_power: float = 2.0,
+) -> dict[str, np.ndarray]: ...
+
+INDOOR_FLAG_NO_DATA: int
+INDOOR_FLAG_DARK: int
+INDOOR_FLAG_DIFFUSE_ABSENT: int
+INDOOR_FLAG_SPECULAR_ABSENT: int
+INDOOR_FLAG_SPECULAR_OUT_OF_RANGE: int
+INDOOR_FLAG_SATURATED: int
+INDOOR_FLAG_INCONSISTENT: int
+INDOOR_FLAG_ROUGHNESS_UNRESOLVED: int
+INDOOR_FLAG_FIT_FAILED: int
+INDOOR_MATERIAL_UNKNOWN: int
+INDOOR_MATERIAL_DIELECTRIC: int
+INDOOR_MATERIAL_MATTE: int
+INDOOR_MATERIAL_METAL: int
