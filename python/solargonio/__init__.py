@@ -55,6 +55,7 @@ from solargonio.sun import (  # noqa: E402
     sun_position,
     sun_vectors_enu,
 )
+from solargonio.timelapse import Timelapse, load_timelapse  # noqa: E402
 
 __all__ += [
     "Camera",
@@ -66,6 +67,8 @@ __all__ += [
     "sun_path_geometry",
     "sun_position",
     "sun_vectors_enu",
+    "Timelapse",
+    "load_timelapse",
 ]
 
 # --- integrate, mesh (issue 4) ---

@@ -104,6 +104,10 @@ class Site:
         """(latitude [deg], longitude [deg], altitude [m])."""
         return (self.latitude, self.longitude, self.altitude)
 
+    def __iter__(self):
+        """Unpack as ``lat, lon, alt = site``."""
+        return iter(self.as_tuple())
+
 
 @dataclass(frozen=True)
 class LookAt:
