@@ -169,7 +169,6 @@ def test_estimate_sky_chooses_the_model_the_scene_needs(textured, sky_on, expect
         shadow=s["shadow"],
         normals=s["normals"],
         albedo=s["albedo"],
-        up_cam=UP_CAM,
     )
     assert est.model in expected, (est.model, est.scores)
     if sky_on:
@@ -196,9 +195,7 @@ def test_estimate_sky_constant_on_uniform_flat_scene():
         + (albedo * sky_rgb)[None] * s["a"][:, None, None, None]
     )
     frames += np.random.default_rng(3).normal(0, 0.002, frames.shape)
-    est = sky.estimate_sky(
-        frames.astype(np.float32), shadow=~lit, normals=flat, albedo=albedo, up_cam=UP_CAM
-    )
+    est = sky.estimate_sky(frames.astype(np.float32), shadow=~lit, normals=flat, albedo=albedo)
     assert est.model == "constant", est.scores
     np.testing.assert_allclose(est.term[0, 0], albedo[0, 0] * sky_rgb, rtol=0.03)
 
@@ -206,7 +203,7 @@ def test_estimate_sky_constant_on_uniform_flat_scene():
 def test_subtract_removes_the_sky():
     s = _scene(textured=True)
     est = sky.estimate_sky(
-        s["frames"], shadow=s["shadow"], normals=s["normals"], albedo=s["albedo"], up_cam=UP_CAM
+        s["frames"], shadow=s["shadow"], normals=s["normals"], albedo=s["albedo"]
     )
     clean = est.subtract(s["frames"])
     # In shadow only the sky was there: what is left is noise (0.002) plus fit error.

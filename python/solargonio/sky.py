@@ -11,10 +11,11 @@ What this module holds
 * `fit_per_pixel_sky` — per-pixel sky ``a_f (x) b_p``: a time-varying sky intensity profile
   ``a_f`` (F, 3) shared by all pixels times a per-pixel sky albedo-visibility ``b_p`` (H, W, 3),
   a rank-1 robust fit on the shadow frames only.
-* `fit_normal_sky_model` — a sky that depends on the normal: uniform sky dome seen through
-  ``(1 + n.up)/2`` plus ground bounce seen through ``(1 - n.up)/2`` and proportional to the
-  ground's irradiance from the sun; two coefficients per channel shared by every pixel. It fills
-  pixels that are never in shadow.
+* `fit_normal_sky_model` — a sky that depends on the normal: the irradiance of the whole
+  environment but the sun (sky dome, circumsolar and horizon brightening, ground bounce) as
+  low-order spherical harmonics of the normal, per frame, shared by every pixel
+  (`NormalSkyModel`). It fills pixels that are never in shadow, and a per-pixel visibility
+  from the pixel's own shadow frames scales it where they exist.
 * `estimate_sky` — chooses between ``none``, ``constant``, ``normal-model`` and ``per-pixel`` by
   the held-out residual on shadow observations and returns a `SkyEstimate`.
 
@@ -63,6 +64,7 @@ __all__ = [
     "fit_normal_sky_model",
     "fit_per_pixel_sky",
     "shadow_frames",
+    "sh_basis",
 ]
 
 #: Sky models in order of complexity; `estimate_sky` prefers the simpler one on a near tie.
@@ -141,8 +143,9 @@ class ShadowRegion:
     source : str
         ``"mask"`` (given), ``"box"`` (given as a box) or ``"auto"`` (found).
     dynamic : float
-        Median over the region of max/median of each pixel's luminance over time: near the sky's
-        own day-time variation (about 1-2) for a region in shadow, far above it for a sunlit one.
+        Median over the region of the 95 %/5 % quantile ratio of each pixel's luminance over
+        time: the sky's own day-time variation (about 1.5-4) for a region in shadow, far above
+        it (about 10) for a sunlit one, even a flat one lit all day.
     uniformity : float
         Spatial coefficient of variation of the pixels' time-mean luminance (0 = uniform).
     """
@@ -187,15 +190,15 @@ def find_shadow_region(
     saturated=None,
     *,
     min_pixels: int = 12,
-    max_dynamic: float = 2.5,
+    max_dynamic: float = 5.0,
     max_uniformity: float = 0.25,
 ) -> ShadowRegion | None:
     """Find a uniform region in shadow of the sun for the whole sequence (automatic Sec 6.7).
 
     A pixel the sun never reaches sees only the sky, so its luminance over the day follows the
-    sky's own slow variation (max/median about 1-2), while a sunlit pixel peaks several times
-    above its shadow level. Candidates are pixels whose dynamic is within 25 % of the darkest
-    tenth of the scene's dynamics and below ``max_dynamic``, whose time-mean is below a third of
+    sky's own slow variation (95 %/5 % quantile ratio about 1.5-4), while a sunlit pixel goes
+    from the low morning sun to noon. Candidates are pixels whose dynamic is within 30 % of the
+    lowest tenth of the scene's dynamics and below ``max_dynamic``, whose time-mean is below a third of
     the scene's sunlit level and above the noise; the largest connected, spatially uniform
     group of them is the region.
 
@@ -210,7 +213,7 @@ def find_shadow_region(
     min_pixels : int
         Smallest acceptable region [pixels].
     max_dynamic : float
-        Largest max/median luminance ratio of a shadow pixel [-].
+        Largest 95 %/5 % quantile luminance ratio of a shadow pixel [-].
     max_uniformity : float
         Largest spatial coefficient of variation of the region's mean luminance [-].
 
@@ -226,17 +229,20 @@ def find_shadow_region(
         where = where & ~np.asarray(saturated, dtype=bool).any(axis=0)
     lum = _luminance(frames)  # (F, H, W)
     peak = lum.max(axis=0)
-    med = np.median(lum, axis=0)
+    hi = np.quantile(lum, 0.95, axis=0)
+    lo = np.quantile(lum, 0.05, axis=0)
     mean = lum.mean(axis=0)
     noise = _noise_sigma(frames, where)
-    ok = where & (med > max(3.0 * noise, 1e-12))
+    ok = where & (lo > max(3.0 * noise, 1e-12))
     if ok.sum() < min_pixels:
         return None
+    # High/low quantile ratio over the day: a flat surface lit all day goes from the low
+    # morning sun to noon (ratio ~10), the sky alone changes by a factor ~2-4.
     dynamic = np.full((H, W), np.inf, dtype=np.float32)
-    dynamic[ok] = peak[ok] / med[ok]
+    dynamic[ok] = hi[ok] / lo[ok]
     sunlit_level = np.quantile(peak[where], 0.95)
     low = np.quantile(dynamic[ok], 0.10)
-    limit = min(max_dynamic, 1.25 * low + 3.0 * noise / max(np.median(med[ok]), 1e-12))
+    limit = min(max_dynamic, 1.3 * low + 3.0 * noise / max(np.median(lo[ok]), 1e-12))
     cand = ok & (dynamic <= limit) & (mean <= sunlit_level / 3.0)
     # Opening removes isolated pixels that happen to be dim (noise, thin shadow lines).
     cand = ndimage.binary_opening(cand, structure=np.ones((3, 3), bool)) & cand
@@ -336,8 +342,8 @@ def constant_sky(frames, region=None, mask=None, saturated=None) -> ConstantSky:
         if m.sum() == 0:
             raise InputError("sky region: the given region has no pixels; give a non-empty one")
         lum = _luminance(frames)[:, m]
-        med = np.median(lum, axis=0)
-        dyn = float(np.median(lum.max(axis=0) / np.maximum(med, 1e-12)))
+        lo = np.quantile(lum, 0.05, axis=0)
+        dyn = float(np.median(np.quantile(lum, 0.95, axis=0) / np.maximum(lo, 1e-12)))
         mm = lum.mean(axis=0)
         reg = ShadowRegion(
             mask=m,
@@ -474,6 +480,18 @@ class PerPixelSky:
     residual_rms: float
 
 
+def _subsample(sel: np.ndarray, max_n: int, seed: int = 0) -> np.ndarray:
+    """``sel`` with at most ``max_n`` True entries kept (a fixed random subset)."""
+    n = int(sel.sum())
+    if n <= max_n:
+        return sel
+    idx = np.flatnonzero(sel)
+    keep = np.random.default_rng(seed).choice(idx, size=max_n, replace=False)
+    out = np.zeros(sel.size, dtype=bool)
+    out[keep] = True
+    return out.reshape(sel.shape)
+
+
 def _tukey(r: np.ndarray, scale: float, c: float = 4.685) -> np.ndarray:
     u = r / max(scale * c, 1e-12)
     return np.where(np.abs(u) < 1.0, (1.0 - u * u) ** 2, 0.0)
@@ -578,72 +596,94 @@ def fit_per_pixel_sky(
 
 
 # ---------------------------------------------------------------------------------------------
-# Normal-dependent sky model (uniform dome + ground bounce)
+# Normal-dependent sky model: spherical-harmonic irradiance per frame
 # ---------------------------------------------------------------------------------------------
+
+
+def sh_basis(normals, order: int = 1) -> np.ndarray:
+    """Real spherical-harmonic basis of irradiance up to ``order`` (0, 1 or 2), (..., K).
+
+    Unnormalised polynomial form: order 0 ``[1]``; order 1 adds ``[x, y, z]``; order 2 adds
+    ``[xy, yz, xz, x^2 - y^2, 3 z^2 - 1]`` (K = 1, 4, 9). The span of each order is invariant
+    under rotation, so the camera frame serves as well as ENU. The irradiance a Lambertian
+    surface receives from any distant light is within a few per cent of its order-2 expansion
+    (Ramamoorthi & Hanrahan 2001), within about 10 % of order 1.
+    """
+    n = np.asarray(normals, dtype=np.float64)
+    x, y, z = n[..., 0], n[..., 1], n[..., 2]
+    cols = [np.ones_like(x)]
+    if order >= 1:
+        cols += [x, y, z]
+    if order >= 2:
+        cols += [x * y, y * z, x * z, x * x - y * y, 3.0 * z * z - 1.0]
+    return np.stack(cols, axis=-1)
 
 
 @dataclass
 class NormalSkyModel:
-    """Sky and ground bounce as a function of the normal, shared by all pixels.
+    """Sky (and ground bounce) irradiance as a function of the normal, per frame, for all pixels.
 
-    ``S(f, p, c) = albedo(p, c) * (sky[c] * profile[f, c] * (1 + n.up)/2
-                                   + ground[c] * ground_profile[f] * (1 - n.up)/2)``
-
-    ``(1 + n.up)/2`` is the fraction of a uniform sky dome a tilted plane sees, ``(1 - n.up)/2``
-    the fraction of the ground; the ground's radiance follows its irradiance from the sun
-    (``ground_profile``, e.g. E_f sin(elevation_f)). The coefficients are the ratios of sky and
-    ground irradiance to the sun's, per channel.
+    ``S(f, p, c) = albedo(p, c) * scale(p) * sum_k coeffs[f, k, c] Y_k(n_p)``, Y = `sh_basis`.
+    The coefficients describe the whole environment seen by the object except the sun's disc:
+    the sky dome, its brightening around the sun and at the horizon, and the ground's bounce
+    (directions below the horizon); they change frame by frame. Occlusion by other objects is
+    not modelled; the per-pixel ``scale`` (from the pixel's own shadow frames) absorbs it.
 
     Attributes
     ----------
-    sky, ground : (3,) float32
-        Coefficients [-].
-    profile : (F, 3) float32
-        Sky profile (mean 1).
-    ground_profile : (F,) float32
-        Ground irradiance profile (mean 1; zeros for no bounce).
-    up_cam : (3,) float32
-        World up in the camera frame.
+    coeffs : (F, K, 3) float32
+        Per-frame irradiance coefficients per channel [frame units per unit albedo].
+    order : int
+        Spherical-harmonic order (K = 1, 4 or 9).
     residual_rms : float
-        RMS of the fit on shadow observations [frame units].
+        Robust RMS of the fit on the shadow observations [frame units].
     """
 
-    sky: np.ndarray
-    ground: np.ndarray
-    profile: np.ndarray
-    ground_profile: np.ndarray
-    up_cam: np.ndarray
+    coeffs: np.ndarray
+    order: int
     residual_rms: float
 
-    def visibility(self, normals) -> tuple[np.ndarray, np.ndarray]:
-        """Sky and ground view factors ``(1 +- n.up)/2`` of each normal, each (H, W)."""
-        nu = np.einsum("hwk,k->hw", np.asarray(normals, dtype=np.float32), self.up_cam)
-        return 0.5 * (1.0 + nu), 0.5 * (1.0 - nu)
+    def frame_term(self, f: int, normals, albedo, scale=None, basis=None) -> np.ndarray:
+        """Sky term at frame ``f``, (H, W, 3) float32 [frame units].
 
-    def mean_term(self, normals, albedo) -> np.ndarray:
-        """Sky term averaged over frames, (H, W, 3) [frame units] (as `PerPixelSky`)."""
-        vs, vg = self.visibility(normals)
+        ``basis`` is ``sh_basis(normals, order)`` if already computed (saves time per frame).
+        """
+        Y = sh_basis(np.nan_to_num(normals), self.order) if basis is None else basis
+        irr = Y @ self.coeffs[f].astype(Y.dtype)  # (H, W, 3)
         alb = np.asarray(albedo, dtype=np.float32)
-        if alb.ndim == 2:
-            alb = alb[..., None]
-        gmean = float(np.mean(self.ground_profile))
-        return (
-            alb * (self.sky[None, None] * vs[..., None] + self.ground * gmean * vg[..., None])
-        ).astype(np.float32)
+        alb = alb[..., None] if alb.ndim == 2 else alb
+        out = alb * irr
+        if scale is not None:
+            out = out * np.asarray(scale, np.float64)[..., None]
+        return np.nan_to_num(out).astype(np.float32)
 
-    def frame_term(self, f: int, normals, albedo) -> np.ndarray:
-        """Sky term at frame ``f``, (H, W, 3) [frame units]."""
-        vs, vg = self.visibility(normals)
-        alb = np.asarray(albedo, dtype=np.float32)
-        if alb.ndim == 2:
-            alb = alb[..., None]
-        return (
-            alb
-            * (
-                (self.sky * self.profile[f])[None, None] * vs[..., None]
-                + (self.ground * self.ground_profile[f])[None, None] * vg[..., None]
-            )
-        ).astype(np.float32)
+    def mean_term(self, normals, albedo, scale=None) -> np.ndarray:
+        """Sky term averaged over frames, (H, W, 3) float32 [frame units]."""
+        Y = sh_basis(np.nan_to_num(normals), self.order)
+        irr = Y @ self.coeffs.mean(axis=0).astype(np.float64)
+        alb = np.asarray(albedo, dtype=np.float64)
+        alb = alb[..., None] if alb.ndim == 2 else alb
+        out = alb * irr
+        if scale is not None:
+            out = out * np.asarray(scale, np.float64)[..., None]
+        return np.nan_to_num(out).astype(np.float32)
+
+    def predict(self, fi, yi, xi, normals, albedo, scale=None) -> np.ndarray:
+        """Sky at samples (frame fi, row yi, column xi), (N, 3) [frame units]."""
+        normals = np.asarray(normals)
+        alb_all = np.asarray(albedo)
+        alb_all = alb_all[..., None] if alb_all.ndim == 2 else alb_all
+        out = np.empty((len(fi), 3))
+        step = 1 << 20  # bounded memory for large images
+        for a in range(0, len(fi), step):
+            sl = slice(a, a + step)
+            Y = sh_basis(np.nan_to_num(normals[yi[sl], xi[sl]]), self.order)  # (n, K)
+            irr = np.einsum("nk,nkc->nc", Y, self.coeffs[fi[sl]].astype(np.float64))
+            o = alb_all[yi[sl], xi[sl]].astype(np.float64) * irr
+            if scale is not None:
+                o = o * np.asarray(scale, np.float64)[yi[sl], xi[sl], None]
+            out[sl] = o
+        return out
 
 
 def fit_normal_sky_model(
@@ -651,101 +691,142 @@ def fit_normal_sky_model(
     shadow,
     normals,
     albedo,
-    up_cam,
     *,
+    order: int = 1,
     profile=None,
-    ground_profile=None,
     mask=None,
     saturated=None,
     pixel_subset=None,
+    scale=None,
+    ridge: float = 5.0,
+    max_samples: int = 200_000,
 ) -> NormalSkyModel | None:
-    """Fit `NormalSkyModel`'s two coefficients per channel on the shadow observations.
+    """Fit `NormalSkyModel` on the shadow observations of all pixels.
 
-    Linear least squares (robust: two Tukey reweightings) over every (frame, pixel) in shadow:
-    ``I = sky * [albedo a_f (1+n.up)/2] + ground * [albedo g_f (1-n.up)/2]``.
-    When the shadow pixels do not span both view factors (e.g. all face up), the ground
-    coefficient is fixed to 0 and only the sky coefficient is fitted.
+    Two steps per channel, each robust (Tukey reweighting): (1) a day-constant environment times
+    the sky profile, ``coeffs[f] = profile[f] * G``, by least squares over every shadow sample;
+    (2) per frame, ridge regression of that frame's samples toward ``profile[f] * G`` with a
+    weight worth ``ridge`` samples, so that frames with few or similar shadow normals stay near
+    the day's environment while well-sampled frames follow the sun's motion (circumsolar sky,
+    ground bounce growing with the sun's elevation).
 
     Parameters
     ----------
     frames : (F, H, W, 3) float
     shadow : (F, H, W) bool
     normals : (H, W, 3) float
-        Unit normals, camera frame.
+        Unit normals, camera frame (from a first normal fit).
     albedo : (H, W) or (H, W, 3) float
-        Sun-diffuse albedo per pixel (in the units of the frames for unit sun irradiance).
-    up_cam : (3,) float
-        World up (ENU z) in the camera frame.
+        Diffuse albedo per pixel (frame units at unit sun irradiance; a common scale is absorbed
+        by the coefficients).
+    order : {0, 1, 2}
+        Spherical-harmonic order.
     profile : (F,) or (F, 3), optional
-        Sky profile; default ones.
-    ground_profile : (F,), optional
-        Ground irradiance profile; default none (no ground bounce term).
-    mask, saturated : optional
-    pixel_subset : (H, W) bool, optional
-        Restrict the fit to these pixels (for held-out evaluation).
+        Day profile of the sky for step 1; default ones.
+    mask, saturated, pixel_subset : optional
+        Samples to use (``pixel_subset`` for held-out evaluation).
+    scale : (H, W), optional
+        Per-pixel multiplier (visibility) applied to the albedo.
+    ridge : float
+        Weight of the day environment in the per-frame step [samples].
+    max_samples : int
+        At most this many shadow samples are used (a fixed random subset; the model has only
+        F K 3 unknowns).
 
     Returns
     -------
     NormalSkyModel or None
-        None when there are fewer than 10 usable observations.
+        None when there are fewer than 3 K usable samples.
     """
     frames = _as_stack(frames)
     F, H, W, _ = frames.shape
-    up = np.asarray(up_cam, dtype=np.float32)
-    up = up / max(np.linalg.norm(up), 1e-12)
     n = np.asarray(normals, dtype=np.float32)
     alb = np.asarray(albedo, dtype=np.float32)
     if alb.ndim == 2:
         alb = np.repeat(alb[..., None], 3, axis=-1)
-    a = np.ones((F, 3)) if profile is None else np.asarray(profile, float).reshape(F, -1)
-    a = np.broadcast_to(a, (F, 3))
-    g = np.zeros(F) if ground_profile is None else np.asarray(ground_profile, float)
-    if g.max() > 0:
-        g = g / g.mean()
     where = _mask_or_all(mask, (H, W)) & np.all(np.isfinite(n), -1) & np.all(np.isfinite(alb), -1)
     if pixel_subset is not None:
         where &= np.asarray(pixel_subset, bool)
     obs = np.asarray(shadow, bool) & where[None]
     if saturated is not None:
         obs &= ~np.asarray(saturated, bool)
-    fi, yi, xi = np.nonzero(obs)
-    if fi.size < 10:
+    fi, yi, xi = np.nonzero(_subsample(obs, max_samples))
+    Y = sh_basis(n[yi, xi], order)  # (N, K)
+    K = Y.shape[1]
+    if fi.size < 3 * K:
         return None
-    nu = np.einsum("nk,k->n", n[yi, xi], up)
-    vs, vg = 0.5 * (1 + nu), 0.5 * (1 - nu)
-    use_ground = g.max() > 0 and np.ptp(vg) > 0.1 and np.mean(vg) > 0.05
-    sky = np.zeros(3)
-    ground = np.zeros(3)
+    a = np.ones((F, 3)) if profile is None else np.asarray(profile, float).reshape(F, -1)
+    a = np.broadcast_to(a, (F, 3))
+    sc = np.ones(fi.size) if scale is None else np.asarray(scale, float)[yi, xi]
+    coeffs = np.zeros((F, K, 3))
     res = []
     for c in range(3):
         y = frames[fi, yi, xi, c].astype(np.float64)
-        cols = [alb[yi, xi, c] * a[fi, c] * vs]
-        if use_ground:
-            cols.append(alb[yi, xi, c] * g[fi] * vg)
-        A = np.stack(cols, axis=1).astype(np.float64)
-        wts = np.ones(len(y))
-        coef = np.zeros(A.shape[1])
+        w_alb = alb[yi, xi, c].astype(np.float64) * sc
+        A = w_alb[:, None] * Y
+        # Step 1: day environment G times the profile.
+        A1 = A * a[fi, c][:, None]
+        wts = np.ones(y.size)
+        G = np.zeros(K)
         for _ in range(3):
             sw = np.sqrt(wts)
-            coef, *_ = np.linalg.lstsq(A * sw[:, None], y * sw, rcond=None)
-            r = y - A @ coef
+            G, *_ = np.linalg.lstsq(A1 * sw[:, None], y * sw, rcond=None)
+            r = y - A1 @ G
             s = _robust_sigma(r)
             if s <= 0:
                 break
             wts = _tukey(r, s)
-        coef = np.maximum(coef, 0.0)  # light is never negative
-        sky[c] = coef[0]
-        if use_ground:
-            ground[c] = coef[1]
-        res.append(y - A @ coef)
+        lam = ridge * float(np.mean(w_alb**2))
+        # Step 2: per frame, ridge toward the day environment.
+        order_idx = np.argsort(fi, kind="stable")
+        bounds = np.searchsorted(fi[order_idx], np.arange(F + 1))
+        pred = np.empty(y.size)
+        for f in range(F):
+            rows = order_idx[bounds[f] : bounds[f + 1]]
+            prior = a[f, c] * G
+            if rows.size == 0:
+                coeffs[f, :, c] = prior
+                continue
+            Af = A[rows] * wts[rows, None]
+            lhs = Af.T @ A[rows] + lam * np.eye(K)
+            rhs = Af.T @ y[rows] + lam * prior
+            coeffs[f, :, c] = np.linalg.solve(lhs, rhs)
+            pred[rows] = A[rows] @ coeffs[f, :, c]
+        res.append(y - pred)
     return NormalSkyModel(
-        sky=sky.astype(np.float32),
-        ground=ground.astype(np.float32),
-        profile=np.asarray(a, np.float32).copy(),
-        ground_profile=g.astype(np.float32) if use_ground else np.zeros(F, np.float32),
-        up_cam=up,
+        coeffs=coeffs.astype(np.float32),
+        order=int(order),
         residual_rms=_robust_sigma(np.concatenate(res)),
     )
+
+
+def _own_scale(frames, obs, model, normals, albedo, min_frames, saturated=None) -> np.ndarray:
+    """Per-pixel multiplier of a `NormalSkyModel` from the pixel's own shadow frames, (H, W).
+
+    ``scale = sum I P / sum P^2`` over the pixel's shadow samples (all channels), P the model's
+    prediction; one robust pass drops samples beyond 3 sigma. NaN where fewer than
+    ``min_frames`` samples or no prediction; clipped to [0, 3].
+    """
+    F, H, W, _ = frames.shape
+    o = obs if saturated is None else obs & ~np.asarray(saturated, bool)
+    fi, yi, xi = np.nonzero(o)
+    out = np.full((H, W), np.nan)
+    if fi.size == 0:
+        return out
+    P = model.predict(fi, yi, xi, normals, albedo)
+    obs_vals = frames[fi, yi, xi].astype(np.float64)
+    lin = yi * W + xi
+    for it in range(2):
+        num = np.bincount(lin, (obs_vals * P).sum(1), minlength=H * W)
+        den = np.bincount(lin, (P * P).sum(1), minlength=H * W)
+        cnt = np.bincount(lin, minlength=H * W)
+        s = np.where((den > 0) & (cnt >= min_frames), num / np.where(den > 0, den, 1), np.nan)
+        if it == 0:
+            r = (obs_vals - s[lin, None] * P).sum(1)
+            sig = _robust_sigma(r)
+            keep = np.abs(r) <= 3 * max(sig, 1e-12)
+            obs_vals, P, lin = obs_vals[keep], P[keep], lin[keep]
+    return np.clip(s.reshape(H, W), 0.0, 3.0)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -755,22 +836,27 @@ def fit_normal_sky_model(
 
 @dataclass
 class SkyEstimate:
-    """The sky term chosen for a scene: ``S(f, p) = profile[f] * term[p]`` (channel-wise).
+    """The sky term chosen for a scene.
 
-    The normal-model's ground bounce has its own profile; `frame_term` handles it.
+    ``S(f, p)`` is ``profile[f] * term[p]`` for the constant and the rank-1 per-pixel fit, and
+    ``albedo(p) * scale(p) * SH(n_p) . coeffs[f]`` where a `NormalSkyModel` is used; `frame_term`
+    evaluates either.
 
     Attributes
     ----------
     model : str
         One of `SKY_MODELS`.
     profile : (F, 3) float32
-        Sky intensity profile over the day, mean 1 per channel.
+        Sky intensity profile over the day, mean 1 per channel (for the normal model: of the
+        mean sky term over the mask).
     term : (H, W, 3) float32
         Sky term per pixel averaged over the day [frame units]; NaN outside the mask; 0 where the
         model is ``"none"``.
     source : (H, W) uint8
-        Where each pixel's term comes from: 0 none, 1 constant, 2 own shadow frames,
-        3 normal-dependent model.
+        Where each pixel's term comes from: 0 none, 1 constant, 2 own shadow frames (rank-1 fit,
+        or the normal model scaled by the pixel's own shadow frames), 3 normal-dependent model.
+    scale : (H, W) float32 or None
+        Per-pixel multiplier of the normal model (1 where the pixel has no shadow frames).
     constant : ConstantSky or None
         The thesis's constant (when a shadow region exists).
     normal_model : NormalSkyModel or None
@@ -786,19 +872,29 @@ class SkyEstimate:
     source: np.ndarray
     constant: ConstantSky | None = None
     normal_model: NormalSkyModel | None = None
+    scale: np.ndarray | None = None
     scores: dict = field(default_factory=dict)
     reason: str = ""
     _normals: np.ndarray | None = None
     _albedo: np.ndarray | None = None
+    _basis: np.ndarray | None = None
 
     def frame_term(self, f: int) -> np.ndarray:
         """Sky at frame ``f``, (H, W, 3) float32 [frame units]; 0 where unknown."""
         t = np.nan_to_num(self.term) * self.profile[f][None, None]
         if self.normal_model is not None and self._normals is not None:
-            nm = self.source == SOURCE_NORMAL_MODEL
+            nm = (self.source == SOURCE_NORMAL_MODEL) | (self.source == SOURCE_OWN_SHADOW)
             if nm.any():
+                if self._basis is None:
+                    self._basis = sh_basis(self._normals, self.normal_model.order).astype(
+                        np.float32
+                    )
                 full = self.normal_model.frame_term(
-                    f, np.nan_to_num(self._normals), np.nan_to_num(self._albedo)
+                    f,
+                    self._normals,
+                    np.nan_to_num(self._albedo),
+                    scale=self.scale,
+                    basis=self._basis,
                 )
                 t[nm] = full[nm]
         return t.astype(np.float32)
@@ -837,8 +933,8 @@ class SkyEstimate:
             d["constant_region_pixels"] = self.constant.region.n_pixels
             d["constant_region_source"] = self.constant.region.source
         if self.normal_model is not None:
-            d["normal_model_sky"] = [float(v) for v in self.normal_model.sky]
-            d["normal_model_ground"] = [float(v) for v in self.normal_model.ground]
+            d["normal_model_order"] = self.normal_model.order
+            d["normal_model_day_coeffs"] = np.round(self.normal_model.coeffs.mean(0), 6).tolist()
         return d
 
 
@@ -858,8 +954,6 @@ def estimate_sky(
     shadow=None,
     normals=None,
     albedo=None,
-    up_cam=None,
-    ground_profile=None,
     prior_profile=None,
     min_frames: int = 3,
     tie_tolerance: float = 0.03,
@@ -867,17 +961,20 @@ def estimate_sky(
     """Estimate the sky term of a timelapse and choose its model.
 
     Candidates (simplest first): ``none`` (no sky), ``constant`` (thesis Sec 6.3: K_sky of a
-    shadow region, with that region's time profile), ``normal-model`` (`NormalSkyModel`, needs
-    ``normals``, ``albedo`` and ``up_cam``) and ``per-pixel`` (`fit_per_pixel_sky` on each
-    pixel's own shadow frames; pixels without enough shadow frames are filled by the
-    normal-model if available, else the constant).
+    shadow region, with that region's time profile), ``normal-model`` (`NormalSkyModel`: the
+    environment's irradiance as spherical harmonics of the normal, per frame, shared by all
+    pixels; needs ``normals`` and ``albedo``) and ``per-pixel`` (each pixel's own shadow frames:
+    with normals, the normal model times a per-pixel visibility fitted on them; without, the
+    rank-1 fit `fit_per_pixel_sky`). Pixels without enough shadow frames take the normal model
+    (else the constant).
 
-    Selection (``method="auto"``): two-fold held-out RMS residual on the shadow observations
-    (each pixel's shadow frames split alternately in time; the per-pixel and profile fits use one
-    fold and are scored on the other; the normal-model is fitted on one checkerboard half of the
-    pixels and scored on the other). The simplest model within ``tie_tolerance`` of the best
-    wins. Without shadow observations (no normals yet) only ``none`` and ``constant`` compete: a
-    constant below three times the noise is no sky.
+    Selection (``method="auto"``): held-out RMS residual on the shadow observations of the
+    pixels that have some in both halves of their shadow frames (split alternately in time).
+    The normal model is fitted on one checkerboard half of the pixels and scored on the other
+    (orders 1 and 2 compete; the better is the candidate); the per-pixel fits use one time half
+    and are scored on the other. The simplest model within ``tie_tolerance`` of the best wins.
+    Without shadow observations only ``none`` and ``constant`` compete: a constant below three
+    times the noise is no sky.
 
     Parameters
     ----------
@@ -892,11 +989,7 @@ def estimate_sky(
     shadow : (F, H, W) bool, optional
         Shadow frames (`shadow_frames`); needed by the per-pixel and normal models.
     normals, albedo : optional
-        From a first normal fit; needed by the normal-model.
-    up_cam : (3,) optional
-        World up in the camera frame.
-    ground_profile : (F,), optional
-        Ground irradiance profile for the bounce term (e.g. E_f sin(elevation)).
+        From a first normal fit ((H, W, 3) camera frame; (H, W) or (H, W, 3)).
     prior_profile : (F,) or (F, 3), optional
         Prior sky profile (e.g. pvlib clear-sky diffuse irradiance), used when the data cannot
         give one.
@@ -914,7 +1007,8 @@ def estimate_sky(
     frames = _as_stack(frames)
     F, H, W, _ = frames.shape
     where = _mask_or_all(mask, (H, W))
-    zeros_term = np.where(where[..., None], 0.0, np.nan).astype(np.float32)
+    zeros_term = np.where(where[..., None], np.zeros((H, W, 3), np.float32), np.nan)
+    zeros_term = zeros_term.astype(np.float32)
     if prior_profile is not None:
         prof0 = np.broadcast_to(np.asarray(prior_profile, float).reshape(F, -1), (F, 3)).copy()
         prof0 /= np.maximum(prof0.mean(axis=0, keepdims=True), 1e-12)
@@ -934,10 +1028,13 @@ def estimate_sky(
     const_err = ""
     try:
         const = constant_sky(
-            frames, region=region, mask=None if region is not None else mask, saturated=saturated
+            frames,
+            region=region,
+            mask=None if region is not None else mask,
+            saturated=saturated,
         )
     except DegenerateSceneError as err:
-        if method == "constant" or (method != "auto" and region is not None):
+        if method == "constant" or region is not None:
             raise
         const_err = str(err)
     noise = _noise_sigma(frames, where)
@@ -953,14 +1050,14 @@ def estimate_sky(
         )
 
     have_shadow = shadow is not None and np.asarray(shadow).any()
-    have_normals = normals is not None and albedo is not None and up_cam is not None
+    have_normals = normals is not None and albedo is not None
     if method in ("per-pixel", "normal-model") and not have_shadow:
         raise InputError(
             f"sky model {method!r} needs shadow frames (a first normal fit); "
             "run the outdoor pipeline or pass shadow="
         )
     if method == "normal-model" and not have_normals:
-        raise InputError("sky model 'normal-model' needs normals, albedo and up_cam")
+        raise InputError("sky model 'normal-model' needs normals and albedo")
 
     if method == "constant":
         est = const_estimate()
@@ -970,7 +1067,7 @@ def estimate_sky(
     if not have_shadow:
         # Before the first normal fit: only the region's evidence.
         if const is None:
-            none_est.reason = f"no shadow region and no shadow frames yet ({const_err})"
+            none_est.reason = f"no shadow region and no shadow frames ({const_err})"
             return none_est
         lum = float(const.rgb @ _LUMA)
         if lum <= 3.0 * noise:
@@ -981,145 +1078,144 @@ def estimate_sky(
             none_est.constant = const
             return none_est
         est = const_estimate()
-        est.reason = "constant K_sky of the shadow region (no shadow frames to test others yet)"
+        est.reason = "constant K_sky of the shadow region (no shadow frames to test others)"
         return est
 
     shadow = np.asarray(shadow, bool)
     obs = shadow & where[None]
     if saturated is not None:
         obs &= ~np.asarray(saturated, bool)
+    if have_normals:
+        normals = np.asarray(normals, np.float32)
+        albedo = np.asarray(albedo, np.float32)
+        obs &= np.all(np.isfinite(normals), -1)[None]
+        alb_ok = np.isfinite(albedo) if albedo.ndim == 2 else np.all(np.isfinite(albedo), -1)
+        obs &= alb_ok[None]
     fold1 = _heldout_split(obs)
     fold0 = obs & ~fold1
-    start_profile = (
-        const.profile if const is not None else (prof0 if prior_profile is not None else None)
-    )
+    folds = (fold0, fold1)
+    if const is not None:
+        start_profile = const.profile
+    elif prior_profile is not None:
+        start_profile = prof0
+    else:
+        start_profile = None
+    half_min = max(1, min_frames // 2)
+    scorable = (fold0.sum(0) >= half_min) & (fold1.sum(0) >= half_min)
+    if const is not None and const.region.source == "auto":
+        scorable &= ~const.region.mask
+    scores: dict[str, float] = {}
 
-    def sse(pred_fn, fold) -> tuple[float, int]:
-        fi, yi, xi = np.nonzero(fold)
+    def sse(pred_fn, sel) -> tuple[float, int]:
+        fi, yi, xi = np.nonzero(sel)
         if fi.size == 0:
-            return float("nan"), 0
+            return 0.0, 0
         pred = pred_fn(fi, yi, xi)
         ok = np.all(np.isfinite(pred), axis=1)
         r = frames[fi[ok], yi[ok], xi[ok]].astype(np.float64) - pred[ok]
         return float(np.sum(r**2)), int(ok.sum())
 
-    # Score only samples every candidate can predict: pixels with per-pixel fits in both folds.
-    pp_folds = [
-        fit_per_pixel_sky(
-            frames,
-            f_,
-            mask=where,
-            saturated=saturated,
-            profile=start_profile,
-            min_frames=max(1, min_frames // 2 + 1),
-        )
-        for f_ in (fold0, fold1)
-    ]
-    scorable = np.isfinite(pp_folds[0].albedo_visibility[..., 0]) & np.isfinite(
-        pp_folds[1].albedo_visibility[..., 0]
-    )
-    evalfold = [fold1 & scorable[None], fold0 & scorable[None]]
-    if const is not None and const.region.source == "auto":
-        evalfold = [e & ~const.region.mask[None] for e in evalfold]
-    scores: dict[str, float] = {}
+    def rms(parts) -> float:
+        tot = sum(p[0] for p in parts)
+        cnt = sum(p[1] for p in parts)
+        return float(np.sqrt(tot / cnt)) if cnt else float("nan")
 
-    def score(name, fns):
-        tot, cnt = 0.0, 0
-        for k in range(2):
-            s, c = sse(fns[k], evalfold[k])
-            if c:
-                tot += s
-                cnt += c
-        scores[name] = float(np.sqrt(tot / cnt)) if cnt else float("nan")
-
-    score("none", [lambda fi, yi, xi: np.zeros((fi.size, 3))] * 2)
+    # Score on at most 300 000 samples (a fixed subset): enough for a 1 % comparison.
+    eval_all = _subsample(obs & scorable[None], 300_000, seed=1)
+    scores["none"] = rms([sse(lambda fi, yi, xi: np.zeros((fi.size, 3)), eval_all)])
     if const is not None:
-        score("constant", [lambda fi, yi, xi: const.rgb[None] * const.profile[fi]] * 2)
-    nm_models = [None, None]
+        scores["constant"] = rms(
+            [sse(lambda fi, yi, xi: const.rgb[None] * const.profile[fi], eval_all)]
+        )
+    best_order = None
     if have_normals:
         checker = (np.add.outer(np.arange(H), np.arange(W)) % 2).astype(bool)
-        halves = [~checker, checker]
-        gp = ground_profile
-        prof_for_nm = start_profile
-        for k in range(2):
-            # Fit on one half of the pixels (all their shadow frames), score the other half.
-            nm_models[k] = fit_normal_sky_model(
-                frames,
-                obs,
-                normals,
-                albedo,
-                up_cam,
-                profile=prof_for_nm,
-                ground_profile=gp,
-                mask=where,
-                saturated=saturated,
-                pixel_subset=halves[k],
-            )
-        if all(m is not None for m in nm_models):
-            evalfold_nm = [
-                obs & scorable[None] & halves[1][None],
-                obs & scorable[None] & halves[0][None],
-            ]
-            tot, cnt = 0.0, 0
+        halves = (~checker, checker)
+        half_models: dict[int, list] = {}
+        for order in (1, 2):
+            parts = []
+            models = []
             for k in range(2):
-                m = nm_models[k]
-                vs, vg = m.visibility(np.nan_to_num(normals))
-                alb = np.asarray(albedo, np.float32)
-                alb = alb[..., None] if alb.ndim == 2 else alb
-
-                def pred(fi, yi, xi, m=m, vs=vs, vg=vg, alb=alb):
-                    return alb[yi, xi] * (
-                        m.sky[None] * m.profile[fi] * vs[yi, xi, None]
-                        + m.ground[None] * m.ground_profile[fi, None] * vg[yi, xi, None]
+                m = fit_normal_sky_model(
+                    frames,
+                    obs,
+                    normals,
+                    albedo,
+                    order=order,
+                    profile=start_profile,
+                    mask=where,
+                    pixel_subset=halves[k],
+                )
+                if m is None:
+                    parts = []
+                    break
+                models.append(m)
+                sel = eval_all & halves[1 - k][None]
+                parts.append(
+                    sse(lambda fi, yi, xi, m=m: m.predict(fi, yi, xi, normals, albedo), sel)
+                )
+            scores[f"normal-model-order{order}"] = rms(parts) if parts else float("nan")
+            half_models[order] = models
+        o1 = scores.get("normal-model-order1", float("nan"))
+        o2 = scores.get("normal-model-order2", float("nan"))
+        if np.isfinite(o1) or np.isfinite(o2):
+            best_order = 2 if (np.isfinite(o2) and not (o1 <= o2 * (1 + tie_tolerance))) else 1
+            scores["normal-model"] = o2 if best_order == 2 else o1
+        # Per-pixel: the same held-out normal model (fitted on the other pixel half) times each
+        # pixel's visibility fitted on one time half of its shadow frames, scored on the other.
+        if best_order is not None and len(half_models.get(best_order, [])) == 2:
+            parts = []
+            for k in range(2):
+                m = half_models[best_order][k]
+                other = halves[1 - k][None]
+                for j in range(2):
+                    scl = _own_scale(frames, folds[j] & other, m, normals, albedo, half_min)
+                    scl = np.where(np.isfinite(scl), scl, 1.0)
+                    sel = folds[1 - j] & eval_all & other
+                    parts.append(
+                        sse(
+                            lambda fi, yi, xi, m=m, scl=scl: m.predict(
+                                fi, yi, xi, normals, albedo, scl
+                            ),
+                            sel,
+                        )
                     )
+            scores["per-pixel"] = rms(parts)
+    else:
+        parts = []
+        for k in range(2):
+            pp_k = fit_per_pixel_sky(
+                frames, folds[k], mask=where, profile=start_profile, min_frames=half_min
+            )
+            sel = folds[1 - k] & eval_all & np.isfinite(pp_k.albedo_visibility[..., 0])[None]
+            parts.append(
+                sse(
+                    lambda fi, yi, xi, pp_k=pp_k: pp_k.albedo_visibility[yi, xi] * pp_k.profile[fi],
+                    sel,
+                )
+            )
+        scores["per-pixel"] = rms(parts)
 
-                s, c = sse(pred, evalfold_nm[k])
-                tot += s
-                cnt += c
-            scores["normal-model"] = float(np.sqrt(tot / cnt)) if cnt else float("nan")
-
-    def pp_pred(k):
-        other = pp_folds[k]
-        return lambda fi, yi, xi: other.albedo_visibility[yi, xi] * other.profile[fi]
-
-    score("per-pixel", [pp_pred(0), pp_pred(1)])
-
-    # Full-data fits of the models that may be chosen.
-    pp = fit_per_pixel_sky(
-        frames, obs, mask=where, saturated=saturated, profile=start_profile, min_frames=min_frames
-    )
-    nm_full = None
-    if have_normals:
-        nm_full = fit_normal_sky_model(
-            frames,
-            obs,
-            normals,
-            albedo,
-            up_cam,
-            profile=pp.profile,
-            ground_profile=ground_profile,
-            mask=where,
-            saturated=saturated,
-        )
-
-    finite = {k: v for k, v in scores.items() if np.isfinite(v)}
+    candidates = {k: v for k, v in scores.items() if k in SKY_MODELS and np.isfinite(v)}
+    n_eval = int(eval_all.sum())
     if method == "auto":
-        if not finite:
+        if not candidates or n_eval == 0:
             chosen = "constant" if const is not None else "none"
-            why = "no scorable shadow observations"
+            why = "no scorable shadow observations (pixels with shadow frames in both halves)"
+            if chosen == "none" and have_normals and best_order is not None:
+                chosen = "normal-model"
+                why += "; the normal-dependent model fitted on all shadow frames is used"
         else:
-            best = min(finite.values())
+            best = min(candidates.values())
             chosen = next(
                 m
                 for m in SKY_MODELS
-                if m in finite and finite[m] <= best * (1 + tie_tolerance) + 1e-12
+                if m in candidates and candidates[m] <= best * (1 + tie_tolerance) + 1e-12
             )
             why = (
-                f"smallest held-out RMS on {int(evalfold[0].sum() + evalfold[1].sum())} shadow "
-                f"samples (simplest within {tie_tolerance:.0%} of the best {best:.4g})"
+                f"smallest held-out RMS on {n_eval} shadow samples "
+                f"(simplest within {tie_tolerance:.0%} of the best {best:.4g})"
             )
-        if chosen == "normal-model" and nm_full is None:
-            chosen = "per-pixel"
     else:
         chosen = method
         why = f"sky model {method!r} requested"
@@ -1134,24 +1230,48 @@ def estimate_sky(
 
     term = np.full((H, W, 3), np.nan, np.float32)
     source = np.zeros((H, W), np.uint8)
-    profile = pp.profile
-    if chosen == "normal-model" or nm_full is not None:
-        nm_term = (
-            nm_full.mean_term(np.nan_to_num(normals), np.nan_to_num(albedo)) if nm_full else None
+    nm_full = None
+    scale = None
+    if have_normals:
+        nm_full = fit_normal_sky_model(
+            frames,
+            obs,
+            normals,
+            albedo,
+            order=best_order or 1,
+            profile=start_profile,
+            mask=where,
         )
+    if nm_full is not None:
+        scale = np.ones((H, W), np.float32)
+        own = np.zeros((H, W), bool)
+        if chosen == "per-pixel":
+            s_own = _own_scale(frames, obs, nm_full, normals, albedo, min_frames)
+            own = np.isfinite(s_own) & where
+            scale[own] = s_own[own]
+        ok = where & np.all(np.isfinite(normals), -1)
+        mean = nm_full.mean_term(normals, np.nan_to_num(albedo), scale)
+        term[ok] = mean[ok]
+        source[ok & own] = SOURCE_OWN_SHADOW
+        source[ok & ~own] = SOURCE_NORMAL_MODEL
+        fill = where & ~ok
+        # Profile of the mean sky over the mask (for the report and the rank-1 fallback).
+        prof = np.stack(
+            [
+                nm_full.frame_term(f, normals, np.nan_to_num(albedo), scale)[ok].mean(0)
+                for f in range(F)
+            ]
+        )
+        profile = prof / np.maximum(prof.mean(0, keepdims=True), 1e-12)
     else:
-        nm_term = None
-    own = np.isfinite(pp.albedo_visibility[..., 0]) & where
-    fill = where.copy()
-    if chosen == "per-pixel":
+        pp = fit_per_pixel_sky(
+            frames, obs, mask=where, profile=start_profile, min_frames=min_frames
+        )
+        own = np.isfinite(pp.albedo_visibility[..., 0]) & where
         term[own] = pp.albedo_visibility[own]
         source[own] = SOURCE_OWN_SHADOW
-        fill &= ~own
-    if nm_term is not None:
-        nm_ok = fill & np.all(np.isfinite(normals), -1)
-        term[nm_ok] = nm_term[nm_ok]
-        source[nm_ok] = SOURCE_NORMAL_MODEL
-        fill &= ~nm_ok
+        fill = where & ~own
+        profile = pp.profile
     if fill.any():
         if const is not None:
             term[fill] = const.rgb
@@ -1161,17 +1281,16 @@ def estimate_sky(
             known = np.isfinite(term[..., 0]) & where
             term[fill] = np.median(term[known], axis=0) if known.any() else 0.0
             source[fill] = SOURCE_NONE
-    if chosen == "normal-model":
-        profile = nm_full.profile
     return SkyEstimate(
         model=chosen,
-        profile=profile.astype(np.float32),
+        profile=np.asarray(profile, np.float32),
         term=term,
         source=source,
         constant=const,
         normal_model=nm_full,
+        scale=scale,
         scores=scores,
         reason=why,
-        _normals=None if normals is None else np.asarray(normals, np.float32),
+        _normals=None if normals is None else np.nan_to_num(np.asarray(normals, np.float32)),
         _albedo=None if albedo is None else np.asarray(albedo, np.float32),
     )
