@@ -324,6 +324,12 @@ def _may_hit(prim, o, d):
     return (b * b >= cc) & ((cc <= 0) | (b < 0))
 
 
+def _surround(prim):
+    """Mark a primitive as surroundings (ground, backdrop): no colour patches on it."""
+    prim.surround = True
+    return prim
+
+
 def _trace(prims, o, d):
     """Nearest hit over primitives: t (N,), normal (N,3), primitive index (N,) (-1 = miss)."""
     t_best = np.full(len(o), np.inf)
@@ -435,7 +441,18 @@ class _Camera:
 
 
 def _layout(
-    shape, size, *, outdoor, up, toward, lateral, mat, ground, prism_facets_deg, plane_tilt_deg
+    shape,
+    size,
+    *,
+    outdoor,
+    up,
+    toward,
+    lateral,
+    mat,
+    ground,
+    prism_facets_deg,
+    plane_tilt_deg,
+    ground_mat=None,
 ):
     """Primitives of a scene in world coordinates and the image-centre target.
 
@@ -445,6 +462,8 @@ def _layout(
     ``axis`` = the image-vertical direction (up outdoors, image y indoors).
     """
     up, toward, lateral = (np.asarray(a, float) for a in (up, toward, lateral))
+    if ground_mat is None:
+        ground_mat = MATERIALS["ground" if outdoor else "backdrop"]
     h_img, w_img = size
     s = float(min(h_img, w_img))
     # axis of cylinders/prisms: vertical in the image
@@ -467,7 +486,7 @@ def _layout(
         return _Polytope(normals, offsets, mat, (center, math.hypot(3 * radius, half_len)))
 
     if shape == "composite":
-        mat_b = MATERIALS["ground" if outdoor else "backdrop"]
+        mat_b = ground_mat
         r1, r2, rc = 0.2 * s, 0.11 * s, 0.13 * s
         if outdoor:
             base = np.zeros(3)
@@ -487,7 +506,7 @@ def _layout(
                     base + 0.02 * s * lateral + 0.3 * s * toward + r2 * up, r2, MATERIALS["matte"]
                 )
             )
-            prims.append(_Rect(base, up, lateral, 1.6 * s, 1.6 * s, mat_b))
+            prims.append(_surround(_Rect(base, up, lateral, 1.6 * s, 1.6 * s, mat_b)))
         else:
             back = np.zeros(3)  # backdrop plane through the origin, facing the camera
             target = back + 0.2 * s * up
@@ -506,7 +525,7 @@ def _layout(
                     back - 0.05 * s * lateral + 0.3 * h_img * axis + r2 * up, r2, MATERIALS["matte"]
                 )
             )
-            prims.append(_Rect(back, up, lateral, 2.0 * w_img, 2.0 * h_img, mat_b))
+            prims.append(_surround(_Rect(back, up, lateral, 2.0 * w_img, 2.0 * h_img, mat_b)))
         return prims, target
 
     center = np.zeros(3)
@@ -541,12 +560,12 @@ def _layout(
     else:
         raise InputError(f"shape={shape!r}: unknown; use one of {list(SHAPES)}")
     if ground:
-        g_mat = MATERIALS["ground" if outdoor else "backdrop"]
+        g_mat = ground_mat
         if outdoor:
-            prims.append(_Rect(np.zeros(3), up, lateral, 1.6 * s, 1.6 * s, g_mat))
+            prims.append(_surround(_Rect(np.zeros(3), up, lateral, 1.6 * s, 1.6 * s, g_mat)))
         else:
             behind = -0.45 * s * toward  # backdrop just behind the object
-            prims.append(_Rect(behind, up, lateral, 2.0 * w_img, 2.0 * h_img, g_mat))
+            prims.append(_surround(_Rect(behind, up, lateral, 2.0 * w_img, 2.0 * h_img, g_mat)))
     return prims, center
 
 
@@ -580,7 +599,7 @@ def _albedo(points, prim_idx, prims, rng, scale, multicolor, texture):
         sig[sel] = m.sigma_alpha
         ksc[sel] = m.specular_color
         metal[sel] = m.metal
-        is_object = m not in (MATERIALS["ground"], MATERIALS["backdrop"])
+        is_object = not getattr(prim, "surround", False)
         if multicolor and is_object and not m.metal and sel.sum() > 8:
             # Voronoi patches in 3D: seeds at random visible points of the object
             n_patch = 5
@@ -1137,16 +1156,22 @@ def _finish(
     height = np.where(hit, ref_depth - depth, np.nan).astype(np.float32)
     n_f = geo["diffuse"].shape[0]
     expo = np.ones(n_f) if exposure is None else np.asarray(exposure, float)
-    clean = (geo["diffuse"] + geo["specular"] + geo["ambient"]) * expo[:, None, None, None]
-    frames, saturated = _sensor(
-        clean,
-        rng,
-        noise=noise,
-        shot_fraction=shot_fraction,
-        saturation=saturation,
-        bit_depth=bit_depth,
-        encoding=encoding,
-    )
+    # frame by frame: same random stream as one (F,H,W,3) draw, a fraction of the memory
+    frames = np.empty(geo["diffuse"].shape, np.float32)
+    saturated = np.empty(geo["diffuse"].shape[:3], bool)
+    for f in range(n_f):
+        clean = (
+            geo["diffuse"][f].astype(np.float64) + geo["specular"][f] + geo["ambient"][f]
+        ) * expo[f]
+        frames[f], saturated[f] = _sensor(
+            clean,
+            rng,
+            noise=noise,
+            shot_fraction=shot_fraction,
+            saturation=saturation,
+            bit_depth=bit_depth,
+            encoding=encoding,
+        )
     return dict(
         frames=np.ascontiguousarray(frames),
         saturated=saturated,
@@ -1578,9 +1603,14 @@ def sun_path_scene(
     lateral = r_ce[0]
     if ground is None:
         ground = shape == "composite"
+    albedo_g = np.broadcast_to(np.asarray(ground_albedo, float), (3,))
+    if albedo_g.min() < 0 or albedo_g.max() > 1:
+        raise InputError(f"ground_albedo={ground_albedo!r}: give values within [0, 1]")
+    ground_mat = Material(kd=tuple(albedo_g), ks=0.02, sigma_alpha=0.45)  # bounce = visible ground
     prims, target = _layout(
         shape,
         (h, w),
+        ground_mat=ground_mat,
         outdoor=True,
         up=up,
         toward=toward,
@@ -1597,7 +1627,6 @@ def sun_path_scene(
     if not airmass:
         atm["beam"] = np.ones_like(atm["beam"])
     beam = atm["beam"] * sun_scale
-    albedo_g = np.broadcast_to(np.asarray(ground_albedo, float), (3,))
     sky_h = atm["sky_iso_h"] * sun_scale * sky
     circ_h = atm["circumsolar_h"] * sun_scale * sky
     sin_el = np.clip(np.sin(elr), 1e-3, None)[:, None]
