@@ -492,6 +492,26 @@ def test_timelapse_folder_round_trip(tmp_path, fmt):
     assert not any(p.name.startswith(".") for p in tmp_path.iterdir())  # no staging left
 
 
+def test_timelapse_folder_loads_with_solargonio_timelapse(tmp_path):
+    from solargonio.timelapse import load_timelapse
+
+    s = synth.sun_path_scene(
+        size=(24, 32), n_frames=5, fov_deg=45.0, auto_exposure=True, min_elevation_deg=12.0
+    )
+    tl = load_timelapse(synth.write_timelapse_folder(s, tmp_path / "tl", fmt="exr"))
+    assert tl.times == s.times and not tl.skipped
+    # sun in the camera frame: same ephemeris and camera conventions (0.01 deg)
+    a, b = tl.sun_cam.astype(float), s.light_dirs.astype(float)
+    ang = np.degrees(np.arctan2(np.linalg.norm(np.cross(a, b), axis=1), (a * b).sum(1)))
+    assert ang.max() < 0.01, ang
+    np.testing.assert_allclose(tl.camera.camera_from_enu, s.camera_from_enu, atol=1e-6)
+    # exposure normalisation: frames / relative exposure, relative to the first frame
+    rel = s.exposure / s.exposure[0]
+    np.testing.assert_allclose(tl.exposure, rel, rtol=1e-5)
+    np.testing.assert_allclose(tl.frames, s.frames / rel[:, None, None, None], rtol=1e-5, atol=1e-7)
+    np.testing.assert_array_equal(tl.saturated, s.saturated)
+
+
 def test_rig_folder_round_trip(tmp_path):
     from solargonio import io
 

@@ -1418,7 +1418,11 @@ def _solar_position(times, lat, lon, alt):
     import pvlib
 
     idx = pd.DatetimeIndex(times)
-    sp = pvlib.solarposition.spa_python(idx, lat, lon, altitude=alt)
+    # refraction for the standard atmosphere at the site (as solargonio.sun does)
+    pressure = pvlib.atmosphere.alt2pres(alt)
+    sp = pvlib.solarposition.spa_python(
+        idx, lat, lon, altitude=alt, pressure=pressure, temperature=12.0
+    )
     return sp["azimuth"].to_numpy(float), sp["apparent_elevation"].to_numpy(float)
 
 
