@@ -101,6 +101,69 @@ def test_specular_peak_where_normal_is_half_vector():
         np.testing.assert_allclose(pk / pk.sum(), s.illuminant[0], atol=1e-6)
 
 
+def _fresnel_rs_rp(cos_i, n=1.5):
+    """Unpolarised Fresnel reflectance from the s and p amplitudes (Snell's law)."""
+    sin_t = np.sqrt(1 - cos_i**2) / n
+    cos_t = np.sqrt(1 - sin_t**2)
+    rs = (cos_i - n * cos_t) / (cos_i + n * cos_t)
+    rp = (cos_t - n * cos_i) / (cos_t + n * cos_i)
+    return 0.5 * (rs**2 + rp**2)
+
+
+def test_torrance_sparrow_option_adds_fresnel_and_masking():
+    kw = dict(angles_deg=[0.0, 70.0, 140.0], noise=0, material="shiny")
+    eq = synth.moving_light_scene("sphere", (64, 64), **kw)
+    ts = synth.moving_light_scene("sphere", (64, 64), reflectance="torrance_sparrow", **kw)
+    np.testing.assert_array_equal(eq.diffuse, ts.diffuse)
+    v = np.array([0.0, 0.0, -1.0])
+    for f, a in enumerate(np.radians([0.0, 70.0, 140.0])):
+        light = np.array([np.sin(a), 0.0, -np.cos(a)])
+        h = (light + v) / np.linalg.norm(light + v)
+        n = eq.normals[eq.mask].astype(float)
+        sel = eq.specular[f][eq.mask][:, 1] > 1e-4
+        cos_a, cos_r, cos_i, cos_d = n[sel] @ h, n[sel] @ v, n[sel] @ light, light @ h
+        g = np.minimum(1, np.minimum(2 * cos_a * cos_r / cos_d, 2 * cos_a * cos_i / cos_d))
+        expected = g * _fresnel_rs_rp(cos_d) / _fresnel_rs_rp(1.0)
+        ratio = ts.specular[f][eq.mask][sel][:, 1] / eq.specular[f][eq.mask][sel][:, 1]
+        np.testing.assert_allclose(ratio, expected, rtol=1e-4)
+    # last frame: theta_d = 70 degrees, Fresnel about 4x its normal-incidence value
+    assert ratio.max() > 2.5
+    # metals whiten toward grazing (Schlick): chromaticity closer to white than ks_color
+    m0 = synth.moving_light_scene(
+        "sphere",
+        (48, 48),
+        angles_deg=[80.0],
+        noise=0,
+        material="metal",
+        reflectance="torrance_sparrow",
+    )
+    spec = m0.specular[0][m0.mask]
+    peak = spec[np.argmax(spec[:, 1])]
+    colour = np.array(synth.MATERIALS["metal"].specular_color)
+    assert np.ptp(peak / peak.sum()) < np.ptp(colour / colour.sum())
+
+
+def test_per_frame_irradiance_and_clouds():
+    irr = [0.5, 0.8, 0.65]
+    s = synth.moving_light_scene(
+        "sphere",
+        (32, 32),
+        angles_deg=[0.0, 0.0, 0.0],
+        noise=0,
+        irradiance=irr,
+        material="lambertian",
+    )
+    np.testing.assert_allclose(s.irradiance, irr, rtol=1e-6)
+    c = s.mask
+    np.testing.assert_allclose(s.diffuse[1][c] / 0.8, s.diffuse[0][c] / 0.5, rtol=1e-5, atol=1e-7)
+    clear = synth.sun_path_scene(size=(16, 16), n_frames=6, noise=0)
+    cloudy = synth.sun_path_scene(size=(16, 16), n_frames=6, noise=0, cloudiness=1.0)
+    t = cloudy.irradiance / clear.irradiance
+    assert np.all((t >= 0.05 - 1e-6) & (t <= 0.6 + 1e-6))
+    assert np.all(cloudy.sky_irradiance > clear.sky_irradiance)
+    np.testing.assert_allclose(cloudy.illuminant, clear.illuminant, atol=1e-6)
+
+
 def _inside_or_crossed(prim, p_prev, p):
     """Brute-force occupancy test of one primitive for march points (independent of synth)."""
     k = prim["kind"]

@@ -806,14 +806,31 @@ def _sky_view(prims, points, normals, up, own=None, n_dirs=192):
 # --------------------------------------------------------------------------- shading
 
 
-def _shade(n, v, dirs, weights, vis, kd, ks, sig, ksc, metal, band_irr):
-    """Diffuse and specular (N,3) of EQ27 for a set of weighted directional sources.
+_IOR_DIELECTRIC = 1.5  # refractive index of the dielectrics' interface (plastics, paint)
+
+
+def _fresnel_dielectric(c, n_ior=_IOR_DIELECTRIC):
+    """Unpolarised Fresnel reflectance for cos(theta_d) = c from air into index n_ior."""
+    c = np.clip(c, 1e-6, 1.0)
+    g = np.sqrt(n_ior**2 - 1 + c * c)
+    a = (g - c) / (g + c)
+    b = (c * (g + c) - 1) / (c * (g - c) + 1)
+    return 0.5 * a * a * (1 + b * b)
+
+
+def _shade(n, v, dirs, weights, vis, kd, ks, sig, ksc, metal, band_irr, model="eq27"):
+    """Diffuse and specular (N,3) for a set of weighted directional sources.
 
     n, v: (N,3) unit normal and view (toward the camera); dirs (K,3); weights (K,);
     vis (N,K) bool (not cast-shadowed); band_irr (3,) per-band irradiance.
+    ``model`` "eq27": the thesis's simplified Torrance–Sparrow (Fresnel and
+    geometric attenuation constant); "torrance_sparrow": the same Gaussian facet
+    lobe times Fresnel F(theta_d) / F(0) (exact for dielectrics of index 1.5,
+    Schlick with F0 = the metal's colour) and the V-groove masking-shadowing G of
+    Torrance & Sparrow (1967), so ks and K_S keep their normal-incidence meaning.
     Works in pixel chunks so that memory stays O(chunk x K).
     """
-    chunk = max(1, 2_000_000 // len(dirs))
+    chunk = max(1, 1_000_000 // len(dirs))
     if len(n) > chunk:
         parts = [
             _shade(
@@ -828,6 +845,7 @@ def _shade(n, v, dirs, weights, vis, kd, ks, sig, ksc, metal, band_irr):
                 ksc[i : i + chunk],
                 metal[i : i + chunk],
                 band_irr,
+                model,
             )
             for i in range(0, len(n), chunk)
         ]
@@ -841,9 +859,31 @@ def _shade(n, v, dirs, weights, vis, kd, ks, sig, ksc, metal, band_irr):
     cos_a = np.clip(np.einsum("nkc,nc->nk", half, n), -1, 1)
     alpha = np.arccos(cos_a)
     lobe = np.exp(-(alpha**2) / (2 * sig[:, None] ** 2))
-    cos_r = np.clip(np.einsum("nc,nc->n", n, v), _MIN_COS_R, None)
-    spec = (w * lobe).sum(axis=1) * ks / cos_r
-    specular = spec[:, None] * ksc
+    cos_r_raw = np.einsum("nc,nc->n", n, v)
+    cos_r = np.clip(cos_r_raw, _MIN_COS_R, None)
+    if model == "eq27":
+        spec = (w * lobe).sum(axis=1) * ks / cos_r
+        specular = spec[:, None] * ksc
+    elif model == "torrance_sparrow":
+        cos_d = np.clip(np.einsum("nkc,nc->nk", half, v), 1e-6, 1)  # = s . h
+        g = np.minimum(
+            1.0,
+            np.minimum(
+                2 * cos_a * np.clip(cos_r_raw, 0, None)[:, None] / cos_d,
+                2 * cos_a * np.clip(cos_i, 0, None) / cos_d,
+            ),
+        )
+        base = w * lobe * g  # (N,K)
+        f_diel = _fresnel_dielectric(cos_d) / _fresnel_dielectric(np.ones(1))
+        schlick = (1 - cos_d) ** 5
+        spec_d = (base * f_diel).sum(axis=1)[:, None] * ksc  # dielectric: colour unchanged
+        # metal: F0 + (1 - F0)(1 - c)^5 per band, normal incidence = ksc
+        spec_m = (base.sum(axis=1)[:, None] * ksc) + (base * schlick).sum(axis=1)[:, None] * (
+            1 - ksc
+        )
+        specular = np.where(metal[:, None], spec_m, spec_d) * (ks / cos_r)[:, None]
+    else:
+        raise InputError(f"reflectance={model!r}: use 'eq27' or 'torrance_sparrow'")
     return diffuse * band_irr, specular * band_irr
 
 
@@ -1022,6 +1062,7 @@ def _render(
     outdoor_light=None,
     cast_shadows=True,
     diffuser=None,
+    reflectance="eq27",
     progress_desc="render",
 ):
     """Render geometry and per-frame direct (and sky) light. Returns dict of arrays."""
@@ -1049,7 +1090,16 @@ def _render(
         # mirror direction for the sky's reflection in glossy surfaces
         refl = 2 * (hn * hv).sum(1, keepdims=True) * hn - hv
         sky_weight = 0.5 * (1 + np.tanh((refl @ up) / 0.08))
-        env_gain = np.minimum(8 * np.pi * sig**2, 2 * np.pi) * ks
+        # the sky's and ground's reflection in the specular lobe: a lobe of width sigma
+        # integrates to 8 pi sigma^2 over source directions (small-sigma limit of EQ27)
+        lobe_integral = np.minimum(8 * np.pi * sig**2, 2 * np.pi) * ks
+        colour = ksc
+        if reflectance == "torrance_sparrow":  # Fresnel at the mirror angle theta_d = theta_r
+            c_r = np.clip((hn * hv).sum(1), 1e-6, 1)
+            f_d = (_fresnel_dielectric(c_r) / _fresnel_dielectric(np.ones(1)))[:, None] * ksc
+            f_m = ksc + ((1 - c_r) ** 5)[:, None] * (1 - ksc)
+            colour = np.where(metal[:, None], f_m, f_d)
+        env_gain = lobe_integral[:, None] * colour
     for f in progress(range(n_f), desc=progress_desc, unit="frame"):
         s_world, band_irr = frames_light[f]
         if diffuser is not None:
@@ -1071,7 +1121,7 @@ def _render(
         else:
             vis = np.ones((len(hn), len(dirs)), bool)
             centre_occ = np.zeros(len(hn), bool)
-        dif, spe = _shade(hn, hv, dirs, wts, vis, kd, ks, sig, ksc, metal, band_irr)
+        dif, spe = _shade(hn, hv, dirs, wts, vis, kd, ks, sig, ksc, metal, band_irr, reflectance)
         diffuse[f, hit] = dif
         specular[f, hit] = spe
         shadow[f, hit] = (hn @ s_world <= 0) | centre_occ
@@ -1093,9 +1143,10 @@ def _render(
                 ksc,
                 metal,
                 sky["circumsolar_n"],
+                reflectance,
             )
             l_env = sky_weight[:, None] * l_sky + (1 - sky_weight[:, None]) * l_gnd
-            env_spec = env_gain[:, None] * ksc * l_env
+            env_spec = env_gain * l_env
             ambient[f, hit] = diff_amb + cs_dif + cs_spe + env_spec
             # background: the sky seen directly, brighter toward the sun; ground below the horizon
             bd = d[~hit]
@@ -1239,6 +1290,7 @@ def moving_light_scene(
     fov_deg: float | None = None,
     ground: bool | None = None,
     cast_shadows: bool = True,
+    reflectance: str = "eq27",
     prism_facets_deg: Sequence[float] = (-35.0, 0.0, 30.0),
     plane_tilt_deg: tuple[float, float] = (20.0, -10.0),
     noise: float = 0.005,
@@ -1271,8 +1323,9 @@ def moving_light_scene(
         Albedo texture fixed to the surface: smooth noise and soft stripes.
     illuminant : (3,) float
         Light colour (normalised to unit sum).
-    irradiance : float
-        Band-mean irradiance of the light [frame units].
+    irradiance : float or (F,) sequence
+        Band-mean irradiance of the light [frame units], or one per frame (a lamp
+        whose output or distance changes).
     diffuser : (R, H), optional
         Spherical diffuser radius R and light-to-diffuser distance H (EQ37): the
         light becomes an extended source integrated numerically over its profile.
@@ -1282,6 +1335,11 @@ def moving_light_scene(
         Add a backdrop behind the object (default: only for "composite").
     cast_shadows : bool
         Ray-cast shadows between primitives (scenes of one convex object have none).
+    reflectance : {"eq27", "torrance_sparrow"}
+        "eq27": the thesis's simplified model. "torrance_sparrow": the same lobe
+        with Fresnel reflectance and V-groove masking (stronger highlights at
+        grazing angles, metals whitening toward grazing), ``ks`` and ``ks_color``
+        keeping their normal-incidence meaning.
     prism_facets_deg : sequence of float
         Prism facet normal angles in the x–z plane [degrees], same convention as
         the light angles.
@@ -1312,8 +1370,11 @@ def moving_light_scene(
     angles = np.asarray(angles_deg, float).reshape(-1)
     if angles.size == 0 or not np.all(np.isfinite(angles)):
         raise InputError("angles_deg: give at least one finite light angle in degrees")
-    if not irradiance > 0:
-        raise InputError(f"irradiance={irradiance}: must be > 0")
+    irr = np.broadcast_to(np.asarray(irradiance, float).reshape(-1), angles.shape)
+    if irr.shape != angles.shape or not np.all(irr > 0):
+        raise InputError(
+            f"irradiance={irradiance!r}: give one positive value or one per frame ({angles.size})"
+        )
     illum = _colour(illuminant, "illuminant")
     mat = _material(material)
     rng = np.random.default_rng(seed)
@@ -1337,17 +1398,18 @@ def moving_light_scene(
     cam = _Camera(h, w, np.eye(3), np.zeros(3), fov_deg, focal_dist)
     a = np.radians(angles)
     light_dirs = np.stack([np.sin(a), np.zeros_like(a), -np.cos(a)], -1)
-    band_irr = 3 * irradiance * illum
+    band_irr = 3 * irr[:, None] * illum
     geo = _render(
         prims,
         cam,
-        [(s, band_irr) for s in light_dirs],
+        [(light_dirs[f], band_irr[f]) for f in range(len(angles))],
         up=up,
         rng=rng,
         multicolor=multicolor,
         texture=texture,
         cast_shadows=cast_shadows,
         diffuser=diffuser,
+        reflectance=reflectance,
         progress_desc="synth indoor",
     )
     ref = np.zeros(3)
@@ -1368,7 +1430,7 @@ def moving_light_scene(
     return SyntheticScene(
         **fields,
         illuminant=np.tile(illum, (n_f, 1)).astype(np.float32),
-        irradiance=np.full(n_f, irradiance, np.float32),
+        irradiance=irr.astype(np.float32),
         light_dirs=light_dirs.astype(np.float32),
         light_angles_deg=angles.astype(np.float32),
         fov_deg=fov_deg,
@@ -1376,7 +1438,14 @@ def moving_light_scene(
         encoding=encoding,
         diffuser=None if diffuser is None else (float(diffuser[0]), float(diffuser[1])),
         seed=seed,
-        params=dict(shape=shape, material=mat, multicolor=multicolor, texture=texture, noise=noise),
+        params=dict(
+            shape=shape,
+            material=mat,
+            multicolor=multicolor,
+            texture=texture,
+            noise=noise,
+            reflectance=reflectance,
+        ),
     )
 
 
@@ -1491,6 +1560,8 @@ def sun_path_scene(
     cast_shadows: bool = True,
     ground_albedo: Sequence[float] | float = (0.22, 0.20, 0.17),
     aerosol_depth: float = 0.10,
+    cloudiness: float = 0.0,
+    reflectance: str = "eq27",
     sun_scale: float = 0.65,
     auto_exposure: bool = False,
     base_exposure_s: float = 1 / 500,
@@ -1545,6 +1616,12 @@ def sun_path_scene(
         Ray-cast shadows between primitives.
     aerosol_depth : float
         Aerosol optical depth at 550 nm (haze).
+    cloudiness : float
+        Probability [0..1] that a frame's sun is behind a passing cloud (beam
+        transmittance 5-60 %, part of the lost light added to the diffuse sky).
+        Default 0: a clear day.
+    reflectance : {"eq27", "torrance_sparrow"}
+        Specular model, as in `moving_light_scene`.
     sun_scale : float
         Frame units of a unit (zenith-sun) beam: sets the exposure.
     auto_exposure : bool
@@ -1634,6 +1711,18 @@ def sun_path_scene(
     sky_h = atm["sky_iso_h"] * sun_scale * sky
     circ_h = atm["circumsolar_h"] * sun_scale * sky
     sin_el = np.clip(np.sin(elr), 1e-3, None)[:, None]
+    if not 0 <= cloudiness <= 1:
+        raise InputError(f"cloudiness={cloudiness}: give a probability within [0, 1]")
+    cloud = np.ones(len(times))
+    if cloudiness > 0:
+        # passing clouds: with probability `cloudiness` a frame's sun is behind a cloud
+        # of transmittance 5-60 %; about 40 % of the light it removes reaches the ground
+        # as (white) diffuse light; a separate stream keeps the rest of the scene unchanged
+        crng = np.random.default_rng([seed, 7])
+        covered = crng.random(len(times)) < cloudiness
+        cloud = np.where(covered, crng.uniform(0.05, 0.6, len(times)), 1.0)
+        sky_h = sky_h + (0.4 * (1 - cloud))[:, None] * beam * sin_el * sky
+        beam = beam * cloud[:, None]
     global_h = beam * sin_el + sky_h + circ_h
     outdoor = []
     for f in range(len(times)):
@@ -1656,6 +1745,7 @@ def sun_path_scene(
         texture=texture,
         outdoor_light=outdoor,
         cast_shadows=cast_shadows,
+        reflectance=reflectance,
         progress_desc="synth sun path",
     )
     exposure = None
@@ -1707,6 +1797,9 @@ def sun_path_scene(
             texture=texture,
             noise=noise,
             airmass=airmass,
+            cloudiness=cloudiness,
+            cloud_transmittance=cloud,
+            reflectance=reflectance,
             sky=sky,
             ground_bounce=ground_bounce,
             aerosol_depth=aerosol_depth,
