@@ -56,6 +56,8 @@ __all__ = [
     "sun_path_geometry",
     "to_utc",
     "parse_utc_offset",
+    "SunEvents",
+    "sun_events",
     "AMBIGUITY_THRESHOLD",
 ]
 
@@ -481,6 +483,76 @@ def _spa(unixtime, lat, lon, elev, pressure_mbar, temp, delta_t, refraction) -> 
         equation_of_time_min=np.asarray(eot, dtype=np.float64),
         earth_sun_distance_au=np.asarray(radius, dtype=np.float64),
     )
+
+
+@dataclass(frozen=True)
+class SunEvents:
+    """Sunrise, transit and sunset of one local day (SPA, Reda & Andreas 2004, Appendix A.2)."""
+
+    date: _dt.date
+    """The local date."""
+    sunrise: _dt.datetime | None
+    """Sunrise (upper limb on the horizon with standard refraction, -0.8333 deg), or None."""
+    transit: _dt.datetime | None
+    """Local solar noon (sun on the meridian)."""
+    sunset: _dt.datetime | None
+    """Sunset, or None."""
+    polar: str | None
+    """``"day"`` (sun up all day), ``"night"`` (down all day) or None."""
+
+
+def sun_events(date, latitude, longitude, utc_offset="UTC") -> SunEvents:
+    """Sunrise, solar noon and sunset for a local date (pvlib's SPA implementation).
+
+    Parameters
+    ----------
+    date : datetime.date or str (YYYY-MM-DD)
+        The local calendar day.
+    latitude, longitude : float
+        Site [deg north, deg east].
+    utc_offset : default "UTC"
+        The zone the day and the results are in (see `parse_utc_offset`).
+
+    Returns
+    -------
+    SunEvents
+        Times tz-aware in that zone; sunrise/sunset None in polar day or night.
+    """
+    import pandas as pd
+    from pvlib.solarposition import sun_rise_set_transit_spa
+
+    if isinstance(date, str):
+        try:
+            date = _dt.date.fromisoformat(date.strip())
+        except ValueError:
+            raise InputError(f"date {date!r} is not YYYY-MM-DD") from None
+    if isinstance(date, _dt.datetime):
+        date = date.date()
+    tz = parse_utc_offset(utc_offset)
+    lat, lon, _ = _check_site(latitude, longitude, 0.0)
+    # Wall-clock midnight of that day (a zone that skips midnight resolves it forward).
+    midnight = _dt.datetime.combine(date, _dt.time(0, 0), tzinfo=tz)
+    index = pd.DatetimeIndex([pd.Timestamp(midnight)])
+    year = np.array([date.year])
+    month = np.array([date.month])
+    from pvlib import spa
+
+    delta_t = float(spa.calculate_deltat(year, month)[0])
+    frame = sun_rise_set_transit_spa(index, float(lat), float(lon), delta_t=delta_t)
+
+    def get(column):
+        value = frame[column].iloc[0]
+        if pd.isna(value):
+            return None
+        return value.floor("us").to_pydatetime().astimezone(tz)
+
+    sunrise, sunset, transit = get("sunrise"), get("sunset"), get("transit")
+    polar = None
+    if sunrise is None or sunset is None:
+        noon = transit or midnight + _dt.timedelta(hours=12)
+        el = sun_position(noon, lat, lon).elevation_deg[0]
+        polar = "day" if el > 0 else "night"
+    return SunEvents(date=date, sunrise=sunrise, transit=transit, sunset=sunset, polar=polar)
 
 
 # ----------------------------------------------------------------------------- vectors

@@ -188,11 +188,14 @@ class Timelapse:
 
     folder: Path
     """The folder read."""
-    frames: np.ndarray
+    frames: np.ndarray | None
     """(F, H, W, 3) float32 linear radiance, divided by ``exposure`` when
-    normalised (then in units of the first kept frame's exposure)."""
-    saturated: np.ndarray
+    normalised (then in units of the first kept frame's exposure); None when
+    loaded with ``pixels=False``."""
+    saturated: np.ndarray | None
     """(F, H, W) bool: samples clipped at the sensor's level (from `solargonio.io`)."""
+    image_shape: tuple
+    """(H, W) of the frames [pixels]."""
     times: list
     """F tz-aware datetimes (in the source's offset, or the scene's zone)."""
     times_utc: np.ndarray
@@ -230,11 +233,13 @@ class Timelapse:
     """Informational remarks (assumptions made)."""
     skipped: list = field(default_factory=list)
     """(path, reason) for frames not used."""
+    skipped_metadata: list = field(default_factory=list)
+    """`FrameMetadata` of the skipped frames (same order as ``skipped``)."""
     scene_config: dict = field(default_factory=dict)
     """scene.toml as parsed (empty when absent)."""
 
     def __len__(self) -> int:
-        return int(self.frames.shape[0])
+        return len(self.paths)
 
     @property
     def sun_azimuth_deg(self) -> np.ndarray:
@@ -855,6 +860,7 @@ def load_timelapse(
     normalize_exposure: bool = True,
     require_camera: bool = True,
     refraction: bool = True,
+    pixels: bool = True,
 ) -> Timelapse:
     """Read a timelapse folder (see the module docstring for the contract).
 
@@ -882,6 +888,9 @@ def load_timelapse(
         and ``sun_cam`` NaN (enough for inspecting times and sun positions).
     refraction : bool, default True
         Include atmospheric refraction in the sun's elevation.
+    pixels : bool, default True
+        Read the frames' pixels; False reads metadata only (the first kept frame
+        is decoded for its size), leaving ``frames`` and ``saturated`` None.
 
     Returns
     -------
@@ -894,7 +903,7 @@ def load_timelapse(
         frames.csv or metadata; no time for a frame; no site; no camera; all
         frames with the sun too low. Messages name the file and the field.
     """
-    from solargonio.io import list_frames, read_stack
+    from solargonio.io import list_frames, read_image, read_stack
 
     folder = Path(folder)
     paths = list_frames(folder)
@@ -992,11 +1001,15 @@ def load_timelapse(
     exposure = _exposures(kept, notes)
     _change_warnings(kept, warnings)
 
-    stack = read_stack([m.path for m in kept], color=color, saturation=saturation)
-    frames = stack.frames
-    if normalize_exposure and np.any(exposure != 1.0):
-        frames /= exposure.astype(np.float32)[:, None, None, None]
-    height, width = frames.shape[1:3]
+    if pixels:
+        stack = read_stack([m.path for m in kept], color=color, saturation=saturation)
+        frames, saturated, encodings = stack.frames, stack.saturated, list(stack.color_encodings)
+        if normalize_exposure and np.any(exposure != 1.0):
+            frames /= exposure.astype(np.float32)[:, None, None, None]
+    else:
+        first = read_image(kept[0].path, color=color, saturation=saturation)
+        frames, saturated, encodings = None, None, [first.color_encoding]
+    height, width = frames.shape[1:3] if frames is not None else first.pixels.shape[:2]
 
     camera = None
     if "camera" in config:
@@ -1023,12 +1036,15 @@ def load_timelapse(
     display_tz = tz if isinstance(tz, _dt.tzinfo) and not isinstance(tz, _dt.timezone) else None
     times = [m.time.astimezone(display_tz) if display_tz else m.time for m in kept]
     return Timelapse(
-        folder=folder, frames=frames, saturated=stack.saturated, times=times,
+        folder=folder, frames=frames, saturated=saturated, image_shape=(int(height), int(width)),
+        times=times,
         times_utc=sun.times_utc, sun=sun, sun_enu=sun_enu, sun_cam=sun_cam,
-        exposure=exposure, exposure_normalized=bool(normalize_exposure), camera=camera,
+        exposure=exposure, exposure_normalized=bool(normalize_exposure and pixels),
+        camera=camera,
         site=site, site_source=site_source, paths=[m.path for m in kept], metadata=kept,
-        path_geometry=geometry, color=color, color_encodings=list(stack.color_encodings),
-        warnings=warnings, notes=notes, skipped=skipped, scene_config=config,
+        path_geometry=geometry, color=color, color_encodings=encodings,
+        warnings=warnings, notes=notes, skipped=skipped,
+        skipped_metadata=[m for i, m in enumerate(metas) if not keep[i]], scene_config=config,
     )  # fmt: skip
 
 
