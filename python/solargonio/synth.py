@@ -778,27 +778,44 @@ def _fibonacci_sphere(n):
     return np.stack([r * np.cos(phi), r * np.sin(phi), z], -1)
 
 
-def _sky_view(prims, points, normals, up, own=None, n_dirs=192):
+def _sky_view(prims, points, normals, up, own=None, n_dirs=192, chunk=32768):
     """Cosine-weighted view factors of the open sky and of the rest, each [sr-weighted].
 
     Returns (v_sky, v_rest) with v_sky + v_rest = pi: for an unoccluded
     surface v_sky = pi (1 + n.up) / 2. Occlusion by other primitives is
-    ray-cast over a Fibonacci set of directions and applied as a ratio, so
-    unoccluded pixels get the exact analytic value.
+    ray-cast over a Fibonacci set of sky directions and applied as a ratio, so
+    unoccluded pixels get the exact analytic value. Only (pixel, direction)
+    pairs inside a primitive's bounding cone are ray-cast.
     """
     dirs = _fibonacci_sphere(n_dirs)
     sky_dirs = dirs[dirs @ up > 0]
-    cos_nd = np.clip(normals @ sky_dirs.T, 0, None)  # (N, K)
-    p = points + normals * (10 * _EPS)
-    vis = np.ones_like(cos_nd)
-    for k, d in enumerate(sky_dirs):
-        todo = cos_nd[:, k] > 0
-        if todo.any():
-            idx = np.flatnonzero(todo)
-            vis[idx, k] = ~_occluded(prims, p[idx], d, None if own is None else own[idx])
-    total = cos_nd.sum(axis=1)
-    ratio = np.where(total > 0, (cos_nd * vis).sum(axis=1) / np.where(total > 0, total, 1), 1.0)
     analytic = np.pi * (1 + normals @ up) / 2
+    ratio = np.ones(len(points))
+    for i0 in range(0, len(points), chunk):
+        sl = slice(i0, i0 + chunk)
+        n, p = normals[sl], points[sl] + normals[sl] * (10 * _EPS)
+        cos_nd = np.clip(n @ sky_dirs.T, 0, None)  # (n, K)
+        vis = np.ones(cos_nd.shape, bool)
+        for k, prim in enumerate(prims):
+            c, r = prim.bound
+            oc = c - p
+            dist = np.linalg.norm(oc, axis=1)
+            inside = dist <= r * 1.001
+            cos_cone = np.sqrt(np.clip(1 - (r * 1.001 / np.maximum(dist, 1e-12)) ** 2, 0, 1))
+            toward = oc / np.maximum(dist, 1e-12)[:, None]
+            cand = (inside[:, None] | ((toward @ sky_dirs.T) >= cos_cone[:, None])) & (cos_nd > 0)
+            cand &= vis
+            if own is not None:
+                cand &= (own[sl] != k)[:, None]
+            ii, kk = np.nonzero(cand)
+            if ii.size == 0:
+                continue
+            t, _ = prim.intersect(p[ii], sky_dirs[kk])
+            blocked = np.isfinite(t)
+            vis[ii[blocked], kk[blocked]] = False
+        total = cos_nd.sum(axis=1)
+        seen = (cos_nd * vis).sum(axis=1)
+        ratio[sl] = np.where(total > 0, seen / np.where(total > 0, total, 1), 1.0)
     v_sky = analytic * ratio
     return v_sky, np.pi - v_sky
 
