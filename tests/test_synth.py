@@ -595,6 +595,13 @@ def test_rig_folder_round_trip(tmp_path):
     np.testing.assert_allclose(cfg["light"]["illuminant"], np.array([1, 0.9, 0.8]) / 2.7, rtol=1e-6)
     assert cfg["camera"]["orthographic"] is True
     assert cfg["diffuser"] == {"radius": 10.0, "distance": 5.0}
+    from solargonio.rig import load_rig
+
+    rig = load_rig(out)
+    np.testing.assert_array_equal(rig.angles_deg, [-40.0, 0.0, 40.0])
+    np.testing.assert_allclose(rig.illuminant, s.illuminant[0], rtol=1e-6)
+    assert rig.orthographic and len(rig.frame_files) == 3 and rig.color == "linear"
+    assert (rig.diffuser.radius, rig.diffuser.distance) == (10.0, 5.0)
     with pytest.raises(InputError, match="sun_path_scene"):
         synth.write_timelapse_folder(s, tmp_path / "x")
     assert not (tmp_path / "x").exists()
