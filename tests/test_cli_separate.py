@@ -328,3 +328,16 @@ def test_unestimable_illuminant_says_to_give_it(tmp_path, capsys):
     synth.write_rig_folder(scene, folder, fmt="png")
     out = tmp_path / "out"
     _assert_bad(["separate", str(folder), "--out", str(out)], capsys, out, "--illuminant")
+
+
+def test_bad_output_path(tmp_path, capsys):
+    folder = _good_folder(tmp_path)
+    blocker = tmp_path / "file.txt"
+    blocker.write_text("x")
+    code, _, stderr = _run(["separate", str(folder), "--out", str(blocker)], capsys)
+    assert code == 2 and "file.txt: exists and is not a directory" in stderr
+    assert blocker.read_text() == "x"
+    before = sorted(p.name for p in folder.iterdir())
+    code, _, stderr = _run(["separate", str(folder), "--out", str(folder)], capsys)
+    assert code == 2 and "is the input folder" in stderr
+    assert sorted(p.name for p in folder.iterdir()) == before

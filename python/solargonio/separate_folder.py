@@ -273,6 +273,12 @@ def separate_folder(
     else:
         known = parse_illuminant(illuminant)
     paths = sio.list_frames(folder)
+    if out.exists() and not out.is_dir():
+        raise InputError(f"--out {out}: exists and is not a directory")
+    if out.resolve() in {folder.resolve(), paths[0].parent.resolve()}:
+        raise InputError(
+            f"--out {out}: is the input folder; write the results to a folder of their own"
+        )
     if color is None:
         color = folder_color(folder) or "auto"
     stack = sio.read_stack(paths, color=color, saturation=saturation)
