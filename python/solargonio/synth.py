@@ -1558,6 +1558,7 @@ def sun_path_scene(
     date: str | _dt.date | Sequence = "2026-06-21",
     n_frames: int = 24,
     *,
+    times: Sequence[_dt.datetime] | None = None,
     every: _dt.timedelta | float | None = None,
     tz: str | _dt.tzinfo | None = None,
     min_elevation_deg: float = 10.0,
@@ -1604,6 +1605,9 @@ def sun_path_scene(
     n_frames : int
         Frames per day, evenly spaced from when the sun rises above
         ``min_elevation_deg`` to when it sinks below it (ignored with ``every``).
+    times : sequence of datetime, optional
+        Explicit timezone-aware frame instants instead of ``date``/``n_frames``/``every``
+        (the sun may be at any elevation; below the horizon only sky and bounce remain).
     every : timedelta or float, optional
         Frame interval instead (a float is minutes).
     tz : str or tzinfo, optional
@@ -1671,8 +1675,14 @@ def sun_path_scene(
     mat = _material(material)
     rng = np.random.default_rng(seed)
     tzinfo = _tzinfo(tz, longitude_deg)
-    times: list[_dt.datetime] = []
-    for day in _parse_dates(date):
+    if times is not None:
+        # explicit instants (the simulated capture camera renders one at a time)
+        times = list(times)
+        if not times or any(t.tzinfo is None for t in times):
+            raise InputError("times: give a non-empty list of timezone-aware datetimes")
+    else:
+        times = []
+    for day in [] if times else _parse_dates(date):
         times += _day_times(
             day,
             tzinfo,

@@ -150,7 +150,7 @@ def _parse_site(text: str) -> tuple[float, float, float]:
     return lat, lon, parts[2] if len(parts) == 3 else 0.0
 
 
-def _camera_factory(args, site, geometry, clock, light=None):
+def _camera_factory(args, site, geometry, clock, light=None, planned=None):
     from solargonio.capture import CommandCamera, GPhoto2Camera, OpenCVCamera
 
     fmt = args.format
@@ -159,7 +159,10 @@ def _camera_factory(args, site, geometry, clock, light=None):
 
         if light is not None:
             return lambda: SimulatedRigCamera(light, clock, size=args.size, fmt=fmt or "exr")
-        return lambda: SimulatedCamera(site, geometry, clock, size=args.size, fmt=fmt or "exr")
+        cache: dict = {}
+        return lambda: SimulatedCamera(
+            site, geometry, clock, size=args.size, fmt=fmt or "exr", planned=planned, cache=cache
+        )
     if fmt == "exr":
         raise InputError(
             f"--format exr: only the sim camera writes EXR; --camera {args.camera} writes png or jpg"
@@ -230,21 +233,35 @@ def run_outdoor(args) -> int:
         clock = VirtualClock(start or datetime.now(timezone.utc))
     else:
         clock = SystemClock()
-    orthographic = args.camera == "sim" and args.fov is None
-    geometry = CameraGeometry(
-        args.azimuth,
-        args.elevation,
-        args.roll,
-        None if orthographic else (args.fov or 40.0),
-        orthographic,
-    )
-    factory = _camera_factory(args, site, geometry, clock)
+    if args.camera == "sim":
+        from solargonio.capture.simulated import default_azimuth_deg
+
+        azimuth = (
+            args.azimuth
+            if args.azimuth is not None
+            else default_azimuth_deg(site, start or clock.now())
+        )
+        elevation = args.elevation if args.elevation is not None else -20.0
+        geometry = CameraGeometry(
+            azimuth, elevation, args.roll, args.fov, orthographic=args.fov is None
+        )
+    else:
+        missing = [name for name in ("azimuth", "elevation", "fov") if getattr(args, name) is None]
+        if missing:
+            raise InputError(
+                f"capture outdoor: give the camera's {', '.join('--' + m for m in missing)}; "
+                "the pipeline needs them to know where the sun is in the image"
+            )
+        geometry = CameraGeometry(args.azimuth, args.elevation, args.roll, args.fov)
+    planned: list = []
+    factory = _camera_factory(args, site, geometry, clock, planned=planned)
     stop = threading.Event()
     _install_stop_handlers(stop)
     bar = None
 
     def on_plan(plan):
         nonlocal bar
+        planned[:] = plan.slots
         if not args.json:
             print(plan.summary())
         bar = progress.stage_bar("capture", total=len(plan.slots), unit="frame")
