@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+
 from solargonio.capture import (
     CameraBackend,
     CameraGeometry,
@@ -91,7 +92,7 @@ def _run(
     log=None,
 ):
     log = [] if log is None else log
-    start = start or datetime(2026, 6, 21, 0, 0, tzinfo=UTC)
+    start = start or clock.now()
     end = end or start + timedelta(days=1)
     plan, summary = capture_outdoor(
         folder,
@@ -161,7 +162,8 @@ def test_plan_across_dst_is_uniform_in_utc():
     plan = plan_outdoor(PITTSBURGH, timedelta(minutes=30), start, start + timedelta(days=3), -90.0)
     steps = {(b - a) for a, b in zip(plan.slots, plan.slots[1:])}
     assert steps == {timedelta(minutes=30)}
-    assert len(set(plan.slots)) == len(plan.slots) == 3 * 48 + 1
+    # noon EST to noon EDT three days later is 71 hours, not 72: 142 periods, 143 slots
+    assert len(set(plan.slots)) == len(plan.slots) == 71 * 2 + 1
 
 
 def test_frames_at_planned_times_and_folder_contract(tmp_path):
@@ -229,10 +231,10 @@ def test_camera_errors_retried_logged_and_missed_recorded(tmp_path):
 
     def flaky(n, when):
         # every 4th call fails once; the 10th slot fails on every attempt
-        if n % 4 == 1:
-            raise RuntimeError("USB transfer error")
         if when.hour == 18 and when.minute == 0:
             raise RuntimeError("camera busy")
+        if n % 4 == 1:
+            raise RuntimeError("USB transfer error")
         return None
 
     FakeCamera.instances = 0
@@ -298,13 +300,13 @@ def test_stop_then_resume_without_duplicates(tmp_path):
         if done >= 12:
             stop.set()
 
-    plan, first, _ = _run(tmp_path / "tl", clock, stop=stop, on_frame=after_frame)
+    plan, first, _ = _run(tmp_path / "tl", clock, start=start, stop=stop, on_frame=after_frame)
     assert first.stopped == "signal"
     n_first = len(_rows(tmp_path / "tl"))
     assert 0 < n_first < len(plan.slots)
     # the process restarts later in the day: slots passed while it was down are missed
     clock.advance(3600)
-    plan2, second, _ = _run(tmp_path / "tl", clock)
+    plan2, second, _ = _run(tmp_path / "tl", clock, start=start)
     rows = _rows(tmp_path / "tl")
     times = [datetime.fromisoformat(r["time"]) for r in rows]
     files = [r["file"] for r in rows]

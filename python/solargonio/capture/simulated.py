@@ -140,6 +140,7 @@ class SimulatedCamera(CameraBackend):
             camera_roll_deg=self.geometry.roll_deg,
             fov_deg=None if self.geometry.orthographic else self.geometry.fov_deg,
             seed=_seed(times[0]),
+            min_elevation_deg=-90.0,  # the capture plan already chose the instants
             **self.scene_options,
         )
 

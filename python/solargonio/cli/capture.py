@@ -57,11 +57,14 @@ def add_parser(subparsers) -> None:
     outdoor.add_argument(
         "--azimuth",
         type=float,
-        default=180.0,
-        help="camera optical axis, clockwise from north [deg] (default 180)",
+        default=None,
+        help="camera optical axis, clockwise from true north [deg] (required; sim: noon sun behind the camera)",
     )
     outdoor.add_argument(
-        "--elevation", type=float, default=0.0, help="camera optical axis above the horizon [deg]"
+        "--elevation",
+        type=float,
+        default=None,
+        help="camera optical axis above the horizon [deg] (required; sim: -20)",
     )
     outdoor.add_argument("--roll", type=float, default=0.0, help="camera roll [deg]")
     outdoor.add_argument(
@@ -125,7 +128,7 @@ def _camera_args(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--retries", type=int, default=3, help="attempts per frame after the first")
     parser.add_argument(
-        "--size", type=int, default=96, help="sim: image height in pixels (width is 4/3 of it)"
+        "--size", type=int, default=72, help="sim: image height in pixels (width is 4/3 of it)"
     )
     parser.add_argument("--out", required=True, help="the folder to write (resumed if it exists)")
     parser.add_argument(
