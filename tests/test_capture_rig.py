@@ -10,7 +10,6 @@ from datetime import datetime, timezone
 import numpy as np
 import pytest
 import tomllib
-
 from solargonio.capture import (
     FaultPolicy,
     SerialRig,

@@ -14,7 +14,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from solargonio.cli import main
 
 ENV = {**os.environ, "SOLARGONIO_NO_PROGRESS": "1"}
