@@ -392,3 +392,44 @@ def test_synthetic_timelapse_folder_contract(tmp_path):
     assert np.allclose(tl.frames * tl.exposure[:, None, None, None], scene.frames, rtol=1e-5,
                        atol=1e-7)  # fmt: skip
     assert [t.isoformat() for t in tl.times] == [t.isoformat() for t in scene.times]
+
+
+def test_exif_focal_length_gives_intrinsics_when_scene_has_none(tmp_path):
+    # Focal plane route: f = 4.25 mm at 1000 px/mm for a PixelXDimension of 96 px;
+    # our frames are 24 px wide (resized by 1/4): fx = 4.25 * 1000 * 24 / 96 = 1062.5 px.
+    # 35 mm route alone (26 mm equivalent, defined on the 43.27 mm diagonal):
+    # fx = 26 * hypot(24, 16) / hypot(36, 24) = 17.33 px.
+    orient = "[camera]\nazimuth_deg = 180.0\nelevation_deg = 10.0\n"
+    folder = _jpeg_folder(tmp_path, scene=orient)
+    for path in sorted(folder.glob("*.jpg")):
+        exif = piexif.load(str(path))
+        exif["Exif"][piexif.ExifIFD.FocalLength] = (425, 100)
+        exif["Exif"][piexif.ExifIFD.FocalPlaneXResolution] = (1000, 1)
+        exif["Exif"][piexif.ExifIFD.FocalPlaneResolutionUnit] = 4
+        exif["Exif"][piexif.ExifIFD.PixelXDimension] = 96
+        exif["Exif"][piexif.ExifIFD.FocalLengthIn35mmFilm] = 26
+        piexif.insert(piexif.dump(exif), str(path))
+    tl = load_timelapse(folder)
+    assert abs(tl.camera.fx - 4.25 * 1000 * 24 / 96) < 1e-9
+    assert any("EXIF FocalLength 4.25 mm" in n for n in tl.notes)
+    for path in folder.glob("*.jpg"):
+        exif = piexif.load(str(path))
+        del exif["Exif"][piexif.ExifIFD.FocalPlaneXResolution]
+        piexif.insert(piexif.dump(exif), str(path))
+    tl = load_timelapse(folder)
+    assert abs(tl.camera.fx - 26 * np.hypot(24, 16) / np.hypot(36, 24)) < 1e-9
+    # A zoom change between frames is warned about.
+    path = sorted(folder.glob("*.jpg"))[2]
+    exif = piexif.load(str(path))
+    exif["Exif"][piexif.ExifIFD.FocalLength] = (600, 100)
+    piexif.insert(piexif.dump(exif), str(path))
+    assert any(
+        "focal length (EXIF FocalLength) changes" in w for w in load_timelapse(folder).warnings
+    )
+    for path in folder.glob("*.jpg"):
+        exif = piexif.load(str(path))
+        for tag in (piexif.ExifIFD.FocalLength, piexif.ExifIFD.FocalLengthIn35mmFilm):
+            exif["Exif"].pop(tag, None)
+        piexif.insert(piexif.dump(exif), str(path))
+    with pytest.raises(InputError, match=r"needs fov_deg.*no EXIF focal length"):
+        load_timelapse(folder)

@@ -272,7 +272,8 @@ class Camera:
                 )  # fmt: skip
             else:
                 raise InputError(
-                    f"{source}: [camera] needs fov_deg, or fx (pixels), or orthographic = true"
+                    f"{source}: [camera] needs fov_deg, or fx (pixels), or orthographic = true "
+                    "(the frames carry no EXIF focal length)"
                 )
             if "look_at" in table:
                 if any(k in table for k in ("azimuth_deg", "elevation_deg")):

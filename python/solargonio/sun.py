@@ -18,11 +18,15 @@ implemented by pvlib (``pvlib.spa``). We call pvlib's SPA steps directly on
 numpy arrays instead of going through ``pvlib.solarposition.spa_python`` so that
 no pandas objects are built and so that the intermediate quantities we need
 (declination, hour angle, Earth-sun distance) come out of the same computation.
-Measured on this machine (Python 3.11, numpy 2.4, pvlib 0.16.1, no numba):
-``import pvlib`` costs about 1.7 s (it imports pandas and scipy), so pvlib is
-imported lazily on the first call; the numpy SPA then takes about 7 us per time
-(10 000 times in about 70 ms), far below the cost of reading one frame. See
-``bench/sun.py`` for the measurement against ``spa_python``.
+Measured with ``bench/sun.py`` on this (shared, 2-core) machine, Python 3.11,
+numpy 2.4, pvlib 0.16.1 without numba: ``import pvlib`` costs about 1.7 s (it
+imports pandas and scipy), so pvlib is imported lazily on the first call; the
+numpy SPA then costs 15-25 us per time, the same as ``spa_python`` (0.5-1x its
+time: the work is the same SPA series; we skip building a DataFrame), and agrees
+with it to 1e-6 deg. pvlib's low-precision ``ephemeris`` is 7-12x faster but
+0.02 deg off in azimuth and up to 0.4 deg in elevation near the horizon,
+20 times the 0.001 deg this module promises, so SPA it is. Ephemeris cost is
+negligible next to reading one frame.
 
 Conventions (DESIGN.md): azimuth in degrees clockwise from true north (east =
 90), elevation in degrees above the horizon, ENU world frame (x east, y north,
@@ -176,11 +180,35 @@ def to_utc(times, utc_offset=None) -> np.ndarray:
         non-existent / ambiguous local time.
     """
     tz = parse_utc_offset(utc_offset) if utc_offset is not None else None
+    fast = _to_utc_vectorised(times, tz)
+    if fast is not None:
+        return fast
     items = _as_time_list(times)
     out = np.empty(len(items), dtype="datetime64[us]")
     for i, item in enumerate(items):
         out[i] = _one_to_utc(item, tz)
     return out
+
+
+def _to_utc_vectorised(times, tz) -> np.ndarray | None:
+    """Whole-array conversion for tz-aware pandas indexes and for datetime64
+    arrays with a fixed offset; None when the per-item path is needed."""
+    if getattr(times, "tz", None) is not None and hasattr(times, "tz_convert"):
+        utc = times.tz_convert("UTC").tz_localize(None).to_numpy().astype("datetime64[us]")
+        if np.any(np.isnat(utc)):
+            raise InputError("times: NaT (missing time) given")
+        return np.atleast_1d(utc)
+    if (
+        isinstance(times, np.ndarray)
+        and np.issubdtype(times.dtype, np.datetime64)
+        and isinstance(tz, _dt.timezone)
+    ):
+        local = np.atleast_1d(times).ravel().astype("datetime64[us]")
+        if np.any(np.isnat(local)):
+            raise InputError("times: NaT (missing time) given")
+        offset_us = int(tz.utcoffset(None) / _dt.timedelta(microseconds=1))
+        return local - np.timedelta64(offset_us, "us")
+    return None
 
 
 def _as_time_list(times) -> list:

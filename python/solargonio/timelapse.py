@@ -22,6 +22,7 @@ tables are left to other tools)::
     temperature_c = 12.0    # optional, for refraction
     [camera]
     fov_deg = 40.0          # horizontal field of view; or fx, fy, cx, cy [pixels]; or orthographic = true
+                            # (none of these: the EXIF focal length of the first frame is used)
     azimuth_deg = 0.0       # optical axis, clockwise from true north
     elevation_deg = -4.1    # optical axis above the horizon
     roll_deg = 0.0
@@ -97,7 +98,17 @@ _TAG = {
     "ExposureMode": 0xA402,
     "WhiteBalance": 0xA403,
     "LightSource": 0x9208,
+    "FocalLength": 0x920A,
+    "FocalLengthIn35mmFilm": 0xA405,
+    "FocalPlaneXResolution": 0xA20E,
+    "FocalPlaneResolutionUnit": 0xA210,
+    "PixelXDimension": 0xA002,
 }
+# FocalPlaneResolutionUnit -> millimetres per unit (EXIF 2.32: 2 inch, 3 cm; 4 mm, 5 um
+# are common extensions).
+_FOCAL_PLANE_UNIT_MM = {2: 25.4, 3: 10.0, 4: 1.0, 5: 0.001}
+# Diagonal of the 36 x 24 mm frame that "35 mm equivalent" focal lengths refer to.
+_FULL_FRAME_DIAGONAL_MM = math.hypot(36.0, 24.0)
 _IFD0 = {"Make": 0x010F, "Model": 0x0110, "Orientation": 0x0112}
 _GPS = {
     "GPSLatitudeRef": 1,
@@ -160,6 +171,14 @@ class FrameMetadata:
     site_source: str | None = None
     camera_model: str | None = None
     """EXIF Make + Model, or EXR owner/comments when present."""
+    focal_length_mm: float | None = None
+    """EXIF FocalLength [mm]."""
+    focal_length_35mm: float | None = None
+    """EXIF FocalLengthIn35mmFilm [mm]."""
+    focal_plane_px_per_mm: float | None = None
+    """EXIF FocalPlaneXResolution in pixels per mm (of ``pixel_x_dimension`` wide images)."""
+    pixel_x_dimension: int | None = None
+    """EXIF PixelXDimension [pixels]."""
     problems: dict = field(default_factory=dict)
     """Time sources that were present but unusable (source -> message), when
     another source gave the time."""
@@ -697,6 +716,20 @@ def read_frame_metadata(path, *, csv_row=None, pattern=None, utc_offset=None) ->
         if program is not None:
             info["exposure_program"] = _EXPOSURE_PROGRAM.get(program, f"code {program}")
         info["orientation"] = _exif_int(ifd0.get(_IFD0["Orientation"]))
+        for key, name in (("FocalLength", "focal_length_mm"),
+                          ("FocalLengthIn35mmFilm", "focal_length_35mm")):  # fmt: skip
+            if _TAG[key] in exif:
+                value = _exif_number(exif[_TAG[key]], f"{path}: EXIF {key}")
+                if value > 0:  # 0 means unknown in EXIF
+                    info[name] = value
+        if _TAG["FocalPlaneXResolution"] in exif:
+            res = _exif_number(
+                exif[_TAG["FocalPlaneXResolution"]], f"{path}: EXIF FocalPlaneXResolution"
+            )
+            unit = _exif_int(exif.get(_TAG["FocalPlaneResolutionUnit"], 2))
+            if res > 0 and unit in _FOCAL_PLANE_UNIT_MM:
+                info["focal_plane_px_per_mm"] = res / _FOCAL_PLANE_UNIT_MM[unit]
+        info["pixel_x_dimension"] = _exif_int(exif.get(_TAG["PixelXDimension"]))
         make = " ".join(_exif_text(ifd0[t]) for t in (_IFD0["Make"], _IFD0["Model"]) if t in ifd0)
         if make:
             info["camera_model"] = make
@@ -729,6 +762,23 @@ def read_frame_metadata(path, *, csv_row=None, pattern=None, utc_offset=None) ->
         problems={s: e for s, e in errors.items() if s != chosen},
         **info,
     )
+
+
+def exif_focal_length_px(meta: FrameMetadata, width: int, height: int) -> tuple[float, str] | None:
+    """Focal length [pixels] of a ``width`` x ``height`` frame from its EXIF, or None.
+
+    From FocalLength [mm] times the focal-plane resolution (rescaled when the
+    image was resized from PixelXDimension), else from FocalLengthIn35mmFilm
+    (referred to the 43.27 mm diagonal of a 36 x 24 mm frame). Returns (fx, how).
+    """
+    if meta.focal_length_mm and meta.focal_plane_px_per_mm:
+        scale = width / meta.pixel_x_dimension if meta.pixel_x_dimension else 1.0
+        fx = meta.focal_length_mm * meta.focal_plane_px_per_mm * scale
+        return fx, f"EXIF FocalLength {meta.focal_length_mm:g} mm and FocalPlaneXResolution"
+    if meta.focal_length_35mm:
+        fx = meta.focal_length_35mm * math.hypot(width, height) / _FULL_FRAME_DIAGONAL_MM
+        return fx, f"EXIF FocalLengthIn35mmFilm {meta.focal_length_35mm:g} mm"
+    return None
 
 
 # ----------------------------------------------------------------------------- loader
@@ -840,6 +890,8 @@ def _change_warnings(metas, warnings) -> None:
     changes("exposure_mode", "exposure mode", "check the exposure normalisation")
     changes("exposure_program", "exposure program", "check the exposure normalisation")
     changes("orientation", "EXIF orientation", "pixels are used as stored, not rotated")
+    changes("focal_length_mm", "focal length (EXIF FocalLength)",
+            "the lens zoomed: one camera model cannot fit every frame")  # fmt: skip
     autos = [m for m in metas if m.white_balance == "auto"]
     if autos:
         warnings.append(
@@ -1013,7 +1065,18 @@ def load_timelapse(
 
     camera = None
     if "camera" in config:
-        camera = Camera.from_config(config["camera"], width, height, site=site,
+        table = dict(config["camera"])
+        if not any(k in table for k in ("fov_deg", "fx", "orthographic")):
+            # Intrinsics not given: the lens's EXIF focal length, when it is there.
+            found = exif_focal_length_px(kept[0], width, height)
+            if found is not None:
+                table["fx"] = found[0]
+                notes.append(
+                    f"camera focal length {found[0]:.1f} px (horizontal field of view "
+                    f"{math.degrees(2 * math.atan(width / (2 * found[0]))):.2f} deg) from "
+                    f"{found[1]} of {kept[0].path.name}; give fov_deg in scene.toml to override"
+                )
+        camera = Camera.from_config(table, width, height, site=site,
                                     source=str(scene_path))  # fmt: skip
     elif require_camera:
         raise InputError(
