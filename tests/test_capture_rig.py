@@ -197,7 +197,7 @@ def test_simulated_rig_resume(tmp_path):
     "light, message",
     [
         ({}, "angles_deg"),
-        ({"angles_deg": "[]"}, "non-empty"),
+        ({"angles_deg": "[]"}, "no light angles"),
         ({"angles_deg": "[0.0, 10.0, 5.0]"}, "monotonic"),
         ({"start_deg": 0.0, "step_deg": 5.0}, "count"),
         ({"angles_deg": "[0.0, 190.0]"}, "-180, 180"),

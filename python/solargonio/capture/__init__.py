@@ -201,43 +201,38 @@ def capture_outdoor(
 def load_rig_angles(path: str | Path) -> tuple[list[float], dict]:
     """Light angles [deg] to visit, and the rig.toml tables, from a rig description.
 
-    ``[light]`` gives ``angles_deg = [...]``, or ``start_deg``, ``step_deg`` and
-    ``count`` (capture needs the count; the indoor reader takes it from the frames).
+    The file is the indoor rig.toml (validated by `solargonio.rig.parse_rig`),
+    where ``[light]`` gives ``angles_deg = [...]``, or ``start_deg`` and
+    ``step_deg`` plus, for capture only, ``count`` (the indoor reader takes
+    the count from the frames; capture removes it from the rig.toml it writes).
     """
+    from solargonio.rig import parse_rig
+
     path = Path(path)
     try:
-        data = tomllib.loads(path.read_text())
+        text = path.read_text()
+        data = tomllib.loads(text)
     except FileNotFoundError as err:
         raise InputError(f"--rig {path}: file not found") from err
     except tomllib.TOMLDecodeError as err:
-        raise InputError(f"{path}: not valid TOML ({err})") from err
+        raise InputError(f"{path}: malformed TOML ({err}); fix the syntax") from err
     light = data.get("light")
-    if not isinstance(light, dict):
-        raise InputError(
-            f"{path}: missing [light] table with angles_deg (or start_deg, step_deg, count)"
-        )
-    if "angles_deg" in light:
-        angles = light["angles_deg"]
-        if (
-            not isinstance(angles, list)
-            or not angles
-            or not all(isinstance(a, int | float) for a in angles)
-        ):
-            raise InputError(f"{path}: [light] angles_deg must be a non-empty list of numbers")
-        angles = [float(a) for a in angles]
-    elif {"start_deg", "step_deg", "count"} <= light.keys():
-        count = light["count"]
-        if not isinstance(count, int) or count < 1:
+    count = None
+    if isinstance(light, dict) and "count" in light:
+        count = light.pop("count")
+        if not isinstance(count, int) or isinstance(count, bool) or count < 1:
             raise InputError(f"{path}: [light] count must be a positive integer")
-        angles = [float(light["start_deg"]) + k * float(light["step_deg"]) for k in range(count)]
-    else:
-        raise InputError(f"{path}: [light] needs angles_deg, or start_deg + step_deg + count")
-    steps = [b - a for a, b in zip(angles, angles[1:])]
-    if steps and not (all(s > 0 for s in steps) or all(s < 0 for s in steps)):
-        raise InputError(f"{path}: [light] angles must be strictly monotonic")
-    if any(abs(a) >= 180 for a in angles):
-        raise InputError(f"{path}: [light] angles must lie in (-180, 180) degrees")
-    return angles, data
+    if (
+        isinstance(light, dict)
+        and "angles_deg" not in light
+        and "start_deg" in light
+        and count is None
+    ):
+        raise InputError(
+            f"{path}: [light] start_deg + step_deg needs count = N (the number of frames to capture)"
+        )
+    rig = parse_rig(tomli_w.dumps(data), path=path, n_frames=count)
+    return [float(a) for a in rig.angles_deg], data
 
 
 def capture_rig(
@@ -265,11 +260,8 @@ def capture_rig(
     angles, data = load_rig_angles(rig_file)
     out_rig = {k: v for k, v in data.items() if k != "light"}
     out_rig["light"] = {
-        k: v
-        for k, v in data["light"].items()
-        if k not in ("angles_deg", "start_deg", "step_deg", "count")
+        k: v for k, v in data["light"].items() if k not in ("angles_deg", "start_deg", "step_deg")
     }
-    out_rig["light"]["angles_from"] = "frames.csv:light_deg"
     out_rig.setdefault("input", {"color": color})
     root = Path(out)
     folder = CaptureFolder(root, extra_columns=("light_deg",))
