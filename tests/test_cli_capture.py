@@ -238,3 +238,9 @@ def test_rig_capture_with_simulated_rig_is_an_indoor_folder(tmp_path):
 
     img, _ = read_exr(out / rows[6]["file"])
     assert img.shape == (24, 32, 3) and np.isfinite(img).all()
+    # the indoor ingestion reads the folder: angles from the light_deg column
+    from solargonio.rig import load_rig
+
+    loaded = load_rig(out)
+    np.testing.assert_allclose(loaded.angles_deg, np.arange(-60, 61, 10), atol=0.2)
+    np.testing.assert_allclose(loaded.illuminant, [1 / 3, 1 / 3, 1 / 3])
