@@ -67,6 +67,13 @@ def test_simulated_day_is_a_timelapse_the_ingestion_reads(tmp_path, capsys):
     assert tl.frames.shape[1:] == (24, 32, 3)
     assert np.isfinite(tl.frames).all() and tl.frames.max() > 0.05
 
+    # and `solargonio inspect` accepts it with no warning
+    capsys.readouterr()
+    assert main(["inspect", str(out), "--out", str(tmp_path / "inspect"), "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert len(report["frames"]) == len(rows)
+    assert not report.get("warnings")
+
 
 def test_sigterm_finishes_the_frame_and_leaves_a_consistent_folder(tmp_path):
     now = datetime.now(timezone.utc)
