@@ -19,7 +19,11 @@ from datetime import datetime
 from pathlib import Path
 
 import tomli_w
-import tomllib
+
+try:
+    import tomllib
+except ModuleNotFoundError:  # Python 3.10
+    import tomli as tomllib  # type: ignore[no-redef]
 
 from solargonio.capture.cameras import CameraBackend, CommandCamera, GPhoto2Camera, OpenCVCamera
 from solargonio.capture.clock import Clock, SystemClock, VirtualClock
