@@ -213,6 +213,14 @@ def test_png_unrecognised_icc_profile_asks_for_color(tmp_path):
     with pytest.raises(InputError, match=r"lab\.png: embedded ICC profile .* --color"):
         sio.read_image(path)
     assert sio.read_image(path, color="linear").color_encoding == "linear"
+    Image.fromarray(codes8()).save(tmp_path / "lab.jpg", icc_profile=lab_icc)
+    with pytest.raises(InputError, match=r"lab\.jpg: embedded ICC profile 'Lab identity"):
+        sio.read_image(tmp_path / "lab.jpg")
+    srgb_icc = ImageCms.ImageCmsProfile(ImageCms.createProfile("sRGB")).tobytes()
+    Image.fromarray(codes8()).save(tmp_path / "srgb.jpg", icc_profile=srgb_icc)
+    assert "JPEG ICC profile 'sRGB" in sio.read_image(tmp_path / "srgb.jpg").color_source
+    tifffile.imwrite(tmp_path / "srgb.tif", codes8(), photometric="rgb", iccprofile=srgb_icc)
+    assert "TIFF ICC profile 'sRGB" in sio.read_image(tmp_path / "srgb.tif").color_source
 
 
 # ----------------------------------------------------------------------------- saturation

@@ -21,8 +21,9 @@ Colour encodings (the ``color`` argument)
       linear); else the sRGB chunk -> sRGB; else a gAMA chunk -> ``value ** (1 / file_gamma)``
       (gAMA 1.0 is linear); else sRGB. An ICC profile that is not recognised and not backed by
       an sRGB or gAMA chunk is an `InputError` asking for an explicit ``color``.
-    * TIFF and JPEG: integer samples sRGB (a recognised ICC profile is honoured as for PNG);
-      floating-point TIFF samples linear.
+    * TIFF and JPEG: integer samples sRGB, or the curve of a recognised ICC profile as for PNG
+      (an unrecognised one is an `InputError` asking for ``color``); floating-point TIFF
+      samples linear.
 ``"linear"``
     Code values divided by the format's maximum code (255, 65535; floats as stored).
 ``"srgb"``
@@ -435,6 +436,14 @@ def _float_result(
     return Image(pixels, saturated, path, bits, _encoding_name(encoding), source, fmt)
 
 
+def _unrecognised_icc(path: Path, name: str) -> InputError:
+    # Decoding with a guessed curve would bend every chromaticity line: ask instead.
+    return InputError(
+        f"{path}: embedded ICC profile '{name}' is not one solargonio recognises; "
+        "give the encoding explicitly (color / --color: srgb, linear or a gamma)"
+    )
+
+
 def _read_png(path: Path, color: str | float, saturation: float | None) -> Image:
     data = path.read_bytes()
     try:
@@ -463,10 +472,7 @@ def _read_png(path: Path, color: str | float, saturation: float | None) -> Image
             encoding = "linear" if abs(file_gamma - 1.0) < 1e-4 else 1.0 / file_gamma
             source = f"PNG gAMA chunk ({file_gamma:g})"
         elif info.get("icc_profile"):
-            raise InputError(
-                f"{path}: embedded ICC profile '{icc_name}' is not one solargonio recognises; "
-                "give the encoding explicitly (color / --color: srgb, linear or a gamma)"
-            )
+            raise _unrecognised_icc(path, icc_name)
         else:
             encoding, source = "srgb", "PNG default (no colour chunks)"
     return _integer_result(path, "png", samples, encoding, source, saturation)
@@ -509,6 +515,8 @@ def _read_tiff(path: Path, color: str | float, saturation: float | None) -> Imag
         icc_curve, icc_name = _icc_transfer(icc_bytes)
         if icc_curve is not None:
             encoding, source = icc_curve, f"TIFF ICC profile '{icc_name}'"
+        elif icc_bytes:
+            raise _unrecognised_icc(path, icc_name)
         else:
             encoding, source = "srgb", "TIFF default"
     if is_float:
@@ -541,6 +549,8 @@ def _read_jpeg(path: Path, color: str | float, saturation: float | None) -> Imag
         icc_curve, icc_name = _icc_transfer(icc_bytes)
         if icc_curve is not None:
             encoding, source = icc_curve, f"JPEG ICC profile '{icc_name}'"
+        elif icc_bytes:
+            raise _unrecognised_icc(path, icc_name)
         else:
             encoding, source = "srgb", "JPEG default"
     return _integer_result(path, "jpeg", samples, encoding, source, saturation)
