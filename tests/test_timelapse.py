@@ -433,3 +433,27 @@ def test_exif_focal_length_gives_intrinsics_when_scene_has_none(tmp_path):
         piexif.insert(piexif.dump(exif), str(path))
     with pytest.raises(InputError, match=r"needs fov_deg.*no EXIF focal length"):
         load_timelapse(folder)
+
+
+def test_exif_time_wins_over_filename_pattern(tmp_path):
+    # File names carry a time 2 minutes off the EXIF time: EXIF (earlier in the
+    # order) is used and the disagreement reported; malformed EXIF times with a
+    # usable pattern fall back to the pattern, with a warning.
+    folder = _jpeg_folder(tmp_path)
+    for i, path in enumerate(sorted(folder.glob("IMG_*.jpg"))):
+        local = dt.datetime(2026, 12, 21, 10, 2, 0) + dt.timedelta(minutes=75 * i)
+        path.rename(folder / f"{path.stem}_{local:%Y%m%d-%H%M%S}-0300.jpg")
+    tl = load_timelapse(folder, filename_pattern="_%Y%m%d-%H%M%S%z")
+    assert all(m.time_source == "EXIF DateTimeOriginal" for m in tl.metadata)
+    assert tl.times[0].minute == 0
+    assert any("filename pattern disagrees with EXIF DateTimeOriginal by up to 120 s" in w
+               for w in tl.warnings)  # fmt: skip
+    first = sorted(folder.glob("IMG_*.jpg"))[0]
+    exif = piexif.load(str(first))
+    exif["Exif"][piexif.ExifIFD.DateTimeOriginal] = b"garbage"
+    piexif.insert(piexif.dump(exif), str(first))
+    tl = load_timelapse(folder, filename_pattern="_%Y%m%d-%H%M%S%z")
+    assert tl.metadata[0].time_source == "filename pattern" and tl.times[0].minute == 2
+    assert any("EXIF DateTimeOriginal unusable in 1 frame(s)" in w for w in tl.warnings)
+    with pytest.raises(InputError, match=r"DateTimeOriginal 'garbage' is malformed"):
+        load_timelapse(folder)

@@ -640,7 +640,8 @@ def read_frame_metadata(path, *, csv_row=None, pattern=None, utc_offset=None) ->
                 seconds = _exr_float(header, "utcOffset", path)
                 if abs(seconds) >= 86400:
                     raise InputError(f"{path}: EXR attribute utcOffset = {seconds} s out of range")
-                return local.replace(tzinfo=_dt.timezone(_dt.timedelta(seconds=-seconds)))
+                # (a 32-bit float attribute: whole seconds are exact up to 2^24 s)
+                return local.replace(tzinfo=_dt.timezone(_dt.timedelta(seconds=-round(seconds))))
             return _aware(local, tz, f"{path}: EXR capDate (no utcOffset attribute)")
 
         attempt("EXR capDate", exr_time)
