@@ -602,6 +602,10 @@ def test_rig_folder_round_trip(tmp_path):
     np.testing.assert_allclose(rig.illuminant, s.illuminant[0], rtol=1e-6)
     assert rig.orthographic and len(rig.frame_files) == 3 and rig.color == "linear"
     assert (rig.diffuser.radius, rig.diffuser.distance) == (10.0, 5.0)
+    assert rig.plane == "xz"
+    yz = synth.moving_light_scene("sphere", (16, 16), angles_deg=[30.0], light_plane="yz")
+    np.testing.assert_allclose(yz.light_dirs[0], [0, 0.5, -math.sqrt(3) / 2], atol=1e-6)
+    assert load_rig(synth.write_rig_folder(yz, tmp_path / "yz")).plane == "yz"
     with pytest.raises(InputError, match="sun_path_scene"):
         synth.write_timelapse_folder(s, tmp_path / "x")
     assert not (tmp_path / "x").exists()

@@ -1298,6 +1298,7 @@ def moving_light_scene(
     size: tuple[int, int] = (64, 64),
     angles_deg: Sequence[float] | np.ndarray | None = None,
     *,
+    light_plane: str = "xz",
     material: str | Material | dict = "shiny",
     multicolor: bool = False,
     texture: bool = False,
@@ -1332,6 +1333,8 @@ def moving_light_scene(
         Light angle a per frame [degrees]; the light direction is
         (sin a, 0, -cos a) in the camera frame (a = 0: light at the camera).
         Default -70..70 in 5 degree steps (29 frames).
+    light_plane : {"xz", "yz"}
+        Camera plane the light moves in; "yz" gives (0, sin a, -cos a).
     material : str or Material
         A key of `MATERIALS` ("shiny", "matte", "metal", ...) or a Material.
     multicolor : bool
@@ -1414,7 +1417,12 @@ def moving_light_scene(
     focal_dist = (w / 2) / math.tan(math.radians(fov_deg) / 2) if fov_deg else 4.0 * max(h, w)
     cam = _Camera(h, w, np.eye(3), np.zeros(3), fov_deg, focal_dist)
     a = np.radians(angles)
-    light_dirs = np.stack([np.sin(a), np.zeros_like(a), -np.cos(a)], -1)
+    if light_plane == "xz":
+        light_dirs = np.stack([np.sin(a), np.zeros_like(a), -np.cos(a)], -1)
+    elif light_plane == "yz":
+        light_dirs = np.stack([np.zeros_like(a), np.sin(a), -np.cos(a)], -1)
+    else:
+        raise InputError(f"light_plane={light_plane!r}: use 'xz' or 'yz'")
     band_irr = 3 * irr[:, None] * illum
     geo = _render(
         prims,
@@ -1462,6 +1470,7 @@ def moving_light_scene(
             texture=texture,
             noise=noise,
             reflectance=reflectance,
+            light_plane=light_plane,
         ),
     )
 
@@ -2056,6 +2065,7 @@ def write_rig_folder(scene: SyntheticScene, folder, fmt: str = "exr") -> Path:
             "light": {
                 "angles_deg": [float(a) for a in scene.light_angles_deg],
                 "illuminant": [float(c) for c in scene.illuminant[0]],
+                "plane": scene.params.get("light_plane", "xz"),
             },
             "camera": cam,
             "input": {"color": _frame_color(scene, fmt)},
