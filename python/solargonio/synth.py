@@ -1117,10 +1117,15 @@ def _render(
             f_m = ksc + ((1 - c_r) ** 5)[:, None] * (1 - ksc)
             colour = np.where(metal[:, None], f_m, f_d)
         env_gain = lobe_integral[:, None] * colour
+    if diffuser is not None:
+        # ring spacing at most 2/3 of the narrowest lobe: ripples about 0.5 % of the peak
+        eps = math.acos(diffuser[0] / (diffuser[0] + diffuser[1]))
+        sig_min = float(np.nanmin(sig)) if sig.size else 0.3
+        diffuser_rings = int(np.clip(math.ceil(1.5 * eps / max(sig_min, 1e-3)), 8, 24))
     for f in progress(range(n_f), desc=progress_desc, unit="frame"):
         s_world, band_irr = frames_light[f]
         if diffuser is not None:
-            dirs, wts = _extended_source(s_world, *diffuser)
+            dirs, wts = _extended_source(s_world, *diffuser, n_rings=diffuser_rings)
         else:
             dirs, wts = s_world[None, :], np.ones(1)
         if multi:
