@@ -333,6 +333,56 @@ STAGES: list[Stage] = [
 ]
 
 
+# --- indoor (issue 6) ---
+def _stage_indoor(ctx: DemoContext, out: Path) -> dict:
+    """The thesis's indoor rig (Sec 3.5) on its own synthetic scene: a light swept in the
+    camera's x-z plane over a multicoloured, textured shiny cylinder; rig folder under
+    ``DIR/indoor_input``, `solargonio.indoor.run_indoor` results under ``DIR/indoor``."""
+    from solargonio import synth
+    from solargonio.indoor import run_indoor
+
+    size = max(32, ctx.scene.frames.shape[1] // 2)
+    scene = synth.moving_light_scene(
+        "cylinder",
+        size=(size, (4 * size) // 3),
+        angles_deg=np.arange(-80.0, 80.1, 4.0),
+        material="plastic_blue",
+        multicolor=True,
+        texture=True,
+        seed=1,
+    )
+    folder = synth.write_rig_folder(scene, ctx.out / "indoor_input", fmt="exr")
+    result = run_indoor(folder)
+    result.save(out)
+    n = scene.normals
+    truth = np.degrees(np.arctan2(n[..., 0], -n[..., 2]))
+    err = np.abs(result.fit.angle_deg - truth)[scene.mask]
+    err_joint = np.abs(result.joint.angle_deg - truth)[scene.mask]
+    die = (result.fit.material == 1) & scene.mask
+    sa = result.fit.sigma_alpha[die]
+    return {
+        "summary": result.fit.summary(),
+        "ground_truth": {
+            "normal_angle_error_median_deg": float(np.nanmedian(err)),
+            "normal_angle_error_p95_deg": float(np.nanpercentile(err, 95)),
+            "joint_normal_angle_error_median_deg": float(np.nanmedian(err_joint)),
+            "normal_coverage_of_object": float(np.isfinite(err).mean()),
+            "sigma_alpha_median": float(np.nanmedian(sa)) if np.isfinite(sa).any() else None,
+            "sigma_alpha_true": float(np.nanmedian(scene.sigma_alpha[scene.mask])),
+        },
+    }
+
+
+STAGES.append(
+    Stage(
+        "indoor",
+        "indoor rig (thesis Sec 3.5): per-pixel EQ39/EQ40 fits on a moving-light sequence",
+        _stage_indoor,
+        requires=("solargonio.separation", "solargonio.indoor"),
+    )
+)
+
+
 # ----------------------------------------------------------------------------- driver
 
 

@@ -576,12 +576,19 @@ pub fn fit_diffuse(
         })
         .collect();
     let mut fit: Option<LmFit<2>> = None;
+    let mut previous_window: Vec<usize> = Vec::new();
     for _pass in 0..2 {
-        let (ts, ys): (Vec<f64>, Vec<f64>) = usable
+        let window: Vec<usize> = usable
             .iter()
-            .filter(|&&f| !rejected[f] && (theta[f] - a2).abs() < half_window)
-            .map(|&f| (theta[f], g[f]))
-            .unzip();
+            .copied()
+            .filter(|&f| !rejected[f] && (theta[f] - a2).abs() < half_window)
+            .collect();
+        if fit.is_some() && window == previous_window {
+            break; // the attached-shadow window did not move: done
+        }
+        let ts: Vec<f64> = window.iter().map(|&f| theta[f]).collect();
+        let ys: Vec<f64> = window.iter().map(|&f| g[f]).collect();
+        previous_window = window;
         let r = levenberg_marquardt(
             &ts,
             &ys,
@@ -1100,7 +1107,9 @@ pub fn fit_pixel_joint(
         best = levenberg_marquardt(&ts, &ys, b.params, lower, upper, opts.max_iter, joint_model);
     }
     let Some(r) = best else {
-        return PixelFit::unknown(flags | FLAG_FIT_FAILED);
+        // No lobe to identify (B1 at 0 leaves B3 undetermined, a singular
+        // normal matrix): the intensity is the diffuse curve alone.
+        return joint_diffuse_only(theta, intensity, valid, tmin, tmax, flags, opts);
     };
     let cov = r.covariance(opts.noise_floor);
     let p = r.params;
@@ -1182,6 +1191,46 @@ pub fn fit_pixel_joint(
             out.angle_std = f64::NAN;
             MATERIAL_UNKNOWN
         }
+    };
+    out.flags = flags;
+    out
+}
+
+/// The joint fit's fallback when no specular lobe is identifiable: EQ39 on the
+/// unseparated intensity.
+fn joint_diffuse_only(
+    theta: &[f64],
+    intensity: &[f64],
+    valid: &[bool],
+    tmin: f64,
+    tmax: f64,
+    mut flags: u16,
+    opts: &FitOptions,
+) -> PixelFit {
+    flags |= FLAG_SPECULAR_ABSENT;
+    let Some(d) = fit_diffuse(theta, intensity, valid, opts) else {
+        return PixelFit::unknown(flags | FLAG_FIT_FAILED);
+    };
+    if !(d.a1 > opts.detect_sigma * d.a1_std.max(opts.noise_floor) && d.a2_std.is_finite()) {
+        return PixelFit::unknown(flags | FLAG_DARK | FLAG_DIFFUSE_ABSENT);
+    }
+    let mut out = PixelFit::unknown(0);
+    out.angle = d.a2;
+    out.angle_std = d.a2_std;
+    out.a1 = d.a1;
+    out.a1_std = d.a1_std;
+    out.a2 = d.a2;
+    out.a2_std = d.a2_std;
+    out.n_diffuse = d.n as u32;
+    if !d.converged {
+        flags |= FLAG_FIT_FAILED;
+    }
+    let expected = 2.0 * d.a2;
+    out.material = if expected > tmin && expected < tmax {
+        MATERIAL_MATTE
+    } else {
+        flags |= FLAG_SPECULAR_OUT_OF_RANGE;
+        MATERIAL_UNKNOWN
     };
     out.flags = flags;
     out
