@@ -227,3 +227,34 @@ def test_sun_projection_matches_rendered_sun_and_mirror_glint():
     # (perspective stretches the glow slightly; 12-bit noise adds ~0.02 px).
     assert np.linalg.norm(_centroid(img, sky) - uv_sun) < 0.15
     assert np.linalg.norm(_centroid(img, ~sky) - uv_glint) < 0.15
+
+
+def test_lens_distortion_hand_checked_and_round_trip():
+    # OpenCV model by hand at x = 0.3, y = -0.2 (r^2 = 0.13), k1 = -0.2, p1 = 0.01:
+    # radial = 1 - 0.2 * 0.13 = 0.974; x'' = 0.3 * 0.974 + 2 * 0.01 * 0.3 * -0.2 = 0.2910,
+    # y'' = -0.2 * 0.974 + 0.01 * (0.13 + 2 * 0.04) = -0.1927.
+    cam = Camera.pinhole(128, 96, fx=100.0, fy=100.0, cx=64.0, cy=48.0,
+                         distortion=(-0.2, 0.0, 0.01, 0.0))  # fmt: skip
+    uv = cam.project_points([[0.3, -0.2, 1.0]])[0]
+    assert np.allclose(uv, [64.0 + 100 * 0.2910, 48.0 - 100 * 0.1927], atol=1e-9)
+    # Typical wide-angle coefficients: project and back-project agree over the frame.
+    cam = Camera.pinhole(128, 96, fx=90.0, distortion=(-0.28, 0.09, 0.001, -0.0005, -0.01))
+    cam = cam.oriented(10.0, 5.0, 2.0)
+    vv, uu = np.mgrid[0:96:7, 0:128:7].astype(float)
+    rays = cam.pixel_rays(uu, vv)
+    assert np.all(np.isfinite(rays))
+    back = cam.project_points(rays)
+    assert np.max(np.abs(back - np.stack([uu, vv], -1))) < 1e-6
+    assert np.allclose(cam.project_direction(cam.camera_to_enu(rays)), np.stack([uu, vv], -1),
+                       atol=1e-6)  # fmt: skip
+    # Distortion bends edge rays: the corner ray differs from the undistorted one.
+    plain = Camera.pinhole(128, 96, fx=90.0)
+    assert np.degrees(np.arccos(cam.pixel_rays(0, 0) @ plain.pixel_rays(0, 0))) > 1.0
+    cam = Camera.from_config({"fx": 90.0, "distortion": [-0.28, 0.09, 0.001, -0.0005],
+                              "azimuth_deg": 0.0, "elevation_deg": 0.0}, 128, 96)  # fmt: skip
+    assert cam.distortion == (-0.28, 0.09, 0.001, -0.0005)
+    with pytest.raises(InputError, match="distortion"):
+        Camera.pinhole(128, 96, fx=90.0, distortion=(0.1, 0.2))
+    with pytest.raises(InputError, match="distortion must be"):
+        Camera.from_config({"fx": 90.0, "distortion": "barrel", "azimuth_deg": 0.0,
+                            "elevation_deg": 0.0}, 128, 96)  # fmt: skip

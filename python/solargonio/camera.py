@@ -6,7 +6,9 @@ the world and camera frames:
 * world frame ENU: x east, y north, z up;
 * camera frame OpenCV: x right, y down, z forward (along the optical axis);
 * pixel coordinates (u, v) = (column, row), the centre of the top-left pixel at
-  (0, 0); the default principal point is the image centre ((W-1)/2, (H-1)/2).
+  (0, 0); the default principal point is the image centre ((W-1)/2, (H-1)/2);
+* optional lens distortion: OpenCV's radial-tangential model (k1, k2, p1, p2,
+  k3), so calibrations from ``cv2.calibrateCamera`` apply unchanged.
 
 Orientation is given as azimuth (of the optical axis, degrees clockwise from
 true north), elevation (degrees above the horizon) and roll (degrees, positive
@@ -126,6 +128,9 @@ class Camera:
     """Orthographic: scene units (metres) per pixel."""
     camera_from_enu: np.ndarray = field(default_factory=lambda: np.eye(3))
     """(3, 3) rotation, ``v_cam = camera_from_enu @ v_enu``."""
+    distortion: tuple = ()
+    """Pinhole lens distortion, OpenCV's (k1, k2, p1, p2[, k3]) (radial k, tangential p);
+    empty = none. Applied to normalised coordinates x = X/Z, y = Y/Z."""
 
     def __post_init__(self):
         if int(self.width) < 1 or int(self.height) < 1:
@@ -148,6 +153,18 @@ class Camera:
         r = _check_rotation(self.camera_from_enu)
         r.setflags(write=False)
         object.__setattr__(self, "camera_from_enu", r)
+        dist = tuple(float(k) for k in (self.distortion or ()))
+        if dist and len(dist) not in (4, 5):
+            raise InputError(
+                f"camera distortion {self.distortion!r}: give (k1, k2, p1, p2) or (k1, k2, p1, p2, k3)"
+            )
+        if dist and not all(np.isfinite(dist)):
+            raise InputError(f"camera distortion {self.distortion!r} must be finite")
+        if dist and self.model != "pinhole":
+            raise InputError("camera distortion applies to pinhole cameras only")
+        if dist and not any(dist):
+            dist = ()
+        object.__setattr__(self, "distortion", dist)
 
     # ---------------------------------------------------------------- constructors
 
@@ -163,6 +180,7 @@ class Camera:
         cx: float | None = None,
         cy: float | None = None,
         camera_from_enu=None,
+        distortion=(),
     ) -> Camera:
         """Pinhole camera from a horizontal field of view or from fx, fy [, cx, cy].
 
@@ -179,6 +197,10 @@ class Camera:
             Principal point [pixels]; default the image centre.
         camera_from_enu : (3, 3), optional
             Orientation; default identity.
+        distortion : sequence of 4 or 5 floats, optional
+            OpenCV lens distortion (k1, k2, p1, p2[, k3]), e.g. from
+            ``cv2.calibrateCamera``; default none. ``fov_deg`` then describes
+            the undistorted focal length.
         """
         if fov_deg is not None and fx is not None:
             raise InputError("camera: give either fov_deg or fx/fy, not both")
@@ -195,6 +217,7 @@ class Camera:
             float("nan") if cx is None else float(cx),
             float("nan") if cy is None else float(cy),
             camera_from_enu=np.eye(3) if camera_from_enu is None else camera_from_enu,
+            distortion=tuple(distortion or ()),
         )  # fmt: skip
 
     @classmethod
@@ -226,7 +249,7 @@ class Camera:
     def _with_rotation(self, r) -> Camera:
         return Camera(
             self.width, self.height, self.model, self.fx, self.fy, self.cx, self.cy,
-            self.pixel_size, np.asarray(r, dtype=np.float64),
+            self.pixel_size, np.asarray(r, dtype=np.float64), self.distortion,
         )  # fmt: skip
 
     @classmethod
@@ -234,13 +257,14 @@ class Camera:
                     source: str = "scene.toml") -> Camera:  # fmt: skip
         """Camera from a ``[camera]`` table (the timelapse folder contract).
 
-        Keys: ``fov_deg``, or ``fx`` [``fy``, ``cx``, ``cy``] in pixels, or
+        Keys: ``fov_deg``, or ``fx`` [``fy``, ``cx``, ``cy``] in pixels (optional
+        ``distortion = [k1, k2, p1, p2, k3]``, OpenCV's coefficients), or
         ``orthographic = true`` [``pixel_size``]; then ``azimuth_deg``,
         ``elevation_deg``, ``roll_deg`` or ``look_at = {latitude, longitude,
         altitude}`` (needs ``site``, the camera's position).
         """
         table = dict(table or {})
-        known = {"fov_deg", "fx", "fy", "cx", "cy", "orthographic", "pixel_size",
+        known = {"fov_deg", "fx", "fy", "cx", "cy", "orthographic", "pixel_size", "distortion",
                  "azimuth_deg", "elevation_deg", "roll_deg", "look_at"}  # fmt: skip
         unknown = sorted(set(table) - known)
         if unknown:
@@ -266,9 +290,17 @@ class Camera:
             elif "fov_deg" in table or "fx" in table:
                 if "fov_deg" in table and "fx" in table:
                     raise InputError(f"{source}: [camera] give fov_deg or fx, not both")
+                dist = table.get("distortion", ())
+                if not isinstance(dist, (list, tuple)) or not all(
+                    isinstance(k, (int, float)) and not isinstance(k, bool) for k in dist
+                ):
+                    raise InputError(
+                        f"{source}: [camera] distortion must be [k1, k2, p1, p2] or "
+                        "[k1, k2, p1, p2, k3] (numbers, OpenCV order)"
+                    )
                 cam = cls.pinhole(
                     width, height, fov_deg=number("fov_deg"), fx=number("fx"),
-                    fy=number("fy"), cx=number("cx"), cy=number("cy"),
+                    fy=number("fy"), cx=number("cx"), cy=number("cy"), distortion=tuple(dist),
                 )  # fmt: skip
             else:
                 raise InputError(
@@ -318,7 +350,7 @@ class Camera:
 
     @property
     def horizontal_fov_deg(self) -> float:
-        """Horizontal field of view [deg] (pinhole; NaN for orthographic)."""
+        """Horizontal field of view [deg] of the undistorted pinhole (NaN for orthographic)."""
         if self.model != "pinhole":
             return float("nan")
         return float(np.degrees(2.0 * np.arctan(self.width / (2.0 * self.fx))))
@@ -338,6 +370,9 @@ class Camera:
 
         Rays point from the camera into the scene (the thesis's viewing
         direction v, surface toward camera, is the negative). Orthographic: +z.
+        With lens distortion the distortion model is inverted by fixed-point
+        iteration; pixels where it does not converge (outside the region where
+        the model is invertible) get NaN rays.
         """
         u = np.asarray(u, dtype=np.float64)
         v = np.asarray(v, dtype=np.float64)
@@ -346,8 +381,39 @@ class Camera:
             rays = np.zeros(u.shape + (3,))
             rays[..., 2] = 1.0
             return rays
-        rays = np.stack([(u - self.cx) / self.fx, (v - self.cy) / self.fy, np.ones_like(u)], -1)
+        xd = (u - self.cx) / self.fx
+        yd = (v - self.cy) / self.fy
+        x, y = self._undistort(xd, yd) if self.distortion else (xd, yd)
+        rays = np.stack([x, y, np.ones_like(x)], -1)
         return rays / np.linalg.norm(rays, axis=-1, keepdims=True)
+
+    def _distort(self, x, y):
+        k1, k2, p1, p2, k3 = (tuple(self.distortion) + (0.0,))[:5]
+        r2 = x * x + y * y
+        radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+        xd = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
+        yd = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
+        return xd, yd
+
+    def _undistort(self, xd, yd):
+        """Invert `_distort` (as OpenCV's undistortPoints: fixed-point iteration),
+        then check the forward model reproduces the input to 1e-3 px."""
+        k1, k2, p1, p2, k3 = (tuple(self.distortion) + (0.0,))[:5]
+        x, y = xd.copy(), yd.copy()
+        with np.errstate(all="ignore"):
+            for _ in range(100):
+                r2 = x * x + y * y
+                radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+                dx = 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
+                dy = p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
+                x = (xd - dx) / radial
+                y = (yd - dy) / radial
+            fx_, fy_ = self._distort(x, y)
+            err = np.hypot((fx_ - xd) * self.fx, (fy_ - yd) * self.fy)
+        bad = ~(err < 1e-3)
+        x = np.where(bad, np.nan, x)
+        y = np.where(bad, np.nan, y)
+        return x, y
 
     def view_rays(self, frame: str = "camera") -> np.ndarray:
         """Per-pixel unit view rays, shape (H, W, 3) float32, C-contiguous.
@@ -380,9 +446,11 @@ class Camera:
             )
         z = p[..., 2]
         with np.errstate(divide="ignore", invalid="ignore"):
-            u = np.where(z > 0, self.fx * p[..., 0] / z + self.cx, np.nan)
-            v = np.where(z > 0, self.fy * p[..., 1] / z + self.cy, np.nan)
-        return np.stack([u, v], -1)
+            x = np.where(z > 0, p[..., 0] / z, np.nan)
+            y = np.where(z > 0, p[..., 1] / z, np.nan)
+            if self.distortion:
+                x, y = self._distort(x, y)
+        return np.stack([self.fx * x + self.cx, self.fy * y + self.cy], -1)
 
     def project_direction(self, v_enu) -> np.ndarray:
         """Pixel (u, v) [px] where a direction (a point at infinity, e.g. the sun) images.
@@ -417,7 +485,8 @@ class Camera:
         out = {"model": self.model, "width": self.width, "height": self.height,
                "cx": self.cx, "cy": self.cy}  # fmt: skip
         if self.model == "pinhole":
-            out.update(fx=self.fx, fy=self.fy, horizontal_fov_deg=self.horizontal_fov_deg)
+            out.update(fx=self.fx, fy=self.fy, horizontal_fov_deg=self.horizontal_fov_deg,
+                       distortion=list(self.distortion))  # fmt: skip
         else:
             out.update(pixel_size=self.pixel_size)
         out.update(azimuth_deg=az, elevation_deg=el, roll_deg=roll,
@@ -435,6 +504,7 @@ class Camera:
                 equal_nan=True,
             )  # fmt: skip
             and np.allclose(self.camera_from_enu, other.camera_from_enu)
+            and self.distortion == other.distortion
         )
 
     __hash__ = None  # type: ignore[assignment]

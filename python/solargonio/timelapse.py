@@ -23,6 +23,7 @@ tables are left to other tools)::
     [camera]
     fov_deg = 40.0          # horizontal field of view; or fx, fy, cx, cy [pixels]; or orthographic = true
                             # (none of these: the EXIF focal length of the first frame is used)
+    distortion = [-0.28, 0.09, 0.0, 0.0, 0.0]   # optional, OpenCV k1, k2, p1, p2[, k3]
     azimuth_deg = 0.0       # optical axis, clockwise from true north
     elevation_deg = -4.1    # optical axis above the horizon
     roll_deg = 0.0
