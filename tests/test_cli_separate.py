@@ -114,7 +114,9 @@ def test_separate_known_illuminant_matches_ground_truth(rig, tmp_path, capsys):
 def test_separate_estimated_illuminant_and_human_summary(rig, tmp_path, capsys):
     scene, folder = rig
     out = tmp_path / "est"
-    code, stdout, stderr = _run(["separate", str(folder), "--out", str(out)], capsys)
+    code, stdout, stderr = _run(
+        ["separate", str(folder), "--out", str(out), "--estimate-illuminant"], capsys
+    )
     assert code == 0, stderr
     assert f"separated {scene.n_frames} frames of {W}x{H}" in stdout
     assert "illuminant (unit sum)" in stdout and "estimated" in stdout
@@ -327,7 +329,34 @@ def test_unestimable_illuminant_says_to_give_it(tmp_path, capsys):
     folder = tmp_path / "matte"
     synth.write_rig_folder(scene, folder, fmt="png")
     out = tmp_path / "out"
-    _assert_bad(["separate", str(folder), "--out", str(out)], capsys, out, "--illuminant")
+    _assert_bad(
+        ["separate", str(folder), "--out", str(out), "--estimate-illuminant"],
+        capsys,
+        out,
+        "--illuminant",
+    )
+
+
+@needs_separation
+def test_rig_toml_illuminant_is_used_by_default(tmp_path, capsys):
+    scene = synth.moving_light_scene(
+        "sphere", size=(32, 32), multicolor=True, illuminant=(1.0, 0.9, 0.7), seed=2
+    )
+    folder = tmp_path / "warm"
+    synth.write_rig_folder(scene, folder, fmt="exr")
+    out = tmp_path / "out"
+    code, stdout, stderr = _run(["separate", str(folder), "--out", str(out), "--json"], capsys)
+    assert code == 0, stderr
+    ill = json.loads(stdout)["illuminant"]
+    assert ill["source"] == "rig.toml [light] illuminant"
+    np.testing.assert_allclose(ill["rgb"], np.array([1.0, 0.9, 0.7]) / 2.6, atol=1e-6)
+
+
+def test_bad_rig_toml_illuminant(tmp_path, capsys):
+    folder = _good_folder(tmp_path)
+    (folder / "rig.toml").write_text("[light]\nilluminant = [1.0, 0.0, 1.0]\n")
+    out = tmp_path / "out"
+    _assert_bad(["separate", str(folder), "--out", str(out)], capsys, out, "rig.toml", "> 0")
 
 
 def test_bad_output_path(tmp_path, capsys):

@@ -37,6 +37,7 @@ except ModuleNotFoundError:  # Python 3.10: the same parser, packaged
 __all__ = [
     "SeparationRun",
     "folder_color",
+    "folder_illuminant",
     "jsonable",
     "parse_illuminant",
     "read_mask",
@@ -120,6 +121,23 @@ def folder_color(folder: str | os.PathLike) -> str | None:
                 raise InputError(f"{path}: [input] color must be a string or a number")
             return str(color)
     return None
+
+
+def folder_illuminant(folder: str | os.PathLike) -> np.ndarray | None:
+    """The light colour ``[light] illuminant`` of a folder's rig.toml (issue 6), or None."""
+    path = Path(folder) / "rig.toml"
+    if not path.is_file():
+        return None
+    try:
+        data = tomllib.loads(path.read_text())
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as err:
+        raise InputError(f"{path}: not valid TOML ({err})") from None
+    raw = data.get("light", {}).get("illuminant")
+    if raw is None:
+        return None
+    if not isinstance(raw, list) or not all(isinstance(v, (int, float)) for v in raw):
+        raise InputError(f"{path}: [light] illuminant must be three numbers [R, G, B]")
+    return parse_illuminant([float(v) for v in raw], name=f"{path}: [light] illuminant")
 
 
 def read_mask(path: str | os.PathLike, shape: tuple[int, int]) -> np.ndarray:
@@ -231,6 +249,7 @@ def separate_folder(
     color: str | float | None = None,
     saturation: float | None = None,
     previews: bool = True,
+    estimate: bool = False,
 ) -> SeparationRun:
     """Read a folder of frames, separate diffuse from specular reflection, write the results.
 
@@ -241,8 +260,9 @@ def separate_folder(
     out : path
         Result directory; written all at once when everything succeeded.
     illuminant : "R,G,B", (3,) or (F, 3) array, optional
-        The light's colour (K_S direction). None estimates it from the frames (Sec 3.3.2);
-        when the scene does not allow that, a `DegenerateSceneError` says to give it.
+        The light's colour (K_S direction). None: the folder's rig.toml ``[light]
+        illuminant`` if it has one, else estimated from the frames (Sec 3.3.2); when the
+        scene does not allow that, a `DegenerateSceneError` says to give it.
     mask : path or (H, W) bool array, optional
         Object pixels; others are left out (NaN / flagged in the outputs).
     color : str or float, optional
@@ -251,6 +271,9 @@ def separate_folder(
         Linear clip level [frame units] (see `solargonio.io.read_image`).
     previews : bool
         Also write PNG previews (``preview/``, see `solargonio.Separation.save`).
+    estimate : bool
+        Estimate the colour from the frames even when rig.toml gives one (not with
+        ``illuminant``).
 
     Returns
     -------
@@ -272,7 +295,13 @@ def separate_folder(
         known = (known / known.sum(axis=1, keepdims=True)).astype(np.float32)
     else:
         known = parse_illuminant(illuminant)
+    if known is not None and estimate:
+        raise InputError("give either --illuminant or --estimate-illuminant, not both")
     paths = sio.list_frames(folder)
+    source = "given"
+    if known is None and not estimate:
+        known = folder_illuminant(folder)
+        source = "rig.toml [light] illuminant"
     if out.exists() and not out.is_dir():
         raise InputError(f"--out {out}: exists and is not a directory")
     if out.resolve() in {folder.resolve(), paths[0].parent.resolve()}:
@@ -306,7 +335,7 @@ def separate_folder(
         mean = rgb if rgb.ndim == 1 else rgb.mean(axis=0)
         illuminant_info = {
             "rgb": [float(v) for v in mean / mean.sum()],
-            "source": "given" if rgb.ndim == 1 else "given per frame",
+            "source": source if rgb.ndim == 1 else "given per frame",
         }
     separation = solargonio.separate(
         stack.frames, illuminant=rgb, mask=mask_array, saturated=stack.saturated

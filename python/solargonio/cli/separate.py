@@ -30,7 +30,8 @@ def add_parser(subparsers) -> None:
     light.add_argument(
         "--estimate-illuminant",
         action="store_true",
-        help="estimate the light's colour from highlights (the default without --illuminant)",
+        help="estimate the light's colour from highlights (the default without --illuminant, "
+        "unless the folder's rig.toml gives [light] illuminant)",
     )
     p.add_argument("--mask", metavar="PNG", help="object mask: nonzero pixels are the object")
     p.add_argument(
@@ -64,6 +65,7 @@ def run(args: argparse.Namespace) -> int:
         color=args.color,
         saturation=args.saturation,
         previews=not args.no_previews,
+        estimate=args.estimate_illuminant,
     )
     s = result.summary
     if args.json:
