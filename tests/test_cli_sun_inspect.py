@@ -140,8 +140,11 @@ def test_inspect_table_lists_times_exposure_warnings(capsys, tmp_path):
                piexif.GPSIFD.GPSLongitudeRef: b"E", piexif.GPSIFD.GPSLongitude: ((13, 1), (24, 1), (0, 1))}  # fmt: skip
         px = np.full((12, 16, 3), 60 + 40 * i, np.uint8)
         Image.fromarray(px).save(folder / f"p{i}.jpg", exif=piexif.dump({"Exif": exif, "GPS": gps}))
-    assert main(["inspect", str(folder)]) == 0
+    assert main(["inspect", str(folder), "--out", str(tmp_path / "rep")]) == 0
     out = capsys.readouterr().out
+    # Without a camera the path plot shows the sun on a sky chart instead.
+    with Image.open(tmp_path / "rep" / "sun_path.png") as im:
+        assert im.format == "PNG"
     assert "52.5167 N, 13.4000 E" in out and "EXIF GPS" in out
     assert "2026-06-21T08:00:00.000Z" in out and "2026-06-21T10:00:00.000+02:00" in out
     assert "camera: none" in out

@@ -157,7 +157,7 @@ def _print_table(tl, rows, summary) -> None:
         kind = (
             f"pinhole fx {cam['fx']:.1f} px (hfov {cam['horizontal_fov_deg']:.2f} deg)"
             if cam["model"] == "pinhole"
-            else f"orthographic, {cam['pixel_size']:g} m/px"
+            else f"orthographic, pixel size {cam['pixel_size']:g} scene units"
         )
         print(
             f"camera {cam['width']}x{cam['height']} {kind}; axis azimuth "
@@ -252,14 +252,15 @@ def _preview(tl) -> np.ndarray:
 def _plot_path(tl, path: Path) -> None:
     from solargonio.sun import sun_position
 
-    fig = _figure(7.0, 7.0 * tl.image_shape[0] / tl.image_shape[1] + 0.8)
+    projectable = tl.camera is not None and tl.camera.model == "pinhole"
+    aspect = tl.image_shape[0] / tl.image_shape[1]
+    fig = _figure(7.0, 7.0 * aspect + 0.8) if projectable else _figure(10.0, max(4.0, 5.0 * aspect))
     ax = fig.add_subplot(1, 1, 1)
     height, width = tl.image_shape
     ax.imshow(_preview(tl), extent=(-0.5, width - 0.5, height - 0.5, -0.5), interpolation="nearest")
     ax.set_title(f"sun over {tl.paths[0].name} ({len(tl)} frames)")
     ax.set_xlabel("u [px]")
     ax.set_ylabel("v [px]")
-    projectable = tl.camera is not None and tl.camera.model == "pinhole"
     if projectable:
         # The whole day's path (5 min steps, sun above the horizon), then the frames.
         t0 = tl.times[0].astimezone(dt.timezone.utc)
@@ -295,10 +296,28 @@ def _plot_path(tl, path: Path) -> None:
                     transform=ax.transAxes, color="white", fontsize=8, va="bottom")  # fmt: skip
         ax.legend(loc="upper right", fontsize=7)
     else:
+        # No image position for the sun: show its path on the sky instead (polar
+        # chart, north up, east right, zenith at the centre).
         reason = "no camera" if tl.camera is None else "orthographic camera"
-        ax.text(0.5, 0.5, f"{reason}: directions have no image position",
-                transform=ax.transAxes, ha="center", color="white")  # fmt: skip
-    fig.tight_layout()
+        ax.set_position([0.05, 0.1, 0.5, 0.8])
+        ax.text(0.5, 0.02, f"{reason}: the sun has no image position",
+                transform=ax.transAxes, ha="center", va="bottom", color="white", fontsize=8)  # fmt: skip
+        sky = fig.add_axes([0.6, 0.15, 0.37, 0.7], projection="polar")
+        sky.set_theta_zero_location("N")
+        sky.set_theta_direction(1)  # the chart is a view up at the sky: east on the left
+        sky.set_rlim(0, 90)
+        sky.set_yticks([30, 60, 90], labels=["60", "30", "0"], fontsize=7)
+        sky.scatter(np.radians(tl.sun_azimuth_deg), 90 - tl.sun_elevation_deg,
+                    c=np.arange(len(tl)), cmap="viridis", s=16)  # fmt: skip
+        sky.set_xticks(np.radians([0, 90, 180, 270]), labels=["N", "E", "S", "W"])
+        sky.set_title("sun on the sky, seen from below (elevation rings)", fontsize=9)
+        return _save(fig, path)
+    return _save(fig, path)
+
+
+def _save(fig, path: Path) -> None:
+    if not any(a.name == "polar" for a in fig.axes):  # hand-placed axes stay as they are
+        fig.tight_layout()
     fig.savefig(path)
 
 
