@@ -57,6 +57,10 @@ def adaptive_mesh_pixels(
     at every covered valid pixel; same dict as `grid_mesh_pixels`, "max_error" the largest
     error left."""
 
+def mesh_vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Area-weighted unit vertex normals (V, 3) float32 of float64 (V, 3) vertices and uint32
+    (T, 3) faces (right-hand rule); zero for vertices without a face."""
+
 # --- indoor ---
 # Per-pixel fits of EQ39/EQ40 (rust/src/indoor.rs). Inputs are frame-major
 # (F, N): N pixels, F frames; theta = light angles [rad]. Every function returns

@@ -288,8 +288,8 @@ def integrate(
     method : {"auto", "pcg", "multigrid", "relaxation"}
         ``"auto"`` = ``"pcg"``: conjugate gradients with a multigrid V-cycle
         preconditioner (fastest, see bench/bench_integrate.py). ``"multigrid"``:
-        V-cycles alone. ``"relaxation"``: Horn-Brooks relaxation (Jacobi sweeps),
-        the thesis's reference; very slow on large images.
+        V-cycles alone. ``"relaxation"``: Horn-Brooks relaxation (in-place sweeps in
+        red-black order), the thesis's reference; very slow on large images.
     tol : float
         Relative residual of the normal equations to reach.
     max_iterations : int, optional

@@ -95,7 +95,8 @@ class Mesh:
         """(T, 3) unit normals of the triangles by the right-hand rule."""
         v = self.vertices
         f = self.faces
-        n = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+        a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
+        n = np.cross(b - a, c - a)
         length = np.linalg.norm(n, axis=1, keepdims=True)
         return n / np.where(length > 0, length, 1.0)
 
@@ -298,17 +299,15 @@ def _assemble(
         covered_pixels=int(out["covered_pixels"]),
     )
     # Area-weighted normals of the mesh itself where the map has none.
-    fn = np.cross(xyz[faces[:, 1]] - xyz[faces[:, 0]], xyz[faces[:, 2]] - xyz[faces[:, 0]])
-    own = np.zeros_like(xyz)
-    for k in range(3):
-        np.add.at(own, faces[:, k], fn)
-    own /= np.maximum(np.linalg.norm(own, axis=1, keepdims=True), 1e-300)
     if vn is None:
-        vn = own
+        vn = _core.mesh_vertex_normals(np.ascontiguousarray(xyz), out["faces"])
     else:
-        length = np.linalg.norm(vn, axis=1, keepdims=True)
-        bad = ~np.isfinite(length[:, 0]) | (length[:, 0] < 0.5)
-        vn = np.where(bad[:, None], own, vn / np.where(bad[:, None], 1.0, length))
+        length = np.linalg.norm(vn, axis=1)
+        bad = ~np.isfinite(length) | (length < 0.5)
+        vn = vn / np.where(bad, 1.0, length)[:, None]
+        if bad.any():
+            own = _core.mesh_vertex_normals(np.ascontiguousarray(xyz), out["faces"])
+            vn[bad] = own[bad]
     mesh.normals = vn.astype(np.float32)
     if colors is not None:
         c = np.asarray(colors)

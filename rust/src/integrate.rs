@@ -25,8 +25,8 @@
 //!   `l_v = -n_y / (fy n.r)`.
 //!
 //! Solvers: [`Method::Relaxation`] is the Horn-Brooks scheme (each height
-//! replaced by the weighted mean of its neighbours corrected by the gradients:
-//! a Jacobi iteration on `L z = b`), the reference. [`Method::Pcg`] is
+//! replaced by the weighted mean of its neighbours corrected by the gradients,
+//! in place in red-black order: Gauss-Seidel on `L z = b`), the reference. [`Method::Pcg`] is
 //! conjugate gradients preconditioned by one V-cycle of an aggregation
 //! multigrid: 2x2 aggregates keep every coarse level a weighted 4-neighbour
 //! grid Laplacian (the exact Galerkin product of piecewise-constant
@@ -61,7 +61,7 @@ pub enum Projection {
 /// Linear solver.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Method {
-    /// Horn-Brooks relaxation (Jacobi on the normal equations).
+    /// Horn-Brooks relaxation (red-black Gauss-Seidel on the normal equations).
     Relaxation,
     /// Conjugate gradients with an aggregation-multigrid V-cycle preconditioner.
     Pcg,
@@ -152,22 +152,31 @@ impl SharedMut {
     }
 }
 
+/// Rows per rayon task so that each task has a few thousand cells (coarse
+/// levels are tiny; one task per row would cost more than the work).
+fn rows_per_task(nx: usize) -> usize {
+    (8192 / nx.max(1)).max(1)
+}
+
 impl GridLaplacian {
     fn from_edges(nx: usize, ny: usize, ew_h: Vec<f64>, ew_v: Vec<f64>) -> Self {
         let mut diag = vec![0.0; nx * ny];
-        diag.par_chunks_mut(nx).enumerate().for_each(|(i, row)| {
-            for (j, d) in row.iter_mut().enumerate() {
-                let k = i * nx + j;
-                let mut s = ew_h[k] + ew_v[k];
-                if j > 0 {
-                    s += ew_h[k - 1];
+        diag.par_chunks_mut(nx)
+            .enumerate()
+            .with_min_len(rows_per_task(nx))
+            .for_each(|(i, row)| {
+                for (j, d) in row.iter_mut().enumerate() {
+                    let k = i * nx + j;
+                    let mut s = ew_h[k] + ew_v[k];
+                    if j > 0 {
+                        s += ew_h[k - 1];
+                    }
+                    if i > 0 {
+                        s += ew_v[k - nx];
+                    }
+                    *d = s;
                 }
-                if i > 0 {
-                    s += ew_v[k - nx];
-                }
-                *d = s;
-            }
-        });
+            });
         Self {
             nx,
             ny,
@@ -201,31 +210,37 @@ impl GridLaplacian {
     /// y = L x.
     pub fn apply(&self, x: &[f64], y: &mut [f64]) {
         let nx = self.nx;
-        y.par_chunks_mut(nx).enumerate().for_each(|(i, row)| {
-            for (j, yv) in row.iter_mut().enumerate() {
-                let k = i * nx + j;
-                *yv = if self.diag[k] > 0.0 {
-                    self.diag[k] * x[k] - self.neighbour_sum(x, i, j)
-                } else {
-                    0.0
-                };
-            }
-        });
+        y.par_chunks_mut(nx)
+            .enumerate()
+            .with_min_len(rows_per_task(nx))
+            .for_each(|(i, row)| {
+                for (j, yv) in row.iter_mut().enumerate() {
+                    let k = i * nx + j;
+                    *yv = if self.diag[k] > 0.0 {
+                        self.diag[k] * x[k] - self.neighbour_sum(x, i, j)
+                    } else {
+                        0.0
+                    };
+                }
+            });
     }
 
     /// r = b - L x.
     fn residual(&self, b: &[f64], x: &[f64], r: &mut [f64]) {
         let nx = self.nx;
-        r.par_chunks_mut(nx).enumerate().for_each(|(i, row)| {
-            for (j, rv) in row.iter_mut().enumerate() {
-                let k = i * nx + j;
-                *rv = if self.diag[k] > 0.0 {
-                    b[k] - (self.diag[k] * x[k] - self.neighbour_sum(x, i, j))
-                } else {
-                    0.0
-                };
-            }
-        });
+        r.par_chunks_mut(nx)
+            .enumerate()
+            .with_min_len(rows_per_task(nx))
+            .for_each(|(i, row)| {
+                for (j, rv) in row.iter_mut().enumerate() {
+                    let k = i * nx + j;
+                    *rv = if self.diag[k] > 0.0 {
+                        b[k] - (self.diag[k] * x[k] - self.neighbour_sum(x, i, j))
+                    } else {
+                        0.0
+                    };
+                }
+            });
     }
 
     /// Gauss-Seidel update of the cells of one colour ((i + j) % 2 == colour).
@@ -233,23 +248,26 @@ impl GridLaplacian {
         let nx = self.nx;
         let ptr = SharedMut(x.as_mut_ptr());
         let len = x.len();
-        (0..self.ny).into_par_iter().for_each(|i| {
-            // SAFETY: this task writes only cells of row i with (i + j) % 2 ==
-            // colour and reads only their 4-neighbours, which have the other
-            // colour and are never written in this pass; no two tasks write
-            // the same cell, and all indices are < len.
-            let x = unsafe { std::slice::from_raw_parts_mut(ptr.get(), len) };
-            let start = (i + colour) % 2;
-            let mut j = start;
-            while j < nx {
-                let k = i * nx + j;
-                let d = self.diag[k];
-                if d > 0.0 {
-                    x[k] = (b[k] + self.neighbour_sum(x, i, j)) / d;
+        (0..self.ny)
+            .into_par_iter()
+            .with_min_len(rows_per_task(nx))
+            .for_each(|i| {
+                // SAFETY: this task writes only cells of row i with (i + j) % 2 ==
+                // colour and reads only their 4-neighbours, which have the other
+                // colour and are never written in this pass; no two tasks write
+                // the same cell, and all indices are < len.
+                let x = unsafe { std::slice::from_raw_parts_mut(ptr.get(), len) };
+                let start = (i + colour) % 2;
+                let mut j = start;
+                while j < nx {
+                    let k = i * nx + j;
+                    let d = self.diag[k];
+                    if d > 0.0 {
+                        x[k] = (b[k] + self.neighbour_sum(x, i, j)) / d;
+                    }
+                    j += 2;
                 }
-                j += 2;
-            }
-        });
+            });
     }
 
     /// Symmetric pair of sweeps: red then black (forward) or black then red.
@@ -377,22 +395,26 @@ impl Multigrid {
             let res = &self.res[l];
             let (lo, hi) = self.rhs.split_at_mut(l + 1);
             let _ = lo;
-            hi[0].par_chunks_mut(cnx).enumerate().for_each(|(ci, row)| {
-                for (cj, v) in row.iter_mut().enumerate() {
-                    let mut s = 0.0;
-                    for fi in [2 * ci, 2 * ci + 1] {
-                        if fi >= ny {
-                            continue;
-                        }
-                        for fj in [2 * cj, 2 * cj + 1] {
-                            if fj < nx {
-                                s += res[fi * nx + fj];
+            hi[0]
+                .par_chunks_mut(cnx)
+                .enumerate()
+                .with_min_len(rows_per_task(cnx))
+                .for_each(|(ci, row)| {
+                    for (cj, v) in row.iter_mut().enumerate() {
+                        let mut s = 0.0;
+                        for fi in [2 * ci, 2 * ci + 1] {
+                            if fi >= ny {
+                                continue;
+                            }
+                            for fj in [2 * cj, 2 * cj + 1] {
+                                if fj < nx {
+                                    s += res[fi * nx + fj];
+                                }
                             }
                         }
+                        *v = s;
                     }
-                    *v = s;
-                }
-            });
+                });
             self.sol[l + 1].iter_mut().for_each(|v| *v = 0.0);
         }
         self.vcycle(l + 1);
@@ -403,14 +425,18 @@ impl Multigrid {
             let (lo, hi) = self.sol.split_at_mut(l + 1);
             let coarse = &hi[0];
             let diag = &self.levels[l].diag;
-            lo[l].par_chunks_mut(nx).enumerate().for_each(|(i, row)| {
-                let crow = &coarse[(i / 2) * cnx..(i / 2 + 1) * cnx];
-                for (j, v) in row.iter_mut().enumerate() {
-                    if diag[i * nx + j] > 0.0 {
-                        *v += COARSE_SCALE * crow[j / 2];
+            lo[l]
+                .par_chunks_mut(nx)
+                .enumerate()
+                .with_min_len(rows_per_task(nx))
+                .for_each(|(i, row)| {
+                    let crow = &coarse[(i / 2) * cnx..(i / 2 + 1) * cnx];
+                    for (j, v) in row.iter_mut().enumerate() {
+                        if diag[i * nx + j] > 0.0 {
+                            *v += COARSE_SCALE * crow[j / 2];
+                        }
                     }
-                }
-            });
+                });
         }
         let level = &self.levels[l];
         for _ in 0..SMOOTH_STEPS {
@@ -548,8 +574,13 @@ pub fn solve_multigrid(
     }
 }
 
-/// Horn-Brooks relaxation: Jacobi sweeps `x_i <- (b_i + sum_j w_ij x_j) / d_i`.
-/// The residual is checked every `check_every` sweeps.
+/// Horn-Brooks relaxation: sweeps replacing every height by
+/// `x_i <- (b_i + sum_j w_ij x_j) / d_i`, the weighted mean of its neighbours
+/// corrected by the gradients. Updates are in place in red-black order
+/// (Gauss-Seidel): the simultaneous (Jacobi) form never damps the checkerboard
+/// mode of a pixel grid (an eigenvalue of -1 of its iteration matrix, the grid
+/// graph being bipartite), and in-place sweeps converge twice as fast. The
+/// residual is checked every 25 sweeps.
 pub fn solve_relaxation(
     lap: &GridLaplacian,
     b: &[f64],
@@ -559,7 +590,6 @@ pub fn solve_relaxation(
 ) -> SolveStats {
     let bnorm = dot(b, b).sqrt();
     let n = b.len();
-    let nx = lap.nx;
     let mut r = vec![0.0; n];
     if bnorm == 0.0 {
         return SolveStats {
@@ -569,26 +599,13 @@ pub fn solve_relaxation(
         };
     }
     let check_every = 25;
-    let mut next = x.to_vec();
     let mut it = 0;
     lap.residual(b, x, &mut r);
     let mut rel = dot(&r, &r).sqrt() / bnorm;
     while rel > tol && it < max_iter {
         let steps = check_every.min(max_iter - it);
         for _ in 0..steps {
-            let cur: &[f64] = x;
-            next.par_chunks_mut(nx).enumerate().for_each(|(i, row)| {
-                for (j, v) in row.iter_mut().enumerate() {
-                    let k = i * nx + j;
-                    let d = lap.diag[k];
-                    *v = if d > 0.0 {
-                        (b[k] + lap.neighbour_sum(cur, i, j)) / d
-                    } else {
-                        0.0
-                    };
-                }
-            });
-            x.copy_from_slice(&next);
+            lap.smooth(b, x, true);
         }
         it += steps;
         lap.residual(b, x, &mut r);

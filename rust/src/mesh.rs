@@ -189,18 +189,19 @@ fn region_pixels(region: &Region) -> usize {
     used.iter().filter(|u| **u).count()
 }
 
-/// Compact the used pixels into vertex indices.
-fn compact(faces_px: &[[usize; 3]]) -> (Vec<u32>, Vec<[u32; 3]>) {
-    let mut index: HashMap<usize, u32> = HashMap::with_capacity(faces_px.len());
+/// Compact the used pixels into vertex indices (in order of first use).
+fn compact(faces_px: &[[usize; 3]], n_pixels: usize) -> (Vec<u32>, Vec<[u32; 3]>) {
+    let mut index = vec![u32::MAX; n_pixels];
     let mut pixels = Vec::new();
     let faces = faces_px
         .iter()
         .map(|t| {
             t.map(|p| {
-                *index.entry(p).or_insert_with(|| {
+                if index[p] == u32::MAX {
+                    index[p] = pixels.len() as u32;
                     pixels.push(p as u32);
-                    (pixels.len() - 1) as u32
-                })
+                }
+                index[p]
             })
         })
         .collect();
@@ -221,7 +222,7 @@ pub fn grid_mesh(
     if tris.is_empty() {
         return Err(no_triangle_error());
     }
-    let (vertex_pixels, faces) = compact(&tris);
+    let (vertex_pixels, faces) = compact(&tris, width * height);
     let covered = region_pixels(&region);
     Ok(PixelMesh {
         vertex_pixels,
@@ -231,22 +232,57 @@ pub fn grid_mesh(
     })
 }
 
+/// Directed boundary edges of the region: edges of grid triangles that no
+/// other grid triangle shares (found per block, without hashing all edges).
+fn boundary_edges(region: &Region) -> Vec<(usize, usize)> {
+    let bw = region.width - 1;
+    let bh = region.height - 1;
+    let has_edge = |block: usize, a: usize, b: usize| -> bool {
+        region.blocks[block].iter().flatten().any(|t| {
+            let px = t.map(|c| region.corner_pixel(block, c));
+            px.contains(&a) && px.contains(&b)
+        })
+    };
+    (0..region.blocks.len())
+        .into_par_iter()
+        .flat_map_iter(|b| {
+            let (bi, bj) = (b / bw, b % bw);
+            let tris = region.blocks[b];
+            let full = tris[1].is_some();
+            let mut out = Vec::new();
+            for t in tris.iter().flatten() {
+                for e in 0..3 {
+                    let (ca, cb) = (t[e], t[(e + 1) % 3]);
+                    let (a, bpx) = (region.corner_pixel(b, ca), region.corner_pixel(b, cb));
+                    let (da, db) = (CORNER[ca as usize], CORNER[cb as usize]);
+                    let interior = if da.0 != db.0 && da.1 != db.1 {
+                        full // the diagonal is shared by the block's two triangles
+                    } else if da.1 == db.1 {
+                        // horizontal side: top (row 0) or bottom (row 1) of the block
+                        if da.1 == 0 {
+                            bi > 0 && has_edge(b - bw, a, bpx)
+                        } else {
+                            bi + 1 < bh && has_edge(b + bw, a, bpx)
+                        }
+                    } else if da.0 == 0 {
+                        bj > 0 && has_edge(b - 1, a, bpx)
+                    } else {
+                        bj + 1 < bw && has_edge(b + 1, a, bpx)
+                    };
+                    if !interior {
+                        out.push((a, bpx));
+                    }
+                }
+            }
+            out.into_iter()
+        })
+        .collect()
+}
+
 /// Boundary of the region as constraint segments between lattice points;
 /// straight runs through vertices of boundary degree two are merged.
 fn boundary_segments(region: &Region) -> (Vec<usize>, Vec<[usize; 2]>) {
-    let mut count: HashMap<(usize, usize), u32> = HashMap::new();
-    let mut directed = Vec::new();
-    for t in region.triangles() {
-        for e in 0..3 {
-            let (a, b) = (t[e], t[(e + 1) % 3]);
-            *count.entry((a.min(b), a.max(b))).or_insert(0) += 1;
-            directed.push((a, b));
-        }
-    }
-    let boundary: Vec<(usize, usize)> = directed
-        .into_iter()
-        .filter(|(a, b)| count[&((*a).min(*b), (*a).max(*b))] == 1)
-        .collect();
+    let boundary = boundary_edges(region);
     let mut out: HashMap<usize, Vec<usize>> = HashMap::new();
     let mut inn: HashMap<usize, Vec<usize>> = HashMap::new();
     for (a, b) in &boundary {
@@ -311,23 +347,39 @@ fn check_face(
     let (dx2, dy2, dz2) = (p[2].0 - x0, p[2].1 - y0, hv[2] - hv[0]);
     let a = (dz1 * dy2 - dz2 * dy1) / det;
     let b = (dx1 * dz2 - dx2 * dz1) / det;
-    let xmin = p.iter().map(|q| q.0).fold(f64::INFINITY, f64::min) as usize;
-    let xmax = p.iter().map(|q| q.0).fold(f64::NEG_INFINITY, f64::max) as usize;
     let ymin = p.iter().map(|q| q.1).fold(f64::INFINITY, f64::min) as usize;
     let ymax = p.iter().map(|q| q.1).fold(f64::NEG_INFINITY, f64::max) as usize;
     let mut worst = 0.0;
     let mut worst_px = usize::MAX;
+    // Scanline: on each pixel row, the x-interval the triangle covers (inclusive).
     for y in ymin..=ymax {
-        for x in xmin..=xmax {
-            let (xf, yf) = (x as f64, y as f64);
-            if !in_triangle(p, xf, yf, 1e-12) {
+        let yf = y as f64;
+        let (mut xl, mut xr) = (f64::INFINITY, f64::NEG_INFINITY);
+        for e in 0..3 {
+            let (a, b) = (p[e], p[(e + 1) % 3]);
+            if (yf < a.1.min(b.1)) || (yf > a.1.max(b.1)) {
                 continue;
             }
+            if a.1 == b.1 {
+                xl = xl.min(a.0.min(b.0));
+                xr = xr.max(a.0.max(b.0));
+            } else {
+                let x = a.0 + (yf - a.1) * (b.0 - a.0) / (b.1 - a.1);
+                xl = xl.min(x);
+                xr = xr.max(x);
+            }
+        }
+        if xl > xr {
+            continue;
+        }
+        let xs = (xl - 1e-9).ceil().max(0.0) as usize;
+        let xe = ((xr + 1e-9).floor() as usize).min(w - 1);
+        for x in xs..=xe {
             let k = y * w + x;
             if !valid[k] {
                 continue;
             }
-            let e = (h[k] as f64 - (hv[0] + a * (xf - x0) + b * (yf - y0))).abs();
+            let e = (h[k] as f64 - (hv[0] + a * (x as f64 - x0) + b * (yf - y0))).abs();
             if e > worst {
                 worst = e;
                 worst_px = k;
@@ -422,7 +474,7 @@ pub fn adaptive_mesh(
                     faces_px.push(t);
                 }
             }
-            let (vertex_pixels, faces) = compact(&faces_px);
+            let (vertex_pixels, faces) = compact(&faces_px, width * height);
             // The region's lattice points are exactly the grid triangles' vertices.
             let covered = region_pixels(&region);
             return Ok(PixelMesh {
@@ -439,6 +491,45 @@ pub fn adaptive_mesh(
                 .map_err(|e| KernelError::Degenerate(format!("mesh: insertion failed ({e:?})")))?;
         }
     }
+}
+
+/// Area-weighted vertex normals (right-hand rule on each face), unit length;
+/// zero for vertices without a non-degenerate face.
+pub fn vertex_normals(vertices: &[[f64; 3]], faces: &[[u32; 3]]) -> KernelResult<Vec<[f32; 3]>> {
+    let nv = vertices.len();
+    if let Some(bad) = faces.iter().flatten().find(|i| **i as usize >= nv) {
+        return Err(KernelError::InvalidInput(format!(
+            "faces: vertex index {bad} out of range for {nv} vertices"
+        )));
+    }
+    let mut acc = vec![[0f64; 3]; nv];
+    for f in faces {
+        let [a, b, c] = f.map(|i| vertices[i as usize]);
+        let e1 = [b[0] - a[0], b[1] - a[1], b[2] - a[2]];
+        let e2 = [c[0] - a[0], c[1] - a[1], c[2] - a[2]];
+        let n = [
+            e1[1] * e2[2] - e1[2] * e2[1],
+            e1[2] * e2[0] - e1[0] * e2[2],
+            e1[0] * e2[1] - e1[1] * e2[0],
+        ];
+        for i in f {
+            let v = &mut acc[*i as usize];
+            v[0] += n[0];
+            v[1] += n[1];
+            v[2] += n[2];
+        }
+    }
+    Ok(acc
+        .par_iter()
+        .map(|v| {
+            let l = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
+            if l > 0.0 {
+                [(v[0] / l) as f32, (v[1] / l) as f32, (v[2] / l) as f32]
+            } else {
+                [0.0; 3]
+            }
+        })
+        .collect())
 }
 
 #[cfg(test)]
@@ -534,6 +625,24 @@ mod tests {
         // Same covered pixels as the grid mesh (its vertices are the covered pixels).
         assert_eq!(covered, grid.vertex_pixels.len());
         assert_eq!(m.covered_pixels, covered);
+    }
+
+    #[test]
+    fn vertex_normals_of_a_tilted_square() {
+        // z = 0.5 x, faces counter-clockwise seen from +z
+        let v = [
+            [0.0, 0.0, 0.0],
+            [1.0, 0.0, 0.5],
+            [1.0, 1.0, 0.5],
+            [0.0, 1.0, 0.0],
+        ];
+        let n = vertex_normals(&v, &[[0, 1, 2], [0, 2, 3]]).unwrap();
+        let l = (1.0f64 + 0.25).sqrt();
+        for k in n {
+            assert!((k[0] as f64 + 0.5 / l).abs() < 1e-6 && k[1].abs() < 1e-6);
+            assert!((k[2] as f64 - 1.0 / l).abs() < 1e-6);
+        }
+        assert!(vertex_normals(&v, &[[0, 1, 7]]).is_err());
     }
 
     #[test]

@@ -1,7 +1,7 @@
 //! Bindings of the `mesh` kernels.
 
 use crate::bindings::common::to_py_err;
-use crate::mesh::{adaptive_mesh, grid_mesh, PixelMesh};
+use crate::mesh::{adaptive_mesh, grid_mesh, vertex_normals, PixelMesh};
 use numpy::{PyArray1, PyArrayMethods, PyReadonlyArray2, PyUntypedArrayMethods};
 use pyo3::exceptions::PyValueError;
 use pyo3::prelude::*;
@@ -69,8 +69,37 @@ fn adaptive_mesh_pixels<'py>(
     to_dict(py, mesh)
 }
 
+/// Area-weighted unit vertex normals of a mesh: (V, 3) float32.
+#[pyfunction]
+fn mesh_vertex_normals<'py>(
+    py: Python<'py>,
+    vertices: PyReadonlyArray2<'py, f64>,
+    faces: PyReadonlyArray2<'py, u32>,
+) -> PyResult<Bound<'py, numpy::PyArray2<f32>>> {
+    if vertices.shape()[1] != 3 || faces.shape()[1] != 3 {
+        return Err(PyValueError::new_err(
+            "vertices and faces: expected shapes (V, 3) and (T, 3)",
+        ));
+    }
+    let v = vertices
+        .as_slice()
+        .map_err(|_| PyValueError::new_err("vertices: array must be C-contiguous"))?;
+    let f = faces
+        .as_slice()
+        .map_err(|_| PyValueError::new_err("faces: array must be C-contiguous"))?;
+    let v3: Vec<[f64; 3]> = v.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect();
+    let f3: Vec<[u32; 3]> = f.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect();
+    let n = py
+        .allow_threads(|| vertex_normals(&v3, &f3))
+        .map_err(to_py_err)?;
+    let nv = n.len();
+    let flat: Vec<f32> = n.into_iter().flatten().collect();
+    PyArray1::from_vec(py, flat).reshape([nv, 3])
+}
+
 pub(crate) fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(grid_mesh_pixels, m)?)?;
     m.add_function(wrap_pyfunction!(adaptive_mesh_pixels, m)?)?;
+    m.add_function(wrap_pyfunction!(mesh_vertex_normals, m)?)?;
     Ok(())
 }
