@@ -270,3 +270,18 @@ def test_cli_bad_rig_exits_2_and_writes_nothing(tmp_path, capsys):
     assert "rig.toml" in err and "angles_deg" in err
     assert not out.exists()
     assert not any(p.name.startswith(".out") for p in tmp_path.iterdir())
+
+
+def test_pinhole_camera_rig():
+    # A 40 deg field of view: the view direction changes by up to +-20 deg across
+    # the image; ignoring it would put the highlight (B2 = 2 phi - view) off by
+    # that much. Same bounds as the orthographic shiny cylinder.
+    sc = _scene(shape="cylinder", material="shiny", fov_deg=40.0)
+    r = run_indoor(sc, illuminant=sc.illuminant[0])
+    err, known = _angle_errors(r, sc)
+    assert known.sum() == sc.mask.sum()
+    assert np.median(err) <= 1.0
+    die = (r.fit.material == 1) & sc.mask
+    assert np.nanmedian(r.fit.sigma_alpha[die]) == pytest.approx(0.08, rel=0.10)
+    ks_true = 3 * sc.irradiance[0] * np.median(sc.ks[die])
+    assert np.nanmedian(r.fit.ks[die]) == pytest.approx(ks_true, rel=0.10)

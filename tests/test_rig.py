@@ -149,3 +149,27 @@ def test_diffuser_in_rig_and_by_width():
     rig = parse_rig("[light]\nangles_deg = [1, 2]\n[diffuser]\nsigma_deg = 4.0\n", n_frames=2)
     assert rig.sigma_e_rad == pytest.approx(math.radians(4.0))
     assert rig.diffuser.diffuse_gain == pytest.approx(math.exp(-(math.radians(4.0) ** 2)))
+
+
+def test_pinhole_rig_view_angles():
+    rig = parse_rig(
+        "[light]\nangles_deg = [1, 2]\n[camera]\northographic = false\nfov_deg = 60\n", n_frames=2
+    )
+    assert not rig.orthographic and rig.fov_deg == 60
+    h, w = 5, 9
+    f = (w / 2) / math.tan(math.radians(30))
+    d = rig.view_angles(h, w)
+    # Pixel right of the centre: the ray goes +x, the view (toward the camera) -x.
+    assert d[2, 4] == pytest.approx(0.0)
+    assert d[2, 8] == pytest.approx(-math.atan(4 / f))
+    assert rig.pinhole(h, w) == pytest.approx((f, f, 4.0, 2.0))
+    psi = rig.view_out_of_plane(h, w)
+    assert psi[2, 8] == pytest.approx(0.0) and psi[0, 4] == pytest.approx(math.atan(2 / f))
+    assert parse_rig("[light]\nangles_deg = [1, 2]\n", n_frames=2).view_angles(h, w) is None
+    with pytest.raises(InputError, match="fov_deg"):
+        parse_rig("[light]\nangles_deg = [1, 2]\n[camera]\nfov_deg = 40\n", n_frames=2)
+    with pytest.raises(InputError, match="fov_deg"):
+        parse_rig(
+            "[light]\nangles_deg = [1, 2]\n[camera]\northographic = false\nfov_deg = 190\n",
+            n_frames=2,
+        )

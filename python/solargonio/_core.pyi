@@ -76,6 +76,8 @@ def indoor_fit_separated(
     valid: np.ndarray,  # (F, N) bool usable samples
     saturated: np.ndarray,  # (F, N) bool (only sets INDOOR_FLAG_SATURATED)
     *,
+    view_angles: np.ndarray
+    | None = None,  # (N,) float64 in-plane view angle [rad]; None = orthographic
     sigma_e: float = 0.0,  # extended source width [rad]
     noise_floor: float = 1e-4,
     detect_sigma: float = 5.0,
@@ -89,6 +91,7 @@ def indoor_fit_joint(
     valid: np.ndarray,  # (F, N) bool
     saturated: np.ndarray,  # (F, N) bool
     *,
+    view_angles: np.ndarray | None = None,  # (N,) float64 [rad]; None = orthographic
     sigma_e: float = 0.0,
     noise_floor: float = 1e-4,
     detect_sigma: float = 5.0,

@@ -28,6 +28,13 @@ plane - and K_D is really ``K_D cos(psi)``. The height map integrates these
 normals with `solargonio.integrate`; along the light's plane it follows the
 data, across it (zero slope by the assumption) it is the assumption.
 
+Cameras: orthographic by default (the thesis). A pinhole rig ([camera] fov_deg)
+gives each pixel its own view direction: the diffuse curve does not change, the
+highlight moves to ``B2 = 2 phi - delta`` (delta = the pixel's in-plane view
+angle) and theta_r = phi - delta; the view's out-of-plane angle psi lowers the
+lobe's peak by ``exp(-(psi/2)^2 / (2 sigma_alpha^2))``, which K_S undoes. The
+height map is then integrated with the pinhole model (relative depth units).
+
 Units: K_D and K_S are in frame units (the radiance a surface facing the light
 would show, EQ27's K_D,m and K_S of the summed colour), sigma_alpha in radians,
 angles in degrees at this API.
@@ -263,7 +270,8 @@ class IndoorResult:
                 "kd": "frame units per band (EQ27 K_D,m; the light's colour included)",
                 "ks": "frame units, summed over bands (EQ27 K_S; colour = illuminant)",
                 "sigma_alpha": "radians",
-                "height": "pixels toward the camera, per component mean zero",
+                "height": "orthographic: pixels toward the camera, per component mean zero; "
+                "pinhole: reference depth (1) minus depth, shape up to scale",
             },
             "normals_out_of_plane": (
                 "not observed: the light moves in one plane, so normals.exr holds the in-plane "
@@ -413,12 +421,22 @@ def _parse_source(source, angles_deg, saturated, color):
         angles = rig.angles_deg
     elif hasattr(source, "frames"):
         frames = np.asarray(source.frames)
+        # A synthetic scene carries its rig: diffuser, light plane, camera.
         dif = getattr(source, "diffuser", None)
-        if dif is not None:
-            rig = Rig(
-                angles_deg=np.asarray(getattr(source, "light_angles_deg", []), float),
-                diffuser=Diffuser.from_geometry(*dif),
+        fov = getattr(source, "fov_deg", None)
+        params = getattr(source, "params", None) or {}
+        plane = params.get("light_plane", "xz") if isinstance(params, dict) else "xz"
+        rig = Rig(
+            angles_deg=np.asarray(
+                [] if source.light_angles_deg is None else source.light_angles_deg, float
             )
+            if hasattr(source, "light_angles_deg")
+            else np.zeros(0),
+            diffuser=None if dif is None else Diffuser.from_geometry(*dif),
+            plane=plane,
+            orthographic=fov is None,
+            fov_deg=fov,
+        )
         sat = getattr(source, "saturated", None) if saturated is None else saturated
         angles = angles_deg if angles_deg is not None else getattr(source, "light_angles_deg", None)
     else:
@@ -447,7 +465,7 @@ def _parse_source(source, angles_deg, saturated, color):
     return frames, sat, angles, rig
 
 
-def _run_kernel(kernel, theta, arrays, valid, sat, opts, desc):
+def _run_kernel(kernel, theta, arrays, valid, sat, opts, desc, views=None):
     """Call a fit kernel on chunks of pixels with a progress bar; concatenate."""
     n = valid.shape[1]
     parts: list[dict] = []
@@ -455,6 +473,7 @@ def _run_kernel(kernel, theta, arrays, valid, sat, opts, desc):
         for start in range(0, n, _CHUNK):
             sl = slice(start, min(n, start + _CHUNK))
             args = [np.ascontiguousarray(a[:, sl]) for a in arrays]
+            extra = {} if views is None else {"view_angles": np.ascontiguousarray(views[sl])}
             parts.append(
                 kernel(
                     theta,
@@ -462,6 +481,7 @@ def _run_kernel(kernel, theta, arrays, valid, sat, opts, desc):
                     np.ascontiguousarray(valid[:, sl]),
                     np.ascontiguousarray(sat[:, sl]),
                     **opts,
+                    **extra,
                 )
             )
             bar.update(sl.stop - sl.start)
@@ -525,10 +545,10 @@ def _model_rms(theta, signal, valid, cols, *, joint: bool) -> np.ndarray:
     """RMS misfit (N,) of the fitted curves to the summed colour over valid frames."""
     t = theta[:, None]
     a1 = np.nan_to_num(cols["a1"])[None, :]
-    phi = (cols["angle"] if joint else np.nan_to_num(cols["a2"]))[None, :]
+    phi = np.nan_to_num(cols["a2"])[None, :]
     d = a1 * np.clip(np.cos(t - phi), 0.0, None)
     b1 = np.nan_to_num(cols["b1"])[None, :]
-    b2 = (2.0 * cols["angle"] if joint else np.nan_to_num(cols["b2"]))[None, :]
+    b2 = np.nan_to_num(cols["b2"])[None, :]
     b3 = np.where(np.isfinite(cols["b3"]), cols["b3"], 1.0)[None, :]
     pred = d + b1 * np.exp(-((t - b2) ** 2) / b3)
     r = np.where(valid, signal - pred, 0.0)
@@ -714,14 +734,24 @@ def run_indoor(
         "ks_gain_power": 2.0,
     }
     t0 = time.perf_counter()
+    views = None if rig is None else rig.view_angles(h, w)
+    if views is not None:
+        views = np.ascontiguousarray(views.reshape(-1)[idx], dtype=np.float64)
     sep_cols = _run_kernel(
-        _core.indoor_fit_separated, theta, [gd, gs], valid, sat_f, opts, "fitting EQ39/EQ40"
+        _core.indoor_fit_separated,
+        theta,
+        [gd, gs],
+        valid,
+        sat_f,
+        opts,
+        "fitting EQ39/EQ40",
+        views,
     )
     timings["fit_separated"] = time.perf_counter() - t0
     # The joint fit runs on every pixel: it is the comparison and the fallback.
     t0 = time.perf_counter()
     joint_cols = _run_kernel(
-        _core.indoor_fit_joint, theta, [gi], valid_joint, sat_f, opts, "joint fit"
+        _core.indoor_fit_joint, theta, [gi], valid_joint, sat_f, opts, "joint fit", views
     )
     timings["fit_joint"] = time.perf_counter() - t0
     # Model check on the summed colour: where the separated curves (EQ39 +
@@ -744,6 +774,23 @@ def run_indoor(
     axis = rig.in_plane_axis if rig is not None else np.array([1.0, 0.0, 0.0])
     extra = np.where(unseparable, FLAG_SEPARATION_DEGENERATE, 0).astype(np.uint16)
     cols = _merge(sep_cols, joint_cols, unseparable)
+    psi = None if rig is None else rig.view_out_of_plane(h, w)
+    if psi is not None:
+        # Pinhole: a pixel's view leaves the light's plane by psi, which tilts the
+        # half vector out of the plane by psi/2 and lowers the lobe's peak by
+        # exp(-(psi/2)^2 / (2 sigma_alpha^2)) (EQ27); undo it where sigma_alpha is known.
+        psi_px = psi.reshape(-1)[idx]
+        for c in (sep_cols, joint_cols):
+            sa = c["sigma_alpha"]
+            gain = np.exp(psi_px**2 / (8.0 * sa**2))
+            c["ks"] = c["ks"] * gain
+            # sigma_alpha's uncertainty enters through d ln(gain) / d sigma_alpha.
+            rel = np.hypot(
+                c["ks_std"] / np.where(c["ks"] != 0, c["ks"] / gain, np.nan),
+                psi_px**2 / (4.0 * sa**3) * c["sigma_alpha_std"],
+            )
+            c["ks_std"] = np.abs(c["ks"]) * rel
+        cols = _merge(sep_cols, joint_cols, unseparable)
     fit = _to_maps(cols, idx, (h, w), kd_dir, diffuse_gain, axis, extra)
     joint_fit = None
     if joint:
@@ -761,7 +808,12 @@ def run_indoor(
 
         wts = 1.0 / (np.nan_to_num(fit.angle_std_deg, nan=np.inf) ** 2 + 0.01)
         try:
-            integ = integrate(fit.normals, mask=good, weights=np.where(good, wts, 0.0))
+            integ = integrate(
+                fit.normals,
+                mask=good,
+                weights=np.where(good, wts, 0.0),
+                camera=None if rig is None else rig.pinhole(h, w),
+            )
             height = np.asarray(integ.height, dtype=np.float32)
         except DegenerateSceneError as err:
             warnings.append(f"height not integrated: {err}")

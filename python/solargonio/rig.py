@@ -11,6 +11,7 @@ viewing direction, optionally behind a spherical diffuser. The file::
     plane = "xz"                       # optional: "xz" (default) or "yz"
     [camera]
     orthographic = true                # the default, as in the thesis
+    # or: orthographic = false and fov_deg = 40.0 (pinhole, horizontal field of view)
     [input]                            # optional
     color = "linear"                   # transfer function of the frames: "auto", "linear",
                                        # "srgb" or a gamma number (see solargonio.io)
@@ -193,7 +194,10 @@ class Rig:
     plane : str
         ``"xz"`` or ``"yz"``: the camera plane the light moves in.
     orthographic : bool
-        Always True (the fits assume a distant camera, as the thesis).
+        True (the default, as the thesis): one view direction for all pixels.
+    fov_deg : float or None
+        Pinhole camera: horizontal field of view [degrees], principal point at
+        the image centre; each pixel then has its own view direction.
     diffuser : Diffuser or None
     path : Path or None
         The rig.toml read (for messages).
@@ -207,6 +211,7 @@ class Rig:
     illuminant: np.ndarray | None = None
     plane: str = "xz"
     orthographic: bool = True
+    fov_deg: float | None = None
     diffuser: Diffuser | None = None
     path: Path | None = None
     frame_files: list[Path] = field(default_factory=list)
@@ -225,6 +230,38 @@ class Rig:
             [0.0, 0.0, -1.0]
         )
 
+    def view_angles(self, height: int, width: int) -> np.ndarray | None:
+        """(H, W) in-plane angle of each pixel's view direction [rad], or None (orthographic).
+
+        The view direction toward the camera is ``(sin d, 0, -cos d)`` in the light's
+        plane (same sign convention as the light angles); pixel centres at integer
+        coordinates, principal point ``((W-1)/2, (H-1)/2)``, focal length
+        ``(W/2) / tan(fov/2)`` [pixels].
+        """
+        if self.fov_deg is None:
+            return None
+        f = (width / 2) / math.tan(math.radians(self.fov_deg) / 2)
+        v, u = np.mgrid[0:height, 0:width].astype(np.float64)
+        offset = (u - (width - 1) / 2) if self.plane == "xz" else (v - (height - 1) / 2)
+        return -np.arctan(offset / f)
+
+    def view_out_of_plane(self, height: int, width: int) -> np.ndarray | None:
+        """(H, W) angle of each pixel's view direction out of the light's plane [rad], or None."""
+        if self.fov_deg is None:
+            return None
+        f = (width / 2) / math.tan(math.radians(self.fov_deg) / 2)
+        v, u = np.mgrid[0:height, 0:width].astype(np.float64)
+        du, dv = u - (width - 1) / 2, v - (height - 1) / 2
+        across, along = (dv, du) if self.plane == "xz" else (du, dv)
+        return np.arctan2(np.abs(across), np.hypot(f, along))
+
+    def pinhole(self, height: int, width: int) -> tuple[float, float, float, float] | None:
+        """(fx, fy, cx, cy) [pixels] of a pinhole rig, None when orthographic."""
+        if self.fov_deg is None:
+            return None
+        f = (width / 2) / math.tan(math.radians(self.fov_deg) / 2)
+        return (f, f, (width - 1) / 2, (height - 1) / 2)
+
     @property
     def sigma_e_rad(self) -> float:
         """The extended source's in-plane width [rad] (0 without a diffuser)."""
@@ -237,6 +274,7 @@ class Rig:
             "illuminant": None if self.illuminant is None else [float(x) for x in self.illuminant],
             "plane": self.plane,
             "orthographic": self.orthographic,
+            "fov_deg": self.fov_deg,
             "diffuser": None,
             "path": None if self.path is None else str(self.path),
         }
@@ -427,16 +465,19 @@ def parse_rig(
     ortho = camera.get("orthographic", True)
     if not isinstance(ortho, bool):
         raise InputError(f"{path}: [camera] orthographic must be true or false")
+    fov = None
+    if ortho and "fov_deg" in camera:
+        raise InputError(
+            f"{path}: [camera] fov_deg is for a pinhole camera; set orthographic = false or drop it"
+        )
     if not ortho:
-        raise InputError(
-            f"{path}: [camera] orthographic = false is not supported: the rig fits (EQ38-40) "
-            "assume a distant camera; use a long lens and set orthographic = true"
-        )
-    if "fov_deg" in camera:
-        raise InputError(
-            f"{path}: [camera] fov_deg describes a pinhole camera, which the rig fits do not "
-            "support; remove it (orthographic camera)"
-        )
+        if "fov_deg" not in camera:
+            raise InputError(
+                f"{path}: [camera] orthographic = false needs fov_deg (horizontal field of view)"
+            )
+        fov = _number(camera["fov_deg"], f"{path}: [camera] fov_deg")
+        if not 0 < fov < 170:
+            raise InputError(f"{path}: [camera] fov_deg must be in (0, 170) degrees, got {fov:g}")
 
     color: str | float = "auto"
     if "color" in doc.get("input", {}):
@@ -479,7 +520,8 @@ def parse_rig(
         angles_deg=angles,
         illuminant=illuminant,
         plane=plane,
-        orthographic=True,
+        orthographic=ortho,
+        fov_deg=fov,
         diffuser=diffuser,
         path=path,
         color=color,

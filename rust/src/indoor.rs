@@ -441,11 +441,12 @@ fn specular_model(t: f64, p: &[f64; 3]) -> (f64, [f64; 3]) {
     (f, [e, f * 2.0 * d / p[2], f * d * d / (p[2] * p[2])])
 }
 
-/// Sum of both with one normal angle (B2 = 2 phi): params `[A1, phi, B1, B3]`.
+/// Sum of both with one normal angle (B2 = 2 phi - delta, delta the in-plane
+/// view angle; 0 for an orthographic camera): params `[A1, phi, B1, B3]`.
 #[inline]
-fn joint_model(t: f64, p: &[f64; 4]) -> (f64, [f64; 4]) {
+fn joint_model_at(t: f64, p: &[f64; 4], delta: f64) -> (f64, [f64; 4]) {
     let (s, c) = (t - p[1]).sin_cos();
-    let d = t - 2.0 * p[1];
+    let d = t - 2.0 * p[1] + delta;
     let e = (-d * d / p[3]).exp();
     let fs = p[2] * e;
     (
@@ -457,6 +458,11 @@ fn joint_model(t: f64, p: &[f64; 4]) -> (f64, [f64; 4]) {
             fs * d * d / (p[3] * p[3]),
         ],
     )
+}
+
+#[cfg(test)]
+fn joint_model(t: f64, p: &[f64; 4]) -> (f64, [f64; 4]) {
+    joint_model_at(t, p, 0.0)
 }
 
 // ---------------------------------------------------------------------------
@@ -882,6 +888,24 @@ pub fn fit_pixel_separated(
     any_saturated: bool,
     opts: &FitOptions,
 ) -> PixelFit {
+    fit_pixel_separated_at(theta, diffuse, specular, valid, any_saturated, 0.0, opts)
+}
+
+/// `fit_pixel_separated` for a pixel whose view direction makes the in-plane
+/// angle `view_angle` [rad] with the optical axis (pinhole camera; same sign
+/// convention as the light angles). The diffuse curve does not depend on the
+/// view; the highlight is where the half vector meets the normal,
+/// `B2 = 2 phi - view_angle`, and `theta_r = phi - view_angle`.
+pub fn fit_pixel_separated_at(
+    theta: &[f64],
+    diffuse: &[f64],
+    specular: &[f64],
+    valid: &[bool],
+    any_saturated: bool,
+    view_angle: f64,
+    opts: &FitOptions,
+) -> PixelFit {
+    let delta = view_angle;
     let mut flags = if any_saturated { FLAG_SATURATED } else { 0 };
     let n_valid = valid.iter().filter(|&&v| v).count();
     if n_valid < 3 {
@@ -955,7 +979,7 @@ pub fn fit_pixel_separated(
     match (diffuse_ok, specular_ok) {
         (true, true) => {
             let (pd, vd) = (out.a2, out.a2_std * out.a2_std);
-            let (ps, vs) = (out.b2 / 2.0, out.b2_std * out.b2_std / 4.0);
+            let (ps, vs) = ((out.b2 + delta) / 2.0, out.b2_std * out.b2_std / 4.0);
             let w = 1.0 / vd + 1.0 / vs;
             out.angle = (pd / vd + ps / vs) / w;
             let mut var = 1.0 / w;
@@ -971,13 +995,13 @@ pub fn fit_pixel_separated(
             out.angle = out.a2;
             out.angle_std = out.a2_std;
             // Matte only if the highlight (at 2 phi) would have been inside the sweep.
-            let expected = 2.0 * out.angle;
+            let expected = 2.0 * out.angle - delta;
             if expected > tmin && expected < tmax && flags & FLAG_SPECULAR_OUT_OF_RANGE == 0 {
                 out.material = MATERIAL_MATTE;
             }
         }
         (false, true) => {
-            out.angle = out.b2 / 2.0;
+            out.angle = (out.b2 + delta) / 2.0;
             out.angle_std = out.b2_std / 2.0;
             // Metal only when the diffuse fit had light to work with: the
             // surface faced the light in enough frames (not a dark pixel).
@@ -992,20 +1016,16 @@ pub fn fit_pixel_separated(
     }
     if specular_ok {
         let s = sfit.as_ref().unwrap();
-        let (ks, ks_std, sa, sa_std, resolved) = specular_params(
-            s,
-            out.angle,
-            out.angle_std,
-            opts.sigma_e,
-            opts.ks_gain_power,
-        );
+        let theta_r = out.angle - delta;
+        let (ks, ks_std, sa, sa_std, resolved) =
+            specular_params(s, theta_r, out.angle_std, opts.sigma_e, opts.ks_gain_power);
         if !resolved {
             flags |= FLAG_ROUGHNESS_UNRESOLVED;
             if opts.sigma_e == 0.0 {
                 // A point source gives K_S without the roughness.
-                out.ks = s.b1 * out.angle.cos();
+                out.ks = s.b1 * theta_r.cos();
                 out.ks_std = out.ks.abs()
-                    * ((out.b1_std / s.b1).powi(2) + (out.angle.tan() * out.angle_std).powi(2))
+                    * ((out.b1_std / s.b1).powi(2) + (theta_r.tan() * out.angle_std).powi(2))
                         .sqrt();
             }
         } else {
@@ -1042,6 +1062,21 @@ pub fn fit_pixel_joint(
     any_saturated: bool,
     opts: &FitOptions,
 ) -> PixelFit {
+    fit_pixel_joint_at(theta, intensity, valid, any_saturated, 0.0, opts)
+}
+
+/// `fit_pixel_joint` for a pixel with in-plane view angle `view_angle` [rad]
+/// (see `fit_pixel_separated_at`).
+pub fn fit_pixel_joint_at(
+    theta: &[f64],
+    intensity: &[f64],
+    valid: &[bool],
+    any_saturated: bool,
+    view_angle: f64,
+    opts: &FitOptions,
+) -> PixelFit {
+    let delta = view_angle;
+    let joint_model = move |t: f64, p: &[f64; 4]| joint_model_at(t, p, delta);
     let mut flags = if any_saturated { FLAG_SATURATED } else { 0 };
     let usable: Vec<usize> = (0..theta.len())
         .filter(|&f| valid[f] && intensity[f].is_finite())
@@ -1064,7 +1099,7 @@ pub fn fit_pixel_joint(
     let b3_0 = (2.0 * (2.0 * step).powi(2)).max(1e-4);
     let mut starts: Vec<[f64; 4]> = vec![
         [0.5 * peak, tpeak, 0.5 * peak, b3_0],
-        [0.1 * peak, tpeak / 2.0, 0.9 * peak, b3_0],
+        [0.1 * peak, (tpeak + delta) / 2.0, 0.9 * peak, b3_0],
         [0.9 * peak, tpeak, 0.1 * peak, 4.0 * b3_0],
     ];
     let lit: (Vec<f64>, Vec<f64>) = usable
@@ -1109,7 +1144,7 @@ pub fn fit_pixel_joint(
     let Some(r) = best else {
         // No lobe to identify (B1 at 0 leaves B3 undetermined, a singular
         // normal matrix): the intensity is the diffuse curve alone.
-        return joint_diffuse_only(theta, intensity, valid, tmin, tmax, flags, opts);
+        return joint_diffuse_only(theta, intensity, valid, tmin, tmax, delta, flags, opts);
     };
     let cov = r.covariance(opts.noise_floor);
     let p = r.params;
@@ -1123,7 +1158,8 @@ pub fn fit_pixel_joint(
     }
     let diffuse_ok = p[0] > opts.detect_sigma * cov[0][0].sqrt().max(opts.noise_floor);
     let margin = 0.5 * (p[3] / 2.0).sqrt();
-    let spec_in_range = 2.0 * p[1] > tmin + margin && 2.0 * p[1] < tmax - margin;
+    let centre = 2.0 * p[1] - delta;
+    let spec_in_range = centre > tmin + margin && centre < tmax - margin;
     let specular_ok =
         p[2] > opts.detect_sigma * cov[2][2].sqrt().max(opts.noise_floor) && spec_in_range;
     if diffuse_ok {
@@ -1140,13 +1176,13 @@ pub fn fit_pixel_joint(
     if specular_ok {
         out.b1 = p[2];
         out.b1_std = cov[2][2].sqrt();
-        out.b2 = 2.0 * p[1];
+        out.b2 = centre;
         out.b2_std = 2.0 * out.angle_std;
         out.b3 = p[3];
         out.b3_std = cov[3][3].sqrt();
         let sp = SpecularFit {
             b1: p[2],
-            b2: 2.0 * p[1],
+            b2: centre,
             b3: p[3],
             cov: [
                 [cov[2][2], 2.0 * cov[2][1], cov[2][3]],
@@ -1158,7 +1194,7 @@ pub fn fit_pixel_joint(
         };
         let (ks, ks_std, sa, sa_std, resolved) = specular_params(
             &sp,
-            out.angle,
+            out.angle - delta,
             out.angle_std,
             opts.sigma_e,
             opts.ks_gain_power,
@@ -1177,7 +1213,7 @@ pub fn fit_pixel_joint(
     out.material = match (diffuse_ok, specular_ok) {
         (true, true) => MATERIAL_DIELECTRIC,
         (true, false) => {
-            let expected = 2.0 * p[1];
+            let expected = centre;
             if expected > tmin && expected < tmax {
                 MATERIAL_MATTE
             } else {
@@ -1204,6 +1240,7 @@ fn joint_diffuse_only(
     valid: &[bool],
     tmin: f64,
     tmax: f64,
+    delta: f64,
     mut flags: u16,
     opts: &FitOptions,
 ) -> PixelFit {
@@ -1225,7 +1262,7 @@ fn joint_diffuse_only(
     if !d.converged {
         flags |= FLAG_FIT_FAILED;
     }
-    let expected = 2.0 * d.a2;
+    let expected = 2.0 * d.a2 - delta;
     out.material = if expected > tmin && expected < tmax {
         MATERIAL_MATTE
     } else {
@@ -1262,6 +1299,22 @@ fn check_layout(theta: &[f64], len: usize, n_pixels: usize, what: &str) -> Kerne
     Ok(())
 }
 
+/// Per-pixel in-plane view angles: empty (orthographic) or one per pixel.
+fn check_views(view_angles: &[f64], n_pixels: usize) -> KernelResult<()> {
+    if !view_angles.is_empty() && view_angles.len() != n_pixels {
+        return Err(KernelError::InvalidInput(format!(
+            "view_angles: expected none (orthographic) or {n_pixels} values, got {}",
+            view_angles.len()
+        )));
+    }
+    if view_angles.iter().any(|v| !v.is_finite() || v.abs() >= 1.5) {
+        return Err(KernelError::InvalidInput(
+            "view_angles: must be finite and within +-1.5 rad".into(),
+        ));
+    }
+    Ok(())
+}
+
 /// Gather pixel `i`'s samples from frame-major (F, N) arrays.
 fn gather(src: &[f32], f_count: usize, n: usize, i: usize, out: &mut [f64]) {
     for f in 0..f_count {
@@ -1278,9 +1331,11 @@ pub fn fit_separated(
     specular: &[f32],
     valid: &[bool],
     saturated: &[bool],
+    view_angles: &[f64],
     n_pixels: usize,
     opts: &FitOptions,
 ) -> KernelResult<Vec<PixelFit>> {
+    check_views(view_angles, n_pixels)?;
     check_layout(theta, diffuse.len(), n_pixels, "diffuse")?;
     check_layout(theta, specular.len(), n_pixels, "specular")?;
     check_layout(theta, valid.len(), n_pixels, "valid")?;
@@ -1299,7 +1354,8 @@ pub fn fit_separated(
                     vd[f] = valid[f * n_pixels + i];
                     any_sat |= saturated[f * n_pixels + i];
                 }
-                fit_pixel_separated(theta, gd, gs, vd, any_sat, opts)
+                let view = view_angles.get(i).copied().unwrap_or(0.0);
+                fit_pixel_separated_at(theta, gd, gs, vd, any_sat, view, opts)
             },
         )
         .collect();
@@ -1312,9 +1368,11 @@ pub fn fit_joint(
     intensity: &[f32],
     valid: &[bool],
     saturated: &[bool],
+    view_angles: &[f64],
     n_pixels: usize,
     opts: &FitOptions,
 ) -> KernelResult<Vec<PixelFit>> {
+    check_views(view_angles, n_pixels)?;
     check_layout(theta, intensity.len(), n_pixels, "intensity")?;
     check_layout(theta, valid.len(), n_pixels, "valid")?;
     check_layout(theta, saturated.len(), n_pixels, "saturated")?;
@@ -1331,7 +1389,8 @@ pub fn fit_joint(
                     vd[f] = valid[f * n_pixels + i];
                     any_sat |= saturated[f * n_pixels + i];
                 }
-                fit_pixel_joint(theta, gi, vd, any_sat, opts)
+                let view = view_angles.get(i).copied().unwrap_or(0.0);
+                fit_pixel_joint_at(theta, gi, vd, any_sat, view, opts)
             },
         )
         .collect();
@@ -1684,6 +1743,36 @@ mod tests {
     }
 
     #[test]
+    fn perspective_view_angle_moves_the_highlight_not_the_diffuse() {
+        // Pixel seen at in-plane view angle delta: half vector at (a + delta)/2,
+        // highlight at a = 2 phi - delta, theta_r = phi - delta.
+        let theta = sweep();
+        let (phi, delta, ks, sa) = (0.2f64, -0.15f64, 0.3, 0.07);
+        let d: Vec<f64> = theta
+            .iter()
+            .map(|&t| 0.5 * (t - phi).cos().max(0.0))
+            .collect();
+        let s: Vec<f64> = theta
+            .iter()
+            .map(|&t| {
+                let alpha = (t + delta) / 2.0 - phi;
+                ks / (phi - delta).cos() * (-alpha * alpha / (2.0 * sa * sa)).exp()
+            })
+            .collect();
+        let valid = vec![true; theta.len()];
+        let opts = FitOptions::default();
+        let fit = fit_pixel_separated_at(&theta, &d, &s, &valid, false, delta, &opts);
+        assert!((fit.angle - phi).abs() < 1e-7 && fit.flags & FLAG_INCONSISTENT == 0);
+        assert!((fit.ks - ks).abs() < 1e-6 && (fit.sigma_alpha - sa).abs() < 1e-6);
+        let sum: Vec<f64> = d.iter().zip(&s).map(|(a, b)| a + b).collect();
+        let joint = fit_pixel_joint_at(&theta, &sum, &valid, false, delta, &opts);
+        assert!((joint.angle - phi).abs() < 1e-6, "{}", joint.angle);
+        // Ignoring the view angle makes the two estimates disagree.
+        let ortho = fit_pixel_separated(&theta, &d, &s, &valid, false, &opts);
+        assert!(ortho.flags & FLAG_INCONSISTENT != 0);
+    }
+
+    #[test]
     fn image_driver_matches_per_pixel_and_checks_shapes() {
         let theta = sweep();
         let f = theta.len();
@@ -1700,8 +1789,17 @@ mod tests {
         }
         let valid = vec![true; f * n];
         let sat = vec![false; f * n];
-        let out =
-            fit_separated(&theta, &dif, &spe, &valid, &sat, n, &FitOptions::default()).unwrap();
+        let out = fit_separated(
+            &theta,
+            &dif,
+            &spe,
+            &valid,
+            &sat,
+            &[],
+            n,
+            &FitOptions::default(),
+        )
+        .unwrap();
         for (i, &phi) in phis.iter().enumerate() {
             assert!((out[i].angle - phi).abs() < 1e-5, "pixel {i}");
         }
@@ -1711,6 +1809,7 @@ mod tests {
             &spe,
             &valid,
             &sat,
+            &[],
             n,
             &FitOptions::default()
         )

@@ -55,6 +55,15 @@ fn options(
     })
 }
 
+fn view_slice<'a>(views: &'a Option<PyReadonlyArray1<'a, f64>>) -> PyResult<&'a [f64]> {
+    match views {
+        None => Ok(&[]),
+        Some(v) => v
+            .as_slice()
+            .map_err(|_| PyValueError::new_err("view_angles: expected a contiguous (N,) array")),
+    }
+}
+
 /// Convert per-pixel fits to a dict of (N,) arrays.
 fn to_dict<'py>(py: Python<'py>, fits: Vec<PixelFit>) -> PyResult<Bound<'py, PyDict>> {
     let d = PyDict::new(py);
@@ -95,7 +104,7 @@ fn to_dict<'py>(py: Python<'py>, fits: Vec<PixelFit>) -> PyResult<Bound<'py, PyD
 
 /// Per-pixel fits of EQ39 (diffuse) and EQ40 (specular) to separated components.
 #[pyfunction]
-#[pyo3(signature = (theta, diffuse, specular, valid, saturated, *, sigma_e=0.0, noise_floor=1e-4,
+#[pyo3(signature = (theta, diffuse, specular, valid, saturated, *, view_angles=None, sigma_e=0.0, noise_floor=1e-4,
                     detect_sigma=5.0, terminator_margin=0.0873, max_iter=100, ks_gain_power=2.0))]
 #[allow(clippy::too_many_arguments)]
 fn indoor_fit_separated<'py>(
@@ -105,6 +114,7 @@ fn indoor_fit_separated<'py>(
     specular: PyReadonlyArray2<'py, f32>,
     valid: PyReadonlyArray2<'py, bool>,
     saturated: PyReadonlyArray2<'py, bool>,
+    view_angles: Option<PyReadonlyArray1<'py, f64>>,
     sigma_e: f64,
     noise_floor: f64,
     detect_sigma: f64,
@@ -130,15 +140,16 @@ fn indoor_fit_separated<'py>(
         contiguous(&valid, "valid")?,
         contiguous(&saturated, "saturated")?,
     );
+    let views = view_slice(&view_angles)?;
     let fits = py
-        .allow_threads(|| indoor::fit_separated(theta_s, d, s, v, sat, n, &opts))
+        .allow_threads(|| indoor::fit_separated(theta_s, d, s, v, sat, views, n, &opts))
         .map_err(to_py_err)?;
     to_dict(py, fits)
 }
 
 /// Joint per-pixel fit of both components to the unseparated intensity.
 #[pyfunction]
-#[pyo3(signature = (theta, intensity, valid, saturated, *, sigma_e=0.0, noise_floor=1e-4,
+#[pyo3(signature = (theta, intensity, valid, saturated, *, view_angles=None, sigma_e=0.0, noise_floor=1e-4,
                     detect_sigma=5.0, terminator_margin=0.0873, max_iter=100, ks_gain_power=2.0))]
 #[allow(clippy::too_many_arguments)]
 fn indoor_fit_joint<'py>(
@@ -147,6 +158,7 @@ fn indoor_fit_joint<'py>(
     intensity: PyReadonlyArray2<'py, f32>,
     valid: PyReadonlyArray2<'py, bool>,
     saturated: PyReadonlyArray2<'py, bool>,
+    view_angles: Option<PyReadonlyArray1<'py, f64>>,
     sigma_e: f64,
     noise_floor: f64,
     detect_sigma: f64,
@@ -171,8 +183,9 @@ fn indoor_fit_joint<'py>(
         contiguous(&valid, "valid")?,
         contiguous(&saturated, "saturated")?,
     );
+    let views = view_slice(&view_angles)?;
     let fits = py
-        .allow_threads(|| indoor::fit_joint(theta_s, i, v, sat, n, &opts))
+        .allow_threads(|| indoor::fit_joint(theta_s, i, v, sat, views, n, &opts))
         .map_err(to_py_err)?;
     to_dict(py, fits)
 }
