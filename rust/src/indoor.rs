@@ -1234,6 +1234,7 @@ pub fn fit_pixel_joint_at(
 
 /// The joint fit's fallback when no specular lobe is identifiable: EQ39 on the
 /// unseparated intensity.
+#[allow(clippy::too_many_arguments)]
 fn joint_diffuse_only(
     theta: &[f64],
     intensity: &[f64],
@@ -1325,6 +1326,7 @@ fn gather(src: &[f32], f_count: usize, n: usize, i: usize, out: &mut [f64]) {
 /// Fit every pixel from separated components. `diffuse`, `specular`: (F, N)
 /// frame-major scalar magnitudes; `valid`, `saturated`: (F, N) masks (a frame
 /// is used where `valid`; `saturated` only sets FLAG_SATURATED).
+#[allow(clippy::too_many_arguments)]
 pub fn fit_separated(
     theta: &[f64],
     diffuse: &[f32],
