@@ -572,56 +572,89 @@ def _layout(
 # --------------------------------------------------------------------------- albedo
 
 
-def _smooth_noise(points, scale, rng, n_waves=10):
-    """Smooth band-limited noise on 3D points: a random sum of plane waves, unit std."""
+def _noise_params(scale, rng, n_waves=10):
+    """Random plane waves of a smooth band-limited noise (wavelengths scale/4..scale)."""
     k_dir = rng.normal(size=(n_waves, 3))
     k_dir /= np.linalg.norm(k_dir, axis=1, keepdims=True)
     k_mag = 2 * np.pi * rng.uniform(1.0, 4.0, n_waves) / scale
     phase = rng.uniform(0, 2 * np.pi, n_waves)
     amp = rng.uniform(0.5, 1.0, n_waves) / np.arange(1, n_waves + 1) ** 0.3
-    val = np.sin(points @ (k_dir * k_mag[:, None]).T + phase) @ amp
-    return val / math.sqrt((amp**2).sum() / 2)
+    return k_dir * k_mag[:, None], phase, amp / math.sqrt((amp**2).sum() / 2)
 
 
-def _albedo(points, prim_idx, prims, rng, scale, multicolor, texture):
-    """Per-hit K_D (N,3), ks (N,), sigma (N,), specular colour (N,3), metal (N,)."""
-    n = len(points)
-    kd = np.zeros((n, 3))
-    ks = np.zeros(n)
-    sig = np.full(n, np.nan)
-    ksc = np.ones((n, 3))
-    metal = np.zeros(n, bool)
-    for k, prim in enumerate(prims):
-        sel = prim_idx == k
-        m = prim.material
-        kd[sel] = m.kd
-        ks[sel] = m.ks
-        sig[sel] = m.sigma_alpha
-        ksc[sel] = m.specular_color
-        metal[sel] = m.metal
-        is_object = not getattr(prim, "surround", False)
-        if multicolor and is_object and not m.metal and sel.sum() > 8:
-            # Voronoi patches in 3D: seeds at random visible points of the object
-            n_patch = 5
-            seeds = points[rng.choice(np.flatnonzero(sel), n_patch, replace=False)]
-            dist = np.linalg.norm(points[sel][:, None, :] - seeds[None], axis=2)
-            colours = _PALETTE[rng.permutation(len(_PALETTE))[:n_patch]]
-            kd[sel] = colours[dist.argmin(axis=1)]
-    if texture:
-        # multiplicative albedo texture fixed to the surface: smooth noise + soft stripes
-        lum = _smooth_noise(points, scale, rng)
-        chroma = np.stack([_smooth_noise(points, scale, rng) for _ in range(3)], -1)
-        stripe_dir = rng.normal(size=3)
-        stripe_dir /= np.linalg.norm(stripe_dir)
-        period = scale * rng.uniform(0.12, 0.2)
-        stripes = 0.5 * (1 + np.tanh(4 * np.sin(2 * np.pi * (points @ stripe_dir) / period)))
-        factor = (1 + 0.22 * lum)[:, None] * (1 + 0.08 * chroma) * (1 - 0.35 * stripes)[:, None]
-        kd = np.clip(kd * np.clip(factor, 0.25, 1.8), 0.0, 0.95)
-        # gloss varies too, more gently (wear, coating thickness)
-        gloss = _smooth_noise(points, scale, rng)
-        ks = ks * np.clip(1 + 0.12 * gloss, 0.6, 1.4)
-        sig = sig * np.clip(1 - 0.08 * gloss, 0.7, 1.3)
-    return kd, ks, sig, ksc, metal
+def _noise(params, points):
+    """The noise of `_noise_params` at 3D points: unit std."""
+    k, phase, amp = params
+    return np.sin(points @ k.T + phase) @ amp
+
+
+class _AlbedoField:
+    """Reflectance as a function of surface position, fixed when the scene is built.
+
+    Multicolour patches are 3D Voronoi cells whose seeds are visible points of
+    each object; the texture (smooth noise, soft stripes, gloss variation) is a
+    field in 3D, so any point of a surface (seen by the camera or reached by an
+    interreflection ray) gets the same reflectance.
+    """
+
+    def __init__(self, prims, rng, scale, multicolor, texture, vis_points, vis_idx):
+        self.prims = prims
+        self.patches = {}
+        for k, prim in enumerate(prims):
+            sel = np.flatnonzero(vis_idx == k)
+            m = prim.material
+            is_object = not getattr(prim, "surround", False)
+            if multicolor and is_object and not m.metal and sel.size > 8:
+                n_patch = 5
+                seeds = vis_points[rng.choice(sel, n_patch, replace=False)]
+                colours = _PALETTE[rng.permutation(len(_PALETTE))[:n_patch]]
+                self.patches[k] = (seeds, colours)
+        self.texture = None
+        if texture:
+            lum = _noise_params(scale, rng)
+            chroma = [_noise_params(scale, rng) for _ in range(3)]
+            stripe_dir = rng.normal(size=3)
+            stripe_dir /= np.linalg.norm(stripe_dir)
+            period = scale * rng.uniform(0.12, 0.2)
+            gloss = _noise_params(scale, rng)
+            self.texture = (lum, chroma, stripe_dir, period, gloss)
+
+    def __call__(self, points, prim_idx):
+        """K_D (N,3), ks (N,), sigma (N,), specular colour (N,3), metal (N,) at points."""
+        n = len(points)
+        kd = np.zeros((n, 3))
+        ks = np.zeros(n)
+        sig = np.full(n, np.nan)
+        ksc = np.ones((n, 3))
+        metal = np.zeros(n, bool)
+        for k, prim in enumerate(self.prims):
+            sel = prim_idx == k
+            m = prim.material
+            kd[sel] = m.kd
+            ks[sel] = m.ks
+            sig[sel] = m.sigma_alpha
+            ksc[sel] = m.specular_color
+            metal[sel] = m.metal
+            if k in self.patches and sel.any():
+                seeds, colours = self.patches[k]
+                dist = np.linalg.norm(points[sel][:, None, :] - seeds[None], axis=2)
+                kd[sel] = colours[dist.argmin(axis=1)]
+        if self.texture is not None:
+            lum, chroma, stripe_dir, period, gloss = self.texture
+            # multiplicative albedo texture fixed to the surface: smooth noise + soft stripes
+            stripes = 0.5 * (1 + np.tanh(4 * np.sin(2 * np.pi * (points @ stripe_dir) / period)))
+            chroma_v = np.stack([_noise(c, points) for c in chroma], -1)
+            factor = (
+                (1 + 0.22 * _noise(lum, points))[:, None]
+                * (1 + 0.08 * chroma_v)
+                * (1 - 0.35 * stripes)[:, None]
+            )
+            kd = np.clip(kd * np.clip(factor, 0.25, 1.8), 0.0, 0.95)
+            # gloss varies too, more gently (wear, coating thickness)
+            g = _noise(gloss, points)
+            ks = ks * np.clip(1 + 0.12 * g, 0.6, 1.4)
+            sig = sig * np.clip(1 - 0.08 * g, 0.7, 1.3)
+        return kd, ks, sig, ksc, metal
 
 
 # --------------------------------------------------------------------------- light sources
@@ -1092,7 +1125,8 @@ def _render(
     pts = o + np.where(hit, t, 0)[:, None] * d
     v = -d
     scale = float(min(h, w))
-    kd, ks, sig, ksc, metal = _albedo(pts[hit], idx[hit], prims, rng, scale, multicolor, texture)
+    albedo = _AlbedoField(prims, rng, scale, multicolor, texture, pts[hit], idx[hit])
+    kd, ks, sig, ksc, metal = albedo(pts[hit], idx[hit])
     hn, hp, hv = n[hit], pts[hit], v[hit]
     own = idx[hit]
     p_off = hp + hn * (10 * _EPS * scale)
