@@ -361,6 +361,64 @@ def test_ground_bounce_lights_from_below():
         np.testing.assert_allclose(s.ambient[f][s.mask][dark], expected, rtol=1e-4, atol=1e-7)
 
 
+def test_interreflection_matches_brute_force_integral():
+    """Light bounced off a sphere onto the ground next to it, against a fine quadrature."""
+    kw = dict(shape="sphere", ground=True, size=(48, 64), n_frames=2, noise=0,
+              material="lambertian")  # fmt: skip
+    on = synth.sun_path_scene(**kw)
+    off = synth.sun_path_scene(**kw, interreflection=False)
+    sphere = on.primitives[0]
+    assert sphere["kind"] == "sphere"
+    ground = on.object_id == 1
+    pts = on.points[ground].astype(float)
+    gap = np.linalg.norm(pts - sphere["center"], axis=1) - sphere["radius"]
+    pick = np.argsort(gap)[:8]  # ground pixels closest to the sphere
+    p, n = pts[pick], on.normals[ground][pick].astype(float)
+    up = _up_cam(on)
+    kd_sphere = np.array(synth.MATERIALS["lambertian"].kd)
+    albedo_g = np.array([0.22, 0.20, 0.17])
+    # fine hemisphere quadrature (independent of the renderer's 192 directions)
+    m = 20000
+    i = np.arange(m) + 0.5
+    z = 1 - i / m  # uniform in solid angle over the hemisphere around +z
+    r = np.sqrt(1 - z * z)
+    phi = np.pi * (3 - np.sqrt(5)) * i
+    local = np.stack([r * np.cos(phi), r * np.sin(phi), z], -1)
+    for f in range(on.n_frames):
+        beam = 3 * on.irradiance[f] * on.illuminant[f]
+        l_gnd = albedo_g * on.ground_irradiance[f] / np.pi
+        got = (on.ambient[f][ground][pick] - off.ambient[f][ground][pick]) / on.kd[ground][pick]
+        want = np.zeros((len(pick), 3))
+        scale = np.zeros((len(pick), 3))  # magnitude of the two terms that are differenced
+        for j in range(len(pick)):
+            t1 = np.cross(n[j], [1.0, 0, 0] if abs(n[j][0]) < 0.9 else [0, 1.0, 0])
+            t1 /= np.linalg.norm(t1)
+            d = local @ np.stack([t1, np.cross(n[j], t1), n[j]])
+            oc = p[j] - sphere["center"]
+            b = d @ oc
+            disc = b * b - (oc @ oc - sphere["radius"] ** 2)
+            hits = (disc > 0) & (-b - np.sqrt(np.clip(disc, 0, None)) > 0)
+            q = p[j] + (-b - np.sqrt(np.clip(disc, 0, None)))[:, None] * d
+            nq = (q - sphere["center"]) / sphere["radius"]
+            nu = nq @ up
+            rad = (
+                kd_sphere
+                * (
+                    np.clip(nq @ on.light_dirs[f], 0, None)[:, None] * beam
+                    + ((1 + nu) / 2)[:, None] * on.sky_irradiance[f]
+                    + ((1 - nu) / 2)[:, None] * np.pi * l_gnd
+                )
+                / np.pi
+            )
+            w = (d @ n[j]) * (2 * np.pi / m)
+            want[j] = ((rad - l_gnd) * (w * hits)[:, None]).sum(0)
+            scale[j] = ((rad + l_gnd) * (w * hits)[:, None]).sum(0)
+        assert np.abs(want).mean() > 1e-3  # the sphere really matters here
+        # the renderer's 96 bounce directions against 20000: a few % of the terms' size
+        err = np.abs(got.mean(0) - want.mean(0))
+        assert np.all(err <= 0.05 * scale.mean(0)), (got.mean(0), want.mean(0), scale.mean(0))
+
+
 def test_noise_std_matches_requested_level():
     # a Lambertian plane under a distant light has one clean value everywhere
     for shot_fraction in (0.0, 0.8, 1.0):

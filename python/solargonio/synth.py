@@ -22,7 +22,12 @@ Two rigs:
   thesis left out: irradiance and colour that change with air mass, a bluish
   time-varying sky whose light depends on each pixel's normal and view of the
   sky, ground bounce lighting vertical faces, cast shadows between objects,
-  reflections of the sky in glossy surfaces.
+  one diffuse interreflection between objects, reflections of the sky in glossy
+  surfaces, optionally passing clouds and auto exposure.
+
+``reflectance="torrance_sparrow"`` adds Fresnel reflectance and the V-groove
+masking of Torrance & Sparrow (1967) to EQ27's lobe, for tests of how methods
+built on EQ27 cope with a fuller model.
 
 Both end in the same sensor model: shot + read noise, saturation clipping
 (recorded in ``saturated``), and quantization (12-bit linear or 8-bit sRGB).
@@ -811,24 +816,54 @@ def _fibonacci_sphere(n):
     return np.stack([r * np.cos(phi), r * np.sin(phi), z], -1)
 
 
-def _sky_view(prims, points, normals, up, own=None, n_dirs=192, chunk=32768):
-    """Cosine-weighted view factors of the open sky and of the rest, each [sr-weighted].
+@dataclass
+class _Environment:
+    """What each pixel's hemisphere sees, for the sky, the ground and interreflection.
 
-    Returns (v_sky, v_rest) with v_sky + v_rest = pi: for an unoccluded
-    surface v_sky = pi (1 + n.up) / 2. Occlusion by other primitives is
-    ray-cast over a Fibonacci set of sky directions and applied as a ratio, so
-    unoccluded pixels get the exact analytic value. Only (pixel, direction)
-    pairs inside a primitive's bounding cone are ray-cast.
+    v_sky, v_rest : (N,) cosine-weighted solid angles [sr] of the open sky and of
+        the ground / anything not resolved; with v_obj they sum to pi.
+    pair_pixel : (P,) pixel (index into the hit arrays) of each interreflection pair.
+    pair_normal : (P,3) world normal of the other object's point seen along the pair.
+    pair_kdw : (P,3) that point's K_D times the pair's cosine-weighted solid angle / pi.
+    bounce_sky, bounce_ground : (N,3) sums over a pixel's pairs of pair_kdw (1 +- n.up) / 2:
+        times the sky's (ground's) horizontal irradiance, the irradiance reflected to
+        the pixel by other objects from the sky (ground).
+    """
+
+    v_sky: np.ndarray
+    v_rest: np.ndarray
+    pair_pixel: np.ndarray
+    pair_normal: np.ndarray
+    pair_kdw: np.ndarray
+    bounce_sky: np.ndarray
+    bounce_ground: np.ndarray
+
+
+def _environment(
+    prims, albedo, points, normals, up, own=None, n_dirs=192, interreflection=True, chunk=16384
+):
+    """Ray-cast each pixel's hemisphere over a Fibonacci set of directions.
+
+    The open sky's factor is applied as a ratio to the analytic pi (1 + n.up) / 2,
+    so unoccluded pixels get the exact value. Directions that meet another
+    object (not the ground or backdrop) become interreflection pairs: that
+    point's diffuse radiance replaces the ground's. Only (pixel, direction) pairs
+    inside a primitive's bounding cone are ray-cast; every primitive is convex,
+    so a pixel's own primitive is skipped.
     """
     dirs = _fibonacci_sphere(n_dirs)
-    sky_dirs = dirs[dirs @ up > 0]
+    is_sky = dirs @ up > 0
     analytic = np.pi * (1 + normals @ up) / 2
-    ratio = np.ones(len(points))
+    v_sky = analytic.copy()
+    v_obj = np.zeros(len(points))
+    pairs_pix, pairs_n, pairs_kdw = [], [], []
+    is_object = np.array([not getattr(p, "surround", False) for p in prims], bool)
     for i0 in range(0, len(points), chunk):
         sl = slice(i0, i0 + chunk)
         n, p = normals[sl], points[sl] + normals[sl] * (10 * _EPS)
-        cos_nd = np.clip(n @ sky_dirs.T, 0, None)  # (n, K)
-        vis = np.ones(cos_nd.shape, bool)
+        cos_nd = np.clip(n @ dirs.T, 0, None)  # (c, K)
+        t_best = np.full(cos_nd.shape, np.inf)
+        hit_k = np.full(cos_nd.shape, -1, np.int16)
         for k, prim in enumerate(prims):
             c, r = prim.bound
             oc = c - p
@@ -836,21 +871,60 @@ def _sky_view(prims, points, normals, up, own=None, n_dirs=192, chunk=32768):
             inside = dist <= r * 1.001
             cos_cone = np.sqrt(np.clip(1 - (r * 1.001 / np.maximum(dist, 1e-12)) ** 2, 0, 1))
             toward = oc / np.maximum(dist, 1e-12)[:, None]
-            cand = (inside[:, None] | ((toward @ sky_dirs.T) >= cos_cone[:, None])) & (cos_nd > 0)
-            cand &= vis
+            cand = (inside[:, None] | ((toward @ dirs.T) >= cos_cone[:, None])) & (cos_nd > 0)
+            if not (interreflection and is_object[k]):
+                cand &= is_sky[None, :]  # only occlusion of the sky matters
             if own is not None:
                 cand &= (own[sl] != k)[:, None]
             ii, kk = np.nonzero(cand)
             if ii.size == 0:
                 continue
-            t, _ = prim.intersect(p[ii], sky_dirs[kk])
-            blocked = np.isfinite(t)
-            vis[ii[blocked], kk[blocked]] = False
+            t, _ = prim.intersect(p[ii], dirs[kk])
+            closer = t < t_best[ii, kk]
+            t_best[ii[closer], kk[closer]] = t[closer]
+            hit_k[ii[closer], kk[closer]] = k
         total = cos_nd.sum(axis=1)
-        seen = (cos_nd * vis).sum(axis=1)
-        ratio[sl] = np.where(total > 0, seen / np.where(total > 0, total, 1), 1.0)
-    v_sky = analytic * ratio
-    return v_sky, np.pi - v_sky
+        safe_total = np.where(total > 0, total, 1.0)
+        sky_total = (cos_nd * is_sky).sum(axis=1)
+        sky_seen = (cos_nd * (is_sky & (hit_k < 0))).sum(axis=1)
+        v_sky[sl] *= np.where(sky_total > 0, sky_seen / np.where(sky_total > 0, sky_total, 1), 1)
+        if interreflection and is_object.any():
+            obj_hit = (hit_k >= 0) & is_object[np.maximum(hit_k, 0)]
+            v_obj[sl] += (cos_nd * obj_hit).sum(axis=1) * np.pi / safe_total
+            # the bounce is smooth: every other direction (an interleaved Fibonacci
+            # spiral) with twice the weight carries it at half the cost
+            obj_hit[:, 1::2] = False
+            ii, kk = np.nonzero(obj_hit)
+            if ii.size:
+                w = 2 * cos_nd[ii, kk] / safe_total[ii]  # (solid-angle weight) / pi
+                hp = p[ii] + t_best[ii, kk][:, None] * dirs[kk]
+                hk = hit_k[ii, kk].astype(int)
+                hn = np.zeros((ii.size, 3))
+                for k in np.unique(hk):
+                    sel = hk == k
+                    _, hn[sel] = prims[k].intersect(p[ii[sel]], dirs[kk[sel]])
+                kd_hit = albedo(hp, hk)[0]
+                pairs_pix.append(ii + i0)
+                pairs_n.append(hn.astype(np.float32))
+                pairs_kdw.append((kd_hit * w[:, None]).astype(np.float32))
+    v_rest = np.clip(np.pi - v_sky - v_obj, 0, None)
+
+    def cat(parts, shape):
+        return np.concatenate(parts) if parts else np.zeros(shape, np.float32)
+
+    pix = cat(pairs_pix, (0,)).astype(np.int64)
+    pn, kdw = cat(pairs_n, (0, 3)), cat(pairs_kdw, (0, 3))
+    nu = pn @ up
+    bounce = []
+    for sign in (1, -1):
+        part = kdw * ((1 + sign * nu) / 2)[:, None]
+        bounce.append(
+            np.stack(
+                [np.bincount(pix, weights=part[:, m], minlength=len(points)) for m in range(3)],
+                -1,
+            )
+        )
+    return _Environment(v_sky, v_rest, pix, pn, kdw, bounce[0], bounce[1])
 
 
 # --------------------------------------------------------------------------- shading
@@ -1113,6 +1187,7 @@ def _render(
     cast_shadows=True,
     diffuser=None,
     reflectance="eq27",
+    interreflection=False,
     progress_desc="render",
 ):
     """Render geometry and per-frame direct (and sky) light. Returns dict of arrays."""
@@ -1137,7 +1212,10 @@ def _render(
     ambient = np.zeros((n_f, h * w, 3), np.float32)
     shadow = np.zeros((n_f, h * w), bool)
     if outdoor_light is not None:
-        v_sky, v_rest = _sky_view(prims if multi else [], hp, hn, up, own)
+        env = _environment(
+            prims if multi else [], albedo, hp, hn, up, own, interreflection=interreflection
+        )
+        v_sky, v_rest = env.v_sky, env.v_rest
         # mirror direction for the sky's reflection in glossy surfaces
         refl = 2 * (hn * hv).sum(1, keepdims=True) * hn - hv
         sky_weight = 0.5 * (1 + np.tanh((refl @ up) / 0.08))
@@ -1186,7 +1264,17 @@ def _render(
             sky = outdoor_light[f]
             l_sky = sky["sky_iso_h"] / np.pi  # isotropic sky radiance per band
             l_gnd = sky["ground_albedo"] * sky["global_h"] / np.pi
-            diff_amb = kd * ~metal[:, None] * (v_sky[:, None] * l_sky + v_rest[:, None] * l_gnd)
+            irr_amb = v_sky[:, None] * l_sky + v_rest[:, None] * l_gnd
+            if env.pair_pixel.size:
+                # one bounce off other objects: their diffuse radiance from the direct sun
+                # (with its attached shadow; their cast shadows ignored), sky and ground
+                irr_amb += env.bounce_sky * sky["sky_iso_h"] + env.bounce_ground * (np.pi * l_gnd)
+                sun_part = np.clip(env.pair_normal @ s_world, 0, None)
+                for m in range(3):
+                    irr_amb[:, m] += band_irr[m] * np.bincount(
+                        env.pair_pixel, weights=sun_part * env.pair_kdw[:, m], minlength=len(hn)
+                    )
+            diff_amb = kd * ~metal[:, None] * irr_amb
             cs_dif, cs_spe = _shade(
                 hn,
                 hv,
@@ -1627,6 +1715,7 @@ def sun_path_scene(
     ground_albedo: Sequence[float] | float = (0.22, 0.20, 0.17),
     aerosol_depth: float = 0.10,
     cloudiness: float = 0.0,
+    interreflection: bool = True,
     reflectance: str = "eq27",
     sun_scale: float = 0.65,
     auto_exposure: bool = False,
@@ -1685,6 +1774,9 @@ def sun_path_scene(
         Ray-cast shadows between primitives.
     aerosol_depth : float
         Aerosol optical depth at 550 nm (haze).
+    interreflection : bool
+        One diffuse bounce between objects (composite scenes): light reflected by
+        the other objects replaces the ground's in the directions they fill.
     cloudiness : float
         Probability [0..1] that a frame's sun is behind a passing cloud (beam
         transmittance 5-60 %, part of the lost light added to the diffuse sky).
@@ -1821,6 +1913,7 @@ def sun_path_scene(
         outdoor_light=outdoor,
         cast_shadows=cast_shadows,
         reflectance=reflectance,
+        interreflection=interreflection,
         progress_desc="synth sun path",
     )
     exposure = None
@@ -1874,6 +1967,7 @@ def sun_path_scene(
             airmass=airmass,
             cloudiness=cloudiness,
             cloud_transmittance=cloud,
+            interreflection=interreflection,
             reflectance=reflectance,
             sky=sky,
             ground_bounce=ground_bounce,
