@@ -1,7 +1,117 @@
-//! Bindings of the `illuminant` kernels.
+//! Bindings of the `illuminant` kernels (Sec 3.3.2).
 
+use crate::bindings::common::to_py_err;
+use crate::bindings::separation::{contiguous, to_numpy};
+use crate::illuminant::{self, IlluminantInputs, IlluminantParams};
+use numpy::{PyReadonlyArrayDyn, PyUntypedArrayMethods};
+use pyo3::exceptions::PyValueError;
 use pyo3::prelude::*;
+use pyo3::types::PyDict;
 
-pub(crate) fn register(_m: &Bound<'_, PyModule>) -> PyResult<()> {
+/// Illuminant chromaticity from the chromaticity lines of a stack (F, H, W, 3).
+///
+/// Returns a dict: chromaticity (2,) float64 (r, g), covariance (2, 2),
+/// candidates (int), rms_distance (float), and the inlier lines as
+/// line_pixel (N,) int64 (row * W + column), line_centroid (N, 2),
+/// line_direction (N, 2) float64. Raises RuntimeError when the scene does not
+/// allow an estimate.
+#[pyfunction]
+#[pyo3(signature = (
+    stack, mask=None, saturated=None, *, noise_floor=0.0, saturation_level=f32::INFINITY,
+    min_samples=6, min_extent=0.02, max_thickness_ratio=0.1, min_line_angle_deg=10.0,
+    distance_floor=0.001, max_lines=20000, iterations=2000, min_inliers=6, seed=0x5EED
+))]
+#[allow(clippy::too_many_arguments)]
+fn estimate_illuminant_lines<'py>(
+    py: Python<'py>,
+    stack: PyReadonlyArrayDyn<'py, f32>,
+    mask: Option<PyReadonlyArrayDyn<'py, bool>>,
+    saturated: Option<PyReadonlyArrayDyn<'py, bool>>,
+    noise_floor: f32,
+    saturation_level: f32,
+    min_samples: usize,
+    min_extent: f32,
+    max_thickness_ratio: f32,
+    min_line_angle_deg: f32,
+    distance_floor: f32,
+    max_lines: usize,
+    iterations: usize,
+    min_inliers: usize,
+    seed: u64,
+) -> PyResult<Bound<'py, PyDict>> {
+    let shape = stack.shape().to_vec();
+    if shape.len() != 4 || shape[3] != 3 {
+        return Err(PyValueError::new_err(format!(
+            "stack: expected shape (F, H, W, 3), got {shape:?}"
+        )));
+    }
+    let (frames, height, width) = (shape[0], shape[1], shape[2]);
+    let data = contiguous("stack", &stack)?;
+    let mask_slice = match &mask {
+        Some(m) if m.shape() != [height, width] => {
+            return Err(PyValueError::new_err(format!(
+                "mask: expected shape ({height}, {width}), got {:?}",
+                m.shape()
+            )))
+        }
+        Some(m) => Some(contiguous("mask", m)?),
+        None => None,
+    };
+    let sat_slice = match &saturated {
+        Some(s) if s.shape() != [frames, height, width] => {
+            return Err(PyValueError::new_err(format!(
+                "saturated: expected shape ({frames}, {height}, {width}), got {:?}",
+                s.shape()
+            )))
+        }
+        Some(s) => Some(contiguous("saturated", s)?),
+        None => None,
+    };
+    if max_lines < 2 || iterations == 0 || min_samples < 3 {
+        return Err(PyValueError::new_err(
+            "max_lines must be >= 2, iterations >= 1 and min_samples >= 3",
+        ));
+    }
+    let params = IlluminantParams {
+        noise_floor,
+        saturation_level,
+        min_samples,
+        min_extent,
+        max_thickness_ratio,
+        min_line_angle_rad: min_line_angle_deg.to_radians(),
+        distance_floor,
+        max_lines,
+        iterations,
+        min_inliers,
+        seed,
+    };
+    let inputs = IlluminantInputs {
+        data,
+        frames,
+        height,
+        width,
+        mask: mask_slice,
+        saturated: sat_slice,
+    };
+    let r = py
+        .allow_threads(|| illuminant::estimate(&inputs, &params))
+        .map_err(to_py_err)?;
+    let out = PyDict::new(py);
+    out.set_item("chromaticity", to_numpy(py, r.chromaticity.to_vec(), &[2])?)?;
+    out.set_item("covariance", to_numpy(py, r.covariance.to_vec(), &[2, 2])?)?;
+    out.set_item("candidates", r.candidates)?;
+    out.set_item("rms_distance", r.rms_distance)?;
+    let n = r.lines.len();
+    let pix: Vec<i64> = r.lines.iter().map(|l| l.pixel as i64).collect();
+    let cen: Vec<f64> = r.lines.iter().flat_map(|l| l.centroid).collect();
+    let dir: Vec<f64> = r.lines.iter().flat_map(|l| l.direction).collect();
+    out.set_item("line_pixel", to_numpy(py, pix, &[n])?)?;
+    out.set_item("line_centroid", to_numpy(py, cen, &[n, 2])?)?;
+    out.set_item("line_direction", to_numpy(py, dir, &[n, 2])?)?;
+    Ok(out)
+}
+
+pub(crate) fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add_function(wrap_pyfunction!(estimate_illuminant_lines, m)?)?;
     Ok(())
 }

@@ -1,7 +1,168 @@
-//! Bindings of the `separation` kernels.
+//! Bindings of the `separation` kernels (Sec 3.2-3.4).
 
+use crate::bindings::common::to_py_err;
+use crate::separation::{self, SeparationInputs, SeparationParams, StackView};
+use numpy::ndarray::{Array, IxDyn};
+use numpy::{IntoPyArray, PyArrayDyn, PyReadonlyArrayDyn, PyUntypedArrayMethods};
+use pyo3::exceptions::PyValueError;
 use pyo3::prelude::*;
+use pyo3::types::PyDict;
 
-pub(crate) fn register(_m: &Bound<'_, PyModule>) -> PyResult<()> {
+/// A C-contiguous slice of a numpy array or a ValueError naming the argument.
+pub(crate) fn contiguous<'a, T: numpy::Element>(
+    name: &str,
+    a: &'a PyReadonlyArrayDyn<'_, T>,
+) -> PyResult<&'a [T]> {
+    a.as_slice().map_err(|_| {
+        PyValueError::new_err(format!(
+            "{name}: array must be C-contiguous (use numpy.ascontiguousarray)"
+        ))
+    })
+}
+
+/// Move a Rust buffer into a numpy array of the given shape (no copy).
+pub(crate) fn to_numpy<'py, T: numpy::Element>(
+    py: Python<'py>,
+    data: Vec<T>,
+    shape: &[usize],
+) -> PyResult<Bound<'py, PyArrayDyn<T>>> {
+    let arr = Array::from_shape_vec(IxDyn(shape), data)
+        .map_err(|e| PyValueError::new_err(format!("internal shape error: {e}")))?;
+    Ok(arr.into_pyarray(py))
+}
+
+/// Per-pixel goniochromatic separation of a stack (F, H, W, 3).
+///
+/// Returns a dict with diffuse and specular (F, H, W, 3) or None, kd (H, W, 3),
+/// confidence, angle_rad, residual (H, W) float32, flags (H, W) uint8 and
+/// valid_count (H, W) uint32.
+#[pyfunction]
+#[pyo3(signature = (
+    stack, illuminant, mask=None, saturated=None, *, noise_floor=0.0, min_angle_deg=3.0,
+    min_valid=3, max_residual=0.02, seed_fraction=0.2, window_sigmas=3.0,
+    saturation_level=f32::INFINITY, want_diffuse=true, want_specular=true
+))]
+#[allow(clippy::too_many_arguments)]
+fn separate_stack<'py>(
+    py: Python<'py>,
+    stack: PyReadonlyArrayDyn<'py, f32>,
+    illuminant: PyReadonlyArrayDyn<'py, f32>,
+    mask: Option<PyReadonlyArrayDyn<'py, bool>>,
+    saturated: Option<PyReadonlyArrayDyn<'py, bool>>,
+    noise_floor: f32,
+    min_angle_deg: f32,
+    min_valid: usize,
+    max_residual: f32,
+    seed_fraction: f32,
+    window_sigmas: f32,
+    saturation_level: f32,
+    want_diffuse: bool,
+    want_specular: bool,
+) -> PyResult<Bound<'py, PyDict>> {
+    let shape = stack.shape().to_vec();
+    if shape.len() != 4 || shape[3] != 3 {
+        return Err(PyValueError::new_err(format!(
+            "stack: expected shape (F, H, W, 3), got {shape:?}"
+        )));
+    }
+    let (frames, height, width) = (shape[0], shape[1], shape[2]);
+    let data = contiguous("stack", &stack)?;
+    let ks = contiguous("illuminant", &illuminant)?;
+    let ishape = illuminant.shape();
+    if !(ishape == [3] || ishape == [frames, 3]) {
+        return Err(PyValueError::new_err(format!(
+            "illuminant: expected shape (3,) or ({frames}, 3), got {ishape:?}"
+        )));
+    }
+    let mask_slice = match &mask {
+        Some(m) => {
+            if m.shape() != [height, width] {
+                return Err(PyValueError::new_err(format!(
+                    "mask: expected shape ({height}, {width}), got {:?}",
+                    m.shape()
+                )));
+            }
+            Some(contiguous("mask", m)?)
+        }
+        None => None,
+    };
+    let sat_slice = match &saturated {
+        Some(s) => {
+            if s.shape() != [frames, height, width] {
+                return Err(PyValueError::new_err(format!(
+                    "saturated: expected shape ({frames}, {height}, {width}), got {:?}",
+                    s.shape()
+                )));
+            }
+            Some(contiguous("saturated", s)?)
+        }
+        None => None,
+    };
+    let params = SeparationParams {
+        noise_floor,
+        min_angle_rad: min_angle_deg.to_radians(),
+        min_valid,
+        max_residual,
+        seed_fraction,
+        window_sigmas,
+        saturation_level,
+    };
+    let inputs = SeparationInputs {
+        stack: StackView {
+            data,
+            frames,
+            height,
+            width,
+        },
+        illuminant: ks,
+        mask: mask_slice,
+        saturated: sat_slice,
+    };
+    let result = py
+        .allow_threads(|| separation::separate(&inputs, &params, want_diffuse, want_specular))
+        .map_err(to_py_err)?;
+
+    let out = PyDict::new(py);
+    let stack_shape = [frames, height, width, 3];
+    match result.diffuse {
+        Some(d) => out.set_item("diffuse", to_numpy(py, d, &stack_shape)?)?,
+        None => out.set_item("diffuse", py.None())?,
+    }
+    match result.specular {
+        Some(s) => out.set_item("specular", to_numpy(py, s, &stack_shape)?)?,
+        None => out.set_item("specular", py.None())?,
+    }
+    out.set_item("kd", to_numpy(py, result.kd, &[height, width, 3])?)?;
+    out.set_item(
+        "confidence",
+        to_numpy(py, result.confidence, &[height, width])?,
+    )?;
+    out.set_item("angle_rad", to_numpy(py, result.angle, &[height, width])?)?;
+    out.set_item("residual", to_numpy(py, result.residual, &[height, width])?)?;
+    out.set_item("flags", to_numpy(py, result.flags, &[height, width])?)?;
+    out.set_item(
+        "valid_count",
+        to_numpy(py, result.valid_count, &[height, width])?,
+    )?;
+    Ok(out)
+}
+
+/// Flag bits of `separate_stack` as a dict name -> bit.
+#[pyfunction]
+fn separation_flag_bits<'py>(py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
+    use separation::flags;
+    let d = PyDict::new(py);
+    d.set_item("MASKED", flags::MASKED)?;
+    d.set_item("FEW_SAMPLES", flags::FEW_SAMPLES)?;
+    d.set_item("DARK", flags::DARK)?;
+    d.set_item("SATURATED", flags::SATURATED)?;
+    d.set_item("UNSEPARATED", flags::UNSEPARATED)?;
+    d.set_item("HIGH_RESIDUAL", flags::HIGH_RESIDUAL)?;
+    Ok(d)
+}
+
+pub(crate) fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add_function(wrap_pyfunction!(separate_stack, m)?)?;
+    m.add_function(wrap_pyfunction!(separation_flag_bits, m)?)?;
     Ok(())
 }
