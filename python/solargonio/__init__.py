@@ -18,8 +18,14 @@ __all__ = [
 # Each area adds its public names in its own block below (keeps merges clean).
 
 # --- separation (issue 2) ---
+from solargonio.separation import Separation, separate  # noqa: E402
+
+__all__ += ["Separation", "separate"]
 
 # --- illuminant (issue 2) ---
+from solargonio.illuminant import IlluminantEstimate, estimate_illuminant  # noqa: E402
+
+__all__ += ["IlluminantEstimate", "estimate_illuminant"]
 
 # --- io (issue 2) ---
 from solargonio.io import (  # noqa: E402

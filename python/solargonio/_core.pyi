@@ -10,8 +10,57 @@ import numpy as np
 __version__: str
 
 # --- separation ---
+def separate_stack(
+    stack: np.ndarray,
+    illuminant: np.ndarray,
+    mask: np.ndarray | None = None,
+    saturated: np.ndarray | None = None,
+    *,
+    noise_floor: float = 0.0,
+    min_angle_deg: float = 3.0,
+    min_valid: int = 3,
+    max_residual: float = 0.02,
+    seed_fraction: float = 0.2,
+    window_sigmas: float = 3.0,
+    saturation_level: float = ...,
+    want_diffuse: bool = True,
+    want_specular: bool = True,
+) -> dict[str, np.ndarray | None]:
+    """Per-pixel goniochromatic separation (Sec 3.2-3.4) of a (F, H, W, 3) float32 stack.
+
+    illuminant: (3,) or (F, 3) float32, finite positive. mask: (H, W) bool;
+    saturated: (F, H, W) bool. Returns diffuse, specular ((F, H, W, 3) or None), kd
+    (H, W, 3) unit sum, confidence, angle_rad, residual (H, W) float32, flags (H, W)
+    uint8, valid_count (H, W) uint32. ValueError on bad input.
+    """
+
+def separation_flag_bits() -> dict[str, int]:
+    """Flag bits of separate_stack: MASKED, FEW_SAMPLES, DARK, SATURATED, UNSEPARATED, HIGH_RESIDUAL."""
 
 # --- illuminant ---
+def estimate_illuminant_lines(
+    stack: np.ndarray,
+    mask: np.ndarray | None = None,
+    saturated: np.ndarray | None = None,
+    *,
+    noise_floor: float = 0.0,
+    saturation_level: float = ...,
+    min_samples: int = 6,
+    min_extent: float = 0.02,
+    max_thickness_ratio: float = 0.1,
+    min_line_angle_deg: float = 10.0,
+    distance_floor: float = 0.001,
+    max_lines: int = 20000,
+    iterations: int = 2000,
+    min_inliers: int = 6,
+    seed: int = ...,
+) -> dict[str, object]:
+    """Illuminant rg chromaticity from per-pixel chromaticity lines (Sec 3.3.2), RANSAC.
+
+    Returns chromaticity (2,), covariance (2, 2), candidates, rms_distance,
+    line_pixel (N,) int64, line_centroid (N, 2), line_direction (N, 2).
+    RuntimeError when the scene allows no estimate, ValueError on bad input.
+    """
 
 # --- normals ---
 
