@@ -21,7 +21,7 @@ def separate_stack(
     min_valid: int = 3,
     max_residual: float = 0.02,
     seed_fraction: float = 0.2,
-    window_sigmas: float = 3.0,
+    window_sigmas: float = 2.0,
     saturation_level: float = ...,
     want_diffuse: bool = True,
     want_specular: bool = True,

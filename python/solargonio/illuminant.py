@@ -148,7 +148,9 @@ def saturation_level(stack: np.ndarray, saturation) -> float:
     try:
         level = float(saturation)
     except (TypeError, ValueError) as exc:
-        raise InputError(f"saturation: expected 'auto', a number or None, got {saturation!r}") from exc
+        raise InputError(
+            f"saturation: expected 'auto', a number or None, got {saturation!r}"
+        ) from exc
     if not level > 0:
         raise InputError(f"saturation: level must be > 0, got {level}")
     return level
@@ -263,7 +265,8 @@ def estimate_illuminant(
         99th percentile of R+G+B.
     saturation : "auto", float or None
         Level at or above which a channel counts as clipped, besides `saturated`; "auto"
-        detects a pile-up at the stack's maximum.
+        (used only when no `saturated` mask is given) detects a pile-up at the stack's
+        maximum.
     min_extent : float
         Minimum length of a pixel's line [chromaticity units].
     min_line_angle_deg : float
@@ -307,7 +310,10 @@ def estimate_illuminant(
     f, h, w, _ = frames.shape
     mask_arr = as_mask(mask, (h, w))
     sat_arr = as_saturated(saturated, (f, h, w))
-    level = saturation_level(frames, saturation)
+    # "auto" only looks for clipping when the caller gave no per-sample mask.
+    level = saturation_level(
+        frames, None if (saturation == "auto" and sat_arr is not None) else saturation
+    )
     floor = default_noise_floor(frames, mask_arr) if noise_floor is None else float(noise_floor)
     if not (math.isfinite(floor) and floor >= 0):
         raise InputError(f"noise_floor: must be finite and >= 0, got {noise_floor}")

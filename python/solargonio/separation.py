@@ -124,7 +124,8 @@ class Separation:
         inside = (self.flags & FLAG_MASKED) == 0
         n = int(inside.sum())
         counts = {
-            name.lower(): int(((self.flags & bit) != 0).sum()) for name, bit in self.FLAG_BITS.items()
+            name.lower(): int(((self.flags & bit) != 0).sum())
+            for name, bit in self.FLAG_BITS.items()
         }
         separated = inside & ((self.flags & FLAG_UNSEPARATED) == 0)
         conf = self.confidence[inside]
@@ -290,8 +291,9 @@ def separate(
         Components to compute; the per-pixel maps are always computed. Memory use is the
         input plus the requested components plus O(H W).
     saturation : "auto", float or None
-        Channel level treated as clipped besides `saturated`; "auto" detects a pile-up of
-        values at the stack's maximum; None: only `saturated`.
+        Channel level treated as clipped besides `saturated`; "auto" (used only when no
+        `saturated` mask is given) detects a pile-up of values at the stack's maximum;
+        None: only `saturated`.
     max_residual : float
         Relative out-of-plane energy above which a pixel is flagged HIGH_RESIDUAL.
     min_valid : int
@@ -341,7 +343,10 @@ def separate(
         raise InputError(f"min_angle_deg: expected a number, got {min_angle_deg!r}") from exc
     if not (0.0 <= min_angle_deg < 85.0):
         raise InputError(f"min_angle_deg: must be in [0, 85) degrees, got {min_angle_deg}")
-    level = saturation_level(frames, saturation)
+    # "auto" only looks for clipping when the caller gave no per-sample mask.
+    level = saturation_level(
+        frames, None if (saturation == "auto" and sat_arr is not None) else saturation
+    )
     if noise_floor is None:
         floor = default_noise_floor(frames, mask_arr)
     else:

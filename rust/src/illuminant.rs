@@ -21,6 +21,9 @@
 //! 4. the answer is refused unless the inliers span several directions (more
 //!    than one body colour) and the point is a valid chromaticity.
 
+// `!(x > t)` is deliberate throughout: NaN must fail every check.
+#![allow(clippy::neg_cmp_op_on_partial_ord)]
+
 use crate::error::{KernelError, KernelResult};
 use rayon::prelude::*;
 
@@ -144,6 +147,74 @@ pub struct IlluminantInputs<'a> {
     pub saturated: Option<&'a [bool]>,
 }
 
+/// Eigen-decomposition of the symmetric 2x2 [[a, b], [b, c]]: (l1 >= l2, unit v1).
+fn sym2_eig(a: f64, b: f64, c: f64) -> (f64, f64, [f64; 2]) {
+    let tr = a + c;
+    let disc = (((a - c) * 0.5).powi(2) + b * b).sqrt();
+    let l1 = tr * 0.5 + disc;
+    let l2 = tr * 0.5 - disc;
+    let v1 = [l1 - c, b];
+    let v2 = [b, l1 - a];
+    let n1 = v1[0].hypot(v1[1]);
+    let n2 = v2[0].hypot(v2[1]);
+    let v = if n1 >= n2 && n1 > 0.0 {
+        [v1[0] / n1, v1[1] / n1]
+    } else if n2 > 0.0 {
+        [v2[0] / n2, v2[1] / n2]
+    } else {
+        [1.0, 0.0]
+    };
+    (l1, l2, v)
+}
+
+/// Square root (symmetric, as [xx, xy, yy]) of the shape of chromaticity noise
+/// at chromaticity c, for RGB noise with covariance I/3 + diag(rgb) (read + shot).
+fn noise_shape_sqrt(c: [f64; 2]) -> [f64; 3] {
+    let rgb = [c[0], c[1], (1.0 - c[0] - c[1]).max(0.0)];
+    let var = [1.0 / 3.0 + rgb[0], 1.0 / 3.0 + rgb[1], 1.0 / 3.0 + rgb[2]];
+    // Jacobian rows of (r, g) w.r.t. (R, G, B) at unit sum.
+    let j = [[1.0 - c[0], -c[0], -c[0]], [-c[1], 1.0 - c[1], -c[1]]];
+    let mut s = [0.0; 3];
+    for k in 0..3 {
+        s[0] += j[0][k] * j[0][k] * var[k];
+        s[1] += j[0][k] * j[1][k] * var[k];
+        s[2] += j[1][k] * j[1][k] * var[k];
+    }
+    let (l1, l2, v) = sym2_eig(s[0], s[1], s[2]);
+    let (r1, r2) = (l1.max(1e-12).sqrt(), l2.max(1e-12).sqrt());
+    let w = [-v[1], v[0]];
+    [
+        r1 * v[0] * v[0] + r2 * w[0] * w[0],
+        r1 * v[0] * v[1] + r2 * w[0] * w[1],
+        r1 * v[1] * v[1] + r2 * w[1] * w[1],
+    ]
+}
+
+/// Inverse of a symmetric 2x2 [xx, xy, yy].
+fn inv2(m: [f64; 3]) -> Option<[f64; 3]> {
+    let det = m[0] * m[2] - m[1] * m[1];
+    (det.abs() > 1e-300).then(|| [m[2] / det, -m[1] / det, m[0] / det])
+}
+
+/// A C A for symmetric 2x2 A and C, as [xx, xy, yy].
+fn congruence(a: [f64; 3], c: [f64; 3]) -> [f64; 3] {
+    let am = [[a[0], a[1]], [a[1], a[2]]];
+    let cm = [[c[0], c[1]], [c[1], c[2]]];
+    let mut t = [[0.0; 2]; 2];
+    for i in 0..2 {
+        for k in 0..2 {
+            t[i][k] = am[i][0] * cm[0][k] + am[i][1] * cm[1][k];
+        }
+    }
+    let mut r = [[0.0; 2]; 2];
+    for i in 0..2 {
+        for k in 0..2 {
+            r[i][k] = t[i][0] * am[0][k] + t[i][1] * am[1][k];
+        }
+    }
+    [r[0][0], r[0][1], r[1][1]]
+}
+
 /// Fit one pixel's chromaticity line, or None if it is not a candidate.
 fn fit_line(
     inp: &IlluminantInputs,
@@ -192,25 +263,29 @@ fn fit_line(
         cyy += w * dy * dy;
     }
     let (cxx, cxy, cyy) = (cxx / sw, cxy / sw, cyy / sw);
-    let tr = cxx + cyy;
-    let disc = (((cxx - cyy) * 0.5).powi(2) + cxy * cxy).sqrt();
-    let l1 = tr * 0.5 + disc;
-    let l2 = (tr * 0.5 - disc).max(0.0);
+    // Generalised TLS: the chromaticity noise of a sample is anisotropic
+    // (Jacobian of (R,G)/(R+G+B)); a plain TLS on a short line would tilt it
+    // towards the noise's long axis, the same way for every pixel of a body
+    // colour (a bias that averaging does not remove). Whiten with the noise
+    // shape at the centroid (RGB noise half read, half shot), fit, map back.
+    let sqrt_noise = noise_shape_sqrt([mx, my]);
+    let inv = inv2(sqrt_noise)?;
+    let white = congruence(inv, [cxx, cxy, cyy]);
+    let (_, _, e) = sym2_eig(white[0], white[1], white[2]);
+    let dv = [
+        sqrt_noise[0] * e[0] + sqrt_noise[1] * e[1],
+        sqrt_noise[1] * e[0] + sqrt_noise[2] * e[1],
+    ];
+    let dn = (dv[0] * dv[0] + dv[1] * dv[1]).sqrt();
+    if !(dn > 0.0) {
+        return None;
+    }
+    let mut d = [dv[0] / dn, dv[1] / dn];
+    let l1 = d[0] * d[0] * cxx + 2.0 * d[0] * d[1] * cxy + d[1] * d[1] * cyy;
+    let l2 = (d[1] * d[1] * cxx - 2.0 * d[0] * d[1] * cxy + d[0] * d[0] * cyy).max(0.0);
     if !(l1 > 0.0) {
         return None;
     }
-    // Principal direction.
-    let mut d = if cxy.abs() > 1e-300 || (cxx - l1).abs() > 1e-300 {
-        let v = [l1 - cyy, cxy];
-        let n = (v[0] * v[0] + v[1] * v[1]).sqrt();
-        if n > 0.0 {
-            [v[0] / n, v[1] / n]
-        } else {
-            [1.0, 0.0]
-        }
-    } else {
-        [1.0, 0.0]
-    };
     // Orient towards the highlight: covariance of position along and brightness.
     let s_mean = buf.iter().map(|&(_, s)| s * s * s).sum::<f64>() / sw;
     let cov_ts: f64 = buf
@@ -283,34 +358,31 @@ impl SplitMix {
 
 const CHI2_CUT: f64 = 9.0; // 3 sigma
 
-/// Weighted least-squares point closest to the lines (distance / sigma), and its covariance.
+/// Weighted least-squares point closest to the lines, with each line's
+/// distance variance evaluated at x0 (fixed weights: re-evaluating them at the
+/// moving point lets the lever-arm term pull it away), and its covariance.
 fn refine(lines: &[&ChromaLine], x0: [f64; 2], floor: f64) -> Option<([f64; 2], [f64; 4], f64)> {
-    let mut x = x0;
-    let mut cov = [0.0; 4];
-    let mut chi2 = 0.0;
-    for _ in 0..5 {
-        let (mut a00, mut a01, mut a11, mut b0, mut b1) = (0.0, 0.0, 0.0, 0.0, 0.0);
-        for l in lines {
-            let n = l.normal();
-            let w = 1.0 / l.distance_variance(x, floor);
-            let c = n[0] * l.centroid[0] + n[1] * l.centroid[1];
-            a00 += w * n[0] * n[0];
-            a01 += w * n[0] * n[1];
-            a11 += w * n[1] * n[1];
-            b0 += w * n[0] * c;
-            b1 += w * n[1] * c;
-        }
-        let det = a00 * a11 - a01 * a01;
-        if !(det > 0.0) {
-            return None;
-        }
-        x = [(a11 * b0 - a01 * b1) / det, (a00 * b1 - a01 * b0) / det];
-        cov = [a11 / det, -a01 / det, -a01 / det, a00 / det];
-        chi2 = lines
-            .iter()
-            .map(|l| l.distance(x).powi(2) / l.distance_variance(x, floor))
-            .sum::<f64>();
+    let (mut a00, mut a01, mut a11, mut b0, mut b1) = (0.0, 0.0, 0.0, 0.0, 0.0);
+    for l in lines {
+        let n = l.normal();
+        let w = 1.0 / l.distance_variance(x0, floor);
+        let c = n[0] * l.centroid[0] + n[1] * l.centroid[1];
+        a00 += w * n[0] * n[0];
+        a01 += w * n[0] * n[1];
+        a11 += w * n[1] * n[1];
+        b0 += w * n[0] * c;
+        b1 += w * n[1] * c;
     }
+    let det = a00 * a11 - a01 * a01;
+    if !(det > 0.0) {
+        return None;
+    }
+    let x = [(a11 * b0 - a01 * b1) / det, (a00 * b1 - a01 * b0) / det];
+    let cov = [a11 / det, -a01 / det, -a01 / det, a00 / det];
+    let chi2 = lines
+        .iter()
+        .map(|l| l.distance(x).powi(2) / l.distance_variance(x0, floor))
+        .sum::<f64>();
     Some((x, cov, chi2))
 }
 
@@ -464,9 +536,11 @@ pub fn estimate(inp: &IlluminantInputs, p: &IlluminantParams) -> KernelResult<Il
         ));
     };
 
-    // Re-weighted least squares on the inliers, re-selecting them as x moves.
+    // Re-weighted least squares on the inliers, re-selecting them as x moves;
+    // a step is kept only if it lowers the robust cost RANSAC minimised.
     let mut result = None;
-    for _ in 0..4 {
+    let mut best_cost = cost_of(x);
+    for _ in 0..6 {
         let inliers: Vec<&ChromaLine> = lines
             .iter()
             .filter(|l| {
@@ -480,8 +554,14 @@ pub fn estimate(inp: &IlluminantInputs, p: &IlluminantParams) -> KernelResult<Il
         let Some((nx, cov, chi2)) = refine(&inliers, x, floor) else {
             break;
         };
-        x = nx;
         result = Some((inliers.iter().map(|l| **l).collect::<Vec<_>>(), cov, chi2));
+        let c = cost_of(nx);
+        if c < best_cost {
+            x = nx;
+            best_cost = c;
+        } else {
+            break;
+        }
     }
     let Some((inliers, cov, chi2)) = result else {
         return Err(degenerate(
@@ -530,6 +610,7 @@ pub fn estimate(inp: &IlluminantInputs, p: &IlluminantParams) -> KernelResult<Il
 }
 
 #[cfg(test)]
+#[allow(clippy::needless_range_loop)]
 mod tests {
     use super::*;
 

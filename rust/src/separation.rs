@@ -20,11 +20,14 @@
 //!    parallel to K_D whatever K_S was in its frame);
 //! 3. the per-sample noise is measured from the energy outside the dichromatic
 //!    plane(s) span(K_D, K_S,f), which is pure noise under the model;
-//! 4. mean-shift: K_D is the magnitude-weighted mean direction of the samples
-//!    within `window_sigmas` angular noise deviations of the current K_D,
-//!    iterated. This converges on the cluster of pure-diffuse samples (the
-//!    specular lobe is narrow, so most lit samples are diffuse) without the
-//!    upward bias of picking extremes of noisy angles.
+//! 4. trimmed mean-shift: K_D is the magnitude-weighted mean direction of the
+//!    samples whose angle from K_S lies within [-`window_sigmas`, +max(3,
+//!    1.5 `window_sigmas`)] angular noise deviations of K_D's own angle (and
+//!    near the plane), iterated. It converges on the cluster of pure-diffuse
+//!    samples without the upward bias of picking extremes of noisy angles;
+//!    the tighter side towards K_S limits the pull of samples that still hold
+//!    some specular light (rough surfaces: about `window_sigmas` deviations
+//!    at worst, a trade-off measured on synthetic scenes).
 //!
 //! ## Outputs and flags
 //! `kd` is the body colour with unit sum (its magnitude is confounded with
@@ -32,6 +35,9 @@
 //! `UNSEPARATED` or without any valid sample are not split: diffuse = the
 //! observation, specular = 0. Saturated samples are unknown (clipped): their
 //! diffuse and specular are NaN. Pixels outside the mask are NaN everywhere.
+
+// `!(x > t)` is deliberate throughout: NaN must fail every check.
+#![allow(clippy::neg_cmp_op_on_partial_ord)]
 
 use crate::error::{KernelError, KernelResult};
 use rayon::prelude::*;
@@ -80,7 +86,8 @@ pub struct SeparationParams {
     pub max_residual: f32,
     /// Fraction of valid samples (largest angles to K_S) seeding K_D.
     pub seed_fraction: f32,
-    /// Half-width of the mean-shift window in angular noise deviations.
+    /// Lower half-width of the mean-shift window in angular noise deviations
+    /// (towards K_S; the upper and out-of-plane half-widths are max(3, 1.5 times it)).
     pub window_sigmas: f32,
     /// Samples with any channel at or above this are saturated (INFINITY: none),
     /// in addition to those marked in `saturated` [frame units].
@@ -95,7 +102,7 @@ impl Default for SeparationParams {
             min_valid: 3,
             max_residual: 0.02,
             seed_fraction: 0.2,
-            window_sigmas: 3.0,
+            window_sigmas: 2.0,
             saturation_level: f32::INFINITY,
         }
     }
@@ -204,6 +211,7 @@ struct Scratch {
     saturated: Vec<bool>,
     valid: Vec<u32>,
     order: Vec<(f32, u32)>,
+    beta: Vec<f32>,
     modes: Vec<PixelMode>,
 }
 
@@ -336,6 +344,13 @@ struct PixelEstimate {
     valid: u32,
 }
 
+/// Angle between two vectors [rad] (atan2 form: accurate near 0).
+#[inline]
+fn angle_between(a: [f32; 3], b: [f32; 3]) -> f32 {
+    let c = cross(a, b);
+    dot(c, c).sqrt().atan2(dot(a, b))
+}
+
 /// Unit normal of span(kd, ks) or None if they are parallel.
 #[inline]
 fn plane_normal(kd: [f32; 3], ks: [f32; 3]) -> Option<[f32; 3]> {
@@ -363,6 +378,7 @@ fn out_of_plane2(m: [f32; 3], kd: [f32; 3], normal: Option<[f32; 3]>) -> f32 {
 }
 
 /// Estimate K_D and the quality of one pixel from its F samples (pixel-major).
+#[allow(clippy::too_many_arguments, clippy::needless_range_loop)]
 fn estimate_pixel(
     samples: &[f32],
     saturated: &[bool],
@@ -371,6 +387,7 @@ fn estimate_pixel(
     p: &SeparationParams,
     valid: &mut Vec<u32>,
     order: &mut Vec<(f32, u32)>,
+    beta: &mut Vec<f32>,
 ) -> PixelEstimate {
     let frames = ks.len();
     let sample = |f: usize| [samples[3 * f], samples[3 * f + 1], samples[3 * f + 2]];
@@ -409,27 +426,44 @@ fn estimate_pixel(
         flags |= flags::FEW_SAMPLES;
     }
 
-    // Seed (EQ34, per frame): samples farthest in angle from their own K_S.
-    order.clear();
+    // Seed (EQ34): the samples farthest in angle from K_S. With one K_S per
+    // frame, two seeds: by the angle to the frame's own K_S, and by the angle to
+    // the mean K_S (a diffuse sample's angle to K_S,f varies with f, so neither
+    // is always right); the one whose refined K_D fits the samples better wins.
+    beta.clear();
     for &f in valid.iter() {
-        let m = sample(f as usize);
-        let cos_b = dot(m, ks[f as usize]) / dot(m, m).sqrt();
-        order.push((cos_b, f));
+        beta.push(angle_between(sample(f as usize), ks[f as usize]));
     }
     let seed_n = ((p.seed_fraction * n as f32).ceil() as usize).max(3).min(n);
-    if seed_n < n {
-        order.select_nth_unstable_by(seed_n - 1, |a, b| a.0.total_cmp(&b.0));
-    }
-    let mut acc = [0f64; 3];
-    for &(_, f) in order[..seed_n].iter() {
-        let m = sample(f as usize);
-        for c in 0..3 {
-            acc[c] += m[c] as f64;
+    let mut seed_from = |angles: &dyn Fn(usize, u32) -> f32| -> Option<[f32; 3]> {
+        order.clear();
+        for (k, &f) in valid.iter().enumerate() {
+            order.push((angles(k, f), f));
         }
-    }
-    let mut kd = match normalized(acc) {
-        Some(v) => v,
-        None => return degenerate_kd(flags, n),
+        if seed_n < n {
+            order.select_nth_unstable_by(seed_n - 1, |a, b| b.0.total_cmp(&a.0));
+        }
+        let mut acc = [0f64; 3];
+        for &(_, f) in order[..seed_n].iter() {
+            let m = sample(f as usize);
+            for c in 0..3 {
+                acc[c] += m[c] as f64;
+            }
+        }
+        normalized(acc)
+    };
+    let seed_own = seed_from(&|k, _| beta[k]);
+    let seed_mean = if ks_constant {
+        None
+    } else {
+        let mut acc = [0f64; 3];
+        for k in ks.iter() {
+            for c in 0..3 {
+                acc[c] += k[c] as f64;
+            }
+        }
+        let ks_mean = normalized(acc).expect("positive K_S");
+        seed_from(&|_, f| angle_between(sample(f as usize), ks_mean))
     };
 
     // Noise from the energy outside the dichromatic plane(s).
@@ -451,39 +485,116 @@ fn estimate_pixel(
         }
         ((e / (n.saturating_sub(2).max(1)) as f64).sqrt()) as f32
     };
-    let mut sigma = noise_sigma(kd);
 
-    // Mean-shift on the cluster of diffuse samples.
-    let mut window_weight2 = 0f64;
-    let mut prev_count = usize::MAX;
-    for _ in 0..6 {
-        let mut acc = [0f64; 3];
-        let mut count = 0usize;
-        let mut w2 = 0f64;
-        for &f in valid.iter() {
-            let m = sample(f as usize);
-            let norm2 = dot(m, m);
-            let norm = norm2.sqrt();
-            let sig = (sigma / norm).max(1e-4) * p.window_sigmas;
-            let chord2 = (2.0 - 2.0 * dot(m, kd) / norm).max(0.0);
-            if chord2 <= sig * sig {
-                for c in 0..3 {
-                    acc[c] += m[c] as f64;
+    // Trimmed mean-shift towards the diffuse end: K_D is the mean direction
+    // of the samples whose angle from K_S is within [-lo, +hi] noise
+    // deviations of K_D's own angle, and which lie in the plane (within hi).
+    // The window is asymmetric: samples farther from K_S than K_D can only be
+    // noise, samples nearer may hold specular reflection, so the lower side is
+    // tighter. Where no sample is free of specular light (rough surfaces) this
+    // stays near the diffuse end instead of sliding to the densest cluster.
+    let lo = p.window_sigmas;
+    let hi = (1.5 * p.window_sigmas).max(3.0);
+    let mean_shift = |mut kd: [f32; 3]| -> ([f32; 3], f64, f32) {
+        let mut sigma = noise_sigma(kd);
+        let mut window_weight2 = 0f64;
+        let mut prev_count = usize::MAX;
+        let mut restarted = false;
+        for _ in 0..40 {
+            let mut acc = [0f64; 3];
+            let mut count = 0usize;
+            let mut w2 = 0f64;
+            let beta_kd0 = angle_between(kd, ks[0]);
+            let normal0 = if ks_constant {
+                plane_normal(kd, ks[0])
+            } else {
+                None
+            };
+            for (k, &f) in valid.iter().enumerate() {
+                let m = sample(f as usize);
+                let norm2 = dot(m, m);
+                let norm = norm2.sqrt();
+                let sig = (sigma / norm).max(1e-4);
+                let (beta_kd, nrm) = if ks_constant {
+                    (beta_kd0, normal0)
+                } else {
+                    let kf = ks[f as usize];
+                    (angle_between(kd, kf), plane_normal(kd, kf))
+                };
+                let delta = beta[k] - beta_kd;
+                let off_plane = out_of_plane2(m, kd, nrm).sqrt() / norm;
+                if delta >= -lo * sig && delta <= hi * sig && off_plane <= hi * sig {
+                    for c in 0..3 {
+                        acc[c] += m[c] as f64;
+                    }
+                    count += 1;
+                    w2 += norm2 as f64;
                 }
-                count += 1;
-                w2 += norm2 as f64;
+            }
+            let Some(next) = normalized(acc) else {
+                // Empty window (a mixed seed in noise-free data): restart once
+                // from the single farthest sample, EQ34 literally.
+                if restarted {
+                    break;
+                }
+                restarted = true;
+                let far = valid
+                    .iter()
+                    .zip(beta.iter())
+                    .max_by(|a, b| a.1.total_cmp(b.1))
+                    .map(|(&f, _)| sample(f as usize));
+                match far.and_then(|m| normalized([m[0] as f64, m[1] as f64, m[2] as f64])) {
+                    Some(v) => kd = v,
+                    None => break,
+                }
+                prev_count = usize::MAX;
+                continue;
+            };
+            let moved = 1.0 - dot(next, kd);
+            kd = next;
+            window_weight2 = w2;
+            if count == prev_count && moved < 1e-10 {
+                break;
+            }
+            prev_count = count;
+            sigma = noise_sigma(kd);
+        }
+        (kd, window_weight2, sigma)
+    };
+    // Misfit of the non-negative split with this K_D (chooses between seeds).
+    let misfit = |kd: [f32; 3]| -> f64 {
+        valid
+            .iter()
+            .map(|&f| {
+                let m = sample(f as usize);
+                let k = ks[f as usize];
+                let c = dot(kd, k);
+                if c > 0.999_999 {
+                    return dot(m, m) as f64;
+                }
+                let (gd, gs) = nnls2(m, kd, k, c);
+                let r = [
+                    m[0] - gd * kd[0] - gs * k[0],
+                    m[1] - gd * kd[1] - gs * k[1],
+                    m[2] - gd * kd[2] - gs * k[2],
+                ];
+                dot(r, r) as f64
+            })
+            .sum()
+    };
+    let (kd, window_weight2, sigma) = match (seed_own, seed_mean) {
+        (None, None) => return degenerate_kd(flags, n),
+        (Some(a), None) | (None, Some(a)) => mean_shift(a),
+        (Some(a), Some(b)) => {
+            let ra = mean_shift(a);
+            let rb = mean_shift(b);
+            if misfit(rb.0) < misfit(ra.0) {
+                rb
+            } else {
+                ra
             }
         }
-        let Some(next) = normalized(acc) else { break };
-        let moved = 1.0 - dot(next, kd);
-        kd = next;
-        window_weight2 = w2;
-        if count == prev_count && moved < 1e-10 {
-            break;
-        }
-        prev_count = count;
-        sigma = noise_sigma(kd);
-    }
+    };
 
     // Angle to K_S (smallest over frames), residual outside the plane(s).
     let mut max_cos = f32::MIN;
@@ -700,12 +811,15 @@ pub fn separate_into(
             saturated: vec![false; chunk * frames],
             valid: Vec::with_capacity(frames),
             order: Vec::with_capacity(frames),
+            beta: Vec::with_capacity(frames),
             modes: Vec::with_capacity(chunk),
         },
         |scr, mut ch| process_chunk(inp, p, &ks, ks_constant, scr, &mut ch),
     )
 }
 
+// Index loops over frames and pixels read clearer than zipped iterators here.
+#[allow(clippy::needless_range_loop)]
 fn process_chunk(
     inp: &SeparationInputs,
     p: &SeparationParams,
@@ -767,6 +881,7 @@ fn process_chunk(
                 p,
                 &mut scr.valid,
                 &mut scr.order,
+                &mut scr.beta,
             )
         };
         ch.kd[3 * j..3 * j + 3].copy_from_slice(&est.kd_unit_sum);
@@ -860,6 +975,7 @@ pub fn separate(
 }
 
 #[cfg(test)]
+#[allow(clippy::needless_range_loop)]
 mod tests {
     use super::*;
 
@@ -1153,7 +1269,7 @@ mod tests {
         let ks = [[1.0f32, 1.0, 1.0]];
         let mut rng = Rng(9);
         let (m, _, _) = pixel_sequence(frames, [0.5, 0.5, 0.5], &ks, 0.5, 0.001, &mut rng);
-        let stack = to_stack(&[m.clone()], frames);
+        let stack = to_stack(std::slice::from_ref(&m), frames);
         let r = run(
             &stack,
             frames,

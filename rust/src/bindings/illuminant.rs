@@ -111,7 +111,77 @@ fn estimate_illuminant_lines<'py>(
     Ok(out)
 }
 
+/// Every candidate chromaticity line of a stack (diagnostics): a dict of
+/// pixel (N,), centroid (N, 2), direction (N, 2), thickness, spread, n_eff,
+/// t_high, t_low (N,).
+#[pyfunction]
+#[pyo3(signature = (stack, mask=None, *, noise_floor=0.0, min_extent=0.02, max_thickness_ratio=0.1))]
+fn illuminant_candidate_lines<'py>(
+    py: Python<'py>,
+    stack: PyReadonlyArrayDyn<'py, f32>,
+    mask: Option<PyReadonlyArrayDyn<'py, bool>>,
+    noise_floor: f32,
+    min_extent: f32,
+    max_thickness_ratio: f32,
+) -> PyResult<Bound<'py, PyDict>> {
+    let shape = stack.shape().to_vec();
+    if shape.len() != 4 || shape[3] != 3 {
+        return Err(PyValueError::new_err(format!(
+            "stack: expected shape (F, H, W, 3), got {shape:?}"
+        )));
+    }
+    let data = contiguous("stack", &stack)?;
+    let mask_slice = match &mask {
+        Some(m) => Some(contiguous("mask", m)?),
+        None => None,
+    };
+    let inputs = IlluminantInputs {
+        data,
+        frames: shape[0],
+        height: shape[1],
+        width: shape[2],
+        mask: mask_slice,
+        saturated: None,
+    };
+    let params = IlluminantParams {
+        noise_floor,
+        min_extent,
+        max_thickness_ratio,
+        ..Default::default()
+    };
+    let lines = py
+        .allow_threads(|| illuminant::candidate_lines(&inputs, &params))
+        .map_err(to_py_err)?;
+    let n = lines.len();
+    let out = PyDict::new(py);
+    let col =
+        |f: &dyn Fn(&illuminant::ChromaLine) -> f64| lines.iter().map(f).collect::<Vec<f64>>();
+    out.set_item(
+        "pixel",
+        to_numpy(py, lines.iter().map(|l| l.pixel as i64).collect(), &[n])?,
+    )?;
+    out.set_item(
+        "centroid",
+        to_numpy(py, lines.iter().flat_map(|l| l.centroid).collect(), &[n, 2])?,
+    )?;
+    out.set_item(
+        "direction",
+        to_numpy(
+            py,
+            lines.iter().flat_map(|l| l.direction).collect(),
+            &[n, 2],
+        )?,
+    )?;
+    out.set_item("thickness", to_numpy(py, col(&|l| l.thickness), &[n])?)?;
+    out.set_item("spread", to_numpy(py, col(&|l| l.spread), &[n])?)?;
+    out.set_item("n_eff", to_numpy(py, col(&|l| l.n_eff), &[n])?)?;
+    out.set_item("t_high", to_numpy(py, col(&|l| l.t_high), &[n])?)?;
+    out.set_item("t_low", to_numpy(py, col(&|l| l.t_low), &[n])?)?;
+    Ok(out)
+}
+
 pub(crate) fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(estimate_illuminant_lines, m)?)?;
+    m.add_function(wrap_pyfunction!(illuminant_candidate_lines, m)?)?;
     Ok(())
 }

@@ -39,7 +39,7 @@ pub(crate) fn to_numpy<'py, T: numpy::Element>(
 #[pyfunction]
 #[pyo3(signature = (
     stack, illuminant, mask=None, saturated=None, *, noise_floor=0.0, min_angle_deg=3.0,
-    min_valid=3, max_residual=0.02, seed_fraction=0.2, window_sigmas=3.0,
+    min_valid=3, max_residual=0.02, seed_fraction=0.2, window_sigmas=2.0,
     saturation_level=f32::INFINITY, want_diffuse=true, want_specular=true
 ))]
 #[allow(clippy::too_many_arguments)]

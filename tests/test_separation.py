@@ -1,0 +1,358 @@
+"""Goniochromatic separation (Sec 3.2-3.4): accuracy, properties, degenerate and bad inputs."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import solargonio.io as sio
+from hypothesis import given
+from hypothesis import strategies as st
+from solargonio import separate, synth
+from solargonio.errors import InputError
+from solargonio.separation import (
+    FLAG_DARK,
+    FLAG_FEW_SAMPLES,
+    FLAG_MASKED,
+    FLAG_SATURATED,
+    FLAG_UNSEPARATED,
+)
+
+WARM = (1.0, 0.9, 0.75)  # a light that is not white, so K_S must really be used
+
+
+def psnr(estimate, truth, select):
+    """PSNR [dB] of `estimate` against `truth` over `select`, peak = max of the truth there."""
+    peak = float(truth[select].max())
+    mse = float(np.mean((estimate[select] - truth[select]) ** 2))
+    return 10.0 * np.log10(peak**2 / mse)
+
+
+@pytest.fixture(scope="module")
+def textured_sphere():
+    return synth.moving_light_scene(
+        "sphere", (96, 96), multicolor=True, texture=True, illuminant=WARM, noise=0.005, seed=11
+    )
+
+
+@pytest.fixture(scope="module")
+def textured_cylinder():
+    return synth.moving_light_scene(
+        "cylinder", (80, 96), multicolor=True, texture=True, illuminant=WARM, noise=0.005, seed=12
+    )
+
+
+# ------------------------------------------------------------------------------ accuracy
+
+
+@pytest.mark.parametrize("scene_name", ["textured_sphere", "textured_cylinder"])
+def test_diffuse_psnr_at_half_percent_noise(scene_name, request):
+    sc = request.getfixturevalue(scene_name)
+    sep = separate(sc.frames, sc.illuminant[0], sc.mask, saturated=sc.saturated)
+    select = sc.mask[None] & ~sc.saturated
+    # Issue 2 bar: diffuse PSNR >= 40 dB at 0.5 % noise. The output contains the
+    # sensor noise itself (it is a split of the observation), so ~46 dB is the ceiling.
+    assert psnr(sep.diffuse, sc.diffuse, select) >= 40.0
+    # The specular image: error relative to the peak diffuse, same budget.
+    peak = float(sc.diffuse[select].max())
+    spec_rmse = float(np.sqrt(np.mean((sep.specular[select] - sc.specular[select]) ** 2)))
+    assert spec_rmse <= 0.01 * peak
+    # NaN only where documented: masked pixels and saturated samples.
+    nan = ~np.isfinite(sep.diffuse).all(axis=-1)
+    assert np.array_equal(nan, ~sc.mask[None] | sc.saturated)
+
+
+def test_kd_chromaticity_matches_ground_truth(textured_sphere):
+    sc = textured_sphere
+    sep = separate(sc.frames, sc.illuminant[0], sc.mask, saturated=sc.saturated)
+    body = sc.kd * sc.illuminant[0]  # camera colour of the body: K_D,m = kd_m * E_m
+    with np.errstate(invalid="ignore"):
+        truth = body / body.sum(axis=-1, keepdims=True)
+    confident = sc.mask & (sep.confidence > 0.5)
+    # Most object pixels are confident on this well-lit shiny scene.
+    assert confident.sum() >= 0.8 * sc.mask.sum()
+    err = np.abs(sep.kd - truth)[confident].max(axis=-1)
+    # Chromaticity of K_D to 0.01 on 95 % of confident pixels (0.5 % noise, 29 frames).
+    assert np.percentile(err, 95) < 0.01
+    np.testing.assert_allclose(sep.kd[sc.mask].sum(axis=-1), 1.0, atol=1e-5)
+    assert np.isnan(sep.kd[~sc.mask]).all()
+
+
+def test_per_frame_illuminant_from_sun_path():
+    # Outdoor: the sun's colour changes with air mass; K_S is given per frame.
+    sc = synth.sun_path_scene(
+        shape="sphere",
+        size=(64, 64),
+        multicolor=True,
+        texture=True,
+        sky=False,
+        ground_bounce=False,
+        n_frames=20,
+        seed=3,
+    )
+    frames = np.ascontiguousarray(sc.frames - sc.ambient, dtype=np.float32)
+    assert np.ptp(sc.illuminant, axis=0).max() > 0.01  # the colour does drift
+    per_frame = separate(frames, sc.illuminant, sc.mask, saturated=sc.saturated, noise_floor=0.0)
+    select = sc.mask[None] & ~sc.saturated & (sc.diffuse.sum(-1) > 0)
+    lit = select[..., None].repeat(3, -1)
+    d_pf = np.where(lit, per_frame.diffuse, 0)
+    d_gt = np.where(lit, sc.diffuse, 0)
+    # 0.5 % noise, sky and ground bounce off (ground-truth ambient removed anyway).
+    assert psnr(d_pf, d_gt, select) >= 40.0
+    np.testing.assert_allclose(per_frame.illuminant.sum(-1), 1.0, atol=1e-6)
+
+
+def test_per_frame_illuminant_is_used_exactly():
+    # K_S swings from warm to cool over the sequence: a pixel with one pure-diffuse frame
+    # is split exactly only with the per-frame colours.
+    frames, n = 12, 5
+    t = np.linspace(0, 1, frames)
+    ks = np.stack([1.0 - 0.5 * t, 0.8 + 0 * t, 0.5 + 0.5 * t], axis=1)
+    rng = np.random.default_rng(0)
+    kd = np.array(
+        [[0.7, 0.2, 0.1], [0.1, 0.6, 0.2], [0.2, 0.3, 0.7], [0.6, 0.5, 0.1], [0.3, 0.1, 0.5]]
+    )
+    gd = rng.uniform(0.2, 1.0, (frames, n))
+    gs = rng.uniform(0.0, 0.8, (frames, n))
+    gs[[0, -1]] = 0.0
+    d = gd[..., None] * kd[None]
+    s = gs[..., None] * ks[:, None]
+    stack = (d + s).astype(np.float32)[:, None]
+    sep = separate(stack, ks, noise_floor=0.0, saturation=None)
+    np.testing.assert_allclose(sep.diffuse[:, 0], d, atol=3e-5)
+    np.testing.assert_allclose(sep.specular[:, 0], s, atol=3e-5)
+    mean_only = separate(stack, ks.mean(0), noise_floor=0.0, saturation=None)
+    assert np.abs(mean_only.diffuse[:, 0] - d).max() > 0.02
+
+
+# ---------------------------------------------------------------------------- properties
+
+
+def _nnls_kkt_violation(m, d, s, kd, ks):
+    """Largest violation of the KKT conditions of min |m - a kd - b ks|, a, b >= 0."""
+    r = m - d - s
+    a = np.linalg.norm(d, axis=-1)
+    b = np.linalg.norm(s, axis=-1)
+    gkd = (r * kd).sum(-1)  # gradient (negated) along kd: <= 0 if a == 0, == 0 if a > 0
+    gks = (r * ks).sum(-1)
+    scale = np.linalg.norm(m, axis=-1) + 1e-6
+    v = np.where(a > 1e-7 * scale, np.abs(gkd), np.maximum(gkd, 0))
+    w = np.where(b > 1e-7 * scale, np.abs(gks), np.maximum(gks, 0))
+    return float(np.max(np.maximum(v, w) / scale))
+
+
+@given(
+    frames=st.integers(1, 9),
+    h=st.integers(1, 4),
+    w=st.integers(1, 5),
+    seed=st.integers(0, 2**31 - 1),
+    dark_fraction=st.floats(0.0, 0.5),
+)
+def test_random_stacks_nonnegative_optimal_and_nan_free(frames, h, w, seed, dark_fraction):
+    rng = np.random.default_rng(seed)
+    stack = rng.uniform(0, 1, (frames, h, w, 3)).astype(np.float32)
+    stack[rng.uniform(size=(frames, h, w)) < dark_fraction] = 0.0
+    ks = rng.uniform(0.2, 1.0, 3).astype(np.float32)
+    sep = separate(stack, ks, noise_floor=0.05, saturation=None)
+    # No NaN escapes: no mask, no saturation, so only kd/angle/residual of dark pixels.
+    assert np.isfinite(sep.diffuse).all() and np.isfinite(sep.specular).all()
+    assert np.isfinite(sep.confidence).all()
+    assert ((sep.confidence >= 0) & (sep.confidence <= 1)).all()
+    dark = (sep.flags & FLAG_DARK) != 0
+    assert np.isnan(sep.kd[dark]).all() and np.isfinite(sep.kd[~dark]).all()
+    # Non-negativity of both components (inputs are >= 0).
+    assert (sep.diffuse >= 0).all() and (sep.specular >= 0).all()
+    # Unseparated pixels: diffuse = observation, specular = 0.
+    un = (sep.flags & FLAG_UNSEPARATED) != 0
+    np.testing.assert_array_equal(sep.diffuse[:, un], stack[:, un])
+    assert (sep.specular[:, un] == 0).all()
+    # Separated pixels: each sample's split is the exact non-negative least-squares
+    # solution on (K_D, K_S) (KKT conditions), and lies in the dichromatic plane.
+    sp = ~un
+    if sp.any():
+        kd = sep.kd / np.linalg.norm(sep.kd, axis=-1, keepdims=True)
+        ksn = ks / np.linalg.norm(ks)
+        kkt = _nnls_kkt_violation(
+            stack[:, sp], sep.diffuse[:, sp], sep.specular[:, sp], kd[None, sp], ksn
+        )
+        assert kkt < 1e-4
+
+
+@given(
+    frames=st.integers(4, 12),
+    seed=st.integers(0, 2**31 - 1),
+)
+def test_exact_dichromatic_stacks_are_reconstructed(frames, seed):
+    """M inside the plane with one pure-diffuse sample: D and S are recovered exactly."""
+    rng = np.random.default_rng(seed)
+    n = 6
+    ks = rng.uniform(0.3, 1.0, 3)
+    kd = rng.uniform(0.05, 1.0, (n, 3))
+    cosang = (kd @ ks) / np.linalg.norm(kd, axis=1) / np.linalg.norm(ks)
+    kd[cosang > np.cos(np.radians(8))] *= np.array([1.0, 0.3, 0.1])  # keep K_D off K_S
+    gd = rng.uniform(0.05, 1.0, (frames, n))
+    gs = rng.uniform(0.0, 1.0, (frames, n)) * (rng.uniform(size=(frames, n)) < 0.5)
+    gs[0] = 0.0  # frame 0 is pure diffuse at every pixel
+    d = gd[..., None] * kd[None]
+    s = gs[..., None] * ks[None, None]
+    stack = (d + s).astype(np.float32).reshape(frames, 1, n, 3)
+    sep = separate(stack, ks, noise_floor=0.0, saturation=None)
+    assert not (sep.flags & FLAG_UNSEPARATED).any()
+    np.testing.assert_allclose(sep.diffuse.reshape(frames, n, 3), d, atol=2e-5)
+    np.testing.assert_allclose(sep.specular.reshape(frames, n, 3), s, atol=2e-5)
+    np.testing.assert_allclose(sep.diffuse + sep.specular, stack, atol=2e-5)
+    assert (sep.residual < 1e-8).all()
+
+
+# -------------------------------------------------------------------------- degenerate
+
+
+def test_grey_object_under_white_light_is_left_unseparated():
+    grey = synth.Material(kd=(0.5, 0.5, 0.5), ks=0.5, sigma_alpha=0.1)
+    sc = synth.moving_light_scene("sphere", (48, 48), material=grey, illuminant=(1, 1, 1), seed=1)
+    sep = separate(sc.frames, (1, 1, 1), sc.mask, saturated=sc.saturated)
+    inside = sc.mask & (sep.valid_count >= 3)
+    flagged = (sep.flags & FLAG_UNSEPARATED) != 0
+    assert flagged[inside].mean() > 0.99  # K_D parallel to K_S: no invented split
+    assert (sep.confidence[flagged & sc.mask] == 0).all()
+    ok = sc.mask[None] & ~sc.saturated
+    np.testing.assert_array_equal(sep.diffuse[ok], sc.frames[ok])
+    assert (sep.specular[ok] == 0).all()
+
+
+def test_dark_pixels_and_saturated_highlights():
+    sc = synth.moving_light_scene(
+        "sphere", (64, 64), multicolor=True, texture=True, irradiance=1.6, illuminant=WARM, seed=4
+    )
+    assert sc.saturated.sum() > 100  # the highlights clip
+    frames = sc.frames.copy()
+    frames[:, :8, :8] = 0.0  # a never-lit corner inside the mask
+    mask = sc.mask.copy()
+    mask[:8, :8] = True
+    sep = separate(frames, WARM, mask, saturated=sc.saturated)
+    corner = sep.flags[:8, :8]
+    assert ((corner & FLAG_DARK) != 0).all() and ((corner & FLAG_UNSEPARATED) != 0).all()
+    assert np.isnan(sep.kd[:8, :8]).all() and (sep.confidence[:8, :8] == 0).all()
+    assert (sep.diffuse[:, :8, :8] == 0).all()  # unseparated: the (zero) observation
+    # Clipped samples: unknown in both components, flagged, never used for K_D.
+    assert np.isnan(sep.diffuse[sc.saturated]).all() and np.isnan(sep.specular[sc.saturated]).all()
+    assert ((sep.flags[sc.saturated.any(0)] & FLAG_SATURATED) != 0).all()
+    select = sc.mask[None] & ~sc.saturated
+    assert psnr(sep.diffuse, sc.diffuse, select) >= 40.0
+
+
+def test_saturation_detected_automatically_without_a_mask():
+    sc = synth.moving_light_scene("sphere", (48, 48), multicolor=True, irradiance=1.6, seed=4)
+    sep = separate(sc.frames, sc.illuminant[0], sc.mask)  # no saturated= given
+    assert sep.saturation_level == pytest.approx(sc.saturation)
+    clipped = sc.saturated & sc.mask[None]
+    assert np.isnan(sep.diffuse[clipped]).all()
+
+
+def test_single_frame_is_all_diffuse_and_flagged():
+    sc = synth.moving_light_scene("sphere", (32, 32), multicolor=True, angles_deg=[10.0], seed=2)
+    sep = separate(sc.frames, (1, 1, 1), sc.mask, saturated=sc.saturated)
+    inside = sc.mask & ~sc.saturated[0]
+    assert ((sep.flags[inside] & FLAG_FEW_SAMPLES) != 0).all()
+    assert (sep.confidence[inside] == 0).all()
+    np.testing.assert_allclose(sep.diffuse[0][inside], sc.frames[0][inside], rtol=1e-5, atol=1e-6)
+    # An (H, W, 3) image is a one-frame stack.
+    one = separate(sc.frames[0], (1, 1, 1), sc.mask)
+    assert one.diffuse.shape == (1, 32, 32, 3)
+
+
+def test_mask_and_requested_outputs(textured_sphere):
+    sc = textured_sphere
+    full = separate(sc.frames, sc.illuminant[0], sc.mask, saturated=sc.saturated)
+    only_d = separate(
+        sc.frames, sc.illuminant[0], sc.mask, saturated=sc.saturated, outputs=("diffuse",)
+    )
+    assert only_d.specular is None
+    np.testing.assert_array_equal(only_d.diffuse, full.diffuse)
+    np.testing.assert_array_equal(only_d.kd, full.kd)
+    assert (full.flags[~sc.mask] == FLAG_MASKED).all()
+    assert np.isnan(full.diffuse[:, ~sc.mask]).all() and np.isnan(full.confidence[~sc.mask]).all()
+
+
+# --------------------------------------------------------------------------- bad input
+
+
+@pytest.mark.parametrize(
+    "illuminant, message",
+    [
+        ((1.0, 0.0, 1.0), "finite and positive"),
+        ((1.0, -0.2, 1.0), "finite and positive"),
+        ((1.0, float("nan"), 1.0), "finite and positive"),
+        ((1.0, 1.0), "three parts"),
+        ("1,x,2", "not three numbers"),
+        (np.ones((5, 3)), "per-frame colours for a stack of 4 frames"),
+    ],
+)
+def test_bad_illuminant(illuminant, message):
+    stack = np.full((4, 3, 3, 3), 0.5, np.float32)
+    with pytest.raises(InputError, match="illuminant") as info:
+        separate(stack, illuminant)
+    assert message in str(info.value)
+
+
+def test_bad_shapes_and_values():
+    stack = np.full((4, 3, 5, 3), 0.5, np.float32)
+    with pytest.raises(InputError, match=r"stack: expected shape \(F, H, W, 3\)"):
+        separate(np.ones((4, 3, 5, 4), np.float32), (1, 1, 1))
+    with pytest.raises(InputError, match=r"mask: expected shape \(3, 5\)"):
+        separate(stack, (1, 1, 1), np.ones((5, 3), bool))
+    with pytest.raises(InputError, match="saturated: expected shape"):
+        separate(stack, (1, 1, 1), saturated=np.zeros((3, 3, 5), bool))
+    with pytest.raises(InputError, match="outputs: unknown"):
+        separate(stack, (1, 1, 1), outputs=("difuse",))
+    with pytest.raises(InputError, match="min_angle_deg"):
+        separate(stack, (1, 1, 1), min_angle_deg=-1)
+    bad = stack.copy()
+    bad[2, 1, 3, 0] = np.nan
+    with pytest.raises(InputError, match=r"frame 2, pixel \(row 1, column 3\)"):
+        separate(bad, (1, 1, 1))
+    bad[2, 1, 3, 0] = np.inf
+    with pytest.raises(InputError, match="non-finite"):
+        separate(bad, (1, 1, 1))
+
+
+# -------------------------------------------------------------------------------- save
+
+
+def test_save_writes_everything_and_reads_back(tmp_path, textured_sphere):
+    sc = textured_sphere
+    sep = separate(sc.frames[:6], sc.illuminant[0], sc.mask, saturated=sc.saturated[:6])
+    out = sep.save(tmp_path / "sep", previews=2)
+    kd, _ = sio.read_exr(out / "kd.exr")
+    np.testing.assert_array_equal(kd, sep.kd)  # NaN where unknown survives
+    d3, _ = sio.read_exr(out / "diffuse" / "frame_0003.exr")
+    np.testing.assert_array_equal(d3, sep.diffuse[3])
+    flags, _ = sio.read_exr(out / "flags.exr")
+    np.testing.assert_array_equal(flags.astype(np.uint8), sep.flags)
+    assert len(list((out / "specular").glob("*.exr"))) == 6
+    assert len(list((out / "preview").glob("diffuse_*.png"))) == 2
+    summary = json.loads((out / "separation.json").read_text())
+    assert summary["flag_bits"]["UNSEPARATED"] == FLAG_UNSEPARATED
+    assert summary["pixels"] == int(sc.mask.sum())
+
+
+def test_failed_save_leaves_nothing(tmp_path, textured_sphere, monkeypatch):
+    sc = textured_sphere
+    sep = separate(sc.frames[:4], sc.illuminant[0], sc.mask, saturated=sc.saturated[:4])
+    with pytest.raises(InputError, match="frame_names"):
+        sep.save(tmp_path / "a", frame_names=["x", "x", "y", "z"])
+    assert not (tmp_path / "a").exists()
+    calls = {"n": 0}
+    real = sio.write_exr
+
+    def failing(*args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] == 5:
+            raise OSError("disk full")
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(sio, "write_exr", failing)
+    with pytest.raises(OSError, match="disk full"):
+        sep.save(tmp_path / "b")
+    assert not (tmp_path / "b").exists()
