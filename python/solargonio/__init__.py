@@ -88,6 +88,17 @@ __all__ += ["Integration", "integrate", "Mesh", "adaptive_mesh", "grid_mesh"]
 from solargonio.sky import SkyEstimate, constant_sky, estimate_sky, find_shadow_region  # noqa: E402
 
 __all__ += ["SkyEstimate", "constant_sky", "estimate_sky", "find_shadow_region"]
+# normals/ambiguity
+from solargonio.normals import (  # noqa: E402
+    FitFlag,
+    NormalsFit,
+    PeakFlag,
+    PeakNormals,
+    fit_normals,
+    thesis_normals,
+)
+
+__all__ += ["FitFlag", "NormalsFit", "PeakFlag", "PeakNormals", "fit_normals", "thesis_normals"]
 
 # --- indoor (issue 6) ---
 from solargonio.rig import Diffuser, Rig, load_rig, parse_rig  # noqa: E402

@@ -63,6 +63,63 @@ def estimate_illuminant_lines(
     """
 
 # --- normals ---
+def thesis_normals_core(
+    intensity: np.ndarray,
+    sun_cam: np.ndarray,
+    irradiance: np.ndarray | None = None,
+    mask: np.ndarray | None = None,
+    valid: np.ndarray | None = None,
+    view: np.ndarray | None = None,
+    kd_scalar: float | None = None,
+    kd_map: np.ndarray | None = None,
+    window_deg: float = 30.0,
+    min_lit: int = 3,
+    lit_threshold: float | None = None,
+    kd_quantiles: tuple[float, float] = (0.97, 0.995),
+) -> dict[str, Any]:
+    """Thesis Sec 6.5 peak normals. intensity (F, H, W) float32, sun_cam (F, 3) float64
+    unit, irradiance (F,) float64, mask (H, W) bool, valid (F, H, W) bool, view (H, W, 3)
+    float32 rays into the scene, kd_map (H, W) float32. Returns "n1", "n2" (H, W, 3),
+    "peak_intensity", "phi_deg" (H, W), "peak_sun" (H, W, 3), "flags" (H, W) uint16,
+    "kd_sun", "pole" (3 floats), "path_offset_deg", "path_spread_deg", "path_condition".
+    ValueError on bad input, RuntimeError when no pixel has an interior peak."""
+
+def fit_normals_core(
+    intensity: np.ndarray,
+    sun_cam: np.ndarray,
+    irradiance: np.ndarray | None = None,
+    mask: np.ndarray | None = None,
+    valid: np.ndarray | None = None,
+    view: np.ndarray | None = None,
+    ambient: np.ndarray | None = None,
+    sky_ratio: np.ndarray | None = None,
+    up_cam: np.ndarray | None = None,
+    ground_albedo: float = 0.0,
+    albedo_prior_scalar: float | None = None,
+    albedo_prior_map: np.ndarray | None = None,
+    estimate_irradiance: bool = True,
+    noise_sigma: float | None = None,
+    min_lit: int = 3,
+    max_iter: int = 20,
+    ambiguity_chi2: float = 9.0,
+    max_uncertainty_deg: float = 10.0,
+    nan_uncertainty_deg: float = 45.0,
+    cast_sigmas: float = 4.0,
+    cast_fraction: float = 0.25,
+    bright_sigmas: float = 6.0,
+    irradiance_iters: int = 15,
+    irradiance_sample: int = 30000,
+    kd_quantiles: tuple[float, float] = (0.97, 0.995),
+    min_condition: float = 0.02,
+    model_error: float = 0.005,
+) -> dict[str, Any]:
+    """Robust per-pixel normals with joint per-frame irradiance. intensity (F, H, W) or
+    (F, H, W, C) float32; ambient (H, W[, C]) or (F, H, W[, C]) float32; sky_ratio (F,)
+    and up_cam (3,) float64. Returns "normals", "n1", "n2" (H, W, 3), "albedo" (H, W[, C]),
+    "uncertainty_deg", "residual_rms", "confidence" (H, W) float32, "lit_count" uint16,
+    "ambiguous" bool, "flags" uint16 (H, W), "irradiance" (F,) float64,
+    "irradiance_estimated", "irradiance_rounds", "noise_sigma", "albedo_prior", "pole",
+    "path_offset_deg", "path_spread_deg", "path_condition"."""
 
 # --- ambiguity ---
 

@@ -1,1 +1,2511 @@
-//! (module under construction)
+//! Outdoor surface normals from the sun's path (thesis Sec 6.5, and beyond it).
+//!
+//! Two estimators of per-pixel normals from a diffuse image sequence lit by the
+//! moving sun (after sky subtraction and highlight removal, EQ48-EQ49):
+//!
+//! * [`thesis_normals`]: the thesis's method (Sec 6.5, EQ50). Per pixel a
+//!   quadratic is fitted to the intensity over the sun's path near its temporal
+//!   peak, giving the peak sun direction `s*` and intensity `I*`. At the peak
+//!   the derivative of `n . s(t)` along the path vanishes, so `n` lies on the
+//!   great circle through `s*` perpendicular to the path's tangent, at
+//!   `phi = acos(I* / K_D^sun)` from `s*`: two candidates mirrored about the
+//!   path. `K_D^sun` (one albedo for the whole object, the thesis's
+//!   assumption) comes from the brightest peaks.
+//! * [`fit_normals`]: robust per-pixel least squares with the exact sun
+//!   direction of every frame, `I_f = a E_f g(n; s_f)`, attached shadows by
+//!   the model's `max(0, n . s_f)`, cast-shadow and outlier frames rejected
+//!   iteratively, per-pixel albedo and angular uncertainty from the
+//!   covariance, and the per-frame sun irradiance `E_f` estimated jointly over
+//!   pixels by alternation. A likelihood-ratio test against the mirror image
+//!   about the path plane says whether a pixel's normal is unique or two-fold.
+//!
+//! Why no free per-pixel offset: over one day every sun direction satisfies
+//! `p . s_f = sin(delta)` (p the celestial pole), so `a E_f n . s_f =
+//! a E_f (n_perp . s_f) + a (n . p) sin(delta) E_f`: an offset `c E_f` (or a
+//! constant `c` when `E_f` is flat) is exactly the normal's component along
+//! the pole. An ambient term must therefore come from the caller (measured
+//! sky radiance, or a sky model whose weight depends on the normal).
+//!
+//! Frames: every vector is in the OpenCV camera frame (x right, y down, z
+//! forward); sun vectors point from the surface toward the sun; unit normals
+//! point out of the surface (facing the camera: `n . ray < 0`).
+
+use crate::error::{KernelError, KernelResult};
+use rayon::prelude::*;
+
+/// A 3-vector of doubles.
+pub type V3 = [f64; 3];
+/// A symmetric 3x3 matrix stored row-major.
+pub type M3 = [[f64; 3]; 3];
+
+// ---------------------------------------------------------------------------
+// Small linear algebra
+// ---------------------------------------------------------------------------
+
+#[inline]
+pub(crate) fn dot(a: V3, b: V3) -> f64 {
+    a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+}
+#[inline]
+pub(crate) fn cross(a: V3, b: V3) -> V3 {
+    [
+        a[1] * b[2] - a[2] * b[1],
+        a[2] * b[0] - a[0] * b[2],
+        a[0] * b[1] - a[1] * b[0],
+    ]
+}
+#[inline]
+pub(crate) fn norm(a: V3) -> f64 {
+    dot(a, a).sqrt()
+}
+#[inline]
+pub(crate) fn scale(a: V3, s: f64) -> V3 {
+    [a[0] * s, a[1] * s, a[2] * s]
+}
+#[inline]
+pub(crate) fn add(a: V3, b: V3) -> V3 {
+    [a[0] + b[0], a[1] + b[1], a[2] + b[2]]
+}
+#[inline]
+pub(crate) fn sub(a: V3, b: V3) -> V3 {
+    [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
+}
+#[inline]
+pub(crate) fn normalize(a: V3) -> Option<V3> {
+    let n = norm(a);
+    if n > 1e-300 && n.is_finite() {
+        Some(scale(a, 1.0 / n))
+    } else {
+        None
+    }
+}
+/// Angle between two unit vectors [rad], robust near 0 and pi.
+pub(crate) fn angle_between(a: V3, b: V3) -> f64 {
+    norm(cross(a, b)).atan2(dot(a, b))
+}
+
+fn det3(a: &M3) -> f64 {
+    a[0][0] * (a[1][1] * a[2][2] - a[1][2] * a[2][1])
+        - a[0][1] * (a[1][0] * a[2][2] - a[1][2] * a[2][0])
+        + a[0][2] * (a[1][0] * a[2][1] - a[1][1] * a[2][0])
+}
+
+/// Inverse of a 3x3 matrix, `None` when (numerically) singular.
+pub(crate) fn inv3(a: &M3) -> Option<M3> {
+    let d = det3(a);
+    let scale_ = a.iter().flatten().fold(0.0f64, |m, v| m.max(v.abs()));
+    if !d.is_finite() || scale_ == 0.0 || d.abs() <= 1e-14 * scale_.powi(3) {
+        return None;
+    }
+    let mut r = [[0.0; 3]; 3];
+    for (i, row) in r.iter_mut().enumerate() {
+        for (j, v) in row.iter_mut().enumerate() {
+            let (i1, i2) = ((j + 1) % 3, (j + 2) % 3);
+            let (j1, j2) = ((i + 1) % 3, (i + 2) % 3);
+            *v = (a[i1][j1] * a[i2][j2] - a[i1][j2] * a[i2][j1]) / d;
+        }
+    }
+    Some(r)
+}
+
+fn matvec(a: &M3, v: V3) -> V3 {
+    [dot(a[0], v), dot(a[1], v), dot(a[2], v)]
+}
+
+/// Eigen-decomposition of a symmetric 3x3 matrix by cyclic Jacobi rotations.
+/// Returns eigenvalues ascending and the matching unit eigenvectors.
+pub(crate) fn sym3_eigen(a: &M3) -> ([f64; 3], [V3; 3]) {
+    let mut m = *a;
+    let mut v: M3 = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]];
+    for _sweep in 0..50 {
+        let off = m[0][1].abs() + m[0][2].abs() + m[1][2].abs();
+        let diag = m[0][0].abs() + m[1][1].abs() + m[2][2].abs();
+        if off <= 1e-15 * diag.max(1e-300) {
+            break;
+        }
+        for (p, q) in [(0usize, 1usize), (0, 2), (1, 2)] {
+            if m[p][q].abs() < 1e-300 {
+                continue;
+            }
+            let theta = (m[q][q] - m[p][p]) / (2.0 * m[p][q]);
+            let t = theta.signum() / (theta.abs() + (theta * theta + 1.0).sqrt());
+            let t = if theta == 0.0 { 1.0 } else { t };
+            let c = 1.0 / (t * t + 1.0).sqrt();
+            let s = t * c;
+            for k in 0..3 {
+                let (mkp, mkq) = (m[k][p], m[k][q]);
+                m[k][p] = c * mkp - s * mkq;
+                m[k][q] = s * mkp + c * mkq;
+            }
+            for k in 0..3 {
+                let (mpk, mqk) = (m[p][k], m[q][k]);
+                m[p][k] = c * mpk - s * mqk;
+                m[q][k] = s * mpk + c * mqk;
+            }
+            for row in v.iter_mut() {
+                let (vkp, vkq) = (row[p], row[q]);
+                row[p] = c * vkp - s * vkq;
+                row[q] = s * vkp + c * vkq;
+            }
+        }
+    }
+    let mut idx = [0usize, 1, 2];
+    idx.sort_by(|&i, &j| m[i][i].total_cmp(&m[j][j]));
+    let vals = [m[idx[0]][idx[0]], m[idx[1]][idx[1]], m[idx[2]][idx[2]]];
+    let vecs = [
+        [v[0][idx[0]], v[1][idx[0]], v[2][idx[0]]],
+        [v[0][idx[1]], v[1][idx[1]], v[2][idx[1]]],
+        [v[0][idx[2]], v[1][idx[2]], v[2][idx[2]]],
+    ];
+    (vals, vecs)
+}
+
+/// Quantile of a slice by selection (`q` in [0, 1]); NaN for an empty slice.
+pub(crate) fn quantile(values: &mut [f64], q: f64) -> f64 {
+    if values.is_empty() {
+        return f64::NAN;
+    }
+    let k = ((values.len() - 1) as f64 * q.clamp(0.0, 1.0)).round() as usize;
+    let (_, v, _) = values.select_nth_unstable_by(k, |a, b| a.total_cmp(b));
+    *v
+}
+
+// ---------------------------------------------------------------------------
+// The sun's path
+// ---------------------------------------------------------------------------
+
+/// Geometry of the sun's path in the camera frame.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PathGeometry {
+    /// Unit normal of the best-fit plane of the sun directions (the axis of
+    /// the cone they lie on; for one day the celestial pole), oriented by the right-hand rule along the sun's motion (for
+    /// a daily path: the south celestial pole, since the sun moves westward).
+    pub pole: V3,
+    /// Mean of `asin(pole . s_f)` [rad]: minus the declination for one day.
+    pub offset: f64,
+    /// Standard deviation of `asin(pole . s_f)` [rad]: ~0 for one day, larger
+    /// for frames from several days.
+    pub spread: f64,
+    /// `sqrt(lambda_min / lambda_max)` of the scatter matrix `sum s s^T`: 0 for
+    /// a great circle, larger when the directions span 3D.
+    pub condition: f64,
+}
+
+/// Fit the plane of the sun's path (see [`PathGeometry`]).
+pub fn path_geometry(sun: &[V3]) -> KernelResult<PathGeometry> {
+    if sun.len() < 2 {
+        return Err(KernelError::InvalidInput(
+            "sun_cam: need at least 2 sun directions to define the sun's path".into(),
+        ));
+    }
+    // The pole is the normal of the plane of best fit (not through the origin):
+    // a daily path is a small circle whose plane is perpendicular to the pole.
+    let nf = sun.len() as f64;
+    let mean = scale(sun.iter().fold([0.0; 3], |acc, s| add(acc, *s)), 1.0 / nf);
+    let mut scatter = [[0.0; 3]; 3];
+    let mut covariance = [[0.0; 3]; 3];
+    let mut motion = [0.0; 3];
+    for (i, s) in sun.iter().enumerate() {
+        let d = sub(*s, mean);
+        for a in 0..3 {
+            for b in 0..3 {
+                scatter[a][b] += s[a] * s[b];
+                covariance[a][b] += d[a] * d[b];
+            }
+        }
+        if i + 1 < sun.len() {
+            motion = add(motion, cross(*s, sun[i + 1]));
+        }
+    }
+    let (_, vecs) = sym3_eigen(&covariance);
+    let (vals, _) = sym3_eigen(&scatter);
+    let mut pole = vecs[0];
+    if dot(pole, motion) < 0.0 {
+        pole = scale(pole, -1.0);
+    }
+    let offs: Vec<f64> = sun
+        .iter()
+        .map(|s| dot(pole, *s).clamp(-1.0, 1.0).asin())
+        .collect();
+    let mean = offs.iter().sum::<f64>() / offs.len() as f64;
+    let var = offs.iter().map(|o| (o - mean) * (o - mean)).sum::<f64>() / offs.len() as f64;
+    Ok(PathGeometry {
+        pole,
+        offset: mean,
+        spread: var.sqrt(),
+        condition: (vals[0].max(0.0) / vals[2].max(1e-300)).sqrt(),
+    })
+}
+
+fn check_sun(sun: &[V3]) -> KernelResult<()> {
+    for (f, s) in sun.iter().enumerate() {
+        let n = norm(*s);
+        if !n.is_finite() || (n - 1.0).abs() > 1e-3 {
+            return Err(KernelError::InvalidInput(format!(
+                "sun_cam[{f}]: expected a unit vector toward the sun, got length {n}"
+            )));
+        }
+    }
+    Ok(())
+}
+
+fn check_len<T>(name: &str, v: &[T], expected: usize) -> KernelResult<()> {
+    if v.len() != expected {
+        return Err(KernelError::InvalidInput(format!(
+            "{name}: expected {expected} values, got {}",
+            v.len()
+        )));
+    }
+    Ok(())
+}
+
+/// Per-pixel view rays (from the camera into the scene); orthographic when absent.
+#[inline]
+fn view_ray(view: Option<&[f32]>, p: usize) -> V3 {
+    match view {
+        Some(v) => [v[3 * p] as f64, v[3 * p + 1] as f64, v[3 * p + 2] as f64],
+        None => [0.0, 0.0, 1.0],
+    }
+}
+
+/// A normal faces away from the camera when `n . ray` exceeds this (about 3 degrees
+/// beyond the silhouette, to tolerate noise at grazing views).
+pub const FACING_AWAY_COS: f64 = 0.05;
+
+// ---------------------------------------------------------------------------
+// (a) The thesis method, Sec 6.5
+// ---------------------------------------------------------------------------
+
+/// Flag bits of [`thesis_normals`] (uint16 per pixel).
+pub mod thesis_flags {
+    /// Not in the mask (or no finite sample): candidates NaN.
+    pub const OUTSIDE_MASK: u16 = 1;
+    /// Fewer than `min_lit` valid samples above the lit threshold: NaN.
+    pub const TOO_FEW_LIT: u16 = 2;
+    /// The brightest sample is the first or last valid frame: the true peak
+    /// lies outside the sequence, `I*` is only a lower bound: NaN.
+    pub const PEAK_AT_END: u16 = 4;
+    /// `I* > K_D^sun`: `phi` clamped to 0 (normal taken as `s*`).
+    pub const KD_EXCEEDED: u16 = 8;
+    /// The quadratic is not concave (or its vertex falls outside the
+    /// neighbouring frames): the sample maximum is used instead.
+    pub const NO_CURVATURE: u16 = 16;
+    /// Candidate n1 faces away from the camera.
+    pub const N1_FACING_AWAY: u16 = 32;
+    /// Candidate n2 faces away from the camera.
+    pub const N2_FACING_AWAY: u16 = 64;
+    /// Some samples were excluded (invalid / saturated / non-finite).
+    pub const INVALID_SAMPLES: u16 = 128;
+}
+
+/// Parameters of [`thesis_normals`].
+#[derive(Debug, Clone)]
+pub struct ThesisParams {
+    /// Half-width of the quadratic's window along the path around the peak [rad].
+    pub window: f64,
+    /// Minimum number of lit samples.
+    pub min_lit: usize,
+    /// Absolute lit threshold (same units as the intensity); `None`: 2% of the
+    /// 99th percentile of the per-pixel maxima.
+    pub lit_threshold: Option<f64>,
+    /// Quantile range of the peak intensities whose mean is `K_D^sun`.
+    pub kd_quantiles: (f64, f64),
+}
+
+impl Default for ThesisParams {
+    fn default() -> Self {
+        Self {
+            window: 30f64.to_radians(),
+            min_lit: 3,
+            lit_threshold: None,
+            kd_quantiles: (0.97, 0.995),
+        }
+    }
+}
+
+/// Where `K_D^sun` comes from.
+#[derive(Debug, Clone, Copy)]
+pub enum KdSource<'a> {
+    /// Mean of the brightest peaks (the thesis's rule, made robust).
+    Estimate,
+    /// One value for the whole object.
+    Scalar(f64),
+    /// One value per pixel (e.g. an albedo map), length H*W.
+    Map(&'a [f32]),
+}
+
+/// Result of [`thesis_normals`]; per-pixel arrays are pixel-major, vectors interleaved.
+#[derive(Debug, Clone)]
+pub struct ThesisOutput {
+    /// Candidate on the pole's side of the path plane (`n1 . pole >= 0`), P*3.
+    pub n1: Vec<f32>,
+    /// Its mirror image, P*3.
+    pub n2: Vec<f32>,
+    /// Peak intensity `I*` (after division by the irradiance if given), P.
+    pub peak_intensity: Vec<f32>,
+    /// Peak sun direction `s*`, P*3.
+    pub peak_sun: Vec<f32>,
+    /// `phi = acos(I*/K_D^sun)` [rad], P.
+    pub phi: Vec<f32>,
+    /// The `K_D^sun` used (NaN for a per-pixel map).
+    pub kd_sun: f64,
+    /// Flag bits, see [`thesis_flags`].
+    pub flags: Vec<u16>,
+    /// Path geometry used for the candidates' order.
+    pub path: PathGeometry,
+}
+
+/// Cumulative angle along the sun's path at each frame [rad].
+fn path_arclength(sun: &[V3]) -> Vec<f64> {
+    let mut out = Vec::with_capacity(sun.len());
+    let mut acc = 0.0;
+    for (i, s) in sun.iter().enumerate() {
+        if i > 0 {
+            acc += angle_between(sun[i - 1], *s);
+        }
+        out.push(acc);
+    }
+    out
+}
+
+/// Thesis Sec 6.5: two candidate normals per pixel from the intensity's peak over the sun's path.
+///
+/// `intensity` is frame-major (F, P) single-band diffuse intensity (EQ49);
+/// `sun` the F unit sun vectors in time order; `irradiance` (F) divides the
+/// intensity when given; `valid` (F, P) excludes samples; `view` (P*3) rays.
+#[allow(clippy::too_many_arguments)]
+pub fn thesis_normals(
+    intensity: &[f32],
+    frames: usize,
+    pixels: usize,
+    sun: &[V3],
+    irradiance: Option<&[f64]>,
+    mask: Option<&[bool]>,
+    valid: Option<&[bool]>,
+    view: Option<&[f32]>,
+    kd: KdSource<'_>,
+    params: &ThesisParams,
+) -> KernelResult<ThesisOutput> {
+    check_len("intensity", intensity, frames * pixels)?;
+    check_len("sun_cam", sun, frames)?;
+    check_sun(sun)?;
+    if frames < 3 {
+        return Err(KernelError::InvalidInput(
+            "intensity: the thesis method needs at least 3 frames to fit a quadratic".into(),
+        ));
+    }
+    if let Some(m) = mask {
+        check_len("mask", m, pixels)?;
+    }
+    if let Some(v) = valid {
+        check_len("valid", v, frames * pixels)?;
+    }
+    if let Some(v) = view {
+        check_len("view", v, pixels * 3)?;
+    }
+    if let Some(e) = irradiance {
+        check_len("irradiance", e, frames)?;
+        if e.iter().any(|x| !(x.is_finite() && *x > 0.0)) {
+            return Err(KernelError::InvalidInput(
+                "irradiance: every value must be finite and > 0".into(),
+            ));
+        }
+    }
+    if let KdSource::Map(m) = kd {
+        check_len("kd_sun", m, pixels)?;
+    }
+    if let KdSource::Scalar(k) = kd {
+        if !(k.is_finite() && k > 0.0) {
+            return Err(KernelError::InvalidInput(format!(
+                "kd_sun: must be > 0, got {k}"
+            )));
+        }
+    }
+    let path = path_geometry(sun)?;
+    let theta = path_arclength(sun);
+    let sample = |f: usize, p: usize| -> Option<f64> {
+        let v = intensity[f * pixels + p] as f64;
+        let ok = valid.is_none_or(|m| m[f * pixels + p]) && v.is_finite();
+        ok.then(|| v / irradiance.map_or(1.0, |e| e[f]))
+    };
+    let in_mask = |p: usize| mask.is_none_or(|m| m[p]);
+
+    // Lit threshold from the per-pixel maxima.
+    let lit_threshold = match params.lit_threshold {
+        Some(t) => t,
+        None => {
+            let mut maxima: Vec<f64> = (0..pixels)
+                .into_par_iter()
+                .filter(|&p| in_mask(p))
+                .filter_map(|p| {
+                    (0..frames)
+                        .filter_map(|f| sample(f, p))
+                        .fold(None, |m: Option<f64>, v| Some(m.map_or(v, |m| m.max(v))))
+                })
+                .collect();
+            0.02 * quantile(&mut maxima, 0.99).max(0.0)
+        }
+    };
+
+    // Pass 1: per-pixel peak by a quadratic over the path parameter.
+    struct Peak {
+        i_star: f64,
+        s_star: V3,
+        binormal: V3,
+        flags: u16,
+    }
+    let peaks: Vec<Peak> = (0..pixels)
+        .into_par_iter()
+        .map(|p| {
+            let mut flags = 0u16;
+            let nan = Peak {
+                i_star: f64::NAN,
+                s_star: [f64::NAN; 3],
+                binormal: [f64::NAN; 3],
+                flags: 0,
+            };
+            if !in_mask(p) {
+                return Peak {
+                    flags: thesis_flags::OUTSIDE_MASK,
+                    ..nan
+                };
+            }
+            let ys: Vec<Option<f64>> = (0..frames).map(|f| sample(f, p)).collect();
+            if ys.iter().any(|y| y.is_none()) {
+                flags |= thesis_flags::INVALID_SAMPLES;
+            }
+            let lit = ys
+                .iter()
+                .filter(|y| y.is_some_and(|v| v > lit_threshold))
+                .count();
+            if lit < params.min_lit {
+                return Peak {
+                    flags: flags | thesis_flags::TOO_FEW_LIT,
+                    ..nan
+                };
+            }
+            let valid_idx: Vec<usize> = (0..frames).filter(|&f| ys[f].is_some()).collect();
+            let (pos, &fmax) = valid_idx
+                .iter()
+                .enumerate()
+                .max_by(|a, b| ys[*a.1].unwrap().total_cmp(&ys[*b.1].unwrap()))
+                .unwrap();
+            if pos == 0 || pos + 1 == valid_idx.len() {
+                return Peak {
+                    flags: flags | thesis_flags::PEAK_AT_END,
+                    ..nan
+                };
+            }
+            // Window: valid frames within `window` of the peak along the path,
+            // at least the two neighbours.
+            let t0 = theta[fmax];
+            let mut win: Vec<usize> = valid_idx
+                .iter()
+                .copied()
+                .filter(|&f| (theta[f] - t0).abs() <= params.window)
+                .collect();
+            for f in [valid_idx[pos - 1], valid_idx[pos + 1]] {
+                if !win.contains(&f) {
+                    win.push(f);
+                }
+            }
+            // Least-squares quadratic in (theta - t0).
+            let mut a = [[0.0; 3]; 3];
+            let mut b = [0.0; 3];
+            for &f in &win {
+                let x = theta[f] - t0;
+                let phi = [1.0, x, x * x];
+                let y = ys[f].unwrap();
+                for i in 0..3 {
+                    for j in 0..3 {
+                        a[i][j] += phi[i] * phi[j];
+                    }
+                    b[i] += phi[i] * y;
+                }
+            }
+            let lo = theta[valid_idx[pos - 1]] - t0;
+            let hi = theta[valid_idx[pos + 1]] - t0;
+            let (x_star, i_star) = match inv3(&a).map(|ai| matvec(&ai, b)) {
+                Some(c) if c[2] < 0.0 => {
+                    let x = -c[1] / (2.0 * c[2]);
+                    if x >= lo && x <= hi {
+                        (x, c[0] + c[1] * x + c[2] * x * x)
+                    } else {
+                        flags |= thesis_flags::NO_CURVATURE;
+                        (0.0, ys[fmax].unwrap())
+                    }
+                }
+                _ => {
+                    flags |= thesis_flags::NO_CURVATURE;
+                    (0.0, ys[fmax].unwrap())
+                }
+            };
+            // Interpolate the sun direction along the path at theta = t0 + x_star.
+            let t = t0 + x_star;
+            let seg = (0..frames - 1)
+                .find(|&i| theta[i] <= t && t <= theta[i + 1])
+                .unwrap_or(fmax.min(frames - 2));
+            let (sa, sb) = (sun[seg], sun[seg + 1]);
+            let span = theta[seg + 1] - theta[seg];
+            let u = if span > 0.0 {
+                (t - theta[seg]) / span
+            } else {
+                0.0
+            };
+            let s_star = if span > 1e-12 {
+                let w0 = ((1.0 - u) * span).sin() / span.sin();
+                let w1 = (u * span).sin() / span.sin();
+                normalize(add(scale(sa, w0), scale(sb, w1))).unwrap_or(sa)
+            } else {
+                sa
+            };
+            // Tangent of the path at s*: the segment's direction, made orthogonal to s*.
+            let d = sub(sb, sa);
+            let tangent = normalize(sub(d, scale(s_star, dot(d, s_star))));
+            let binormal = tangent.and_then(|tg| normalize(cross(s_star, tg)));
+            match binormal {
+                Some(bn) => Peak {
+                    i_star,
+                    s_star,
+                    binormal: bn,
+                    flags,
+                },
+                None => Peak {
+                    flags: flags | thesis_flags::NO_CURVATURE,
+                    ..nan
+                },
+            }
+        })
+        .collect();
+
+    // K_D^sun: mean of the peak intensities within the configured quantile range.
+    let kd_scalar = match kd {
+        KdSource::Scalar(k) => k,
+        KdSource::Map(_) => f64::NAN,
+        KdSource::Estimate => {
+            let mut vals: Vec<f64> = peaks
+                .iter()
+                .filter(|pk| pk.i_star.is_finite() && pk.flags & thesis_flags::NO_CURVATURE == 0)
+                .map(|pk| pk.i_star)
+                .collect();
+            if vals.is_empty() {
+                return Err(KernelError::Degenerate(
+                    "intensity: no pixel has an interior temporal peak; cannot estimate K_D^sun \
+                     (give kd_sun, or frames that cover the peak)"
+                        .into(),
+                ));
+            }
+            vals.sort_by(|a, b| a.total_cmp(b));
+            let n = vals.len();
+            let lo = ((n - 1) as f64 * params.kd_quantiles.0).round() as usize;
+            let hi = (((n - 1) as f64 * params.kd_quantiles.1).round() as usize).max(lo);
+            vals[lo..=hi].iter().sum::<f64>() / (hi - lo + 1) as f64
+        }
+    };
+
+    let mut out = ThesisOutput {
+        n1: vec![f32::NAN; pixels * 3],
+        n2: vec![f32::NAN; pixels * 3],
+        peak_intensity: vec![f32::NAN; pixels],
+        peak_sun: vec![f32::NAN; pixels * 3],
+        phi: vec![f32::NAN; pixels],
+        kd_sun: kd_scalar,
+        flags: vec![0; pixels],
+        path,
+    };
+    out.n1
+        .par_chunks_mut(3)
+        .zip(out.n2.par_chunks_mut(3))
+        .zip(out.peak_intensity.par_iter_mut())
+        .zip(out.peak_sun.par_chunks_mut(3))
+        .zip(out.phi.par_iter_mut())
+        .zip(out.flags.par_iter_mut())
+        .enumerate()
+        .for_each(|(p, (((((n1, n2), ip), ps), phi_out), fl))| {
+            let pk = &peaks[p];
+            *fl = pk.flags;
+            if !pk.i_star.is_finite() {
+                return;
+            }
+            *ip = pk.i_star as f32;
+            for k in 0..3 {
+                ps[k] = pk.s_star[k] as f32;
+            }
+            let kd_p = match kd {
+                KdSource::Map(m) => m[p] as f64,
+                _ => kd_scalar,
+            };
+            if !(kd_p.is_finite() && kd_p > 0.0) {
+                *fl |= thesis_flags::TOO_FEW_LIT;
+                return;
+            }
+            let ratio = pk.i_star / kd_p;
+            if ratio > 1.0 {
+                *fl |= thesis_flags::KD_EXCEEDED;
+            }
+            let phi = ratio.clamp(-1.0, 1.0).acos();
+            *phi_out = phi as f32;
+            let base = scale(pk.s_star, phi.cos());
+            let off = scale(pk.binormal, phi.sin());
+            let (mut a, mut b) = (add(base, off), sub(base, off));
+            if dot(a, path.pole) < dot(b, path.pole) {
+                std::mem::swap(&mut a, &mut b);
+            }
+            let ray = view_ray(view, p);
+            if dot(a, ray) > FACING_AWAY_COS {
+                *fl |= thesis_flags::N1_FACING_AWAY;
+            }
+            if dot(b, ray) > FACING_AWAY_COS {
+                *fl |= thesis_flags::N2_FACING_AWAY;
+            }
+            for k in 0..3 {
+                n1[k] = a[k] as f32;
+                n2[k] = b[k] as f32;
+            }
+        });
+    Ok(out)
+}
+
+// ---------------------------------------------------------------------------
+// (b) Robust least squares with the exact sun directions, joint irradiance
+// ---------------------------------------------------------------------------
+
+/// Flag bits of [`fit_normals`] (uint16 per pixel).
+pub mod fit_flags {
+    /// Not in the mask: NaN.
+    pub const OUTSIDE_MASK: u16 = 1;
+    /// Fewer than `min_lit` lit inlier frames (never lit, mostly cast shadow,
+    /// too many invalid samples): NaN.
+    pub const TOO_FEW_LIT: u16 = 2;
+    /// The data cannot tell the normal from its mirror image about the path
+    /// plane (likelihood-ratio test): `n1`, `n2` are the two candidates.
+    pub const AMBIGUOUS: u16 = 4;
+    /// Angular uncertainty above `max_uncertainty_deg` (kept, low confidence);
+    /// above `nan_uncertainty_deg` the normal is NaN.
+    pub const ILL_CONDITIONED: u16 = 8;
+    /// The brightest sample is below `low_signal` times the noise: unreliable.
+    pub const LOW_SIGNAL: u16 = 16;
+    /// At least one frame rejected as cast shadow (far below the model).
+    pub const CAST_SHADOW: u16 = 32;
+    /// The iterations did not converge.
+    pub const NOT_CONVERGED: u16 = 64;
+    /// The fitted normal faces away from the camera: NaN (unique) or that
+    /// candidate dropped (ambiguous).
+    pub const FACING_AWAY: u16 = 128;
+    /// Albedo / candidates from the albedo prior (ambiguous pixel).
+    pub const ALBEDO_FROM_PRIOR: u16 = 256;
+    /// Ambiguity resolved because one candidate faces away from the camera.
+    pub const RESOLVED_BY_VISIBILITY: u16 = 512;
+    /// Some samples were excluded (invalid / saturated / non-finite).
+    pub const INVALID_SAMPLES: u16 = 1024;
+    /// At least one frame rejected as a bright outlier (highlight residue).
+    pub const BRIGHT_OUTLIER: u16 = 2048;
+    /// Ambiguous pixel whose projection onto the path plane exceeds the albedo
+    /// prior: the two candidates coincide in the plane (prior too low).
+    pub const PRIOR_EXCEEDED: u16 = 4096;
+}
+
+/// An optional normal-dependent sky and ground-bounce model, relative to the sun.
+///
+/// With `k_f` the diffuse sky irradiance on a horizontal plane divided by the
+/// direct normal irradiance, `u` the up vector (camera frame) and `rho` the
+/// ground albedo, a surface of normal `n` receives (isotropic sky and ground):
+/// `E_f [max(0, n.s_f) + k_f (1 + n.u)/2 + rho (max(0, u.s_f) + k_f) (1 - n.u)/2]`.
+#[derive(Debug, Clone)]
+pub struct SkyModel {
+    /// `k_f` per frame (>= 0).
+    pub ratio: Vec<f64>,
+    /// Up (zenith) unit vector in the camera frame.
+    pub up: V3,
+    /// Ground albedo `rho` (0 = no bounce).
+    pub ground_albedo: f64,
+}
+
+/// Where the albedo of ambiguous pixels comes from.
+#[derive(Debug, Clone, Copy)]
+pub enum AlbedoPrior<'a> {
+    /// Uniform albedo (the thesis's assumption), estimated as the mean of the
+    /// largest in-plane magnitudes `|m_perp|` (quantile range `kd_quantiles`).
+    Estimate,
+    /// One albedo for the whole object (in fit units: E scaled by convention).
+    Scalar(f64),
+    /// One albedo per pixel, length P.
+    Map(&'a [f32]),
+}
+
+/// Parameters of [`fit_normals`].
+#[derive(Debug, Clone)]
+pub struct FitParams {
+    /// Gauss-Newton / reweighting iterations per pixel.
+    pub max_iter: usize,
+    /// Minimum lit inlier frames.
+    pub min_lit: usize,
+    /// Noise standard deviation of the intensity (same units); `None`: the
+    /// median of the per-pixel residual scales.
+    pub noise_sigma: Option<f64>,
+    /// A lit frame is a cast shadow when its residual is below
+    /// `-cast_sigmas * sigma` and below `-cast_fraction * direct prediction`.
+    pub cast_sigmas: f64,
+    pub cast_fraction: f64,
+    /// Frames above the model by more than this many sigma are rejected
+    /// (highlight residue); Huber weights (k = 1.345) below.
+    pub bright_sigmas: f64,
+    /// Likelihood-ratio threshold (in sigma^2) under which the mirror image
+    /// fits as well: ambiguous.
+    pub ambiguity_chi2: f64,
+    /// Uncertainty flagged ill-conditioned above this [deg].
+    pub max_uncertainty_deg: f64,
+    /// Uncertainty above this makes the normal NaN [deg].
+    pub nan_uncertainty_deg: f64,
+    /// Estimate E_f jointly (true), or keep the given/flat E fixed (false).
+    pub estimate_irradiance: bool,
+    /// Alternation rounds and relative tolerance on E.
+    pub irradiance_iters: usize,
+    pub irradiance_tol: f64,
+    /// Pixels used in the alternation (regular subsample of the mask).
+    pub irradiance_sample: usize,
+    /// Quantile range for the uniform albedo prior.
+    pub kd_quantiles: (f64, f64),
+    /// Brightest sample below `low_signal * sigma`: flag LOW_SIGNAL.
+    pub low_signal: f64,
+    /// A pixel whose lit sun directions have `sqrt(lambda_min/lambda_max)` of
+    /// `sum E^2 s s^T` below this is ambiguous whatever its residuals say: the
+    /// component along the weak direction is then set by the smallest model
+    /// error (irradiance, sky residue), not by the data.
+    pub min_condition: f64,
+    /// Relative model error (fraction of the pixel's brightest sample) added in
+    /// quadrature to the noise for the mirror test and the uncertainty.
+    pub model_error: f64,
+}
+
+impl Default for FitParams {
+    fn default() -> Self {
+        Self {
+            max_iter: 20,
+            min_lit: 3,
+            noise_sigma: None,
+            cast_sigmas: 4.0,
+            cast_fraction: 0.25,
+            bright_sigmas: 6.0,
+            ambiguity_chi2: 9.0,
+            max_uncertainty_deg: 10.0,
+            nan_uncertainty_deg: 45.0,
+            estimate_irradiance: true,
+            irradiance_iters: 15,
+            irradiance_tol: 1e-4,
+            irradiance_sample: 30000,
+            kd_quantiles: (0.97, 0.995),
+            low_signal: 5.0,
+            min_condition: 0.02,
+            model_error: 0.005,
+        }
+    }
+}
+
+/// Inputs of [`fit_normals`].
+#[derive(Debug, Clone, Copy)]
+pub struct FitInput<'a> {
+    /// Frame-major intensity (F, P, C), C = 1 or 3.
+    pub intensity: &'a [f32],
+    pub frames: usize,
+    pub pixels: usize,
+    pub channels: usize,
+    /// F unit sun vectors, camera frame.
+    pub sun: &'a [V3],
+    /// F irradiance values (prior or fixed), `None` = flat start.
+    pub irradiance: Option<&'a [f64]>,
+    pub mask: Option<&'a [bool]>,
+    /// (F, P) sample validity (false = saturated / invalid).
+    pub valid: Option<&'a [bool]>,
+    /// P*3 view rays, `None` = orthographic (0, 0, 1).
+    pub view: Option<&'a [f32]>,
+    /// Ambient radiance to subtract: (P, C) or (F, P, C) (`ambient_per_frame`).
+    pub ambient: Option<&'a [f32]>,
+    pub ambient_per_frame: bool,
+    pub sky: Option<&'a SkyModel>,
+    pub albedo_prior: AlbedoPrior<'a>,
+    /// Image width (pixels are row-major), for the local albedo prior; 0 = none.
+    pub width: usize,
+}
+
+/// Result of [`fit_normals`]; per-pixel arrays pixel-major, vectors interleaved.
+#[derive(Debug, Clone)]
+pub struct FitOutput {
+    /// Best normal (unique fit, or the candidate on the free fit's side), P*3.
+    pub normals: Vec<f32>,
+    /// Albedo per pixel and channel (P*C), in intensity units per unit E.
+    pub albedo: Vec<f32>,
+    /// 1-sigma angular uncertainty along the worst direction [deg], P.
+    pub uncertainty_deg: Vec<f32>,
+    /// Lit inlier frames, P.
+    pub lit_count: Vec<u16>,
+    /// Candidates: n1 on the pole's side (`n1 . pole >= 0`), n2 its mirror;
+    /// both equal `normals` where the pixel is not ambiguous. P*3.
+    pub n1: Vec<f32>,
+    pub n2: Vec<f32>,
+    pub ambiguous: Vec<bool>,
+    pub flags: Vec<u16>,
+    /// RMS residual of the inlier frames (intensity units), P.
+    pub residual_rms: Vec<f32>,
+    /// Confidence in [0, 1]: `1 / (1 + (uncertainty/5deg)^2)`, halved where
+    /// ambiguous, 0 where NaN.
+    pub confidence: Vec<f32>,
+    /// Per-frame irradiance E_f used (estimated or given), F.
+    pub irradiance: Vec<f64>,
+    /// Whether E was estimated, and the alternation rounds run.
+    pub irradiance_estimated: bool,
+    pub irradiance_rounds: usize,
+    /// Noise sigma used (given or estimated).
+    pub noise_sigma: f64,
+    /// Albedo prior used for ambiguous pixels (NaN for a map or none needed).
+    pub albedo_prior: f64,
+    pub path: PathGeometry,
+}
+
+/// Per-frame model constants: irradiance, sun vector, sky coefficients.
+#[derive(Debug, Clone, Copy)]
+struct FrameTerm {
+    s: V3,
+    e: f64,
+    /// Coefficient of `|m|` (isotropic part of sky + bounce).
+    c: f64,
+    /// Coefficient of `m . u` (sky minus bounce).
+    d: f64,
+}
+
+fn frame_terms(sun: &[V3], e: &[f64], sky: Option<&SkyModel>) -> Vec<FrameTerm> {
+    sun.iter()
+        .enumerate()
+        .map(|(f, &s)| {
+            let (c, d) = match sky {
+                Some(m) => {
+                    let k = m.ratio[f];
+                    let ground = m.ground_albedo * (dot(m.up, s).max(0.0) + k);
+                    ((k + ground) / 2.0, (k - ground) / 2.0)
+                }
+                None => (0.0, 0.0),
+            };
+            FrameTerm { s, e: e[f], c, d }
+        })
+        .collect()
+}
+
+/// Unit-albedo shading of normal `n` in frame `t` (without E).
+#[inline]
+fn shading(n: V3, t: &FrameTerm, up: V3) -> f64 {
+    dot(n, t.s).max(0.0) + t.c + t.d * dot(n, up)
+}
+
+/// Sample state of a frame in a pixel's fit.
+const S_INVALID: u8 = 0;
+const S_INLIER: u8 = 1;
+const S_CAST: u8 = 2;
+const S_BRIGHT: u8 = 3;
+
+/// One pixel's data and scratch.
+struct PixelWork {
+    y: Vec<f64>,
+    state: Vec<u8>,
+    w: Vec<f64>,
+    r: Vec<f64>,
+    tmp: Vec<f64>,
+}
+
+impl PixelWork {
+    fn new(frames: usize) -> Self {
+        Self {
+            y: vec![0.0; frames],
+            state: vec![S_INVALID; frames],
+            w: vec![0.0; frames],
+            r: vec![0.0; frames],
+            tmp: Vec::with_capacity(frames),
+        }
+    }
+}
+
+/// A pixel's robust fit.
+#[derive(Debug, Clone, Copy)]
+struct PixelFit {
+    /// m = albedo * normal.
+    m: V3,
+    rss: f64,
+    sigma: f64,
+    n_inliers: usize,
+    lit: usize,
+    cast: usize,
+    bright: usize,
+    converged: bool,
+    /// J^T W J at the solution.
+    normal_matrix: M3,
+    ymax: f64,
+}
+
+fn predict(m: V3, t: &FrameTerm, up: V3) -> f64 {
+    t.e * (dot(m, t.s).max(0.0) + norm(m) * t.c + t.d * dot(m, up))
+}
+
+fn jacobian(m: V3, t: &FrameTerm, up: V3) -> V3 {
+    let mn = norm(m).max(1e-300);
+    let lit = if dot(m, t.s) > 0.0 { 1.0 } else { 0.0 };
+    let mut j = [0.0; 3];
+    for k in 0..3 {
+        j[k] = t.e * (lit * t.s[k] + t.c * m[k] / mn + t.d * up[k]);
+    }
+    j
+}
+
+fn median_abs(values: &mut Vec<f64>) -> f64 {
+    if values.is_empty() {
+        return 0.0;
+    }
+    let k = values.len() / 2;
+    let (_, v, _) = values.select_nth_unstable_by(k, |a, b| a.total_cmp(b));
+    *v
+}
+
+/// Robust per-pixel fit of `y_f = E_f (max(0, m.s_f) + |m| c_f + (m.u) d_f)`.
+/// `work.state` on entry: S_INVALID for excluded samples, S_INLIER for the others.
+fn fit_pixel(
+    work: &mut PixelWork,
+    terms: &[FrameTerm],
+    up: V3,
+    noise: f64,
+    params: &FitParams,
+    reject_bright: bool,
+    pole_ridge: Option<(V3, f64)>,
+) -> Option<PixelFit> {
+    let frames = terms.len();
+    let valid: Vec<usize> = (0..frames)
+        .filter(|&f| work.state[f] != S_INVALID)
+        .collect();
+    if valid.len() < params.min_lit {
+        return None;
+    }
+    let ymax = valid.iter().map(|&f| work.y[f]).fold(f64::MIN, f64::max);
+    if !(ymax > 0.0) {
+        return None;
+    }
+    // Scale floor: the noise and a relative model error (irradiance colour,
+    // sky residue), so that a 1% misfit is not mistaken for an outlier.
+    let sigma_floor = noise.hypot(params.model_error * ymax);
+    let bright_sigmas = if reject_bright {
+        params.bright_sigmas
+    } else {
+        f64::INFINITY
+    };
+    // Initial linear fit on the bright frames (surely lit, not cast-shadowed).
+    let mut order: Vec<usize> = valid.clone();
+    order.sort_by(|&a, &b| work.y[b].total_cmp(&work.y[a]));
+    let mut init: Vec<usize> = order
+        .iter()
+        .copied()
+        .filter(|&f| work.y[f] >= 0.5 * ymax)
+        .collect();
+    if init.len() < 3 {
+        init = order.iter().copied().take(3).collect();
+    }
+    let mut m = {
+        let mut a = [[0.0; 3]; 3];
+        let mut b = [0.0; 3];
+        let mut tr = 0.0;
+        for &f in &init {
+            let t = &terms[f];
+            let j = scale(t.s, t.e);
+            for i in 0..3 {
+                for k in 0..3 {
+                    a[i][k] += j[i] * j[k];
+                }
+                b[i] += j[i] * work.y[f];
+            }
+            tr += dot(j, j);
+        }
+        for (i, row) in a.iter_mut().enumerate() {
+            row[i] += 1e-6 * tr;
+        }
+        matvec(&inv3(&a)?, b)
+    };
+    if !(norm(m) > 0.0) {
+        return None;
+    }
+    // States: start with the init set as inliers for the first scale estimate.
+    for &f in &valid {
+        work.state[f] = S_CAST; // placeholder "not yet inlier"
+    }
+    for &f in &init {
+        work.state[f] = S_INLIER;
+    }
+    let mut converged = false;
+    let mut sigma = sigma_floor;
+    for _iter in 0..params.max_iter {
+        // Residuals and robust scale from the current inliers.
+        work.tmp.clear();
+        for &f in &valid {
+            work.r[f] = work.y[f] - predict(m, &terms[f], up);
+            if work.state[f] == S_INLIER {
+                work.tmp.push(work.r[f].abs());
+            }
+        }
+        sigma = (1.4826 * median_abs(&mut work.tmp)).max(sigma_floor);
+        // Classify.
+        let mut changed = false;
+        for &f in &valid {
+            let t = &terms[f];
+            let direct = t.e * dot(m, t.s).max(0.0);
+            let r = work.r[f];
+            let st = if direct > 0.0
+                && r < -params.cast_sigmas * sigma
+                && r < -params.cast_fraction * direct
+            {
+                S_CAST
+            } else if r > bright_sigmas * sigma {
+                S_BRIGHT
+            } else {
+                S_INLIER
+            };
+            if st != work.state[f] {
+                changed = true;
+                work.state[f] = st;
+            }
+            work.w[f] = if st == S_INLIER {
+                let k = 1.345 * sigma;
+                if r.abs() <= k {
+                    1.0
+                } else {
+                    k / r.abs()
+                }
+            } else {
+                0.0
+            };
+        }
+        // Gauss-Newton step.
+        let mut a = [[0.0; 3]; 3];
+        let mut b = [0.0; 3];
+        let mut tr = 0.0;
+        let mut lit = 0;
+        for &f in &valid {
+            if work.state[f] != S_INLIER {
+                continue;
+            }
+            let t = &terms[f];
+            if dot(m, t.s) > 0.0 {
+                lit += 1;
+            }
+            let j = jacobian(m, t, up);
+            let w = work.w[f];
+            for i in 0..3 {
+                for k in 0..3 {
+                    a[i][k] += w * j[i] * j[k];
+                }
+                b[i] += w * j[i] * work.r[f];
+            }
+            tr += w * dot(j, j);
+        }
+        if lit < params.min_lit {
+            return None;
+        }
+        for (i, row) in a.iter_mut().enumerate() {
+            row[i] += 1e-9 * tr;
+        }
+        if let Some((pole, weight)) = pole_ridge {
+            // Tikhonov on the component along the pole (toward 0): keeps the
+            // valley of a near-great-circle path from drifting.
+            let mp = dot(m, pole);
+            for i in 0..3 {
+                for k in 0..3 {
+                    a[i][k] += weight * tr * pole[i] * pole[k];
+                }
+                b[i] -= weight * tr * mp * pole[i];
+            }
+        }
+        let step = matvec(&inv3(&a)?, b);
+        let mut m_new = add(m, step);
+        // Keep the albedo positive: a step through the origin is halved.
+        let mut tries = 0;
+        while norm(m_new) < 0.05 * norm(m) && tries < 10 {
+            m_new = add(m, scale(step, 0.5f64.powi(tries + 1)));
+            tries += 1;
+        }
+        let small = norm(sub(m_new, m)) <= 1e-5 * norm(m);
+        m = m_new;
+        if small && !changed {
+            converged = true;
+            break;
+        }
+    }
+    // Final statistics at m.
+    let mut a = [[0.0; 3]; 3];
+    let (mut rss, mut n_in, mut lit, mut cast, mut bright) = (0.0, 0usize, 0usize, 0usize, 0usize);
+    for &f in &valid {
+        let t = &terms[f];
+        match work.state[f] {
+            S_INLIER => {
+                let r = work.y[f] - predict(m, t, up);
+                work.r[f] = r;
+                rss += r * r;
+                n_in += 1;
+                if dot(m, t.s) > 0.0 {
+                    lit += 1;
+                }
+                let j = jacobian(m, t, up);
+                for i in 0..3 {
+                    for k in 0..3 {
+                        a[i][k] += j[i] * j[k];
+                    }
+                }
+            }
+            S_CAST => cast += 1,
+            S_BRIGHT => bright += 1,
+            _ => {}
+        }
+    }
+    if lit < params.min_lit {
+        return None;
+    }
+    let dof = n_in.saturating_sub(3);
+    let sigma_px = if dof > 0 {
+        (rss / dof as f64).sqrt()
+    } else {
+        sigma
+    };
+    Some(PixelFit {
+        m,
+        rss,
+        sigma: sigma_px,
+        n_inliers: n_in,
+        lit,
+        cast,
+        bright,
+        converged,
+        normal_matrix: a,
+        ymax,
+    })
+}
+
+/// Best RSS of the mirror hypothesis: start from the reflection of `m` about the
+/// path plane, refit the albedo, then a few Gauss-Newton steps on the same
+/// inlier frames, staying on the mirror's side of the plane.
+fn mirror_rss(work: &PixelWork, terms: &[FrameTerm], up: V3, m: V3, pole: V3) -> (f64, V3) {
+    let n = match normalize(m) {
+        Some(n) => n,
+        None => return (f64::INFINITY, m),
+    };
+    let side = dot(n, pole);
+    let nm = sub(n, scale(pole, 2.0 * side));
+    let inl: Vec<usize> = (0..terms.len())
+        .filter(|&f| work.state[f] == S_INLIER)
+        .collect();
+    // Albedo for the fixed mirrored direction.
+    let (mut num, mut den) = (0.0, 0.0);
+    for &f in &inl {
+        let g = terms[f].e * shading(nm, &terms[f], up);
+        num += g * work.y[f];
+        den += g * g;
+    }
+    if !(den > 0.0) || !(num > 0.0) {
+        return (f64::INFINITY, nm);
+    }
+    let mut mm = scale(nm, num / den);
+    let rss_of = |mm: V3| -> f64 {
+        inl.iter()
+            .map(|&f| {
+                let r = work.y[f] - predict(mm, &terms[f], up);
+                r * r
+            })
+            .sum()
+    };
+    let mut best = rss_of(mm);
+    for _ in 0..5 {
+        let mut a = [[0.0; 3]; 3];
+        let mut b = [0.0; 3];
+        let mut tr = 0.0;
+        for &f in &inl {
+            let j = jacobian(mm, &terms[f], up);
+            let r = work.y[f] - predict(mm, &terms[f], up);
+            for i in 0..3 {
+                for k in 0..3 {
+                    a[i][k] += j[i] * j[k];
+                }
+                b[i] += j[i] * r;
+            }
+            tr += dot(j, j);
+        }
+        for (i, row) in a.iter_mut().enumerate() {
+            row[i] += 1e-9 * tr;
+        }
+        let Some(ai) = inv3(&a) else { break };
+        let cand = add(mm, matvec(&ai, b));
+        // Stay on the mirror's side (or on the plane).
+        let cand = if dot(cand, pole) * side > 0.0 {
+            sub(cand, scale(pole, dot(cand, pole)))
+        } else {
+            cand
+        };
+        let r = rss_of(cand);
+        if r < best {
+            best = r;
+            mm = cand;
+        } else {
+            break;
+        }
+    }
+    (best, mm)
+}
+
+/// Gather one pixel's (reduced) samples into `work`: y_f = sum_c (I - ambient),
+/// state = S_INLIER or S_INVALID. Returns whether any sample was excluded.
+fn gather(input: &FitInput<'_>, p: usize, work: &mut PixelWork) -> bool {
+    let (pixels, c) = (input.pixels, input.channels);
+    let mut excluded = false;
+    for f in 0..input.frames {
+        let base = (f * pixels + p) * c;
+        let mut y = 0.0;
+        let mut ok = input.valid.is_none_or(|v| v[f * pixels + p]);
+        for k in 0..c {
+            let mut v = input.intensity[base + k] as f64;
+            if let Some(amb) = input.ambient {
+                let idx = if input.ambient_per_frame {
+                    base + k
+                } else {
+                    p * c + k
+                };
+                v -= amb[idx] as f64;
+            }
+            if !v.is_finite() {
+                ok = false;
+            }
+            y += v;
+        }
+        work.y[f] = y;
+        work.state[f] = if ok { S_INLIER } else { S_INVALID };
+        excluded |= !ok;
+    }
+    excluded
+}
+
+/// `a n_perp` of an ambiguous pixel by linear least squares in the path plane
+/// (basis e1, e2), over the inlier frames lit according to the free fit `m`.
+fn in_plane_fit(
+    work: &PixelWork,
+    terms: &[FrameTerm],
+    up: V3,
+    m: V3,
+    pole: V3,
+    e1: V3,
+    e2: V3,
+) -> V3 {
+    let (mut a, mut b) = ([[0.0; 2]; 2], [0.0; 2]);
+    let mn = norm(m);
+    for (f, t) in terms.iter().enumerate() {
+        if work.state[f] != S_INLIER || dot(m, t.s) <= 0.0 {
+            continue;
+        }
+        // Sky terms of the free fit are kept fixed (they depend on |m| and m.u).
+        let y = work.y[f] - t.e * (mn * t.c + t.d * dot(m, up));
+        let j = [t.e * dot(t.s, e1), t.e * dot(t.s, e2)];
+        for i in 0..2 {
+            for k in 0..2 {
+                a[i][k] += j[i] * j[k];
+            }
+            b[i] += j[i] * (y - t.e * dot(m, pole) * dot(t.s, pole));
+        }
+    }
+    let det = a[0][0] * a[1][1] - a[0][1] * a[1][0];
+    if !(det > 1e-12 * (a[0][0] + a[1][1]).powi(2)) {
+        return sub(m, scale(pole, dot(m, pole)));
+    }
+    let u1 = (a[1][1] * b[0] - a[0][1] * b[1]) / det;
+    let u2 = (a[0][0] * b[1] - a[1][0] * b[0]) / det;
+    add(scale(e1, u1), scale(e2, u2))
+}
+
+/// Normal on one side (`sign`) of the path plane with the albedo fixed to
+/// `albedo`: `n = m_perp/albedo + sign sqrt(1 - |m_perp|^2/albedo^2) pole`,
+/// `m_perp` refined by damped Gauss-Newton (numerical Jacobian) over the inlier
+/// frames. Returns (normal, rss, m_perp).
+#[allow(clippy::too_many_arguments)]
+fn candidate_fit(
+    work: &PixelWork,
+    terms: &[FrameTerm],
+    up: V3,
+    albedo: f64,
+    sign: f64,
+    m_perp0: V3,
+    pole: V3,
+    e1: V3,
+    e2: V3,
+) -> (V3, f64, V3) {
+    let normal_of = |u: [f64; 2]| -> V3 {
+        let mut ip = add(scale(e1, u[0]), scale(e2, u[1]));
+        let mut r = norm(ip) / albedo;
+        if r > 0.9999 {
+            ip = scale(ip, 0.9999 / r);
+            r = 0.9999;
+        }
+        add(
+            scale(ip, 1.0 / albedo),
+            scale(pole, sign * (1.0 - r * r).sqrt()),
+        )
+    };
+    let inl: Vec<usize> = (0..terms.len())
+        .filter(|&f| work.state[f] == S_INLIER)
+        .collect();
+    let resid = |u: [f64; 2], out: &mut Vec<f64>| {
+        let n = normal_of(u);
+        out.clear();
+        for &f in &inl {
+            out.push(work.y[f] - albedo * terms[f].e * shading(n, &terms[f], up));
+        }
+    };
+    let mut u = [dot(m_perp0, e1), dot(m_perp0, e2)];
+    let r0 = norm([u[0], u[1], 0.0]) / albedo;
+    if r0 > 0.9999 {
+        u = [u[0] * 0.9999 / r0, u[1] * 0.9999 / r0];
+    }
+    let (mut r, mut rp) = (Vec::new(), Vec::new());
+    resid(u, &mut r);
+    let mut rss: f64 = r.iter().map(|v| v * v).sum();
+    let h = 1e-6 * albedo;
+    let mut lambda = 1e-3;
+    for _ in 0..8 {
+        let mut jac = vec![[0.0; 2]; inl.len()];
+        for k in 0..2 {
+            let mut uk = u;
+            uk[k] += h;
+            resid(uk, &mut rp);
+            for i in 0..inl.len() {
+                jac[i][k] = (r[i] - rp[i]) / h; // d(prediction)/du
+            }
+        }
+        let (mut a, mut b) = ([[0.0; 2]; 2], [0.0; 2]);
+        for i in 0..inl.len() {
+            for k in 0..2 {
+                for l in 0..2 {
+                    a[k][l] += jac[i][k] * jac[i][l];
+                }
+                b[k] += jac[i][k] * r[i];
+            }
+        }
+        let mut improved = false;
+        for _ in 0..4 {
+            let (a00, a11) = (a[0][0] * (1.0 + lambda), a[1][1] * (1.0 + lambda));
+            let det = a00 * a11 - a[0][1] * a[1][0];
+            if !(det > 0.0) {
+                break;
+            }
+            let du = [
+                (a11 * b[0] - a[0][1] * b[1]) / det,
+                (a00 * b[1] - a[1][0] * b[0]) / det,
+            ];
+            let un = [u[0] + du[0], u[1] + du[1]];
+            resid(un, &mut rp);
+            let rn: f64 = rp.iter().map(|v| v * v).sum();
+            if rn < rss {
+                u = un;
+                std::mem::swap(&mut r, &mut rp);
+                let gain = rss - rn;
+                rss = rn;
+                lambda = (lambda / 3.0).max(1e-9);
+                improved = gain > 1e-12 * rss.max(1e-300);
+                break;
+            }
+            lambda *= 10.0;
+        }
+        if !improved {
+            break;
+        }
+    }
+    (normal_of(u), rss, add(scale(e1, u[0]), scale(e2, u[1])))
+}
+
+/// Solve `(H + mu e e^T / |e|^2) x = b` (the scale of E is a gauge: `H e = 0`)
+/// by Gaussian elimination with partial pivoting; `None` when singular.
+fn solve_gauge_fixed(h: &[f64], b: &[f64], e: &[f64], n: usize) -> Option<Vec<f64>> {
+    let tr: f64 = (0..n).map(|i| h[i * n + i]).sum::<f64>().max(1e-300);
+    let mu = tr / n as f64;
+    let e2: f64 = e.iter().map(|v| v * v).sum::<f64>().max(1e-300);
+    let mut a = vec![0.0; n * (n + 1)];
+    for i in 0..n {
+        for j in 0..n {
+            a[i * (n + 1) + j] = h[i * n + j] + mu * e[i] * e[j] / e2;
+        }
+        a[i * (n + 1) + i] += 1e-10 * mu;
+        a[i * (n + 1) + n] = b[i];
+    }
+    let w = n + 1;
+    for col in 0..n {
+        let piv =
+            (col..n).max_by(|&i, &j| a[i * w + col].abs().total_cmp(&a[j * w + col].abs()))?;
+        if a[piv * w + col].abs() < 1e-14 * mu {
+            return None;
+        }
+        if piv != col {
+            for k in 0..w {
+                a.swap(col * w + k, piv * w + k);
+            }
+        }
+        for i in col + 1..n {
+            let fct = a[i * w + col] / a[col * w + col];
+            if fct != 0.0 {
+                for k in col..w {
+                    a[i * w + k] -= fct * a[col * w + k];
+                }
+            }
+        }
+    }
+    let mut x = vec![0.0; n];
+    for i in (0..n).rev() {
+        let mut s = a[i * w + n];
+        for k in i + 1..n {
+            s -= a[i * w + k] * x[k];
+        }
+        x[i] = s / a[i * w + i];
+    }
+    x.iter().all(|v| v.is_finite()).then_some(x)
+}
+
+/// Thesis-free, robust per-pixel normals with joint per-frame irradiance (see module docs).
+pub fn fit_normals(input: &FitInput<'_>, params: &FitParams) -> KernelResult<FitOutput> {
+    let (frames, pixels, channels) = (input.frames, input.pixels, input.channels);
+    if channels != 1 && channels != 3 {
+        return Err(KernelError::InvalidInput(format!(
+            "intensity: expected 1 or 3 channels, got {channels}"
+        )));
+    }
+    check_len("intensity", input.intensity, frames * pixels * channels)?;
+    check_len("sun_cam", input.sun, frames)?;
+    check_sun(input.sun)?;
+    if frames < params.min_lit.max(3) {
+        return Err(KernelError::InvalidInput(format!(
+            "intensity: need at least {} frames to fit a normal, got {frames}",
+            params.min_lit.max(3)
+        )));
+    }
+    if let Some(m) = input.mask {
+        check_len("mask", m, pixels)?;
+    }
+    if let Some(v) = input.valid {
+        check_len("valid", v, frames * pixels)?;
+    }
+    if let Some(v) = input.view {
+        check_len("view", v, pixels * 3)?;
+    }
+    if let Some(a) = input.ambient {
+        let n = if input.ambient_per_frame {
+            frames * pixels * channels
+        } else {
+            pixels * channels
+        };
+        check_len("ambient", a, n)?;
+    }
+    if let Some(e) = input.irradiance {
+        check_len("irradiance", e, frames)?;
+        if e.iter().any(|x| !(x.is_finite() && *x > 0.0)) {
+            return Err(KernelError::InvalidInput(
+                "irradiance: every value must be finite and > 0".into(),
+            ));
+        }
+    }
+    if let Some(s) = input.sky {
+        check_len("sky_ratio", &s.ratio, frames)?;
+        if s.ratio.iter().any(|x| !(x.is_finite() && *x >= 0.0)) {
+            return Err(KernelError::InvalidInput(
+                "sky_ratio: every value must be finite and >= 0".into(),
+            ));
+        }
+        if (norm(s.up) - 1.0).abs() > 1e-3 {
+            return Err(KernelError::InvalidInput(
+                "up_cam: expected a unit vector".into(),
+            ));
+        }
+        if !(0.0..=1.0).contains(&s.ground_albedo) {
+            return Err(KernelError::InvalidInput(
+                "ground_albedo: expected a value in [0, 1]".into(),
+            ));
+        }
+    }
+    match input.albedo_prior {
+        AlbedoPrior::Map(m) => check_len("albedo_prior", m, pixels)?,
+        AlbedoPrior::Scalar(a) if !(a.is_finite() && a > 0.0) => {
+            return Err(KernelError::InvalidInput(format!(
+                "albedo_prior: must be > 0, got {a}"
+            )))
+        }
+        _ => {}
+    }
+    let path = path_geometry(input.sun)?;
+    let up = input.sky.map_or([0.0; 3], |s| s.up);
+    let in_mask = |p: usize| input.mask.is_none_or(|m| m[p]);
+
+    let mut e: Vec<f64> = input.irradiance.map_or(vec![1.0; frames], |v| v.to_vec());
+    let prior_mean = e.iter().sum::<f64>() / frames as f64;
+
+    // Global scale floor for the robust scale before a noise estimate exists.
+    let sample_pixels: Vec<usize> = {
+        let masked: Vec<usize> = (0..pixels).filter(|&p| in_mask(p)).collect();
+        let step = masked
+            .len()
+            .div_ceil(params.irradiance_sample.max(1))
+            .max(1);
+        masked.into_iter().step_by(step).collect()
+    };
+    if sample_pixels.is_empty() {
+        return Err(KernelError::InvalidInput("mask: no pixel selected".into()));
+    }
+    let global_max = {
+        let mut maxima: Vec<f64> = sample_pixels
+            .par_iter()
+            .map_init(
+                || PixelWork::new(frames),
+                |w, &p| {
+                    gather(input, p, w);
+                    (0..frames)
+                        .filter(|&f| w.state[f] == S_INLIER)
+                        .map(|f| w.y[f])
+                        .fold(0.0, f64::max)
+                },
+            )
+            .collect();
+        quantile(&mut maxima, 0.99)
+    };
+    if !(global_max > 0.0) {
+        return Err(KernelError::Degenerate(
+            "intensity: no positive sample in the mask; nothing is lit".into(),
+        ));
+    }
+    let mut noise = params.noise_sigma.unwrap_or(1e-3 * global_max);
+
+    // Joint estimation of E on the subsample: the per-pixel fits given E, then a
+    // Gauss-Newton step on E with the normals eliminated (variable projection;
+    // a plain alternation crawls because the normals absorb most of a change in
+    // E). The scale of E is a gauge, fixed by the convention below.
+    let mut rounds = 0;
+    let do_estimate = params.estimate_irradiance;
+    let iters = if do_estimate {
+        params.irradiance_iters.max(1)
+    } else {
+        1
+    };
+    // Levenberg-Marquardt on E: the last accepted point (E, H, b, cost) and the damping.
+    let mut accepted: Option<(Vec<f64>, Vec<f64>, Vec<f64>, f64)> = None;
+    let mut lambda = 1e-3;
+    let normalise = |e: &mut Vec<f64>| {
+        // Scale convention: max E = 1 without a prior, the prior's mean with one.
+        let s = match input.irradiance {
+            Some(_) => prior_mean / (e.iter().sum::<f64>() / frames as f64),
+            None => 1.0 / e.iter().cloned().fold(0.0, f64::max),
+        };
+        e.iter_mut().for_each(|v| *v *= s);
+    };
+    // A damped, bounded step from E along the reduced normal equations.
+    let lm_step = |e: &[f64], h: &[f64], b: &[f64], lambda: f64| -> Option<(Vec<f64>, f64)> {
+        let mut hd = h.to_vec();
+        for f in 0..frames {
+            hd[f * frames + f] += lambda * h[f * frames + f].max(1e-300);
+        }
+        let step = solve_gauge_fixed(&hd, b, e, frames)?;
+        let mut out = e.to_vec();
+        let mut change: f64 = 0.0;
+        for f in 0..frames {
+            // At most halve or double a frame's irradiance per step.
+            let v = (e[f] + step[f]).clamp(0.5 * e[f], 2.0 * e[f]);
+            change = change.max((v - e[f]).abs() / e[f].abs().max(1e-12));
+            out[f] = v;
+        }
+        normalise(&mut out);
+        Some((out, change))
+    };
+    let ridge = if do_estimate && path.condition < 0.1 {
+        Some((path.pole, 1e-4))
+    } else {
+        None
+    };
+    for round in 0..iters {
+        let terms = frame_terms(input.sun, &e, input.sky);
+        type Sample = (PixelFit, Vec<u8>, Vec<f64>, Vec<f64>);
+        let fits: Vec<Option<Sample>> = sample_pixels
+            .par_iter()
+            .map_init(
+                || PixelWork::new(frames),
+                |w, &p| {
+                    gather(input, p, w);
+                    // No bright-outlier rejection while E is being estimated: a
+                    // frame whose E is too low would otherwise reject its own evidence.
+                    fit_pixel(w, &terms, up, noise, params, !do_estimate, ridge)
+                        .map(|fit| (fit, w.state.clone(), w.w.clone(), w.y.clone()))
+                },
+            )
+            .collect();
+        let ok: Vec<&Sample> = fits.iter().flatten().collect();
+        if params.noise_sigma.is_none() && !ok.is_empty() {
+            let mut s: Vec<f64> = ok
+                .iter()
+                .filter(|x| x.0.n_inliers > 3)
+                .map(|x| x.0.sigma)
+                .collect();
+            if !s.is_empty() {
+                noise = quantile(&mut s, 0.5).max(1e-6 * global_max);
+            }
+        }
+        rounds = round + 1;
+        if !do_estimate || ok.is_empty() {
+            break;
+        }
+        // Trap guard: a frame whose E is far off has most of its lit samples
+        // rejected (as cast shadow or outliers) and so no say in the step. Where
+        // fewer than half the model-lit samples of a frame are inliers, rescale
+        // that frame by the median observed/predicted ratio and refit.
+        {
+            let mut ratios: Vec<Vec<f64>> = vec![Vec::new(); frames];
+            let mut inl = vec![0usize; frames];
+            for x in &ok {
+                let (fit, state, y) = (&x.0, &x.1, &x.3);
+                for f in 0..frames {
+                    if state[f] == S_INVALID {
+                        continue;
+                    }
+                    let pred = predict(fit.m, &terms[f], up);
+                    if terms[f].e * dot(fit.m, terms[f].s) > 0.1 * fit.ymax && pred > 0.0 {
+                        ratios[f].push(y[f] / pred);
+                        if state[f] == S_INLIER {
+                            inl[f] += 1;
+                        }
+                    }
+                }
+            }
+            let mut rescaled = false;
+            for f in 0..frames {
+                if ratios[f].len() >= 10 && 2 * inl[f] < ratios[f].len() {
+                    let r = quantile(&mut ratios[f], 0.5);
+                    if r.is_finite() && r > 0.0 {
+                        e[f] *= r.clamp(0.05, 20.0);
+                        rescaled = true;
+                    }
+                }
+            }
+            if rescaled {
+                normalise(&mut e);
+                accepted = None;
+                continue;
+            }
+        }
+        let cost: f64 = ok.iter().map(|x| x.0.rss).sum::<f64>();
+        if let Some((e_acc, h_acc, b_acc, cost_acc)) = &accepted {
+            if cost > cost_acc * (1.0 + 1e-12) {
+                // Rejected: more damping from the accepted point.
+                lambda *= 10.0;
+                if lambda > 1e8 {
+                    e = e_acc.clone();
+                    break;
+                }
+                match lm_step(e_acc, h_acc, b_acc, lambda) {
+                    Some((e_new, _)) => e = e_new,
+                    None => {
+                        e = e_acc.clone();
+                        break;
+                    }
+                }
+                continue;
+            }
+        }
+        lambda = (lambda / 3.0).max(1e-7);
+        // Reduced normal equations H dE = b.
+        let (h, b) = ok
+            .par_iter()
+            .filter(|x| x.0.lit > params.min_lit)
+            .fold(
+                || (vec![0.0; frames * frames], vec![0.0; frames]),
+                |(mut h, mut b), x| {
+                    let (fit, state, hw, y) = (&x.0, &x.1, &x.2, &x.3);
+                    let inv_var = 1.0 / fit.sigma.max(noise).powi(2);
+                    let inl: Vec<usize> = (0..frames).filter(|&f| state[f] == S_INLIER).collect();
+                    let mut a = [[0.0; 3]; 3];
+                    let mut tr = 0.0;
+                    let mut js = Vec::with_capacity(inl.len());
+                    for &f in &inl {
+                        let t = &terms[f];
+                        let j = jacobian(fit.m, t, up);
+                        let wf = hw[f] * inv_var;
+                        for i in 0..3 {
+                            for k in 0..3 {
+                                a[i][k] += wf * j[i] * j[k];
+                            }
+                        }
+                        tr += wf * dot(j, j);
+                        let g = predict(fit.m, t, up) / t.e;
+                        let r = y[f] - predict(fit.m, t, up);
+                        h[f * frames + f] += wf * g * g;
+                        b[f] += wf * g * r;
+                        js.push(scale(j, wf * g));
+                    }
+                    for (i, row) in a.iter_mut().enumerate() {
+                        row[i] += 1e-9 * tr;
+                    }
+                    if let Some(ai) = inv3(&a) {
+                        let aj: Vec<V3> = js.iter().map(|u| matvec(&ai, *u)).collect();
+                        for (x1, &f) in inl.iter().enumerate() {
+                            for (x2, &g) in inl.iter().enumerate() {
+                                h[f * frames + g] -= dot(js[x1], aj[x2]);
+                            }
+                        }
+                    }
+                    (h, b)
+                },
+            )
+            .reduce(
+                || (vec![0.0; frames * frames], vec![0.0; frames]),
+                |(mut h1, mut b1), (h2, b2)| {
+                    h1.iter_mut().zip(h2).for_each(|(a, b)| *a += b);
+                    b1.iter_mut().zip(b2).for_each(|(a, b)| *a += b);
+                    (h1, b1)
+                },
+            );
+        let Some((e_new, change)) = lm_step(&e, &h, &b, lambda) else {
+            break;
+        };
+        accepted = Some((e.clone(), h, b, cost));
+        if change < params.irradiance_tol {
+            break;
+        }
+        e = e_new;
+        if round + 1 == iters {
+            // Out of rounds: the last step is untested; keep the accepted point.
+            e = accepted.as_ref().unwrap().0.clone();
+        }
+    }
+
+    // Full pass with the final E.
+    let terms = frame_terms(input.sun, &e, input.sky);
+    let pole = path.pole;
+    struct Px {
+        m: V3,
+        ambiguous: bool,
+        flags: u16,
+        unc: f64,
+        cov_perp: [[f64; 2]; 2],
+        rms: f64,
+        lit: u16,
+        ok: bool,
+        /// Per-frame sample states of the fit (inlier / cast / bright / invalid).
+        states: Vec<u8>,
+        /// Ambiguous pixels: `a n_perp` refitted in the path plane (the free
+        /// fit's component along a weak direction leaks into its projection).
+        m_perp: V3,
+    }
+    let e1 = {
+        // An in-plane basis for the ambiguous candidates' covariance.
+        let a = if pole[0].abs() < 0.9 {
+            [1.0, 0.0, 0.0]
+        } else {
+            [0.0, 1.0, 0.0]
+        };
+        normalize(sub(a, scale(pole, dot(a, pole)))).unwrap()
+    };
+    let e2 = cross(pole, e1);
+    let pxs: Vec<Px> = (0..pixels)
+        .into_par_iter()
+        .map_init(
+            || PixelWork::new(frames),
+            |w, p| {
+                let mut px = Px {
+                    m: [f64::NAN; 3],
+                    ambiguous: false,
+                    flags: 0,
+                    unc: f64::NAN,
+                    cov_perp: [[f64::NAN; 2]; 2],
+                    rms: f64::NAN,
+                    lit: 0,
+                    ok: false,
+                    states: Vec::new(),
+                    m_perp: [f64::NAN; 3],
+                };
+                if !in_mask(p) {
+                    px.flags = fit_flags::OUTSIDE_MASK;
+                    return px;
+                }
+                if gather(input, p, w) {
+                    px.flags |= fit_flags::INVALID_SAMPLES;
+                }
+                let Some(fit) = fit_pixel(w, &terms, up, noise, params, true, None) else {
+                    px.flags |= fit_flags::TOO_FEW_LIT;
+                    return px;
+                };
+                px.ok = true;
+                px.states = w.state.clone();
+                px.m = fit.m;
+                px.lit = fit.lit.min(u16::MAX as usize) as u16;
+                px.rms = (fit.rss / fit.n_inliers.max(1) as f64).sqrt();
+                if fit.cast > 0 {
+                    px.flags |= fit_flags::CAST_SHADOW;
+                }
+                if fit.bright > 0 {
+                    px.flags |= fit_flags::BRIGHT_OUTLIER;
+                }
+                if !fit.converged {
+                    px.flags |= fit_flags::NOT_CONVERGED;
+                }
+                let sig0 = fit.sigma.max(noise);
+                if fit.ymax < params.low_signal * sig0 {
+                    px.flags |= fit_flags::LOW_SIGNAL;
+                }
+                let sig = sig0.hypot(params.model_error * fit.ymax);
+                // Conditioning of the lit sun directions.
+                let mut sdir = [[0.0; 3]; 3];
+                for f in 0..frames {
+                    let t = &terms[f];
+                    if w.state[f] == S_INLIER && dot(fit.m, t.s) > 0.0 {
+                        for i in 0..3 {
+                            for k in 0..3 {
+                                sdir[i][k] += t.e * t.e * t.s[i] * t.s[k];
+                            }
+                        }
+                    }
+                }
+                let (sv, _) = sym3_eigen(&sdir);
+                let kappa = (sv[0].max(0.0) / sv[2].max(1e-300)).sqrt();
+                // Mirror test (likelihood ratio with the same inlier frames).
+                let (rss_m, _) = mirror_rss(w, &terms, up, fit.m, pole);
+                let mirror_fits = rss_m - fit.rss < params.ambiguity_chi2 * sig * sig;
+                let a = norm(fit.m);
+                let n = scale(fit.m, 1.0 / a);
+                let mut reg = fit.normal_matrix;
+                let tr = reg[0][0] + reg[1][1] + reg[2][2];
+                for (i, row) in reg.iter_mut().enumerate() {
+                    row[i] += 1e-12 * tr;
+                }
+                if let Some(ai) = inv3(&reg) {
+                    // Cov of n = P Cov_m P / a^2, P = I - n n^T.
+                    let mut proj = [[0.0; 3]; 3];
+                    for i in 0..3 {
+                        for k in 0..3 {
+                            proj[i][k] = if i == k { 1.0 } else { 0.0 } - n[i] * n[k];
+                        }
+                    }
+                    let mut cov = [[0.0; 3]; 3];
+                    for i in 0..3 {
+                        for k in 0..3 {
+                            let mut s = 0.0;
+                            for u in 0..3 {
+                                for v in 0..3 {
+                                    s += proj[i][u] * ai[u][v] * proj[v][k];
+                                }
+                            }
+                            cov[i][k] = s * sig * sig / (a * a);
+                        }
+                    }
+                    let (vals, _) = sym3_eigen(&cov);
+                    px.unc = vals[2]
+                        .max(0.0)
+                        .sqrt()
+                        .min(std::f64::consts::PI)
+                        .to_degrees();
+                } else {
+                    px.unc = 180.0;
+                }
+                // Ambiguous: the path's directions are too close to a plane, or the
+                // mirror image fits as well -- unless it is within the uncertainty
+                // of the fit itself (normal near the path plane: both are right).
+                let mirror_angle = (2.0 * dot(n, pole).abs().min(1.0).asin()).to_degrees();
+                let close = mirror_angle <= (3.0 * px.unc).max(2.0);
+                px.ambiguous = kappa < params.min_condition || (mirror_fits && !close);
+                if px.ambiguous {
+                    px.m_perp = in_plane_fit(w, &terms, up, fit.m, pole, e1, e2);
+                }
+                // Conditional covariance of the in-plane part (p-component fixed).
+                let b = [e1, e2];
+                let mut a2 = [[0.0; 2]; 2];
+                for i in 0..2 {
+                    for k in 0..2 {
+                        a2[i][k] = dot(b[i], matvec(&fit.normal_matrix, b[k]));
+                    }
+                }
+                let det = a2[0][0] * a2[1][1] - a2[0][1] * a2[1][0];
+                if det > 0.0 {
+                    let s2 = sig * sig / det;
+                    px.cov_perp = [
+                        [a2[1][1] * s2, -a2[0][1] * s2],
+                        [-a2[1][0] * s2, a2[0][0] * s2],
+                    ];
+                }
+                px
+            },
+        )
+        .collect();
+
+    // Albedo prior for ambiguous pixels: with enough unique pixels, the median
+    // albedo of the unique, well-determined pixels in the surrounding blocks
+    // (piecewise-constant albedo), else one value for the object.
+    let unique_ok = |x: &Px| x.ok && !x.ambiguous && x.unc <= params.max_uncertainty_deg;
+    let n_ok = pxs.iter().filter(|x| x.ok).count();
+    let n_unique = pxs.iter().filter(|x| unique_ok(x)).count();
+    let use_unique = n_unique >= 50 && n_unique * 10 >= n_ok;
+    const BLOCK: usize = 16;
+    let local_prior: Option<(usize, usize, Vec<f64>)> = if use_unique
+        && input.width > 0
+        && pixels % input.width == 0
+        && matches!(input.albedo_prior, AlbedoPrior::Estimate)
+    {
+        let (w, h) = (input.width, pixels / input.width);
+        let (bw, bh) = (w.div_ceil(BLOCK), h.div_ceil(BLOCK));
+        let mut vals: Vec<Vec<f64>> = vec![Vec::new(); bw * bh];
+        for (p, x) in pxs.iter().enumerate() {
+            if unique_ok(x) {
+                vals[(p / w / BLOCK) * bw + (p % w) / BLOCK].push(norm(x.m));
+            }
+        }
+        let med: Vec<f64> = vals
+            .iter_mut()
+            .map(|v| {
+                if v.len() >= 4 {
+                    quantile(v, 0.5)
+                } else {
+                    f64::NAN
+                }
+            })
+            .collect();
+        Some((bw, bh, med))
+    } else {
+        None
+    };
+    let local_prior_at = |p: usize| -> f64 {
+        let Some((bw, bh, med)) = &local_prior else {
+            return f64::NAN;
+        };
+        let w = input.width;
+        let (bx, by) = ((p % w) / BLOCK, (p / w) / BLOCK);
+        // The pixel's block, else the median of the nearest ring that has data.
+        if med[by * bw + bx].is_finite() {
+            return med[by * bw + bx];
+        }
+        for r in 1..(*bw).max(*bh) as isize {
+            let mut ring = Vec::new();
+            for dy in -r..=r {
+                for dx in -r..=r {
+                    if dx.abs() != r && dy.abs() != r {
+                        continue;
+                    }
+                    let (x, y) = (bx as isize + dx, by as isize + dy);
+                    if x >= 0 && y >= 0 && (x as usize) < *bw && (y as usize) < *bh {
+                        let v = med[y as usize * bw + x as usize];
+                        if v.is_finite() {
+                            ring.push(v);
+                        }
+                    }
+                }
+            }
+            if !ring.is_empty() {
+                return quantile(&mut ring, 0.5);
+            }
+        }
+        f64::NAN
+    };
+    let prior_scalar = match input.albedo_prior {
+        AlbedoPrior::Scalar(a) => a,
+        AlbedoPrior::Map(_) => f64::NAN,
+        AlbedoPrior::Estimate if use_unique => {
+            let mut v: Vec<f64> = pxs
+                .iter()
+                .filter(|x| unique_ok(x))
+                .map(|x| norm(x.m))
+                .collect();
+            quantile(&mut v, 0.5)
+        }
+        AlbedoPrior::Estimate => {
+            // The best-determined half of the ambiguous pixels (by the in-plane
+            // covariance): the upper quantiles of noisy magnitudes are biased high.
+            let cands: Vec<(f64, f64)> = pxs
+                .iter()
+                .filter(|x| x.ok && x.ambiguous)
+                .map(|x| (norm(x.m_perp), (x.cov_perp[0][0] + x.cov_perp[1][1]).sqrt()))
+                .filter(|v| v.0.is_finite() && v.1.is_finite())
+                .collect();
+            let mut sd: Vec<f64> = cands.iter().map(|c| c.1).collect();
+            let sd_med = quantile(&mut sd, 0.5);
+            let mut v: Vec<f64> = cands
+                .iter()
+                .filter(|c| c.1 <= sd_med)
+                .map(|c| c.0)
+                .collect();
+            if v.is_empty() {
+                f64::NAN
+            } else {
+                v.sort_by(|a, b| a.total_cmp(b));
+                let n = v.len();
+                let lo = ((n - 1) as f64 * params.kd_quantiles.0).round() as usize;
+                let hi = (((n - 1) as f64 * params.kd_quantiles.1).round() as usize).max(lo);
+                v[lo..=hi].iter().sum::<f64>() / (hi - lo + 1) as f64
+            }
+        }
+    };
+
+    let mut out = FitOutput {
+        normals: vec![f32::NAN; pixels * 3],
+        albedo: vec![f32::NAN; pixels * channels],
+        uncertainty_deg: vec![f32::NAN; pixels],
+        lit_count: vec![0; pixels],
+        n1: vec![f32::NAN; pixels * 3],
+        n2: vec![f32::NAN; pixels * 3],
+        ambiguous: vec![false; pixels],
+        flags: vec![0; pixels],
+        residual_rms: vec![f32::NAN; pixels],
+        confidence: vec![0.0; pixels],
+        irradiance: e.clone(),
+        irradiance_estimated: do_estimate,
+        irradiance_rounds: rounds,
+        noise_sigma: noise,
+        albedo_prior: prior_scalar,
+        path,
+    };
+    out.normals
+        .par_chunks_mut(3)
+        .zip(out.n1.par_chunks_mut(3))
+        .zip(out.n2.par_chunks_mut(3))
+        .zip(out.albedo.par_chunks_mut(channels))
+        .zip(out.uncertainty_deg.par_iter_mut())
+        .zip(out.lit_count.par_iter_mut())
+        .zip(out.ambiguous.par_iter_mut())
+        .zip(out.flags.par_iter_mut())
+        .zip(out.residual_rms.par_iter_mut())
+        .zip(out.confidence.par_iter_mut())
+        .enumerate()
+        .for_each(
+            |(p, (((((((((nrm, o1), o2), alb), unc), lc), amb), fl), rms), conf))| {
+                let px = &pxs[p];
+                *fl = px.flags;
+                if !px.ok {
+                    return;
+                }
+                *lc = px.lit;
+                *rms = px.rms as f32;
+                let ray = view_ray(input.view, p);
+                let a = norm(px.m);
+                let n_fit = scale(px.m, 1.0 / a);
+                let mut chosen;
+                let mut uncertainty = px.unc;
+                let (mut c1, mut c2);
+                if px.ambiguous {
+                    let prior = match input.albedo_prior {
+                        AlbedoPrior::Map(m) => m[p] as f64,
+                        _ => {
+                            let local = local_prior_at(p);
+                            if local.is_finite() {
+                                local
+                            } else {
+                                prior_scalar
+                            }
+                        }
+                    };
+                    if !(prior.is_finite() && prior > 0.0) {
+                        *fl |= fit_flags::TOO_FEW_LIT;
+                        return;
+                    }
+                    *fl |= fit_flags::AMBIGUOUS | fit_flags::ALBEDO_FROM_PRIOR;
+                    // Two candidates, each fitted with the albedo fixed to the prior
+                    // on its own side of the path plane; the better one is `normals`.
+                    let mut wk = PixelWork::new(frames);
+                    gather(input, p, &mut wk);
+                    wk.state.copy_from_slice(&px.states);
+                    let plus = candidate_fit(&wk, &terms, up, prior, 1.0, px.m_perp, pole, e1, e2);
+                    let minus =
+                        candidate_fit(&wk, &terms, up, prior, -1.0, px.m_perp, pole, e1, e2);
+                    let m_perp = scale(add(plus.2, minus.2), 0.5);
+                    let r = norm(m_perp) / prior;
+                    let np = if r >= 1.0 { 0.0 } else { (1.0 - r * r).sqrt() };
+                    if r >= 0.999 {
+                        *fl |= fit_flags::PRIOR_EXCEEDED;
+                    }
+                    c1 = plus.0;
+                    c2 = minus.0;
+                    chosen = if plus.1 <= minus.1 { c1 } else { c2 };
+                    // Uncertainty given the prior: propagate the in-plane covariance
+                    // through n = m_perp/a0 + sqrt(1 - |m_perp|^2/a0^2) pole.
+                    let npf = np.max(0.05);
+                    let mp = [dot(m_perp, e1), dot(m_perp, e2)];
+                    let mut jac = [[0.0; 2]; 3]; // dn/d(mp) in 3D
+                    for k in 0..2 {
+                        let bk = if k == 0 { e1 } else { e2 };
+                        for i in 0..3 {
+                            jac[i][k] = bk[i] / prior - pole[i] * mp[k] / (prior * prior * npf);
+                        }
+                    }
+                    let mut cov = [[0.0; 3]; 3];
+                    for i in 0..3 {
+                        for k in 0..3 {
+                            let mut s = 0.0;
+                            for u in 0..2 {
+                                for v in 0..2 {
+                                    s += jac[i][u] * px.cov_perp[u][v] * jac[k][v];
+                                }
+                            }
+                            cov[i][k] = s;
+                        }
+                    }
+                    let (vals, _) = sym3_eigen(&cov);
+                    uncertainty = if vals[2].is_finite() {
+                        vals[2]
+                            .max(0.0)
+                            .sqrt()
+                            .min(std::f64::consts::PI)
+                            .to_degrees()
+                    } else {
+                        180.0
+                    };
+                    // Visibility: a candidate facing away from the camera is impossible.
+                    let away1 = dot(c1, ray) > FACING_AWAY_COS;
+                    let away2 = dot(c2, ray) > FACING_AWAY_COS;
+                    if away1 && away2 {
+                        *fl |= fit_flags::FACING_AWAY;
+                        return;
+                    } else if away1 || away2 {
+                        chosen = if away1 { c2 } else { c1 };
+                        *fl &= !fit_flags::AMBIGUOUS;
+                        *fl |= fit_flags::RESOLVED_BY_VISIBILITY;
+                        c1 = chosen;
+                        c2 = chosen;
+                    } else {
+                        *amb = true;
+                    }
+                } else {
+                    chosen = n_fit;
+                    if dot(chosen, ray) > FACING_AWAY_COS {
+                        *fl |= fit_flags::FACING_AWAY;
+                        return;
+                    }
+                    c1 = chosen;
+                    c2 = chosen;
+                }
+                if uncertainty > params.max_uncertainty_deg {
+                    *fl |= fit_flags::ILL_CONDITIONED;
+                }
+                if !(uncertainty <= params.nan_uncertainty_deg) {
+                    *amb = false;
+                    return;
+                }
+                // Per-channel albedo by least squares for the chosen normal, over
+                // the fit's inlier frames (cast shadows and outliers excluded).
+                let (mut den, mut num) = (0.0, [0.0f64; 3]);
+                for f in 0..frames {
+                    if px.states[f] != S_INLIER {
+                        continue;
+                    }
+                    let t = &terms[f];
+                    let g = t.e * shading(chosen, t, up);
+                    den += g * g;
+                    let base = (f * pixels + p) * channels;
+                    for k in 0..channels {
+                        let mut v = input.intensity[base + k] as f64;
+                        if let Some(amb_arr) = input.ambient {
+                            let idx = if input.ambient_per_frame {
+                                base + k
+                            } else {
+                                p * channels + k
+                            };
+                            v -= amb_arr[idx] as f64;
+                        }
+                        num[k] += g * v;
+                    }
+                }
+                if !(den > 0.0) {
+                    *fl |= fit_flags::TOO_FEW_LIT;
+                    *amb = false;
+                    return;
+                }
+                for k in 0..channels {
+                    alb[k] = (num[k] / den) as f32;
+                }
+                for k in 0..3 {
+                    nrm[k] = chosen[k] as f32;
+                    o1[k] = c1[k] as f32;
+                    o2[k] = c2[k] as f32;
+                }
+                *unc = uncertainty as f32;
+                let mut cf = 1.0 / (1.0 + (uncertainty / 5.0).powi(2));
+                if *amb {
+                    cf *= 0.5;
+                }
+                *conf = cf as f32;
+            },
+        );
+    Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Sun directions of one day at declination `delta` seen by a camera looking
+    /// north at latitude 40 (x east, y down, z north), hour angles -h..h [rad].
+    fn daily_path(delta: f64, h: f64, frames: usize) -> Vec<V3> {
+        let lat = 40f64.to_radians();
+        // North celestial pole and the noon direction on the equator.
+        let north = [0.0, -lat.sin(), lat.cos()];
+        let a = [0.0, -lat.cos(), -lat.sin()];
+        let west = [-1.0, 0.0, 0.0];
+        (0..frames)
+            .map(|i| {
+                let t = -h + 2.0 * h * i as f64 / (frames - 1) as f64;
+                let inplane = add(scale(a, t.cos()), scale(west, t.sin()));
+                normalize(add(scale(inplane, delta.cos()), scale(north, delta.sin()))).unwrap()
+            })
+            .collect()
+    }
+
+    /// Hemisphere normals facing the camera (n_z < 0) on a grid.
+    fn sphere_normals(size: usize) -> (Vec<V3>, Vec<bool>) {
+        let mut n = Vec::new();
+        let mut mask = Vec::new();
+        for i in 0..size {
+            for j in 0..size {
+                let x = (j as f64 + 0.5) / size as f64 * 2.0 - 1.0;
+                let y = (i as f64 + 0.5) / size as f64 * 2.0 - 1.0;
+                let r2 = x * x + y * y;
+                if r2 < 0.9 {
+                    n.push([x, y, -(1.0 - r2).sqrt()]);
+                    mask.push(true);
+                } else {
+                    n.push([f64::NAN; 3]);
+                    mask.push(false);
+                }
+            }
+        }
+        (n, mask)
+    }
+
+    fn render(normals: &[V3], mask: &[bool], sun: &[V3], e: &[f64], albedo: f64) -> Vec<f32> {
+        let p = normals.len();
+        let mut out = vec![0.0f32; sun.len() * p];
+        for (f, s) in sun.iter().enumerate() {
+            for i in 0..p {
+                if mask[i] {
+                    out[f * p + i] = (albedo * e[f] * dot(normals[i], *s).max(0.0)) as f32;
+                }
+            }
+        }
+        out
+    }
+
+    fn mean_angle_deg(est: &[f32], truth: &[V3], mask: &[bool]) -> (f64, usize) {
+        let (mut s, mut n) = (0.0, 0);
+        for i in 0..truth.len() {
+            if !mask[i] || !est[3 * i].is_finite() {
+                continue;
+            }
+            let e = [
+                est[3 * i] as f64,
+                est[3 * i + 1] as f64,
+                est[3 * i + 2] as f64,
+            ];
+            s += angle_between(e, truth[i]).to_degrees();
+            n += 1;
+        }
+        (s / n.max(1) as f64, n)
+    }
+
+    #[test]
+    fn eigen_of_diagonal_and_rotated() {
+        let a = [[2.0, 1.0, 0.0], [1.0, 2.0, 0.0], [0.0, 0.0, 5.0]];
+        let (vals, vecs) = sym3_eigen(&a);
+        assert!(
+            (vals[0] - 1.0).abs() < 1e-12
+                && (vals[1] - 3.0).abs() < 1e-12
+                && (vals[2] - 5.0).abs() < 1e-12
+        );
+        for (k, v) in vecs.iter().enumerate() {
+            let av = matvec(&a, *v);
+            for i in 0..3 {
+                assert!((av[i] - vals[k] * v[i]).abs() < 1e-10);
+            }
+        }
+    }
+
+    #[test]
+    fn path_pole_and_declination() {
+        let sun = daily_path(23.4f64.to_radians(), 1.2, 20);
+        let g = path_geometry(&sun).unwrap();
+        // The sun moves westward: the right-hand axis is the south celestial pole.
+        let lat = 40f64.to_radians();
+        let south = [0.0, lat.sin(), -lat.cos()];
+        assert!(
+            angle_between(g.pole, south).to_degrees() < 1e-6,
+            "{:?}",
+            g.pole
+        );
+        // p . s = sin(-delta) for the south pole.
+        assert!(
+            (g.offset.to_degrees() + 23.4).abs() < 1e-6,
+            "{}",
+            g.offset.to_degrees()
+        );
+        assert!(g.spread < 1e-9);
+    }
+
+    #[test]
+    fn thesis_exact_on_noise_free_uniform_albedo() {
+        // Noise-free, constant irradiance: the peak construction is exact up to the
+        // quadratic's vertex error; 48 frames over 150 degrees -> error < 1 deg.
+        let sun = daily_path(20f64.to_radians(), 75f64.to_radians(), 48);
+        let (normals, mask) = sphere_normals(40);
+        let e = vec![1.0; sun.len()];
+        let img = render(&normals, &mask, &sun, &e, 0.8);
+        let out = thesis_normals(
+            &img,
+            sun.len(),
+            normals.len(),
+            &sun,
+            None,
+            Some(&mask),
+            None,
+            None,
+            KdSource::Scalar(0.8),
+            &ThesisParams::default(),
+        )
+        .unwrap();
+        // The right candidate per pixel (the ambiguity step's job) is the closer one.
+        let mut errs = Vec::new();
+        for i in 0..normals.len() {
+            if !out.n1[3 * i].is_finite() {
+                continue;
+            }
+            let a = [
+                out.n1[3 * i] as f64,
+                out.n1[3 * i + 1] as f64,
+                out.n1[3 * i + 2] as f64,
+            ];
+            let b = [
+                out.n2[3 * i] as f64,
+                out.n2[3 * i + 1] as f64,
+                out.n2[3 * i + 2] as f64,
+            ];
+            errs.push(
+                angle_between(a, normals[i])
+                    .min(angle_between(b, normals[i]))
+                    .to_degrees(),
+            );
+        }
+        assert!(
+            errs.len() > 300,
+            "too few pixels with an interior peak: {}",
+            errs.len()
+        );
+        let mae = errs.iter().sum::<f64>() / errs.len() as f64;
+        assert!(mae < 1.0, "thesis MAE {mae} deg");
+    }
+
+    #[test]
+    fn fit_unique_at_solstice_recovers_normals_and_irradiance() {
+        // Declination 23.4 deg: the path is far from a great circle and the
+        // normal is unique. Irradiance varies 2x over the day (air mass).
+        let sun = daily_path(23.4f64.to_radians(), 80f64.to_radians(), 24);
+        let (normals, mask) = sphere_normals(32);
+        let f = sun.len();
+        let e_true: Vec<f64> = (0..f)
+            .map(|i| {
+                let t = i as f64 / (f - 1) as f64 * 2.0 - 1.0;
+                1.0 - 0.5 * t * t
+            })
+            .collect();
+        let img = render(&normals, &mask, &sun, &e_true, 0.7);
+        let input = FitInput {
+            intensity: &img,
+            frames: f,
+            pixels: normals.len(),
+            channels: 1,
+            sun: &sun,
+            irradiance: None,
+            mask: Some(&mask),
+            valid: None,
+            view: None,
+            ambient: None,
+            ambient_per_frame: false,
+            sky: None,
+            albedo_prior: AlbedoPrior::Estimate,
+            width: 32,
+        };
+        let params = FitParams {
+            noise_sigma: Some(1e-4),
+            irradiance_iters: 40,
+            ..FitParams::default()
+        };
+        let out = fit_normals(&input, &params).unwrap();
+        let (mae, n) = mean_angle_deg(&out.normals, &normals, &mask);
+        let masked = mask.iter().filter(|&&m| m).count();
+        assert!(n as f64 > 0.8 * masked as f64, "coverage {n}/{masked}");
+        assert!(mae < 0.5, "MAE {mae} deg");
+        // E up to the scale convention (max = 1): the truth's max is 1.
+        for i in 0..f {
+            assert!(
+                (out.irradiance[i] - e_true[i] / 0.999054820415879).abs() < 0.005,
+                "E[{i}] {} vs {}",
+                out.irradiance[i],
+                e_true[i]
+            );
+        }
+        let amb = out.ambiguous.iter().filter(|&&a| a).count();
+        assert!(amb * 20 < n, "{amb} ambiguous of {n} at the solstice");
+    }
+
+    #[test]
+    fn fit_great_circle_is_ambiguous_with_right_candidates() {
+        let sun = daily_path(0.0, 80f64.to_radians(), 24);
+        let (normals, mask) = sphere_normals(32);
+        let f = sun.len();
+        let e = vec![1.0; f];
+        let img = render(&normals, &mask, &sun, &e, 0.6);
+        let input = FitInput {
+            intensity: &img,
+            frames: f,
+            pixels: normals.len(),
+            channels: 1,
+            sun: &sun,
+            irradiance: Some(&e),
+            mask: Some(&mask),
+            valid: None,
+            view: None,
+            ambient: None,
+            ambient_per_frame: false,
+            sky: None,
+            albedo_prior: AlbedoPrior::Scalar(0.6),
+            width: 32,
+        };
+        let params = FitParams {
+            noise_sigma: Some(1e-4),
+            estimate_irradiance: false,
+            ..FitParams::default()
+        };
+        let out = fit_normals(&input, &params).unwrap();
+        let mut n_amb = 0;
+        let mut n_total = 0;
+        let mut best = Vec::new();
+        for i in 0..normals.len() {
+            if !out.n1[3 * i].is_finite() {
+                continue;
+            }
+            n_total += 1;
+            if out.ambiguous[i] || out.flags[i] & fit_flags::RESOLVED_BY_VISIBILITY != 0 {
+                n_amb += 1;
+            }
+            let a = [
+                out.n1[3 * i] as f64,
+                out.n1[3 * i + 1] as f64,
+                out.n1[3 * i + 2] as f64,
+            ];
+            let b = [
+                out.n2[3 * i] as f64,
+                out.n2[3 * i + 1] as f64,
+                out.n2[3 * i + 2] as f64,
+            ];
+            best.push(
+                angle_between(a, normals[i])
+                    .min(angle_between(b, normals[i]))
+                    .to_degrees(),
+            );
+        }
+        // On a great circle every pixel is two-fold unless a candidate faces away
+        // (or the normal lies on the path plane, where both coincide).
+        assert!(
+            n_amb as f64 > 0.9 * n_total as f64,
+            "{n_amb} of {n_total} ambiguous"
+        );
+        let mae = best.iter().sum::<f64>() / best.len() as f64;
+        assert!(mae < 1.0, "best-candidate MAE {mae}");
+    }
+}

@@ -1,7 +1,370 @@
-//! Bindings of the `normals` kernels.
+//! Bindings of the `normals` kernels (thesis Sec 6.5 and the robust fit).
+//!
+//! The Python face (`solargonio.normals`) validates dtypes and shapes and makes
+//! arrays C-contiguous; these functions still check and say which argument is wrong.
 
+use crate::bindings::common::to_py_err;
+use crate::normals::{
+    fit_normals, thesis_normals, AlbedoPrior, FitInput, FitParams, KdSource, SkyModel,
+    ThesisParams, V3,
+};
+use numpy::{PyArray1, PyArrayDyn, PyArrayMethods, PyReadonlyArrayDyn, PyUntypedArrayMethods};
+use pyo3::exceptions::PyValueError;
 use pyo3::prelude::*;
+use pyo3::types::PyDict;
 
-pub(crate) fn register(_m: &Bound<'_, PyModule>) -> PyResult<()> {
+pub(crate) fn slice<'a, T: numpy::Element>(
+    name: &str,
+    a: &'a PyReadonlyArrayDyn<'_, T>,
+) -> PyResult<&'a [T]> {
+    a.as_slice().map_err(|_| {
+        PyValueError::new_err(format!(
+            "{name}: array must be C-contiguous (use numpy.ascontiguousarray)"
+        ))
+    })
+}
+
+fn shape_is(name: &str, shape: &[usize], expected: &[usize]) -> PyResult<()> {
+    if shape != expected {
+        return Err(PyValueError::new_err(format!(
+            "{name}: expected shape {expected:?}, got {shape:?}"
+        )));
+    }
+    Ok(())
+}
+
+fn sun_vectors(sun: &PyReadonlyArrayDyn<'_, f64>, frames: usize) -> PyResult<Vec<V3>> {
+    shape_is("sun_cam", sun.shape(), &[frames, 3])?;
+    let s = slice("sun_cam", sun)?;
+    Ok(s.chunks(3).map(|c| [c[0], c[1], c[2]]).collect())
+}
+
+pub(crate) fn array<'py, T: numpy::Element>(
+    py: Python<'py>,
+    v: Vec<T>,
+    shape: &[usize],
+) -> PyResult<Bound<'py, PyArrayDyn<T>>> {
+    PyArray1::from_vec(py, v).reshape(shape.to_vec())
+}
+
+/// Thesis Sec 6.5 kernel; see `solargonio.normals.thesis_normals`.
+#[pyfunction]
+#[pyo3(signature = (intensity, sun_cam, irradiance=None, mask=None, valid=None, view=None,
+                    kd_scalar=None, kd_map=None, window_deg=30.0, min_lit=3, lit_threshold=None,
+                    kd_quantiles=(0.97, 0.995)))]
+#[allow(clippy::too_many_arguments)]
+fn thesis_normals_core<'py>(
+    py: Python<'py>,
+    intensity: PyReadonlyArrayDyn<'py, f32>,
+    sun_cam: PyReadonlyArrayDyn<'py, f64>,
+    irradiance: Option<PyReadonlyArrayDyn<'py, f64>>,
+    mask: Option<PyReadonlyArrayDyn<'py, bool>>,
+    valid: Option<PyReadonlyArrayDyn<'py, bool>>,
+    view: Option<PyReadonlyArrayDyn<'py, f32>>,
+    kd_scalar: Option<f64>,
+    kd_map: Option<PyReadonlyArrayDyn<'py, f32>>,
+    window_deg: f64,
+    min_lit: usize,
+    lit_threshold: Option<f64>,
+    kd_quantiles: (f64, f64),
+) -> PyResult<Bound<'py, PyDict>> {
+    let shape = intensity.shape().to_vec();
+    if shape.len() != 3 {
+        return Err(PyValueError::new_err(format!(
+            "intensity: expected shape (F, H, W), got {shape:?}"
+        )));
+    }
+    let (f, h, w) = (shape[0], shape[1], shape[2]);
+    let sun = sun_vectors(&sun_cam, f)?;
+    let inten = slice("intensity", &intensity)?;
+    let irr = match &irradiance {
+        Some(a) => {
+            shape_is("irradiance", a.shape(), &[f])?;
+            Some(slice("irradiance", a)?)
+        }
+        None => None,
+    };
+    let mask_s = match &mask {
+        Some(a) => {
+            shape_is("mask", a.shape(), &[h, w])?;
+            Some(slice("mask", a)?)
+        }
+        None => None,
+    };
+    let valid_s = match &valid {
+        Some(a) => {
+            shape_is("valid", a.shape(), &[f, h, w])?;
+            Some(slice("valid", a)?)
+        }
+        None => None,
+    };
+    let view_s = match &view {
+        Some(a) => {
+            shape_is("view", a.shape(), &[h, w, 3])?;
+            Some(slice("view", a)?)
+        }
+        None => None,
+    };
+    let kd_map_s = match &kd_map {
+        Some(a) => {
+            shape_is("kd_sun", a.shape(), &[h, w])?;
+            Some(slice("kd_sun", a)?)
+        }
+        None => None,
+    };
+    let kd = match (kd_scalar, kd_map_s) {
+        (Some(k), _) => KdSource::Scalar(k),
+        (None, Some(m)) => KdSource::Map(m),
+        (None, None) => KdSource::Estimate,
+    };
+    let params = ThesisParams {
+        window: window_deg.to_radians(),
+        min_lit,
+        lit_threshold,
+        kd_quantiles,
+    };
+    let out = py
+        .allow_threads(|| {
+            thesis_normals(
+                inten,
+                f,
+                h * w,
+                &sun,
+                irr,
+                mask_s,
+                valid_s,
+                view_s,
+                kd,
+                &params,
+            )
+        })
+        .map_err(to_py_err)?;
+    let d = PyDict::new(py);
+    d.set_item("n1", array(py, out.n1, &[h, w, 3])?)?;
+    d.set_item("n2", array(py, out.n2, &[h, w, 3])?)?;
+    d.set_item("peak_intensity", array(py, out.peak_intensity, &[h, w])?)?;
+    d.set_item("peak_sun", array(py, out.peak_sun, &[h, w, 3])?)?;
+    let phi_deg: Vec<f32> = out.phi.iter().map(|v| v.to_degrees()).collect();
+    d.set_item("phi_deg", array(py, phi_deg, &[h, w])?)?;
+    d.set_item("flags", array(py, out.flags, &[h, w])?)?;
+    d.set_item("kd_sun", out.kd_sun)?;
+    d.set_item("pole", out.path.pole.to_vec())?;
+    d.set_item("path_offset_deg", out.path.offset.to_degrees())?;
+    d.set_item("path_spread_deg", out.path.spread.to_degrees())?;
+    d.set_item("path_condition", out.path.condition)?;
+    Ok(d)
+}
+
+/// Robust least-squares kernel; see `solargonio.normals.fit_normals`.
+#[pyfunction]
+#[pyo3(signature = (intensity, sun_cam, irradiance=None, mask=None, valid=None, view=None,
+                    ambient=None, sky_ratio=None, up_cam=None, ground_albedo=0.0,
+                    albedo_prior_scalar=None, albedo_prior_map=None, estimate_irradiance=true,
+                    noise_sigma=None, min_lit=3, max_iter=20, ambiguity_chi2=9.0,
+                    max_uncertainty_deg=10.0, nan_uncertainty_deg=45.0, cast_sigmas=4.0,
+                    cast_fraction=0.25, bright_sigmas=6.0, irradiance_iters=15,
+                    irradiance_sample=30000, kd_quantiles=(0.97, 0.995),
+                    min_condition=0.02, model_error=0.005))]
+#[allow(clippy::too_many_arguments)]
+fn fit_normals_core<'py>(
+    py: Python<'py>,
+    intensity: PyReadonlyArrayDyn<'py, f32>,
+    sun_cam: PyReadonlyArrayDyn<'py, f64>,
+    irradiance: Option<PyReadonlyArrayDyn<'py, f64>>,
+    mask: Option<PyReadonlyArrayDyn<'py, bool>>,
+    valid: Option<PyReadonlyArrayDyn<'py, bool>>,
+    view: Option<PyReadonlyArrayDyn<'py, f32>>,
+    ambient: Option<PyReadonlyArrayDyn<'py, f32>>,
+    sky_ratio: Option<PyReadonlyArrayDyn<'py, f64>>,
+    up_cam: Option<PyReadonlyArrayDyn<'py, f64>>,
+    ground_albedo: f64,
+    albedo_prior_scalar: Option<f64>,
+    albedo_prior_map: Option<PyReadonlyArrayDyn<'py, f32>>,
+    estimate_irradiance: bool,
+    noise_sigma: Option<f64>,
+    min_lit: usize,
+    max_iter: usize,
+    ambiguity_chi2: f64,
+    max_uncertainty_deg: f64,
+    nan_uncertainty_deg: f64,
+    cast_sigmas: f64,
+    cast_fraction: f64,
+    bright_sigmas: f64,
+    irradiance_iters: usize,
+    irradiance_sample: usize,
+    kd_quantiles: (f64, f64),
+    min_condition: f64,
+    model_error: f64,
+) -> PyResult<Bound<'py, PyDict>> {
+    let shape = intensity.shape().to_vec();
+    let (f, h, w, c) = match shape.as_slice() {
+        [f, h, w] => (*f, *h, *w, 1usize),
+        [f, h, w, c] => (*f, *h, *w, *c),
+        _ => {
+            return Err(PyValueError::new_err(format!(
+                "intensity: expected shape (F, H, W) or (F, H, W, C), got {shape:?}"
+            )))
+        }
+    };
+    let sun = sun_vectors(&sun_cam, f)?;
+    let inten = slice("intensity", &intensity)?;
+    let irr = match &irradiance {
+        Some(a) => {
+            shape_is("irradiance", a.shape(), &[f])?;
+            Some(slice("irradiance", a)?)
+        }
+        None => None,
+    };
+    let mask_s = match &mask {
+        Some(a) => {
+            shape_is("mask", a.shape(), &[h, w])?;
+            Some(slice("mask", a)?)
+        }
+        None => None,
+    };
+    let valid_s = match &valid {
+        Some(a) => {
+            shape_is("valid", a.shape(), &[f, h, w])?;
+            Some(slice("valid", a)?)
+        }
+        None => None,
+    };
+    let view_s = match &view {
+        Some(a) => {
+            shape_is("view", a.shape(), &[h, w, 3])?;
+            Some(slice("view", a)?)
+        }
+        None => None,
+    };
+    let chan_shape = |lead: &[usize]| -> Vec<usize> {
+        let mut v = lead.to_vec();
+        if shape.len() == 4 {
+            v.push(c);
+        }
+        v
+    };
+    let (ambient_s, per_frame) = match &ambient {
+        Some(a) => {
+            let s = a.shape().to_vec();
+            if s == chan_shape(&[h, w]) {
+                (Some(slice("ambient", a)?), false)
+            } else if s == chan_shape(&[f, h, w]) {
+                (Some(slice("ambient", a)?), true)
+            } else {
+                return Err(PyValueError::new_err(format!(
+                    "ambient: expected shape {:?} or {:?}, got {s:?}",
+                    chan_shape(&[h, w]),
+                    chan_shape(&[f, h, w])
+                )));
+            }
+        }
+        None => (None, false),
+    };
+    let sky = match (&sky_ratio, &up_cam) {
+        (Some(k), Some(u)) => {
+            shape_is("sky_ratio", k.shape(), &[f])?;
+            shape_is("up_cam", u.shape(), &[3])?;
+            let us = slice("up_cam", u)?;
+            Some(SkyModel {
+                ratio: slice("sky_ratio", k)?.to_vec(),
+                up: [us[0], us[1], us[2]],
+                ground_albedo,
+            })
+        }
+        (None, Some(u)) if ground_albedo > 0.0 => {
+            shape_is("up_cam", u.shape(), &[3])?;
+            let us = slice("up_cam", u)?;
+            Some(SkyModel {
+                ratio: vec![0.0; f],
+                up: [us[0], us[1], us[2]],
+                ground_albedo,
+            })
+        }
+        (Some(_), None) => {
+            return Err(PyValueError::new_err(
+                "sky_ratio: the sky model needs up_cam (the zenith in the camera frame)",
+            ))
+        }
+        (None, None) if ground_albedo > 0.0 => return Err(PyValueError::new_err(
+            "ground_albedo: the ground-bounce model needs up_cam (the zenith in the camera frame)",
+        )),
+        _ => None,
+    };
+    let prior_map_s = match &albedo_prior_map {
+        Some(a) => {
+            shape_is("albedo_prior", a.shape(), &[h, w])?;
+            Some(slice("albedo_prior", a)?)
+        }
+        None => None,
+    };
+    let albedo_prior = match (albedo_prior_scalar, prior_map_s) {
+        (Some(a), _) => AlbedoPrior::Scalar(a),
+        (None, Some(m)) => AlbedoPrior::Map(m),
+        (None, None) => AlbedoPrior::Estimate,
+    };
+    let input = FitInput {
+        intensity: inten,
+        frames: f,
+        pixels: h * w,
+        channels: c,
+        sun: &sun,
+        irradiance: irr,
+        mask: mask_s,
+        valid: valid_s,
+        view: view_s,
+        ambient: ambient_s,
+        ambient_per_frame: per_frame,
+        sky: sky.as_ref(),
+        albedo_prior,
+        width: w,
+    };
+    let params = FitParams {
+        max_iter,
+        min_lit,
+        noise_sigma,
+        cast_sigmas,
+        cast_fraction,
+        bright_sigmas,
+        ambiguity_chi2,
+        max_uncertainty_deg,
+        nan_uncertainty_deg,
+        estimate_irradiance,
+        irradiance_iters,
+        irradiance_tol: 1e-4,
+        irradiance_sample,
+        kd_quantiles,
+        low_signal: 5.0,
+        min_condition,
+        model_error,
+    };
+    let out = py
+        .allow_threads(|| fit_normals(&input, &params))
+        .map_err(to_py_err)?;
+    let d = PyDict::new(py);
+    d.set_item("normals", array(py, out.normals, &[h, w, 3])?)?;
+    d.set_item("albedo", array(py, out.albedo, &chan_shape(&[h, w]))?)?;
+    d.set_item("uncertainty_deg", array(py, out.uncertainty_deg, &[h, w])?)?;
+    d.set_item("lit_count", array(py, out.lit_count, &[h, w])?)?;
+    d.set_item("n1", array(py, out.n1, &[h, w, 3])?)?;
+    d.set_item("n2", array(py, out.n2, &[h, w, 3])?)?;
+    d.set_item("ambiguous", array(py, out.ambiguous, &[h, w])?)?;
+    d.set_item("flags", array(py, out.flags, &[h, w])?)?;
+    d.set_item("residual_rms", array(py, out.residual_rms, &[h, w])?)?;
+    d.set_item("confidence", array(py, out.confidence, &[h, w])?)?;
+    d.set_item("irradiance", array(py, out.irradiance, &[f])?)?;
+    d.set_item("irradiance_estimated", out.irradiance_estimated)?;
+    d.set_item("irradiance_rounds", out.irradiance_rounds)?;
+    d.set_item("noise_sigma", out.noise_sigma)?;
+    d.set_item("albedo_prior", out.albedo_prior)?;
+    d.set_item("pole", out.path.pole.to_vec())?;
+    d.set_item("path_offset_deg", out.path.offset.to_degrees())?;
+    d.set_item("path_spread_deg", out.path.spread.to_degrees())?;
+    d.set_item("path_condition", out.path.condition)?;
+    Ok(d)
+}
+
+pub(crate) fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add_function(wrap_pyfunction!(thesis_normals_core, m)?)?;
+    m.add_function(wrap_pyfunction!(fit_normals_core, m)?)?;
     Ok(())
 }
