@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
 from solargonio import synth
 from solargonio.errors import InputError
 from solargonio.normals import FitFlag, PeakFlag, fit_normals, thesis_normals
@@ -200,8 +199,7 @@ def test_thesis_method_and_its_irradiance_bias():
     for res in (plain, given):
         nan = ~res.valid
         assert np.all(
-            res.flags[nan]
-            & (PeakFlag.OUTSIDE_MASK | PeakFlag.TOO_FEW_LIT | PeakFlag.PEAK_AT_END)
+            res.flags[nan] & (PeakFlag.OUTSIDE_MASK | PeakFlag.TOO_FEW_LIT | PeakFlag.PEAK_AT_END)
         )
         np.testing.assert_allclose(np.linalg.norm(res.n1[res.valid], axis=-1), 1, atol=1e-4)
     b_plain = best_of(plain.n1, plain.n2, sc.normals)[plain.valid]
@@ -217,9 +215,7 @@ def test_thesis_method_and_its_irradiance_bias():
 
 def test_thesis_kd_from_brightest_pixels():
     sc = scene(40, SOLSTICE)
-    res = thesis_normals(
-        sc.diffuse[..., 1], sc.light_dirs, mask=sc.mask, irradiance=sc.irradiance
-    )
+    res = thesis_normals(sc.diffuse[..., 1], sc.light_dirs, mask=sc.mask, irradiance=sc.irradiance)
     # Green band: kd_g * E_g / E_mean at a surface facing the sun, E_g/E_mean ~ 1.
     kd_g = float(np.median(sc.kd[sc.mask][:, 1]))
     assert abs(res.kd_sun - kd_g) / kd_g < 0.05, (res.kd_sun, kd_g)

@@ -248,7 +248,9 @@ def _stack(intensity, name: str = "intensity", allow_channels: bool = True) -> n
 def _sun(sun_cam, frames: int) -> np.ndarray:
     s = np.asarray(sun_cam, dtype=np.float64)
     if s.shape != (frames, 3):
-        raise InputError(f"sun_cam: expected shape ({frames}, 3) (one vector per frame), got {s.shape}")
+        raise InputError(
+            f"sun_cam: expected shape ({frames}, 3) (one vector per frame), got {s.shape}"
+        )
     n = np.linalg.norm(s, axis=1)
     if not np.all(np.isfinite(n)) or np.any(n < 1e-9):
         raise InputError("sun_cam: every sun vector must be finite and non-zero")
@@ -498,7 +500,9 @@ def fit_normals(
             raise InputError("up_cam: must be a finite non-zero vector")
         up = up / nu
     if (k is not None or ground_albedo > 0) and up is None:
-        raise InputError("up_cam: the sky / ground-bounce model needs the zenith in the camera frame")
+        raise InputError(
+            "up_cam: the sky / ground-bounce model needs the zenith in the camera frame"
+        )
     if not 0.0 <= ground_albedo <= 1.0:
         raise InputError(f"ground_albedo: expected a value in [0, 1], got {ground_albedo}")
     prior_scalar = prior_map = None

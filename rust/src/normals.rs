@@ -30,6 +30,10 @@
 //! forward); sun vectors point from the surface toward the sun; unit normals
 //! point out of the surface (facing the camera: `n . ray < 0`).
 
+// Index loops read better than iterator chains in 3x3 linear algebra, and the
+// negated comparisons are deliberate: `!(x > 0.0)` is also true for NaN.
+#![allow(clippy::needless_range_loop, clippy::neg_cmp_op_on_partial_ord)]
+
 use crate::error::{KernelError, KernelResult};
 use rayon::prelude::*;
 
@@ -954,7 +958,7 @@ fn jacobian(m: V3, t: &FrameTerm, up: V3) -> V3 {
     j
 }
 
-fn median_abs(values: &mut Vec<f64>) -> f64 {
+fn median_abs(values: &mut [f64]) -> f64 {
     if values.is_empty() {
         return 0.0;
     }
@@ -1586,7 +1590,8 @@ pub fn fit_normals(input: &FitInput<'_>, params: &FitParams) -> KernelResult<Fit
         1
     };
     // Levenberg-Marquardt on E: the last accepted point (E, H, b, cost) and the damping.
-    let mut accepted: Option<(Vec<f64>, Vec<f64>, Vec<f64>, f64)> = None;
+    type LmPoint = (Vec<f64>, Vec<f64>, Vec<f64>, f64);
+    let mut accepted: Option<LmPoint> = None;
     let mut lambda = 1e-3;
     let normalise = |e: &mut Vec<f64>| {
         // Scale convention: max E = 1 without a prior, the prior's mean with one.
@@ -1688,7 +1693,32 @@ pub fn fit_normals(input: &FitInput<'_>, params: &FitParams) -> KernelResult<Fit
                 continue;
             }
         }
-        let cost: f64 = ok.iter().map(|x| x.0.rss).sum::<f64>();
+        // Balance the normals: a large flat region (the ground) would otherwise
+        // dominate, and one normal alone cannot separate E from the shading.
+        // Each ~10 degree bin of normal directions gets the same total weight.
+        let bins: Vec<usize> = ok
+            .iter()
+            .map(|x| {
+                let n = normalize(x.0.m).unwrap_or([0.0, 0.0, 1.0]);
+                let theta = n[2].clamp(-1.0, 1.0).acos();
+                let phi = n[1].atan2(n[0]) + std::f64::consts::PI;
+                let i = ((theta / std::f64::consts::PI * 18.0) as usize).min(17);
+                let j = ((phi / (2.0 * std::f64::consts::PI) * 36.0) as usize).min(35);
+                i * 36 + j
+            })
+            .collect();
+        let mut counts = vec![0usize; 18 * 36];
+        bins.iter().for_each(|&b| counts[b] += 1);
+        let occupied = counts.iter().filter(|&&c| c > 0).count().max(1);
+        let balance: Vec<f64> = bins
+            .iter()
+            .map(|&b| ok.len() as f64 / (occupied as f64 * counts[b] as f64))
+            .collect();
+        let cost: f64 = ok
+            .iter()
+            .zip(&balance)
+            .map(|(x, wb)| wb * x.0.rss)
+            .sum::<f64>();
         if let Some((e_acc, h_acc, b_acc, cost_acc)) = &accepted {
             if cost > cost_acc * (1.0 + 1e-12) {
                 // Rejected: more damping from the accepted point.
@@ -1711,12 +1741,13 @@ pub fn fit_normals(input: &FitInput<'_>, params: &FitParams) -> KernelResult<Fit
         // Reduced normal equations H dE = b.
         let (h, b) = ok
             .par_iter()
-            .filter(|x| x.0.lit > params.min_lit)
+            .zip(balance.par_iter())
+            .filter(|(x, _)| x.0.lit > params.min_lit)
             .fold(
                 || (vec![0.0; frames * frames], vec![0.0; frames]),
-                |(mut h, mut b), x| {
+                |(mut h, mut b), (x, wb)| {
                     let (fit, state, hw, y) = (&x.0, &x.1, &x.2, &x.3);
-                    let inv_var = 1.0 / fit.sigma.max(noise).powi(2);
+                    let inv_var = wb / fit.sigma.max(noise).powi(2);
                     let inl: Vec<usize> = (0..frames).filter(|&f| state[f] == S_INLIER).collect();
                     let mut a = [[0.0; 3]; 3];
                     let mut tr = 0.0;
