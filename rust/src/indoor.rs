@@ -345,16 +345,6 @@ where
         }
         (jtj, jtr, rss)
     };
-    let cost = |p: &[f64; P]| -> f64 {
-        xs.iter()
-            .zip(ys)
-            .map(|(&x, &y)| {
-                let r = y - model(x, p).0;
-                r * r
-            })
-            .sum()
-    };
-
     let mut p = p0;
     project(&mut p);
     let (mut jtj, mut jtr, mut rss) = normal_eqs(&p);
@@ -385,7 +375,9 @@ where
             trial[k] += delta[k];
         }
         project(&mut trial);
-        let rss_trial = cost(&trial);
+        // One pass over the data gives the trial's cost and, if it is
+        // accepted, its normal equations (most steps are accepted).
+        let (jtj_t, jtr_t, rss_trial) = normal_eqs(&trial);
         if rss_trial.is_finite() && rss_trial <= rss {
             let step: f64 = (0..P)
                 .map(|k| ((trial[k] - p[k]) / (p[k].abs() + 1e-6)).powi(2))
@@ -393,7 +385,7 @@ where
                 .sqrt();
             let gain = rss - rss_trial;
             p = trial;
-            (jtj, jtr, rss) = normal_eqs(&p);
+            (jtj, jtr, rss) = (jtj_t, jtr_t, rss_trial);
             lambda = (lambda * 0.2).max(1e-12);
             // Relative tolerances near the float32 resolution of the data:
             // polishing further changes nothing a user could see.
