@@ -7,7 +7,6 @@ CLI in-process and compare the written EXR files with the renderer's ground trut
 
 from __future__ import annotations
 
-import importlib.util
 import json
 
 import numpy as np
@@ -19,12 +18,6 @@ from solargonio import synth
 from solargonio.cli import main
 
 H, W = 48, 64
-
-# The separation itself is helper `sep`'s (issue 2); input checking runs without it.
-needs_separation = pytest.mark.skipif(
-    importlib.util.find_spec("solargonio.separation") is None,
-    reason="solargonio.separation has not landed",
-)
 
 
 @pytest.fixture(scope="module")
@@ -65,7 +58,6 @@ def _read_frames(folder):
 # ----------------------------------------------------------------------------- good input
 
 
-@needs_separation
 def test_separate_known_illuminant_matches_ground_truth(rig, tmp_path, capsys):
     scene, folder = rig
     out = tmp_path / "out"
@@ -110,7 +102,6 @@ def test_separate_known_illuminant_matches_ground_truth(rig, tmp_path, capsys):
         assert Image.open(out / "preview" / name).size == (W, H)
 
 
-@needs_separation
 def test_separate_estimated_illuminant_and_human_summary(rig, tmp_path, capsys):
     scene, folder = rig
     out = tmp_path / "est"
@@ -130,7 +121,6 @@ def test_separate_estimated_illuminant_and_human_summary(rig, tmp_path, capsys):
     assert summary["separated_pixels"] >= 0.8 * scene.mask.sum(), summary
 
 
-@needs_separation
 def test_separate_with_mask(rig, tmp_path, capsys):
     scene, folder = rig
     mask = np.zeros((H, W), np.uint8)
@@ -322,7 +312,6 @@ def test_bad_color_argument(tmp_path, capsys):
     )
 
 
-@needs_separation
 def test_unestimable_illuminant_says_to_give_it(tmp_path, capsys):
     """One body colour, matte: no chromaticity lines to intersect -> exit 2, no output."""
     scene = synth.moving_light_scene("sphere", size=(32, 32), material="matte", seed=1)
@@ -337,7 +326,6 @@ def test_unestimable_illuminant_says_to_give_it(tmp_path, capsys):
     )
 
 
-@needs_separation
 def test_rig_toml_illuminant_is_used_by_default(tmp_path, capsys):
     scene = synth.moving_light_scene(
         "sphere", size=(32, 32), multicolor=True, illuminant=(1.0, 0.9, 0.7), seed=2

@@ -7,7 +7,6 @@ the same seeded scene, so a demo that reports flattering numbers fails.
 
 from __future__ import annotations
 
-import importlib.util
 import json
 
 import numpy as np
@@ -17,11 +16,6 @@ from solargonio.cli import main
 from solargonio.demo import demo_scene
 
 SIZE, FRAMES = 64, 24
-
-pytestmark = pytest.mark.skipif(
-    importlib.util.find_spec("solargonio.separation") is None,
-    reason="solargonio.separation has not landed",
-)
 
 
 @pytest.fixture(scope="module")
