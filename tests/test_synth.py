@@ -341,6 +341,38 @@ def test_sky_light_depends_on_normal():
     assert amb.max() > 3 * amb.min()
 
 
+def test_horizon_sky_lights_vertical_faces_more():
+    """The "horizon" sky: in attached shadow, ambient = kd E_sky * integral of the sky's shape."""
+    kw = dict(shape="sphere", size=(40, 40), n_frames=3, material="lambertian", noise=0,
+              ground_bounce=False)  # fmt: skip
+    s = synth.sun_path_scene(**kw, sky_model="horizon")
+    up = _up_cam(s)
+    # independent quadrature of (1 + 1.5 (1 - mu)^4) / (1 + 1.5 / 15) * (n . d) over the open sky
+    m = 40000
+    i = np.arange(m) + 0.5
+    z = 1 - 2 * i / m
+    r = np.sqrt(1 - z * z)
+    phi = np.pi * (3 - np.sqrt(5)) * i
+    d_local = np.stack([r * np.cos(phi), r * np.sin(phi), z], -1)  # uniform sphere, z = up
+    e = np.cross(up, [1.0, 0, 0])
+    e /= np.linalg.norm(e)
+    d = d_local @ np.stack([e, np.cross(up, e), up])
+    mu = np.clip(d @ up, 0, None)
+    shape = (1 + 1.5 * (1 - mu) ** 4) / (1 + 1.5 / 15) * (mu > 0)
+    n = s.normals[s.mask].astype(float)
+    dark = n @ s.light_dirs[0] < -0.05
+    sub = np.flatnonzero(dark)[::7]
+    factor = np.array([(shape * np.clip(d @ n[j], 0, None)).sum() * 4 * np.pi / m for j in sub])
+    expected = s.kd[s.mask][sub] * s.sky_irradiance[0] * factor[:, None] / np.pi
+    # the renderer's 96 sky directions (ratio estimator): measured <= 1.7 % per pixel
+    np.testing.assert_allclose(s.ambient[0][s.mask][sub], expected, rtol=0.04)
+    # a vertical face gets more than half of a horizontal one's sky light (isotropic: half)
+    side = np.abs(n[sub] @ up) < 0.15
+    assert side.any() and np.all(factor[side] > 0.55 * np.pi)
+    with pytest.raises(InputError, match="sky_model"):
+        synth.sun_path_scene(size=(8, 8), n_frames=2, sky_model="perez")
+
+
 def test_ground_bounce_lights_from_below():
     s = synth.sun_path_scene(
         shape="sphere",

@@ -808,6 +808,24 @@ def atmosphere(
     }
 
 
+SKY_MODELS = ("isotropic", "horizon")
+_SKY_HORIZON = 1.5  # horizon brightening of the "horizon" sky: L(90 deg) / L(zenith) = 2.5
+
+
+def _sky_shape(cos_up, model):
+    """Relative sky radiance by direction, normalised so a horizontal surface gets pi.
+
+    "isotropic": 1. "horizon": (1 + a (1 - mu)^4) / (1 + a / 15), mu = d . up, the
+    clear sky's brightening toward the horizon (the circumsolar part is separate).
+    """
+    mu = np.clip(cos_up, 0, 1)
+    if model == "isotropic":
+        return np.ones_like(mu)
+    if model == "horizon":
+        return (1 + _SKY_HORIZON * (1 - mu) ** 4) / (1 + _SKY_HORIZON / 15)
+    raise InputError(f"sky_model={model!r}: use one of {list(SKY_MODELS)}")
+
+
 def _fibonacci_sphere(n):
     i = np.arange(n) + 0.5
     z = 1 - 2 * i / n
@@ -840,7 +858,16 @@ class _Environment:
 
 
 def _environment(
-    prims, albedo, points, normals, up, own=None, n_dirs=192, interreflection=True, chunk=16384
+    prims,
+    albedo,
+    points,
+    normals,
+    up,
+    own=None,
+    n_dirs=192,
+    interreflection=True,
+    sky_model="isotropic",
+    chunk=16384,
 ):
     """Ray-cast each pixel's hemisphere over a Fibonacci set of directions.
 
@@ -885,9 +912,14 @@ def _environment(
             hit_k[ii[closer], kk[closer]] = k
         total = cos_nd.sum(axis=1)
         safe_total = np.where(total > 0, total, 1.0)
+        open_sky = is_sky & (hit_k < 0)
+        # ratio estimator: the analytic isotropic factor times (shape-weighted open sky) /
+        # (whole sky) over the same directions, so quadrature errors largely cancel
+        shape = _sky_shape(dirs @ up, sky_model)
         sky_total = (cos_nd * is_sky).sum(axis=1)
-        sky_seen = (cos_nd * (is_sky & (hit_k < 0))).sum(axis=1)
-        v_sky[sl] *= np.where(sky_total > 0, sky_seen / np.where(sky_total > 0, sky_total, 1), 1)
+        sky_seen = (cos_nd * open_sky * shape).sum(axis=1)
+        ratio = np.where(sky_total > 0, sky_seen / np.where(sky_total > 0, sky_total, 1), 1)
+        v_sky[sl] *= ratio
         if interreflection and is_object.any():
             obj_hit = (hit_k >= 0) & is_object[np.maximum(hit_k, 0)]
             v_obj[sl] += (cos_nd * obj_hit).sum(axis=1) * np.pi / safe_total
@@ -1188,6 +1220,7 @@ def _render(
     diffuser=None,
     reflectance="eq27",
     interreflection=False,
+    sky_model="isotropic",
     progress_desc="render",
 ):
     """Render geometry and per-frame direct (and sky) light. Returns dict of arrays."""
@@ -1213,12 +1246,21 @@ def _render(
     shadow = np.zeros((n_f, h * w), bool)
     if outdoor_light is not None:
         env = _environment(
-            prims if multi else [], albedo, hp, hn, up, own, interreflection=interreflection
+            prims if multi else [],
+            albedo,
+            hp,
+            hn,
+            up,
+            own,
+            interreflection=interreflection,
+            sky_model=sky_model,
         )
         v_sky, v_rest = env.v_sky, env.v_rest
         # mirror direction for the sky's reflection in glossy surfaces
         refl = 2 * (hn * hv).sum(1, keepdims=True) * hn - hv
-        sky_weight = 0.5 * (1 + np.tanh((refl @ up) / 0.08))
+        above_weight = 0.5 * (1 + np.tanh((refl @ up) / 0.08))
+        sky_weight = above_weight.copy()
+        sky_weight = sky_weight * _sky_shape(refl @ up, sky_model)  # radiance in that direction
         # the sky's and ground's reflection in the specular lobe: a lobe of width sigma
         # integrates to 8 pi sigma^2 over source directions (small-sigma limit of EQ27)
         lobe_integral = np.minimum(8 * np.pi * sig**2, 2 * np.pi) * ks
@@ -1289,7 +1331,7 @@ def _render(
                 sky["circumsolar_n"],
                 reflectance,
             )
-            l_env = sky_weight[:, None] * l_sky + (1 - sky_weight[:, None]) * l_gnd
+            l_env = sky_weight[:, None] * l_sky + (1 - above_weight[:, None]) * l_gnd
             env_spec = env_gain * l_env
             ambient[f, hit] = diff_amb + cs_dif + cs_spe + env_spec
             # background: the sky seen directly, brighter toward the sun; ground below the horizon
@@ -1299,7 +1341,7 @@ def _render(
             above = (bd @ up > 0)[:, None]
             # frame units are pi x radiance (a white Lambertian surface under E shows E)
             ambient[f, ~hit] = np.pi * np.where(
-                above, l_sky * (0.7 + 0.6 * (1 - (bd @ up)[:, None])) * glow[:, None], l_gnd
+                above, l_sky * _sky_shape(bd @ up, sky_model)[:, None] * glow[:, None], l_gnd
             )
     out = {
         "hit": hit.reshape(h, w),
@@ -1716,6 +1758,7 @@ def sun_path_scene(
     aerosol_depth: float = 0.10,
     cloudiness: float = 0.0,
     interreflection: bool = True,
+    sky_model: str = "isotropic",
     reflectance: str = "eq27",
     sun_scale: float = 0.65,
     auto_exposure: bool = False,
@@ -1774,6 +1817,11 @@ def sun_path_scene(
         Ray-cast shadows between primitives.
     aerosol_depth : float
         Aerosol optical depth at 550 nm (haze).
+    sky_model : {"isotropic", "horizon"}
+        Angular distribution of the sky's diffuse radiance (besides the circumsolar
+        part): uniform, so a surface gets E_sky (1 + n.up) / 2; or brightening
+        toward the horizon (2.5x at the horizon), which lights vertical faces more.
+        Both give the same horizontal irradiance.
     interreflection : bool
         One diffuse bounce between objects (composite scenes): light reflected by
         the other objects replaces the ground's in the directions they fill.
@@ -1812,6 +1860,8 @@ def sun_path_scene(
         )
     if every is None and (int(n_frames) < 1):
         raise InputError(f"n_frames={n_frames}: must be >= 1")
+    if sky_model not in SKY_MODELS:
+        raise InputError(f"sky_model={sky_model!r}: use one of {list(SKY_MODELS)}")
     mat = _material(material)
     rng = np.random.default_rng(seed)
     tzinfo = _tzinfo(tz, longitude_deg)
@@ -1914,6 +1964,7 @@ def sun_path_scene(
         cast_shadows=cast_shadows,
         reflectance=reflectance,
         interreflection=interreflection,
+        sky_model=sky_model,
         progress_desc="synth sun path",
     )
     exposure = None
@@ -1968,6 +2019,7 @@ def sun_path_scene(
             cloudiness=cloudiness,
             cloud_transmittance=cloud,
             interreflection=interreflection,
+            sky_model=sky_model,
             reflectance=reflectance,
             sky=sky,
             ground_bounce=ground_bounce,
