@@ -137,7 +137,7 @@ def spsolve_height(lap, b, idx, labels):
     keep[pins] = False
     sub = lap[keep][:, keep].tocsc()
     t = time.perf_counter()
-    z_sub = spla.spsolve(sub, b[keep])
+    z_sub = spla.spsolve(sub, b[keep], permc_spec="MMD_AT_PLUS_A")  # best SuperLU order for SPD
     dt = time.perf_counter() - t
     z = np.zeros(lap.shape[0])
     z[keep] = z_sub

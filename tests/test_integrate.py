@@ -10,6 +10,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+from hypothesis.extra.numpy import arrays
 from solargonio.errors import DegenerateSceneError, InputError
 from solargonio.integrate import (
     FLAG_DISCONTINUITY,
@@ -321,3 +324,58 @@ def test_accepts_solargonio_camera():
     a = integrate(n, camera=Camera.orthographic(W, H, pixel_size=0.002))
     b = integrate(n)
     np.testing.assert_allclose(a.height, b.height, atol=1e-5)
+
+
+# --- random masks (hypothesis): the minimum, checked by an independent solver --------
+
+
+@given(
+    mask=arrays(bool, (12, 15), elements=st.booleans()),
+    seed=st.integers(0, 2**16),
+)
+def test_random_masks_reach_the_least_squares_minimum(mask, seed):
+    """Any mask: either a clear DegenerateSceneError, or the minimiser of the edge
+    energy (checked against scipy's LSQR on the same edges), mean zero per component."""
+    import scipy.sparse as sp
+    from scipy.sparse.linalg import lsqr
+
+    rng = np.random.default_rng(seed)
+    hu = rng.normal(0, 0.5, mask.shape)
+    hv = rng.normal(0, 0.5, mask.shape)  # non-integrable on purpose
+    w = rng.uniform(0.2, 1.0, mask.shape)
+    n = normals_of(hu, hv)
+    try:
+        res = integrate(n, mask, weights=w, tol=1e-12)
+    except DegenerateSceneError:
+        padded = np.pad(mask, 1)
+        neighbours = padded[:-2, 1:-1] | padded[2:, 1:-1] | padded[1:-1, :-2] | padded[1:-1, 2:]
+        assert not (mask & neighbours).any()  # truly no two neighbouring pixels
+        return
+    # independent: weighted least squares on the edges via LSQR
+    idx = -np.ones(mask.shape, int)
+    idx[mask] = np.arange(mask.sum())
+    rows, cols, vals, rhs = [], [], [], []
+    p = (n[..., 0] / n[..., 2]).astype(np.float64)
+    q = (n[..., 1] / n[..., 2]).astype(np.float64)
+    e = 0
+    for i in range(mask.shape[0]):
+        for j in range(mask.shape[1]):
+            for di, dj, g in ((0, 1, p), (1, 0, q)):
+                a, b = (i, j), (i + di, j + dj)
+                if b[0] < mask.shape[0] and b[1] < mask.shape[1] and mask[a] and mask[b]:
+                    sw = np.sqrt(min(w[a], w[b]))
+                    rows += [e, e]
+                    cols += [idx[a], idx[b]]
+                    vals += [-sw, sw]
+                    rhs.append(sw * 0.5 * (g[a] + g[b]))
+                    e += 1
+    A = sp.csr_matrix((vals, (rows, cols)), shape=(e, mask.sum()))
+    z = lsqr(A, np.array(rhs), atol=1e-14, btol=1e-14, iter_lim=20000)[0]
+    ref = np.full(mask.shape, np.nan)
+    ref[mask] = z[idx[mask]]
+    for lab in range(1, res.n_components + 1):
+        c = res.components == lab
+        assert abs(res.height[c].mean()) < 1e-4
+        np.testing.assert_allclose(res.height[c], ref[c] - ref[c].mean(), atol=1e-3)
+    iso = mask & (res.components == 0)
+    assert np.isnan(res.height[iso]).all() and (res.flags[iso] & FLAG_ISOLATED).all()

@@ -11,6 +11,9 @@ import json
 import numpy as np
 import OpenEXR
 import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+from hypothesis.extra.numpy import arrays
 from matplotlib.tri import LinearTriInterpolator, Triangulation
 from plyfile import PlyData
 from solargonio.cli import main
@@ -259,3 +262,37 @@ def test_cli_mesh_empty_mask_is_exit_2(tmp_path, capsys):
     assert main(["mesh", str(src), "--out", str(out), "--mask", str(tmp_path / "mask.png")]) == 2
     assert "mask" in capsys.readouterr().err
     assert not out.exists()
+
+
+# --- random masks (hypothesis): no crash, bound and coverage hold --------------------
+
+
+@given(
+    mask=arrays(bool, (14, 17), elements=st.booleans()),
+    bound=st.sampled_from([0.0, 0.05, 0.5]),
+)
+def test_adaptive_mesh_random_masks(mask, bound):
+    """Pinches, one-pixel lines and holes of random masks: same region as the grid."""
+    v, u = np.mgrid[0:14, 0:17].astype(np.float64)
+    h = np.sin(u / 3.0) * 2 + 0.1 * v**2
+    try:
+        grid = grid_mesh(h, mask)
+    except DegenerateSceneError:
+        with pytest.raises(DegenerateSceneError):
+            adaptive_mesh(h, mask, max_error=bound)
+        return
+    m = adaptive_mesh(h, mask, max_error=bound)
+    assert m.max_error <= bound + 1e-6
+    assert m.covered_pixels == grid.covered_pixels
+
+    # area of the two meshes (in pixel coordinates) is the same: same region
+    def area(mesh):
+        p = mesh.pixels[mesh.faces][..., ::-1].astype(float)  # (T, 3, [x, y])
+        a = (p[:, 1, 0] - p[:, 0, 0]) * (p[:, 2, 1] - p[:, 0, 1]) - (p[:, 1, 1] - p[:, 0, 1]) * (
+            p[:, 2, 0] - p[:, 0, 0]
+        )
+        assert (a < 0).all()  # clockwise in image coordinates, none degenerate
+        return -a.sum() / 2
+
+    assert area(m) == pytest.approx(area(grid), abs=1e-9)
+    assert mask[m.pixels[:, 0], m.pixels[:, 1]].all()

@@ -322,8 +322,13 @@ impl GridLaplacian {
 }
 
 /// Aggregation multigrid hierarchy used as solver or preconditioner.
-struct Multigrid {
-    levels: Vec<GridLaplacian>,
+struct Multigrid<'a> {
+    /// The finest level (borrowed: a megapixel operator is not copied).
+    fine: &'a GridLaplacian,
+    /// Levels 1.. (coarser and coarser, down to at most 2x2 cells).
+    coarse: Vec<GridLaplacian>,
+    /// Factor on the coarse-grid correction.
+    scale: f64,
     /// Scratch per level: right-hand side, solution, residual.
     rhs: Vec<Vec<f64>>,
     sol: Vec<Vec<f64>>,
@@ -336,25 +341,44 @@ const SMOOTH_STEPS: usize = 1;
 const COARSEST_STEPS: usize = 8;
 /// Scaling of the coarse-grid correction: piecewise-constant prolongation
 /// under-estimates smooth errors' energy, a factor near 2 compensates
-/// (Braess 1995); chosen by measuring PCG iterations on 1 MP (see bench).
-const COARSE_SCALE: f64 = 1.8;
+/// (Braess 1995, "Towards algebraic multigrid for elliptic problems of second
+/// order"). Measured PCG iterations to 1e-6 on a 1 MP disc
+/// (`coarse_scale_sweep`): 1.0: 79, 1.6: 19, 1.8: 12, 1.9: 10, 2.0: 8, 2.2: 12.
+/// 1.9 keeps the coarse correction's error factor (1 - scale) inside (-1, 1)
+/// with margin, so the V-cycle stays a contraction and the preconditioner SPD.
+const COARSE_SCALE: f64 = 1.9;
 
-impl Multigrid {
-    fn new(fine: GridLaplacian) -> Self {
-        let mut levels = vec![fine];
+/// Level `l` of a hierarchy (0 = the fine operator).
+fn lvl<'b>(fine: &'b GridLaplacian, coarse: &'b [GridLaplacian], l: usize) -> &'b GridLaplacian {
+    if l == 0 {
+        fine
+    } else {
+        &coarse[l - 1]
+    }
+}
+
+impl<'a> Multigrid<'a> {
+    fn new(fine: &'a GridLaplacian, scale: f64) -> Self {
+        let mut coarse: Vec<GridLaplacian> = Vec::new();
         loop {
-            let last = levels.last().unwrap();
+            let last = coarse.last().unwrap_or(fine);
             if last.nx <= 2 && last.ny <= 2 {
                 break;
             }
             let c = last.coarsen();
-            levels.push(c);
+            coarse.push(c);
         }
-        let rhs = levels.iter().map(|l| vec![0.0; l.nx * l.ny]).collect();
-        let sol = levels.iter().map(|l| vec![0.0; l.nx * l.ny]).collect();
-        let res = levels.iter().map(|l| vec![0.0; l.nx * l.ny]).collect();
+        let sizes: Vec<usize> = std::iter::once(fine)
+            .chain(coarse.iter())
+            .map(|l| l.nx * l.ny)
+            .collect();
+        let rhs = sizes.iter().map(|n| vec![0.0; *n]).collect();
+        let sol = sizes.iter().map(|n| vec![0.0; *n]).collect();
+        let res = sizes.iter().map(|n| vec![0.0; *n]).collect();
         Self {
-            levels,
+            fine,
+            coarse,
+            scale,
             rhs,
             sol,
             res,
@@ -370,9 +394,9 @@ impl Multigrid {
     }
 
     fn vcycle(&mut self, l: usize) {
-        let last = self.levels.len() - 1;
+        let last = self.coarse.len();
         if l == last {
-            let level = &self.levels[l];
+            let level = &lvl(self.fine, &self.coarse, l);
             for _ in 0..COARSEST_STEPS {
                 level.smooth(&self.rhs[l], &mut self.sol[l], true);
             }
@@ -382,7 +406,7 @@ impl Multigrid {
             return;
         }
         {
-            let level = &self.levels[l];
+            let level = &lvl(self.fine, &self.coarse, l);
             for _ in 0..SMOOTH_STEPS {
                 level.smooth(&self.rhs[l], &mut self.sol[l], true);
             }
@@ -390,8 +414,11 @@ impl Multigrid {
         }
         // Restrict: sum the 2x2 residuals into the coarse right-hand side.
         {
-            let (nx, ny) = (self.levels[l].nx, self.levels[l].ny);
-            let cnx = self.levels[l + 1].nx;
+            let (nx, ny) = (
+                lvl(self.fine, &self.coarse, l).nx,
+                lvl(self.fine, &self.coarse, l).ny,
+            );
+            let cnx = lvl(self.fine, &self.coarse, l + 1).nx;
             let res = &self.res[l];
             let (lo, hi) = self.rhs.split_at_mut(l + 1);
             let _ = lo;
@@ -420,11 +447,12 @@ impl Multigrid {
         self.vcycle(l + 1);
         // Prolong: add the (scaled) coarse correction to every fine cell.
         {
-            let nx = self.levels[l].nx;
-            let cnx = self.levels[l + 1].nx;
+            let nx = lvl(self.fine, &self.coarse, l).nx;
+            let cnx = lvl(self.fine, &self.coarse, l + 1).nx;
+            let scale = self.scale;
             let (lo, hi) = self.sol.split_at_mut(l + 1);
             let coarse = &hi[0];
-            let diag = &self.levels[l].diag;
+            let diag = &lvl(self.fine, &self.coarse, l).diag;
             lo[l]
                 .par_chunks_mut(nx)
                 .enumerate()
@@ -433,12 +461,12 @@ impl Multigrid {
                     let crow = &coarse[(i / 2) * cnx..(i / 2 + 1) * cnx];
                     for (j, v) in row.iter_mut().enumerate() {
                         if diag[i * nx + j] > 0.0 {
-                            *v += COARSE_SCALE * crow[j / 2];
+                            *v += scale * crow[j / 2];
                         }
                     }
                 });
         }
-        let level = &self.levels[l];
+        let level = &lvl(self.fine, &self.coarse, l);
         for _ in 0..SMOOTH_STEPS {
             level.smooth(&self.rhs[l], &mut self.sol[l], false);
         }
@@ -475,6 +503,17 @@ pub fn solve_pcg(
     tol: f64,
     max_iter: usize,
 ) -> SolveStats {
+    solve_pcg_scaled(lap, b, x, tol, max_iter, COARSE_SCALE)
+}
+
+fn solve_pcg_scaled(
+    lap: &GridLaplacian,
+    b: &[f64],
+    x: &mut [f64],
+    tol: f64,
+    max_iter: usize,
+    scale: f64,
+) -> SolveStats {
     let bnorm = dot(b, b).sqrt();
     let n = b.len();
     let mut r = vec![0.0; n];
@@ -494,7 +533,7 @@ pub fn solve_pcg(
             converged: true,
         };
     }
-    let mut mg = Multigrid::new(lap.clone());
+    let mut mg = Multigrid::new(lap, scale);
     let mut z = vec![0.0; n];
     mg.precondition(&r, &mut z);
     let mut p = z.clone();
@@ -558,7 +597,7 @@ pub fn solve_multigrid(
         };
     }
     let mut rel = dot(&r, &r).sqrt() / bnorm;
-    let mut mg = Multigrid::new(lap.clone());
+    let mut mg = Multigrid::new(lap, COARSE_SCALE);
     let mut it = 0;
     while rel > tol && it < max_iter {
         mg.precondition(&r, &mut e);
@@ -1167,6 +1206,29 @@ mod tests {
         let e = rmse_to_truth(&res, &truth);
         assert!(e < 0.1, "rmse {e}");
         assert!(res.iterations < 40, "iterations {}", res.iterations);
+    }
+
+    /// Tuning run for `COARSE_SCALE` (not a check): `cargo test --release
+    /// coarse_scale_sweep -- --ignored --nocapture`.
+    #[test]
+    #[ignore]
+    fn coarse_scale_sweep() {
+        let (w, h) = (1024, 1024);
+        let (n, m, _) = sphere(w, h, 600.0);
+        let g = gradients(&n, w, h, Some(&m), None, Projection::Orthographic, 1.5);
+        let e = edges(&g, w, h);
+        let lap = GridLaplacian::from_edges(w, h, e.wh.clone(), e.wv.clone());
+        let b = rhs(&e, &e.wh, &e.wv, w, h);
+        for scale in [1.0, 1.6, 1.8, 1.9, 2.0, 2.2] {
+            let mut x = vec![0.0; w * h];
+            let t = std::time::Instant::now();
+            let s = solve_pcg_scaled(&lap, &b, &mut x, 1e-6, 500, scale);
+            println!(
+                "scale {scale}: {} iterations, {:?}",
+                s.iterations,
+                t.elapsed()
+            );
+        }
     }
 
     #[test]
