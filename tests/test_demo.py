@@ -13,7 +13,8 @@ import numpy as np
 import pytest
 from solargonio import io as sio
 from solargonio.cli import main
-from solargonio.demo import demo_scene
+from solargonio.demo import Stage, demo_scene, run_demo
+from solargonio.errors import DegenerateSceneError
 
 SIZE, FRAMES = 64, 24
 
@@ -39,7 +40,7 @@ def test_demo_writes_input_truth_and_every_stage(demo):
         "separate_known",
         "shape_from_true_normals",
     }
-    assert report["skipped"] == []
+    assert report["skipped"] == [] and report["failed"] == []
     for stage in ("separate_estimated", "separate_known"):
         assert (out / stage / "kd.exr").is_file()
         assert len(sio.list_frames(out / stage / "diffuse")) == FRAMES
@@ -108,3 +109,27 @@ def test_demo_shape_stage_within_bounds(demo):
     # height steps that normals do not observe, so the error spreads from them. The median
     # stays within 10 % of the scene's height extent (the bulk of every surface is right).
     assert truth["height_error_median_px"] <= 0.1 * truth["height_extent_px"]
+
+
+def test_a_failing_stage_is_reported_and_the_others_still_run(tmp_path):
+    def impossible(ctx, out):
+        raise DegenerateSceneError("no highlights on two body colours; give --illuminant R,G,B")
+
+    def count(ctx, out):
+        return {"summary": {"object_pixels": int(ctx.scene.mask.sum())}, "ground_truth": {}}
+
+    stages = [
+        Stage("impossible", "always degenerate", impossible),
+        Stage("count", "counts object pixels", count),
+        Stage("missing", "needs an absent module", count, requires=("solargonio.no_such_module",)),
+    ]
+    report = run_demo(tmp_path / "d", 32, n_frames=6, stages=stages)
+    assert report["failed"] == [
+        {
+            "stage": "impossible",
+            "error": "no highlights on two body colours; give --illuminant R,G,B",
+        }
+    ]
+    assert report["stages"]["count"]["summary"]["object_pixels"] == report["scene"]["object_pixels"]
+    assert [s["stage"] for s in report["skipped"]] == ["missing"]
+    assert json.loads((tmp_path / "d" / "demo.json").read_text())["failed"] == report["failed"]

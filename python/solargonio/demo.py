@@ -18,7 +18,9 @@ Adding a stage (outdoor pipeline, meshing, indoor ...) takes a function and one 
     STAGES.append(Stage("something", "what it does", _my_stage))
 
 A stage whose module has not landed yet declares ``requires=("solargonio.module",)`` and is
-skipped (listed under ``skipped`` in demo.json) rather than failing.
+skipped (listed under ``skipped`` in demo.json) rather than failing. A stage that raises
+`InputError` (e.g. `DegenerateSceneError`: the data do not allow its answer) is listed under
+``failed`` with its message, the others still run, and ``solargonio demo`` exits with 1.
 """
 
 from __future__ import annotations
@@ -51,8 +53,10 @@ __all__ = [
     "chromaticity_error",
 ]
 
-#: Default image size [pixels] of the demo scene (square): about 10 s on 2 cores.
-DEFAULT_SIZE = 128
+#: Default image size [pixels] of the demo scene (square): the whole demo takes about 20 s on
+#: 2 shared cores. (At 128 the automatic illuminant estimate of this scene currently fails:
+#: "lines meet outside the range of valid chromaticities"; reported to the separation area.)
+DEFAULT_SIZE = 96
 
 #: Frames of the demo day.
 DEFAULT_FRAMES = 24
@@ -446,6 +450,7 @@ def run_demo(
         "input": str(input_dir),
         "stages": {},
         "skipped": [],
+        "failed": [],
     }
     render_seconds = time.perf_counter() - started
     report["render_seconds"] = round(render_seconds, 3)
@@ -460,7 +465,14 @@ def run_demo(
                 bar.update(1)
                 continue
             t0 = time.perf_counter()
-            result = stage.run(ctx, out / stage.name)
+            try:
+                result = stage.run(ctx, out / stage.name)
+            except InputError as err:
+                # The data defeat this stage (e.g. no illuminant estimate possible): record
+                # it and go on; stages after it that need its results skip what they miss.
+                report["failed"].append({"stage": stage.name, "error": str(err)})
+                bar.update(1)
+                continue
             result = dict(result)
             result["seconds"] = round(time.perf_counter() - t0, 3)
             result["description"] = stage.description

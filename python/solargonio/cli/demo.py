@@ -54,7 +54,7 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         json.dump(report, sys.stdout, indent=2)
         sys.stdout.write("\n")
-        return 0
+        return 1 if report["failed"] else 0
     scene = report["scene"]
     print(
         f"demo scene: {report['frames']} frames of {report['size']}x{report['size']}, "
@@ -71,5 +71,7 @@ def run(args: argparse.Namespace) -> int:
             print("    " + "; ".join(parts))
     for skipped in report["skipped"]:
         print(f"  {skipped['stage']}: skipped ({skipped['reason']})")
+    for failed in report["failed"]:
+        print(f"  {failed['stage']}: FAILED: {failed['error']}")
     print(f"total {report['seconds']:.1f} s; details in {args.out}/demo.json")
-    return 0
+    return 1 if report["failed"] else 0
