@@ -285,3 +285,54 @@ def test_pinhole_camera_rig():
     assert np.nanmedian(r.fit.sigma_alpha[die]) == pytest.approx(0.08, rel=0.10)
     ks_true = 3 * sc.irradiance[0] * np.median(sc.ks[die])
     assert np.nanmedian(r.fit.ks[die]) == pytest.approx(ks_true, rel=0.10)
+
+
+def test_illuminant_estimated_from_a_multicoloured_object():
+    # Sec 3.5's last experiment: the light's colour from the chromaticity lines of
+    # differently coloured pixels. A warm light; rg-chromaticity within 0.01.
+    light = np.array([1.0, 0.85, 0.65])
+    sc = _scene(
+        shape="cylinder",
+        material="plastic_blue",
+        multicolor=True,
+        texture=True,
+        illuminant=tuple(light),
+    )
+    r = run_indoor(sc)
+    assert r.illuminant_source == "estimated"
+    truth = light / light.sum()
+    assert np.hypot(*(r.illuminant[:2] - truth[:2])) <= 0.01
+    err, known = _angle_errors(r, sc)
+    assert known.sum() >= 0.98 * sc.mask.sum() and np.median(err) <= 1.0
+
+
+def test_uniform_object_without_illuminant_asks_for_it(tmp_path, capsys):
+    # One body colour: the chromaticity lines do not intersect (the thesis measured
+    # the light's colour for its cylinders). The CLI must say what to give.
+    sc = _scene(shape="cylinder", material="shiny")
+    folder = synth.write_rig_folder(sc, tmp_path / "rig", fmt="exr")
+    text = (folder / "rig.toml").read_text()
+    lines = [ln for ln in text.splitlines() if not ln.strip().startswith("illuminant")]
+    (folder / "rig.toml").write_text("\n".join(lines) + "\n")
+    out = tmp_path / "out"
+    assert cli_main(["indoor", str(folder), "--out", str(out)]) == 2
+    assert "--illuminant" in capsys.readouterr().err
+    assert not out.exists()
+    # Given on the command line, it runs.
+    assert cli_main(["indoor", str(folder), "--out", str(out), "--illuminant", "1,1,1"]) == 0
+    rep = json.loads((out / "report.json").read_text())
+    assert rep["illuminant_source"] == "given"
+
+
+def test_composite_scene_with_cast_shadows_and_fresnel():
+    # Two spheres and a cylinder on a grey backdrop that receives their cast
+    # shadows; Torrance-Sparrow with Fresnel and masking (not EQ27). The grey
+    # backdrop cannot be separated under white light (K_D ~ K_S): joint fit.
+    sc = _scene(shape="composite", material="shiny", reflectance="torrance_sparrow")
+    r = run_indoor(sc, illuminant=sc.illuminant[0])
+    err, known = _angle_errors(r, sc)
+    # Bounds: median 1 deg (issue 6), p95 3 deg; 90 % coverage (pixels shadowed
+    # in most frames may stay unknown); no dielectric called a metal (< 1 %).
+    assert known.sum() >= 0.90 * sc.mask.sum()
+    assert np.median(err) <= 1.0 and np.percentile(err, 95) <= 3.0
+    assert np.mean(r.fit.material[sc.mask] == 3) < 0.01

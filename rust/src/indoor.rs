@@ -1099,10 +1099,23 @@ pub fn fit_pixel_joint_at(
         .filter(|&&f| intensity[f] > 0.1 * peak)
         .map(|&f| (theta[f], intensity[f]))
         .unzip();
+    let half_window = std::f64::consts::FRAC_PI_2 - opts.terminator_margin;
+    let mut usable = usable;
     if let Some((a, ph)) = cosine_guess(&lit.0, &lit.1) {
         starts.push([a, ph, 0.1 * a, b3_0]);
+        // Cast shadows: black frames (indoors there is no ambient light) where
+        // the lit frames' cosine predicts a clearly lit surface. The highlight
+        // can only make the cosine too bright, so the test keeps to black frames.
+        let black = (opts.detect_sigma * opts.noise_floor).max(0.02 * peak);
+        usable.retain(|&f| {
+            let pred = a * (theta[f] - ph).cos();
+            !((theta[f] - ph).abs() < half_window && intensity[f] < black && pred > 0.2 * peak)
+        });
+        if usable.len() < 5 {
+            return PixelFit::unknown(flags | FLAG_NO_DATA);
+        }
     }
-    let half_window = std::f64::consts::FRAC_PI_2 - opts.terminator_margin;
+    let usable = usable;
     let window = |p: &[f64; 4]| -> (Vec<f64>, Vec<f64>) {
         usable
             .iter()
@@ -1138,6 +1151,34 @@ pub fn fit_pixel_joint_at(
         // normal matrix): the intensity is the diffuse curve alone.
         return joint_diffuse_only(theta, intensity, valid, tmin, tmax, delta, flags, opts);
     };
+    // Parsimony: without colour, a broad lobe centred near the diffuse peak
+    // looks like a cosine (exp(-x^2/2) ~ cos x). Keep the lobe only if it
+    // explains the data significantly better than EQ39 alone on the same
+    // frames (F statistic of the two extra parameters above detect_sigma^2 / 2).
+    {
+        let (ts, ys) = window(&r.params);
+        let rss_j: f64 = ts
+            .iter()
+            .zip(&ys)
+            .map(|(&t, &y)| (y - joint_model(t, &r.params).0).powi(2))
+            .sum();
+        let d0 = [r.params[0].max(1e-12) + r.params[2], r.params[1]];
+        let rss_d = levenberg_marquardt(
+            &ts,
+            &ys,
+            d0,
+            [0.0, -std::f64::consts::FRAC_PI_2],
+            [f64::INFINITY, std::f64::consts::FRAC_PI_2],
+            opts.max_iter,
+            diffuse_model,
+        )
+        .map_or(f64::INFINITY, |d| d.rss);
+        let dof = ts.len().saturating_sub(4).max(1) as f64;
+        let s2 = (rss_j / dof).max(opts.noise_floor * opts.noise_floor);
+        if (rss_d - rss_j) / 2.0 < 0.5 * opts.detect_sigma * opts.detect_sigma * s2 {
+            return joint_diffuse_only(theta, intensity, valid, tmin, tmax, delta, flags, opts);
+        }
+    }
     let cov = r.covariance(opts.noise_floor);
     let p = r.params;
     let mut out = PixelFit::unknown(0);
