@@ -19,8 +19,9 @@ One run, same data for every solver:
   component pinned), timed for the solve alone (assembly excluded, in its
   favour);
 * a DCT Poisson solver on the rectangular case (full frame, no mask), the
-  classic fast solver that needs a rectangle, against our solver on the same
-  rectangle; the DCT diagonalises exactly our discrete operator there.
+  classic fast solver that needs a rectangle, against our PCG on the same
+  rectangle and against ``method="auto"``, which takes its own DCT path there;
+  the DCT diagonalises exactly our discrete operator on a rectangle.
 
 Timings are medians of several runs (``--repeat``). RMSE is against the known
 height after removing each component's mean. Meshing: grid vs adaptive mesh
@@ -257,13 +258,16 @@ def main() -> None:
     full = normals_from(hu, hv, args.noise_deg)
     ones = np.ones((size, size), bool)
     t_dct, z_dct = median_time(lambda: dct_poisson(full), args.repeat)
-    t_rect, r_rect = median_time(lambda: integrate(full, ones), args.repeat)
+    t_rect, r_rect = median_time(lambda: integrate(full, ones, method="pcg"), args.repeat)
+    t_auto, r_auto = median_time(lambda: integrate(full, ones), args.repeat)
     lab1 = np.ones((size, size), np.int32)
     e_dct = rmse(z_dct, truth, lab1)
     e_rect = rmse(r_rect.height, truth, lab1)
+    e_auto = rmse(r_auto.height, truth, lab1)
     print(
-        f"rectangle {size}x{size}: DCT Poisson {t_dct:.3f} s RMSE {e_dct:.4f} px; "
-        f"pcg {t_rect:.3f} s ({r_rect.iterations} it) RMSE {e_rect:.4f} px"
+        f"rectangle {size}x{size}: DCT Poisson (bench's own) {t_dct:.3f} s RMSE {e_dct:.4f} px; "
+        f"pcg {t_rect:.3f} s ({r_rect.iterations} it) RMSE {e_rect:.4f} px; "
+        f"integrate(method='auto') -> {r_auto.method} {t_auto:.3f} s RMSE {e_auto:.4f} px"
     )
 
     print("\nratios (masked field):")
@@ -274,6 +278,7 @@ def main() -> None:
     print(f"  relaxation / pcg time >= {t_relax / t_pcg:.0f}x (target >= 50), extrapolated")
     print(f"  multigrid / pcg time {t_mg / t_pcg:.2f}x")
     print(f"  rectangle: pcg / DCT time {t_rect / t_dct:.2f}x, RMSE ratio {e_rect / e_dct:.4f}")
+    print(f"  rectangle: auto ({r_auto.method}) / DCT time {t_auto / t_dct:.2f}x")
 
     # meshing
     from matplotlib.tri import LinearTriInterpolator, Triangulation

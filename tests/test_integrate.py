@@ -379,3 +379,27 @@ def test_random_masks_reach_the_least_squares_minimum(mask, seed):
         np.testing.assert_allclose(res.height[c], ref[c] - ref[c].mean(), atol=1e-3)
     iso = mask & (res.components == 0)
     assert np.isnan(res.height[iso]).all() and (res.flags[iso] & FLAG_ISOLATED).all()
+
+
+@pytest.mark.parametrize("camera", [None, (70.0, 75.0, 40.0, 30.0)])
+def test_dct_path_reaches_the_pcg_minimum(camera):
+    """Full rectangle: 'auto' takes the DCT solve; it must equal the iterative minimum."""
+    rng = np.random.default_rng(3)
+    hu = 0.3 * np.sin(U / 9.0) + rng.normal(0, 0.05, U.shape)  # noisy: not integrable
+    hv = 0.2 * np.cos(V / 7.0) + rng.normal(0, 0.05, U.shape)
+    n = normals_of(hu, hv)
+    fast = integrate(n, camera=camera)
+    ref = integrate(n, camera=camera, method="pcg", tol=1e-10)
+    assert fast.method == "dct" and ref.method == "pcg"
+    np.testing.assert_allclose(fast.height, ref.height, atol=1e-4)
+    assert fast.relative_residual < 1e-9
+    assert fast.residual_rms == pytest.approx(ref.residual_rms, rel=1e-4)
+    if camera is not None:
+        np.testing.assert_allclose(fast.depth, ref.depth, rtol=1e-5)
+    # any hole, weight map or robust request falls back to the iterative solver
+    m = np.ones((H, W), bool)
+    m[5, 5] = False
+    assert integrate(n, m).method == "pcg"
+    assert integrate(n, weights=np.where(U > 10, 1.0, 0.5)).method == "pcg"
+    with pytest.raises(InputError, match="dct"):
+        integrate(n, m, method="dct")

@@ -53,7 +53,7 @@ FLAG_ISOLATED = 4
 #: reweighting (a likely depth discontinuity or wrong normal).
 FLAG_DISCONTINUITY = 8
 
-_METHODS = ("auto", "pcg", "multigrid", "relaxation")
+_METHODS = ("auto", "pcg", "multigrid", "relaxation", "dct")
 
 
 @dataclass(frozen=True)
@@ -205,7 +205,7 @@ class Integration:
         Bits ``FLAG_OUTSIDE`` (1), ``FLAG_INVALID_NORMAL`` (2), ``FLAG_ISOLATED`` (4),
         ``FLAG_DISCONTINUITY`` (8).
     method : str
-        Solver used (``"pcg"``, ``"multigrid"`` or ``"relaxation"``).
+        Solver used (``"pcg"``, ``"dct"``, ``"multigrid"`` or ``"relaxation"``).
     iterations : int
         Iterations of the solver (CG iterations, V-cycles or relaxation sweeps;
         summed over robust rounds).
@@ -285,9 +285,13 @@ def integrate(
         ``None`` or an orthographic camera: heights in pixel units. A pinhole
         camera (``fx, fy, cx, cy`` [pixels]) integrates the log depth
         (perspective normals). See `camera_model` for the accepted forms.
-    method : {"auto", "pcg", "multigrid", "relaxation"}
-        ``"auto"`` = ``"pcg"``: conjugate gradients with a multigrid V-cycle
-        preconditioner (fastest, see bench/bench_integrate.py). ``"multigrid"``:
+    method : {"auto", "pcg", "multigrid", "relaxation", "dct"}
+        ``"auto"``: ``"dct"`` when the domain is the full rectangle (every pixel
+        masked and usable) with uniform weights and no robust reweighting, else
+        ``"pcg"``. ``"pcg"``: conjugate gradients with a multigrid V-cycle
+        preconditioner, any mask (see bench/bench_integrate.py). ``"dct"``: the
+        exact Neumann Poisson solve by discrete cosine transforms (scipy.fft), the
+        same minimum in one step, rectangles only. ``"multigrid"``:
         V-cycles alone. ``"relaxation"``: Horn-Brooks relaxation (in-place sweeps in
         red-black order), the thesis's reference; very slow on large images.
     tol : float
@@ -338,7 +342,7 @@ def integrate(
     """
     if method not in _METHODS:
         raise InputError(f"method: unknown {method!r}; use one of {', '.join(_METHODS)}")
-    solver = "pcg" if method == "auto" else method
+    solver = method
     n = _as_normals(normals)
     h, w = n.shape[:2]
     cam = camera_model(camera)
@@ -371,23 +375,22 @@ def integrate(
         max_iterations = 10_000_000 if solver == "relaxation" else 1000
     if max_iterations < 1:
         raise InputError(f"max_iterations: must be >= 1, got {max_iterations}")
-    try:
-        out = _core.integrate_normals(
-            n,
-            m,
-            wts,
-            cam.pinhole,
-            solver,
-            float(tol),
-            int(max_iterations),
-            float(max_slope_deg),
-            int(robust_rounds) if robust else 0,
-            float(reference_depth),
-        )
-    except RuntimeError as err:  # kernel: the data allow no answer
-        raise DegenerateSceneError(str(err)) from None
-    except ValueError as err:
-        raise InputError(str(err)) from None
+    out = None
+    if method in ("auto", "dct"):
+        uniform = wts is None or (np.isfinite(wts).all() and wts.min() == wts.max() > 0)
+        if uniform and not robust and m.all():
+            out = _dct_integrate(n, cam, max_slope_deg, reference_depth, tol)
+        if out is None and method == "dct":
+            raise InputError(
+                "method: 'dct' needs the full rectangle (every pixel masked with a usable "
+                "normal), uniform weights and robust=False; use 'auto' or 'pcg'"
+            )
+        solver = "dct" if out is not None else "pcg"
+    if out is None:
+        out = _pcg_or_relaxation(
+            n, m, wts, cam, solver, tol, max_iterations, max_slope_deg, robust, robust_rounds,
+            reference_depth,
+        )  # fmt: skip
     return Integration(
         height=out["height"],
         components=out["components"],
@@ -403,3 +406,107 @@ def integrate(
         camera=cam,
         reference_depth=float(reference_depth),
     )
+
+
+def _pcg_or_relaxation(
+    n, m, wts, cam, solver, tol, max_iterations, max_slope_deg, robust, robust_rounds,
+    reference_depth,
+) -> dict:  # fmt: skip
+    try:
+        return _core.integrate_normals(
+            n,
+            m,
+            wts,
+            cam.pinhole,
+            solver,
+            float(tol),
+            int(max_iterations),
+            float(max_slope_deg),
+            int(robust_rounds) if robust else 0,
+            float(reference_depth),
+        )
+    except RuntimeError as err:  # kernel: the data allow no answer
+        raise DegenerateSceneError(str(err)) from None
+    except ValueError as err:
+        raise InputError(str(err)) from None
+
+
+def _dct_integrate(n, cam: CameraModel, max_slope_deg, reference_depth, tol) -> dict | None:
+    """The same minimum on a full rectangle with uniform weights, by a DCT-II solve.
+
+    There the normal equations are the grid Laplacian with Neumann boundaries,
+    which the type-II DCT diagonalises exactly (eigenvalues
+    ``2 - 2 cos(pi k / N)`` per axis): one forward and one inverse transform
+    (scipy.fft) instead of iterations. Returns None when some pixel is unusable
+    (the domain is then not a rectangle) or the image is thinner than 2 pixels.
+    Gradients and edge averages are those of the Rust kernel.
+    """
+    import scipy.fft
+
+    h, w = n.shape[:2]
+    if h < 2 or w < 2:
+        return None
+    v = n.astype(np.float64)
+    length = np.linalg.norm(v, axis=2)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        v = v / length[..., None]
+        nx, ny, nz = v[..., 0], v[..., 1], v[..., 2]
+        if cam.kind == "pinhole":
+            vv, uu = np.mgrid[0:h, 0:w].astype(np.float64)
+            rx, ry = (uu - cam.cx) / cam.fx, (vv - cam.cy) / cam.fy
+            nr = nx * rx + ny * ry + nz
+            p, q = -nx / (cam.fx * nr), -ny / (cam.fy * nr)
+            cos_view = -nr / np.sqrt(rx * rx + ry * ry + 1.0)
+        else:
+            p, q, cos_view = nx / nz, ny / nz, -nz
+    ok = (length > 0.5) & (length < 1.5) & np.isfinite(p) & np.isfinite(q)
+    ok &= (cos_view >= np.cos(np.deg2rad(max_slope_deg))) & (cos_view > 1e-6)
+    if not ok.all():
+        return None
+    gh = 0.5 * (p[:, :-1] + p[:, 1:])
+    gv = 0.5 * (q[:-1, :] + q[1:, :])
+    b = np.zeros((h, w))
+    b[:, :-1] -= gh
+    b[:, 1:] += gh
+    b[:-1, :] -= gv
+    b[1:, :] += gv
+    lam = (2 - 2 * np.cos(np.pi * np.arange(h) / h))[:, None] + (
+        2 - 2 * np.cos(np.pi * np.arange(w) / w)
+    )[None, :]
+    lam[0, 0] = 1.0
+    bh = scipy.fft.dctn(b, type=2, norm="ortho", workers=-1)
+    bh /= lam
+    bh[0, 0] = 0.0  # the free constant: mean zero
+    z = scipy.fft.idctn(bh, type=2, norm="ortho", workers=-1)
+    z -= z.mean()
+    # residual of the normal equations and the gradient misfit, as the kernel reports
+    lz = np.zeros_like(z)
+    dh = z[:, 1:] - z[:, :-1]
+    dv = z[1:, :] - z[:-1, :]
+    lz[:, :-1] -= dh
+    lz[:, 1:] += dh
+    lz[:-1, :] -= dv
+    lz[1:, :] += dv
+    bnorm = float(np.linalg.norm(b))
+    rel = float(np.linalg.norm(b - lz) / bnorm) if bnorm > 0 else 0.0
+    misfit = np.concatenate([(dh - gh).ravel(), (dv - gv).ravel()])
+    depth = None
+    if cam.kind == "pinhole":
+        zz = np.exp(z)
+        zz *= reference_depth / zz.mean()
+        depth = zz.astype(np.float32)
+        height = (reference_depth - zz).astype(np.float32)
+    else:
+        height = z.astype(np.float32)
+    return {
+        "height": height,
+        "depth": depth,
+        "components": np.ones((h, w), np.int32),
+        "n_components": 1,
+        "component_sizes": np.array([h * w], np.int64),
+        "flags": np.zeros((h, w), np.uint8),
+        "iterations": 0,
+        "residual_rms": float(np.sqrt(np.mean(misfit**2))),
+        "relative_residual": rel,
+        "converged": rel <= max(tol, 1e-9),
+    }
