@@ -35,6 +35,21 @@ angle) and theta_r = phi - delta; the view's out-of-plane angle psi lowers the
 lobe's peak by ``exp(-(psi/2)^2 / (2 sigma_alpha^2))``, which K_S undoes. The
 height map is then integrated with the pinhole model (relative depth units).
 
+Separated vs joint (the thesis's comparison, bench/bench_indoor.py)
+------------------------------------------------------------------
+With multi-start initial guesses the joint fit of the summed colour is not less
+reliable than fitting after separation on synthetic data: its median normal
+error is about half (separation spreads the sensor noise over two components),
+but it cannot tell a broad lobe near the diffuse peak from the cosine, so it
+labels fewer pixels and gives no K_D colour. Separation is what yields the
+colours, the material labels and the leak-free K_S; the joint fit is the
+fallback where separation is impossible and a per-pixel model check.
+
+Known limits: roughness under an extended source is biased low when the
+source is much wider than the lobe (sigma_e = 15 deg, 2 sigma_alpha = 9 deg:
+about -12 %), because the lit cap of EQ37 is not a Gaussian; normals and
+materials are unaffected.
+
 Units: K_D and K_S are in frame units (the radiance a surface facing the light
 would show, EQ27's K_D,m and K_S of the summed colour), sigma_alpha in radians,
 angles in degrees at this API.
@@ -1001,8 +1016,8 @@ def build_html(result: IndoorResult):
         x, y = probe["x"], probe["y"]
         c = _probe_curves(result, x, y)
         rep.heading(f"Probe pixel x={x}, y={y}", level=3)
-        fig = plt.figure(figsize=(11, 4))
-        ax = fig.add_subplot(1, 2, 1, projection="3d")
+        fig = plt.figure(figsize=(15, 4))
+        ax = fig.add_subplot(1, 3, 1, projection="3d")
         ax.plot(c["rgb"][:, 0], c["rgb"][:, 1], c["theta"], "k.-", ms=3, lw=0.6, label="measured")
         dsep = result.diffuse[:, y, x, :]
         ssep = result.specular[:, y, x, :]
@@ -1013,7 +1028,16 @@ def build_html(result: IndoorResult):
         ax.set_zlabel("theta [deg]")
         ax.set_title("goniochromatic space (blue omitted; figs 28, 30)")
         ax.legend(fontsize=7)
-        ax2 = fig.add_subplot(1, 2, 2)
+        ax3 = fig.add_subplot(1, 3, 3)
+        ok3 = c["ok"]
+        ax3.plot(c["rgb"][ok3, 0], c["rgb"][ok3, 1], "k.", ms=3, label="measured")
+        ax3.plot(dsep[ok3, 0], dsep[ok3, 1], ".", ms=4, color="tab:green", label="diffuse")
+        ax3.plot(ssep[ok3, 0], ssep[ok3, 1], ".", ms=4, color="tab:orange", label="specular")
+        ax3.set_xlabel("R")
+        ax3.set_ylabel("G")
+        ax3.set_title("reflection planes seen along theta (fig 31)")
+        ax3.legend(fontsize=7)
+        ax2 = fig.add_subplot(1, 3, 2)
         ok = c["ok"]
         ax2.plot(
             c["theta"][ok], c["gd"][ok], "o", ms=3, color="tab:green", label="diffuse (separated)"
