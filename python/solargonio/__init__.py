@@ -85,9 +85,11 @@ __all__ += ["Integration", "integrate", "Mesh", "adaptive_mesh", "grid_mesh"]
 
 # --- outdoor (issue 5) ---
 # pipeline
+from solargonio.outdoor import OutdoorResult, input_from_arrays, run_outdoor  # noqa: E402
 from solargonio.sky import SkyEstimate, constant_sky, estimate_sky, find_shadow_region  # noqa: E402
 
 __all__ += ["SkyEstimate", "constant_sky", "estimate_sky", "find_shadow_region"]
+__all__ += ["OutdoorResult", "input_from_arrays", "run_outdoor"]
 # normals/ambiguity
 from solargonio.normals import (  # noqa: E402
     FitFlag,

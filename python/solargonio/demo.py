@@ -387,6 +387,36 @@ STAGES.append(
 )
 
 
+# --- outdoor (issue 5) ---
+def _stage_outdoor(ctx: DemoContext, out: Path) -> dict:
+    """The whole outdoor pipeline (`solargonio run`) on the demo timelapse, against the truth."""
+    from solargonio.outdoor import run_outdoor
+
+    scene = ctx.scene
+    res = run_outdoor(ctx.input_dir, out)
+    n = res.normals
+    sel = scene.mask & np.all(np.isfinite(n), -1) & np.all(np.isfinite(scene.normals), -1)
+    ang = np.degrees(np.arccos(np.clip(np.sum(n[sel] * scene.normals[sel], -1), -1, 1)))
+    return {
+        "summary": res.summary()["statistics"],
+        "ground_truth": {
+            "normal_error_mean_deg": float(ang.mean()) if ang.size else math.nan,
+            "normal_error_median_deg": float(np.median(ang)) if ang.size else math.nan,
+            "coverage_of_object": float(sel.sum() / max(1, scene.mask.sum())),
+        },
+    }
+
+
+STAGES.append(
+    Stage(
+        "outdoor",
+        "outdoor pipeline: sky, highlights, normals, ambiguity, height, mesh (solargonio run)",
+        _stage_outdoor,
+        requires=("solargonio.normals", "solargonio.separation", "solargonio.ambiguity"),
+    )
+)
+
+
 # ----------------------------------------------------------------------------- driver
 
 

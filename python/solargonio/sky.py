@@ -387,6 +387,8 @@ def shadow_frames(
     mask=None,
     saturated=None,
     sky_luminance=None,
+    uncertainty_deg=None,
+    max_over_sky: float = 3.0,
     attached_margin_deg: float = 3.0,
     cast_ratio: float = 0.3,
     min_lit_cos: float = 0.2,
@@ -418,6 +420,12 @@ def shadow_frames(
     sky_luminance : float or (H, W) or (F, H, W), optional
         Sky luminance still in ``frames`` (e.g. of `constant_sky`), removed before the cast
         shadow test; default 0 (frames already without sky).
+    uncertainty_deg : (H, W) float, optional
+        Per-pixel normal uncertainty [degrees]; twice it is added to the attached margin, so
+        that an uncertain normal does not turn lit frames into "shadow" ones.
+    max_over_sky : float
+        With ``sky_luminance`` and ``frames``: a shadow sample brighter than this many times
+        the expected sky (plus 3 noise sigma) is lit after all (a wrong normal), and dropped.
     attached_margin_deg : float
         [degrees] below the terminator.
     cast_ratio : float
@@ -434,14 +442,25 @@ def shadow_frames(
     H, W, _ = normals.shape
     where = _mask_or_all(mask, (H, W)) & np.all(np.isfinite(normals), axis=-1)
     cos = np.einsum("fk,hwk->fhw", sun, np.nan_to_num(normals))
-    out = (cos < -np.sin(np.radians(attached_margin_deg))) & where[None]
+    margin = np.full((H, W), float(attached_margin_deg))
+    if uncertainty_deg is not None:
+        margin = margin + 2.0 * np.nan_to_num(np.asarray(uncertainty_deg, float), nan=45.0)
+    margin = np.clip(margin, 0.0, 60.0)
+    out = (cos < -np.sin(np.radians(margin))[None]) & where[None]
+    lum = None
+    if frames is not None and sky_luminance is not None:
+        lum = _luminance(np.asarray(frames))
+        expected = np.broadcast_to(np.asarray(sky_luminance, dtype=np.float32), lum.shape)
+        noise = _noise_sigma(np.asarray(frames), where)
+        out &= lum <= max_over_sky * np.maximum(expected, 0) + 3.0 * noise
     if frames is not None and albedo is not None:
         alb = np.asarray(albedo, dtype=np.float32)
         if alb.ndim == 3:
             alb = np.tensordot(alb, _LUMA, axes=([-1], [0]))
         E = np.ones(len(sun), np.float32) if irradiance is None else np.asarray(irradiance)
         pred = alb[None] * E[:, None, None] * np.clip(cos, 0, None)
-        lum = _luminance(np.asarray(frames))
+        if lum is None:
+            lum = _luminance(np.asarray(frames))
         if sky_luminance is not None:
             lum = lum - np.asarray(sky_luminance, dtype=np.float32)
         cast = (cos >= min_lit_cos) & (lum < cast_ratio * pred) & np.isfinite(pred)
@@ -485,11 +504,9 @@ def _subsample(sel: np.ndarray, max_n: int, seed: int = 0) -> np.ndarray:
     n = int(sel.sum())
     if n <= max_n:
         return sel
-    idx = np.flatnonzero(sel)
-    keep = np.random.default_rng(seed).choice(idx, size=max_n, replace=False)
-    out = np.zeros(sel.size, dtype=bool)
-    out[keep] = True
-    return out.reshape(sel.shape)
+    # Bernoulli thinning (about max_n kept): far cheaper than a permutation of n indices.
+    keep = np.random.default_rng(seed).random(sel.shape, dtype=np.float32) < (max_n / n)
+    return sel & keep
 
 
 def _tukey(r: np.ndarray, scale: float, c: float = 4.685) -> np.ndarray:
@@ -750,7 +767,7 @@ def fit_normal_sky_model(
     obs = np.asarray(shadow, bool) & where[None]
     if saturated is not None:
         obs &= ~np.asarray(saturated, bool)
-    fi, yi, xi = np.nonzero(_subsample(obs, max_samples))
+    fi, yi, xi = np.nonzero(_subsample(obs, max_samples))  # fi is sorted: frame-major
     Y = sh_basis(n[yi, xi], order)  # (N, K)
     K = Y.shape[1]
     if fi.size < 3 * K:
@@ -769,29 +786,31 @@ def fit_normal_sky_model(
         wts = np.ones(y.size)
         G = np.zeros(K)
         for _ in range(3):
-            sw = np.sqrt(wts)
-            G, *_ = np.linalg.lstsq(A1 * sw[:, None], y * sw, rcond=None)
+            # Normal equations: K <= 9 unknowns, far faster than an SVD of the tall matrix.
+            Aw = A1 * wts[:, None]
+            lhs = Aw.T @ A1
+            G = np.linalg.solve(lhs + 1e-12 * np.trace(lhs) * np.eye(K), Aw.T @ y)
             r = y - A1 @ G
             s = _robust_sigma(r)
             if s <= 0:
                 break
             wts = _tukey(r, s)
         lam = ridge * float(np.mean(w_alb**2))
-        # Step 2: per frame, ridge toward the day environment.
-        order_idx = np.argsort(fi, kind="stable")
-        bounds = np.searchsorted(fi[order_idx], np.arange(F + 1))
+        # Step 2: per frame, ridge toward the day environment (rows are frame-contiguous).
+        bounds = np.searchsorted(fi, np.arange(F + 1))
         pred = np.empty(y.size)
         for f in range(F):
-            rows = order_idx[bounds[f] : bounds[f + 1]]
+            rows = slice(bounds[f], bounds[f + 1])
             prior = a[f, c] * G
-            if rows.size == 0:
+            if bounds[f + 1] == bounds[f]:
                 coeffs[f, :, c] = prior
                 continue
-            Af = A[rows] * wts[rows, None]
-            lhs = Af.T @ A[rows] + lam * np.eye(K)
+            Ar = A[rows]
+            Af = Ar * wts[rows, None]
+            lhs = Af.T @ Ar + lam * np.eye(K)
             rhs = Af.T @ y[rows] + lam * prior
             coeffs[f, :, c] = np.linalg.solve(lhs, rhs)
-            pred[rows] = A[rows] @ coeffs[f, :, c]
+            pred[rows] = Ar @ coeffs[f, :, c]
         res.append(y - pred)
     return NormalSkyModel(
         coeffs=coeffs.astype(np.float32),
@@ -956,7 +975,8 @@ def estimate_sky(
     albedo=None,
     prior_profile=None,
     min_frames: int = 3,
-    tie_tolerance: float = 0.03,
+    tie_tolerance: float = 0.01,
+    order: int | None = None,
 ) -> SkyEstimate:
     """Estimate the sky term of a timelapse and choose its model.
 
@@ -968,8 +988,10 @@ def estimate_sky(
     rank-1 fit `fit_per_pixel_sky`). Pixels without enough shadow frames take the normal model
     (else the constant).
 
-    Selection (``method="auto"``): held-out RMS residual on the shadow observations of the
-    pixels that have some in both halves of their shadow frames (split alternately in time).
+    Selection (``method="auto"``): held-out RMS residual (each sample's squared residual norm
+    capped at three times the typical shadow brightness, so mis-detected lit samples do not
+    swamp the comparison) on the shadow observations of the pixels that have some in both
+    halves of their shadow frames (split alternately in time).
     The normal model is fitted on one checkerboard half of the pixels and scored on the other
     (orders 1 and 2 compete; the better is the candidate); the per-pixel fits use one time half
     and are scored on the other. The simplest model within ``tie_tolerance`` of the best wins.
@@ -997,6 +1019,9 @@ def estimate_sky(
         Fewest shadow frames for a pixel's own estimate.
     tie_tolerance : float
         Relative held-out difference treated as a tie [-].
+    order : {1, 2}, optional
+        Spherical-harmonic order of the normal model; default chosen by held-out residual.
+        With a given ``method`` and ``order`` nothing is scored (faster; ``scores`` empty).
 
     Returns
     -------
@@ -1106,6 +1131,16 @@ def estimate_sky(
         scorable &= ~const.region.mask
     scores: dict[str, float] = {}
 
+    # Bounded loss with one clip level for every candidate: shadow samples that were lit after
+    # all (a wrong first-pass normal) would otherwise dominate every score alike and blur the
+    # choice. The level is three times the typical shadow sample's brightness.
+    sel_all = obs & scorable[None]
+    if sel_all.any():
+        vals = np.linalg.norm(frames[sel_all], axis=-1)
+        clip = 3.0 * float(np.median(vals)) + 3.0 * noise
+    else:
+        clip = np.inf
+
     def sse(pred_fn, sel) -> tuple[float, int]:
         fi, yi, xi = np.nonzero(sel)
         if fi.size == 0:
@@ -1113,7 +1148,8 @@ def estimate_sky(
         pred = pred_fn(fi, yi, xi)
         ok = np.all(np.isfinite(pred), axis=1)
         r = frames[fi[ok], yi[ok], xi[ok]].astype(np.float64) - pred[ok]
-        return float(np.sum(r**2)), int(ok.sum())
+        r2 = np.minimum(np.sum(r**2, axis=1), clip**2)
+        return float(np.sum(r2)), int(ok.sum())
 
     def rms(parts) -> float:
         tot = sum(p[0] for p in parts)
@@ -1122,13 +1158,16 @@ def estimate_sky(
 
     # Score on at most 300 000 samples (a fixed subset): enough for a 1 % comparison.
     eval_all = _subsample(obs & scorable[None], 300_000, seed=1)
+    skip_scoring = method != "auto" and order is not None
+    if skip_scoring:
+        eval_all = np.zeros_like(eval_all)
     scores["none"] = rms([sse(lambda fi, yi, xi: np.zeros((fi.size, 3)), eval_all)])
     if const is not None:
         scores["constant"] = rms(
             [sse(lambda fi, yi, xi: const.rgb[None] * const.profile[fi], eval_all)]
         )
-    best_order = None
-    if have_normals:
+    best_order = order if skip_scoring and have_normals else None
+    if have_normals and not skip_scoring:
         checker = (np.add.outer(np.arange(H), np.arange(W)) % 2).astype(bool)
         halves = (~checker, checker)
         half_models: dict[int, list] = {}
@@ -1181,7 +1220,7 @@ def estimate_sky(
                         )
                     )
             scores["per-pixel"] = rms(parts)
-    else:
+    elif not skip_scoring:
         parts = []
         for k in range(2):
             pp_k = fit_per_pixel_sky(
@@ -1249,19 +1288,24 @@ def estimate_sky(
             s_own = _own_scale(frames, obs, nm_full, normals, albedo, min_frames)
             own = np.isfinite(s_own) & where
             scale[own] = s_own[own]
-        ok = where & np.all(np.isfinite(normals), -1)
+        alb_c = albedo if albedo.ndim == 3 else albedo[..., None]
+        ok = (
+            where
+            & np.all(np.isfinite(normals), -1)
+            & np.all(np.isfinite(alb_c), -1)
+            & np.any(alb_c > 0, -1)
+        )
         mean = nm_full.mean_term(normals, np.nan_to_num(albedo), scale)
         term[ok] = mean[ok]
         source[ok & own] = SOURCE_OWN_SHADOW
         source[ok & ~own] = SOURCE_NORMAL_MODEL
         fill = where & ~ok
         # Profile of the mean sky over the mask (for the report and the rank-1 fallback).
-        prof = np.stack(
-            [
-                nm_full.frame_term(f, normals, np.nan_to_num(albedo), scale)[ok].mean(0)
-                for f in range(F)
-            ]
-        )
+        # mean_p(alb scale Y(n_p)) . coeffs[f]: linear in the coefficients, so one pass.
+        Yok = sh_basis(normals[ok], nm_full.order)  # (P, K)
+        albok = (albedo[..., None] if albedo.ndim == 2 else albedo)[ok] * scale[ok][:, None]
+        u = np.einsum("pk,pc->kc", Yok, albok) / max(int(ok.sum()), 1)  # (K, 3)
+        prof = np.einsum("kc,fkc->fc", u, nm_full.coeffs.astype(np.float64))
         profile = prof / np.maximum(prof.mean(0, keepdims=True), 1e-12)
     else:
         pp = fit_per_pixel_sky(

@@ -1,0 +1,352 @@
+"""Benchmark of the outdoor pipeline (issue 5): accuracy vs run time, and 1 MP end to end.
+
+Part 1 — synthetic sun paths (equinox and solstice; latitudes 0, 40 and 65 degrees) rendered by
+`solargonio.synth.sun_path_scene` with every realism option on (noise, quantisation, sky with
+circumsolar and ground bounce, air mass, cast shadows, texture, several body colours, shiny
+material). For each scene, in one run:
+
+    (d) baseline: plain Lambertian least squares on the raw frames (what a user tries first:
+        every frame above 5 % of the pixel's maximum, I = rho n.s, no sky, no separation);
+    (a) the thesis method (Sec 6.5: peak of I over the path, two candidates, integrability)
+        on the pipeline's sky- and highlight-free diffuse frames;
+    (b) robust least squares with per-frame irradiance (`fit_normals`) on the same frames;
+    (c) the full pipeline `run_outdoor` end to end (sky, illuminant, separation, normals,
+        ambiguity, height, mesh; no writing).
+
+Mean angular error [deg] over the object pixels with a normal, coverage, the fraction of
+two-fold pixels on the right candidate, and the time of each (median of ``--repeat`` runs).
+
+Part 2 — 24 frames x 1 MP: a timelapse folder (EXR) is written from an upsampled synthetic
+scene; then, each in a fresh subprocess, (i) just decoding the frames (`solargonio.io
+.read_stack`) and (ii) `solargonio run` end to end with every output written. Reports both times
+(median), their ratio (target <= 3) and the peak resident memory of each (ru_maxrss) against the
+stack's size (target <= 3x).
+
+Part 3 — skip logic: a Lambertian scene (no highlights) vs the same with highlights: time saved.
+
+Usage: ``python bench/bench_outdoor.py [--size 96] [--repeat 3] [--no-1mp]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import resource
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from functools import partial
+from pathlib import Path
+
+import numpy as np
+
+os.environ.setdefault("SOLARGONIO_NO_PROGRESS", "1")
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "python"))
+
+from solargonio import synth  # noqa: E402
+from solargonio.outdoor import input_from_scene, run_outdoor  # noqa: E402
+
+SCENES = [
+    (lat, label, date)
+    for lat in (0.0, 40.0, 65.0)
+    for label, date in (("equinox", "2026-03-20"), ("solstice", "2026-06-21"))
+]
+
+
+def angular_error_deg(n, truth, sel):
+    d = np.clip(np.sum(n[sel] * truth[sel], axis=-1), -1.0, 1.0)
+    return np.degrees(np.arccos(d))
+
+
+def mirror(n, pole):
+    """Mirror image of n about the plane with normal ``pole``."""
+    return n - 2.0 * (n @ pole)[..., None] * pole
+
+
+def score(n, scene, pole=None, ambiguous=None):
+    truth = scene.normals
+    ok = scene.mask & np.all(np.isfinite(n), -1) & np.all(np.isfinite(truth), -1)
+    err = angular_error_deg(n, truth, ok)
+    out = {
+        "mae_deg": float(np.mean(err)) if err.size else float("nan"),
+        "median_deg": float(np.median(err)) if err.size else float("nan"),
+        "coverage": float(ok.sum() / max(scene.mask.sum(), 1)),
+    }
+    if pole is not None and ambiguous is not None:
+        sel = ok & ambiguous
+        if sel.any():
+            e_this = angular_error_deg(n, truth, sel)
+            e_mirror = angular_error_deg(mirror(n, pole), truth, sel)
+            # Pixels whose mirror is nearly the same normal cannot be on a wrong candidate.
+            far = angular_error_deg(n, mirror(n, pole), sel) > 5.0
+            right = (e_this <= e_mirror) | ~far
+            out["right_candidate"] = float(right.mean())
+            out["ambiguous_pixels"] = int(sel.sum())
+    return out
+
+
+def baseline_lambertian(frames, sun_cam, mask):
+    """Plain per-pixel least squares on the raw luminance (no sky, no separation, no E_f)."""
+    lum = frames @ np.array([0.2126, 0.7152, 0.0722], np.float32)  # (F, H, W)
+    w = (lum > 0.05 * lum.max(axis=0, keepdims=True)).astype(np.float64)
+    S = np.asarray(sun_cam, np.float64)
+    A = np.einsum("fhw,fi,fj->hwij", w, S, S)
+    b = np.einsum("fhw,fhw,fi->hwi", w, lum, S)
+    A += 1e-9 * np.eye(3)
+    m = np.linalg.solve(A, b[..., None])[..., 0]
+    n = m / np.linalg.norm(m, axis=-1, keepdims=True)
+    n[~mask] = np.nan
+    return n.astype(np.float32)
+
+
+def median_time(fn, repeat):
+    times, out = [], None
+    for _ in range(repeat):
+        t = time.perf_counter()
+        out = fn()
+        times.append(time.perf_counter() - t)
+    return statistics.median(times), out
+
+
+def _thesis_resolved(dlum, sun, mask, valid, irradiance):
+    """(a): the thesis's two candidates per pixel, resolved by integrability."""
+    from solargonio.ambiguity import resolve_ambiguity
+    from solargonio.normals import thesis_normals
+
+    pk = thesis_normals(dlum, sun, mask=mask, valid=valid, irradiance=irradiance)
+    ok = mask & np.all(np.isfinite(pk.n1), -1) & np.all(np.isfinite(pk.n2), -1)
+    r = resolve_ambiguity(pk.n1, pk.n2, ok)
+    n = np.asarray(r.normals, np.float32).copy()
+    n[~ok] = np.nan
+    return n
+
+
+def _lsq(dlum, sun, mask, valid):
+    """(b): robust least squares with the per-frame irradiance estimated jointly."""
+    from solargonio.normals import fit_normals
+
+    return fit_normals(dlum, sun, irradiance=None, mask=mask, valid=valid)
+
+
+def _one_scene(lat, label, date, size, repeat):
+    scene = synth.sun_path_scene(
+        latitude_deg=lat,
+        longitude_deg=0.0,
+        date=date,
+        n_frames=24,
+        size=(size, size),
+        texture=True,
+        multicolor=True,
+        material="shiny",
+        sky=True,
+        ground_bounce=True,
+        cast_shadows=True,
+        airmass=True,
+        noise=0.005,
+        seed=7,
+    )
+    inp = input_from_scene(scene)
+    mask = scene.mask
+    t_d, n_d = median_time(partial(baseline_lambertian, inp.frames, inp.sun_cam, mask), repeat)
+    t_c, res = median_time(partial(run_outdoor, inp, mesh="grid"), repeat)
+    pole = res.geometry.pole
+    amb = res.fit.ambiguous if res.fit is not None else None
+    # (a) and (b) see what the pipeline's normal stage sees: sky- and highlight-free frames.
+    dlum = np.nan_to_num(res.diffuse) @ np.array([0.2126, 0.7152, 0.0722], np.float32)
+    valid = ~scene.saturated & np.isfinite(res.diffuse[..., 0])
+    sun = res.sun_cam.astype(np.float32)
+    t_a, n_a = median_time(
+        partial(_thesis_resolved, dlum, sun, mask, valid, res.irradiance), repeat
+    )
+    t_b, fit_b = median_time(partial(_lsq, dlum, sun, mask, valid), repeat)
+    rows = []
+    for name, t, n, am in (
+        ("(d) baseline Lambertian LSQ, raw frames", t_d, n_d, None),
+        ("(a) thesis peak method + integrability", t_a, n_a, np.ones(mask.shape, bool)),
+        ("(b) robust LSQ + per-frame irradiance", t_b, np.asarray(fit_b.normals), fit_b.ambiguous),
+        ("(c) full pipeline", t_c, res.normals, amb),
+    ):
+        rows.append(
+            {
+                "scene": f"lat {lat:g} {label}",
+                "method": name,
+                "time_s": t,
+                **score(n, scene, pole, am),
+                "sky_model": res.report["statistics"]["sky_model"]
+                if name.startswith("(c)")
+                else "",
+                "condition": res.geometry.condition,
+            }
+        )
+    return rows
+
+
+def part1(size, repeat):
+    rows = []
+    for lat, label, date in SCENES:
+        rows += _one_scene(lat, label, date, size, repeat)
+        print(f"  done lat {lat:g} {label}", file=sys.stderr)
+    return rows
+
+
+def _child(mode: str, *args: str) -> None:
+    """Run in a fresh process: print seconds, peak RSS [bytes] and one more number."""
+    if mode == "decode":
+        from solargonio.io import list_frames, read_stack
+
+        t = time.perf_counter()
+        st = read_stack(list_frames(args[0]))
+        t = time.perf_counter() - t
+        extra = st.frames.nbytes
+    elif mode == "run":
+        from solargonio.cli import main as cli_main
+
+        t = time.perf_counter()
+        with open(os.devnull, "w") as null:
+            old, sys.stdout = sys.stdout, null
+            try:
+                extra = cli_main(["run", args[0], "--out", args[1], "--json"])
+            finally:
+                sys.stdout = old
+        t = time.perf_counter() - t
+    else:  # "idle": the interpreter with the package imported
+        import solargonio.io  # noqa: F401
+        import solargonio.outdoor  # noqa: F401
+
+        t, extra = 0.0, 0
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+    print(f"RESULT {t} {rss} {extra}")
+
+
+def _spawn(mode: str, *args) -> tuple[float, int, int]:
+    res = subprocess.run(
+        [sys.executable, __file__, "--child", mode, *map(str, args)],
+        capture_output=True,
+        text=True,
+        env=dict(os.environ, SOLARGONIO_NO_PROGRESS="1"),
+    )
+    line = [ln for ln in res.stdout.splitlines() if ln.startswith("RESULT")]
+    if not line:
+        raise RuntimeError(res.stderr[-3000:])
+    _, t, rss, extra = line[-1].split()
+    return float(t), int(rss), int(extra)
+
+
+def part2(repeat):
+    base = synth.sun_path_scene(
+        latitude_deg=40.0,
+        longitude_deg=0.0,
+        date="2026-06-21",
+        n_frames=24,
+        size=(256, 256),
+        texture=True,
+        multicolor=True,
+        material="shiny",
+        noise=0.005,
+        seed=3,
+    )
+    k = 4  # 256 -> 1024: 24 frames x 1 MP (the render is the slow part; timing needs only size)
+
+    def up(a):  # (..., H, W) or (H, W, 3) / (F, H, W, 3): repeat the two image axes
+        ax = (0, 1) if a.ndim == 2 or (a.ndim == 3 and a.shape[-1] == 3) else (1, 2)
+        return np.repeat(np.repeat(a, k, axis=ax[0]), k, axis=ax[1])
+
+    big = dataclasses.replace(
+        base, frames=up(base.frames), saturated=up(base.saturated), mask=up(base.mask)
+    )
+    with tempfile.TemporaryDirectory() as tmp:
+        folder = synth.write_timelapse_folder(big, Path(tmp) / "tl", fmt="exr")
+        dec = [_spawn("decode", folder) for _ in range(repeat)]
+        runs = [_spawn("run", folder, Path(tmp) / f"out{i}") for i in range(repeat)]
+        stage_s = json.loads((Path(tmp) / "out0" / "report.json").read_text())["timings_s"]
+        base_rss = _spawn("idle")[1]
+    t_dec = statistics.median(d[0] for d in dec)
+    nbytes = dec[0][2]
+    t_run = statistics.median(r[0] for r in runs)
+    rss_run = max(r[1] for r in runs)
+    return {
+        "frames x size": "24 x 1024 x 1024",
+        "stack_MB": nbytes / 2**20,
+        "decode_s (median)": t_dec,
+        "run_s (median, all outputs written)": t_run,
+        "run / decode": t_run / t_dec,
+        "decode_peak_MB": max(d[1] for d in dec) / 2**20,
+        "run_peak_MB": rss_run / 2**20,
+        "interpreter_MB": base_rss / 2**20,
+        "run_peak / stack": rss_run / nbytes,
+        "(run_peak - interpreter) / stack": (rss_run - base_rss) / nbytes,
+        "exit_codes": [r[2] for r in runs],
+        "stage_s": stage_s,
+    }
+
+
+def part3(size, repeat):
+    out = {}
+    for mat in ("lambertian", "shiny"):
+        scene = synth.sun_path_scene(
+            latitude_deg=40.0,
+            longitude_deg=0.0,
+            date="2026-06-21",
+            n_frames=24,
+            size=(size, size),
+            texture=True,
+            material=mat,
+            noise=0.005,
+            seed=5,
+        )
+        inp = input_from_scene(scene)
+        t, res = median_time(lambda inp=inp: run_outdoor(inp, mesh="none"), repeat)
+        out[mat] = {
+            "time_s": t,
+            "skipped": {s.name: s.reason for s in res.stages if s.status == "skipped"},
+            "mae_deg": score(res.normals, scene)["mae_deg"],
+        }
+    return out
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--size", type=int, default=96, help="image size of part 1 [pixels]")
+    ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--no-1mp", action="store_true", help="skip part 2")
+    ap.add_argument("--child", nargs="+", help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.child:
+        _child(*args.child)
+        return
+
+    print(f"# Part 1: accuracy vs time, {args.size}x{args.size}, 24 frames, all realism on")
+    rows = part1(args.size, args.repeat)
+    hdr = f"{'scene':18s} {'method':42s} {'time s':>8s} {'MAE deg':>8s} {'median':>7s} {'cover':>6s} {'right':>6s} {'sky':>12s}"
+    print(hdr)
+    for r in rows:
+        right = r.get("right_candidate")
+        print(
+            f"{r['scene']:18s} {r['method']:42s} {r['time_s']:8.3f} {r['mae_deg']:8.2f} "
+            f"{r['median_deg']:7.2f} {r['coverage']:6.3f} "
+            f"{'' if right is None else f'{right:6.3f}':>6s} {r['sky_model']:>12s}"
+        )
+    print("\n# Part 3: skip logic (time saved when a scene needs less)")
+    p3 = part3(args.size, args.repeat)
+    for k, v in p3.items():
+        print(f"{k:12s} {v['time_s']:.3f} s  MAE {v['mae_deg']:.2f} deg  skipped: {v['skipped']}")
+    print(
+        f"time saved by skipping: {p3['shiny']['time_s'] - p3['lambertian']['time_s']:.3f} s "
+        f"({100 * (1 - p3['lambertian']['time_s'] / p3['shiny']['time_s']):.0f} %)"
+    )
+    if not args.no_1mp:
+        print("\n# Part 2: 24 frames x 1 MP end to end (solargonio run, all outputs written)")
+        p2 = part2(max(1, min(args.repeat, 2)))
+        for k, v in p2.items():
+            print(f"{k:40s} {v if not isinstance(v, float) else round(v, 3)}")
+    print(
+        f"\n(peak RSS of this process {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MB)"
+    )
+
+
+if __name__ == "__main__":
+    main()

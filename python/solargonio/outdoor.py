@@ -1,0 +1,1866 @@
+"""The outdoor pipeline (thesis Chapter 6 and beyond): a timelapse under the sun to shape.
+
+Stages, in order (each is timed, and recorded as run or skipped with the reason):
+
+1. ``inputs``     — frames, saturation, sun directions (camera frame); rejects bad input.
+2. ``mask``       — object pixels: given, ``mask.png`` in the folder, or every pixel with
+                    signal that is not clipped most of the time.
+3. ``shadows``    — a first robust normal fit on the raw luminance, only to learn each pixel's
+                    attached/cast shadow frames (the evidence the per-pixel sky needs).
+4. ``sky``        — `solargonio.sky.estimate_sky`: none / constant (thesis Sec 6.3) /
+                    normal-model / per-pixel, chosen by held-out residual on the shadow frames,
+                    then subtracted from the frames (before the separation, as EQ47 requires).
+5. ``illuminant`` — the sun's colour K_S (given, or `estimate_illuminant`) and, where the data
+                    allow, its per-frame drift from the diffuse colour of sunlit pixels.
+6. ``highlights`` — `solargonio.separate` with K_S (thesis Sec 6.4, EQ48); skipped when no
+                    pixel shows a highlight.
+7. ``normals``    — least squares with per-frame irradiance (`solargonio.normals.fit_normals`)
+                    and/or the thesis's peak method (`thesis_normals`, Sec 6.5).
+8. ``ambiguity``  — `solargonio.ambiguity.resolve_ambiguity` (EQ51-53) where the sun's path
+                    leaves two candidates; skipped for a well-conditioned path.
+9. ``height``     — `solargonio.integrate.integrate`, weighted by confidence.
+10. ``mesh``      — `solargonio.mesh.grid_mesh`.
+
+Results: `OutdoorResult` (``.save(dir)`` writes the output contract of issue 5); entry point
+`run_outdoor`. Flag bits of ``OutdoorResult.flags`` are the ``FLAG_*`` constants below.
+
+Conventions: frames (F, H, W, 3) float32 linear radiance; normals unit vectors in the OpenCV
+camera frame (x right, y down, z forward), pointing out of the surface; unknown = NaN.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from solargonio import progress, sky
+from solargonio._atomic import OutputDir
+from solargonio.errors import DegenerateSceneError, InputError
+
+__all__ = [
+    "FLAG_AMBIGUOUS",
+    "FLAG_BITS",
+    "FLAG_DARK",
+    "FLAG_FEW_LIT",
+    "FLAG_FIT_FAILED",
+    "FLAG_ILL_CONDITIONED",
+    "FLAG_LOW_MARGIN",
+    "FLAG_NEVER_LIT",
+    "FLAG_OUTSIDE",
+    "FLAG_SATURATED",
+    "FLAG_SKY_FALLBACK",
+    "FLAG_UNSEPARATED",
+    "OutdoorInput",
+    "OutdoorResult",
+    "StageRecord",
+    "input_from_arrays",
+    "input_from_scene",
+    "run_outdoor",
+]
+
+#: Not an object pixel (background, or excluded by the mask).
+FLAG_OUTSIDE = 1
+#: The sun never reaches the pixel: no sun signal above the noise and the sky (normal NaN).
+FLAG_NEVER_LIT = 2
+#: Fewer lit, unclipped frames than ``min_lit_frames`` (normal NaN).
+FLAG_FEW_LIT = 4
+#: Two-fold ambiguous per pixel; the candidate was chosen by integrability (EQ51-53).
+FLAG_AMBIGUOUS = 8
+#: ... and the choice's integrability margin for its region was small (< 20 %).
+FLAG_LOW_MARGIN = 16
+#: Normal uncertainty above ``max_uncertainty_deg`` (ill-conditioned lit directions).
+FLAG_ILL_CONDITIONED = 32
+#: More than a third of the pixel's lit frames were clipped.
+FLAG_SATURATED = 64
+#: Albedo within a few noise levels of zero: a near-black pixel.
+FLAG_DARK = 128
+#: The separation could not split the pixel (K_D parallel to K_S); raw frames used.
+FLAG_UNSEPARATED = 256
+#: The normal fit returned no answer inside the mask.
+FLAG_FIT_FAILED = 512
+#: The pixel's sky term is a fallback (constant or median), not its own or its normal's.
+FLAG_SKY_FALLBACK = 1024
+
+FLAG_BITS = {
+    "OUTSIDE": FLAG_OUTSIDE,
+    "NEVER_LIT": FLAG_NEVER_LIT,
+    "FEW_LIT": FLAG_FEW_LIT,
+    "AMBIGUOUS": FLAG_AMBIGUOUS,
+    "LOW_MARGIN": FLAG_LOW_MARGIN,
+    "ILL_CONDITIONED": FLAG_ILL_CONDITIONED,
+    "SATURATED": FLAG_SATURATED,
+    "DARK": FLAG_DARK,
+    "UNSEPARATED": FLAG_UNSEPARATED,
+    "FIT_FAILED": FLAG_FIT_FAILED,
+    "SKY_FALLBACK": FLAG_SKY_FALLBACK,
+}
+
+_LUMA = np.array([0.2126, 0.7152, 0.0722], dtype=np.float32)
+
+
+# ---------------------------------------------------------------------------------------------
+# Input
+# ---------------------------------------------------------------------------------------------
+
+
+@dataclass
+class OutdoorInput:
+    """What the pipeline needs of a timelapse (a `Timelapse` or arrays).
+
+    Attributes
+    ----------
+    frames : (F, H, W, 3) float32
+        Linear radiance, exposure-normalised.
+    sun_cam : (F, 3) float
+        Unit vectors toward the sun, camera frame.
+    saturated : (F, H, W) bool
+        Clipped samples.
+    sun_elevation_deg : (F,) float or None
+        Apparent sun elevation [degrees] (air mass, clear-sky prior).
+    camera_from_enu : (3, 3) or None
+        Rotation ENU -> camera (world up in the camera frame for the sky model).
+    camera : object or None
+        A `solargonio.camera.Camera` (pinhole integration) or None (orthographic).
+    mask : (H, W) bool or None
+        Object pixels if known.
+    times : list of datetime or None
+    site : tuple or None
+        (latitude [deg], longitude [deg], altitude [m]).
+    source : str
+        Folder path or "arrays".
+    warnings : list of str
+    owns_frames : bool
+        True when ``frames`` may be modified in place (not the caller's array).
+    """
+
+    frames: np.ndarray
+    sun_cam: np.ndarray
+    saturated: np.ndarray
+    sun_elevation_deg: np.ndarray | None = None
+    camera_from_enu: np.ndarray | None = None
+    camera: Any = None
+    mask: np.ndarray | None = None
+    times: list | None = None
+    site: tuple | None = None
+    source: str = "arrays"
+    warnings: list = field(default_factory=list)
+    owns_frames: bool = False
+
+    @property
+    def n_frames(self) -> int:
+        """Number of frames F."""
+        return int(self.frames.shape[0])
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        """(H, W) [pixels]."""
+        return int(self.frames.shape[1]), int(self.frames.shape[2])
+
+    def up_cam(self) -> np.ndarray | None:
+        """World up (ENU z) in the camera frame, or None if the orientation is unknown."""
+        if self.camera_from_enu is None:
+            return None
+        return np.asarray(self.camera_from_enu, float) @ np.array([0.0, 0.0, 1.0])
+
+
+def input_from_arrays(
+    frames,
+    sun_cam,
+    *,
+    saturated=None,
+    sun_elevation_deg=None,
+    camera_from_enu=None,
+    camera=None,
+    mask=None,
+    times=None,
+    site=None,
+) -> OutdoorInput:
+    """Build the pipeline input from arrays (the Python API without a folder).
+
+    Parameters
+    ----------
+    frames : (F, H, W, 3) float
+        Linear radiance [frame units]; not modified (the pipeline copies it once).
+    sun_cam : (F, 3) float
+        Unit vectors toward the sun, OpenCV camera frame.
+    saturated : (F, H, W) bool, optional
+    sun_elevation_deg : (F,), optional
+        [degrees]; default from ``sun_cam`` and ``camera_from_enu`` when given.
+    camera_from_enu : (3, 3), optional
+    camera : solargonio.camera.Camera, optional
+    mask : (H, W) bool, optional
+    times, site : optional
+        Recorded in the report.
+    """
+    frames = np.asarray(frames)
+    if frames.ndim != 4 or frames.shape[-1] != 3:
+        raise InputError(f"frames: expected a (F, H, W, 3) stack, got shape {frames.shape}")
+    F, H, W, _ = frames.shape
+    sun = np.asarray(sun_cam, dtype=np.float64)
+    if sun.shape != (F, 3):
+        raise InputError(f"sun_cam: expected shape ({F}, 3), got {sun.shape}")
+    norm = np.linalg.norm(sun, axis=1)
+    if not np.all(np.isfinite(norm)) or np.any(norm < 1e-6):
+        raise InputError("sun_cam: every frame needs a finite, non-zero sun vector")
+    sun = sun / norm[:, None]
+    if saturated is None:
+        saturated = np.zeros((F, H, W), dtype=bool)
+    saturated = np.asarray(saturated, dtype=bool)
+    if saturated.shape != (F, H, W):
+        raise InputError(f"saturated: expected shape {(F, H, W)}, got {saturated.shape}")
+    if camera_from_enu is None and camera is not None:
+        camera_from_enu = getattr(camera, "camera_from_enu", None)
+    if sun_elevation_deg is None and camera_from_enu is not None:
+        up = np.asarray(camera_from_enu, float) @ np.array([0.0, 0.0, 1.0])
+        sun_elevation_deg = np.degrees(np.arcsin(np.clip(sun @ up, -1, 1)))
+    if mask is not None:
+        mask = np.asarray(mask, dtype=bool)
+        if mask.shape != (H, W):
+            raise InputError(f"mask: expected shape {(H, W)}, got {mask.shape}")
+    return OutdoorInput(
+        frames=frames,
+        sun_cam=sun,
+        saturated=saturated,
+        sun_elevation_deg=None
+        if sun_elevation_deg is None
+        else np.asarray(sun_elevation_deg, float),
+        camera_from_enu=None if camera_from_enu is None else np.asarray(camera_from_enu, float),
+        camera=camera,
+        mask=mask,
+        times=list(times) if times is not None else None,
+        site=tuple(site) if site is not None else None,
+        source="arrays",
+        owns_frames=False,
+    )
+
+
+def input_from_scene(scene, *, with_mask: bool = True) -> OutdoorInput:
+    """Pipeline input from a `solargonio.synth.SyntheticScene` (outdoor), exposure removed."""
+    frames = np.asarray(scene.frames, dtype=np.float32)
+    exp = getattr(scene, "exposure", None)
+    if exp is not None and not np.allclose(exp, 1.0):
+        frames = (frames / np.asarray(exp, np.float32)[:, None, None, None]).astype(np.float32)
+    elev = None
+    if getattr(scene, "sun_enu", None) is not None:
+        elev = np.degrees(np.arcsin(np.clip(np.asarray(scene.sun_enu)[:, 2], -1, 1)))
+    inp = input_from_arrays(
+        frames,
+        scene.light_dirs,
+        saturated=scene.saturated,
+        sun_elevation_deg=elev,
+        camera_from_enu=getattr(scene, "camera_from_enu", None),
+        camera=getattr(scene, "camera", None),
+        mask=scene.mask if with_mask else None,
+        times=getattr(scene, "times", None),
+        site=getattr(scene, "site", None),
+    )
+    return inp
+
+
+def _from_timelapse(tl, source: str) -> OutdoorInput:
+    frames = np.asarray(tl.frames, dtype=np.float32)
+    cam = getattr(tl, "camera", None)
+    inp = OutdoorInput(
+        frames=np.ascontiguousarray(frames),
+        sun_cam=np.asarray(tl.sun_cam, dtype=np.float64),
+        saturated=np.asarray(tl.saturated, dtype=bool),
+        sun_elevation_deg=np.asarray(getattr(tl, "sun_elevation_deg", None), float)
+        if getattr(tl, "sun_elevation_deg", None) is not None
+        else None,
+        camera_from_enu=getattr(cam, "camera_from_enu", None) if cam is not None else None,
+        camera=cam,
+        mask=getattr(tl, "mask", None),
+        times=list(getattr(tl, "times", []) or []) or None,
+        site=tuple(tl.site) if getattr(tl, "site", None) is not None else None,
+        source=source,
+        warnings=list(getattr(tl, "warnings", []) or []),
+        owns_frames=frames is not tl.frames or source != "arrays",
+    )
+    return inp
+
+
+def _load(timelapse_or_folder, min_sun_elevation_deg: float) -> OutdoorInput:
+    obj = timelapse_or_folder
+    if isinstance(obj, OutdoorInput):
+        return obj
+    if isinstance(obj, (str, os.PathLike)):
+        folder = Path(obj)
+        if not folder.is_dir():
+            raise InputError(
+                f"{folder}: not a folder; give a timelapse folder (frames/ + frames.csv)"
+            )
+        from solargonio.timelapse import load_timelapse
+
+        tl = load_timelapse(folder, min_sun_elevation_deg=min_sun_elevation_deg)
+        inp = _from_timelapse(tl, str(folder))
+        inp.owns_frames = True
+        mask_file = folder / "mask.png"
+        if inp.mask is None and mask_file.is_file():
+            from PIL import Image
+
+            m = np.asarray(Image.open(mask_file).convert("L")) > 127
+            if m.shape != inp.shape:
+                raise InputError(
+                    f"{mask_file}: size {m.shape[::-1]} differs from the frames' {inp.shape[::-1]}"
+                )
+            inp.mask = m
+        return inp
+    if hasattr(obj, "light_dirs") and hasattr(obj, "normals") and hasattr(obj, "kd"):
+        return input_from_scene(obj)
+    if hasattr(obj, "frames") and hasattr(obj, "sun_cam"):
+        return _from_timelapse(obj, "timelapse")
+    raise InputError(
+        "run_outdoor: give a timelapse folder, a Timelapse, a SyntheticScene or input_from_arrays(...)"
+    )
+
+
+# ---------------------------------------------------------------------------------------------
+# Result
+# ---------------------------------------------------------------------------------------------
+
+
+@dataclass
+class StageRecord:
+    """One pipeline stage in report.json: ``status`` is "run" or "skipped"."""
+
+    name: str
+    status: str
+    reason: str = ""
+    seconds: float = 0.0
+    stats: dict = field(default_factory=dict)
+
+    def to_dict(self) -> dict:
+        """JSON-ready."""
+        return {
+            "name": self.name,
+            "status": self.status,
+            "reason": self.reason,
+            "seconds": round(self.seconds, 4),
+            "stats": _jsonable(self.stats),
+        }
+
+
+def _jsonable(obj):
+    if isinstance(obj, dict):
+        return {str(k): _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return _jsonable(obj.tolist())
+    if isinstance(obj, (np.floating, float)):
+        v = float(obj)
+        return v if math.isfinite(v) else None
+    if isinstance(obj, (np.integer,)):
+        return int(obj)
+    if isinstance(obj, (np.bool_,)):
+        return bool(obj)
+    if hasattr(obj, "isoformat"):
+        return obj.isoformat()
+    return obj
+
+
+@dataclass
+class OutdoorResult:
+    """Everything `run_outdoor` recovers, with `save` writing issue 5's output contract.
+
+    Attributes
+    ----------
+    normals : (H, W, 3) float32
+        Unit normals, OpenCV camera frame, NaN where unknown.
+    albedo : (H, W, 3) float32
+        Sun-diffuse reflectance K_D^sun per band [frame units at the mean sun irradiance],
+        NaN where unknown.
+    confidence : (H, W) float32
+        In [0, 1]; NaN outside the mask. Product of a conditioning term
+        ``1 / (1 + (uncertainty_deg / 5)^2)``, a lit-frames term ``min(1, lit / (2 min_lit))``,
+        0.5 for a low ambiguity margin, 0.5 for an unseparated or saturated pixel; 0 where the
+        normal is unknown.
+    flags : (H, W) uint16
+        ``FLAG_*`` bits.
+    sky : (H, W, 3) float32
+        The day-mean sky term removed per pixel [frame units] (0 when none); NaN outside.
+    height : (H, W) float32 or None
+        Height toward the camera [pixel units orthographic], NaN where unknown.
+    mesh : solargonio.mesh.Mesh or None
+    diffuse : (F, H, W, 3) float32
+        Sun-diffuse component (sky removed, highlights removed); NaN outside the mask.
+    frames_no_sky : (F, H, W, 3) float32
+        The frames with the sky removed (specular = frames_no_sky - diffuse).
+    illuminant : (F, 3) float32
+        Sun colour per frame (unit sum) used as K_S.
+    irradiance : (F,) float32
+        Relative sun irradiance per frame (mean 1).
+    sun_cam : (F, 3) float
+    stages : list of StageRecord
+    report : dict
+        report.json content.
+    sky_estimate, separation, fit, thesis, ambiguity, integration
+        The stage results (None when skipped).
+    """
+
+    normals: np.ndarray
+    albedo: np.ndarray
+    confidence: np.ndarray
+    flags: np.ndarray
+    sky: np.ndarray
+    height: np.ndarray | None
+    mesh: Any
+    diffuse: np.ndarray
+    frames_no_sky: np.ndarray
+    illuminant: np.ndarray
+    irradiance: np.ndarray
+    sun_cam: np.ndarray
+    mask: np.ndarray
+    stages: list
+    report: dict
+    sky_estimate: Any = None
+    separation: Any = None
+    fit: Any = None
+    thesis: Any = None
+    ambiguity: Any = None
+    integration: Any = None
+    geometry: Any = None
+
+    def stage(self, name: str) -> StageRecord | None:
+        """The record of stage ``name``."""
+        return next((s for s in self.stages if s.name == name), None)
+
+    def specular_frame(self, f: int) -> np.ndarray:
+        """Specular component of frame ``f`` (H, W, 3): sky-free frame minus diffuse."""
+        spec = self.frames_no_sky[f] - np.nan_to_num(self.diffuse[f], nan=0.0)
+        spec[~self.mask] = np.nan
+        if self.separation is None:
+            spec[self.mask] = 0.0
+        return spec.astype(np.float32)
+
+    def save(self, out, *, html: bool = True, per_frame: bool = True) -> Path:
+        """Write the output contract into ``out`` atomically (nothing half-written).
+
+        Files: normals.exr (RGB = xyz), albedo.exr, confidence.exr, flags.exr, sky.exr,
+        height.exr, mesh.ply, diffuse/NNNN.exr, specular/NNNN.exr, report.json, report.html.
+        Every map has the frames' width and height.
+        """
+        from solargonio.io import write_exr
+
+        out = Path(out)
+        t0 = time.perf_counter()
+        with OutputDir(out) as stage:
+            write_exr(stage / "normals.exr", self.normals, header={"frame": "opencv-camera"})
+            write_exr(stage / "albedo.exr", self.albedo)
+            write_exr(stage / "confidence.exr", self.confidence)
+            write_exr(
+                stage / "flags.exr", self.flags.astype(np.uint32), header={"flag_bits": FLAG_BITS}
+            )
+            write_exr(stage / "sky.exr", self.sky)
+            H, W = self.mask.shape
+            height = self.height if self.height is not None else np.full((H, W), np.nan, np.float32)
+            write_exr(stage / "height.exr", height.astype(np.float32))
+            if self.mesh is not None:
+                self.mesh.save(stage / "mesh.ply")
+            if per_frame:
+                (stage / "diffuse").mkdir()
+                (stage / "specular").mkdir()
+                bar = progress.progress(
+                    range(self.diffuse.shape[0]), "writing frames", unit="frame"
+                )
+                for f in bar:
+                    write_exr(stage / "diffuse" / f"{f:04d}.exr", self.diffuse[f])
+                    write_exr(stage / "specular" / f"{f:04d}.exr", self.specular_frame(f))
+            rep = dict(self.report)
+            rep["files"] = (
+                sorted(str(p.relative_to(stage)) for p in stage.rglob("*") if p.is_file())
+                + ["report.json"]
+                + (["report.html"] if html else [])
+            )
+            rep["timings_s"] = dict(
+                rep.get("timings_s", {}), save=round(time.perf_counter() - t0, 4)
+            )
+            (stage / "report.json").write_text(json.dumps(_jsonable(rep), indent=2))
+            if html:
+                _html_report(self).save(stage / "report.html")
+        return out
+
+    def summary(self) -> dict:
+        """The ``--json`` summary: statistics and stages."""
+        return _jsonable(
+            {
+                "stages": [s.to_dict() for s in self.stages],
+                "statistics": self.report.get("statistics", {}),
+            }
+        )
+
+
+# ---------------------------------------------------------------------------------------------
+# Helpers
+# ---------------------------------------------------------------------------------------------
+
+
+def _luminance(stack: np.ndarray) -> np.ndarray:
+    return np.tensordot(stack, _LUMA, axes=([-1], [0])).astype(np.float32, copy=False)
+
+
+def _noise_sigma(frames: np.ndarray, mask: np.ndarray) -> float:
+    return sky._noise_sigma(frames, mask)
+
+
+def clear_sky_irradiance(elevation_deg) -> tuple[np.ndarray, np.ndarray]:
+    """Relative clear-sky direct-normal and diffuse irradiance (pvlib simplified Solis).
+
+    Returns ``(dni, dhi)``, each normalised to mean 1 over the frames; NaN-free (elevations at
+    or below 0 give 0). Used as priors: the data decide (the pipeline re-estimates the
+    per-frame irradiance from the pixels).
+    """
+    import pvlib
+
+    el = np.asarray(elevation_deg, dtype=float)
+    cs = pvlib.clearsky.simplified_solis(np.clip(el, 0.5, 90.0))
+    dni = np.where(el > 0, np.asarray(cs["dni"], float), 0.0)
+    dhi = np.where(el > 0, np.asarray(cs["dhi"], float), 0.0)
+    dni = dni / max(dni.mean(), 1e-12)
+    dhi = dhi / max(dhi.mean(), 1e-12)
+    return np.nan_to_num(dni), np.nan_to_num(dhi)
+
+
+#: Ground albedo assumed by the first-pass fit's ground-bounce term (typical grass/soil/asphalt
+#: 0.1-0.3); only used to find shadow frames, the sky stage then measures the real environment.
+FIRST_PASS_GROUND_ALBEDO = 0.2
+
+
+def clear_sky_ratio(elevation_deg) -> np.ndarray:
+    """Clear-sky diffuse-horizontal over direct-normal irradiance, DHI/DNI (pvlib simplified
+    Solis), per frame [-]; the sky's strength relative to the sun for the first-pass fit."""
+    import pvlib
+
+    el = np.clip(np.asarray(elevation_deg, dtype=float), 0.5, 90.0)
+    cs = pvlib.clearsky.simplified_solis(el)
+    dni = np.maximum(np.asarray(cs["dni"], float), 1e-6)
+    return np.nan_to_num(np.asarray(cs["dhi"], float) / dni)
+
+
+def _call_fit(
+    intensity, sun_cam, irradiance, mask, valid, view=None, min_lit=4, max_unc=10.0, **extra
+):
+    """`solargonio.normals.fit_normals` with the per-frame irradiance estimated jointly.
+
+    The clear-sky irradiance is the starting point and sets the scale; the data decide
+    (``estimate_irradiance=True``).
+    """
+    from solargonio import normals as normals_mod
+
+    return normals_mod.fit_normals(
+        np.ascontiguousarray(intensity, dtype=np.float32),
+        np.ascontiguousarray(sun_cam, dtype=np.float32),
+        irradiance=None if irradiance is None else np.asarray(irradiance, np.float64),
+        mask=mask,
+        valid=valid,
+        view=view,
+        estimate_irradiance=extra.pop("estimate_irradiance", True),
+        min_lit=max(3, int(min_lit)),
+        max_uncertainty_deg=float(max_unc),
+        **extra,
+    )
+
+
+#: The first-pass fit (only for shadow frames) runs on blocks of pixels when the image has
+#: more than this many: its normals are needed to a few degrees, not per pixel.
+FIRST_PASS_MAX_PIXELS = 150_000
+
+
+def _first_fit(lum, sun_cam, E_prior, mask, valid, view, min_lit, max_unc, kwargs):
+    """First-pass fit for shadow frames, on b x b blocks of a large image (upsampled back).
+
+    Returns ``(fit, normals, albedo, uncertainty_deg, residual_rms)`` at full resolution.
+    """
+    F, H, W = lum.shape
+    b = max(1, int(math.ceil(math.sqrt(H * W / FIRST_PASS_MAX_PIXELS))))
+    if b == 1:
+        fit = _call_fit(lum, sun_cam, E_prior, mask, valid, view, min_lit, max_unc, **kwargs)
+        rr = getattr(fit, "residual_rms", None)
+        return (
+            fit,
+            np.asarray(fit.normals, np.float32),
+            _albedo_of(fit),
+            getattr(fit, "uncertainty_deg", None),
+            None if rr is None else np.asarray(rr, float),
+        )
+    h, w = H // b, W // b
+
+    def blocks(a, how):
+        a = a[:, : h * b, : w * b] if a.ndim == 3 else a[: h * b, : w * b]
+        shp = (a.shape[0], h, b, w, b) if a.ndim == 3 else (h, b, w, b)
+        r = a.reshape(shp)
+        ax = (2, 4) if a.ndim == 3 else (1, 3)
+        return r.mean(axis=ax) if how == "mean" else r.all(axis=ax)
+
+    lum_b = np.ascontiguousarray(blocks(lum, "mean"), dtype=np.float32)
+    valid_b = blocks(valid, "all")
+    mask_b = blocks(mask, "all")
+    kw = dict(kwargs)
+    if "ambient" in kw:
+        kw["ambient"] = blocks(kw["ambient"][None], "mean")[0].astype(np.float32)
+    view_b = None if view is None else np.ascontiguousarray(view[b // 2 :: b, b // 2 :: b][:h, :w])
+    fit = _call_fit(lum_b, sun_cam, E_prior, mask_b, valid_b, view_b, min_lit, max_unc, **kw)
+
+    def up(a):
+        a = np.repeat(np.repeat(np.asarray(a), b, axis=0), b, axis=1)
+        pad = [(0, H - a.shape[0]), (0, W - a.shape[1])] + [(0, 0)] * (a.ndim - 2)
+        return np.pad(a, pad, mode="edge")
+
+    n = up(fit.normals).astype(np.float32)
+    alb = up(_albedo_of(fit)).astype(np.float32)
+    n[~mask] = np.nan
+    alb[~mask] = np.nan
+    unc = getattr(fit, "uncertainty_deg", None)
+    rr = getattr(fit, "residual_rms", None)
+    return (
+        fit,
+        n,
+        alb,
+        None if unc is None else up(unc).astype(np.float32),
+        None if rr is None else up(rr).astype(float),
+    )
+
+
+def _merge_fits(base, new, where):
+    """``base`` with the per-pixel maps of ``new`` where ``where`` (same type as ``base``)."""
+    import dataclasses
+
+    fields = {}
+    for name in (
+        "normals",
+        "albedo",
+        "uncertainty_deg",
+        "lit_count",
+        "n1",
+        "n2",
+        "ambiguous",
+        "flags",
+        "confidence",
+        "residual_rms",
+    ):
+        a = getattr(base, name, None)
+        b = getattr(new, name, None)
+        if a is None or b is None:
+            continue
+        a = np.array(a, copy=True)
+        a[where] = np.asarray(b)[where]
+        fields[name] = a
+    if dataclasses.is_dataclass(base):
+        return dataclasses.replace(base, **fields)
+    for k, v in fields.items():
+        setattr(base, k, v)
+    return base
+
+
+def _fit_irradiance(fit) -> np.ndarray | None:
+    v = getattr(fit, "irradiance", None)
+    return None if v is None else np.asarray(v, dtype=np.float64)
+
+
+def _albedo_of(fit) -> np.ndarray:
+    a = np.asarray(fit.albedo, dtype=np.float32)
+    return a if a.ndim == 2 else _luminance(a)
+
+
+def _nanmedian0(x: np.ndarray) -> np.ndarray:
+    """Median over axis 0 ignoring NaN (NaN where all are NaN), without numpy's slow masked path.
+
+    ``np.sort`` puts NaN last, so the median of the n finite values sits at index (n-1)//2 and
+    n//2 of the sorted column.
+    """
+    srt = np.sort(x, axis=0)
+    n = np.isfinite(x).sum(axis=0)
+    lo = np.clip((n - 1) // 2, 0, x.shape[0] - 1)
+    hi = np.clip(n // 2, 0, x.shape[0] - 1)
+    a = np.take_along_axis(srt, lo[None], axis=0)[0]
+    b = np.take_along_axis(srt, hi[None], axis=0)[0]
+    return np.where(n > 0, 0.5 * (a + b), np.nan).astype(np.float32)
+
+
+def _illuminant_drift(frames, mask, saturated, lit, noise) -> tuple[np.ndarray, np.ndarray]:
+    """Per-frame change of the sun's colour from the diffuse colour of sunlit pixels.
+
+    A sunlit Lambertian pixel's colour at frame f is ``K_D (x) c_f`` (c_f the sun's colour), so
+    its colour divided by its own day-median colour is ``c_f / median(c)`` up to noise; the
+    median over pixels ignores highlights and cast-shadow edges. Returns ``(drift (F,3),
+    uncertainty (F,))`` with drift of unit mean per channel and the uncertainty as the standard
+    error of the chromaticity [-].
+    """
+    F = frames.shape[0]
+    lum = _luminance(frames)
+    use = lit & mask[None] & ~saturated & (lum > 50.0 * max(noise, 1e-6))
+    rgb = frames / np.maximum(frames.sum(axis=-1, keepdims=True), 1e-12)
+    ref = np.full(frames.shape[1:], np.nan, np.float32)
+    for c in range(3):
+        ch = np.where(use, rgb[..., c], np.nan)
+        with np.errstate(all="ignore"):
+            ref[..., c] = _nanmedian0(ch)
+    drift = np.ones((F, 3))
+    unc = np.full(F, np.inf)
+    for f in range(F):
+        sel = use[f] & np.isfinite(ref[..., 0])
+        if sel.sum() < 20:
+            continue
+        ratio = rgb[f][sel] / np.maximum(ref[sel], 1e-6)
+        drift[f] = np.median(ratio, axis=0)
+        mad = np.median(np.abs(ratio - drift[f]), axis=0) * 1.4826
+        unc[f] = float(np.max(mad) / math.sqrt(sel.sum()) / 3.0)
+    drift /= drift.mean(axis=0, keepdims=True)
+    return drift, unc
+
+
+def _highlight_evidence(frames, mask, saturated, lit, noise, drift) -> dict:
+    """Pixels whose colour moves away from their diffuse colour while brightening (highlights).
+
+    Colours are first divided by the sun's per-frame drift. A sample is highlight-like when
+    its chromatic angle from the pixel's median colour exceeds ``4 deg`` (the noise angle of a
+    sample at 50 sigma is about 1 deg) and it is brighter than the pixel's median lit sample.
+    Clipped samples in the mask count as highlights too. Highlights are "present" when at least
+    one pixel in 10 000 (and at least one) shows them.
+    """
+    lum = _luminance(frames)
+    use = lit & mask[None] & ~saturated & (lum > 50.0 * max(noise, 1e-6))
+    col = frames / drift[:, None, None, :].astype(np.float32)
+    col = col / np.maximum(np.linalg.norm(col, axis=-1, keepdims=True), 1e-12)
+    ref = np.zeros(frames.shape[1:], np.float32)
+    lum_med = np.zeros(frames.shape[1:3], np.float32)
+    has = use.sum(axis=0) >= 3
+    with np.errstate(all="ignore"):
+        for c in range(3):
+            ref[..., c] = _nanmedian0(np.where(use, col[..., c], np.nan))
+        lum_med = _nanmedian0(np.where(use, lum, np.nan))
+    ref = ref / np.maximum(np.linalg.norm(ref, axis=-1, keepdims=True), 1e-12)
+    cosang = np.clip(np.einsum("fhwc,hwc->fhw", col, np.nan_to_num(ref)), -1, 1)
+    ang = np.degrees(np.arccos(cosang))
+    hl = use & has[None] & (ang > 4.0) & (lum > np.nan_to_num(lum_med)[None])
+    pix = hl.any(axis=0)
+    sat_pix = (saturated & mask[None]).any(axis=0)
+    n_mask = max(int(mask.sum()), 1)
+    return {
+        "highlight_pixels": int(pix.sum()),
+        "saturated_pixels": int(sat_pix.sum()),
+        "fraction": float((pix | sat_pix).sum() / n_mask),
+        # Biased toward running the separation: skipping it where highlights exist costs
+        # accuracy, running it where none exist only time.
+        "present": bool((pix | sat_pix).sum() >= max(1, 1e-4 * n_mask)),
+    }
+
+
+# ---------------------------------------------------------------------------------------------
+# The pipeline
+# ---------------------------------------------------------------------------------------------
+
+
+class _Stages:
+    """Times stages and records them; drives the progress bar."""
+
+    def __init__(self, names):
+        self.records: list[StageRecord] = []
+        self.bar = progress.stage_bar("outdoor pipeline", total=len(names), unit="stage")
+        self._t = None
+
+    def start(self, name: str) -> None:
+        self.bar.set_description(f"outdoor: {name}")
+        self._t = time.perf_counter()
+        self._name = name
+
+    def done(self, status="run", reason="", **stats) -> StageRecord:
+        rec = StageRecord(self._name, status, reason, time.perf_counter() - self._t, stats)
+        self.records.append(rec)
+        self.bar.update(1)
+        return rec
+
+    def close(self):
+        self.bar.close()
+
+
+_STAGE_NAMES = (
+    "inputs",
+    "mask",
+    "shadows",
+    "sky",
+    "illuminant",
+    "highlights",
+    "normals",
+    "ambiguity",
+    "confidence",
+    "height",
+    "mesh",
+)
+
+
+def run_outdoor(
+    timelapse_or_folder,
+    out=None,
+    *,
+    mask=None,
+    sky_model: str = "auto",
+    sky_region=None,
+    illuminant=None,
+    per_frame_illuminant: str = "auto",
+    highlights: str = "auto",
+    normals_input: str = "masked",
+    min_sun_elevation_deg: float = 5.0,
+    normals_method: str = "least-squares",
+    min_lit_frames: int = 4,
+    max_uncertainty_deg: float = 10.0,
+    ambiguity_tau_deg: float | None = None,
+    ground_bounce: bool = True,
+    mesh: str = "grid",
+    html: bool = True,
+) -> OutdoorResult:
+    """Run the outdoor pipeline: timelapse -> sky -> highlights -> normals -> height -> mesh.
+
+    Parameters
+    ----------
+    timelapse_or_folder : path, Timelapse, SyntheticScene or OutdoorInput
+        A timelapse folder (read with `solargonio.timelapse.load_timelapse`), a loaded
+        timelapse, a synthetic outdoor scene, or `input_from_arrays(...)`.
+    out : path, optional
+        Write the outputs there (`OutdoorResult.save`).
+    mask : (H, W) bool, optional
+        Object pixels (overrides the input's and ``mask.png``).
+    sky_model : {"auto", "constant", "per-pixel", "normal-model", "none"}
+        Sky term (see `solargonio.sky.estimate_sky`).
+    sky_region : mask or (row0, row1, col0, col1) box, optional
+        Shadow region for the constant sky; default found automatically.
+    illuminant : (3,) RGB, optional
+        The sun's colour K_S; default estimated from the highlights.
+    per_frame_illuminant : {"auto", "yes", "no"}
+        Whether to follow the sun's colour per frame ("auto": when the measured drift is above
+        its uncertainty).
+    highlights : {"auto", "on", "off"}
+        Run the separation when highlights are detected ("auto"), always, or never (the
+        normal fit's bright-outlier rejection then handles highlights).
+    normals_input : {"masked", "diffuse"}
+        What the normal fit sees after the separation: the sky-free frames without the
+        highlight samples ("masked", default, more robust), or the separated diffuse
+        component (the thesis's EQ48).
+    min_sun_elevation_deg : float
+        Frames with the sun lower are dropped [degrees].
+    normals_method : {"least-squares", "thesis", "both"}
+        Primary normals from least squares (default) or the thesis's peak method (Sec 6.5);
+        "both" also computes the other for comparison (``result.thesis``).
+    min_lit_frames : int
+        Fewest lit frames for a normal.
+    max_uncertainty_deg : float
+        Above this the pixel is flagged ILL_CONDITIONED [degrees].
+    ambiguity_tau_deg : float, optional
+        Boundary threshold angle(n1, n2) < tau for the ambiguity regions [degrees].
+    ground_bounce : bool
+        Include the ground-bounce term in the normal-dependent sky model.
+    mesh : {"grid", "adaptive", "none"}
+    html : bool
+        Write report.html with ``out``.
+
+    Returns
+    -------
+    OutdoorResult
+
+    Raises
+    ------
+    InputError
+        Unreadable folder, no sun above ``min_sun_elevation_deg``, the sun behind every visible
+        surface, too few lit frames, bad arguments.
+    """
+    if sky_model not in ("auto", *sky.SKY_MODELS):
+        raise InputError(
+            f"sky model {sky_model!r}: use auto, constant, per-pixel, normal-model or none"
+        )
+    if normals_method not in ("least-squares", "thesis", "both"):
+        raise InputError(f"normals method {normals_method!r}: use least-squares, thesis or both")
+    if per_frame_illuminant not in ("auto", "yes", "no"):
+        raise InputError(f"per-frame illuminant {per_frame_illuminant!r}: use auto, yes or no")
+    if normals_input not in ("masked", "diffuse"):
+        raise InputError(f"normals input {normals_input!r}: use masked or diffuse")
+    if highlights not in ("auto", "on", "off"):
+        raise InputError(f"highlights {highlights!r}: use auto, on or off")
+    if mesh not in ("grid", "adaptive", "none"):
+        raise InputError(f"mesh {mesh!r}: use grid, adaptive or none")
+    t_total = time.perf_counter()
+    st = _Stages(_STAGE_NAMES)
+    try:
+        result = _run(
+            st,
+            timelapse_or_folder,
+            mask,
+            sky_model,
+            sky_region,
+            illuminant,
+            per_frame_illuminant,
+            min_sun_elevation_deg,
+            normals_method,
+            min_lit_frames,
+            max_uncertainty_deg,
+            ambiguity_tau_deg,
+            ground_bounce,
+            mesh,
+            highlights,
+            normals_input,
+        )
+    finally:
+        st.close()
+    result.report["timings_s"]["total"] = round(time.perf_counter() - t_total, 4)
+    if out is not None:
+        result.save(out, html=html)
+    return result
+
+
+def _run(
+    st,
+    src,
+    mask_arg,
+    sky_model,
+    sky_region,
+    illuminant,
+    per_frame_ill,
+    min_elev,
+    normals_method,
+    min_lit,
+    max_unc,
+    tau,
+    ground_bounce,
+    mesh_kind,
+    highlights_mode="auto",
+    normals_input="masked",
+) -> OutdoorResult:
+    # ---------------------------------------------------------------- 1. inputs
+    st.start("inputs")
+    inp = _load(src, min_elev)
+    frames = inp.frames
+    if not inp.owns_frames:
+        frames = np.array(frames, dtype=np.float32, copy=True)  # never modify the caller's array
+    elif frames.dtype != np.float32 or not frames.flags.c_contiguous:
+        frames = np.ascontiguousarray(frames, dtype=np.float32)
+    F, H, W, _ = frames.shape
+    sun_cam = np.asarray(inp.sun_cam, dtype=np.float64)
+    saturated = inp.saturated
+    keep = np.ones(F, bool)
+    dropped = []
+    if inp.sun_elevation_deg is not None:
+        keep &= inp.sun_elevation_deg >= min_elev
+        if not keep.any():
+            raise InputError(
+                f"{inp.source}: no frame has the sun above {min_elev:g} deg "
+                f"(highest {np.max(inp.sun_elevation_deg):.1f} deg); lower --min-sun-elevation "
+                "or check the frame times and site"
+            )
+    # The sun "behind every surface": the visible hemisphere (n_z < 0) lit by s is a lune of
+    # (180 - angle(s, -z)) / 180 of it; below 5 % in every frame, nothing useful is lit.
+    toward_cam = -sun_cam[:, 2]
+    behind = np.degrees(np.arccos(np.clip(toward_cam, -1, 1))) > 171.0
+    if np.all(behind | ~keep):
+        raise InputError(
+            f"{inp.source}: the sun is behind every surface the camera sees in every frame "
+            "(camera looks toward the sun); check the camera orientation in scene.toml"
+        )
+    keep &= ~behind
+    if not np.all(np.isfinite(frames)):
+        bad = np.argwhere(~np.isfinite(frames))[0]
+        raise InputError(
+            f"{inp.source}: frame {bad[0]} pixel (row {bad[1]}, col {bad[2]}) is not finite; "
+            "fix or drop the frame"
+        )
+    if keep.sum() < F:
+        dropped = [int(i) for i in np.flatnonzero(~keep)]
+        frames = np.ascontiguousarray(frames[keep])
+        sun_cam = sun_cam[keep]
+        saturated = saturated[keep]
+        F = frames.shape[0]
+    if F < max(4, min_lit):
+        raise InputError(
+            f"{inp.source}: only {F} frames with the sun above {min_elev:g} deg; "
+            f"need at least {max(4, min_lit)} lit frames"
+        )
+    elev = None if inp.sun_elevation_deg is None else inp.sun_elevation_deg[keep]
+    times = None
+    if inp.times is not None:
+        times = [t for t, k in zip(inp.times, keep, strict=True) if k]
+    inputs_info = {
+        "source": inp.source,
+        "frames": F,
+        "width": W,
+        "height": H,
+        "dropped_frames": dropped,
+        "sun_elevation_deg": None if elev is None else [round(float(v), 3) for v in elev],
+        "times": None if times is None else [t.isoformat() for t in times],
+        "site": inp.site,
+        "warnings": inp.warnings,
+    }
+    st.done(
+        reason="", **{k: v for k, v in inputs_info.items() if k in ("frames", "dropped_frames")}
+    )
+
+    # ---------------------------------------------------------------- 2. mask
+    st.start("mask")
+    lum = _luminance(frames)  # (F, H, W)
+    noise = _noise_sigma(frames, np.ones((H, W), bool))
+    sat_frac = saturated.mean(axis=0)
+    if mask_arg is not None:
+        mask = np.asarray(mask_arg, bool)
+        if mask.shape != (H, W):
+            raise InputError(f"mask: expected shape {(H, W)}, got {mask.shape}")
+        mask_source = "argument"
+    elif inp.mask is not None:
+        mask = np.asarray(inp.mask, bool)
+        mask_source = "input"
+    else:
+        mask = np.ones((H, W), bool)
+        mask_source = "automatic"
+    peak = lum.max(axis=0)
+    excluded_dark = mask & (peak <= 5.0 * noise)
+    excluded_clipped = mask & (sat_frac > 0.5)
+    mask = mask & ~excluded_dark & ~excluded_clipped
+    if mask.sum() < 4:
+        raise InputError(
+            f"{inp.source}: fewer than 4 usable pixels (object mask empty, or everything dark or "
+            "clipped); check the exposure and the mask"
+        )
+    st.done(
+        source=mask_source,
+        pixels=int(mask.sum()),
+        excluded_dark=int(excluded_dark.sum()),
+        excluded_clipped=int(excluded_clipped.sum()),
+        noise_sigma=noise,
+    )
+
+    # Clear-sky priors (pvlib) for the sun's irradiance and the sky's profile.
+    if elev is not None:
+        E_prior, sky_prior = clear_sky_irradiance(elev)
+        E_prior = np.where(E_prior > 0, E_prior, 1e-3)
+    else:
+        E_prior, sky_prior = np.ones(F), None
+    valid = ~saturated
+    view = None
+    if inp.camera is not None and getattr(inp.camera, "model", "") == "pinhole":
+        view = inp.camera.view_rays()
+
+    # ---------------------------------------------------------------- 3. shadows (first fit)
+    st.start("shadows")
+    shadow = None
+    fit0 = None
+    albedo0_rgb = None
+    need_joint_sky = sky_model in ("auto", "per-pixel", "normal-model")
+    if need_joint_sky:
+        # The sky is still in these frames. A plain fit would read it as shape (a pixel in
+        # attached shadow is not dark), so this first fit carries the normals kernel's own
+        # isotropic sky + ground model with the clear-sky DHI/DNI ratio (pvlib) when the camera
+        # orientation is known, else half the pixel's darkest level as a rough ambient.
+        up_cam = inp.up_cam()
+        k_sky, rho = None, 0.0
+        kwargs = {}
+        if up_cam is not None and elev is not None:
+            k_sky = clear_sky_ratio(elev)
+            rho = FIRST_PASS_GROUND_ALBEDO if ground_bounce else 0.0
+            kwargs = dict(sky_ratio=k_sky, up_cam=up_cam, ground_albedo=rho)
+        else:
+            kwargs = dict(ambient=0.5 * lum.min(axis=0))
+        fit0, n0, a0, unc0, rr0 = _first_fit(
+            lum, sun_cam, E_prior, mask, valid, view, min_lit, max_unc, kwargs
+        )
+        E0 = _fit_irradiance(fit0)
+        E0 = E_prior if E0 is None else E0
+        sky_lum0 = None
+        if k_sky is not None:
+            nu = np.nan_to_num(n0) @ up_cam.astype(np.float32)
+            us = np.clip(sun_cam @ up_cam, 0, None)
+            sky_lum0 = (a0[None] * E0[:, None, None]) * (
+                k_sky[:, None, None] * (1 + nu[None]) / 2
+                + rho * (us + k_sky)[:, None, None] * (1 - nu[None]) / 2
+            )
+        elif "ambient" in kwargs:
+            sky_lum0 = kwargs["ambient"]
+        # Pixels whose first fit is poor (residual far above the typical) give no shadow frames.
+        reliable = mask.copy()
+        if rr0 is not None:
+            typical = np.nanmedian(rr0[mask]) if np.isfinite(rr0[mask]).any() else np.inf
+            reliable &= np.nan_to_num(rr0, nan=np.inf) <= 3.0 * typical
+        shadow = sky.shadow_frames(
+            n0,
+            sun_cam,
+            frames=frames,
+            albedo=a0,
+            irradiance=E0,
+            mask=reliable,
+            saturated=saturated,
+            sky_luminance=sky_lum0,
+            uncertainty_deg=unc0,
+        )
+        # RGB albedo for the normal-dependent sky: the pixel's mean colour over clearly lit frames.
+        ns0 = np.einsum("fk,hwk->fhw", sun_cam.astype(np.float32), np.nan_to_num(n0))
+        albedo0_rgb = _rgb_albedo(a0, n0, sun_cam, frames, valid & mask[None])
+        st.done(
+            shadow_samples=int(shadow.sum()),
+            pixels_with_shadow=int(shadow.any(axis=0).sum()),
+        )
+    else:
+        st.done("skipped", f"sky model {sky_model!r} needs no shadow frames")
+
+    # ---------------------------------------------------------------- 4. sky
+    st.start("sky")
+    sky_est = None
+    if sky_model == "none":
+        sky_term = np.where(mask[..., None], np.zeros((H, W, 3), np.float32), np.nan).astype(
+            np.float32
+        )
+        st.done("skipped", "sky model 'none' requested")
+    else:
+        try:
+            sky_est = sky.estimate_sky(
+                frames,
+                method=sky_model,
+                region=sky_region,
+                mask=mask,
+                saturated=saturated,
+                shadow=shadow,
+                normals=None if fit0 is None else n0,
+                albedo=albedo0_rgb,
+                prior_profile=sky_prior,
+            )
+        except DegenerateSceneError:
+            raise
+        if sky_est.model == "none":
+            sky_term = np.where(mask[..., None], np.zeros((H, W, 3), np.float32), np.nan).astype(
+                np.float32
+            )
+            st.done(
+                "skipped",
+                f"no sky term to remove: {sky_est.reason}",
+                **_without(sky_est.summary(), "reason"),
+            )
+        else:
+            sky_est.subtract(frames, out=frames)  # in place: frames is ours
+            sky_term = np.where(mask[..., None], sky_est.term, np.nan).astype(np.float32)
+            st.done(reason=sky_est.reason, **_without(sky_est.summary(), "reason"))
+    lum = _luminance(frames)
+
+    # ---------------------------------------------------------------- 5. illuminant
+    st.start("illuminant")
+    if fit0 is not None:
+        ns0 = np.einsum("fk,hwk->fhw", sun_cam.astype(np.float32), np.nan_to_num(n0))
+        lit0 = ns0 > 0.3
+    else:
+        lit0 = lum > 0.3 * lum.max(axis=0, keepdims=True)
+    # Both are global answers: a regular subsample of at most ~60 000 pixels is plenty.
+    step = max(1, int(math.ceil(math.sqrt(H * W / 60_000))))
+    sub = (slice(None), slice(step // 2, None, step), slice(step // 2, None, step))
+    fr_s, m_s, sat_s, lit_s = frames[sub], mask[sub[1:]], saturated[sub], lit0[sub]
+    drift, drift_unc = _illuminant_drift(fr_s, m_s, sat_s, lit_s, noise)
+    drift_chroma = drift / drift.sum(axis=1, keepdims=True)
+    dev = float(np.max(np.abs(drift_chroma - drift_chroma.mean(axis=0, keepdims=True))))
+    unc = (
+        float(np.nanmedian(drift_unc[np.isfinite(drift_unc)]))
+        if np.isfinite(drift_unc).any()
+        else math.inf
+    )
+    use_drift = {
+        "yes": np.isfinite(unc),
+        "no": False,
+        "auto": dev > max(0.004, 3.0 * unc),
+    }[per_frame_ill]
+    hl = _highlight_evidence(
+        fr_s, m_s, sat_s, lit_s, noise, drift if use_drift else np.ones((F, 3))
+    )
+    hl["pixel_step"] = step
+    ks_source = "given"
+    ill_est = None
+    if illuminant is not None:
+        ks = np.asarray(illuminant, dtype=np.float64).reshape(3)
+        if not np.all(np.isfinite(ks)) or np.any(ks <= 0):
+            raise InputError(f"illuminant {tuple(ks)}: give three positive numbers R,G,B")
+    elif hl["present"]:
+        from solargonio.illuminant import estimate_illuminant
+
+        ill_est = estimate_illuminant(frames, mask=mask, saturated=saturated)
+        ks = np.asarray(ill_est.rgb, dtype=np.float64)
+        ks_source = "estimated from highlights (chromaticity lines, Sec 3.3.2)"
+    else:
+        ks = np.ones(3)
+        ks_source = "not needed (no highlights); white assumed"
+    ks = ks / ks.sum()
+    if use_drift:
+        ill_frames = ks[None] * drift
+        ill_reason = (
+            f"per frame: sun colour drift {dev:.4f} in chromaticity (uncertainty {unc:.4f}) "
+            "measured from sunlit pixels"
+        )
+    else:
+        ill_frames = np.repeat(ks[None], F, axis=0)
+        ill_reason = (
+            f"constant: measured drift {dev:.4f} is within max(0.004, 3 x uncertainty {unc:.4f})"
+            if per_frame_ill == "auto"
+            else "constant (per-frame illuminant off)"
+        )
+    ill_frames = (ill_frames / ill_frames.sum(axis=1, keepdims=True)).astype(np.float32)
+    st.done(
+        reason=ill_reason,
+        k_s=ks.tolist(),
+        k_s_source=ks_source,
+        per_frame=bool(use_drift),
+        drift_max=dev,
+        drift_uncertainty=unc,
+    )
+
+    # ---------------------------------------------------------------- 6. highlights
+    st.start("highlights")
+    separation = None
+    run_sep = {"auto": hl["present"], "on": True, "off": False}[highlights_mode]
+    if run_sep:
+        from solargonio.separation import separate
+
+        separation = separate(
+            frames, illuminant=ill_frames, mask=mask, saturated=saturated, outputs=("diffuse",)
+        )
+        diffuse = separation.diffuse
+        unsep = _unseparated_mask(separation)
+        if unsep.any():
+            # K_D parallel to K_S: the split is noise; keep the sky-free frames there.
+            diffuse[:, unsep] = frames[:, unsep]
+        st.done(
+            reason="highlights found" if highlights_mode == "auto" else "separation requested",
+            **hl,
+            unseparated_pixels=int(unsep.sum()),
+        )
+    else:
+        diffuse = frames  # shared, no copy: nothing to separate
+        unsep = np.zeros((H, W), bool)
+        st.done(
+            "skipped",
+            "no highlights anywhere (no chromatic excursion toward the sun's colour, "
+            "no clipped sample)"
+            if highlights_mode == "auto"
+            else "highlight separation off (requested)",
+            **hl,
+        )
+    # What the normal fit sees. "masked" (default): the sky-free frames with the samples the
+    # separation calls highlights (specular above 3 noise sigma and 15 % of the sample) left
+    # out; the fit's own bright-outlier rejection catches the rest. "diffuse": the separated
+    # diffuse component itself (thesis EQ48). Measured on synth scenes with every realism
+    # option, "masked" is about 2x more accurate: errors in a pixel's K_D estimate bias
+    # every sample of "diffuse", while masking only loses the few highlight samples.
+    fit_stack = diffuse
+    highlight = None
+    if separation is not None and normals_input == "masked":
+        obs_l = _luminance(frames)
+        spec_l = obs_l - _luminance(np.nan_to_num(diffuse))
+        highlight = spec_l > np.maximum(3.0 * noise, 0.15 * np.abs(obs_l))
+        fit_stack = frames
+    dlum = _luminance(fit_stack)
+    dvalid = valid & np.isfinite(dlum)
+    if highlight is not None:
+        dvalid &= ~highlight
+    dlum = np.where(dvalid, dlum, 0.0).astype(np.float32)
+
+    # ---------------------------------------------------------------- 7. normals
+    st.start("normals")
+    from solargonio import normals as normals_mod
+
+    fit = None
+    thesis = None
+    irr_info: dict = {}
+    if normals_method in ("least-squares", "both"):
+        E_start = _fit_irradiance(fit0) if fit0 is not None else None
+        E_start = E_prior if E_start is None else E_start
+        fit = _call_fit(dlum, sun_cam, E_start, mask, dvalid, view, min_lit, max_unc)
+        refine = _refine_sky(
+            fit, frames, diffuse, separation is not None, sun_cam, mask, saturated, sky_est, dvalid
+        )
+        if refine is not None:
+            est2, refine_stats = refine
+            sky_term = sky_term + np.where(mask[..., None], est2.term, np.nan).astype(np.float32)
+            dlum = _luminance(fit_stack)
+            dvalid = valid & np.isfinite(dlum)
+            if highlight is not None:
+                dvalid &= ~highlight
+            dlum = np.where(dvalid, dlum, 0.0).astype(np.float32)
+            # Refit only where the residual sky matters (above 1 % of the pixel's sun-diffuse
+            # peak or 2 noise sigma), with the irradiance of the first fit: the rest keep it.
+            resid = np.abs(np.nan_to_num(est2.term) @ _LUMA)
+            changed = mask & (resid > np.maximum(0.01 * dlum.max(axis=0), 2.0 * noise))
+            if changed.any():
+                fit2 = _call_fit(
+                    dlum,
+                    sun_cam,
+                    _fit_irradiance(fit),
+                    changed,
+                    dvalid,
+                    view,
+                    min_lit,
+                    max_unc,
+                    estimate_irradiance=False,
+                )
+                fit = _merge_fits(fit, fit2, changed)
+            refine_stats["refit_pixels"] = int(changed.sum())
+            irr_info_refine = refine_stats
+        else:
+            irr_info_refine = None
+        irradiance_raw = np.asarray(fit.irradiance, np.float64)  # the albedo's units
+        irradiance = irradiance_raw / max(float(np.mean(irradiance_raw)), 1e-12)
+        irr_info = {
+            "source": "estimated jointly with the normals"
+            if getattr(fit, "irradiance_estimated", True)
+            else "given",
+            "prior": "pvlib simplified Solis clear-sky DNI" if elev is not None else "flat",
+            "max_change_vs_prior": float(
+                np.max(np.abs(irradiance / (E_prior / E_prior.mean()) - 1.0))
+            ),
+        }
+    else:
+        irradiance = E_prior / E_prior.mean()
+        irradiance_raw = irradiance
+        irr_info = {
+            "source": "clear-sky prior (pvlib simplified Solis)" if elev is not None else "constant"
+        }
+    if normals_method in ("thesis", "both"):
+        thesis = normals_mod.thesis_normals(
+            dlum,
+            sun_cam.astype(np.float32),
+            mask=mask,
+            valid=dvalid,
+            irradiance=irradiance,
+            view=view,
+            min_lit=max(3, min_lit),
+        )
+    st.done(
+        irradiance=np.round(irradiance, 4).tolist(),
+        irradiance_info=irr_info,
+        method=normals_method,
+        sky_refinement=irr_info_refine if normals_method != "thesis" else None,
+    )
+
+    # ---------------------------------------------------------------- 8. ambiguity
+    st.start("ambiguity")
+    from solargonio.sun import sun_path_geometry
+
+    geometry = sun_path_geometry(sun_cam)
+    geo_stats = {
+        "condition": geometry.condition,
+        "offset_deg": geometry.offset_deg,
+        "ambiguous_path": bool(geometry.ambiguous),
+        "arc_deg": getattr(geometry, "arc_deg", None),
+    }
+    amb = None
+    if fit is not None:
+        normals = np.array(fit.normals, dtype=np.float32)
+        n1 = getattr(fit, "n1", None)
+        n2 = getattr(fit, "n2", None)
+        amb_mask = np.asarray(getattr(fit, "ambiguous", np.zeros((H, W), bool)), bool) & mask
+    else:
+        normals = np.array(thesis.n1, dtype=np.float32)
+        n1, n2 = thesis.n1, thesis.n2
+        amb_mask = mask & np.all(np.isfinite(n2), -1)
+    try:
+        from solargonio.ambiguity import resolve_ambiguity
+    except ImportError:  # pragma: no cover - until the ambiguity stage is installed
+        resolve_ambiguity = None
+    if amb_mask.any() and n1 is not None and n2 is not None and resolve_ambiguity is None:
+        st.done(
+            "skipped",
+            f"{int(amb_mask.sum())} pixels have two candidates but solargonio.ambiguity is not "
+            "available: the fit's candidate is kept and flagged AMBIGUOUS with low confidence",
+            **geo_stats,
+            ambiguous_pixels=int(amb_mask.sum()),
+        )
+    elif amb_mask.any() and n1 is not None and n2 is not None:
+        kwargs = {} if tau is None else {"tau_deg": tau}
+        amb = resolve_ambiguity(
+            np.asarray(n1, np.float32),
+            np.asarray(n2, np.float32),
+            mask & np.all(np.isfinite(n1), -1),
+            **kwargs,
+        )
+        normals[amb_mask] = np.asarray(amb.normals)[amb_mask]
+        margins = np.asarray(getattr(amb, "margins", []), float)
+        st.done(
+            reason=f"{int(amb_mask.sum())} pixels have two candidates"
+            + (" (sun path ill-conditioned)" if geometry.ambiguous else ""),
+            **geo_stats,
+            ambiguous_pixels=int(amb_mask.sum()),
+            regions=int(np.max(amb.regions)) if np.size(amb.regions) else 0,
+            median_margin=float(np.median(margins)) if margins.size else None,
+        )
+    else:
+        st.done(
+            "skipped",
+            "sun path well conditioned: per-pixel normals are unique "
+            f"(condition {geometry.condition:.3f})",
+            **geo_stats,
+        )
+    if thesis is not None and fit is not None:
+        thesis_normals_resolved = _resolve_thesis(thesis, mask, tau)
+    else:
+        thesis_normals_resolved = normals if fit is None else None
+
+    # ---------------------------------------------------------------- 9. confidence and flags
+    st.start("confidence")
+    flags = np.zeros((H, W), np.uint16)
+    flags[~mask] |= FLAG_OUTSIDE
+    src_fit = fit if fit is not None else thesis
+    unc_deg = np.asarray(getattr(src_fit, "uncertainty_deg", np.full((H, W), 2.0)), np.float32)
+    ns = np.einsum("fk,hwk->fhw", sun_cam.astype(np.float32), np.nan_to_num(normals))
+    lit_frames = ((ns > 0.05) & dvalid).sum(axis=0)
+    lit_count = np.asarray(getattr(src_fit, "lit_count", lit_frames), np.int32)
+    if fit is not None:
+        alb_l = _albedo_of(fit)
+    else:  # the thesis's K_D^sun: one value from the brightest pixels (Sec 6.5)
+        alb_l = np.broadcast_to(np.asarray(thesis.kd_sun, np.float32), (H, W)).copy()
+    known = mask & np.all(np.isfinite(normals), -1)
+    flags[mask & ~known] |= FLAG_FIT_FAILED
+    few = mask & (lit_count < min_lit)
+    if fit is not None:
+        # The fit's own verdicts (solargonio.normals.FitFlag) map onto ours.
+        from solargonio.normals import FitFlag
+
+        fflags = np.asarray(fit.flags).astype(np.int64)
+        few |= mask & ((fflags & int(FitFlag.TOO_FEW_LIT)) != 0)
+        flags[mask & ((fflags & int(FitFlag.ILL_CONDITIONED)) != 0)] |= FLAG_ILL_CONDITIONED
+        flags[mask & ((fflags & int(FitFlag.LOW_SIGNAL)) != 0)] |= FLAG_NEVER_LIT
+    flags[few] |= FLAG_FEW_LIT
+    # Sun signal: the brightest sun-diffuse sample above noise and the sky's own level.
+    sun_peak = dlum.max(axis=0)
+    sky_l = np.nan_to_num(sky_term) @ _LUMA
+    never = mask & (sun_peak < np.maximum(5.0 * noise, 0.5 * sky_l))
+    flags[never] |= FLAG_NEVER_LIT
+    # Near-black: even the brightest sun of the day would leave it within 5 noise sigma.
+    alb_peak = np.asarray(alb_l, np.float64) * float(np.max(irradiance_raw))
+    dark = mask & np.isfinite(alb_peak) & (alb_peak < 5.0 * noise)
+    flags[dark] |= FLAG_DARK
+    flags[mask & (unc_deg > max_unc)] |= FLAG_ILL_CONDITIONED
+    sat_lit = (saturated & (ns > 0.05)).sum(axis=0)
+    flags[mask & (sat_lit * 3 > np.maximum(lit_frames, 1))] |= FLAG_SATURATED
+    flags[unsep & mask] |= FLAG_UNSEPARATED
+    if sky_est is not None:
+        flags[
+            mask
+            & (sky_est.source == sky.SOURCE_CONSTANT)
+            & (sky_est.model in ("per-pixel", "normal-model"))
+        ] |= FLAG_SKY_FALLBACK
+    low_margin = np.zeros((H, W), bool)
+    if amb is None and amb_mask.any():
+        # Unresolved two-fold pixels: the candidate is a coin toss, say so.
+        flags[amb_mask] |= FLAG_AMBIGUOUS | FLAG_LOW_MARGIN
+        low_margin = amb_mask.copy()
+    if amb is not None:
+        flags[amb_mask] |= FLAG_AMBIGUOUS
+        margins = np.asarray(getattr(amb, "margins", []), float)
+        regions = np.asarray(amb.regions)
+        if margins.size:
+            reg_margin = np.concatenate([[np.inf], margins])
+            low_margin = amb_mask & (reg_margin[np.clip(regions, 0, margins.size)] < 0.2)
+            flags[low_margin] |= FLAG_LOW_MARGIN
+    unknown = (
+        flags & (FLAG_OUTSIDE | FLAG_FIT_FAILED | FLAG_FEW_LIT | FLAG_NEVER_LIT | FLAG_DARK)
+    ) != 0
+    normals[unknown] = np.nan
+    conf = 1.0 / (1.0 + (np.nan_to_num(unc_deg, nan=90.0) / 5.0) ** 2)
+    conf *= np.minimum(1.0, lit_count / (2.0 * min_lit))
+    conf = np.where(low_margin, 0.5 * conf, conf)
+    conf = np.where((flags & (FLAG_UNSEPARATED | FLAG_SATURATED)) != 0, 0.5 * conf, conf)
+    conf = np.where(unknown, 0.0, conf)
+    conf = np.where(mask, conf, np.nan).astype(np.float32)
+    # RGB albedo: the luminance albedo times the pixel's diffuse chromaticity.
+    if separation is not None:
+        kd = np.asarray(separation.kd, np.float32)
+        kd_l = np.maximum(kd @ _LUMA, 1e-12)
+        chroma = kd / kd_l[..., None]
+        bad = ~np.all(np.isfinite(chroma), -1)
+    else:
+        bad = np.ones((H, W), bool)
+        chroma = np.zeros((H, W, 3), np.float32)
+    if bad.any():
+        w = ((ns > 0.3) & dvalid).astype(np.float32)
+        cs = np.einsum("fhw,fhwc->hwc", w, np.nan_to_num(diffuse))
+        alt = cs / np.maximum(cs @ _LUMA, 1e-12)[..., None]
+        chroma[bad] = alt[bad]
+    albedo = (chroma * np.nan_to_num(alb_l)[..., None]).astype(np.float32)
+    albedo[unknown] = np.nan
+    lit_mask = mask & ~unknown
+    st.done(
+        coverage=float(lit_mask.sum() / max(mask.sum(), 1)),
+        flag_counts={k: int(((flags & v) != 0).sum()) for k, v in FLAG_BITS.items()},
+        median_confidence=float(np.nanmedian(conf[mask])) if mask.any() else None,
+        median_uncertainty_deg=float(np.nanmedian(unc_deg[lit_mask])) if lit_mask.any() else None,
+    )
+
+    # ---------------------------------------------------------------- 10. height
+    st.start("height")
+    integration = None
+    height = None
+    if lit_mask.sum() >= 2:
+        from solargonio.integrate import integrate
+
+        try:
+            integration = integrate(
+                normals,
+                mask=lit_mask,
+                weights=np.nan_to_num(conf),
+                camera=inp.camera,
+                robust=True,
+            )
+            height = integration.height
+            st.done(
+                components=integration.n_components,
+                residual_rms=integration.residual_rms,
+                method=integration.method,
+            )
+        except DegenerateSceneError as err:
+            st.done("skipped", f"cannot integrate: {err}")
+    else:
+        st.done("skipped", "fewer than 2 pixels with a known normal")
+
+    # ---------------------------------------------------------------- 11. mesh
+    st.start("mesh")
+    mesh_obj = None
+    if mesh_kind == "none":
+        st.done("skipped", "mesh 'none' requested")
+    elif height is None or not np.isfinite(height).any():
+        st.done("skipped", "no height map")
+    else:
+        from solargonio import mesh as mesh_mod
+
+        colours = np.clip(albedo / max(np.nanpercentile(albedo, 99), 1e-12), 0, 1)
+        valid_h = np.isfinite(height)
+        if mesh_kind == "adaptive":
+            mesh_obj = mesh_mod.adaptive_mesh(
+                height, mask=valid_h, normals=normals, colors=colours, camera=inp.camera
+            )
+        else:
+            mesh_obj = mesh_mod.grid_mesh(
+                height, mask=valid_h, normals=normals, colors=colours, camera=inp.camera
+            )
+        st.done(
+            vertices=int(len(mesh_obj.vertices)), faces=int(len(mesh_obj.faces)), kind=mesh_kind
+        )
+
+    # ---------------------------------------------------------------- report
+    stats = {
+        "coverage": float(lit_mask.sum() / max(mask.sum(), 1)),
+        "pixels_mask": int(mask.sum()),
+        "pixels_with_normal": int(lit_mask.sum()),
+        "ambiguity_regions": int(np.max(amb.regions))
+        if amb is not None and np.size(amb.regions)
+        else 0,
+        "ambiguous_pixels": int(amb_mask.sum()),
+        "conditioning": geo_stats,
+        "sky_model": sky_est.model if sky_est is not None else "none",
+        "sky_reason": sky_est.reason if sky_est is not None else "sky model 'none' requested",
+        "illuminant_per_frame": bool(use_drift),
+        "highlights": hl,
+        "median_uncertainty_deg": float(np.nanmedian(unc_deg[lit_mask]))
+        if lit_mask.any()
+        else None,
+    }
+    report = {
+        "solargonio": _version(),
+        "pipeline": "outdoor",
+        "inputs": inputs_info,
+        "options": {
+            "sky_model": sky_model,
+            "illuminant": None if illuminant is None else list(map(float, np.ravel(illuminant))),
+            "per_frame_illuminant": per_frame_ill,
+            "min_sun_elevation_deg": min_elev,
+            "normals_method": normals_method,
+            "min_lit_frames": min_lit,
+            "mesh": mesh_kind,
+        },
+        "stages": [s.to_dict() for s in st.records],
+        "skipped": {s.name: s.reason for s in st.records if s.status == "skipped"},
+        "timings_s": {s.name: round(s.seconds, 4) for s in st.records},
+        "statistics": stats,
+        "flag_bits": FLAG_BITS,
+        "illuminant_rgb": ill_frames.tolist(),
+        "irradiance": irradiance.tolist(),
+        "sun_cam": sun_cam.tolist(),
+    }
+    if separation is None:
+        diffuse_out = np.where(mask[None, ..., None], diffuse, np.nan).astype(np.float32)
+    else:
+        diffuse_out = diffuse
+        diffuse_out[:, ~mask] = np.nan
+    res = OutdoorResult(
+        normals=normals,
+        albedo=albedo,
+        confidence=conf,
+        flags=flags,
+        sky=sky_term,
+        height=height,
+        mesh=mesh_obj,
+        diffuse=diffuse_out,
+        frames_no_sky=frames,
+        illuminant=ill_frames,
+        irradiance=np.asarray(irradiance, np.float32),
+        sun_cam=sun_cam,
+        mask=mask,
+        stages=st.records,
+        report=report,
+        sky_estimate=sky_est,
+        separation=separation,
+        fit=fit,
+        thesis=thesis,
+        ambiguity=amb,
+        integration=integration,
+        geometry=geometry,
+    )
+    res.thesis_normals = thesis_normals_resolved
+    return res
+
+
+def _rgb_albedo(albedo_lum, normals, sun_cam, stack, valid) -> np.ndarray:
+    """RGB albedo: the luminance albedo times the pixel's colour over its clearly lit frames.
+
+    Lit = ``n . s > 0.3`` by the given normals; a pixel with no such frame (a failed normal)
+    takes its colour over all valid frames. NaN where the luminance albedo is unknown.
+    """
+    ns = np.einsum("fk,hwk->fhw", np.asarray(sun_cam, np.float32), np.nan_to_num(normals))
+    w = ((ns > 0.3) & valid).astype(np.float32)
+    data = np.nan_to_num(stack)
+    colsum = np.einsum("fhw,fhwc->hwc", w, data)
+    allsum = np.einsum("fhw,fhwc->hwc", valid.astype(np.float32), data)
+    none_lit = (w.sum(axis=0) == 0)[..., None]
+    colsum = np.where(none_lit, allsum, colsum)
+    lum = colsum @ _LUMA
+    chroma = np.where((lum > 0)[..., None], colsum / np.maximum(lum, 1e-12)[..., None], 1.0)
+    return (chroma * np.asarray(albedo_lum, np.float32)[..., None]).astype(np.float32)
+
+
+def _refine_sky(fit, frames, diffuse, separated, sun_cam, mask, saturated, sky_est, dvalid):
+    """Second sky round with the (much better) normals of the fit on sky-free frames.
+
+    The first round's shadow frames come from a fit that still had the sky in its data; pixels
+    whose first normal was poor got none and took the shared model. With the refitted normals
+    the shadow frames are found again on the sky-free frames, the residual sky is estimated with
+    the same model family and removed from the frames and the diffuse component (in place).
+    Returns ``(estimate, stats)`` or None when the first round found no pixel-dependent sky.
+    """
+    if sky_est is None or sky_est.model not in ("normal-model", "per-pixel"):
+        return None
+    n1 = np.asarray(fit.normals, np.float32)
+    a1 = _albedo_of(fit)
+    E1 = np.asarray(fit.irradiance, np.float64)
+    shadow2 = sky.shadow_frames(
+        n1,
+        sun_cam,
+        frames=frames,
+        albedo=a1,
+        irradiance=E1,
+        mask=mask,
+        saturated=saturated,
+        uncertainty_deg=getattr(fit, "uncertainty_deg", None),
+    )
+    if not shadow2.any():
+        return None
+    alb_rgb = _rgb_albedo(a1, n1, sun_cam, diffuse, dvalid & mask[None])
+    order = sky_est.normal_model.order if sky_est.normal_model is not None else 1
+    est2 = sky.estimate_sky(
+        frames,
+        method=sky_est.model,
+        mask=mask,
+        saturated=saturated,
+        shadow=shadow2,
+        normals=n1,
+        albedo=alb_rgb,
+        order=order,
+    )
+    if est2.model == "none":
+        return None
+    for f in range(frames.shape[0]):
+        t = est2.frame_term(f)
+        frames[f] -= t
+        if separated:
+            diffuse[f] -= t
+    return est2, {
+        "shadow_samples": int(shadow2.sum()),
+        "pixels_with_shadow": int(shadow2.any(axis=0).sum()),
+        "residual_sky_mean": float(np.nanmean(est2.term[mask] @ _LUMA)),
+        "model": est2.model,
+    }
+
+
+def _without(d: dict, *keys) -> dict:
+    return {k: v for k, v in d.items() if k not in keys}
+
+
+def _unseparated_mask(separation) -> np.ndarray:
+    from solargonio import separation as sep_mod
+
+    bit = getattr(sep_mod, "FLAG_UNSEPARATED", 0)
+    return (np.asarray(separation.flags) & bit) != 0
+
+
+def _resolve_thesis(thesis, mask, tau) -> np.ndarray:
+    """The thesis's two candidates resolved by integrability (for comparison)."""
+    try:
+        from solargonio.ambiguity import resolve_ambiguity
+    except ImportError:  # pragma: no cover
+        return np.asarray(thesis.n1, np.float32)
+
+    n1 = np.asarray(thesis.n1, np.float32)
+    n2 = np.asarray(thesis.n2, np.float32)
+    ok = mask & np.all(np.isfinite(n1), -1) & np.all(np.isfinite(n2), -1)
+    if ok.sum() < 4:
+        return n1
+    kwargs = {} if tau is None else {"tau_deg": tau}
+    amb = resolve_ambiguity(n1, n2, ok, **kwargs)
+    out = np.asarray(amb.normals, np.float32).copy()
+    out[~ok] = np.nan
+    return out
+
+
+def _version() -> str:
+    try:
+        from solargonio import __version__
+
+        return __version__
+    except Exception:  # pragma: no cover - import cycles during build
+        return "unknown"
+
+
+# ---------------------------------------------------------------------------------------------
+# report.html
+# ---------------------------------------------------------------------------------------------
+
+
+def _sample_pixels(res: OutdoorResult, n: int = 4) -> list[tuple[int, int]]:
+    """A few pixels to plot: the most specular, a bright diffuse one, a steep one, a shadowed one."""
+    ok = np.isfinite(res.normals[..., 0])
+    picks: list[tuple[int, int]] = []
+    if not ok.any():
+        return picks
+    spec_energy = np.nansum(res.frames_no_sky - np.nan_to_num(res.diffuse), axis=(0, 3))
+    spec_energy[~ok] = -np.inf
+    picks.append(tuple(int(v) for v in np.unravel_index(np.argmax(spec_energy), ok.shape)))
+    conf = np.where(ok, np.nan_to_num(res.confidence), -1)
+    picks.append(tuple(int(v) for v in np.unravel_index(np.argmax(conf), ok.shape)))
+    steep = np.where(ok, np.abs(np.nan_to_num(res.normals[..., 2])), 9)
+    picks.append(tuple(int(v) for v in np.unravel_index(np.argmin(steep), ok.shape)))
+    ys, xs = np.nonzero(ok)
+    mid = len(ys) // 2
+    picks.append((int(ys[mid]), int(xs[mid])))
+    uniq = []
+    for p in picks:
+        if p not in uniq:
+            uniq.append(p)
+    return uniq[:n]
+
+
+def _html_report(res: OutdoorResult):
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    from solargonio.report import HtmlReport, needle_figure, normal_map_rgb
+
+    rep = HtmlReport("solargonio outdoor run")
+    r = res.report
+    rep.heading("Inputs")
+    inputs = r["inputs"]
+    rep.table(
+        {k: inputs[k] for k in ("source", "frames", "width", "height", "site", "dropped_frames")}
+    )
+    rep.heading("Stages")
+    rep.table(
+        [
+            {
+                "stage": s.name,
+                "status": s.status,
+                "seconds": round(s.seconds, 3),
+                "reason": s.reason,
+            }
+            for s in res.stages
+        ]
+    )
+    rep.heading("Statistics")
+    rep.table({k: v for k, v in r["statistics"].items() if k != "highlights"})
+
+    # Sun path (camera frame, seen along the optical axis) and irradiance / colour.
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
+    s = res.sun_cam
+    axes[0].plot(s[:, 0], -s[:, 1], "o-", color="orange")
+    for f in (0, len(s) - 1):
+        axes[0].annotate(str(f), (s[f, 0], -s[f, 1]))
+    axes[0].add_artist(plt.Circle((0, 0), 1.0, fill=False, color="grey"))
+    axes[0].set_aspect("equal")
+    axes[0].set_xlim(-1.05, 1.05)
+    axes[0].set_ylim(-1.05, 1.05)
+    axes[0].set_title("sun path in the camera frame (x right, up = -y)")
+    axes[1].plot(res.irradiance, "k-", label="sun irradiance (relative)")
+    for c, col in enumerate("rgb"):
+        axes[1].plot(res.illuminant[:, c] * 3, color=col, label=f"K_S {col} x3")
+    axes[1].set_xlabel("frame")
+    axes[1].legend(fontsize=8)
+    axes[1].set_title("per-frame sun irradiance and colour")
+    rep.figure(fig, "Sun path and per-frame irradiance/colour used")
+
+    # Goniochromatic plots and fitted curves for sample pixels.
+    picks = _sample_pixels(res)
+    if picks:
+        fig, axes = plt.subplots(len(picks), 2, figsize=(10, 2.6 * len(picks)), squeeze=False)
+        for i, (y, x) in enumerate(picks):
+            obs = res.frames_no_sky[:, y, x]
+            dif = np.nan_to_num(res.diffuse[:, y, x])
+            spec = obs - dif
+            ax = axes[i, 0]
+            for c, col in enumerate("rgb"):
+                ax.plot(obs[:, c], color=col, lw=1, label=f"observed {col}" if i == 0 else None)
+                ax.plot(dif[:, c], color=col, lw=1, ls="--")
+            n = res.normals[y, x]
+            if np.all(np.isfinite(n)):
+                model = res.irradiance * np.clip(res.sun_cam @ n, 0, None)
+                ax.plot(model * float(res.albedo[y, x] @ _LUMA), "k:", label="fit (luminance)")
+            ax.set_title(
+                f"pixel (row {y}, col {x}): observed (solid), diffuse (dashed)", fontsize=9
+            )
+            ax.set_xlabel("frame")
+            ax.legend(fontsize=7)
+            ax = axes[i, 1]
+            # Goniochromatic space: observed colours and the two basis colours K_D, K_S.
+            ax.scatter(dif @ _LUMA, spec @ _LUMA, s=8, c=np.arange(len(obs)), cmap="viridis")
+            ax.set_xlabel("diffuse luminance g_D")
+            ax.set_ylabel("specular luminance g_S")
+            ax.set_title("goniochromatic coefficients (EQ33) per frame", fontsize=9)
+        rep.figure(fig, "Sample pixels: sequences, separation and the fitted Lambertian curve")
+
+    # Maps.
+    fig, axes = plt.subplots(2, 3, figsize=(13, 8))
+    axes[0, 0].imshow(normal_map_rgb(res.normals))
+    axes[0, 0].set_title("normals ((n+1)/2)")
+    alb = res.albedo / max(np.nanpercentile(res.albedo, 99), 1e-12)
+    axes[0, 1].imshow(np.clip(np.nan_to_num(alb, nan=0.5), 0, 1))
+    axes[0, 1].set_title("albedo")
+    im = axes[0, 2].imshow(res.confidence, vmin=0, vmax=1, cmap="magma")
+    axes[0, 2].set_title("confidence")
+    fig.colorbar(im, ax=axes[0, 2], fraction=0.046)
+    if res.height is not None:
+        im = axes[1, 0].imshow(res.height, cmap="viridis")
+        fig.colorbar(im, ax=axes[1, 0], fraction=0.046)
+    axes[1, 0].set_title("height (toward the camera)")
+    skyl = res.sky @ _LUMA
+    im = axes[1, 1].imshow(skyl, cmap="Blues")
+    fig.colorbar(im, ax=axes[1, 1], fraction=0.046)
+    axes[1, 1].set_title(f"sky term ({r['statistics']['sky_model']})")
+    if res.ambiguity is not None:
+        axes[1, 2].imshow(np.asarray(res.ambiguity.regions), cmap="tab20", interpolation="nearest")
+        axes[1, 2].set_title("ambiguity regions")
+    else:
+        axes[1, 2].imshow((res.flags & FLAG_AMBIGUOUS) != 0, cmap="gray")
+        axes[1, 2].set_title("ambiguity regions (none: unique normals)")
+    for ax in axes.ravel():
+        ax.set_axis_off()
+    rep.figure(fig, "Normal, albedo, confidence, height, sky and ambiguity maps")
+    rep.figure(
+        needle_figure(res.normals, title="needle map (image-plane part of the normals)"),
+        "Needle map",
+    )
+    rep.heading("Flag bits")
+    rep.table({k: v for k, v in FLAG_BITS.items()})
+    rep.heading("report.json")
+    rep.json_block({k: v for k, v in r.items() if k not in ("sun_cam", "illuminant_rgb")})
+    return rep
