@@ -412,7 +412,7 @@ STAGES.append(
         "outdoor",
         "outdoor pipeline: sky, highlights, normals, ambiguity, height, mesh (solargonio run)",
         _stage_outdoor,
-        requires=("solargonio.normals", "solargonio.separation", "solargonio.ambiguity"),
+        requires=("solargonio.normals", "solargonio.separation"),
     )
 )
 
