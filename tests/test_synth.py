@@ -282,6 +282,17 @@ def test_camera_matches_solargonio_camera_and_formula():
     np.testing.assert_allclose(unit[s.mask], rays[s.mask], atol=1e-5)
 
 
+def test_explicit_times_are_all_rendered():
+    tz = dt.timezone(dt.timedelta(hours=-4))
+    times = [dt.datetime(2026, 6, 21, h, 0, tzinfo=tz) for h in (3, 7, 12)]  # 3 am: night
+    s = synth.sun_path_scene(times=times, size=(16, 16), noise=0)
+    assert s.times == times
+    el = np.degrees(np.arcsin(s.sun_enu[:, 2]))
+    assert el[0] < 0 < el[1] < el[2]
+    assert s.irradiance[0] == 0 and not s.diffuse[0].any() and s.irradiance[2] > 0
+    assert np.all(np.isfinite(s.illuminant)) and s.illuminant[0, 0] > s.illuminant[2, 0]
+
+
 def test_every_interval_and_timezone():
     s = synth.sun_path_scene(n_frames=0, every=dt.timedelta(hours=1), size=(8, 8), noise=0)
     gaps = {(b - a) for a, b in zip(s.times[:-1], s.times[1:], strict=True)}
@@ -619,12 +630,14 @@ def test_timelapse_folder_round_trip(tmp_path, fmt):
             np.testing.assert_array_equal(tifffile.imread(path), codes16[i])
         elif fmt == "png":
             np.testing.assert_array_equal(imagecodecs.png_decode(path.read_bytes()), codes16[i])
-            assert Image.open(path).info["gamma"] == pytest.approx(1.0)
+            with Image.open(path) as im:
+                assert im.info["gamma"] == pytest.approx(1.0)
             img = io.read_image(path)  # "auto": the gAMA 1.0 chunk says linear
             np.testing.assert_allclose(img.pixels, s.frames[i], atol=0.51 / 65535)
             np.testing.assert_array_equal(img.saturated, s.saturated[i])
         else:
-            code = np.asarray(Image.open(path)).astype(float)
+            with Image.open(path) as im:
+                code = np.asarray(im).astype(float)
             ref = synth._srgb_encode(np.clip(s.frames[i] / s.saturation, 0, 1)) * 255
             # JPEG at quality 95 smooths the noise: a few codes per sample, no bias
             assert np.abs(code - ref).mean() < 3.0

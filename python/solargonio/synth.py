@@ -1865,7 +1865,8 @@ def sun_path_scene(
     mat = _material(material)
     rng = np.random.default_rng(seed)
     tzinfo = _tzinfo(tz, longitude_deg)
-    if times is not None:
+    explicit_times = times is not None
+    if explicit_times:
         # explicit instants (the simulated capture camera renders one at a time)
         times = list(times)
         if not times or any(t.tzinfo is None for t in times):
@@ -1885,7 +1886,7 @@ def sun_path_scene(
         )
     az, el = _solar_position(times, latitude_deg, longitude_deg, altitude_m)
     keep = el >= min_elevation_deg - 1e-6  # a daylight window wrapping around local midnight
-    if not keep.all():
+    if not explicit_times and not keep.all():
         times = [t for t, k in zip(times, keep, strict=True) if k]
         az, el = az[keep], el[keep]
     azr, elr = np.radians(az), np.radians(el)
@@ -1989,7 +1990,11 @@ def sun_path_scene(
         exposure=exposure,
     )
     irr = beam.mean(axis=1)
-    illum = beam / beam.sum(axis=1, keepdims=True)
+    # colour of the direct sun; for a sun below the horizon (no beam) that of the
+    # sun just above it, so that K_S stays defined
+    low = atmosphere(np.full(len(times), 0.5), altitude_m, aerosol_depth)["beam"]
+    colour = np.where(beam.sum(axis=1, keepdims=True) > 0, beam, low if airmass else 1.0)
+    illum = colour / colour.sum(axis=1, keepdims=True)
     return SyntheticScene(
         **fields,
         illuminant=illum.astype(np.float32),
