@@ -103,7 +103,11 @@ FLAG_BITS = {
     "outside": FLAG_OUTSIDE,
 }
 
-#: Material codes of `IndoorFit.material`.
+#: Material codes of `IndoorFit.material`: "dielectric" = both components seen;
+#: "metal" = a highlight but no diffuse component; "matte" = no highlight seen
+#: although an in-plane normal would show one inside the sweep (a normal tilted
+#: out of the light's plane, e.g. on a sphere, also hides its highlight: the 2-D
+#: limit); "unknown" = no answer, or the highlight would fall outside the sweep.
 MATERIALS = {
     int(_core.INDOOR_MATERIAL_UNKNOWN): "unknown",
     int(_core.INDOOR_MATERIAL_DIELECTRIC): "dielectric",
@@ -656,6 +660,9 @@ def run_indoor(
     frames, sat, angles, rig = _parse_source(source, angles_deg, saturated, color)
     timings["read"] = time.perf_counter() - t0
     n_frames, h, w, _ = frames.shape
+    for x, y in probes:  # checked before the work, not after it
+        if not (0 <= x < w and 0 <= y < h):
+            raise InputError(f"--probe {x},{y}: outside the {w}x{h} image")
     if detect_sigma <= 0:
         raise InputError("detect_sigma: must be > 0")
 
