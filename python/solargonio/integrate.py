@@ -44,7 +44,7 @@ __all__ = [
 
 #: Flag bit: the pixel is outside the given mask.
 FLAG_OUTSIDE = 1
-#: Flag bit: inside the mask but the normal is unusable (NaN, not unit, facing
+#: Flag bit: inside the mask but the normal is unusable (NaN, length outside [0.5, 1.5], facing
 #: away from the camera or steeper than ``max_slope_deg``) or its weight is 0/NaN.
 FLAG_INVALID_NORMAL = 2
 #: Flag bit: usable but without a usable 4-neighbour (one-pixel component): height NaN.

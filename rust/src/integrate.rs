@@ -39,7 +39,7 @@ use rayon::prelude::*;
 
 /// Pixel flag: outside the given mask.
 pub const FLAG_OUTSIDE: u8 = 1;
-/// Pixel flag: inside the mask but its normal is unusable (NaN, not unit,
+/// Pixel flag: inside the mask but its normal is unusable (NaN, length outside [0.5, 1.5],
 /// facing away or steeper than `max_slope_deg`) or its weight is 0/NaN.
 pub const FLAG_INVALID_NORMAL: u8 = 2;
 /// Pixel flag: valid but without a valid 4-neighbour, so no gradient fixes its
@@ -1001,7 +1001,7 @@ pub fn integrate(
                 .to_string()
         } else if n_valid == 0 {
             format!(
-                "normals: none of the {n_mask} masked pixels has a usable normal (NaN, not unit, facing away or steeper than max_slope_deg)"
+                "normals: none of the {n_mask} masked pixels has a usable normal and weight (normal NaN, of length outside [0.5, 1.5], facing away or steeper than max_slope_deg, or weight 0/NaN)"
             )
         } else {
             format!(
