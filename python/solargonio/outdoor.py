@@ -1251,6 +1251,12 @@ def _run(
         obs_l = _luminance(frames)
         spec_l = obs_l - _luminance(np.nan_to_num(diffuse))
         highlight = spec_l > np.maximum(3.0 * noise, 0.15 * np.abs(obs_l))
+        # A highlight is brief (frames near the mirror direction); a pixel "highlighted" in
+        # most of its bright frames is a separation failure (K_D mistaken), not a highlight:
+        # keep all its samples there.
+        bright = obs_l > 0.2 * obs_l.max(axis=0, keepdims=True)
+        share = highlight.sum(axis=0) / np.maximum(bright.sum(axis=0), 1)
+        highlight &= (share <= 0.4)[None]
         fit_stack = frames
     dlum = _luminance(fit_stack)
     dvalid = valid & np.isfinite(dlum)
@@ -1781,7 +1787,7 @@ def _html_report(res: OutdoorResult):
     rep.table({k: v for k, v in r["statistics"].items() if k != "highlights"})
 
     # Sun path (camera frame, seen along the optical axis) and irradiance / colour.
-    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4), layout="constrained")
     s = res.sun_cam
     axes[0].plot(s[:, 0], -s[:, 1], "o-", color="orange")
     for f in (0, len(s) - 1):
@@ -1802,7 +1808,9 @@ def _html_report(res: OutdoorResult):
     # Goniochromatic plots and fitted curves for sample pixels.
     picks = _sample_pixels(res)
     if picks:
-        fig, axes = plt.subplots(len(picks), 2, figsize=(10, 2.6 * len(picks)), squeeze=False)
+        fig, axes = plt.subplots(
+            len(picks), 2, figsize=(10, 2.8 * len(picks)), squeeze=False, layout="constrained"
+        )
         for i, (y, x) in enumerate(picks):
             obs = res.frames_no_sky[:, y, x]
             dif = np.nan_to_num(res.diffuse[:, y, x])
@@ -1829,7 +1837,7 @@ def _html_report(res: OutdoorResult):
         rep.figure(fig, "Sample pixels: sequences, separation and the fitted Lambertian curve")
 
     # Maps.
-    fig, axes = plt.subplots(2, 3, figsize=(13, 8))
+    fig, axes = plt.subplots(2, 3, figsize=(13, 8), layout="constrained")
     axes[0, 0].imshow(normal_map_rgb(res.normals))
     axes[0, 0].set_title("normals ((n+1)/2)")
     alb = res.albedo / max(np.nanpercentile(res.albedo, 99), 1e-12)
