@@ -1010,11 +1010,24 @@ def _shade(n, v, dirs, weights, vis, kd, ks, sig, ksc, metal, band_irr, model="e
     lit = (cos_i > 0) & vis
     w = weights[None, :] * lit
     diffuse = (w * np.clip(cos_i, 0, None)).sum(axis=1)[:, None] * kd * ~metal[:, None]
-    half = dirs[None, :, :] + v[:, None, :]
-    half /= np.linalg.norm(half, axis=2, keepdims=True) + 1e-12
-    cos_a = np.clip(np.einsum("nkc,nc->nk", half, n), -1, 1)
-    alpha = np.arccos(cos_a)
-    lobe = np.exp(-(alpha**2) / (2 * sig[:, None] ** 2))
+    if len(dirs) > 1 and np.ptp(v, axis=0).max() < 1e-9:
+        # one view vector (orthographic): K half vectors instead of N x K
+        half_k = dirs + v[0]
+        half_k /= np.linalg.norm(half_k, axis=1, keepdims=True) + 1e-12
+        half = np.broadcast_to(half_k, (len(n),) + half_k.shape)
+        cos_a = np.clip(n @ half_k.T, -1, 1)
+    else:
+        half = dirs[None, :, :] + v[:, None, :]
+        half /= np.linalg.norm(half, axis=2, keepdims=True) + 1e-12
+        cos_a = np.clip(np.einsum("nkc,nc->nk", half, n), -1, 1)
+    if len(dirs) > 1:
+        # many source directions: alpha^2 = 2(1-c) + (1-c)^2/3 + O(alpha^6) (error < 1e-3
+        # relative at alpha = 0.5 rad, where the lobe is already negligible), in float32
+        one_c = (1 - cos_a).astype(np.float32)
+        alpha2 = 2 * one_c + one_c * one_c / 3
+        lobe = np.exp(-alpha2 / (2 * sig[:, None] ** 2).astype(np.float32))
+    else:
+        lobe = np.exp(-(np.arccos(cos_a) ** 2) / (2 * sig[:, None] ** 2))
     cos_r_raw = np.einsum("nc,nc->n", n, v)
     cos_r = np.clip(cos_r_raw, _MIN_COS_R, None)
     if model == "eq27":
