@@ -296,3 +296,12 @@ def test_adaptive_mesh_random_masks(mask, bound):
 
     assert area(m) == pytest.approx(area(grid), abs=1e-9)
     assert mask[m.pixels[:, 0], m.pixels[:, 1]].all()
+
+
+def test_frame_follows_the_camera_given_to_integrate():
+    n, _, mask = sphere_normals()
+    res = integrate(n.astype(np.float32), mask)
+    assert res.camera is None
+    assert grid_mesh(res).frame == "image"  # no camera anywhere: viewer frame
+    cam = integrate(n.astype(np.float32), mask, camera={"model": "orthographic"})
+    assert grid_mesh(cam).frame == "camera"

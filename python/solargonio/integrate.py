@@ -220,8 +220,8 @@ class Integration:
         Pinhole only: depth along the optical axis ``Z`` [depth units], each
         component scaled to mean ``reference_depth`` (normals fix the shape only
         up to scale); NaN where unknown. None for orthographic.
-    camera : CameraModel
-        The camera model used.
+    camera : CameraModel or None
+        The camera model used; None when none was given (orthographic, pixels).
     """
 
     height: np.ndarray
@@ -235,7 +235,7 @@ class Integration:
     relative_residual: float
     converged: bool
     depth: np.ndarray | None
-    camera: CameraModel
+    camera: CameraModel | None
     reference_depth: float = 1.0
 
     @property
@@ -403,7 +403,7 @@ def integrate(
         relative_residual=float(out["relative_residual"]),
         converged=bool(out["converged"]),
         depth=out["depth"],
-        camera=cam,
+        camera=None if camera is None else cam,
         reference_depth=float(reference_depth),
     )
 
