@@ -192,20 +192,41 @@ def main() -> None:
         "extrapolated per pixel)"
     )
 
-    print("\nmedian normal error [deg] vs noise (shiny cylinder, same seed):")
-    print(f"{'noise':>8}{'separated':>12}{'joint':>10}{'sep NaN %':>11}{'joint NaN %':>13}")
-    for noise in (0.0025, 0.005, 0.01, 0.02, 0.04):
-        sc = synth.moving_light_scene(
-            "cylinder", size=(48, 64), angles_deg=ANGLES, material="shiny", noise=noise, seed=7
-        )
-        r = run_indoor(sc, illuminant=sc.illuminant[0])
-        g = np.degrees(gt_angle(sc))
-        es = np.abs(r.fit.angle_deg - g)[sc.mask]
-        ej = np.abs(r.joint.angle_deg - g)[sc.mask]
-        print(
-            f"{noise:>8.4f}{np.nanmedian(es):>12.3f}{np.nanmedian(ej):>10.3f}"
-            f"{100 * np.isnan(es).mean():>11.1f}{100 * np.isnan(ej).mean():>13.1f}"
-        )
+    print("\nnormal error vs noise: separated (EQ39 + EQ40 after GSA) vs joint fit of the sum")
+    print("(joint: multi-start as run_indoor does; 1 start: only the brightest frame read as the")
+    print(" highlight, the naive guess). med = median error [deg]; fail = % of object pixels with")
+    print(" no normal or an error above 5 deg)")
+    head = f"{'material':>9}{'noise':>8}"
+    for name in ("separated", "joint", "joint 1 start"):
+        head += f"{name + ' med':>19}{'fail %':>8}"
+    print(head)
+    for material in ("shiny", "matte"):
+        for noise in (0.0025, 0.005, 0.01, 0.02, 0.04):
+            sc = synth.moving_light_scene(
+                "cylinder",
+                size=(48, 64),
+                angles_deg=ANGLES,
+                material=material,
+                noise=noise,
+                seed=7,
+            )
+            r = run_indoor(sc, illuminant=sc.illuminant[0])
+            g = np.degrees(gt_angle(sc))
+            f = r.frames.shape[0]
+            idx_s = np.flatnonzero(sc.mask.reshape(-1))
+            total = np.ascontiguousarray(r.frames.sum(-1).reshape(f, -1)[:, idx_s])
+            ok = np.ascontiguousarray(~r.saturated.reshape(f, -1)[:, idx_s])
+            one = _core.indoor_fit_joint(
+                theta, total, ok, np.zeros_like(ok), noise_floor=r.noise, multistart=False
+            )
+            one_deg = np.full(g.size, np.nan)
+            one_deg[idx_s] = np.degrees(one["angle"])
+            row = f"{material:>9}{noise:>8.4f}"
+            for est in (r.fit.angle_deg, r.joint.angle_deg, one_deg.reshape(g.shape)):
+                e = np.abs(est - g)[sc.mask]
+                fail = 100 * np.mean(~np.isfinite(e) | (np.nan_to_num(e, nan=99) > 5))
+                row += f"{np.nanmedian(e):>19.3f}{fail:>8.1f}"
+            print(row)
 
 
 if __name__ == "__main__":

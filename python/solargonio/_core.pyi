@@ -204,6 +204,7 @@ def indoor_fit_joint(
     terminator_margin: float = 0.0873,
     max_iter: int = 100,
     ks_gain_power: float = 2.0,
+    multistart: bool = True,  # False: only the naive start (brightest frame = highlight)
 ) -> dict[str, np.ndarray]: ...
 
 INDOOR_FLAG_NO_DATA: int

@@ -37,13 +37,16 @@ height map is then integrated with the pinhole model (relative depth units).
 
 Separated vs joint (the thesis's comparison, bench/bench_indoor.py)
 ------------------------------------------------------------------
-With multi-start initial guesses the joint fit of the summed colour is not less
-reliable than fitting after separation on synthetic data: its median normal
-error is about half (separation spreads the sensor noise over two components),
-but it cannot tell a broad lobe near the diffuse peak from the cosine, so it
-labels fewer pixels and gives no K_D colour. Separation is what yields the
-colours, the material labels and the leak-free K_S; the joint fit is the
-fallback where separation is impossible and a per-pixel model check.
+The thesis argues that separating first is more reliable; on synthetic
+cylinders it is. Failures (no normal, or an error above 5 deg) at 0.5 % noise:
+separated 0 % (shiny) and 0.1 % (matte), joint fit of the summed colour 1.7 %
+and 14 % (3 % and 14 % with the naive single start), growing with noise. Where
+the joint fit works its median error is about half the separated one
+(separation spreads the sensor noise over two anti-correlated components), but
+without colour it cannot tell a broad lobe near the diffuse peak from the
+cosine, and it gives no K_D colour. Here the joint fit is the fallback where
+separation is impossible (K_D parallel to K_S, coloured metals) and a per-pixel
+model check.
 
 Known limits: roughness under an extended source is biased low when the
 source is much wider than the lobe (sigma_e = 15 deg, 2 sigma_alpha = 9 deg:

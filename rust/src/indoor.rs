@@ -111,6 +111,9 @@ pub struct FitOptions {
     /// patch such as the diffuser's cap (it also widens out of plane, which
     /// lowers the in-plane peak once more). K_S = B1 cos(phi) (s / 2 sigma_alpha)^power.
     pub ks_gain_power: f64,
+    /// Joint fit: several starts (true, the default) or only the naive one that
+    /// reads the brightest frame as the highlight (for the comparison in bench/).
+    pub joint_multistart: bool,
 }
 
 impl Default for FitOptions {
@@ -122,6 +125,7 @@ impl Default for FitOptions {
             terminator_margin: 5f64.to_radians(),
             max_iter: 100,
             ks_gain_power: 2.0,
+            joint_multistart: true,
         }
     }
 }
@@ -1089,11 +1093,15 @@ pub fn fit_pixel_joint_at(
     let tpeak = theta[usable[k]];
     let step = (tmax - tmin) / (usable.len() - 1).max(1) as f64;
     let b3_0 = (2.0 * (2.0 * step).powi(2)).max(1e-4);
-    let mut starts: Vec<[f64; 4]> = vec![
-        [0.5 * peak, tpeak, 0.5 * peak, b3_0],
-        [0.1 * peak, (tpeak + delta) / 2.0, 0.9 * peak, b3_0],
-        [0.9 * peak, tpeak, 0.1 * peak, 4.0 * b3_0],
-    ];
+    let mut starts: Vec<[f64; 4]> = if opts.joint_multistart {
+        vec![
+            [0.5 * peak, tpeak, 0.5 * peak, b3_0],
+            [0.1 * peak, (tpeak + delta) / 2.0, 0.9 * peak, b3_0],
+            [0.9 * peak, tpeak, 0.1 * peak, 4.0 * b3_0],
+        ]
+    } else {
+        vec![[0.5 * peak, (tpeak + delta) / 2.0, 0.5 * peak, b3_0]]
+    };
     let lit: (Vec<f64>, Vec<f64>) = usable
         .iter()
         .filter(|&&f| intensity[f] > 0.1 * peak)
@@ -1102,7 +1110,9 @@ pub fn fit_pixel_joint_at(
     let half_window = std::f64::consts::FRAC_PI_2 - opts.terminator_margin;
     let mut usable = usable;
     if let Some((a, ph)) = cosine_guess(&lit.0, &lit.1) {
-        starts.push([a, ph, 0.1 * a, b3_0]);
+        if opts.joint_multistart {
+            starts.push([a, ph, 0.1 * a, b3_0]);
+        }
         // Cast shadows: black frames (indoors there is no ambient light) where
         // the lit frames' cosine predicts a clearly lit surface. The highlight
         // can only make the cosine too bright, so the test keeps to black frames.

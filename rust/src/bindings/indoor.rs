@@ -22,6 +22,7 @@ fn options(
     terminator_margin: f64,
     max_iter: usize,
     ks_gain_power: f64,
+    joint_multistart: bool,
 ) -> PyResult<FitOptions> {
     if !(0.0..=2.0).contains(&ks_gain_power) {
         return Err(PyValueError::new_err("ks_gain_power: must be in [0, 2]"));
@@ -52,6 +53,7 @@ fn options(
         terminator_margin,
         max_iter,
         ks_gain_power,
+        joint_multistart,
     })
 }
 
@@ -129,6 +131,7 @@ fn indoor_fit_separated<'py>(
         terminator_margin,
         max_iter,
         ks_gain_power,
+        true,
     )?;
     let theta_s = theta
         .as_slice()
@@ -147,10 +150,12 @@ fn indoor_fit_separated<'py>(
     to_dict(py, fits)
 }
 
-/// Joint per-pixel fit of both components to the unseparated intensity.
+/// Joint per-pixel fit of both components to the unseparated intensity
+/// (`multistart=false`: only the naive start, for comparisons).
 #[pyfunction]
 #[pyo3(signature = (theta, intensity, valid, saturated, *, view_angles=None, sigma_e=0.0, noise_floor=1e-4,
-                    detect_sigma=5.0, terminator_margin=0.0873, max_iter=100, ks_gain_power=2.0))]
+                    detect_sigma=5.0, terminator_margin=0.0873, max_iter=100, ks_gain_power=2.0,
+                    multistart=true))]
 #[allow(clippy::too_many_arguments)]
 fn indoor_fit_joint<'py>(
     py: Python<'py>,
@@ -165,6 +170,7 @@ fn indoor_fit_joint<'py>(
     terminator_margin: f64,
     max_iter: usize,
     ks_gain_power: f64,
+    multistart: bool,
 ) -> PyResult<Bound<'py, PyDict>> {
     let opts = options(
         sigma_e,
@@ -173,6 +179,7 @@ fn indoor_fit_joint<'py>(
         terminator_margin,
         max_iter,
         ks_gain_power,
+        multistart,
     )?;
     let theta_s = theta
         .as_slice()
