@@ -251,3 +251,97 @@ def test_rig_capture_with_simulated_rig_is_an_indoor_folder(tmp_path):
     loaded = load_rig(out)
     np.testing.assert_allclose(loaded.angles_deg, np.arange(-60, 61, 10), atol=0.2)
     np.testing.assert_allclose(loaded.illuminant, [1 / 3, 1 / 3, 1 / 3])
+
+
+def test_captured_day_runs_through_the_outdoor_pipeline(tmp_path):
+    """capture outdoor --camera sim --simulate, then solargonio run: normals against the renderer's truth."""
+    import tomllib
+    from solargonio.capture import CameraGeometry
+    from solargonio.capture.simulated import SimulatedCamera
+    from solargonio.io import read_exr
+
+    tl, out = tmp_path / "tl", tmp_path / "run"
+    assert (
+        main(
+            [
+                "capture",
+                "outdoor",
+                "--site",
+                "40.44,-79.99,250",
+                "--every",
+                "30m",
+                "--camera",
+                "sim",
+                "--simulate",
+                "--from",
+                "2026-06-21T00:00:00+00:00",
+                "--days",
+                "1",
+                "--size",
+                "48",
+                "--out",
+                str(tl),
+            ]
+        )
+        == 0
+    )
+    assert main(["run", str(tl), "--out", str(out), "--json"]) == 0
+    normals, _ = read_exr(out / "normals.exr")
+    # the ground truth: the same synthetic scene the simulated camera rendered
+    cam_table = tomllib.loads((tl / "scene.toml").read_text())["camera"]
+    geometry = CameraGeometry(
+        cam_table["azimuth_deg"], cam_table["elevation_deg"], cam_table["roll_deg"], None, True
+    )
+    truth = SimulatedCamera((40.44, -79.99, 250.0), geometry, None, size=48)._render(
+        [datetime(2026, 6, 21, 16, tzinfo=timezone.utc)]
+    )
+    assert normals.shape == truth.normals.shape
+    known = truth.mask & np.isfinite(normals).all(-1)
+    assert (
+        not np.isfinite(normals[~truth.mask]).all(-1).any() or known.sum() / truth.mask.sum() > 0.9
+    )
+    assert known.sum() / truth.mask.sum() > 0.9
+    err = np.degrees(np.arccos(np.clip((normals[known] * truth.normals[known]).sum(-1), -1, 1)))
+    # 48x64 composite scene with cast shadows, sky and ground bounce; the contours between
+    # objects dominate the tail (measured: median 1.7, mean 4.4 deg)
+    assert np.median(err) < 3.0 and err.mean() < 7.0
+
+
+def test_captured_rig_runs_through_the_indoor_pipeline(tmp_path):
+    """capture rig --camera sim, then solargonio indoor: in-plane normal angle against the truth."""
+    from solargonio import synth
+    from solargonio.io import read_exr
+
+    rig = tmp_path / "rig.toml"
+    rig.write_text(
+        "[light]\nstart_deg = -60.0\nstep_deg = 5.0\ncount = 25\nilluminant = [1.0, 1.0, 1.0]\n[camera]\northographic = true\n"
+    )
+    folder, out = tmp_path / "rig_out", tmp_path / "indoor"
+    assert (
+        main(
+            [
+                "capture",
+                "rig",
+                "--rig",
+                str(rig),
+                "--camera",
+                "sim",
+                "--settle",
+                "0",
+                "--size",
+                "32",
+                "--out",
+                str(folder),
+            ]
+        )
+        == 0
+    )
+    assert main(["indoor", str(folder), "--out", str(out), "--json"]) == 0
+    normals, _ = read_exr(out / "normals.exr")
+    truth = synth.moving_light_scene(shape="cylinder", size=(32, 43), angles_deg=[0.0])
+    known = truth.mask & np.isfinite(normals).all(-1)
+    assert known.sum() / truth.mask.sum() > 0.8
+    # the rig's light moves in x-z: compare the in-plane angle atan2(n_x, -n_z)
+    est = np.degrees(np.arctan2(normals[known][:, 0], -normals[known][:, 2]))
+    ref = np.degrees(np.arctan2(truth.normals[known][:, 0], -truth.normals[known][:, 2]))
+    assert np.median(np.abs(est - ref)) < 1.0
