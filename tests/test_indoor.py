@@ -336,3 +336,27 @@ def test_composite_scene_with_cast_shadows_and_fresnel():
     assert known.sum() >= 0.90 * sc.mask.sum()
     assert np.median(err) <= 1.0 and np.percentile(err, 95) <= 3.0
     assert np.mean(r.fit.material[sc.mask] == 3) < 0.01
+
+
+def test_light_in_the_camera_yz_plane(tmp_path):
+    # rig.toml [light] plane = "yz": light (0, sin a, -cos a); a plane tilted about
+    # the camera x axis has its normal in that plane. Through the folder and CLI.
+    sc = synth.moving_light_scene(
+        "plane",
+        size=SIZE,
+        angles_deg=ANGLES,
+        material="shiny",
+        light_plane="yz",
+        plane_tilt_deg=(0.0, 20.0),
+        noise=0.005,
+        seed=11,
+    )
+    folder = synth.write_rig_folder(sc, tmp_path / "rig", fmt="exr")
+    assert 'plane = "yz"' in (folder / "rig.toml").read_text()
+    r = run_indoor(folder)
+    n = sc.normals
+    truth = np.degrees(np.arctan2(n[..., 1], -n[..., 2]))
+    err = np.abs(r.fit.angle_deg - truth)[sc.mask]
+    assert np.isfinite(err).mean() >= 0.98 and np.nanmedian(err) <= 1.0
+    # The in-plane normal lies in the camera y-z plane.
+    assert np.all(r.fit.normals[sc.mask][:, 0] == 0)
