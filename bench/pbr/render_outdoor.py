@@ -807,7 +807,10 @@ def write_folder(result: dict, folder, *, half: bool = False, store_passes=None)
         dtype = np.float16 if half else np.float32
         keep = store_passes if store_passes is not None else list(result["passes"])
         arrays = {k: v for k, v in gt.items() if isinstance(v, np.ndarray)}
-        arrays.update({f"pass_{k}": result["passes"][k].astype(dtype) for k in keep})
+        outside = ~gt["mask"] if half else np.zeros_like(gt["mask"])
+        for k in keep:  # the small fixture keeps the passes on the object only (NaN elsewhere)
+            arrays[f"pass_{k}"] = np.where(outside[None, ..., None], np.nan,
+                                           result["passes"][k]).astype(dtype)  # fmt: skip
         arrays.update(
             sun_enu=result["sun_enu"].astype(np.float32),
             sun_cam=camera.enu_to_camera(result["sun_enu"]).astype(np.float32),
