@@ -214,6 +214,52 @@ def component_budget(gt, mask) -> dict:
 # --------------------------------------------------------------------------- runs
 
 
+def breakdown(est, gt, mask, tl) -> dict:
+    """Mean angular error [deg] per object and per normal elevation (angle above horizon)."""
+    st = angular_error(est, gt["normals"], mask)
+    if st["n"] == 0:
+        return {}
+    err = np.full(mask.shape, np.nan)
+    e = est[mask]
+    ok = np.all(np.isfinite(e), -1)
+    vals = np.full(ok.shape, np.nan)
+    vals[ok] = st["errors"]
+    err[mask] = vals
+    out = {}
+    if "shape_label" in gt:
+        names = [str(x) for x in gt["shape_names"]]
+        for lab in np.unique(gt["shape_label"][mask]):
+            sel = mask & (gt["shape_label"] == lab)
+            out[names[lab]] = round(float(np.nanmean(err[sel])), 2)
+    up = tl.camera.enu_to_camera(np.array([0.0, 0.0, 1.0]))
+    elev = np.degrees(np.arcsin(np.clip(np.nan_to_num(gt["normals"]) @ up, -1, 1)))
+    for a, b in ((-90, -20), (-20, 20), (20, 60), (60, 91)):
+        sel = mask & (elev >= a) & (elev < b)
+        if sel.any():
+            out[f"normal elev {a}..{b}"] = round(float(np.nanmean(err[sel])), 2)
+    return out
+
+
+def _without_true_sky(case: dict, tmp: Path) -> Path:
+    """A copy of the folder whose frames have the true diffuse sky light removed."""
+    import shutil
+
+    from solargonio.io import read_exr, write_exr
+
+    src = Path(case["folder"])
+    dst = tmp / src.name
+    shutil.copytree(src, dst)
+    gt = case["gt"]
+    sky = np.nan_to_num(gt["pass_diffuse"].astype(np.float64) - gt["pass_sun_diffuse"])
+    for f, path in enumerate(case["tl"].paths):
+        arr, header = read_exr(path)
+        out = dst / Path(path).relative_to(src)
+        keep = {k: header[k] for k in ("capDate", "utcOffset", "latitude", "longitude",
+                                       "altitude", "saturationLevel") if k in header}  # fmt: skip
+        write_exr(out, np.clip(arr - sky[f], 0, None).astype(np.float32), header=keep)
+    return dst
+
+
 def load_case(folder: Path) -> dict:
     from solargonio.timelapse import load_timelapse
 
@@ -264,10 +310,13 @@ def evaluate(case: dict, quiet: bool = False) -> dict:
     rows, notes = {}, {}
     timings = {}
 
+    est_normals = {}
+
     def add(name, normals, t=None):
         st = angular_error(normals, gt["normals"], mask)
         st.pop("errors", None)
         rows[name] = st
+        est_normals[name] = np.asarray(normals)
         if t is not None:
             timings[name] = t
 
@@ -285,6 +334,18 @@ def evaluate(case: dict, quiet: bool = False) -> dict:
             notes["outdoor_error"] = f"{type(err).__name__}: {err}"
             if not quiet:
                 traceback.print_exc()
+        if "pass_sun_diffuse" in gt:
+            # the pipeline with the true diffuse sky removed beforehand (sky model "none"):
+            # how much of its error is the sky estimate's
+            t0 = time.perf_counter()
+            try:
+                with tempfile.TemporaryDirectory() as tmp:
+                    folder = _without_true_sky(case, Path(tmp))
+                    res2 = outdoor.run_outdoor(folder, mask=mask, sky_model="none", mesh="none",
+                                               html=False)  # fmt: skip
+                add("outdoor, true sky removed", res2.normals, time.perf_counter() - t0)
+            except Exception as err:  # noqa: BLE001
+                notes["outdoor_true_sky_error"] = f"{type(err).__name__}: {err}"
     else:
         notes["outdoor"] = "solargonio.outdoor not importable (not landed)"
     normals_mod = _optional("solargonio.normals")
@@ -347,6 +408,15 @@ def evaluate(case: dict, quiet: bool = False) -> dict:
         ill_true = gt["sun_rgb"] / gt["sun_rgb"].sum(1, keepdims=True)
         notes["illuminant_err_max"] = float(np.abs(np.asarray(res.illuminant) - ill_true).max())
     budget = component_budget(gt, mask)
+    best = (
+        "outdoor"
+        if "outdoor" in est_normals
+        else next(
+            (k for k in ("fit_normals raw+sky model", "lambert-iter") if k in est_normals), None
+        )
+    )
+    if best is not None:
+        notes[f"breakdown ({best})"] = breakdown(est_normals[best], gt, mask, tl)
     return {"name": case["name"], "rows": rows, "separation": sep_rows, "notes": notes,
             "budget": budget, "timings": timings,
             "n_frames": int(frames.shape[0]), "mask_px": int(mask.sum())}  # fmt: skip
