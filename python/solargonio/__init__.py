@@ -103,8 +103,9 @@ from solargonio.normals import (  # noqa: E402
 __all__ += ["FitFlag", "NormalsFit", "PeakFlag", "PeakNormals", "fit_normals", "thesis_normals"]
 
 # --- indoor (issue 6) ---
+from solargonio.indoor import IndoorFit, IndoorResult, run_indoor  # noqa: E402
 from solargonio.rig import Diffuser, Rig, load_rig, parse_rig  # noqa: E402
 
-__all__ += ["Diffuser", "Rig", "load_rig", "parse_rig"]
+__all__ += ["Diffuser", "IndoorFit", "IndoorResult", "Rig", "load_rig", "parse_rig", "run_indoor"]
 
 # --- capture (issue 7) ---
