@@ -104,21 +104,33 @@ def baseline_lambertian(frames, sun_cam, mask):
 
 
 def median_time(fn, repeat):
+    """Median run time of ``fn()`` over ``repeat`` runs and its last result; (nan, error
+    message) when the method gives up on the scene (DegenerateSceneError)."""
+    from solargonio.errors import DegenerateSceneError
+
     times, out = [], None
     for _ in range(repeat):
         t = time.perf_counter()
-        out = fn()
+        try:
+            out = fn()
+        except DegenerateSceneError as err:
+            return float("nan"), f"failed: {err}"
         times.append(time.perf_counter() - t)
     return statistics.median(times), out
 
 
 def _thesis_resolved(dlum, sun, mask, valid, irradiance):
     """(a): the thesis's two candidates per pixel, resolved by integrability."""
-    from solargonio.ambiguity import resolve_ambiguity
     from solargonio.normals import thesis_normals
 
     pk = thesis_normals(dlum, sun, mask=mask, valid=valid, irradiance=irradiance)
     ok = mask & np.all(np.isfinite(pk.n1), -1) & np.all(np.isfinite(pk.n2), -1)
+    try:
+        from solargonio.ambiguity import resolve_ambiguity
+    except ImportError:  # the ambiguity stage not installed: n1 unresolved (said in the table)
+        n = np.asarray(pk.n1, np.float32).copy()
+        n[~ok] = np.nan
+        return n
     r = resolve_ambiguity(pk.n1, pk.n2, ok)
     n = np.asarray(r.normals, np.float32).copy()
     n[~ok] = np.nan
@@ -164,6 +176,9 @@ def _one_scene(lat, label, date, size, repeat):
     )
     t_b, fit_b = median_time(partial(_lsq, dlum, sun, mask, valid), repeat)
     rows = []
+    if isinstance(n_a, str):
+        print(f"  (a) on lat {lat:g} {label}: {n_a}", file=sys.stderr)
+        n_a = np.full(mask.shape + (3,), np.nan, np.float32)
     for name, t, n, am in (
         ("(d) baseline Lambertian LSQ, raw frames", t_d, n_d, None),
         ("(a) thesis peak method + integrability", t_a, n_a, np.ones(mask.shape, bool)),
@@ -319,7 +334,13 @@ def main():
         _child(*args.child)
         return
 
+    import importlib.util
+
     print(f"# Part 1: accuracy vs time, {args.size}x{args.size}, 24 frames, all realism on")
+    if importlib.util.find_spec("solargonio.ambiguity") is None:
+        print(
+            "# (solargonio.ambiguity not installed: two-fold pixels are NOT resolved in (a), (c))"
+        )
     rows = part1(args.size, args.repeat)
     hdr = f"{'scene':18s} {'method':42s} {'time s':>8s} {'MAE deg':>8s} {'median':>7s} {'cover':>6s} {'right':>6s} {'sky':>12s}"
     print(hdr)

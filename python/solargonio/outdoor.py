@@ -1375,7 +1375,13 @@ def _run(
             ambiguous_pixels=int(amb_mask.sum()),
         )
     elif amb_mask.any() and n1 is not None and n2 is not None:
+        import inspect
+
         kwargs = {} if tau is None else {"tau_deg": tau}
+        accepted = inspect.signature(resolve_ambiguity).parameters
+        if fit is not None and "ambiguous" in accepted and "normals" in accepted:
+            # The unique pixels are known neighbours of the two-fold regions.
+            kwargs.update(ambiguous=amb_mask, normals=np.asarray(fit.normals, np.float32))
         amb = resolve_ambiguity(
             np.asarray(n1, np.float32),
             np.asarray(n2, np.float32),
@@ -1389,7 +1395,7 @@ def _run(
             + (" (sun path ill-conditioned)" if geometry.ambiguous else ""),
             **geo_stats,
             ambiguous_pixels=int(amb_mask.sum()),
-            regions=int(np.max(amb.regions)) if np.size(amb.regions) else 0,
+            regions=int(len(getattr(amb, "margins", []))),
             median_margin=float(np.median(margins)) if margins.size else None,
         )
     else:
@@ -1460,7 +1466,10 @@ def _run(
         if margins.size:
             reg_margin = np.concatenate([[np.inf], margins])
             low_margin = amb_mask & (reg_margin[np.clip(regions, 0, margins.size)] < 0.2)
-            flags[low_margin] |= FLAG_LOW_MARGIN
+        und = getattr(amb, "undecided", None)
+        if und is not None:
+            low_margin |= amb_mask & np.asarray(und, bool)
+        flags[low_margin] |= FLAG_LOW_MARGIN
     unknown = (
         flags & (FLAG_OUTSIDE | FLAG_FIT_FAILED | FLAG_FEW_LIT | FLAG_NEVER_LIT | FLAG_DARK)
     ) != 0
@@ -1550,9 +1559,7 @@ def _run(
         "coverage": float(lit_mask.sum() / max(mask.sum(), 1)),
         "pixels_mask": int(mask.sum()),
         "pixels_with_normal": int(lit_mask.sum()),
-        "ambiguity_regions": int(np.max(amb.regions))
-        if amb is not None and np.size(amb.regions)
-        else 0,
+        "ambiguity_regions": int(len(getattr(amb, "margins", []))) if amb is not None else 0,
         "ambiguous_pixels": int(amb_mask.sum()),
         "conditioning": geo_stats,
         "sky_model": sky_est.model if sky_est is not None else "none",
