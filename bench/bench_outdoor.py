@@ -8,8 +8,9 @@ material). For each scene, in one run:
     (d) baseline: plain Lambertian least squares on the raw frames (what a user tries first:
         every frame above 5 % of the pixel's maximum, I = rho n.s, no sky, no separation);
     (a) the thesis method (Sec 6.5: peak of I over the path, two candidates, integrability)
-        on the pipeline's sky- and highlight-free diffuse frames;
-    (b) robust least squares with per-frame irradiance (`fit_normals`) on the same frames;
+        on what the pipeline's normal stage sees (sky-free frames, highlight samples out);
+    (b) robust least squares with per-frame irradiance (`fit_normals`) on the same, one pass
+        (no second sky round);
     (c) the full pipeline `run_outdoor` end to end (sky, illuminant, separation, normals,
         ambiguity, height, mesh; no writing).
 
@@ -167,9 +168,10 @@ def _one_scene(lat, label, date, size, repeat):
     t_c, res = median_time(partial(run_outdoor, inp, mesh="grid"), repeat)
     pole = res.geometry.pole
     amb = res.fit.ambiguous if res.fit is not None else None
-    # (a) and (b) see what the pipeline's normal stage sees: sky- and highlight-free frames.
-    dlum = np.nan_to_num(res.diffuse) @ np.array([0.2126, 0.7152, 0.0722], np.float32)
-    valid = ~scene.saturated & np.isfinite(res.diffuse[..., 0])
+    # (a) and (b) see what the pipeline's normal stage sees: the sky-free frames without the
+    # samples the separation calls highlights (and without clipped ones).
+    dlum = res.frames_no_sky @ np.array([0.2126, 0.7152, 0.0722], np.float32)
+    valid = res.fit_valid
     sun = res.sun_cam.astype(np.float32)
     t_a, n_a = median_time(
         partial(_thesis_resolved, dlum, sun, mask, valid, res.irradiance), repeat

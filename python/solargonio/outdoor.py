@@ -403,6 +403,9 @@ class OutdoorResult:
         report.json content.
     sky_estimate, separation, fit, thesis, ambiguity, integration
         The stage results (None when skipped).
+    fit_valid : (F, H, W) bool
+        The samples the normal fit used (unclipped, not called highlights): with
+        ``frames_no_sky`` it is exactly what the normal stage saw.
     """
 
     normals: np.ndarray
@@ -427,6 +430,7 @@ class OutdoorResult:
     ambiguity: Any = None
     integration: Any = None
     geometry: Any = None
+    fit_valid: np.ndarray | None = None
 
     def stage(self, name: str) -> StageRecord | None:
         """The record of stage ``name``."""
@@ -1620,6 +1624,7 @@ def _run(
         ambiguity=amb,
         integration=integration,
         geometry=geometry,
+        fit_valid=dvalid,
     )
     res.thesis_normals = thesis_normals_resolved
     return res
