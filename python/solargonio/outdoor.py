@@ -281,7 +281,9 @@ def _from_timelapse(tl, source: str) -> OutdoorInput:
         site=tuple(tl.site) if getattr(tl, "site", None) is not None else None,
         source=source,
         warnings=list(getattr(tl, "warnings", []) or []),
-        owns_frames=frames is not tl.frames or source != "arrays",
+        # A Timelapse the caller passed stays theirs (copied before the in-place sky removal);
+        # `_load` marks a timelapse it read from a folder itself as owned.
+        owns_frames=frames is not tl.frames,
     )
     return inp
 
@@ -1645,7 +1647,12 @@ def _rgb_albedo(albedo_lum, normals, sun_cam, stack, valid) -> np.ndarray:
     colsum = np.where(none_lit, allsum, colsum)
     lum = colsum @ _LUMA
     chroma = np.where((lum > 0)[..., None], colsum / np.maximum(lum, 1e-12)[..., None], 1.0)
-    return (chroma * np.asarray(albedo_lum, np.float32)[..., None]).astype(np.float32)
+    # An ill-conditioned fit can return an absurd albedo; the sky model scales with it.
+    a = np.asarray(albedo_lum, np.float32)
+    fin = np.isfinite(a)
+    if fin.any():
+        a = np.where(fin, np.clip(a, 0.0, 3.0 * np.percentile(a[fin], 99)), np.nan)
+    return (chroma * a[..., None]).astype(np.float32)
 
 
 def _refine_sky(fit, frames, diffuse, separated, sun_cam, mask, saturated, sky_est, dvalid):
@@ -1689,7 +1696,13 @@ def _refine_sky(fit, frames, diffuse, separated, sun_cam, mask, saturated, sky_e
     if est2.model == "none":
         return None
     for f in range(frames.shape[0]):
+        # A residual: may be negative (round 1 removed too much), never below minus what
+        # round 1 removed, never more than the pixel shows.
         t = est2.frame_term(f)
+        s1 = np.nan_to_num(sky_est.frame_term(f))
+        t = np.clip(
+            t, -s1 - 3.0 * est2.noise_sigma, np.maximum(frames[f], 0) + 3.0 * est2.noise_sigma
+        )
         frames[f] -= t
         if separated:
             diffuse[f] -= t

@@ -883,6 +883,8 @@ class SkyEstimate:
         Held-out RMS residual [frame units] on the shadow observations per candidate model.
     reason : str
         Why this model was chosen (one sentence, for report.json).
+    noise_sigma : float
+        Noise level of the frames [frame units] (for the bound of `bounded_frame_term`).
     """
 
     model: str
@@ -894,6 +896,7 @@ class SkyEstimate:
     scale: np.ndarray | None = None
     scores: dict = field(default_factory=dict)
     reason: str = ""
+    noise_sigma: float = 0.0
     _normals: np.ndarray | None = None
     _albedo: np.ndarray | None = None
     _basis: np.ndarray | None = None
@@ -918,8 +921,20 @@ class SkyEstimate:
                 t[nm] = full[nm]
         return t.astype(np.float32)
 
+    def bounded_frame_term(self, f: int, frame) -> np.ndarray:
+        """`frame_term` clipped to what light allows: ``0 <= S <= I + 3 sigma``.
+
+        The sun only adds light, so no pixel can hold more sky than it shows; the bound keeps
+        a model evaluated far from its data (an extreme albedo or normal) from removing
+        signal that is not there.
+        """
+        t = self.frame_term(f)
+        upper = np.asarray(frame, np.float32) + 3.0 * float(self.noise_sigma)
+        return np.clip(t, 0.0, np.maximum(upper, 0.0)).astype(np.float32)
+
     def subtract(self, frames, out=None) -> np.ndarray:
-        """``frames - S`` frame by frame (``out=frames`` works in place), float32."""
+        """``frames - S`` frame by frame (``out=frames`` works in place), float32; S is
+        `bounded_frame_term`."""
         frames = np.asarray(frames)
         if out is None:
             out = np.empty(frames.shape, dtype=np.float32)
@@ -928,7 +943,7 @@ class SkyEstimate:
                 out[...] = frames
             return out
         for f in range(frames.shape[0]):
-            np.subtract(frames[f], self.frame_term(f), out=out[f])
+            np.subtract(frames[f], self.bounded_frame_term(f, frames[f]), out=out[f])
         return out
 
     def summary(self) -> dict:
@@ -1072,6 +1087,7 @@ def estimate_sky(
             term=term,
             source=np.where(where, SOURCE_CONSTANT, SOURCE_NONE).astype(np.uint8),
             constant=const,
+            noise_sigma=noise,
         )
 
     have_shadow = shadow is not None and np.asarray(shadow).any()
@@ -1335,6 +1351,7 @@ def estimate_sky(
         scale=scale,
         scores=scores,
         reason=why,
+        noise_sigma=noise,
         _normals=None if normals is None else np.nan_to_num(np.asarray(normals, np.float32)),
         _albedo=None if albedo is None else np.asarray(albedo, np.float32),
     )
