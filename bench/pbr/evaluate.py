@@ -100,12 +100,17 @@ def clear_sky_ratio(elevation_deg) -> np.ndarray:
     return np.asarray(cs["dhi"], float) / np.maximum(np.asarray(cs["dni"], float), 1e-6)
 
 
-def lambertian_ls(intensity, sun, weights, irradiance=None):
+def lambertian_ls(intensity, sun, weights, irradiance=None, oracle_normals=None):
     """Per-pixel Lambertian least squares ``I_f / E_f = b . s_f`` (b = albedo * n).
 
     intensity (F, H, W); sun (F, 3) unit, camera frame; weights (F, H, W) bool (frames used);
     irradiance (F,) or None (constant). Returns normals (H, W, 3) (NaN with < 3 frames or a
     singular system) and albedo (H, W).
+
+    ``oracle_normals`` (H, W, 3): for the oracle ladder only. Where the frames' sun directions
+    are (nearly) coplanar (an equinox day: the system has rank 2), b's component along the
+    null direction is unknown; it is completed from the true normal's share of the fitted
+    in-plane part (albedo known) and the sign closer to the truth (ambiguity resolved).
     """
     f, h, w = intensity.shape
     e = np.ones(f) if irradiance is None else np.asarray(irradiance, float)
@@ -113,9 +118,25 @@ def lambertian_ls(intensity, sun, weights, irradiance=None):
     wt = weights.reshape(f, -1).astype(np.float64)
     a = np.einsum("fp,fi,fj->pij", wt, sun, sun)
     rhs = np.einsum("fp,fi->pi", y, sun)
-    good = (wt.sum(0) >= 3) & (np.linalg.cond(a) < 1e6)
+    enough = wt.sum(0) >= 3
+    good = enough & (np.linalg.cond(a) < 1e6)
     b = np.full((h * w, 3), np.nan)
     b[good] = np.linalg.solve(a[good], rhs[good][..., None])[..., 0]
+    if oracle_normals is not None:
+        rank2 = enough & ~good
+        if rank2.any():
+            vals, vecs = np.linalg.eigh(a[rank2])  # ascending: vecs[..., 0] spans the null
+            u3 = vecs[..., :, 0]
+            inv = np.where(vals[:, 1:] > 1e-9 * vals[:, 2:3], 1.0 / np.maximum(vals[:, 1:],
+                           1e-30), 0.0)  # fmt: skip
+            proj = np.einsum("pij,pj->pi", vecs[..., :, 1:].transpose(0, 2, 1), rhs[rank2])
+            b2 = np.einsum("pij,pj->pi", vecs[..., :, 1:], proj * inv)
+            n_true = np.nan_to_num(oracle_normals.reshape(-1, 3)[rank2])
+            n_in = n_true - np.sum(n_true * u3, -1, keepdims=True) * u3
+            rho = np.sum(b2 * n_in, -1) / np.maximum(np.sum(n_in * n_in, -1), 1e-9)
+            t = np.sqrt(np.clip(rho**2 - np.sum(b2 * b2, -1), 0, None))
+            sign = np.sign(np.sum(n_true * u3, -1))
+            b[rank2] = b2 + (sign * t)[:, None] * u3
     rho = np.linalg.norm(b, axis=-1)
     n = b / rho[:, None]
     return n.reshape(h, w, 3), rho.reshape(h, w)
@@ -160,18 +181,18 @@ def oracle_ladder(gt, frames, saturated, sun_cam, mask) -> dict:
             alb = gt["albedo"].astype(np.float64) @ LUMA
             unshadowed = alb[None] * e_sun[:, None, None] * np.clip(cos, 0, None) / np.pi
             lit &= direct > 0.3 * unshadowed
-        out["sun_direct"] = lambertian_ls(direct, sun_cam, lit, e_sun)[0]
+        out["sun_direct"] = lambertian_ls(direct, sun_cam, lit, e_sun, n_true)[0]
     if "pass_sun_diffuse" in gt:
         sun_diffuse = gt["pass_sun_diffuse"].astype(np.float64) @ LUMA
-        out["+bounce"] = lambertian_ls(sun_diffuse, sun_cam, lit, e_sun)[0]
+        out["+bounce"] = lambertian_ls(sun_diffuse, sun_cam, lit, e_sun, n_true)[0]
     diffuse = gt["pass_diffuse"].astype(np.float64) @ LUMA
-    out["+sky"] = lambertian_ls(diffuse, sun_cam, lit, e_sun)[0]
+    out["+sky"] = lambertian_ls(diffuse, sun_cam, lit, e_sun, n_true)[0]
     if "pass_full" in gt:
         full = gt["pass_full"].astype(np.float64) @ LUMA
-        out["+specular"] = lambertian_ls(full, sun_cam, lit & ~saturated, e_sun)[0]
+        out["+specular"] = lambertian_ls(full, sun_cam, lit & ~saturated, e_sun, n_true)[0]
     lum = frames.astype(np.float64) @ LUMA
-    out["+sensor"] = lambertian_ls(lum, sun_cam, lit & ~saturated, e_sun)[0]
-    out["-irradiance"] = lambertian_ls(lum, sun_cam, lit & ~saturated, None)[0]
+    out["+sensor"] = lambertian_ls(lum, sun_cam, lit & ~saturated, e_sun, n_true)[0]
+    out["-irradiance"] = lambertian_ls(lum, sun_cam, lit & ~saturated, None, n_true)[0]
     return out
 
 
@@ -240,8 +261,8 @@ def breakdown(est, gt, mask, tl) -> dict:
     return out
 
 
-def _without_true_sky(case: dict, tmp: Path) -> Path:
-    """A copy of the folder whose frames have the true diffuse sky light removed."""
+def _with_frames(case: dict, tmp: Path, frames) -> Path:
+    """A copy of the case's folder with other frames (NaN -> 0, clipped at 0)."""
     import shutil
 
     from solargonio.io import read_exr, write_exr
@@ -249,15 +270,20 @@ def _without_true_sky(case: dict, tmp: Path) -> Path:
     src = Path(case["folder"])
     dst = tmp / src.name
     shutil.copytree(src, dst)
-    gt = case["gt"]
-    sky = np.nan_to_num(gt["pass_diffuse"].astype(np.float64) - gt["pass_sun_diffuse"])
     for f, path in enumerate(case["tl"].paths):
-        arr, header = read_exr(path)
-        out = dst / Path(path).relative_to(src)
+        _, header = read_exr(path)
         keep = {k: header[k] for k in ("capDate", "utcOffset", "latitude", "longitude",
                                        "altitude", "saturationLevel") if k in header}  # fmt: skip
-        write_exr(out, np.clip(arr - sky[f], 0, None).astype(np.float32), header=keep)
+        img = np.clip(np.nan_to_num(frames[f]), 0, None).astype(np.float32)
+        write_exr(dst / Path(path).relative_to(src), img, header=keep)
     return dst
+
+
+def _without_true_sky(case: dict, tmp: Path) -> Path:
+    """A copy of the folder whose frames have the true diffuse sky light removed."""
+    gt = case["gt"]
+    sky = np.nan_to_num(gt["pass_diffuse"].astype(np.float64) - gt["pass_sun_diffuse"])
+    return _with_frames(case, tmp, case["tl"].frames.astype(np.float64) - sky)
 
 
 def load_case(folder: Path) -> dict:
@@ -334,6 +360,21 @@ def evaluate(case: dict, quiet: bool = False) -> dict:
             notes["outdoor_error"] = f"{type(err).__name__}: {err}"
             if not quiet:
                 traceback.print_exc()
+        # the pipeline ladder: the pipeline itself on noiseless passes with less physics
+        for pname, label in (("pass_sun_direct", "outdoor on direct-sun pass"),
+                             ("pass_sun_diffuse", "outdoor on sun+bounce pass"),
+                             ("pass_diffuse", "outdoor on specular-free pass"),
+                             ("pass_full", "outdoor on noiseless full pass")):  # fmt: skip
+            if pname not in gt:
+                continue
+            t0 = time.perf_counter()
+            try:
+                with tempfile.TemporaryDirectory() as tmp:
+                    folder = _with_frames(case, Path(tmp), gt[pname].astype(np.float64))
+                    res2 = outdoor.run_outdoor(folder, mask=mask, mesh="none", html=False)
+                add(label, res2.normals, time.perf_counter() - t0)
+            except Exception as err:  # noqa: BLE001
+                notes[label + " error"] = f"{type(err).__name__}: {err}"
         if "pass_sun_diffuse" in gt:
             # the pipeline with the true diffuse sky removed beforehand (sky model "none"):
             # how much of its error is the sky estimate's
@@ -377,6 +418,11 @@ def evaluate(case: dict, quiet: bool = False) -> dict:
     add("lambert-iter", lambert_iter(frames, sat, sun, mask), time.perf_counter() - t0)
     for k, v in oracle_ladder(gt, frames, sat, sun, mask).items():
         add("oracle " + k, v)
+    geo = _optional("solargonio.sun")
+    if geo is not None and geo.sun_path_geometry(tl.sun_enu).ambiguous:
+        notes["oracle"] = ("sun path nearly a great circle (rank-2 per pixel): the oracle rows "
+                           "take the missing component from the truth and measure the in-plane "
+                           "error only; the baselines return NaN (honest: not determined)")  # fmt: skip
     # separation
     sep_rows = {}
     sepmod = _optional("solargonio.separation")
