@@ -530,13 +530,14 @@ def sun_irradiance(sun_emitter, sun_enu, n: int = 24) -> np.ndarray:
 def frame_light(spec: SceneSpec, sun_enu, mode: str = "baked") -> dict:
     """The light of one frame, from Mitsuba's Hosek-Wilkie ``sunsky``.
 
-    ``mode="native"`` puts the sunsky emitter itself in the scene. ``"baked"`` (default)
-    represents the same light for better importance sampling: the sky as a 512x256
-    lat-long ``envmap`` evaluated from sunsky (sun off), the sun as a ``directional``
-    emitter carrying the sunsky disc's RGB irradiance. The sunsky sun and sky are very
-    noisy to path-trace at our sample counts (BSDF samples that hit the 0.53 degree disc,
-    the TGMM sky sampling); the delta sun differs from the disc only by penumbrae
-    narrower than 0.27 deg and highlights sharpened by far less than the GGX lobes.
+    ``mode="native"`` puts the sunsky emitter itself in the scene. ``"baked"`` (default, used
+    for the committed fixture) represents the same light: the sky as a 512x256 lat-long
+    ``envmap`` evaluated from sunsky (sun off; texels agree with sunsky to 0.3 % median,
+    checked every frame by `check_baked_sky`), the sun as a ``directional`` emitter carrying
+    the sunsky disc's RGB irradiance (penumbrae narrower than 0.27 deg are lost). Measured on
+    lat40 solstice, 48x64, 64 spp: mean object radiance of the two modes within 0.6 % per
+    frame, Monte Carlo sigma 0.0103 (baked) vs 0.0091 (native). (What made the first renders
+    noisy was the ``independent`` sampler, not the emitter: ``multijitter`` cut it ~3x.)
     """
     sun_src = sunsky_source(spec, sun_enu, "sun")
     sun_rgb = sun_irradiance(sun_src, sun_enu)
