@@ -156,9 +156,10 @@ def _outdoor():
 
 @pytest.mark.xfail(
     strict=False,
-    reason="the outdoor pipeline before landing (wt-outdoor, 08:10 UTC) gave mean 16.1 deg, "
-    "median 7.1 deg, coverage 87.8 %: the sky (24 % of the light on sunlit samples, varying "
-    "0.6-1.2x over the day) is the largest error source (bench/pbr/evaluate.py oracle ladder)",
+    reason="main at 7c25bee (outdoor 01039fa) gives mean 16.1 deg, median 7.1 deg, coverage "
+    "87.8 %: the sky (24 % of the light on sunlit samples, 0.6-1.2x its day mean) and the "
+    "highlight stage (sun colour estimated 0.52 off) are the largest error sources, never-lit "
+    "pixels come back with ~100 deg errors (bench/pbr/RESULTS.md)",
 )
 def test_outdoor_normals_on_pbr_fixture(truth):
     """issue 5 on an independent renderer. Target: the issue's solstice MAE <= 3 deg is for

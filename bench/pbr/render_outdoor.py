@@ -9,7 +9,8 @@ in the light transport:
 
 * light: the ``sunsky`` emitter (Hosek-Wilkie 2012 sky + 2013 solar radiance), turbidity 3 by
   default: the sun's colour and irradiance change with elevation, the sky's brightness and
-  colour with the sun's position;
+  colour with the sun's position (rendered by default as sunsky's sky baked into an envmap
+  plus its sun as a directional light, see `frame_light`);
 * sun directions: `solargonio.sun.sun_position` (NREL SPA, apparent = refracted) for the site,
   date and frame times, written into the folder so that `load_timelapse` finds the same sun.
   Mitsuba's own time/location mode (Blanco-Muriel PSA, no refraction) is compared in
