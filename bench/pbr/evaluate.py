@@ -360,6 +360,20 @@ def evaluate(case: dict, quiet: bool = False) -> dict:
             notes["outdoor_error"] = f"{type(err).__name__}: {err}"
             if not quiet:
                 traceback.print_exc()
+        # as a user runs it: no mask given (the pipeline finds its own), also on the ground
+        t0 = time.perf_counter()
+        try:
+            res_auto = outdoor.run_outdoor(case["folder"], mesh="none", html=False)
+            add("outdoor, automatic mask", res_auto.normals, time.perf_counter() - t0)
+            if "shape_label" in gt:
+                names = [str(x) for x in gt["shape_names"]]
+                ground = (gt["shape_label"] == names.index("ground")) & (gt["object_fraction"] == 0)
+                up = tl.camera.enu_to_camera(np.array([0.0, 0.0, 1.0]))
+                st = angular_error(res_auto.normals, np.broadcast_to(up, mask.shape + (3,)), ground)
+                st.pop("errors", None)
+                rows["outdoor, automatic mask: ground"] = st
+        except Exception as err:  # noqa: BLE001
+            notes["outdoor_auto_mask_error"] = f"{type(err).__name__}: {err}"
         # the pipeline ladder: the pipeline itself on noiseless passes with less physics
         for pname, label in (("pass_sun_direct", "outdoor on direct-sun pass"),
                              ("pass_sun_diffuse", "outdoor on sun+bounce pass"),
