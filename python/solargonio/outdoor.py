@@ -812,7 +812,7 @@ def run_outdoor(
     illuminant=None,
     per_frame_illuminant: str = "auto",
     highlights: str = "auto",
-    normals_input: str = "masked",
+    normals_input: str = "frames",
     min_sun_elevation_deg: float = 5.0,
     normals_method: str = "least-squares",
     min_lit_frames: int = 4,
@@ -845,10 +845,15 @@ def run_outdoor(
     highlights : {"auto", "on", "off"}
         Run the separation when highlights are detected ("auto"), always, or never (the
         normal fit's bright-outlier rejection then handles highlights).
-    normals_input : {"masked", "diffuse"}
-        What the normal fit sees after the separation: the sky-free frames without the
-        highlight samples ("masked", default, more robust), or the separated diffuse
-        component (the thesis's EQ48).
+    normals_input : {"frames", "masked", "diffuse"}
+        What the normal fit sees after the sky removal: the sky-free frames with only clipped
+        samples out, the fit's own bright-outlier rejection taking the highlights ("frames",
+        default); the same without the samples the separation calls highlights ("masked"); or
+        the separated diffuse component (the thesis's EQ48, "diffuse"). Measured on synth
+        scenes with every realism option and on the Mitsuba fixture (true sky removed): mean
+        error 5.6 / 6.0 / 11.1 deg (synth) and 9.7 / 17.4 / - deg (Mitsuba) for frames /
+        masked / diffuse: a pixel's K_D estimate errs more often than a highlight survives
+        the fit's rejection. The separation still produces diffuse/ and specular/.
     min_sun_elevation_deg : float
         Frames with the sun lower are dropped [degrees].
     normals_method : {"least-squares", "thesis", "both"}
@@ -884,8 +889,8 @@ def run_outdoor(
         raise InputError(f"normals method {normals_method!r}: use least-squares, thesis or both")
     if per_frame_illuminant not in ("auto", "yes", "no"):
         raise InputError(f"per-frame illuminant {per_frame_illuminant!r}: use auto, yes or no")
-    if normals_input not in ("masked", "diffuse"):
-        raise InputError(f"normals input {normals_input!r}: use masked or diffuse")
+    if normals_input not in ("frames", "masked", "diffuse"):
+        raise InputError(f"normals input {normals_input!r}: use frames, masked or diffuse")
     if highlights not in ("auto", "on", "off"):
         raise InputError(f"highlights {highlights!r}: use auto, on or off")
     if mesh not in ("grid", "adaptive", "none"):
@@ -935,7 +940,7 @@ def _run(
     ground_bounce,
     mesh_kind,
     highlights_mode="auto",
-    normals_input="masked",
+    normals_input="frames",
 ) -> OutdoorResult:
     # ---------------------------------------------------------------- 1. inputs
     st.start("inputs")
@@ -1245,13 +1250,9 @@ def _run(
             else "highlight separation off (requested)",
             **hl,
         )
-    # What the normal fit sees. "masked" (default): the sky-free frames with the samples the
-    # separation calls highlights (specular above 3 noise sigma and 15 % of the sample) left
-    # out; the fit's own bright-outlier rejection catches the rest. "diffuse": the separated
-    # diffuse component itself (thesis EQ48). Measured on synth scenes with every realism
-    # option, "masked" is about 2x more accurate: errors in a pixel's K_D estimate bias
-    # every sample of "diffuse", while masking only loses the few highlight samples.
-    fit_stack = diffuse
+    # What the normal fit sees (see ``normals_input`` in `run_outdoor` for the measurements
+    # behind the default "frames").
+    fit_stack = diffuse if normals_input == "diffuse" else frames
     highlight = None
     if separation is not None and normals_input == "masked":
         obs_l = _luminance(frames)

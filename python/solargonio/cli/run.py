@@ -104,6 +104,13 @@ def add_parser(subparsers) -> None:
         choices=["auto", "on", "off"],
         help="highlight separation: when highlights are detected (auto), always, or never",
     )
+    p.add_argument(
+        "--normals-input",
+        default="frames",
+        choices=["frames", "masked", "diffuse"],
+        help="what the normal fit sees: sky-free frames (default), without the highlight "
+        "samples, or the separated diffuse component (thesis EQ48)",
+    )
     p.add_argument("--min-lit-frames", type=int, default=4, help="fewest lit frames per normal")
     p.add_argument("--mesh", default="grid", choices=["grid", "adaptive", "none"])
     p.add_argument("--no-html", action="store_true", help="skip report.html")
@@ -127,6 +134,7 @@ def run(args) -> int:
         illuminant=args.illuminant,
         per_frame_illuminant=args.per_frame_illuminant,
         highlights=args.highlights,
+        normals_input=args.normals_input,
         min_sun_elevation_deg=args.min_sun_elevation,
         normals_method=args.normals,
         min_lit_frames=args.min_lit_frames,
