@@ -93,7 +93,7 @@ def test_per_frame_illuminant_from_sun_path():
     )
     frames = np.ascontiguousarray(sc.frames - sc.ambient, dtype=np.float32)
     assert np.ptp(sc.illuminant, axis=0).max() > 0.01  # the colour does drift
-    per_frame = separate(frames, sc.illuminant, sc.mask, saturated=sc.saturated, noise_floor=0.0)
+    per_frame = separate(frames, sc.illuminant, sc.mask, saturated=sc.saturated)
     select = sc.mask[None] & ~sc.saturated & (sc.diffuse.sum(-1) > 0)
     lit = select[..., None].repeat(3, -1)
     d_pf = np.where(lit, per_frame.diffuse, 0)

@@ -42,6 +42,34 @@
 use crate::error::{KernelError, KernelResult};
 use rayon::prelude::*;
 
+/// Samples whose angular noise (preliminary noise / |m|) exceeds this are not
+/// used for K_D: their colour direction is noise [rad].
+const MAX_ANGULAR_NOISE: f32 = 0.1;
+
+/// Smallest eigenvalue of the symmetric 3x3 [xx, xy, xz, yy, yz, zz]
+/// (trigonometric solution of the characteristic cubic).
+fn sym3_min_eigenvalue(a: [f64; 6]) -> f64 {
+    let [xx, xy, xz, yy, yz, zz] = a;
+    let p1 = xy * xy + xz * xz + yz * yz;
+    let q = (xx + yy + zz) / 3.0;
+    if p1 <= 1e-30 * (q * q).max(1e-300) {
+        return xx.min(yy).min(zz);
+    }
+    let p2 = (xx - q).powi(2) + (yy - q).powi(2) + (zz - q).powi(2) + 2.0 * p1;
+    let p = (p2 / 6.0).sqrt();
+    if p <= 0.0 {
+        return q;
+    }
+    let (bxx, byy, bzz) = ((xx - q) / p, (yy - q) / p, (zz - q) / p);
+    let (bxy, bxz, byz) = (xy / p, xz / p, yz / p);
+    let det = bxx * (byy * bzz - byz * byz) - bxy * (bxy * bzz - byz * bxz)
+        + bxz * (bxy * byz - byy * bxz);
+    let r = (det / 2.0).clamp(-1.0, 1.0);
+    let phi = r.acos() / 3.0;
+    // Eigenvalues q + 2p cos(phi + 2 pi k / 3); k = 1 gives the smallest.
+    q + 2.0 * p * (phi + 2.0 * std::f64::consts::PI / 3.0).cos()
+}
+
 /// Flag bits of the per-pixel `flags` map.
 pub mod flags {
     /// Outside the pixel mask: not processed, every output NaN.
@@ -178,11 +206,16 @@ fn normalized(a: [f64; 3]) -> Option<[f32; 3]> {
 /// better of the two one-variable (clamped) optima.
 #[inline]
 pub fn nnls2(m: [f32; 3], kd: [f32; 3], ks: [f32; 3], c: f32) -> (f32, f32) {
+    nnls2_pre(m, kd, ks, c, 1.0 / (1.0 - c * c))
+}
+
+/// `nnls2` with 1 / (1 - c^2) precomputed (one division per pixel, not per sample).
+#[inline(always)]
+fn nnls2_pre(m: [f32; 3], kd: [f32; 3], ks: [f32; 3], c: f32, inv_det: f32) -> (f32, f32) {
     let b0 = dot(kd, m);
     let b1 = dot(ks, m);
-    let det = 1.0 - c * c;
-    let gd = (b0 - c * b1) / det;
-    let gs = (b1 - c * b0) / det;
+    let gd = (b0 - c * b1) * inv_det;
+    let gs = (b1 - c * b0) * inv_det;
     if gd >= 0.0 && gs >= 0.0 {
         return (gd, gs);
     }
@@ -212,7 +245,11 @@ struct Scratch {
     valid: Vec<u32>,
     order: Vec<(f32, u32)>,
     beta: Vec<f32>,
+    inv_norms: Vec<f32>,
     modes: Vec<PixelMode>,
+    /// Per pixel (constant K_S): K_D.K_S and 1 / (1 - (K_D.K_S)^2).
+    split_c: Vec<f32>,
+    split_inv_det: Vec<f32>,
 }
 
 /// Unit K_S per frame (F x 3), validated.
@@ -344,11 +381,26 @@ struct PixelEstimate {
     valid: u32,
 }
 
-/// Angle between two vectors [rad] (atan2 form: accurate near 0).
+/// In-plane tangent at kd pointing away from ks, and the unit normal of
+/// span(kd, ks); None if they are (nearly) parallel. For a unit m near kd,
+/// m.t and m.n are the sines of its angular offsets in and out of the plane.
 #[inline]
-fn angle_between(a: [f32; 3], b: [f32; 3]) -> f32 {
-    let c = cross(a, b);
-    dot(c, c).sqrt().atan2(dot(a, b))
+fn frame_basis(kd: [f32; 3], ks: [f32; 3]) -> Option<([f32; 3], [f32; 3])> {
+    let c = dot(kd, ks);
+    let cr = cross(kd, ks);
+    let s = dot(cr, cr).sqrt();
+    if !(s > 1e-6) {
+        return None;
+    }
+    let inv = 1.0 / s;
+    Some((
+        [
+            (kd[0] * c - ks[0]) * inv,
+            (kd[1] * c - ks[1]) * inv,
+            (kd[2] * c - ks[2]) * inv,
+        ],
+        [cr[0] * inv, cr[1] * inv, cr[2] * inv],
+    ))
 }
 
 /// Unit normal of span(kd, ks) or None if they are parallel.
@@ -388,6 +440,7 @@ fn estimate_pixel(
     valid: &mut Vec<u32>,
     order: &mut Vec<(f32, u32)>,
     beta: &mut Vec<f32>,
+    inv_norms: &mut Vec<f32>,
 ) -> PixelEstimate {
     let frames = ks.len();
     let sample = |f: usize| [samples[3 * f], samples[3 * f + 1], samples[3 * f + 2]];
@@ -405,6 +458,43 @@ fn estimate_pixel(
             valid.push(f as u32);
         }
     }
+    // Preliminary noise: the energy outside the best plane through the origin
+    // (smallest eigenvalue of the samples' scatter). Samples whose angular
+    // noise would exceed MAX_ANGULAR_NOISE (dim, shadowed frames) carry no
+    // colour direction and, with their wide windows, could hold K_D away from
+    // the lit samples: they are not used for K_D.
+    let sigma_pre = {
+        let mut sc = [0f64; 6];
+        for &f in valid.iter() {
+            let m = sample(f as usize);
+            let (a, b, c) = (m[0] as f64, m[1] as f64, m[2] as f64);
+            sc[0] += a * a;
+            sc[1] += a * b;
+            sc[2] += a * c;
+            sc[3] += b * b;
+            sc[4] += b * c;
+            sc[5] += c * c;
+        }
+        let dof = valid.len().saturating_sub(2).max(1) as f64;
+        (sym3_min_eigenvalue(sc).max(0.0) / dof).sqrt() as f32
+    };
+    // With one K_S per frame the samples are not coplanar, so the plane's
+    // residual overstates the noise: there, a relative floor (2 % of the
+    // brightest valid sample) stands in, and seeds rank by plain angle.
+    let sigma_rank = if ks_constant { sigma_pre } else { 0.0 };
+    let max2 = valid.iter().fold(0f32, |a, &f| {
+        let m = sample(f as usize);
+        a.max(dot(m, m))
+    });
+    valid.retain(|&f| {
+        let m = sample(f as usize);
+        let m2 = dot(m, m);
+        if ks_constant {
+            sigma_pre * sigma_pre <= MAX_ANGULAR_NOISE * MAX_ANGULAR_NOISE * m2
+        } else {
+            m2 >= 4e-4 * max2
+        }
+    });
     let n = valid.len();
     let nan3 = [f32::NAN; 3];
     if n == 0 {
@@ -431,10 +521,23 @@ fn estimate_pixel(
     // the mean K_S (a diffuse sample's angle to K_S,f varies with f, so neither
     // is always right); the one whose refined K_D fits the samples better wins.
     beta.clear();
+    inv_norms.clear();
     for &f in valid.iter() {
-        beta.push(angle_between(sample(f as usize), ks[f as usize]));
+        let m = sample(f as usize);
+        let inv_norm = 1.0 / dot(m, m).sqrt();
+        // -cos(angle to K_S): ordered like the angle, without an arccos.
+        beta.push(-dot(m, ks[f as usize]) * inv_norm);
+        inv_norms.push(inv_norm);
     }
     let seed_n = ((p.seed_fraction * n as f32).ceil() as usize).max(3).min(n);
+    // Seeds rank samples by a lower confidence bound of their angle from K_S,
+    // cos(beta - 2 sigma_f) ~ cos(beta) + 2 sigma_f sin(beta) (beta holds -cos):
+    // a dim sample's extreme angle is mostly noise.
+    let lcb = |k: usize| -> f32 {
+        let cos_b = -beta[k];
+        let sin_b = (1.0 - cos_b * cos_b).max(0.0).sqrt();
+        -(cos_b + 2.0 * sigma_rank * inv_norms[k] * sin_b)
+    };
     let mut seed_from = |angles: &dyn Fn(usize, u32) -> f32| -> Option<[f32; 3]> {
         order.clear();
         for (k, &f) in valid.iter().enumerate() {
@@ -452,7 +555,7 @@ fn estimate_pixel(
         }
         normalized(acc)
     };
-    let seed_own = seed_from(&|k, _| beta[k]);
+    let seed_own = seed_from(&|k, _| lcb(k));
     let seed_mean = if ks_constant {
         None
     } else {
@@ -463,7 +566,11 @@ fn estimate_pixel(
             }
         }
         let ks_mean = normalized(acc).expect("positive K_S");
-        seed_from(&|_, f| angle_between(sample(f as usize), ks_mean))
+        seed_from(&|k, f| {
+            let cos_b = dot(sample(f as usize), ks_mean) * inv_norms[k];
+            let sin_b = (1.0 - cos_b * cos_b).max(0.0).sqrt();
+            -(cos_b + 2.0 * sigma_rank * inv_norms[k] * sin_b)
+        })
     };
 
     // Noise from the energy outside the dichromatic plane(s).
@@ -498,66 +605,84 @@ fn estimate_pixel(
     let mean_shift = |mut kd: [f32; 3]| -> ([f32; 3], f64, f32) {
         let mut sigma = noise_sigma(kd);
         let mut window_weight2 = 0f64;
-        let mut prev_count = usize::MAX;
+        // The window's membership (count, index checksum): the same set gives
+        // the same K_D, so an unchanged set has converged.
+        let mut prev_set = (usize::MAX, 0u64);
         let mut restarted = false;
         for _ in 0..40 {
-            let mut acc = [0f64; 3];
+            let mut acc = [0f32; 3];
             let mut count = 0usize;
-            let mut w2 = 0f64;
-            let beta_kd0 = angle_between(kd, ks[0]);
-            let normal0 = if ks_constant {
-                plane_normal(kd, ks[0])
+            let mut checksum = 0u64;
+            let mut w2 = 0f32;
+            // Out-of-plane energy about the current K_D: the next noise estimate.
+            let mut e_out = 0f32;
+            let basis0 = if ks_constant {
+                frame_basis(kd, ks[0])
             } else {
                 None
             };
             for (k, &f) in valid.iter().enumerate() {
                 let m = sample(f as usize);
-                let norm2 = dot(m, m);
-                let norm = norm2.sqrt();
-                let sig = (sigma / norm).max(1e-4);
-                let (beta_kd, nrm) = if ks_constant {
-                    (beta_kd0, normal0)
+                let inv_norm = inv_norms[k];
+                let sig = (sigma * inv_norm).max(1e-4);
+                let basis = if ks_constant {
+                    basis0
                 } else {
-                    let kf = ks[f as usize];
-                    (angle_between(kd, kf), plane_normal(kd, kf))
+                    frame_basis(kd, ks[f as usize])
                 };
-                let delta = beta[k] - beta_kd;
-                let off_plane = out_of_plane2(m, kd, nrm).sqrt() / norm;
-                if delta >= -lo * sig && delta <= hi * sig && off_plane <= hi * sig {
+                let inside = match basis {
+                    // In-plane angular offset from K_D (positive = away from K_S)
+                    // and out-of-plane offset, both to first order (sines).
+                    Some((t, n)) => {
+                        let d_in = dot(m, t) * inv_norm;
+                        let d_out = dot(m, n);
+                        e_out += d_out * d_out;
+                        let d_out = d_out.abs() * inv_norm;
+                        d_in >= -lo * sig && d_in <= hi * sig && d_out <= hi * sig
+                    }
+                    None => {
+                        let d = dot(m, kd);
+                        let perp2 = (dot(m, m) - d * d).max(0.0);
+                        e_out += 0.5 * perp2;
+                        perp2 * inv_norm * inv_norm <= (hi * sig) * (hi * sig)
+                    }
+                };
+                if inside {
                     for c in 0..3 {
-                        acc[c] += m[c] as f64;
+                        acc[c] += m[c];
                     }
                     count += 1;
-                    w2 += norm2 as f64;
+                    checksum =
+                        checksum.wrapping_add((f as u64 + 1).wrapping_mul(0x9E37_79B9_7F4A_7C15));
+                    w2 += inv_norm.recip() * inv_norm.recip();
                 }
             }
-            let Some(next) = normalized(acc) else {
+            let Some(next) = normalized([acc[0] as f64, acc[1] as f64, acc[2] as f64]) else {
                 // Empty window (a mixed seed in noise-free data): restart once
-                // from the single farthest sample, EQ34 literally.
+                // from the single farthest sample, EQ34 literally (by the
+                // lower confidence bound of its angle).
                 if restarted {
                     break;
                 }
                 restarted = true;
-                let far = valid
-                    .iter()
-                    .zip(beta.iter())
-                    .max_by(|a, b| a.1.total_cmp(b.1))
-                    .map(|(&f, _)| sample(f as usize));
+                let far = (0..valid.len())
+                    .max_by(|&a, &b| lcb(a).total_cmp(&lcb(b)))
+                    .map(|k| sample(valid[k] as usize));
                 match far.and_then(|m| normalized([m[0] as f64, m[1] as f64, m[2] as f64])) {
                     Some(v) => kd = v,
                     None => break,
                 }
-                prev_count = usize::MAX;
+                sigma = noise_sigma(kd);
+                prev_set = (usize::MAX, 0);
                 continue;
             };
-            let moved = 1.0 - dot(next, kd);
+            sigma = (e_out / n.saturating_sub(2).max(1) as f32).sqrt();
             kd = next;
-            window_weight2 = w2;
-            if count == prev_count && moved < 1e-10 {
+            window_weight2 = w2 as f64;
+            if (count, checksum) == prev_set {
                 break;
             }
-            prev_count = count;
-            sigma = noise_sigma(kd);
+            prev_set = (count, checksum);
         }
         (kd, window_weight2, sigma)
     };
@@ -812,7 +937,10 @@ pub fn separate_into(
             valid: Vec::with_capacity(frames),
             order: Vec::with_capacity(frames),
             beta: Vec::with_capacity(frames),
+            inv_norms: Vec::with_capacity(frames),
             modes: Vec::with_capacity(chunk),
+            split_c: Vec::with_capacity(chunk),
+            split_inv_det: Vec::with_capacity(chunk),
         },
         |scr, mut ch| process_chunk(inp, p, &ks, ks_constant, scr, &mut ch),
     )
@@ -835,31 +963,37 @@ fn process_chunk(
     // Gather frame by frame (contiguous reads) into pixel-major scratch.
     for f in 0..frames {
         let src = &s.data[(f * npix + p0) * 3..(f * npix + p0 + np) * 3];
-        for j in 0..np {
-            let v = &src[3 * j..3 * j + 3];
-            if !(v[0].is_finite() && v[1].is_finite() && v[2].is_finite()) {
-                let pix = p0 + j;
-                return Err(KernelError::InvalidInput(format!(
-                    "stack: non-finite value (NaN or Inf) at frame {f}, pixel (row {}, column {}); \
-                     replace or mask invalid samples before separating",
-                    pix / s.width,
-                    pix % s.width
-                )));
-            }
+        // Branch-free finiteness test of the whole slice (vectorises); the
+        // offending sample is located only on failure.
+        let all_finite = src.iter().fold(true, |ok, v| ok & v.is_finite());
+        if !all_finite {
+            let bad = src.iter().position(|v| !v.is_finite()).unwrap_or(0) / 3;
+            let pix = p0 + bad;
+            return Err(KernelError::InvalidInput(format!(
+                "stack: non-finite value (NaN or Inf) at frame {f}, pixel (row {}, column {}); \
+                 replace or mask invalid samples before separating",
+                pix / s.width,
+                pix % s.width
+            )));
+        }
+        let level = p.saturation_level;
+        for (j, v) in src.chunks_exact(3).enumerate() {
             let dst = (j * frames + f) * 3;
             scr.samples[dst..dst + 3].copy_from_slice(v);
-            scr.saturated[j * frames + f] = v[0].max(v[1]).max(v[2]) >= p.saturation_level;
+            scr.saturated[j * frames + f] = v[0].max(v[1]).max(v[2]) >= level;
         }
         if let Some(sat) = inp.saturated {
             let src = &sat[f * npix + p0..f * npix + p0 + np];
-            for j in 0..np {
-                scr.saturated[j * frames + f] |= src[j];
+            for (j, &flag) in src.iter().enumerate() {
+                scr.saturated[j * frames + f] |= flag;
             }
         }
     }
 
     // K_D and quality per pixel.
     scr.modes.clear();
+    scr.split_c.clear();
+    scr.split_inv_det.clear();
     for j in 0..np {
         let masked = inp.mask.is_some_and(|m| !m[p0 + j]);
         let est = if masked {
@@ -882,6 +1016,7 @@ fn process_chunk(
                 &mut scr.valid,
                 &mut scr.order,
                 &mut scr.beta,
+                &mut scr.inv_norms,
             )
         };
         ch.kd[3 * j..3 * j + 3].copy_from_slice(&est.kd_unit_sum);
@@ -890,6 +1025,15 @@ fn process_chunk(
         ch.residual[j] = est.residual;
         ch.flags[j] = est.flags;
         ch.valid_count[j] = est.valid;
+        let (c, inv_det) = match est.mode {
+            PixelMode::Split(kd) => {
+                let c = dot(kd, ks[0]);
+                (c, 1.0 / (1.0 - c * c))
+            }
+            _ => (0.0, 0.0),
+        };
+        scr.split_c.push(c);
+        scr.split_inv_det.push(inv_det);
         scr.modes.push(est.mode);
     }
 
@@ -911,7 +1055,11 @@ fn process_chunk(
                     PixelMode::Masked => ([f32::NAN; 3], [f32::NAN; 3]),
                     PixelMode::Unseparated => (m, [0.0; 3]),
                     PixelMode::Split(kd) => {
-                        let (gd, gs) = nnls2(m, kd, k, dot(kd, k));
+                        let (gd, gs) = if ks_constant {
+                            nnls2_pre(m, kd, k, scr.split_c[j], scr.split_inv_det[j])
+                        } else {
+                            nnls2(m, kd, k, dot(kd, k))
+                        };
                         (
                             [gd * kd[0], gd * kd[1], gd * kd[2]],
                             [gs * k[0], gs * k[1], gs * k[2]],
@@ -930,6 +1078,34 @@ fn process_chunk(
     Ok(())
 }
 
+/// A zeroed buffer for a large output. On Linux the kernel is asked to back it
+/// with transparent huge pages before it is first touched: writing a fresh
+/// 4 KiB-paged buffer costs a page fault per 4 KiB, which measured 3x the
+/// time of the writes themselves on the benchmark machine.
+pub fn large_zeroed(len: usize) -> Vec<f32> {
+    let v = vec![0f32; len];
+    #[cfg(target_os = "linux")]
+    {
+        const HUGE: usize = 2 << 20;
+        let start = v.as_ptr() as usize;
+        let end = start + len * std::mem::size_of::<f32>();
+        let first = start.div_ceil(HUGE) * HUGE;
+        let last = end / HUGE * HUGE;
+        if last > first {
+            // SAFETY: the range lies inside the allocation; MADV_HUGEPAGE only
+            // changes how the kernel backs pages, not their contents.
+            unsafe {
+                libc::madvise(
+                    first as *mut libc::c_void,
+                    last - first,
+                    libc::MADV_HUGEPAGE,
+                );
+            }
+        }
+    }
+    v
+}
+
 /// Separate a stack, allocating the outputs (`want_diffuse`, `want_specular`).
 pub fn separate(
     inp: &SeparationInputs,
@@ -940,8 +1116,8 @@ pub fn separate(
     let s = inp.stack;
     let npix = s.pixels();
     let total = s.frames * npix * 3;
-    let mut diffuse = want_diffuse.then(|| vec![0f32; total]);
-    let mut specular = want_specular.then(|| vec![0f32; total]);
+    let mut diffuse = want_diffuse.then(|| large_zeroed(total));
+    let mut specular = want_specular.then(|| large_zeroed(total));
     let mut kd = vec![0f32; npix * 3];
     let mut confidence = vec![0f32; npix];
     let mut angle = vec![0f32; npix];
@@ -1058,6 +1234,21 @@ mod tests {
             saturated: sat,
         };
         separate(&inp, p, true, true).unwrap()
+    }
+
+    #[test]
+    fn smallest_eigenvalue_of_3x3() {
+        // diag(1, 2, 5) rotated: eigenvalues are kept.
+        let (c, s) = (0.6f64, 0.8f64);
+        let r = [[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]];
+        let d = [1.0, 2.0, 5.0];
+        let m = |i: usize, j: usize| (0..3).map(|k| r[i][k] * d[k] * r[j][k]).sum::<f64>();
+        let a = [m(0, 0), m(0, 1), m(0, 2), m(1, 1), m(1, 2), m(2, 2)];
+        assert!((sym3_min_eigenvalue(a) - 1.0).abs() < 1e-12);
+        assert!((sym3_min_eigenvalue([3.0, 0.0, 0.0, 2.0, 0.0, 4.0]) - 2.0).abs() < 1e-12);
+        // Rank 2 (samples in a plane): zero.
+        let a = [1.0, 1.0, 0.0, 1.0, 0.0, 1.0];
+        assert!(sym3_min_eigenvalue(a).abs() < 1e-12);
     }
 
     #[test]

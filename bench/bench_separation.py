@@ -1,0 +1,267 @@
+"""Benchmark: Rust goniochromatic separation vs a vectorized NumPy implementation of the same math.
+
+24 frames x 1 MP (1000 x 1000) of a textured, multicoloured scene under a moving light
+(solargonio.synth, 0.5 % noise, 12-bit quantization, clipped highlights), tiled from a
+250 x 250 render so that the scene renders in seconds. Prints, each the median of several
+runs: the machine's copy bandwidth (np.copyto of a buffer the size of the stack), the Rust
+kernel's time and effective bandwidth (bytes read + written / time) as a fraction of the copy
+bandwidth, the NumPy implementation's time, the ratio, and the diffuse PSNR of both against
+the renderer's ground truth.
+
+Run: ``python bench/bench_separation.py [--repeats N] [--size 1000] [--frames 24]``
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import time
+
+import numpy as np
+
+os.environ.setdefault("SOLARGONIO_NO_PROGRESS", "1")
+
+from solargonio import _core, synth  # noqa: E402
+from solargonio.illuminant import default_noise_floor  # noqa: E402
+
+
+def timed(fn, repeats):
+    """Median wall time, median CPU time (all threads) and the last result."""
+    walls, cpus, result = [], [], None
+    for _ in range(repeats):
+        c0, t0 = time.process_time(), time.perf_counter()
+        result = fn()
+        walls.append(time.perf_counter() - t0)
+        cpus.append(time.process_time() - c0)
+    return statistics.median(walls), statistics.median(cpus), result
+
+
+def make_scene(size: int, frames: int):
+    tile = 250
+    sc = synth.moving_light_scene(
+        "sphere",
+        (tile, tile),
+        np.linspace(-70, 70, frames),
+        multicolor=True,
+        texture=True,
+        illuminant=(1.0, 0.9, 0.75),
+        noise=0.005,
+        seed=7,
+    )
+    reps = -(-size // tile)
+
+    def tiled(a, spatial_axes):
+        shape = [1] * a.ndim
+        for ax in spatial_axes:
+            shape[ax] = reps
+        out = np.tile(a, shape)
+        index = [slice(None)] * a.ndim
+        for ax in spatial_axes:
+            index[ax] = slice(0, size)
+        return np.ascontiguousarray(out[tuple(index)])
+
+    return dict(
+        frames=tiled(sc.frames, (1, 2)),
+        saturated=tiled(sc.saturated, (1, 2)),
+        mask=tiled(sc.mask, (0, 1)),
+        diffuse=tiled(sc.diffuse, (1, 2)),
+        illuminant=np.ascontiguousarray(sc.illuminant[0], dtype=np.float32),
+    )
+
+
+# ------------------------------------------------------------------ NumPy reference
+
+
+def _normalize(v):
+    n = np.linalg.norm(v, axis=-1, keepdims=True)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return v / n
+
+
+def numpy_separate(
+    stack, ks, mask, saturated, noise_floor, min_angle_deg=3.0, window_sigmas=2.0, chunk=65536
+):
+    """Same math as rust/src/separation.rs (constant K_S), vectorized over pixel chunks.
+
+    Per pixel: valid samples; seed = mean of the 20 % (>= 3) farthest in angle from K_S;
+    noise from the out-of-plane energy; trimmed mean-shift with window [-lo, +hi] noise
+    deviations in angle from K_S and hi out of the plane (up to 40 iterations, until every
+    pixel's window stops changing); NNLS split per sample. (The Rust kernel's restart from the single farthest
+    sample when the window empties never triggers on noisy data.)
+    """
+    F, H, W, _ = stack.shape
+    npix = H * W
+    flat = stack.reshape(F, npix, 3)
+    sat_flat = saturated.reshape(F, npix)
+    mask_flat = mask.reshape(npix)
+    ksn = (ks / np.linalg.norm(ks)).astype(np.float32)
+    diffuse = np.empty_like(stack)
+    specular = np.empty_like(stack)
+    kd_out = np.full((npix, 3), np.nan, np.float32)
+    dflat = diffuse.reshape(F, npix, 3)
+    sflat = specular.reshape(F, npix, 3)
+    lo, hi = window_sigmas, max(3.0, 1.5 * window_sigmas)
+    min_angle = np.radians(min_angle_deg)
+    for p0 in range(0, npix, chunk):
+        p1 = min(npix, p0 + chunk)
+        M = np.ascontiguousarray(flat[:, p0:p1].transpose(1, 0, 2))  # (P, F, 3)
+        sat = sat_flat[:, p0:p1].T
+        inside = mask_flat[p0:p1]
+        norm2 = (M * M).sum(-1)
+        norm = np.sqrt(norm2)
+        valid = ~sat & (M.sum(-1) > noise_floor) & (norm2 > 0) & inside[:, None]
+        n = valid.sum(1)
+        cross_ks = np.cross(M, ksn)
+        beta = np.arctan2(np.linalg.norm(cross_ks, axis=-1), M @ ksn)
+        beta_sort = np.where(valid, beta, -np.inf)
+        seed_n = np.clip(np.ceil(0.2 * n), 3, None)
+        seed_n = np.minimum(seed_n, n)
+        rank = np.argsort(np.argsort(-beta_sort, axis=1), axis=1)
+        seed = valid & (rank < seed_n[:, None])
+        kd = _normalize((M * seed[..., None]).sum(1))
+
+        nrm = _normalize(np.cross(kd, ksn))
+        oop = (M * nrm[:, None]).sum(-1)
+        sigma = np.sqrt((np.where(valid, oop, 0) ** 2).sum(1) / np.maximum(n - 2, 1))
+        w2 = np.zeros(p1 - p0)
+        prev_win = np.zeros_like(valid)
+        active = np.ones(p1 - p0, bool)
+        for _ in range(40):
+            # Offsets from K_D in and out of the plane (sines), as the kernel does.
+            c = kd @ ksn
+            cr = np.cross(kd, ksn)
+            s = np.linalg.norm(cr, axis=-1, keepdims=True)
+            with np.errstate(invalid="ignore", divide="ignore"):
+                t = (kd * c[:, None] - ksn) / s
+                nrm = cr / s
+                sig = np.maximum(sigma[:, None] / norm, 1e-4)
+                d_in = (M * t[:, None]).sum(-1) / norm
+                d_out_raw = (M * nrm[:, None]).sum(-1)
+                d_out = np.abs(d_out_raw) / norm
+            win = valid & (d_in >= -lo * sig) & (d_in <= hi * sig) & (d_out <= hi * sig)
+            count = win.sum(1)
+            nxt = _normalize((M * win[..., None]).sum(1))
+            ok = active & (count > 0)
+            kd = np.where(ok[:, None], nxt, kd)
+            w2 = np.where(ok, (norm2 * win).sum(1), w2)
+            new_sigma = np.sqrt((np.where(valid, d_out_raw, 0) ** 2).sum(1) / np.maximum(n - 2, 1))
+            sigma = np.where(ok, new_sigma, sigma)
+            converged = (win == prev_win).all(1)  # same window, same K_D
+            active = ok & ~converged
+            prev_win = win
+            if not active.any():
+                break
+        cos_a = kd @ ksn
+        angle = np.arccos(np.clip(cos_a, -1, 1))
+        split = (n > 0) & (angle >= min_angle)
+        kd_sum = kd.sum(-1, keepdims=True)
+        kd_out[p0:p1] = np.where((n > 0)[:, None], kd / kd_sum, np.nan)
+        # NNLS per sample (EQ33 with g >= 0), then EQ35/EQ36.
+        c = cos_a[:, None]
+        b0 = (M * kd[:, None]).sum(-1)
+        b1 = M @ ksn
+        det = 1 - c * c
+        with np.errstate(invalid="ignore", divide="ignore"):
+            gd = (b0 - c * b1) / det
+            gs = (b1 - c * b0) / det
+        infeasible = (gd < 0) | (gs < 0)
+        bd, bs = np.maximum(b0, 0), np.maximum(b1, 0)
+        pick_d = bd >= bs
+        gd = np.where(infeasible, np.where(pick_d, bd, 0), gd)
+        gs = np.where(infeasible, np.where(pick_d, 0, bs), gs)
+        D = gd[..., None] * kd[:, None]
+        S = gs[..., None] * ksn
+        D = np.where(split[:, None, None], D, M)
+        S = np.where(split[:, None, None], S, 0)
+        unknown = sat | ~inside[:, None]
+        D[unknown] = np.nan
+        S[unknown] = np.nan
+        dflat[:, p0:p1] = D.transpose(1, 0, 2)
+        sflat[:, p0:p1] = S.transpose(1, 0, 2)
+    return diffuse, specular, kd_out.reshape(H, W, 3)
+
+
+def psnr(estimate, truth, select):
+    peak = float(truth[select].max())
+    err = estimate[select] - truth[select]
+    return 10 * np.log10(peak**2 / float(np.mean(err.astype(np.float64) ** 2)))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--size", type=int, default=1000, help="image side [pixels]")
+    ap.add_argument("--frames", type=int, default=24)
+    ap.add_argument("--repeats", type=int, default=5, help="runs of the Rust kernel and copy")
+    ap.add_argument("--numpy-repeats", type=int, default=3)
+    args = ap.parse_args()
+
+    t0 = time.perf_counter()
+    sc = make_scene(args.size, args.frames)
+    stack, sat, mask, ks = sc["frames"], sc["saturated"], sc["mask"], sc["illuminant"]
+    F, H, W, _ = stack.shape
+    floor = default_noise_floor(stack, mask)
+    print(
+        f"scene: {F} frames x {H} x {W} ({stack.nbytes / 1e6:.0f} MB), rendered in "
+        f"{time.perf_counter() - t0:.1f} s; threads: {os.cpu_count()}"
+    )
+
+    # Copy bandwidth: read + write of a buffer the size of the stack.
+    target = np.empty_like(stack)
+
+    def copy(target=target):
+        np.copyto(target, stack)
+
+    t_copy, c_copy, _ = timed(copy, args.repeats)
+    copy_bw = 2 * stack.nbytes / t_copy
+    del target
+
+    def rust():
+        return _core.separate_stack(stack, ks, mask, sat, noise_floor=floor)
+
+    rust()  # warm up (thread pool, page faults of the first allocation)
+    t_rust, c_rust, r = timed(rust, args.repeats)
+    moved = (
+        stack.nbytes
+        + sat.nbytes
+        + mask.nbytes  # read
+        + r["diffuse"].nbytes
+        + r["specular"].nbytes  # written
+        + sum(
+            r[k].nbytes
+            for k in ("kd", "confidence", "angle_rad", "residual", "flags", "valid_count")
+        )
+    )
+    rust_bw = moved / t_rust
+    select = mask[None] & ~sat
+    psnr_rust = psnr(r["diffuse"], sc["diffuse"], select)
+    del r
+
+    t_np, c_np, (d_np, _, _) = timed(
+        lambda: numpy_separate(stack, ks, mask, sat, floor), args.numpy_repeats
+    )
+    psnr_np = psnr(d_np, sc["diffuse"], select)
+
+    load = os.getloadavg()[0]
+    print(f"load average {load:.1f} on {os.cpu_count()} cores (wall-time medians; CPU time in [])")
+    print(
+        f"copy (np.copyto)      {t_copy * 1e3:8.1f} ms [{c_copy * 1e3:7.1f}]   "
+        f"{copy_bw / 1e9:6.2f} GB/s (read+write)"
+    )
+    print(
+        f"rust separate_stack   {t_rust * 1e3:8.1f} ms [{c_rust * 1e3:7.1f}]   "
+        f"{rust_bw / 1e9:6.2f} GB/s = {100 * rust_bw / copy_bw:5.1f} % of copy   "
+        f"diffuse PSNR {psnr_rust:5.2f} dB"
+    )
+    print(
+        f"numpy (same math)     {t_np * 1e3:8.1f} ms [{c_np * 1e3:7.1f}]   "
+        f"{' ' * 31}diffuse PSNR {psnr_np:5.2f} dB"
+    )
+    print(
+        f"speed-up rust/numpy   {t_np / t_rust:8.1f} x wall, {c_np / c_rust:.1f} x CPU   "
+        f"(targets: >= 30 x, >= 40 % of copy)"
+    )
+
+
+if __name__ == "__main__":
+    main()
