@@ -1519,18 +1519,25 @@ def _run(
         from solargonio.integrate import integrate
 
         try:
+            # One weighted solve: the confidence already down-weights doubtful normals, and
+            # the robust reweighting cost 4 solves (259 s of 443 s at 1 MP in the bench).
+            # Robust rounds only on small images, where they are cheap.
             integration = integrate(
                 normals,
                 mask=lit_mask,
                 weights=np.nan_to_num(conf),
                 camera=inp.camera,
-                robust=True,
+                robust=bool(H * W <= 256 * 256),
+                max_iterations=500,
             )
             height = integration.height
             st.done(
                 components=integration.n_components,
                 residual_rms=integration.residual_rms,
                 method=integration.method,
+                iterations=integration.iterations,
+                converged=bool(integration.converged),
+                robust=bool(H * W <= 256 * 256),
             )
         except DegenerateSceneError as err:
             st.done("skipped", f"cannot integrate: {err}")
