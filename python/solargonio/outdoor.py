@@ -1606,7 +1606,9 @@ def _run(
         "irradiance": irradiance.tolist(),
         "sun_cam": sun_cam.tolist(),
     }
-    if separation is None:
+    if separation is None and mask.all():
+        diffuse_out = diffuse  # the sky-free frames themselves: no copy of the stack
+    elif separation is None:
         diffuse_out = np.where(mask[None, ..., None], diffuse, np.nan).astype(np.float32)
     else:
         diffuse_out = diffuse
@@ -1646,12 +1648,20 @@ def _rgb_albedo(albedo_lum, normals, sun_cam, stack, valid) -> np.ndarray:
     Lit = ``n . s > 0.3`` by the given normals; a pixel with no such frame (a failed normal)
     takes its colour over all valid frames. NaN where the luminance albedo is unknown.
     """
-    ns = np.einsum("fk,hwk->fhw", np.asarray(sun_cam, np.float32), np.nan_to_num(normals))
-    w = ((ns > 0.3) & valid).astype(np.float32)
-    data = np.nan_to_num(stack)
-    colsum = np.einsum("fhw,fhwc->hwc", w, data)
-    allsum = np.einsum("fhw,fhwc->hwc", valid.astype(np.float32), data)
-    none_lit = (w.sum(axis=0) == 0)[..., None]
+    sun = np.asarray(sun_cam, np.float32)
+    n = np.nan_to_num(np.asarray(normals, np.float32))
+    H, W = n.shape[:2]
+    colsum = np.zeros((H, W, 3), np.float32)
+    allsum = np.zeros((H, W, 3), np.float32)
+    nlit = np.zeros((H, W), np.int32)
+    for f in range(stack.shape[0]):  # frame by frame: O(H W) memory, no copy of the stack
+        data = np.nan_to_num(stack[f])
+        v = valid[f]
+        lit = v & ((n @ sun[f]) > 0.3)
+        colsum += data * lit[..., None]
+        allsum += data * v[..., None]
+        nlit += lit
+    none_lit = (nlit == 0)[..., None]
     colsum = np.where(none_lit, allsum, colsum)
     lum = colsum @ _LUMA
     chroma = np.where((lum > 0)[..., None], colsum / np.maximum(lum, 1e-12)[..., None], 1.0)
