@@ -319,3 +319,5 @@ def test_bad_input_is_reported():
         thesis_normals(intensity[..., 0], sc.light_dirs)
     with pytest.raises(InputError, match="mask"):
         fit_normals(intensity, sc.light_dirs, mask=np.zeros_like(sc.mask))
+    with pytest.raises(InputError, match="view"):
+        fit_normals(intensity, sc.light_dirs, mask=sc.mask, view=sc.view)  # toward the camera

@@ -101,6 +101,14 @@ from solargonio.normals import (  # noqa: E402
 )
 
 __all__ += ["FitFlag", "NormalsFit", "PeakFlag", "PeakNormals", "fit_normals", "thesis_normals"]
+from solargonio.ambiguity import (  # noqa: E402
+    AmbiguityFlag,
+    AmbiguityResolution,
+    resolve_ambiguity,
+    resolve_fit,
+)
+
+__all__ += ["AmbiguityFlag", "AmbiguityResolution", "resolve_ambiguity", "resolve_fit"]
 
 # --- indoor (issue 6) ---
 from solargonio.indoor import IndoorFit, IndoorResult, run_indoor  # noqa: E402

@@ -122,6 +122,32 @@ def fit_normals_core(
     "path_offset_deg", "path_spread_deg", "path_condition"."""
 
 # --- ambiguity ---
+def resolve_ambiguity_core(
+    n1: np.ndarray,
+    n2: np.ndarray,
+    mask: np.ndarray | None = None,
+    ambiguous: np.ndarray | None = None,
+    normals: np.ndarray | None = None,
+    evidence: np.ndarray | None = None,
+    tau_deg: float = 10.0,
+    min_region: int = 20,
+    margin_tol: float = 0.1,
+    max_slope_deg: float = 80.0,
+    refine: bool = True,
+    tile: int = 16,
+    icm_sweeps: int = 10,
+    band_fraction: float = 0.1,
+    strong_margin: float = 0.5,
+    evidence_min: float = 9.0,
+    min_significance: float = 3.0,
+) -> dict[str, Any]:
+    """Integrability choice between candidate normal sets (EQ51-53). n1, n2, normals
+    (H, W, 3) float32; mask, ambiguous (H, W) bool; evidence (H, W) float32. Returns
+    "normals" (H, W, 3), "choice" int8, "regions" int32, "flags" uint8 (H, W), per-region
+    float64 arrays "region_pixels", "region_cells", "region_e1", "region_e2",
+    "region_choice", "region_margin", "region_significance", "region_undecided", "region_small",
+    "region_evidence", "region_by_evidence", and "tau_used_deg", "refined_pixels",
+    "flipped_tiles"."""
 
 # --- integrate ---
 def integrate_normals(

@@ -190,6 +190,10 @@ class NormalsFit:
     confidence: np.ndarray
     #: RMS residual of the inlier frames (intensity units), (H, W).
     residual_rms: np.ndarray
+    #: Ambiguous pixels: the data's weak preference for ``n1`` over ``n2``,
+    #: ``(RSS(n2) - RSS(n1)) / sigma^2`` with the albedo at its prior; NaN elsewhere.
+    #: Summed over a region it is a log-likelihood ratio (x2) for the region's choice.
+    evidence: np.ndarray
     #: Per-frame sun irradiance ``E_f`` used (F,): estimated (max = 1 without a
     #: prior; the prior's mean with one) or as given.
     irradiance: np.ndarray
@@ -277,6 +281,12 @@ def _view(view, h, w):
     if view is None:
         return None
     v = _optional(view, (h, w, 3), np.float32, "view")
+    z = v[..., 2][np.isfinite(v[..., 2])]
+    if z.size and np.median(z) < 0:
+        raise InputError(
+            "view: expected rays from the camera into the scene (z > 0, as Camera.view_rays()); "
+            "these point toward the camera -- pass their negation"
+        )
     n = np.linalg.norm(v, axis=2, keepdims=True)
     with np.errstate(invalid="ignore", divide="ignore"):
         return np.ascontiguousarray(v / n, dtype=np.float32)
@@ -317,8 +327,8 @@ def thesis_normals(
         between their 97th and 99.5th percentiles (the thesis's "brightest pixels",
         robust to a few hot or highlight pixels). Assumes a uniform albedo.
     view : array (H, W, 3), optional
-        Rays from the camera into the scene (camera frame), for the facing test;
-        default orthographic ``(0, 0, 1)``.
+        Rays from the camera into the scene (camera frame, ``Camera.view_rays()``),
+        for the facing test; default orthographic ``(0, 0, 1)``.
     band : int or "sum"
         Channel of a colour stack to use (the thesis used red, 0), or "sum".
     window_deg : float
@@ -431,7 +441,8 @@ def fit_normals(
     valid : array (F, H, W) bool, optional
         False for saturated or otherwise invalid samples (excluded).
     view : array (H, W, 3), optional
-        Rays from the camera into the scene, camera frame; default orthographic.
+        Rays from the camera into the scene, camera frame (``Camera.view_rays()``;
+        note ``SyntheticScene.view`` points the other way); default orthographic.
         Used to reject candidates that face away from the camera.
     ambient : array, optional
         Ambient radiance to subtract, (H, W[, C]) or (F, H, W[, C]).
@@ -549,6 +560,7 @@ def fit_normals(
         flags=d["flags"],
         confidence=d["confidence"],
         residual_rms=d["residual_rms"],
+        evidence=d["evidence"],
         irradiance=d["irradiance"],
         irradiance_estimated=bool(d["irradiance_estimated"]),
         irradiance_rounds=int(d["irradiance_rounds"]),

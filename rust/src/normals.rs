@@ -854,6 +854,10 @@ pub struct FitOutput {
     /// Confidence in [0, 1]: `1 / (1 + (uncertainty/5deg)^2)`, halved where
     /// ambiguous, 0 where NaN.
     pub confidence: Vec<f32>,
+    /// Ambiguous pixels: the data's own (weak) preference for `n1` over `n2`,
+    /// `(RSS(n2) - RSS(n1)) / sigma^2` with the albedo fixed to the prior (a
+    /// log-likelihood ratio x2; summed over a region it becomes decisive). NaN elsewhere.
+    pub evidence: Vec<f32>,
     /// Per-frame irradiance E_f used (estimated or given), F.
     pub irradiance: Vec<f64>,
     /// Whether E was estimated, and the alternation rounds run.
@@ -1419,6 +1423,35 @@ fn candidate_fit(
         }
     }
     (normal_of(u), rss, add(scale(e1, u[0]), scale(e2, u[1])))
+}
+
+/// Mode of the upper 30% of sorted values at resolution `sd` (smoothed
+/// histogram). `|m_perp| = a sqrt(1 - n_p^2)` piles up just below `a` (its
+/// density is singular there), so this estimates a uniform albedo `a`; upper
+/// quantiles would be biased high by the noise.
+fn upper_mode(sorted: &[f64], sd: f64) -> f64 {
+    let n = sorted.len();
+    let lo = sorted[((n - 1) as f64 * 0.7).round() as usize];
+    let hi = sorted[n - 1];
+    if !(hi > lo) {
+        return hi;
+    }
+    let bin = sd.max((hi - lo) / 200.0).max(1e-12);
+    let nb = (((hi - lo) / bin).ceil() as usize).clamp(1, 400);
+    let bin = (hi - lo) / nb as f64;
+    let mut hist = vec![0.0f64; nb + 2];
+    for &x in sorted.iter().filter(|&&x| x >= lo) {
+        let k = (((x - lo) / bin) as usize).min(nb - 1);
+        hist[k + 1] += 1.0;
+    }
+    let mut best = (0usize, f64::MIN);
+    for k in 1..=nb {
+        let c = hist[k - 1] + 2.0 * hist[k] + hist[k + 1];
+        if c > best.1 {
+            best = (k - 1, c);
+        }
+    }
+    lo + (best.0 as f64 + 0.5) * bin
 }
 
 /// Solve `(H + mu e e^T / |e|^2) x = b` (the scale of E is a gauge: `H e = 0`)
@@ -2063,7 +2096,8 @@ pub fn fit_normals(input: &FitInput<'_>, params: &FitParams) -> KernelResult<Fit
                 let n = v.len();
                 let lo = ((n - 1) as f64 * params.kd_quantiles.0).round() as usize;
                 let hi = (((n - 1) as f64 * params.kd_quantiles.1).round() as usize).max(lo);
-                v[lo..=hi].iter().sum::<f64>() / (hi - lo + 1) as f64
+                let upper = v[lo..=hi].iter().sum::<f64>() / (hi - lo + 1) as f64;
+                upper_mode(&v, sd_med).min(upper)
             }
         }
     };
@@ -2079,6 +2113,7 @@ pub fn fit_normals(input: &FitInput<'_>, params: &FitParams) -> KernelResult<Fit
         flags: vec![0; pixels],
         residual_rms: vec![f32::NAN; pixels],
         confidence: vec![0.0; pixels],
+        evidence: vec![f32::NAN; pixels],
         irradiance: e.clone(),
         irradiance_estimated: do_estimate,
         irradiance_rounds: rounds,
@@ -2097,9 +2132,10 @@ pub fn fit_normals(input: &FitInput<'_>, params: &FitParams) -> KernelResult<Fit
         .zip(out.flags.par_iter_mut())
         .zip(out.residual_rms.par_iter_mut())
         .zip(out.confidence.par_iter_mut())
+        .zip(out.evidence.par_iter_mut())
         .enumerate()
         .for_each(
-            |(p, (((((((((nrm, o1), o2), alb), unc), lc), amb), fl), rms), conf))| {
+            |(p, ((((((((((nrm, o1), o2), alb), unc), lc), amb), fl), rms), conf), evid))| {
                 let px = &pxs[p];
                 *fl = px.flags;
                 if !px.ok {
@@ -2147,6 +2183,8 @@ pub fn fit_normals(input: &FitInput<'_>, params: &FitParams) -> KernelResult<Fit
                     c1 = plus.0;
                     c2 = minus.0;
                     chosen = if plus.1 <= minus.1 { c1 } else { c2 };
+                    let sig2 = noise.max(px.rms).powi(2).max(1e-300);
+                    *evid = ((minus.1 - plus.1) / sig2) as f32;
                     // Uncertainty given the prior: propagate the in-plane covariance
                     // through n = m_perp/a0 + sqrt(1 - |m_perp|^2/a0^2) pole.
                     let npf = np.max(0.05);

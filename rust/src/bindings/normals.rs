@@ -351,6 +351,7 @@ fn fit_normals_core<'py>(
     d.set_item("flags", array(py, out.flags, &[h, w])?)?;
     d.set_item("residual_rms", array(py, out.residual_rms, &[h, w])?)?;
     d.set_item("confidence", array(py, out.confidence, &[h, w])?)?;
+    d.set_item("evidence", array(py, out.evidence, &[h, w])?)?;
     d.set_item("irradiance", array(py, out.irradiance, &[f])?)?;
     d.set_item("irradiance_estimated", out.irradiance_estimated)?;
     d.set_item("irradiance_rounds", out.irradiance_rounds)?;
