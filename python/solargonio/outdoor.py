@@ -1182,6 +1182,7 @@ def _run(
     hl["pixel_step"] = step
     ks_source = "given"
     ill_est = None
+    no_ks_reason = ""  # set when the highlight stage cannot run for want of a sun colour
     if illuminant is not None:
         ks = np.asarray(illuminant, dtype=np.float64).reshape(3)
         if not np.all(np.isfinite(ks)) or np.any(ks <= 0):
@@ -1189,9 +1190,20 @@ def _run(
     elif hl["present"]:
         from solargonio.illuminant import estimate_illuminant
 
-        ill_est = estimate_illuminant(frames, mask=mask, saturated=saturated)
-        ks = np.asarray(ill_est.rgb, dtype=np.float64)
-        ks_source = "estimated from highlights (chromaticity lines, Sec 3.3.2)"
+        try:
+            ill_est = estimate_illuminant(frames, mask=mask, saturated=saturated)
+        except DegenerateSceneError as err:
+            # No usable highlight lines (e.g. a specular-free or direct-sun-only sequence whose
+            # "highlight" evidence is a few noisy pixels): without a sun colour there is nothing
+            # to separate; the normal fit's bright-outlier rejection takes any residue.
+            if highlights_mode == "on":
+                raise
+            ks = np.ones(3)
+            ks_source = "not estimable; white assumed"
+            no_ks_reason = f"the sun's colour cannot be estimated from the highlights ({err})"
+        else:
+            ks = np.asarray(ill_est.rgb, dtype=np.float64)
+            ks_source = "estimated from highlights (chromaticity lines, Sec 3.3.2)"
     else:
         ks = np.ones(3)
         ks_source = "not needed (no highlights); white assumed"
@@ -1222,7 +1234,9 @@ def _run(
     # ---------------------------------------------------------------- 6. highlights
     st.start("highlights")
     separation = None
-    run_sep = {"auto": hl["present"], "on": True, "off": False}[highlights_mode]
+    run_sep = {"auto": hl["present"] and not no_ks_reason, "on": True, "off": False}[
+        highlights_mode
+    ]
     if run_sep:
         from solargonio.separation import separate
 
@@ -1242,14 +1256,18 @@ def _run(
     else:
         diffuse = frames  # shared, no copy: nothing to separate
         unsep = np.zeros((H, W), bool)
-        st.done(
-            "skipped",
-            "no highlights anywhere (no chromatic excursion toward the sun's colour, "
-            "no clipped sample)"
-            if highlights_mode == "auto"
-            else "highlight separation off (requested)",
-            **hl,
-        )
+        if highlights_mode != "auto":
+            skip_reason = "highlight separation off (requested)"
+        elif no_ks_reason:
+            skip_reason = (
+                f"{no_ks_reason}: separation skipped, bright outliers rejected by the normal fit"
+            )
+        else:
+            skip_reason = (
+                "no highlights anywhere (no chromatic excursion toward the sun's colour, "
+                "no clipped sample)"
+            )
+        st.done("skipped", skip_reason, **hl)
     # What the normal fit sees (see ``normals_input`` in `run_outdoor` for the measurements
     # behind the default "frames").
     fit_stack = diffuse if normals_input == "diffuse" else frames

@@ -1,0 +1,62 @@
+"""Outdoor pipeline: scenes that need less (no highlights), sky fallbacks, never-lit pixels.
+
+Defects found on Mitsuba renders (bench/pbr/RESULTS.md): these tests use the Mitsuba fixture
+(fixtures/pbr_outdoor, see tests/test_pbr_fixture.py) and the synthetic sun path.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from solargonio import outdoor
+
+ROOT = Path(__file__).resolve().parents[1]
+FIXTURE = ROOT / "fixtures" / "pbr_outdoor"
+
+
+def _angles(est, gt, sel):
+    e, g = est[sel], gt[sel]
+    ok = np.all(np.isfinite(e), -1)
+    e = e[ok] / np.linalg.norm(e[ok], axis=-1, keepdims=True)
+    return np.degrees(np.arccos(np.clip(np.sum(e * g[ok], -1), -1, 1))), ok
+
+
+@pytest.fixture(scope="module")
+def pbr():
+    from solargonio.timelapse import load_timelapse
+
+    return load_timelapse(FIXTURE), dict(np.load(FIXTURE / "ground_truth.npz"))
+
+
+def _pbr_input(tl, frames):
+    return outdoor.input_from_arrays(
+        np.ascontiguousarray(np.clip(np.nan_to_num(frames), 0, None), dtype=np.float32),
+        tl.sun_cam,
+        saturated=np.zeros(np.shape(frames)[:3], bool),
+        sun_elevation_deg=tl.sun_elevation_deg,
+        camera_from_enu=tl.camera.camera_from_enu,
+        camera=tl.camera,
+        times=tl.times,
+        site=tl.site,
+    )
+
+
+def test_direct_sun_only_sequence_skips_highlights_instead_of_raising(pbr):
+    # Mitsuba's direct-sun pass (body reflection only, noiseless): a few pixels look like
+    # highlights but there are no highlight lines, so the sun's colour cannot be estimated. That must not abort the run: no sun colour is needed when there is nothing to
+    # separate. The highlight stage is skipped and report.json says why.
+    tl, gt = pbr
+    mask = gt["mask"].astype(bool)
+    res = outdoor.run_outdoor(
+        _pbr_input(tl, gt["pass_sun_direct"]), mask=mask, mesh="none", html=False
+    )
+    hl = res.stage("highlights")
+    assert hl.status == "skipped"
+    assert "cannot be estimated" in hl.reason
+    err, ok = _angles(res.normals, gt["normals"], mask)
+    # Median on this fixture's full frames is ~9 deg (RESULTS.md); the direct-sun pass is
+    # easier. 15 deg catches a broken fallback (garbage normals), not a small regression.
+    assert ok.mean() > 0.6
+    assert np.median(err) < 15.0
