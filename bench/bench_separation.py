@@ -84,7 +84,8 @@ def numpy_separate(
 ):
     """Same math as rust/src/separation.rs (constant K_S), vectorized over pixel chunks.
 
-    Per pixel: valid samples; seed = mean of the 20 % (>= 3) farthest in angle from K_S;
+    Per pixel: valid samples (angular noise below 0.1 rad by a preliminary plane fit); seed
+    = mean of the 20 % (>= 3) farthest in angle from K_S by a lower confidence bound;
     noise from the out-of-plane energy; trimmed mean-shift with window [-lo, +hi] noise
     deviations in angle from K_S and hi out of the plane (up to 40 iterations, until every
     pixel's window stops changing); NNLS split per sample. (The Rust kernel's restart from the single farthest
@@ -111,10 +112,21 @@ def numpy_separate(
         norm2 = (M * M).sum(-1)
         norm = np.sqrt(norm2)
         valid = ~sat & (M.sum(-1) > noise_floor) & (norm2 > 0) & inside[:, None]
+        # Preliminary noise: smallest eigenvalue of the valid samples' scatter;
+        # samples with angular noise above 0.1 rad are not used for K_D.
+        Mv = M * valid[..., None]
+        scatter = np.einsum("pfi,pfj->pij", Mv.astype(np.float64), Mv.astype(np.float64))
+        lam_min = np.linalg.eigvalsh(scatter)[:, 0]
+        n0 = valid.sum(1)
+        sigma_pre = np.sqrt(np.maximum(lam_min, 0) / np.maximum(n0 - 2, 1)).astype(np.float32)
+        valid &= sigma_pre[:, None] ** 2 <= 0.01 * norm2
         n = valid.sum(1)
-        cross_ks = np.cross(M, ksn)
-        beta = np.arctan2(np.linalg.norm(cross_ks, axis=-1), M @ ksn)
-        beta_sort = np.where(valid, beta, -np.inf)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            cos_b = (M @ ksn) / norm
+        sin_b = np.sqrt(np.maximum(1 - cos_b**2, 0))
+        with np.errstate(invalid="ignore", divide="ignore"):
+            lcb = -(cos_b + 2 * sigma_pre[:, None] / norm * sin_b)  # lower bound of the angle
+        beta_sort = np.where(valid, lcb, -np.inf)
         seed_n = np.clip(np.ceil(0.2 * n), 3, None)
         seed_n = np.minimum(seed_n, n)
         rank = np.argsort(np.argsort(-beta_sort, axis=1), axis=1)
