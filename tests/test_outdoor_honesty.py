@@ -60,3 +60,28 @@ def test_direct_sun_only_sequence_skips_highlights_instead_of_raising(pbr):
     # easier. 15 deg catches a broken fallback (garbage normals), not a small regression.
     assert ok.mean() > 0.6
     assert np.median(err) < 15.0
+
+
+def test_never_sunlit_pixels_are_unknown_not_garbage():
+    # The composite scene's sphere undersides are lit by the ground bounce and the sky only;
+    # their sequence looks like an upward-facing dark surface in the sun, and the fit returned
+    # 23 of its 114 pixels with < 4 sunlit frames at ~140 deg error and confidence ~0.5 before
+    # the direct-sun evidence test. Ground truth: scene.shadow (attached or cast) per frame.
+    from solargonio import synth
+
+    sc = synth.sun_path_scene(size=(64, 80), n_frames=14)
+    res = outdoor.run_outdoor(outdoor.input_from_scene(sc), mesh="none", html=False)
+    sunlit = (~sc.shadow).sum(axis=0)
+    few = sc.mask & (sunlit < 4)
+    assert few.sum() > 50  # the scene has never-lit pixels to test
+    known = np.all(np.isfinite(res.normals), -1)
+    conf = np.nan_to_num(res.confidence)
+    # NaN or low confidence: at most 2 % of them may come back with confidence >= 0.1.
+    assert (few & known & (conf >= 0.1)).sum() <= 0.02 * few.sum()
+    assert np.all(conf[few & ~known] == 0)
+    # The rest keeps its accuracy and coverage: median 1.74 deg measured (1.75 before the
+    # test); 2.0 deg leaves room for noise draws. Coverage of the well-lit pixels: 96.8 %.
+    rest = sc.mask & ~few
+    err, ok = _angles(res.normals, sc.normals, rest)
+    assert np.median(err) < 2.0
+    assert ok.mean() > 0.95

@@ -1464,6 +1464,9 @@ def _run(
     sun_peak = dlum.max(axis=0)
     sky_l = np.nan_to_num(sky_term) @ _LUMA
     never = mask & (sun_peak < np.maximum(5.0 * noise, 0.5 * sky_l))
+    never |= _no_direct_sun_evidence(
+        dlum, dvalid, sun_cam, irradiance_raw, inp.up_cam(), alb_l, mask & known, noise
+    )
     flags[never] |= FLAG_NEVER_LIT
     # Near-black: even the brightest sun of the day would leave it within 5 noise sigma.
     alb_peak = np.asarray(alb_l, np.float64) * float(np.max(irradiance_raw))
@@ -1748,6 +1751,49 @@ def _refine_sky(fit, frames, diffuse, separated, sun_cam, mask, saturated, sky_e
         "residual_sky_mean": float(np.nanmean(est2.term[mask] @ _LUMA)),
         "model": est2.model,
     }
+
+
+def _no_direct_sun_evidence(dlum, valid, sun_cam, irradiance, up_cam, albedo, known, noise):
+    """Pixels whose sequence shows no evidence of direct sun (never sunlit): (H, W) bool.
+
+    A pixel the sun never reaches (the underside of a sphere, lit by the ground bounce and the
+    sky) follows the ground's irradiance ``E_f max(0, u.s_f)``: exactly the curve of an
+    upward-facing, darker surface in the sun, so the fit returns it with a confident normal
+    100-150 deg off (bench/pbr/RESULTS.md, error source 4). Per pixel the two readings are
+    confounded; the evidence that decides is (a) bounce + a constant explains the pixel's
+    sequence (least squares on ``[E_f max(0, u.s_f), 1]``: residual RMS within 3 noise sigma,
+    or below 0.2x the sequence's own spread about its median) and (b) the fitted albedo is
+    below 0.5x the median of the scene's known pixels (a surface lit at ~rho, the ground
+    albedo ~0.2, of the sun's strength). Both hold: no direct-sun evidence, the normal is
+    unknown (flagged NEVER_LIT, NaN, confidence 0). A dark, upward-facing sunlit pixel meets
+    both too and is lost: unknown is the honest answer for a reading the data cannot decide.
+    """
+    H, W = dlum.shape[1:]
+    out = np.zeros((H, W), bool)
+    alb = np.asarray(albedo, np.float64)
+    ok = known & np.isfinite(alb)
+    if up_cam is None or ok.sum() < 16:
+        return out
+    ground = np.asarray(irradiance, np.float64) * np.clip(
+        np.asarray(sun_cam, np.float64) @ np.asarray(up_cam, np.float64), 0.0, None
+    )
+    low = ok & (alb < 0.5 * float(np.median(alb[ok])))
+    if not low.any():
+        return out
+    y = dlum[:, low].astype(np.float64)  # (F, N)
+    w = np.asarray(valid)[:, low].astype(np.float64)
+    x = np.stack([ground, np.ones_like(ground)], axis=1)  # (F, 2)
+    a = np.einsum("fn,fi,fj->nij", w, x, x) + 1e-12 * np.eye(2)
+    b = np.einsum("fn,fi,fn->ni", w, x, y)
+    coef = np.linalg.solve(a, b[..., None])[..., 0]  # (N, 2)
+    res = (y - x @ coef.T) * w
+    n_used = np.maximum(w.sum(axis=0) - 2.0, 1.0)
+    rms_bounce = np.sqrt((res**2).sum(axis=0) / n_used)
+    spread = (y - np.median(y, axis=0, keepdims=True)) * w
+    rms_flat = np.sqrt((spread**2).sum(axis=0) / n_used)
+    explained = (rms_bounce <= 3.0 * noise) | (rms_bounce <= 0.2 * rms_flat)
+    out[low] = explained & (coef[:, 0] > 0)
+    return out
 
 
 def _without(d: dict, *keys) -> dict:
