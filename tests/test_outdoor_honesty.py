@@ -85,3 +85,21 @@ def test_never_sunlit_pixels_are_unknown_not_garbage():
     err, ok = _angles(res.normals, sc.normals, rest)
     assert np.median(err) < 2.0
     assert ok.mean() > 0.95
+
+
+def test_given_illuminant_with_auto_sky_and_no_shadow_region_falls_back_and_says_why():
+    # No uniform region in shadow in this textured scene: the thesis's constant sky is impossible. With
+    # the sun's colour given, the default (auto) sky must pick among the other models and the
+    # report must say why the constant was not used, not raise "no uniform region in shadow".
+    from solargonio import synth
+    from solargonio.sky import find_shadow_region
+
+    sc = synth.sun_path_scene(size=(48, 64), n_frames=12, multicolor=True, texture=True)
+    assert find_shadow_region(sc.frames, mask=sc.mask, saturated=sc.saturated) is None
+    res = outdoor.run_outdoor(
+        outdoor.input_from_scene(sc), illuminant=tuple(sc.illuminant.mean(0)), mesh="none"
+    )
+    st = res.stage("sky")
+    assert st.status == "run" and st.stats["model"] in ("per-pixel", "normal-model")
+    assert "constant K_sky was not a candidate" in st.reason
+    assert "no uniform region" in st.reason

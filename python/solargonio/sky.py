@@ -1275,6 +1275,9 @@ def estimate_sky(
         chosen = method
         why = f"sky model {method!r} requested"
 
+    if const is None and const_err:
+        # Auto selection never fails because one candidate is impossible: say why it was out.
+        why += f"; the constant K_sky was not a candidate: {const_err}"
     if chosen == "none":
         none_est.scores, none_est.reason, none_est.constant = scores, why, const
         return none_est
