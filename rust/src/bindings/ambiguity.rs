@@ -1,8 +1,7 @@
 //! Bindings of the `ambiguity` kernels (EQ51-53).
 
 use crate::ambiguity::{resolve, AmbiguityParams};
-use crate::bindings::common::to_py_err;
-use crate::bindings::normals::{array, slice};
+use crate::bindings::common::{contiguous, to_numpy, to_py_err};
 use numpy::{PyReadonlyArrayDyn, PyUntypedArrayMethods};
 use pyo3::exceptions::PyValueError;
 use pyo3::prelude::*;
@@ -58,19 +57,19 @@ fn resolve_ambiguity_core<'py>(
         }
         Ok(())
     };
-    let a = slice("n1", &n1)?;
-    let b = slice("n2", &n2)?;
+    let a = contiguous("n1", &n1)?;
+    let b = contiguous("n2", &n2)?;
     let m = match &mask {
         Some(x) => {
             check2("mask", x.shape())?;
-            Some(slice("mask", x)?)
+            Some(contiguous("mask", x)?)
         }
         None => None,
     };
     let amb = match &ambiguous {
         Some(x) => {
             check2("ambiguous", x.shape())?;
-            Some(slice("ambiguous", x)?)
+            Some(contiguous("ambiguous", x)?)
         }
         None => None,
     };
@@ -82,14 +81,14 @@ fn resolve_ambiguity_core<'py>(
                     x.shape()
                 )));
             }
-            Some(slice("normals", x)?)
+            Some(contiguous("normals", x)?)
         }
         None => None,
     };
     let ev = match &evidence {
         Some(x) => {
             check2("evidence", x.shape())?;
-            Some(slice("evidence", x)?)
+            Some(contiguous("evidence", x)?)
         }
         None => None,
     };
@@ -110,36 +109,45 @@ fn resolve_ambiguity_core<'py>(
         .allow_threads(|| resolve(a, b, w, h, m, amb, fixed, ev, &params))
         .map_err(to_py_err)?;
     let d = PyDict::new(py);
-    d.set_item("normals", array(py, out.normals, &[h, w, 3])?)?;
-    d.set_item("choice", array(py, out.choice, &[h, w])?)?;
-    d.set_item("regions", array(py, out.regions, &[h, w])?)?;
-    d.set_item("flags", array(py, out.flags, &[h, w])?)?;
+    d.set_item("normals", to_numpy(py, out.normals, &[h, w, 3])?)?;
+    d.set_item("choice", to_numpy(py, out.choice, &[h, w])?)?;
+    d.set_item("regions", to_numpy(py, out.regions, &[h, w])?)?;
+    d.set_item("flags", to_numpy(py, out.flags, &[h, w])?)?;
     let n = out.stats.len();
     let col = |f: &dyn Fn(&crate::ambiguity::RegionStat) -> f64| -> Vec<f64> {
         out.stats.iter().map(f).collect()
     };
-    d.set_item("region_pixels", array(py, col(&|s| s.pixels as f64), &[n])?)?;
-    d.set_item("region_cells", array(py, col(&|s| s.cells as f64), &[n])?)?;
-    d.set_item("region_e1", array(py, col(&|s| s.e1), &[n])?)?;
-    d.set_item("region_e2", array(py, col(&|s| s.e2), &[n])?)?;
-    d.set_item("region_choice", array(py, col(&|s| s.choice as f64), &[n])?)?;
-    d.set_item("region_margin", array(py, col(&|s| s.margin), &[n])?)?;
+    d.set_item(
+        "region_pixels",
+        to_numpy(py, col(&|s| s.pixels as f64), &[n])?,
+    )?;
+    d.set_item(
+        "region_cells",
+        to_numpy(py, col(&|s| s.cells as f64), &[n])?,
+    )?;
+    d.set_item("region_e1", to_numpy(py, col(&|s| s.e1), &[n])?)?;
+    d.set_item("region_e2", to_numpy(py, col(&|s| s.e2), &[n])?)?;
+    d.set_item(
+        "region_choice",
+        to_numpy(py, col(&|s| s.choice as f64), &[n])?,
+    )?;
+    d.set_item("region_margin", to_numpy(py, col(&|s| s.margin), &[n])?)?;
     d.set_item(
         "region_undecided",
-        array(py, col(&|s| s.undecided as u8 as f64), &[n])?,
+        to_numpy(py, col(&|s| s.undecided as u8 as f64), &[n])?,
     )?;
     d.set_item(
         "region_small",
-        array(py, col(&|s| s.small as u8 as f64), &[n])?,
+        to_numpy(py, col(&|s| s.small as u8 as f64), &[n])?,
     )?;
     d.set_item(
         "region_significance",
-        array(py, col(&|s| s.significance), &[n])?,
+        to_numpy(py, col(&|s| s.significance), &[n])?,
     )?;
-    d.set_item("region_evidence", array(py, col(&|s| s.evidence), &[n])?)?;
+    d.set_item("region_evidence", to_numpy(py, col(&|s| s.evidence), &[n])?)?;
     d.set_item(
         "region_by_evidence",
-        array(py, col(&|s| s.by_evidence as u8 as f64), &[n])?,
+        to_numpy(py, col(&|s| s.by_evidence as u8 as f64), &[n])?,
     )?;
     d.set_item("tau_used_deg", out.tau_used.to_degrees())?;
     d.set_item("refined_pixels", out.refined_pixels)?;

@@ -1,7 +1,6 @@
 //! Bindings of the `illuminant` kernels (Sec 3.3.2).
 
-use crate::bindings::common::to_py_err;
-use crate::bindings::separation::{contiguous, to_numpy};
+use crate::bindings::common::{contiguous, to_numpy, to_py_err};
 use crate::illuminant::{self, IlluminantInputs, IlluminantParams};
 use numpy::{PyReadonlyArrayDyn, PyUntypedArrayMethods};
 use pyo3::exceptions::PyValueError;

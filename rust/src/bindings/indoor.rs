@@ -1,19 +1,11 @@
 //! Bindings of the `indoor` kernels (per-pixel EQ39/EQ40 fits).
 
-use crate::bindings::common::to_py_err;
+use crate::bindings::common::{contiguous, to_py_err};
 use crate::indoor::{self, FitOptions, PixelFit};
 use numpy::{IntoPyArray, PyReadonlyArray1, PyReadonlyArray2, PyUntypedArrayMethods};
 use pyo3::exceptions::PyValueError;
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
-
-fn contiguous<'a, T: numpy::Element>(
-    arr: &'a PyReadonlyArray2<'a, T>,
-    name: &str,
-) -> PyResult<&'a [T]> {
-    arr.as_slice()
-        .map_err(|_| PyValueError::new_err(format!("{name}: expected a C-contiguous (F, N) array")))
-}
 
 fn options(
     sigma_e: f64,
@@ -138,10 +130,10 @@ fn indoor_fit_separated<'py>(
         .map_err(|_| PyValueError::new_err("theta: expected a contiguous (F,) array"))?;
     let n = diffuse.shape()[1];
     let (d, s, v, sat) = (
-        contiguous(&diffuse, "diffuse")?,
-        contiguous(&specular, "specular")?,
-        contiguous(&valid, "valid")?,
-        contiguous(&saturated, "saturated")?,
+        contiguous("diffuse", &diffuse)?,
+        contiguous("specular", &specular)?,
+        contiguous("valid", &valid)?,
+        contiguous("saturated", &saturated)?,
     );
     let views = view_slice(&view_angles)?;
     let fits = py
@@ -186,9 +178,9 @@ fn indoor_fit_joint<'py>(
         .map_err(|_| PyValueError::new_err("theta: expected a contiguous (F,) array"))?;
     let n = intensity.shape()[1];
     let (i, v, sat) = (
-        contiguous(&intensity, "intensity")?,
-        contiguous(&valid, "valid")?,
-        contiguous(&saturated, "saturated")?,
+        contiguous("intensity", &intensity)?,
+        contiguous("valid", &valid)?,
+        contiguous("saturated", &saturated)?,
     );
     let views = view_slice(&view_angles)?;
     let fits = py

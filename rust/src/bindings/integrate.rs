@@ -1,22 +1,11 @@
 //! Bindings of the `integrate` kernels.
 
-use crate::bindings::common::to_py_err;
+use crate::bindings::common::{contiguous, to_py_err};
 use crate::integrate::{integrate, IntegrateOptions, Method, Projection};
 use numpy::{PyArray1, PyArrayMethods, PyReadonlyArray2, PyReadonlyArray3, PyUntypedArrayMethods};
 use pyo3::exceptions::PyValueError;
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
-
-fn contiguous<'a, T: numpy::Element, D: numpy::ndarray::Dimension>(
-    arr: &'a numpy::PyReadonlyArray<'_, T, D>,
-    name: &str,
-) -> PyResult<&'a [T]> {
-    arr.as_slice().map_err(|_| {
-        PyValueError::new_err(format!(
-            "{name}: array must be C-contiguous (use numpy.ascontiguousarray)"
-        ))
-    })
-}
 
 /// Integrate a normal map; returns a dict of arrays (see `solargonio.integrate`).
 #[pyfunction]
@@ -53,13 +42,13 @@ fn integrate_normals<'py>(
             )))
         }
     };
-    let n_slice = contiguous(&normals, "normals")?;
+    let n_slice = contiguous("normals", &normals)?;
     let m_slice = match &mask {
-        Some(m) => Some(contiguous(m, "mask")?),
+        Some(m) => Some(contiguous("mask", m)?),
         None => None,
     };
     let w_slice = match &weights {
-        Some(a) => Some(contiguous(a, "weights")?),
+        Some(a) => Some(contiguous("weights", a)?),
         None => None,
     };
     let proj = match pinhole {

@@ -3,26 +3,15 @@
 //! The Python face (`solargonio.normals`) validates dtypes and shapes and makes
 //! arrays C-contiguous; these functions still check and say which argument is wrong.
 
-use crate::bindings::common::to_py_err;
+use crate::bindings::common::{contiguous, to_numpy, to_py_err};
 use crate::normals::{
     fit_normals, thesis_normals, AlbedoPrior, FitInput, FitParams, KdSource, SkyModel,
     ThesisParams, V3,
 };
-use numpy::{PyArray1, PyArrayDyn, PyArrayMethods, PyReadonlyArrayDyn, PyUntypedArrayMethods};
+use numpy::{PyReadonlyArrayDyn, PyUntypedArrayMethods};
 use pyo3::exceptions::PyValueError;
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
-
-pub(crate) fn slice<'a, T: numpy::Element>(
-    name: &str,
-    a: &'a PyReadonlyArrayDyn<'_, T>,
-) -> PyResult<&'a [T]> {
-    a.as_slice().map_err(|_| {
-        PyValueError::new_err(format!(
-            "{name}: array must be C-contiguous (use numpy.ascontiguousarray)"
-        ))
-    })
-}
 
 fn shape_is(name: &str, shape: &[usize], expected: &[usize]) -> PyResult<()> {
     if shape != expected {
@@ -35,16 +24,8 @@ fn shape_is(name: &str, shape: &[usize], expected: &[usize]) -> PyResult<()> {
 
 fn sun_vectors(sun: &PyReadonlyArrayDyn<'_, f64>, frames: usize) -> PyResult<Vec<V3>> {
     shape_is("sun_cam", sun.shape(), &[frames, 3])?;
-    let s = slice("sun_cam", sun)?;
+    let s = contiguous("sun_cam", sun)?;
     Ok(s.chunks(3).map(|c| [c[0], c[1], c[2]]).collect())
-}
-
-pub(crate) fn array<'py, T: numpy::Element>(
-    py: Python<'py>,
-    v: Vec<T>,
-    shape: &[usize],
-) -> PyResult<Bound<'py, PyArrayDyn<T>>> {
-    PyArray1::from_vec(py, v).reshape(shape.to_vec())
 }
 
 /// Thesis Sec 6.5 kernel; see `solargonio.normals.thesis_normals`.
@@ -76,39 +57,39 @@ fn thesis_normals_core<'py>(
     }
     let (f, h, w) = (shape[0], shape[1], shape[2]);
     let sun = sun_vectors(&sun_cam, f)?;
-    let inten = slice("intensity", &intensity)?;
+    let inten = contiguous("intensity", &intensity)?;
     let irr = match &irradiance {
         Some(a) => {
             shape_is("irradiance", a.shape(), &[f])?;
-            Some(slice("irradiance", a)?)
+            Some(contiguous("irradiance", a)?)
         }
         None => None,
     };
     let mask_s = match &mask {
         Some(a) => {
             shape_is("mask", a.shape(), &[h, w])?;
-            Some(slice("mask", a)?)
+            Some(contiguous("mask", a)?)
         }
         None => None,
     };
     let valid_s = match &valid {
         Some(a) => {
             shape_is("valid", a.shape(), &[f, h, w])?;
-            Some(slice("valid", a)?)
+            Some(contiguous("valid", a)?)
         }
         None => None,
     };
     let view_s = match &view {
         Some(a) => {
             shape_is("view", a.shape(), &[h, w, 3])?;
-            Some(slice("view", a)?)
+            Some(contiguous("view", a)?)
         }
         None => None,
     };
     let kd_map_s = match &kd_map {
         Some(a) => {
             shape_is("kd_sun", a.shape(), &[h, w])?;
-            Some(slice("kd_sun", a)?)
+            Some(contiguous("kd_sun", a)?)
         }
         None => None,
     };
@@ -140,13 +121,13 @@ fn thesis_normals_core<'py>(
         })
         .map_err(to_py_err)?;
     let d = PyDict::new(py);
-    d.set_item("n1", array(py, out.n1, &[h, w, 3])?)?;
-    d.set_item("n2", array(py, out.n2, &[h, w, 3])?)?;
-    d.set_item("peak_intensity", array(py, out.peak_intensity, &[h, w])?)?;
-    d.set_item("peak_sun", array(py, out.peak_sun, &[h, w, 3])?)?;
+    d.set_item("n1", to_numpy(py, out.n1, &[h, w, 3])?)?;
+    d.set_item("n2", to_numpy(py, out.n2, &[h, w, 3])?)?;
+    d.set_item("peak_intensity", to_numpy(py, out.peak_intensity, &[h, w])?)?;
+    d.set_item("peak_sun", to_numpy(py, out.peak_sun, &[h, w, 3])?)?;
     let phi_deg: Vec<f32> = out.phi.iter().map(|v| v.to_degrees()).collect();
-    d.set_item("phi_deg", array(py, phi_deg, &[h, w])?)?;
-    d.set_item("flags", array(py, out.flags, &[h, w])?)?;
+    d.set_item("phi_deg", to_numpy(py, phi_deg, &[h, w])?)?;
+    d.set_item("flags", to_numpy(py, out.flags, &[h, w])?)?;
     d.set_item("kd_sun", out.kd_sun)?;
     d.set_item("pole", out.path.pole.to_vec())?;
     d.set_item("path_offset_deg", out.path.offset.to_degrees())?;
@@ -207,32 +188,32 @@ fn fit_normals_core<'py>(
         }
     };
     let sun = sun_vectors(&sun_cam, f)?;
-    let inten = slice("intensity", &intensity)?;
+    let inten = contiguous("intensity", &intensity)?;
     let irr = match &irradiance {
         Some(a) => {
             shape_is("irradiance", a.shape(), &[f])?;
-            Some(slice("irradiance", a)?)
+            Some(contiguous("irradiance", a)?)
         }
         None => None,
     };
     let mask_s = match &mask {
         Some(a) => {
             shape_is("mask", a.shape(), &[h, w])?;
-            Some(slice("mask", a)?)
+            Some(contiguous("mask", a)?)
         }
         None => None,
     };
     let valid_s = match &valid {
         Some(a) => {
             shape_is("valid", a.shape(), &[f, h, w])?;
-            Some(slice("valid", a)?)
+            Some(contiguous("valid", a)?)
         }
         None => None,
     };
     let view_s = match &view {
         Some(a) => {
             shape_is("view", a.shape(), &[h, w, 3])?;
-            Some(slice("view", a)?)
+            Some(contiguous("view", a)?)
         }
         None => None,
     };
@@ -247,9 +228,9 @@ fn fit_normals_core<'py>(
         Some(a) => {
             let s = a.shape().to_vec();
             if s == chan_shape(&[h, w]) {
-                (Some(slice("ambient", a)?), false)
+                (Some(contiguous("ambient", a)?), false)
             } else if s == chan_shape(&[f, h, w]) {
-                (Some(slice("ambient", a)?), true)
+                (Some(contiguous("ambient", a)?), true)
             } else {
                 return Err(PyValueError::new_err(format!(
                     "ambient: expected shape {:?} or {:?}, got {s:?}",
@@ -264,16 +245,16 @@ fn fit_normals_core<'py>(
         (Some(k), Some(u)) => {
             shape_is("sky_ratio", k.shape(), &[f])?;
             shape_is("up_cam", u.shape(), &[3])?;
-            let us = slice("up_cam", u)?;
+            let us = contiguous("up_cam", u)?;
             Some(SkyModel {
-                ratio: slice("sky_ratio", k)?.to_vec(),
+                ratio: contiguous("sky_ratio", k)?.to_vec(),
                 up: [us[0], us[1], us[2]],
                 ground_albedo,
             })
         }
         (None, Some(u)) if ground_albedo > 0.0 => {
             shape_is("up_cam", u.shape(), &[3])?;
-            let us = slice("up_cam", u)?;
+            let us = contiguous("up_cam", u)?;
             Some(SkyModel {
                 ratio: vec![0.0; f],
                 up: [us[0], us[1], us[2]],
@@ -293,7 +274,7 @@ fn fit_normals_core<'py>(
     let prior_map_s = match &albedo_prior_map {
         Some(a) => {
             shape_is("albedo_prior", a.shape(), &[h, w])?;
-            Some(slice("albedo_prior", a)?)
+            Some(contiguous("albedo_prior", a)?)
         }
         None => None,
     };
@@ -341,18 +322,21 @@ fn fit_normals_core<'py>(
         .allow_threads(|| fit_normals(&input, &params))
         .map_err(to_py_err)?;
     let d = PyDict::new(py);
-    d.set_item("normals", array(py, out.normals, &[h, w, 3])?)?;
-    d.set_item("albedo", array(py, out.albedo, &chan_shape(&[h, w]))?)?;
-    d.set_item("uncertainty_deg", array(py, out.uncertainty_deg, &[h, w])?)?;
-    d.set_item("lit_count", array(py, out.lit_count, &[h, w])?)?;
-    d.set_item("n1", array(py, out.n1, &[h, w, 3])?)?;
-    d.set_item("n2", array(py, out.n2, &[h, w, 3])?)?;
-    d.set_item("ambiguous", array(py, out.ambiguous, &[h, w])?)?;
-    d.set_item("flags", array(py, out.flags, &[h, w])?)?;
-    d.set_item("residual_rms", array(py, out.residual_rms, &[h, w])?)?;
-    d.set_item("confidence", array(py, out.confidence, &[h, w])?)?;
-    d.set_item("evidence", array(py, out.evidence, &[h, w])?)?;
-    d.set_item("irradiance", array(py, out.irradiance, &[f])?)?;
+    d.set_item("normals", to_numpy(py, out.normals, &[h, w, 3])?)?;
+    d.set_item("albedo", to_numpy(py, out.albedo, &chan_shape(&[h, w]))?)?;
+    d.set_item(
+        "uncertainty_deg",
+        to_numpy(py, out.uncertainty_deg, &[h, w])?,
+    )?;
+    d.set_item("lit_count", to_numpy(py, out.lit_count, &[h, w])?)?;
+    d.set_item("n1", to_numpy(py, out.n1, &[h, w, 3])?)?;
+    d.set_item("n2", to_numpy(py, out.n2, &[h, w, 3])?)?;
+    d.set_item("ambiguous", to_numpy(py, out.ambiguous, &[h, w])?)?;
+    d.set_item("flags", to_numpy(py, out.flags, &[h, w])?)?;
+    d.set_item("residual_rms", to_numpy(py, out.residual_rms, &[h, w])?)?;
+    d.set_item("confidence", to_numpy(py, out.confidence, &[h, w])?)?;
+    d.set_item("evidence", to_numpy(py, out.evidence, &[h, w])?)?;
+    d.set_item("irradiance", to_numpy(py, out.irradiance, &[f])?)?;
     d.set_item("irradiance_estimated", out.irradiance_estimated)?;
     d.set_item("irradiance_rounds", out.irradiance_rounds)?;
     d.set_item("noise_sigma", out.noise_sigma)?;

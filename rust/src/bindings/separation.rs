@@ -1,35 +1,11 @@
 //! Bindings of the `separation` kernels (Sec 3.2-3.4).
 
-use crate::bindings::common::to_py_err;
+use crate::bindings::common::{contiguous, to_numpy, to_py_err};
 use crate::separation::{self, SeparationInputs, SeparationParams, StackView};
-use numpy::ndarray::{Array, IxDyn};
-use numpy::{IntoPyArray, PyArrayDyn, PyReadonlyArrayDyn, PyUntypedArrayMethods};
+use numpy::{PyReadonlyArrayDyn, PyUntypedArrayMethods};
 use pyo3::exceptions::PyValueError;
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
-
-/// A C-contiguous slice of a numpy array or a ValueError naming the argument.
-pub(crate) fn contiguous<'a, T: numpy::Element>(
-    name: &str,
-    a: &'a PyReadonlyArrayDyn<'_, T>,
-) -> PyResult<&'a [T]> {
-    a.as_slice().map_err(|_| {
-        PyValueError::new_err(format!(
-            "{name}: array must be C-contiguous (use numpy.ascontiguousarray)"
-        ))
-    })
-}
-
-/// Move a Rust buffer into a numpy array of the given shape (no copy).
-pub(crate) fn to_numpy<'py, T: numpy::Element>(
-    py: Python<'py>,
-    data: Vec<T>,
-    shape: &[usize],
-) -> PyResult<Bound<'py, PyArrayDyn<T>>> {
-    let arr = Array::from_shape_vec(IxDyn(shape), data)
-        .map_err(|e| PyValueError::new_err(format!("internal shape error: {e}")))?;
-    Ok(arr.into_pyarray(py))
-}
 
 /// Per-pixel goniochromatic separation of a stack (F, H, W, 3).
 ///
