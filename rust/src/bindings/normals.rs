@@ -22,6 +22,21 @@ fn shape_is(name: &str, shape: &[usize], expected: &[usize]) -> PyResult<()> {
     Ok(())
 }
 
+/// An optional array's data after checking its shape; None stays None.
+fn optional_shaped<'a, T: numpy::Element>(
+    name: &str,
+    arr: &'a Option<PyReadonlyArrayDyn<'_, T>>,
+    expected: &[usize],
+) -> PyResult<Option<&'a [T]>> {
+    match arr {
+        Some(a) => {
+            shape_is(name, a.shape(), expected)?;
+            Ok(Some(contiguous(name, a)?))
+        }
+        None => Ok(None),
+    }
+}
+
 fn sun_vectors(sun: &PyReadonlyArrayDyn<'_, f64>, frames: usize) -> PyResult<Vec<V3>> {
     shape_is("sun_cam", sun.shape(), &[frames, 3])?;
     let s = contiguous("sun_cam", sun)?;
@@ -58,41 +73,11 @@ fn thesis_normals_core<'py>(
     let (f, h, w) = (shape[0], shape[1], shape[2]);
     let sun = sun_vectors(&sun_cam, f)?;
     let inten = contiguous("intensity", &intensity)?;
-    let irr = match &irradiance {
-        Some(a) => {
-            shape_is("irradiance", a.shape(), &[f])?;
-            Some(contiguous("irradiance", a)?)
-        }
-        None => None,
-    };
-    let mask_s = match &mask {
-        Some(a) => {
-            shape_is("mask", a.shape(), &[h, w])?;
-            Some(contiguous("mask", a)?)
-        }
-        None => None,
-    };
-    let valid_s = match &valid {
-        Some(a) => {
-            shape_is("valid", a.shape(), &[f, h, w])?;
-            Some(contiguous("valid", a)?)
-        }
-        None => None,
-    };
-    let view_s = match &view {
-        Some(a) => {
-            shape_is("view", a.shape(), &[h, w, 3])?;
-            Some(contiguous("view", a)?)
-        }
-        None => None,
-    };
-    let kd_map_s = match &kd_map {
-        Some(a) => {
-            shape_is("kd_sun", a.shape(), &[h, w])?;
-            Some(contiguous("kd_sun", a)?)
-        }
-        None => None,
-    };
+    let irr = optional_shaped("irradiance", &irradiance, &[f])?;
+    let mask_s = optional_shaped("mask", &mask, &[h, w])?;
+    let valid_s = optional_shaped("valid", &valid, &[f, h, w])?;
+    let view_s = optional_shaped("view", &view, &[h, w, 3])?;
+    let kd_map_s = optional_shaped("kd_sun", &kd_map, &[h, w])?;
     let kd = match (kd_scalar, kd_map_s) {
         (Some(k), _) => KdSource::Scalar(k),
         (None, Some(m)) => KdSource::Map(m),
@@ -189,34 +174,10 @@ fn fit_normals_core<'py>(
     };
     let sun = sun_vectors(&sun_cam, f)?;
     let inten = contiguous("intensity", &intensity)?;
-    let irr = match &irradiance {
-        Some(a) => {
-            shape_is("irradiance", a.shape(), &[f])?;
-            Some(contiguous("irradiance", a)?)
-        }
-        None => None,
-    };
-    let mask_s = match &mask {
-        Some(a) => {
-            shape_is("mask", a.shape(), &[h, w])?;
-            Some(contiguous("mask", a)?)
-        }
-        None => None,
-    };
-    let valid_s = match &valid {
-        Some(a) => {
-            shape_is("valid", a.shape(), &[f, h, w])?;
-            Some(contiguous("valid", a)?)
-        }
-        None => None,
-    };
-    let view_s = match &view {
-        Some(a) => {
-            shape_is("view", a.shape(), &[h, w, 3])?;
-            Some(contiguous("view", a)?)
-        }
-        None => None,
-    };
+    let irr = optional_shaped("irradiance", &irradiance, &[f])?;
+    let mask_s = optional_shaped("mask", &mask, &[h, w])?;
+    let valid_s = optional_shaped("valid", &valid, &[f, h, w])?;
+    let view_s = optional_shaped("view", &view, &[h, w, 3])?;
     let chan_shape = |lead: &[usize]| -> Vec<usize> {
         let mut v = lead.to_vec();
         if shape.len() == 4 {
@@ -271,13 +232,7 @@ fn fit_normals_core<'py>(
         )),
         _ => None,
     };
-    let prior_map_s = match &albedo_prior_map {
-        Some(a) => {
-            shape_is("albedo_prior", a.shape(), &[h, w])?;
-            Some(contiguous("albedo_prior", a)?)
-        }
-        None => None,
-    };
+    let prior_map_s = optional_shaped("albedo_prior", &albedo_prior_map, &[h, w])?;
     let albedo_prior = match (albedo_prior_scalar, prior_map_s) {
         (Some(a), _) => AlbedoPrior::Scalar(a),
         (None, Some(m)) => AlbedoPrior::Map(m),
