@@ -1,6 +1,6 @@
 //! Bindings of the `illuminant` kernels (Sec 3.3.2).
 
-use crate::bindings::common::{contiguous, to_numpy, to_py_err};
+use crate::bindings::common::{contiguous, optional_shaped, stack_dims, to_numpy, to_py_err};
 use crate::illuminant::{self, IlluminantInputs, IlluminantParams};
 use numpy::{PyReadonlyArrayDyn, PyUntypedArrayMethods};
 use pyo3::exceptions::PyValueError;
@@ -38,34 +38,10 @@ fn estimate_illuminant_lines<'py>(
     min_inliers: usize,
     seed: u64,
 ) -> PyResult<Bound<'py, PyDict>> {
-    let shape = stack.shape().to_vec();
-    if shape.len() != 4 || shape[3] != 3 {
-        return Err(PyValueError::new_err(format!(
-            "stack: expected shape (F, H, W, 3), got {shape:?}"
-        )));
-    }
-    let (frames, height, width) = (shape[0], shape[1], shape[2]);
+    let (frames, height, width) = stack_dims(stack.shape())?;
     let data = contiguous("stack", &stack)?;
-    let mask_slice = match &mask {
-        Some(m) if m.shape() != [height, width] => {
-            return Err(PyValueError::new_err(format!(
-                "mask: expected shape ({height}, {width}), got {:?}",
-                m.shape()
-            )))
-        }
-        Some(m) => Some(contiguous("mask", m)?),
-        None => None,
-    };
-    let sat_slice = match &saturated {
-        Some(s) if s.shape() != [frames, height, width] => {
-            return Err(PyValueError::new_err(format!(
-                "saturated: expected shape ({frames}, {height}, {width}), got {:?}",
-                s.shape()
-            )))
-        }
-        Some(s) => Some(contiguous("saturated", s)?),
-        None => None,
-    };
+    let mask_slice = optional_shaped("mask", &mask, &[height, width])?;
+    let sat_slice = optional_shaped("saturated", &saturated, &[frames, height, width])?;
     if max_lines < 2 || iterations == 0 || min_samples < 3 {
         return Err(PyValueError::new_err(
             "max_lines must be >= 2, iterations >= 1 and min_samples >= 3",

@@ -3,7 +3,7 @@
 //! The Python face (`solargonio.normals`) validates dtypes and shapes and makes
 //! arrays C-contiguous; these functions still check and say which argument is wrong.
 
-use crate::bindings::common::{contiguous, to_numpy, to_py_err};
+use crate::bindings::common::{check_shape, contiguous, optional_shaped, to_numpy, to_py_err};
 use crate::normals::{
     fit_normals, thesis_normals, AlbedoPrior, FitInput, FitParams, KdSource, SkyModel,
     ThesisParams, V3,
@@ -13,32 +13,8 @@ use pyo3::exceptions::PyValueError;
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
 
-fn shape_is(name: &str, shape: &[usize], expected: &[usize]) -> PyResult<()> {
-    if shape != expected {
-        return Err(PyValueError::new_err(format!(
-            "{name}: expected shape {expected:?}, got {shape:?}"
-        )));
-    }
-    Ok(())
-}
-
-/// An optional array's data after checking its shape; None stays None.
-fn optional_shaped<'a, T: numpy::Element>(
-    name: &str,
-    arr: &'a Option<PyReadonlyArrayDyn<'_, T>>,
-    expected: &[usize],
-) -> PyResult<Option<&'a [T]>> {
-    match arr {
-        Some(a) => {
-            shape_is(name, a.shape(), expected)?;
-            Ok(Some(contiguous(name, a)?))
-        }
-        None => Ok(None),
-    }
-}
-
 fn sun_vectors(sun: &PyReadonlyArrayDyn<'_, f64>, frames: usize) -> PyResult<Vec<V3>> {
-    shape_is("sun_cam", sun.shape(), &[frames, 3])?;
+    check_shape("sun_cam", sun.shape(), &[frames, 3])?;
     let s = contiguous("sun_cam", sun)?;
     Ok(s.chunks(3).map(|c| [c[0], c[1], c[2]]).collect())
 }
@@ -204,8 +180,8 @@ fn fit_normals_core<'py>(
     };
     let sky = match (&sky_ratio, &up_cam) {
         (Some(k), Some(u)) => {
-            shape_is("sky_ratio", k.shape(), &[f])?;
-            shape_is("up_cam", u.shape(), &[3])?;
+            check_shape("sky_ratio", k.shape(), &[f])?;
+            check_shape("up_cam", u.shape(), &[3])?;
             let us = contiguous("up_cam", u)?;
             Some(SkyModel {
                 ratio: contiguous("sky_ratio", k)?.to_vec(),
@@ -214,7 +190,7 @@ fn fit_normals_core<'py>(
             })
         }
         (None, Some(u)) if ground_albedo > 0.0 => {
-            shape_is("up_cam", u.shape(), &[3])?;
+            check_shape("up_cam", u.shape(), &[3])?;
             let us = contiguous("up_cam", u)?;
             Some(SkyModel {
                 ratio: vec![0.0; f],

@@ -1,6 +1,6 @@
 //! Bindings of the `separation` kernels (Sec 3.2-3.4).
 
-use crate::bindings::common::{contiguous, to_numpy, to_py_err};
+use crate::bindings::common::{contiguous, optional_shaped, stack_dims, to_numpy, to_py_err};
 use crate::separation::{self, SeparationInputs, SeparationParams, StackView};
 use numpy::{PyReadonlyArrayDyn, PyUntypedArrayMethods};
 use pyo3::exceptions::PyValueError;
@@ -35,13 +35,7 @@ fn separate_stack<'py>(
     want_diffuse: bool,
     want_specular: bool,
 ) -> PyResult<Bound<'py, PyDict>> {
-    let shape = stack.shape().to_vec();
-    if shape.len() != 4 || shape[3] != 3 {
-        return Err(PyValueError::new_err(format!(
-            "stack: expected shape (F, H, W, 3), got {shape:?}"
-        )));
-    }
-    let (frames, height, width) = (shape[0], shape[1], shape[2]);
+    let (frames, height, width) = stack_dims(stack.shape())?;
     let data = contiguous("stack", &stack)?;
     let ks = contiguous("illuminant", &illuminant)?;
     let ishape = illuminant.shape();
@@ -50,30 +44,8 @@ fn separate_stack<'py>(
             "illuminant: expected shape (3,) or ({frames}, 3), got {ishape:?}"
         )));
     }
-    let mask_slice = match &mask {
-        Some(m) => {
-            if m.shape() != [height, width] {
-                return Err(PyValueError::new_err(format!(
-                    "mask: expected shape ({height}, {width}), got {:?}",
-                    m.shape()
-                )));
-            }
-            Some(contiguous("mask", m)?)
-        }
-        None => None,
-    };
-    let sat_slice = match &saturated {
-        Some(s) => {
-            if s.shape() != [frames, height, width] {
-                return Err(PyValueError::new_err(format!(
-                    "saturated: expected shape ({frames}, {height}, {width}), got {:?}",
-                    s.shape()
-                )));
-            }
-            Some(contiguous("saturated", s)?)
-        }
-        None => None,
-    };
+    let mask_slice = optional_shaped("mask", &mask, &[height, width])?;
+    let sat_slice = optional_shaped("saturated", &saturated, &[frames, height, width])?;
     let params = SeparationParams {
         noise_floor,
         min_angle_rad: min_angle_deg.to_radians(),
