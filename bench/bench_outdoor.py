@@ -316,10 +316,18 @@ def part3(size, repeat):
             seed=5,
         )
         inp = input_from_scene(scene)
+        if mat == "lambertian":
+            # The synthetic surroundings keep some gloss even with a Lambertian object, so the
+            # highlight-free scene takes the rendered specular component out of the frames
+            # (noise, sky and shadows kept), as tests/test_outdoor.py does.
+            exposure = np.ones(len(inp.frames)) if scene.exposure is None else scene.exposure
+            spec = scene.specular * np.asarray(exposure)[:, None, None, None]
+            inp.frames = (inp.frames - spec).astype(np.float32)
         t, res = median_time(lambda inp=inp: run_outdoor(inp, mesh="none"), repeat)
         out[mat] = {
             "time_s": t,
             "skipped": {s.name: s.reason for s in res.stages if s.status == "skipped"},
+            "stage_s": {s.name: s.seconds for s in res.stages},
             "mae_deg": score(res.normals, scene)["mae_deg"],
         }
     return out
@@ -357,9 +365,15 @@ def main():
     p3 = part3(args.size, args.repeat)
     for k, v in p3.items():
         print(f"{k:12s} {v['time_s']:.3f} s  MAE {v['mae_deg']:.2f} deg  skipped: {v['skipped']}")
+    # The end-to-end difference is within the machine's noise when the skipped stage is cheap,
+    # so the saving is also given as the shiny run's own time in the stages the other skipped.
+    skipped_only = set(p3["lambertian"]["skipped"]) - set(p3["shiny"]["skipped"])
+    in_stages = sum(p3["shiny"]["stage_s"][name] for name in skipped_only)
     print(
         f"time saved by skipping: {p3['shiny']['time_s'] - p3['lambertian']['time_s']:.3f} s "
-        f"({100 * (1 - p3['lambertian']['time_s'] / p3['shiny']['time_s']):.0f} %)"
+        f"end to end ({100 * (1 - p3['lambertian']['time_s'] / p3['shiny']['time_s']):.0f} %); "
+        f"the shiny run spent {in_stages:.3f} s in the skipped stage(s) {sorted(skipped_only)} "
+        f"({100 * in_stages / p3['shiny']['time_s']:.0f} % of its time)"
     )
     if not args.no_1mp:
         print("\n# Part 2: 24 frames x 1 MP end to end (solargonio run, all outputs written)")
