@@ -120,19 +120,23 @@ def median_time(fn, repeat):
     return statistics.median(times), out
 
 
-def _thesis_resolved(dlum, sun, mask, valid, irradiance):
-    """(a): the thesis's two candidates per pixel, resolved by integrability."""
+def _thesis_resolved(dlum, sun, mask, valid, irradiance, materials=None, kd_sun=None):
+    """(a): the thesis's two candidates per pixel (K_D^sun by the brightest-peak rule per
+    body colour), resolved by visibility and the sequence's evidence where decisive, by
+    integrability (EQ51-53) elsewhere (`resolve_fit`)."""
     from solargonio.normals import thesis_normals
 
-    pk = thesis_normals(dlum, sun, mask=mask, valid=valid, irradiance=irradiance)
+    pk = thesis_normals(
+        dlum, sun, mask=mask, valid=valid, irradiance=irradiance, materials=materials, kd_sun=kd_sun
+    )
     ok = mask & np.all(np.isfinite(pk.n1), -1) & np.all(np.isfinite(pk.n2), -1)
     try:
-        from solargonio.ambiguity import resolve_ambiguity
+        from solargonio.ambiguity import resolve_fit
     except ImportError:  # the ambiguity stage not installed: n1 unresolved (said in the table)
         n = np.asarray(pk.n1, np.float32).copy()
         n[~ok] = np.nan
         return n
-    r = resolve_ambiguity(pk.n1, pk.n2, ok)
+    r = resolve_fit(pk)
     n = np.asarray(r.normals, np.float32).copy()
     n[~ok] = np.nan
     return n
@@ -173,10 +177,29 @@ def _one_scene(lat, label, date, size, repeat):
     dlum = res.frames_no_sky @ np.array([0.2126, 0.7152, 0.0722], np.float32)
     valid = res.fit_valid
     sun = res.sun_cam.astype(np.float32)
+    from solargonio.normals import material_labels
+
     t_a, n_a = median_time(
-        partial(_thesis_resolved, dlum, sun, mask, valid, res.irradiance), repeat
+        lambda: _thesis_resolved(
+            dlum,
+            sun,
+            mask,
+            valid,
+            res.irradiance,
+            materials=material_labels(res.frames_no_sky, mask, valid),
+        ),
+        repeat,
     )
     t_b, fit_b = median_time(partial(_lsq, dlum, sun, mask, valid), repeat)
+    # (a+): the same peak construction with the per-pixel albedo of (b) as K_D^sun: what the
+    # thesis method gives when its uniform-albedo assumption (Sec 6.5) is lifted.
+    kd_map = (
+        np.asarray(fit_b.albedo, np.float32) * np.mean(fit_b.irradiance) / np.mean(res.irradiance)
+    )
+    kd_map = np.where(np.isfinite(kd_map), kd_map, np.nan).astype(np.float32)
+    t_a2, n_a2 = median_time(
+        partial(_thesis_resolved, dlum, sun, mask, valid, res.irradiance, kd_sun=kd_map), repeat
+    )
     rows = []
     if isinstance(n_a, str):
         print(f"  (a) on lat {lat:g} {label}: {n_a}", file=sys.stderr)
@@ -184,6 +207,7 @@ def _one_scene(lat, label, date, size, repeat):
     for name, t, n, am in (
         ("(d) baseline Lambertian LSQ, raw frames", t_d, n_d, None),
         ("(a) thesis peak method + integrability", t_a, n_a, np.ones(mask.shape, bool)),
+        ("(a+) thesis, K_D^sun = (b)'s albedo map", t_a2, n_a2, np.ones(mask.shape, bool)),
         ("(b) robust LSQ + per-frame irradiance", t_b, np.asarray(fit_b.normals), fit_b.ambiguous),
         ("(c) full pipeline", t_c, res.normals, amb),
     ):

@@ -222,6 +222,65 @@ def test_thesis_kd_from_brightest_pixels():
     assert np.nanmax(res.phi_deg) > 45
 
 
+def test_thesis_sequence_evidence_resolves_solstice_candidates():
+    # At the solstice the mirror image about the great circle through s* is lit in other
+    # frames: the whole sequence prefers the right candidate. On a noisy sphere (uniform
+    # albedo, irradiance given) the resolved thesis normals must be as good as the best
+    # of the two candidates (measured: 1.3 deg both, decisive on ~90 % of the pixels);
+    # before the evidence, integrability alone left flat stretches on n1 (~20 deg).
+    from solargonio.ambiguity import resolve_fit
+
+    sc = scene(40, SOLSTICE)
+    res = thesis_normals(
+        noisy_diffuse(sc), sc.light_dirs, mask=sc.mask, view=-sc.view, irradiance=sc.irradiance
+    )
+    ok = res.valid
+    e1 = angle_deg(res.n1, sc.normals)[ok]
+    e2 = angle_deg(res.n2, sc.normals)[ok]
+    ev = res.evidence[ok]
+    far = np.abs(e1 - e2) > 10.0  # candidates apart: a wrong choice would cost > 10 deg
+    assert np.mean((ev[far] > 0) == (e1[far] < e2[far])) >= 0.97
+    assert np.isfinite(res.evidence_sigma) and res.evidence_sigma > 0
+    resolved = np.asarray(resolve_fit(res).normals)
+    err = angle_deg(resolved, sc.normals)[ok]
+    best = np.minimum(e1, e2)
+    # 0.5 deg above the best choice: a few boundary pixels may still go wrong.
+    assert err.mean() <= best.mean() + 0.5, (err.mean(), best.mean())
+    assert err.mean() <= 2.5
+
+
+def test_thesis_kd_per_material():
+    # Two body colours of different brightness: one K_D^sun (the brighter's) makes the dark
+    # half's phi too large; per material (labels from the chromaticity) each half gets its
+    # own (within 5 % of its true value x the green band's irradiance share, as above).
+    from solargonio.normals import material_labels
+
+    sc = scene(40, SOLSTICE)
+    h, w = sc.mask.shape
+    dark = np.zeros((h, w), bool)
+    dark[:, : w // 2] = True
+    tint = np.where(dark[..., None], [0.25, 0.5, 1.0], [1.0, 0.9, 0.8]).astype(np.float32)
+    diffuse = sc.diffuse * tint[None]
+    labels = material_labels(diffuse, sc.mask)
+    lit = sc.mask & (labels >= 0)  # -1: never lit (no colour to see)
+    assert lit.sum() >= 0.8 * sc.mask.sum()
+    assert len(np.unique(labels[lit])) == 2
+    assert np.all(labels[lit & dark] == labels[lit & dark][0])
+    g = diffuse[..., 1]
+    one = thesis_normals(g, sc.light_dirs, mask=sc.mask, irradiance=sc.irradiance)
+    per = thesis_normals(g, sc.light_dirs, mask=sc.mask, irradiance=sc.irradiance, materials=labels)
+    kd_g = float(np.median(sc.kd[sc.mask][:, 1]))
+    lab_dark = labels[lit & dark][0]
+    assert abs(per.kd_labels[lab_dark] - 0.5 * kd_g) / (0.5 * kd_g) < 0.05, per.kd_labels
+    assert abs(per.kd_labels[1 - lab_dark] - 0.9 * kd_g) / (0.9 * kd_g) < 0.05, per.kd_labels
+    sel_one = one.valid & dark
+    sel_per = per.valid & dark
+    b_one = best_of(one.n1, one.n2, sc.normals)[sel_one].mean()
+    b_per = best_of(per.n1, per.n2, sc.normals)[sel_per].mean()
+    # Measured: ~1 deg per material vs tens of degrees with the bright half's K_D^sun.
+    assert b_per <= 3.0 and b_one >= 3.0 * b_per, (b_per, b_one)
+
+
 def test_stress_six_frames_grazing_dark_and_tiny():
     # A single day of 6 frames from 3 deg elevation, near-black pixels, a 3-pixel mask.
     sc = synth.sun_path_scene(

@@ -72,6 +72,7 @@ def thesis_normals_core(
     view: np.ndarray | None = None,
     kd_scalar: float | None = None,
     kd_map: np.ndarray | None = None,
+    materials: np.ndarray | None = None,
     window_deg: float = 30.0,
     min_lit: int = 3,
     lit_threshold: float | None = None,
@@ -79,9 +80,10 @@ def thesis_normals_core(
 ) -> dict[str, Any]:
     """Thesis Sec 6.5 peak normals. intensity (F, H, W) float32, sun_cam (F, 3) float64
     unit, irradiance (F,) float64, mask (H, W) bool, valid (F, H, W) bool, view (H, W, 3)
-    float32 rays into the scene, kd_map (H, W) float32. Returns "n1", "n2" (H, W, 3),
-    "peak_intensity", "phi_deg" (H, W), "peak_sun" (H, W, 3), "flags" (H, W) uint16,
-    "kd_sun", "pole" (3 floats), "path_offset_deg", "path_spread_deg", "path_condition".
+    float32 rays into the scene, kd_map (H, W) float32, materials (H, W) int32 labels
+    (K_D^sun per label, -1 = none). Returns "n1", "n2" (H, W, 3), "peak_intensity",
+    "phi_deg" (H, W), "peak_sun" (H, W, 3), "flags" (H, W) uint16, "kd_sun", "kd_labels"
+    (list), "evidence" (H, W) float32, "evidence_sigma", "pole" (3 floats), "path_offset_deg", "path_spread_deg", "path_condition".
     ValueError on bad input, RuntimeError when no pixel has an interior peak."""
 
 def fit_normals_core(

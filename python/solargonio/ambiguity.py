@@ -263,8 +263,10 @@ def resolve_ambiguity(
 def resolve_fit(fit, tau_deg: float = 10.0, **kwargs) -> AmbiguityResolution:
     """`resolve_ambiguity` on a `solargonio.normals.NormalsFit` (or `PeakNormals`).
 
-    The fit's unique pixels are the known neighbours; for a `PeakNormals` every
-    valid pixel is ambiguous.
+    The fit's unique pixels are the known neighbours. For a `PeakNormals`, pixels
+    where one candidate faces away from the camera, or whose sequence evidence
+    exceeds ``decisive_evidence`` (default 25, i.e. 5 sigma), are known; the others
+    are two-fold.
     """
     valid = fit.valid
     if hasattr(fit, "ambiguous"):
@@ -279,19 +281,29 @@ def resolve_fit(fit, tau_deg: float = 10.0, **kwargs) -> AmbiguityResolution:
             **kwargs,
         )
     # PeakNormals: a candidate that faces away from the camera is impossible, so
-    # such pixels are known (the other candidate); the rest are two-fold.
+    # such pixels are known (the other candidate); so are pixels whose whole sequence
+    # decides between the candidates (``PeakNormals.evidence`` beyond
+    # ``decisive_evidence``: a small-circle path lights the mirror image in other
+    # frames). The rest are two-fold, the evidence a tie-breaker per region.
     from solargonio.normals import PeakFlag
 
+    decisive = float(kwargs.pop("decisive_evidence", 25.0))
     away1 = (fit.flags & PeakFlag.N1_FACING_AWAY) != 0
     away2 = (fit.flags & PeakFlag.N2_FACING_AWAY) != 0
-    known = valid & (away1 ^ away2)
-    normals = np.where(away1[..., None], fit.n2, fit.n1).astype(np.float32)
+    ev = getattr(fit, "evidence", None)
+    ev = np.zeros(valid.shape, np.float32) if ev is None else np.nan_to_num(ev)
+    by_vis = valid & (away1 ^ away2)
+    by_data = valid & ~by_vis & ~(away1 & away2) & (np.abs(ev) >= decisive)
+    known = by_vis | by_data
+    use2 = np.where(by_vis, away1, ev < 0)
+    normals = np.where(use2[..., None], fit.n2, fit.n1).astype(np.float32)
     return resolve_ambiguity(
         fit.n1,
         fit.n2,
         valid & ~(away1 & away2),
         tau_deg,
-        ambiguous=valid & ~known,
+        ambiguous=valid & ~known & ~(away1 & away2),
         normals=normals,
+        evidence=np.where(known, 0.0, ev).astype(np.float32),
         **kwargs,
     )

@@ -66,6 +66,7 @@ __all__ = [
     "PeakFlag",
     "PeakNormals",
     "fit_normals",
+    "material_labels",
     "thesis_normals",
 ]
 
@@ -143,7 +144,8 @@ class PeakNormals:
     peak_sun: np.ndarray
     #: ``phi = acos(I*/K_D^sun)`` [degrees], (H, W).
     phi_deg: np.ndarray
-    #: ``K_D^sun`` used (NaN when a per-pixel map was given).
+    #: ``K_D^sun`` used (NaN when a per-pixel map was given; with ``materials``, the
+    #: all-pixel value that labels with too few peaks fall back to).
     kd_sun: float
     #: `PeakFlag` bits, uint16 (H, W).
     flags: np.ndarray
@@ -153,6 +155,17 @@ class PeakNormals:
     path_offset_deg: float
     #: ``sqrt(lambda_min/lambda_max)`` of ``sum s s^T``: 0 for a great circle.
     path_condition: float
+    #: The whole sequence's preference for ``n1`` over ``n2`` (beyond the thesis):
+    #: ``(RSS(n2) - RSS(n1)) / sigma^2`` of ``I_f - K_D^sun max(0, n . s_f)`` over the
+    #: valid frames, residuals truncated at 3 sigma. ~0 on a great-circle path (the
+    #: thesis's case, where only integrability decides); large on a small circle.
+    #: NaN where the candidates are. (H, W) float32.
+    evidence: np.ndarray | None = None
+    #: Noise sigma behind ``evidence`` (intensity units per unit irradiance).
+    evidence_sigma: float = float("nan")
+    #: ``K_D^sun`` per material label (NaN: too few peaks, ``kd_sun`` used); empty
+    #: without ``materials``.
+    kd_labels: tuple = ()
 
     @property
     def valid(self) -> np.ndarray:
@@ -300,6 +313,7 @@ def thesis_normals(
     *,
     irradiance=None,
     kd_sun=None,
+    materials=None,
     view=None,
     band: int | str = "sum",
     window_deg: float = 30.0,
@@ -325,7 +339,13 @@ def thesis_normals(
     kd_sun : float or array (H, W), optional
         ``K_D^sun`` [intensity units]. Default: the mean of the peak intensities
         between their 97th and 99.5th percentiles (the thesis's "brightest pixels",
-        robust to a few hot or highlight pixels). Assumes a uniform albedo.
+        robust to a few hot or highlight pixels). Assumes a uniform albedo (per
+        material with ``materials``).
+    materials : array (H, W) int, optional
+        Material label per pixel (>= 0; -1 = none), e.g. from `material_labels`: the
+        brightest-peak rule is applied per material, so an object of several body
+        colours gets one ``K_D^sun`` per colour instead of the brightest colour's for all
+        (the thesis's object had one). Ignored when ``kd_sun`` is given.
     view : array (H, W, 3), optional
         Rays from the camera into the scene (camera frame, ``Camera.view_rays()``),
         for the facing test; default orthographic ``(0, 0, 1)``.
@@ -372,6 +392,9 @@ def thesis_normals(
         view=_view(view, h, w),
         kd_scalar=kd_scalar,
         kd_map=kd_map,
+        materials=None
+        if materials is None or kd_sun is not None
+        else _optional(materials, (h, w), np.int32, "materials"),
         window_deg=float(window_deg),
         min_lit=int(min_lit),
         lit_threshold=None if lit_threshold is None else float(lit_threshold),
@@ -387,7 +410,123 @@ def thesis_normals(
         pole_cam=np.asarray(d["pole"]),
         path_offset_deg=float(d["path_offset_deg"]),
         path_condition=float(d["path_condition"]),
+        evidence=d["evidence"],
+        evidence_sigma=float(d["evidence_sigma"]),
+        kd_labels=tuple(float(v) for v in d["kd_labels"]),
     )
+
+
+def material_labels(
+    frames,
+    mask=None,
+    valid=None,
+    *,
+    max_materials: int = 8,
+    tolerance: float = 0.012,
+    bright_fraction: float = 0.5,
+    sample: int = 20000,
+    seed: int = 0,
+) -> np.ndarray:
+    """Material labels from each pixel's diffuse chromaticity (k-means, k grown to fit).
+
+    A Lambertian pixel's colour under the sun is ``K_D (x) c_f``: its chromaticity
+    over the frames where it is well lit identifies its body colour whatever its
+    normal. Pixels are clustered in (r, g) chromaticity by k-means with k = 1, 2, ...
+    (up to ``max_materials``); the smallest k whose RMS distance to the centroids is
+    below ``tolerance`` or within 25 % of the RMS with ``max_materials`` clusters is
+    kept; for `thesis_normals`'s per-material ``K_D^sun``.
+
+    Parameters
+    ----------
+    frames : array (F, H, W, 3)
+        Linear colour frames, sky removed (highlights should be masked by ``valid``).
+    mask : array (H, W) bool, optional
+        Pixels to label; the others get -1.
+    valid : array (F, H, W) bool, optional
+        Usable samples (not clipped, not highlight).
+    max_materials : int
+        Most clusters.
+    tolerance : float
+        Target RMS chromaticity distance to the nearest centroid [-].
+    bright_fraction : float
+        A pixel's samples above this fraction of its brightest give its colour.
+    sample : int
+        Pixels used to find the centroids (all are then assigned).
+    seed : int
+        Seed of the k-means++ initialisation (deterministic).
+
+    Returns
+    -------
+    array (H, W) int32
+        Label 0.. per pixel, -1 outside the mask or without a lit sample.
+    """
+    a = np.asarray(frames)
+    if a.ndim != 4 or a.shape[3] != 3:
+        raise InputError(f"frames: expected shape (F, H, W, 3), got {a.shape}")
+    f, h, w, _ = a.shape
+    m = np.ones((h, w), bool) if mask is None else _optional(mask, (h, w), np.bool_, "mask")
+    v = None if valid is None else _optional(valid, (f, h, w), np.bool_, "valid")
+    if max_materials < 1:
+        raise InputError(f"max_materials: expected >= 1, got {max_materials}")
+    px = np.flatnonzero(m.ravel())
+    labels = np.full(h * w, -1, np.int32)
+    if px.size == 0:
+        return labels.reshape(h, w)
+    rgb = a.reshape(f, h * w, 3)[:, px].astype(np.float64)
+    lum = rgb.sum(axis=2)
+    ok = np.isfinite(lum) & (lum > 0)
+    if v is not None:
+        ok &= v.reshape(f, h * w)[:, px]
+    lum_ok = np.where(ok, lum, -np.inf)
+    bright = ok & (lum_ok >= bright_fraction * lum_ok.max(axis=0, keepdims=True))
+    col = np.einsum("fp,fpk->pk", bright.astype(np.float64), np.where(ok[..., None], rgb, 0.0))
+    tot = col.sum(axis=1)
+    # A colour needs a clear signal: sky-subtracted dark pixels have noise-sized, even
+    # negative, channel sums whose "chromaticity" is anywhere.
+    good = (tot > 0) & np.all(col >= 0, axis=1)
+    if good.any():
+        good &= tot >= 0.05 * np.median(tot[good])
+    chroma = np.zeros((px.size, 2))
+    chroma[good] = col[good, :2] / tot[good, None]
+    idx = np.flatnonzero(good)
+    if idx.size == 0:
+        return labels.reshape(h, w)
+    rng = np.random.default_rng(seed)
+    pts = chroma[idx]
+    fit_pts = pts[rng.choice(pts.shape[0], min(sample, pts.shape[0]), replace=False)]
+
+    def kmeans(k):
+        # k-means++ seeding, then Lloyd iterations.
+        cents = [fit_pts[rng.integers(fit_pts.shape[0])]]
+        for _ in range(1, k):
+            d2 = np.min(((fit_pts[:, None] - np.array(cents)[None]) ** 2).sum(-1), axis=1)
+            if d2.sum() <= 0:
+                break
+            cents.append(fit_pts[rng.choice(fit_pts.shape[0], p=d2 / d2.sum())])
+        c = np.array(cents)
+        for _ in range(30):
+            lab = np.argmin(((fit_pts[:, None] - c[None]) ** 2).sum(-1), axis=1)
+            new = np.array(
+                [
+                    fit_pts[lab == j].mean(axis=0) if np.any(lab == j) else c[j]
+                    for j in range(len(c))
+                ]
+            )
+            if np.allclose(new, c, atol=1e-6):
+                break
+            c = new
+        d2 = np.min(((fit_pts[:, None] - c[None]) ** 2).sum(-1), axis=1)
+        return c, float(np.sqrt(d2.mean()))
+
+    # The smallest k whose clusters are tight, or nearly as tight as the most clusters
+    # allowed make them (texture and noise spread a material's chromaticity; splitting
+    # it further gains little).
+    runs = [kmeans(k) for k in range(1, max_materials + 1)]
+    floor = max(tolerance, 1.25 * min(r[1] for r in runs))
+    cents = next(c for c, rms in runs if rms <= floor)
+    lab = np.argmin(((pts[:, None] - cents[None]) ** 2).sum(-1), axis=1).astype(np.int32)
+    labels[px[idx]] = lab
+    return labels.reshape(h, w)
 
 
 def fit_normals(

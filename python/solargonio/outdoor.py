@@ -1350,12 +1350,14 @@ def _run(
             "source": "clear-sky prior (pvlib simplified Solis)" if elev is not None else "constant"
         }
     if normals_method in ("thesis", "both"):
+        # K_D^sun by the thesis's brightest-peak rule per body colour (Sec 6.5 assumes one).
         thesis = normals_mod.thesis_normals(
             dlum,
             sun_cam.astype(np.float32),
             mask=mask,
             valid=dvalid,
             irradiance=irradiance,
+            materials=normals_mod.material_labels(fit_stack, mask, dvalid),
             view=view,
             min_lit=max(3, min_lit),
         )
@@ -1808,9 +1810,10 @@ def _unseparated_mask(separation) -> np.ndarray:
 
 
 def _resolve_thesis(thesis, mask, tau) -> np.ndarray:
-    """The thesis's two candidates resolved by integrability (for comparison)."""
+    """The thesis's two candidates resolved (for comparison): visibility and the whole
+    sequence's evidence where decisive, integrability (EQ51-53) elsewhere."""
     try:
-        from solargonio.ambiguity import resolve_ambiguity
+        from solargonio.ambiguity import resolve_fit
     except ImportError:  # pragma: no cover
         return np.asarray(thesis.n1, np.float32)
 
@@ -1820,7 +1823,7 @@ def _resolve_thesis(thesis, mask, tau) -> np.ndarray:
     if ok.sum() < 4:
         return n1
     kwargs = {} if tau is None else {"tau_deg": tau}
-    amb = resolve_ambiguity(n1, n2, ok, **kwargs)
+    amb = resolve_fit(thesis, **kwargs)
     out = np.asarray(amb.normals, np.float32).copy()
     out[~ok] = np.nan
     return out

@@ -336,6 +336,10 @@ pub enum KdSource<'a> {
     Scalar(f64),
     /// One value per pixel (e.g. an albedo map), length H*W.
     Map(&'a [f32]),
+    /// The thesis's brightest-peak rule applied per material: one label per
+    /// pixel (length H*W, e.g. clusters of diffuse chromaticity); label < 0 or a
+    /// label with too few peaks falls back to the rule over all pixels.
+    Labels(&'a [i32]),
 }
 
 /// Result of [`thesis_normals`]; per-pixel arrays are pixel-major, vectors interleaved.
@@ -351,8 +355,19 @@ pub struct ThesisOutput {
     pub peak_sun: Vec<f32>,
     /// `phi = acos(I*/K_D^sun)` [rad], P.
     pub phi: Vec<f32>,
-    /// The `K_D^sun` used (NaN for a per-pixel map).
+    /// The `K_D^sun` used (NaN for a per-pixel map; the all-pixel value for labels).
     pub kd_sun: f64,
+    /// Per-label `K_D^sun` (label order 0..; NaN where the fallback was used);
+    /// empty unless [`KdSource::Labels`].
+    pub kd_labels: Vec<f64>,
+    /// The whole sequence's preference for `n1` over `n2`:
+    /// `(RSS(n2) - RSS(n1)) / sigma^2` of `I_f - K_D^sun max(0, n . s_f)` over
+    /// the valid frames, residuals truncated at 3 sigma (cast shadows and
+    /// highlight residue cost both candidates alike). ~0 on a great-circle
+    /// path (the thesis's case); decisive on a small circle (solstice). P.
+    pub evidence: Vec<f32>,
+    /// Noise sigma used for `evidence` (intensity units after the irradiance division).
+    pub evidence_sigma: f64,
     /// Flag bits, see [`thesis_flags`].
     pub flags: Vec<u16>,
     /// Path geometry used for the candidates' order.
@@ -417,6 +432,9 @@ pub fn thesis_normals(
     }
     if let KdSource::Map(m) = kd {
         check_len("kd_sun", m, pixels)?;
+    }
+    if let KdSource::Labels(l) = kd {
+        check_len("materials", l, pixels)?;
     }
     if let KdSource::Scalar(k) = kd {
         if !(k.is_finite() && k > 0.0) {
@@ -582,14 +600,23 @@ pub fn thesis_normals(
         })
         .collect();
 
-    // K_D^sun: mean of the peak intensities within the configured quantile range.
+    // K_D^sun: mean of the peak intensities within the configured quantile range
+    // (the thesis's "brightest pixels"), over all pixels or per material label.
+    let brightest = |vals: &mut Vec<f64>| -> f64 {
+        vals.sort_by(|a, b| a.total_cmp(b));
+        let n = vals.len();
+        let lo = ((n - 1) as f64 * params.kd_quantiles.0).round() as usize;
+        let hi = (((n - 1) as f64 * params.kd_quantiles.1).round() as usize).max(lo);
+        vals[lo..=hi].iter().sum::<f64>() / (hi - lo + 1) as f64
+    };
+    let peak_ok = |pk: &Peak| pk.i_star.is_finite() && pk.flags & thesis_flags::NO_CURVATURE == 0;
     let kd_scalar = match kd {
         KdSource::Scalar(k) => k,
         KdSource::Map(_) => f64::NAN,
-        KdSource::Estimate => {
+        KdSource::Estimate | KdSource::Labels(_) => {
             let mut vals: Vec<f64> = peaks
                 .iter()
-                .filter(|pk| pk.i_star.is_finite() && pk.flags & thesis_flags::NO_CURVATURE == 0)
+                .filter(|pk| peak_ok(pk))
                 .map(|pk| pk.i_star)
                 .collect();
             if vals.is_empty() {
@@ -599,11 +626,53 @@ pub fn thesis_normals(
                         .into(),
                 ));
             }
-            vals.sort_by(|a, b| a.total_cmp(b));
-            let n = vals.len();
-            let lo = ((n - 1) as f64 * params.kd_quantiles.0).round() as usize;
-            let hi = (((n - 1) as f64 * params.kd_quantiles.1).round() as usize).max(lo);
-            vals[lo..=hi].iter().sum::<f64>() / (hi - lo + 1) as f64
+            brightest(&mut vals)
+        }
+    };
+    // Per label: a material needs enough interior peaks for its brightest 3% to
+    // mean something (a few dozen pixels), else the all-pixel value is used.
+    const MIN_LABEL_PEAKS: usize = 30;
+    let kd_labels: Vec<f64> = match kd {
+        KdSource::Labels(labels) => {
+            let n_labels = labels
+                .iter()
+                .copied()
+                .max()
+                .map_or(0, |m| (m + 1).max(0) as usize);
+            let mut per: Vec<Vec<f64>> = vec![Vec::new(); n_labels];
+            for (p, pk) in peaks.iter().enumerate() {
+                if labels[p] >= 0 && peak_ok(pk) {
+                    per[labels[p] as usize].push(pk.i_star);
+                }
+            }
+            per.iter_mut()
+                .map(|v| {
+                    if v.len() >= MIN_LABEL_PEAKS {
+                        brightest(v)
+                    } else {
+                        f64::NAN
+                    }
+                })
+                .collect()
+        }
+        _ => Vec::new(),
+    };
+    let kd_of = |p: usize| -> f64 {
+        match kd {
+            KdSource::Map(m) => m[p] as f64,
+            KdSource::Labels(l) => {
+                let v = if l[p] >= 0 {
+                    kd_labels[l[p] as usize]
+                } else {
+                    f64::NAN
+                };
+                if v.is_finite() {
+                    v
+                } else {
+                    kd_scalar
+                }
+            }
+            _ => kd_scalar,
         }
     };
 
@@ -614,6 +683,9 @@ pub fn thesis_normals(
         peak_sun: vec![f32::NAN; pixels * 3],
         phi: vec![f32::NAN; pixels],
         kd_sun: kd_scalar,
+        kd_labels: kd_labels.clone(),
+        evidence: vec![f32::NAN; pixels],
+        evidence_sigma: f64::NAN,
         flags: vec![0; pixels],
         path,
     };
@@ -635,10 +707,7 @@ pub fn thesis_normals(
             for k in 0..3 {
                 ps[k] = pk.s_star[k] as f32;
             }
-            let kd_p = match kd {
-                KdSource::Map(m) => m[p] as f64,
-                _ => kd_scalar,
-            };
+            let kd_p = kd_of(p);
             if !(kd_p.is_finite() && kd_p > 0.0) {
                 *fl |= thesis_flags::TOO_FEW_LIT;
                 return;
@@ -667,6 +736,55 @@ pub fn thesis_normals(
                 n2[k] = b[k] as f32;
             }
         });
+
+    // Beyond the thesis: the whole sequence's verdict on the two candidates. They
+    // give the same brightness only over a great-circle path; over a small circle
+    // (declination far from 0) the mirror image about the great circle through s*
+    // is lit in different frames. Residuals of `I_f - K max(0, n . s_f)`.
+    let candidate = |v: &[f32], p: usize| -> Option<V3> {
+        let c = [v[3 * p] as f64, v[3 * p + 1] as f64, v[3 * p + 2] as f64];
+        c[0].is_finite().then_some(c)
+    };
+    let residuals = |p: usize, c: V3, kd_p: f64, out_r: &mut Vec<f64>| {
+        out_r.clear();
+        for f in 0..frames {
+            if let Some(y) = sample(f, p) {
+                out_r.push(y - kd_p * dot(c, sun[f]).max(0.0));
+            }
+        }
+    };
+    // Noise sigma: median over pixels of the better candidate's robust residual scale.
+    let mut scales: Vec<f64> = (0..pixels)
+        .into_par_iter()
+        .filter_map(|p| {
+            let (c1, c2) = (candidate(&out.n1, p)?, candidate(&out.n2, p)?);
+            let kd_p = kd_of(p);
+            let mut r = Vec::with_capacity(frames);
+            let mut best = f64::INFINITY;
+            for c in [c1, c2] {
+                residuals(p, c, kd_p, &mut r);
+                let mut a: Vec<f64> = r.iter().map(|v| v.abs()).collect();
+                best = best.min(1.4826 * median_abs(&mut a));
+            }
+            best.is_finite().then_some(best)
+        })
+        .collect();
+    let sigma = quantile(&mut scales, 0.5).max(1e-6 * kd_scalar.abs().max(1e-12));
+    out.evidence_sigma = sigma;
+    let clip = (3.0 * sigma).powi(2);
+    out.evidence.par_iter_mut().enumerate().for_each(|(p, ev)| {
+        let (Some(c1), Some(c2)) = (candidate(&out.n1, p), candidate(&out.n2, p)) else {
+            return;
+        };
+        let kd_p = kd_of(p);
+        let mut r = Vec::with_capacity(frames);
+        let mut rss = [0.0; 2];
+        for (k, c) in [c1, c2].into_iter().enumerate() {
+            residuals(p, c, kd_p, &mut r);
+            rss[k] = r.iter().map(|v| (v * v).min(clip)).sum();
+        }
+        *ev = ((rss[1] - rss[0]) / (sigma * sigma)) as f32;
+    });
     Ok(out)
 }
 

@@ -22,8 +22,8 @@ fn sun_vectors(sun: &PyReadonlyArrayDyn<'_, f64>, frames: usize) -> PyResult<Vec
 /// Thesis Sec 6.5 kernel; see `solargonio.normals.thesis_normals`.
 #[pyfunction]
 #[pyo3(signature = (intensity, sun_cam, irradiance=None, mask=None, valid=None, view=None,
-                    kd_scalar=None, kd_map=None, window_deg=30.0, min_lit=3, lit_threshold=None,
-                    kd_quantiles=(0.97, 0.995)))]
+                    kd_scalar=None, kd_map=None, materials=None, window_deg=30.0, min_lit=3,
+                    lit_threshold=None, kd_quantiles=(0.97, 0.995)))]
 #[allow(clippy::too_many_arguments)]
 fn thesis_normals_core<'py>(
     py: Python<'py>,
@@ -35,6 +35,7 @@ fn thesis_normals_core<'py>(
     view: Option<PyReadonlyArrayDyn<'py, f32>>,
     kd_scalar: Option<f64>,
     kd_map: Option<PyReadonlyArrayDyn<'py, f32>>,
+    materials: Option<PyReadonlyArrayDyn<'py, i32>>,
     window_deg: f64,
     min_lit: usize,
     lit_threshold: Option<f64>,
@@ -54,10 +55,12 @@ fn thesis_normals_core<'py>(
     let valid_s = optional_shaped("valid", &valid, &[f, h, w])?;
     let view_s = optional_shaped("view", &view, &[h, w, 3])?;
     let kd_map_s = optional_shaped("kd_sun", &kd_map, &[h, w])?;
-    let kd = match (kd_scalar, kd_map_s) {
-        (Some(k), _) => KdSource::Scalar(k),
-        (None, Some(m)) => KdSource::Map(m),
-        (None, None) => KdSource::Estimate,
+    let labels_s = optional_shaped("materials", &materials, &[h, w])?;
+    let kd = match (kd_scalar, kd_map_s, labels_s) {
+        (Some(k), _, _) => KdSource::Scalar(k),
+        (None, Some(m), _) => KdSource::Map(m),
+        (None, None, Some(l)) => KdSource::Labels(l),
+        (None, None, None) => KdSource::Estimate,
     };
     let params = ThesisParams {
         window: window_deg.to_radians(),
@@ -90,6 +93,9 @@ fn thesis_normals_core<'py>(
     d.set_item("phi_deg", to_numpy(py, phi_deg, &[h, w])?)?;
     d.set_item("flags", to_numpy(py, out.flags, &[h, w])?)?;
     d.set_item("kd_sun", out.kd_sun)?;
+    d.set_item("kd_labels", out.kd_labels)?;
+    d.set_item("evidence", to_numpy(py, out.evidence, &[h, w])?)?;
+    d.set_item("evidence_sigma", out.evidence_sigma)?;
     d.set_item("pole", out.path.pole.to_vec())?;
     d.set_item("path_offset_deg", out.path.offset.to_degrees())?;
     d.set_item("path_spread_deg", out.path.spread.to_degrees())?;
