@@ -10,6 +10,8 @@
 
 pub mod error;
 
+/// In-plane shading and per-pixel sky offset on a near-great-circle path (equinox).
+pub mod albedo;
 /// Two-fold normal ambiguity resolved by integrability (EQ51-53).
 pub mod ambiguity;
 /// Illuminant colour from chromaticity lines (Sec 3.3.2).

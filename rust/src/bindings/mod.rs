@@ -4,6 +4,7 @@
 
 use pyo3::prelude::*;
 
+mod albedo;
 mod ambiguity;
 mod illuminant;
 mod indoor;
@@ -24,5 +25,6 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     integrate::register(m)?;
     mesh::register(m)?;
     indoor::register(m)?;
+    albedo::register(m)?;
     Ok(())
 }

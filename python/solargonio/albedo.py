@@ -1,0 +1,973 @@
+"""Albedo evidence for near-great-circle sun paths (the equinox), and the normals it gives.
+
+On a day near an equinox the sun's directions lie close to a plane through the origin (the
+path plane, pole ``p``). A Lambertian pixel then shows only ``m = rho n_perp``, the albedo
+times the in-plane part of its normal: the out-of-plane part ``|n_p| = sqrt(1 - |m|^2/rho^2)``
+needs the albedo ``rho``, and its sign is the thesis's two-fold ambiguity, the mirror image
+about the path plane (thesis Sec 6.5, EQ50; Onn and Bruckstein, EQ51-53). The thesis takes one
+``K_D^sun`` for the whole object from its brightest pixels. A textured, multi-material scene
+breaks that. This module collects the evidence a scene offers instead:
+
+1. The in-plane fit with a per-pixel sky offset (`fit_in_plane`, Rust kernel
+   ``_core.fit_in_plane_core``): ``y_f = E_f max(0, m . s_f) + c g_f``. At the equinox
+   ``p . s_f ~ 0``, so the offset is *not* confounded with the normal (it is on any other
+   day, DESIGN.md): the sky comes out of each pixel's own sequence, and the pipeline's sky
+   stage, which needs the full normal, is not needed for ``m``. The per-frame sun
+   irradiance ``E_f`` and the sky profile ``g_f`` are estimated jointly over pixels.
+2. Materials: clusters of diffuse chromaticity (the separation's K_D where available); a
+   material's connected parts are the segments. Per segment the albedo is the robust upper
+   envelope of ``|m|`` (pixels whose normal lies in the path plane reach it): the thesis's
+   ``K_D^sun``, per segment.
+3. The sky coefficient ``c = rho V(n)``, ``V(n) = (1 + n.u)/2 + rho_g (1 - n.u)/2`` (isotropic
+   sky plus ground bounce, ``u`` the zenith): it depends on ``n_p`` and so breaks the mirror
+   symmetry, weakly. Per pixel it is a log-likelihood ratio between the two candidates
+   (``evidence``); per segment it also gives the albedo the envelope cannot, where no normal
+   of the segment reaches the path plane (a ground plane, a face turned away from it).
+4. Visibility: a surface the camera sees faces it (``n . ray < 0``); a candidate that does not
+   is impossible, which often settles a pixel outright.
+5. Integrability (EQ51-53, `solargonio.ambiguity.resolve_ambiguity`) decides the rest per
+   region, with the sky evidence summed over regions whose integrability margin is weak.
+
+Pixels whose evidence is insufficient (no albedo for their segment, no lit frames, the
+candidates both facing away) stay unknown (NaN) and are flagged.
+
+Conventions: OpenCV camera frame (x right, y down, z forward); normals point out of the
+surface (a visible one has ``n . ray < 0``); sun vectors point toward the sun; intensities
+linear. Albedo units: intensity per unit of the mean sun irradiance (``E`` has mean 1).
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from solargonio import _core
+from solargonio.errors import DegenerateSceneError, InputError
+
+__all__ = [
+    "EquinoxFlag",
+    "EquinoxNormals",
+    "InPlaneFit",
+    "equinox_normals",
+    "fit_in_plane",
+    "material_segments",
+    "sky_view",
+]
+
+_LUMA = np.array([0.2126, 0.7152, 0.0722], dtype=np.float32)
+
+#: Sample states of `InPlaneFit.states` (as the kernel's ``sample_state``).
+STATE_INVALID, STATE_LIT, STATE_ATTACHED, STATE_CAST, STATE_BRIGHT = 0, 1, 2, 3, 4
+
+
+class EquinoxFlag(enum.IntFlag):
+    """Flag bits of `EquinoxNormals.flags` (uint16)."""
+
+    #: Not in the mask.
+    OUTSIDE = 1
+    #: Fewer than ``min_lit`` lit frames: unknown.
+    TOO_FEW_LIT = 2
+    #: Two candidates remain after visibility (sent to the integrability stage).
+    AMBIGUOUS = 4
+    #: One candidate faces away from the camera: the other is the answer.
+    BY_VISIBILITY = 8
+    #: Both candidates face away from the camera: unknown.
+    FACING_AWAY = 16
+    #: ``|m|`` exceeds the segment's albedo: the normal is put in the path plane.
+    ALBEDO_EXCEEDED = 32
+    #: The segment's albedo comes from the sky coefficient (no normal reaches the plane).
+    ALBEDO_FROM_SKY = 64
+    #: The segment is too small or has no usable albedo evidence: unknown.
+    NO_ALBEDO = 128
+    #: No sky-only sample: the sky coefficient rests on the lit frames alone.
+    NO_SKY_SAMPLE = 256
+    #: The brightest sample is below 5 noise sigmas.
+    LOW_SIGNAL = 512
+    #: Uncertainty above ``max_uncertainty_deg``.
+    ILL_CONDITIONED = 1024
+    #: The pixel's region has neither a clear integrability margin nor enough sky evidence:
+    #: unknown (NaN) unless ``undecided_unknown=False``.
+    UNDECIDED = 2048
+    #: The segment is planar (its in-plane directions agree): one normal for the segment.
+    PLANAR = 4096
+
+
+@dataclass(frozen=True)
+class InPlaneFit:
+    """Result of `fit_in_plane`. Maps are (H, W[, k]), camera frame; NaN = unknown."""
+
+    #: ``m = rho n_perp`` (H, W, 3), in the path plane.
+    m: np.ndarray
+    #: Sky coefficient ``c`` (H, W): the pixel's radiance per unit of ``g``.
+    sky: np.ndarray
+    #: Covariance of ``(m.e1, m.e2, c)``: (H, W, 6) upper triangle 00, 01, 02, 11, 12, 22.
+    cov: np.ndarray
+    #: RMS residual (H, W).
+    rms: np.ndarray
+    #: Lit frames (H, W) and sky-only frames (attached or cast shadow) (H, W).
+    lit: np.ndarray
+    sky_samples: np.ndarray
+    #: Kernel flag bits (H, W): 1 outside, 2 too few lit, 4 no sky sample, 8 not converged,
+    #: 16 low signal, 32 sky clamped at 0.
+    flags: np.ndarray
+    #: Sample states (F, H, W) uint8: 0 invalid, 1 lit, 2 attached, 3 cast shadow, 4 bright.
+    states: np.ndarray
+    #: Sun irradiance ``E_f`` (F,), mean 1, and sky profile ``g_f`` (F,) used.
+    irradiance: np.ndarray
+    sky_profile: np.ndarray
+    #: Pole of the path plane and the in-plane basis, camera frame (3,).
+    pole: np.ndarray
+    e1: np.ndarray
+    e2: np.ndarray
+    #: Joint estimation rounds of E and g.
+    rounds: int
+
+    @property
+    def valid(self) -> np.ndarray:
+        """Pixels with a fit (H, W) bool."""
+        return np.isfinite(self.m[..., 0])
+
+
+def _check_stack(intensity) -> np.ndarray:
+    a = np.asarray(intensity)
+    if a.ndim == 4 and a.shape[-1] == 3:
+        a = np.tensordot(a, _LUMA, axes=([-1], [0]))
+    if a.ndim != 3:
+        raise InputError(f"intensity: expected (F, H, W) or (F, H, W, 3), got shape {a.shape}")
+    return np.ascontiguousarray(a, dtype=np.float32)
+
+
+def _unit(v, name) -> np.ndarray:
+    v = np.asarray(v, dtype=np.float64).reshape(-1)
+    if v.shape != (3,) or not np.all(np.isfinite(v)) or np.linalg.norm(v) < 1e-9:
+        raise InputError(f"{name}: expected a finite non-zero 3-vector")
+    return v / np.linalg.norm(v)
+
+
+def fit_in_plane(
+    intensity,
+    sun_cam,
+    pole,
+    *,
+    irradiance=None,
+    sky_profile=None,
+    mask=None,
+    valid=None,
+    noise_sigma: float | None = None,
+    min_lit: int = 4,
+    estimate: bool = True,
+    rounds: int = 4,
+    sample: int = 20000,
+    bounce=None,
+) -> InPlaneFit:
+    """Per-pixel ``y_f = E_f max(0, m . s_f) + c g_f`` with ``m`` in the path plane.
+
+    Parameters
+    ----------
+    intensity : (F, H, W) or (F, H, W, 3)
+        Linear intensity *with* the sky in it (colour stacks are reduced to luminance).
+    sun_cam : (F, 3)
+        Unit vectors toward the sun, camera frame.
+    pole : (3,)
+        Pole of the path plane, camera frame (`solargonio.sun.sun_path_geometry`).
+    irradiance : (F,), optional
+        Sun irradiance start ``E_f`` (default flat); rescaled to mean 1.
+    sky_profile : (F,), optional
+        Sky irradiance profile ``g_f`` in units of the mean sun irradiance, e.g. the clear-sky
+        DHI/DNI ratio times ``E_f`` (default ``0.15 E_f``). Its scale sets the units of ``c``.
+    mask : (H, W) bool, optional
+    valid : (F, H, W) bool, optional
+        False for clipped or otherwise unusable samples.
+    noise_sigma : float, optional
+        Intensity noise sigma (a floor for the robust scale); default from the data.
+    min_lit : int
+        Fewest lit frames for an answer.
+    estimate : bool
+        Re-estimate ``E_f`` and ``g_f`` jointly over the pixels (alternation on a regular
+        subsample of at most ``sample`` pixels, ``rounds`` rounds); the scale of ``E`` stays
+        mean 1 and that of ``g`` its start's (both are gauges absorbed by ``m`` and ``c``).
+    bounce : (profile (F,), coefficient (H, W)), optional
+        Known light from the sunlit ground, ``b_p h_f``, removed from every sample first
+        (``h_f = E_f max(0, u.s_f)``; at the equinox it is in-plane and would pass for ``m``).
+
+    Returns
+    -------
+    InPlaneFit
+    """
+    y = _check_stack(intensity)
+    F, H, W = y.shape
+    sun = np.asarray(sun_cam, dtype=np.float64)
+    if sun.shape != (F, 3):
+        raise InputError(f"sun_cam: expected shape ({F}, 3), got {sun.shape}")
+    sun = sun / np.linalg.norm(sun, axis=1, keepdims=True)
+    p = _unit(pole, "pole")
+    E = np.ones(F) if irradiance is None else np.asarray(irradiance, dtype=np.float64)
+    if E.shape != (F,) or not np.all(np.isfinite(E) & (E > 0)):
+        raise InputError(f"irradiance: expected {F} finite positive values")
+    E = E / E.mean()
+    g = 0.15 * E if sky_profile is None else np.asarray(sky_profile, dtype=np.float64)
+    if g.shape != (F,) or not np.all(np.isfinite(g) & (g >= 0)):
+        raise InputError(f"sky_profile: expected {F} finite values >= 0")
+    g_mean0 = max(float(g.mean()), 1e-12)
+    m = np.ones((H, W), bool) if mask is None else np.asarray(mask, bool)
+    if m.shape != (H, W):
+        raise InputError(f"mask: expected shape {(H, W)}, got {m.shape}")
+    v = None if valid is None else np.ascontiguousarray(valid, dtype=bool)
+    if v is not None and v.shape != (F, H, W):
+        raise InputError(f"valid: expected shape {(F, H, W)}, got {v.shape}")
+    if min_lit < 3:
+        raise InputError(f"min_lit: must be >= 3, got {min_lit}")
+    if noise_sigma is None:
+        d = np.diff(y[:, m], axis=0) if m.any() else np.zeros(1)
+        noise_sigma = float(1.4826 * np.median(np.abs(d - np.median(d))) / math.sqrt(2.0))
+    ys = np.where(np.isfinite(y), y, 0.0).astype(np.float32) if not np.isfinite(y).all() else y
+    if v is None:
+        v = np.isfinite(y)
+
+    bounce_kw = {}
+    if bounce is not None:
+        hp = np.ascontiguousarray(bounce[0], dtype=np.float64)
+        bm = np.ascontiguousarray(bounce[1], dtype=np.float32)
+        if hp.shape != (F,) or bm.shape != (H, W):
+            raise InputError(f"bounce: expected a ({F},) profile and an {(H, W)} map")
+        bounce_kw = dict(bounce_profile=hp, bounce=bm)
+
+    def run(sel_mask):
+        d = _core.fit_in_plane_core(
+            ys,
+            np.ascontiguousarray(sun),
+            np.ascontiguousarray(E),
+            np.ascontiguousarray(g),
+            np.ascontiguousarray(p),
+            mask=np.ascontiguousarray(sel_mask),
+            valid=v,
+            noise_sigma=float(noise_sigma),
+            min_lit=int(min_lit),
+            **bounce_kw,
+        )
+        return d
+
+    n_rounds = 0
+    if estimate and m.sum() >= 16:
+        step = max(1, int(math.ceil(math.sqrt(m.sum() / max(sample, 16)))))
+        sub = np.zeros_like(m)
+        sub[step // 2 :: step, step // 2 :: step] = True
+        sub &= m
+        for _ in range(rounds):
+            d = run(sub)
+            ok = np.isfinite(d["m"][..., 0]) & sub
+            if ok.sum() < 16:
+                break
+            mm = d["m"][ok].astype(np.float64)  # (N, 3)
+            c = d["sky"][ok].astype(np.float64)
+            st = d["states"][:, ok]  # (F, N)
+            yy = y[:, ok].astype(np.float64)
+            ms = mm @ sun.T  # (N, F): m . s_f
+            lit = st.T == STATE_LIT
+            shadow = (st.T == STATE_ATTACHED) | (st.T == STATE_CAST)
+            # E_f: least squares of (y - c g) on m.s over the lit samples; g_f: of (y - E m.s)
+            # on c over every used sample.
+            num = np.sum(np.where(lit, (yy.T - c[:, None] * g[None]) * ms, 0.0), axis=0)
+            den = np.sum(np.where(lit, ms * ms, 0.0), axis=0)
+            E_new = np.where(den > 0, num / np.maximum(den, 1e-300), E)
+            E_new = np.clip(E_new, 0.05 * E.max(), None)
+            E_new = E_new / E_new.mean()
+            used = lit | shadow
+            sun_part = np.where(lit, E_new[None] * ms, 0.0)
+            num_g = np.sum(np.where(used, (yy.T - sun_part) * c[:, None], 0.0), axis=0)
+            den_g = np.sum(np.where(used, c[:, None] ** 2, 0.0), axis=0)
+            g_new = np.where(den_g > 0, num_g / np.maximum(den_g, 1e-300), g)
+            g_new = np.clip(g_new, 0.0, None)
+            g_new = g_new * (g_mean0 / max(float(g_new.mean()), 1e-12))
+            change = max(
+                float(np.max(np.abs(E_new - E))), float(np.max(np.abs(g_new - g)) / g_mean0)
+            )
+            E, g = E_new, g_new
+            n_rounds += 1
+            if change < 1e-3:
+                break
+    d = run(m)
+    return InPlaneFit(
+        m=d["m"],
+        sky=d["sky"],
+        cov=d["cov"],
+        rms=d["rms"],
+        lit=d["lit"],
+        sky_samples=d["sky_samples"],
+        flags=d["flags"],
+        states=d["states"],
+        irradiance=E,
+        sky_profile=g,
+        pole=p,
+        e1=np.asarray(d["e1"]),
+        e2=np.asarray(d["e2"]),
+        rounds=n_rounds,
+    )
+
+
+def sky_view(normals, up_cam, ground_albedo: float = 0.2) -> np.ndarray:
+    """Isotropic sky plus ground bounce a surface sees, per unit horizontal sky irradiance.
+
+    ``V(n) = (1 + n.u)/2 + rho_g (1 - n.u)/2`` [-]: 1 for a horizontal surface facing up,
+    ``(1 + rho_g)/2`` for a vertical one.
+    """
+    nu = np.asarray(normals, np.float64) @ np.asarray(up_cam, np.float64)
+    return (1.0 + nu) / 2.0 + ground_albedo * (1.0 - nu) / 2.0
+
+
+def _cluster_chroma(chroma: np.ndarray, tol: float, max_k: int, seed: int = 0) -> np.ndarray:
+    """Labels of chromaticities (N, 2): the fewest k-means clusters whose RMS spread is
+    below ``tol`` (at most ``max_k``)."""
+    from scipy.cluster.vq import kmeans2
+
+    n = len(chroma)
+    if n == 0:
+        return np.zeros(0, int)
+    rng = np.random.default_rng(seed)
+    sub = chroma if n <= 20000 else chroma[rng.choice(n, 20000, replace=False)]
+    best = np.zeros(n, int)
+    for k in range(1, max_k + 1):
+        if k == 1:
+            cent = sub.mean(axis=0, keepdims=True)
+        else:
+            cent, _ = kmeans2(sub, k, minit="++", seed=seed)
+        lab = np.argmin(((chroma[:, None, :] - cent[None]) ** 2).sum(-1), axis=1)
+        spread = 0.0
+        for j in range(len(cent)):
+            s = lab == j
+            if s.sum() > 0:
+                spread = max(spread, float(np.sqrt(((chroma[s] - cent[j]) ** 2).sum(-1).mean())))
+        best = lab
+        if spread <= tol:
+            break
+    return best
+
+
+def material_segments(
+    chroma, mask, *, tol: float = 0.035, max_materials: int = 10, min_pixels: int = 20
+) -> tuple[np.ndarray, np.ndarray]:
+    """Materials (clusters of diffuse chromaticity) and their connected parts.
+
+    Parameters
+    ----------
+    chroma : (H, W, 3)
+        Diffuse colour (any scale: only the chromaticity counts), e.g. the separation's K_D.
+    mask : (H, W) bool
+    tol : float
+        Largest RMS chromaticity spread of a material (rg chromaticity units).
+    max_materials : int
+    min_pixels : int
+        Connected parts smaller than this get segment label 0 (too small to judge alone).
+
+    Returns
+    -------
+    material : (H, W) int32
+        0.. per material, -1 outside.
+    segment : (H, W) int32
+        1.. per connected part of a material, 0 for small parts, -1 outside.
+    """
+    from scipy import ndimage
+
+    c = np.asarray(chroma, np.float64)
+    mask = np.asarray(mask, bool) & np.all(np.isfinite(c), -1) & (c.sum(-1) > 0)
+    H, W = mask.shape
+    material = np.full((H, W), -1, np.int32)
+    segment = np.full((H, W), -1, np.int32)
+    if not mask.any():
+        return material, segment
+    rg = c[mask][:, :2] / c[mask].sum(-1, keepdims=True)
+    material[mask] = _cluster_chroma(rg, tol, max_materials)
+    segment[mask] = 0
+    nxt = 1
+    for k in np.unique(material[mask]):
+        lab, n = ndimage.label(material == k, structure=np.ones((3, 3), bool))
+        if n == 0:
+            continue
+        sizes = np.bincount(lab.ravel())
+        for j in range(1, n + 1):
+            if sizes[j] >= min_pixels:
+                segment[lab == j] = nxt
+                nxt += 1
+    return material, segment
+
+
+@dataclass
+class EquinoxNormals:
+    """Result of `equinox_normals`. Maps are (H, W[, 3]), camera frame; NaN = unknown."""
+
+    #: Chosen unit normals (H, W, 3) after visibility and integrability.
+    normals: np.ndarray
+    #: Candidates on the pole's side (n1) and its mirror (n2), (H, W, 3).
+    n1: np.ndarray
+    n2: np.ndarray
+    #: Albedo used per pixel (H, W) [intensity per unit mean sun irradiance].
+    albedo: np.ndarray
+    #: Two-fold pixels after visibility (H, W) bool.
+    ambiguous: np.ndarray
+    #: Sky-coefficient preference for n1 per pixel (log-likelihood ratio x2), NaN elsewhere.
+    evidence: np.ndarray
+    #: 1-sigma angular uncertainty [degrees] (H, W).
+    uncertainty_deg: np.ndarray
+    #: `EquinoxFlag` bits (H, W) uint16.
+    flags: np.ndarray
+    #: Material label (H, W) and segment label (H, W) (see `material_segments`).
+    material: np.ndarray
+    segment: np.ndarray
+    #: Per segment: label, material, pixels, albedo, source ("envelope"/"sky"/"material"),
+    #: envelope and sky estimates, their ratio (the margin between the two evidences).
+    segments: list = field(default_factory=list)
+    #: The in-plane fit behind it.
+    fit: InPlaneFit | None = None
+    #: The integrability resolution (or None when nothing was two-fold).
+    resolution: object | None = None
+    #: Summary for report.json.
+    report: dict = field(default_factory=dict)
+
+
+def _robust_upper(values: np.ndarray, q: float) -> float:
+    """The upper envelope of ``|m| = rho sqrt(1 - n_p^2)`` over a segment: ``rho``.
+
+    Where the normals cross the path plane the density of ``|m|`` is singular just below
+    ``rho`` (``d|m|/dn_p = 0`` there), so its mode among the upper values marks ``rho``; the
+    quantile ``q`` caps it (a few outliers above -- highlight residue, bounce -- move a high
+    quantile, not the mode).
+    """
+    v = np.sort(values[np.isfinite(values)])
+    if v.size == 0:
+        return float("nan")
+    upper = float(v[min(v.size - 1, int(round(q * (v.size - 1))))])
+    if v.size < 30:
+        return upper
+    lo = float(v[int(0.6 * (v.size - 1))])
+    top = v[v >= lo]
+    bins = max(8, min(60, top.size // 8))
+    hist, edges = np.histogram(top, bins=bins, range=(lo, upper))
+    smooth = np.convolve(hist, [1, 2, 1], mode="same")
+    k = int(np.argmax(smooth))
+    return float(min(0.5 * (edges[k] + edges[k + 1]), upper))
+
+
+def _sky_albedo(mag, mhat, c, pole, up, ground_albedo, var_c):
+    """Per pixel, for each sign, the albedo ``rho`` that makes ``rho V(n(rho))`` equal the sky
+    coefficient ``c`` (grid over ``r = |m|/rho``). Returns (rho_plus, rho_minus, cost_plus,
+    cost_minus) arrays (N,)."""
+    rs = np.linspace(0.05, 1.0, 96)
+    out = []
+    for sg in (1.0, -1.0):
+        n = mhat[:, None, :] * rs[None, :, None] + sg * np.sqrt(1 - rs**2)[None, :, None] * pole
+        V = sky_view(n, up, ground_albedo)  # (N, R)
+        rho = mag[:, None] / rs[None]
+        cost = (c[:, None] - rho * V) ** 2 / var_c[:, None]
+        k = np.argmin(cost, axis=1)
+        out.append((rho[np.arange(len(k)), k], cost[np.arange(len(k)), k]))
+    return out[0][0], out[1][0], out[0][1], out[1][1]
+
+
+def _candidates(mhat, r, pole):
+    """The mirror pair ``mhat r +- sqrt(1 - r^2) p`` (n1 on the pole's side)."""
+    np_ = np.sqrt(np.clip(1.0 - r**2, 0.0, 1.0))[..., None]
+    ip = mhat * r[..., None]
+    return ip + np_ * pole, ip - np_ * pole
+
+
+def _segment_albedo(
+    mag, mhat, c, var_c, ok, material, segment, pole, up, ground_albedo, q, sky_err, planar_deg
+):
+    """Per segment the albedo from the evidence; on a planar segment its one in-plane fraction.
+
+    A curved segment whose normals cross the path plane reaches ``|m| = rho`` there: its albedo
+    is the robust upper envelope (quantile ``q``) of ``|m|`` -- the thesis's K_D^sun, per
+    segment. A planar segment (in-plane directions within ``planar_deg``) never does; but its
+    normal is one vector, so ``r = |n_perp|`` is one number for it (any spread of ``|m|`` there is
+    texture), found from the sky coefficient's ratio ``c/|m| = V(n)/r`` for each side of the
+    path plane; the side whose constant normal explains the ratios better is kept.
+    Returns ``(albedo (H, W), r_plus, r_minus, table)``: on planar segments ``r_plus`` and
+    ``r_minus`` (H, W) are the in-plane fractions of the hypotheses on the pole's side and
+    the other (NaN elsewhere: there ``r = |m| / albedo`` for both).
+    """
+    H, W = mag.shape
+    albedo = np.full((H, W), np.nan)
+    r_plus = np.full((H, W), np.nan)
+    r_minus = np.full((H, W), np.nan)
+    table = []
+    sky_ok = up is not None
+    if sky_ok:
+        sel = ok & np.isfinite(c) & (c > 0)
+        var_rel = var_c / np.maximum(c, 1e-12) ** 2 + sky_err**2
+        rho_p = np.full((H, W), np.nan)
+        rho_m = np.full((H, W), np.nan)
+        if sel.any():
+            rp, rm, _, _ = _sky_albedo(
+                mag[sel], mhat[sel], c[sel], pole, up, ground_albedo,
+                (var_c[sel] + (sky_err * c[sel]) ** 2) + 1e-12,
+            )
+            rho_p[sel], rho_m[sel] = rp, rm
+    for lab in [v for v in np.unique(segment[ok]) if v > 0]:
+        sel = ok & (segment == lab)
+        env = _robust_upper(mag[sel], q)
+        mean_dir = np.median(mhat[sel], axis=0)
+        mean_dir = mean_dir / max(np.linalg.norm(mean_dir), 1e-12)
+        # Robust spread of the in-plane directions: median angle to their median direction.
+        spread = float(np.degrees(np.median(np.arccos(np.clip(mhat[sel] @ mean_dir, -1, 1)))))
+        row = {
+            "segment": int(lab),
+            "material": int(np.bincount(material[sel]).argmax()),
+            "pixels": int(sel.sum()),
+            "in_plane_spread_deg": spread,
+            "envelope": env,
+        }
+        if sky_ok:
+            s2 = sel & np.isfinite(rho_p)
+            if s2.sum() >= 4:
+                row["sky_albedo_plus"] = float(np.median(rho_p[s2]))
+                row["sky_albedo_minus"] = float(np.median(rho_m[s2]))
+        if sky_ok and spread < planar_deg and "sky_albedo_plus" in row:
+            s2 = sel & np.isfinite(rho_p)
+            qobs = np.log(c[s2] / np.maximum(mag[s2], 1e-12))
+            # One normal per hypothesis (the plane's): r from the median sky ratio.
+            for sign, rho, r_map in ((1.0, rho_p, r_plus), (-1.0, rho_m, r_minus)):
+                r_s = float(np.clip(np.median(mag[s2] / rho[s2]), 0.0, 1.0))
+                n_s = mean_dir * r_s + sign * np.sqrt(max(0.0, 1.0 - r_s**2)) * pole
+                qp = np.log(sky_view(n_s, up, ground_albedo) / max(r_s, 1e-3))
+                cost = float(np.sum(np.minimum((qobs - qp) ** 2 / var_rel[s2], 16.0)))
+                r_map[sel] = r_s
+                key = "plus" if sign > 0 else "minus"
+                row[f"r_{key}"] = r_s
+                row[f"sky_cost_{key}"] = cost
+            albedo[sel] = mag[sel] / max(row["r_plus"], 1e-3)
+            row.update(source="sky (planar segment: one normal per side)")
+            row["albedo"] = float(np.median(albedo[sel]))
+        else:
+            albedo[sel] = env
+            row.update(source="envelope", albedo=env)
+            if "sky_albedo_plus" in row and env > 0:
+                row["sky_to_envelope"] = max(row["sky_albedo_plus"], row["sky_albedo_minus"]) / env
+        table.append(row)
+    # Parts too small to judge alone take their material's median segment albedo.
+    small = ok & (segment == 0)
+    for k in np.unique(material[small]):
+        vals = [r["albedo"] for r in table if r["material"] == k and r["source"] == "envelope"]
+        sel = small & (material == k)
+        if vals:
+            albedo[sel] = float(np.median(vals))
+    return albedo, r_plus, r_minus, table
+
+
+def _sky_validation(evidence, one, known, n1, min_pixels: int = 50):
+    """How often the sky evidence agrees with visibility where visibility decided.
+
+    Visibility is a hard constraint; the sky-view model is not (unmodelled bounce and
+    interreflection inflate the sky coefficient and bias it toward upward-facing candidates).
+    On the pixels one candidate of which faces away, the evidence's sign is checked against the
+    visible candidate. Returns ``(agreement in [0, 1] or NaN, pixels used)``.
+    """
+    ev = np.asarray(evidence, np.float64)
+    use = one & np.isfinite(ev) & (np.abs(ev) > 1.0)
+    if use.sum() < min_pixels:
+        return float("nan"), int(use.sum())
+    is1 = np.all(np.isclose(known[use], n1[use], atol=1e-6), axis=-1)
+    agree = (ev[use] > 0) == is1
+    return float(agree.mean()), int(use.sum())
+
+
+def _pieces(ambiguous, regions, segment):
+    """Integrability regions cut along the segments (connected parts), labels 1..; 0 for the
+    kernel's boundary pixels (region 0)."""
+    from scipy import ndimage
+
+    key = np.where(ambiguous & (regions > 0), regions.astype(np.int64) * 100003 + segment, -1)
+    out = np.zeros(ambiguous.shape, np.int64)
+    nxt = 1
+    for k in np.unique(key[key >= 0]):
+        lab, n = ndimage.label(key == k, structure=np.ones((3, 3), bool))
+        for j in range(1, n + 1):
+            out[lab == j] = nxt
+            nxt += 1
+    return out
+
+
+def _decide(
+    res, n1f, n2f, normals, ambiguous, evidence, segment, planar, seg_table, one, known, n1,
+    evidence_min, min_pixels,
+):
+    """The final choice per piece (integrability region x segment); updates ``normals``.
+
+    * Curved pieces: the integrability kernel's choice (EQ52/53 with its refinement) stands
+      unless the kernel calls the region undecided; then the summed sky evidence decides if it
+      reaches ``evidence_min`` *and* the sky evidence agrees with visibility on at least 80 % of
+      the pixels visibility settled (`_sky_validation`); else the piece is undecided.
+    * Planar pieces: both candidate fields are planes, equally integrable (the kernel's
+      integral then only prefers the candidate seen more frontally, whose gradients and so
+      noise curl are smaller): the segment's sky costs of its two one-normal hypotheses
+      decide when they differ by ``evidence_min``; else undecided.
+
+    Returns ``(undecided (H, W) bool, rows for report.json, sky check dict)``.
+    """
+    agreement, n_check = _sky_validation(evidence, one, known, n1)
+    sky_ok = bool(np.isfinite(agreement) and agreement >= 0.8)
+    sky_check = {"agreement_with_visibility": agreement, "pixels": n_check, "trusted": sky_ok}
+    regions = np.asarray(res.regions)
+    kernel_undecided = np.asarray(res.undecided, bool)
+    pieces = _pieces(ambiguous, regions, segment)
+    ev = np.nan_to_num(evidence)
+    seg_rows = {r["segment"]: r for r in seg_table}
+    table = {int(r["label"]): r for r in res.region_table}
+    undecided = np.zeros(ambiguous.shape, bool)
+    rows = []
+    for lab in np.unique(pieces[pieces > 0]):
+        sel = pieces == lab
+        seg = int(np.bincount(np.maximum(segment[sel], 0)).argmax())
+        reg = int(np.bincount(np.maximum(regions[sel], 0)).argmax())
+        kr = table.get(reg)
+        row = {
+            "piece": int(lab),
+            "region": reg,
+            "segment": seg,
+            "pixels": int(sel.sum()),
+            "integrability_margin": None if kr is None else float(kr["margin"]),
+            "sky_evidence": float(ev[sel].sum()),
+        }
+        choice = 0  # 0: the kernel's choice stands; 1/2: this candidate; -1: undecided
+        if planar[sel].mean() > 0.5 and "sky_cost_plus" in seg_rows.get(seg, {}):
+            d = seg_rows[seg]["sky_cost_minus"] - seg_rows[seg]["sky_cost_plus"]
+            row["planar_sky_cost_difference"] = float(d)
+            if abs(d) >= evidence_min:
+                choice, by = (1 if d > 0 else 2), "sky (planar hypotheses)"
+            else:
+                choice, by = -1, "undecided (planar: the sky does not tell the two planes apart)"
+        elif kernel_undecided[sel].mean() <= 0.5:
+            by = "integrability"
+        elif sky_ok and abs(row["sky_evidence"]) >= evidence_min:
+            choice, by = (1 if row["sky_evidence"] > 0 else 2), "sky (validated by visibility)"
+        elif sel.sum() >= min_pixels:
+            choice, by = -1, "undecided"
+        else:
+            by = "integrability (small piece, kernel's refined choice)"
+        if choice == 1:
+            normals[sel] = n1f[sel]
+        elif choice == 2:
+            normals[sel] = n2f[sel]
+        elif choice == -1:
+            undecided |= sel
+        row.update(decided_by=by, choice=int(choice))
+        rows.append(row)
+    return undecided, rows, sky_check
+
+
+def equinox_normals(
+    intensity,
+    sun_cam,
+    *,
+    mask=None,
+    valid=None,
+    pole=None,
+    irradiance=None,
+    sky_profile=None,
+    chroma=None,
+    view=None,
+    up_cam=None,
+    ground_albedo: float = 0.2,
+    noise_sigma: float | None = None,
+    min_lit: int = 4,
+    envelope_quantile: float = 0.95,
+    sky_model_error: float = 0.1,
+    facing_tolerance: float = 0.05,
+    max_uncertainty_deg: float = 10.0,
+    resolve: bool = True,
+    tau_deg: float = 10.0,
+    planar_deg: float = 4.0,
+    albedo_slack: float = 0.25,
+    evidence_clip: float = 4.0,
+    evidence_min: float = 9.0,
+    min_piece_pixels: int = 20,
+    undecided_unknown: bool = True,
+    bounce_rounds_max: int = 0,
+) -> EquinoxNormals:
+    """Normals on a near-great-circle sun path from albedo evidence, visibility and integrability.
+
+    Parameters
+    ----------
+    intensity : (F, H, W, 3) or (F, H, W)
+        Linear frames with the sky in them (the in-plane fit takes the sky per pixel); a colour
+        stack also gives the materials' chromaticity when ``chroma`` is not given.
+    sun_cam : (F, 3)
+        Unit vectors toward the sun, camera frame.
+    mask : (H, W) bool, optional
+    valid : (F, H, W) bool, optional
+        Usable samples (clipped and highlight samples False).
+    pole : (3,), optional
+        Pole of the path plane; default `solargonio.sun.sun_path_geometry(sun_cam).pole`.
+    irradiance, sky_profile : (F,), optional
+        Starts of the per-frame sun irradiance and sky profile (see `fit_in_plane`).
+    chroma : (H, W, 3), optional
+        Diffuse colour per pixel (e.g. the separation's K_D) for the materials; default the
+        colour of each pixel's lit frames.
+    view : (H, W, 3), optional
+        Rays from the camera into the scene (``Camera.view_rays()``); default orthographic
+        ``(0, 0, 1)``.
+    up_cam : (3,), optional
+        Zenith in the camera frame; without it there is no sky evidence.
+    ground_albedo : float
+        Ground albedo of the sky-view model ``V(n)``.
+    noise_sigma : float, optional
+    min_lit : int
+    envelope_quantile : float
+        Quantile of ``|m|`` taken as a segment's albedo (robust upper envelope).
+    sky_model_error : float
+        Relative error of the sky-view model, added to the sky coefficient's variance.
+    facing_tolerance : float
+        A candidate faces away when ``n . ray > facing_tolerance`` (cosine).
+    max_uncertainty_deg : float
+        Flag ILL_CONDITIONED above [degrees].
+    resolve : bool
+        Resolve the remaining two-fold pixels by integrability (`resolve_ambiguity`).
+    tau_deg : float
+        Boundary threshold of the integrability regions [degrees].
+
+    Returns
+    -------
+    EquinoxNormals
+    """
+    stack = np.asarray(intensity)
+    if stack.ndim == 4 and stack.shape[-1] == 3:
+        lum = np.tensordot(stack, _LUMA, axes=([-1], [0])).astype(np.float32)
+    elif stack.ndim == 3:
+        lum = np.ascontiguousarray(stack, dtype=np.float32)
+        stack = None
+    else:
+        raise InputError(f"intensity: expected (F, H, W, 3) or (F, H, W), got {stack.shape}")
+    F, H, W = lum.shape
+    m_ = np.ones((H, W), bool) if mask is None else np.asarray(mask, bool)
+    if m_.shape != (H, W):
+        raise InputError(f"mask: expected shape {(H, W)}, got {m_.shape}")
+    sun = np.asarray(sun_cam, np.float64)
+    if pole is None:
+        from solargonio.sun import sun_path_geometry
+
+        pole = sun_path_geometry(sun).pole
+    p = _unit(pole, "pole")
+    up = None if up_cam is None else _unit(up_cam, "up_cam")
+    ray = (
+        np.broadcast_to(np.array([0.0, 0.0, 1.0]), (H, W, 3))
+        if view is None
+        else np.asarray(view, np.float64)
+    )
+    if ray.shape != (H, W, 3):
+        raise InputError(f"view: expected shape {(H, W, 3)}, got {ray.shape}")
+    opts = dict(
+        ground_albedo=ground_albedo,
+        envelope_quantile=envelope_quantile,
+        sky_model_error=sky_model_error,
+        facing_tolerance=facing_tolerance,
+        max_uncertainty_deg=max_uncertainty_deg,
+        resolve=resolve,
+        tau_deg=tau_deg,
+        planar_deg=planar_deg,
+        albedo_slack=albedo_slack,
+        evidence_clip=evidence_clip,
+        evidence_min=evidence_min,
+        min_piece_pixels=min_piece_pixels,
+        undecided_unknown=undecided_unknown,
+    )
+    fit_kw = dict(
+        irradiance=irradiance,
+        sky_profile=sky_profile,
+        mask=m_,
+        valid=valid,
+        noise_sigma=noise_sigma,
+        min_lit=min_lit,
+    )
+    fit = fit_in_plane(lum, sun, p, **fit_kw)
+    if (m_ & fit.valid).sum() < 4:
+        raise DegenerateSceneError("equinox normals: fewer than 4 pixels with lit frames")
+    if chroma is None:
+        if stack is None:
+            chroma = np.ones((H, W, 3), np.float32)
+        else:
+            # The colour of the direct sun's part: lit frames weighted by their sun shading.
+            shade = np.clip(np.einsum("fk,hwk->fhw", sun, np.nan_to_num(fit.m)), 0, None)
+            w = (fit.states == STATE_LIT) * shade * fit.irradiance[:, None, None]
+            chroma = np.einsum(
+                "fhw,fhwc->hwc", w.astype(np.float32), np.nan_to_num(stack).astype(np.float32)
+            )
+    material, segment = material_segments(chroma, m_ & fit.valid)
+    out = _solve(fit, m_, material, segment, p, up, ray, opts)
+    bounce_rounds = 0
+    if up is not None and ground_albedo > 0 and bounce_rounds_max > 0:
+        # Light from the sunlit ground (E_f max(0, u.s_f) x ground albedo x (1 - n.u)/2):
+        # at the equinox it looks like in-plane sun shading and inflates |m| on faces turned
+        # down; modelled with the current normals and refitted.
+        h = fit.irradiance * np.clip(sun @ up, 0.0, None)
+        for _ in range(bounce_rounds_max):
+            n_now = out.normals
+            inplane = (out.n1 + out.n2) / 2.0  # the candidates' common part, where undecided
+            n_use = np.where(np.isfinite(n_now), n_now, inplane)
+            nu = np.nan_to_num(n_use @ up)
+            b = np.nan_to_num(out.albedo) * ground_albedo * (1.0 - nu) / 2.0
+            b = np.where(np.isfinite(out.albedo), b, 0.0).astype(np.float32)
+            fit = fit_in_plane(lum, sun, p, bounce=(h, b), **fit_kw)
+            out = _solve(fit, m_, material, segment, p, up, ray, opts)
+            bounce_rounds += 1
+    out.report["bounce_rounds"] = bounce_rounds
+    out.report["ground_albedo"] = ground_albedo if up is not None else None
+    return out
+
+
+def _solve(fit, m_, material, segment, p, up, ray, o) -> EquinoxNormals:
+    """Albedo evidence, candidates, visibility, sky evidence and the choice, for one fit."""
+    H, W = m_.shape
+    flags = np.zeros((H, W), np.uint16)
+    flags[~m_] |= np.uint16(EquinoxFlag.OUTSIDE)
+    ok = m_ & fit.valid
+    flags[m_ & ~fit.valid] |= np.uint16(EquinoxFlag.TOO_FEW_LIT)
+    flags[ok & ((fit.flags & 4) != 0)] |= np.uint16(EquinoxFlag.NO_SKY_SAMPLE)
+    flags[ok & ((fit.flags & 16) != 0)] |= np.uint16(EquinoxFlag.LOW_SIGNAL)
+    mvec = fit.m.astype(np.float64)
+    mag = np.linalg.norm(mvec, axis=-1)
+    mhat = mvec / np.maximum(mag, 1e-300)[..., None]
+    c = fit.sky.astype(np.float64)
+    var_c = np.maximum(fit.cov[..., 5].astype(np.float64), 0.0)
+    ground_albedo = o["ground_albedo"]
+    sky_model_error = o["sky_model_error"]
+    facing_tolerance = o["facing_tolerance"]
+
+    # Per segment: the albedo (or, on a plane, the in-plane fraction r) from the evidence.
+    albedo, r_plus, r_minus, seg_table = _segment_albedo(
+        mag, mhat, c, var_c, ok, material, segment, p, up, ground_albedo,
+        o["envelope_quantile"], sky_model_error, o["planar_deg"],
+    )
+    for row in seg_table:
+        if row["source"].startswith("sky"):
+            flags[ok & (segment == row["segment"])] |= np.uint16(EquinoxFlag.ALBEDO_FROM_SKY)
+    no_alb = ok & ~(np.isfinite(albedo) & (albedo > 0))
+    flags[no_alb] |= np.uint16(EquinoxFlag.NO_ALBEDO)
+    good = ok & ~no_alb
+
+    # Candidates n = mhat r +- sqrt(1 - r^2) p, r = |m| / rho (on a plane each side's own r).
+    r = np.where(good, np.clip(mag / np.where(good, albedo, 1.0), 0.0, 1.0), np.nan)
+    planar = good & np.isfinite(r_plus)
+    flags[planar] |= np.uint16(EquinoxFlag.PLANAR)
+    flags[good & ~planar & (mag > albedo)] |= np.uint16(EquinoxFlag.ALBEDO_EXCEEDED)
+    r1 = np.where(planar, r_plus, r)
+    r2 = np.where(planar, r_minus, r)
+    n1 = _candidates(mhat, r1, p)[0]
+    n2 = _candidates(mhat, r2, p)[1]
+    n1[~good] = np.nan
+    n2[~good] = np.nan
+    # Visibility, robust to the albedo's uncertainty: a candidate is impossible only if it
+    # faces away both at r and at r (1 + albedo_slack) (a lower albedo pulls it toward the
+    # in-plane direction, which may face the camera).
+    n1h = _candidates(mhat, np.clip(r1 * (1.0 + o["albedo_slack"]), 0.0, 1.0), p)[0]
+    n2h = _candidates(mhat, np.clip(r2 * (1.0 + o["albedo_slack"]), 0.0, 1.0), p)[1]
+    away1 = (np.sum(n1 * ray, -1) > facing_tolerance) & (np.sum(n1h * ray, -1) > facing_tolerance)
+    away2 = (np.sum(n2 * ray, -1) > facing_tolerance) & (np.sum(n2h * ray, -1) > facing_tolerance)
+    # On a planar segment each side's r comes from the sky model alone, too uncertain for a
+    # hard visibility verdict: both hypotheses stay (the planar sky costs decide, or nothing).
+    away1 &= ~planar
+    away2 &= ~planar
+    both = good & away1 & away2
+    one = good & (away1 ^ away2)
+    flags[both] |= np.uint16(EquinoxFlag.FACING_AWAY)
+    flags[one] |= np.uint16(EquinoxFlag.BY_VISIBILITY)
+    known = np.where(away1[..., None], n2, n1)
+    np_ = np.sqrt(np.clip(1.0 - r**2, 0.0, 1.0))
+    # Candidates within 2 degrees of each other are one answer.
+    sep = np.degrees(np.arccos(np.clip(np.sum(np.nan_to_num(n1) * np.nan_to_num(n2), -1), -1, 1)))
+    ambiguous = good & ~away1 & ~away2 & (sep > 2.0)
+    flags[ambiguous] |= np.uint16(EquinoxFlag.AMBIGUOUS)
+
+    # Sky evidence per pixel on the albedo-free ratio c / |m| = V(n) / r (a texture cancels),
+    # in log units with the sky model's relative error; clipped so no pixel outvotes a region.
+    evidence = np.full((H, W), np.nan, np.float32)
+    if up is not None:
+        with np.errstate(divide="ignore", invalid="ignore"):
+            q = np.log(np.maximum(c, 1e-12) / np.maximum(mag, 1e-12))
+            q1 = np.log(sky_view(np.nan_to_num(n1), up, ground_albedo) / np.maximum(r1, 1e-3))
+            q2 = np.log(sky_view(np.nan_to_num(n2), up, ground_albedo) / np.maximum(r2, 1e-3))
+            rel_var = var_c / np.maximum(c, 1e-12) ** 2 + sky_model_error**2
+            ev = ((q - q2) ** 2 - (q - q1) ** 2) / rel_var
+        use = good & np.isfinite(ev) & (c > 0)
+        evidence[use] = np.clip(ev[use], -o["evidence_clip"], o["evidence_clip"]).astype(np.float32)
+
+    # Uncertainty: propagate the in-plane covariance through r = |m|/rho.
+    cov = fit.cov.astype(np.float64)
+    var_mag = np.maximum(cov[..., 0] + cov[..., 3], 0.0) / 2.0
+    dr = np.sqrt(var_mag) / np.where(good, albedo, 1.0)
+    # n_p = sqrt(1 - r^2): d(angle) = dr / sqrt(1 - r^2) (capped at the sqrt behaviour
+    # at the plane, sqrt(2 dr)), plus the in-plane direction's error dm/|m|.
+    dang = np.minimum(dr / np.maximum(np_, 1e-6), np.sqrt(2.0 * dr))
+    ddir = np.sqrt(var_mag) / np.maximum(mag, 1e-12)
+    unc = np.degrees(np.hypot(dang, ddir))
+    unc[~good] = np.nan
+    flags[good & (unc > o["max_uncertainty_deg"])] |= np.uint16(EquinoxFlag.ILL_CONDITIONED)
+
+    normals = np.where(ambiguous[..., None], n1, known)
+    normals[~good | both] = np.nan
+    res = None
+    region_rows = []
+    if o["resolve"] and ambiguous.any():
+        from solargonio.ambiguity import resolve_ambiguity
+
+        n1f = np.where(good[..., None], np.where(ambiguous[..., None], n1, known), np.nan)
+        n2f = np.where(good[..., None], np.where(ambiguous[..., None], n2, known), np.nan)
+        res = resolve_ambiguity(
+            n1f.astype(np.float32),
+            n2f.astype(np.float32),
+            good & ~both,
+            o["tau_deg"],
+            ambiguous=ambiguous,
+            normals=np.nan_to_num(known).astype(np.float32),
+            evidence=np.where(ambiguous, np.nan_to_num(evidence), 0.0).astype(np.float32),
+        )
+        normals[ambiguous] = np.asarray(res.normals)[ambiguous]
+        undecided, region_rows, sky_check = _decide(
+            res, n1f, n2f, normals, ambiguous, evidence, segment, planar, seg_table,
+            one, known, n1, o["evidence_min"], o["min_piece_pixels"],
+        )
+        flags[undecided] |= np.uint16(EquinoxFlag.UNDECIDED)
+        if o["undecided_unknown"]:
+            normals[undecided] = np.nan
+    else:
+        sky_check = {}
+    # The albedo of the chosen side (planar segments: each side has its own).
+    on1 = np.sum(np.nan_to_num(normals) * p, -1) >= 0
+    alb_out = np.where(planar, mag / np.maximum(np.where(on1, r1, r2), 1e-3), albedo)
+    report = {
+        "pixels": int(m_.sum()),
+        "fitted": int(ok.sum()),
+        "with_albedo": int(good.sum()),
+        "by_visibility": int(one.sum()),
+        "facing_away": int(both.sum()),
+        "two_fold": int(ambiguous.sum()),
+        "materials": int(len(np.unique(material[ok]))),
+        "segments": seg_table,
+        "irradiance": np.round(fit.irradiance, 4).tolist(),
+        "sky_profile": np.round(fit.sky_profile, 5).tolist(),
+        "sky_evidence": up is not None,
+        "regions": int(res.n_regions) if res is not None else 0,
+        "region_decisions": region_rows,
+        "undecided_pixels": int(((flags & EquinoxFlag.UNDECIDED) != 0).sum()),
+        "sky_check": sky_check,
+        "median_margin": float(np.median(res.margins))
+        if res is not None and res.n_regions
+        else None,
+    }
+    return EquinoxNormals(
+        normals=normals.astype(np.float32),
+        n1=np.where(good[..., None], n1, np.nan).astype(np.float32),
+        n2=np.where(good[..., None], n2, np.nan).astype(np.float32),
+        albedo=np.where(good & np.isfinite(normals[..., 0]), alb_out, np.nan).astype(np.float32),
+        ambiguous=ambiguous,
+        evidence=evidence,
+        uncertainty_deg=unc.astype(np.float32),
+        flags=flags,
+        material=material,
+        segment=segment,
+        segments=seg_table,
+        fit=fit,
+        resolution=res,
+        report=report,
+    )
