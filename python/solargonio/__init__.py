@@ -109,6 +109,10 @@ from solargonio.ambiguity import (  # noqa: E402
 )
 
 __all__ += ["AmbiguityFlag", "AmbiguityResolution", "resolve_ambiguity", "resolve_fit"]
+# albedo evidence at the equinox
+from solargonio.albedo import EquinoxFlag, EquinoxNormals, equinox_normals  # noqa: E402
+
+__all__ += ["EquinoxFlag", "EquinoxNormals", "equinox_normals"]
 
 # --- indoor (issue 6) ---
 from solargonio.indoor import IndoorFit, IndoorResult, run_indoor  # noqa: E402

@@ -248,3 +248,29 @@ INDOOR_MATERIAL_UNKNOWN: int
 INDOOR_MATERIAL_DIELECTRIC: int
 INDOOR_MATERIAL_MATTE: int
 INDOOR_MATERIAL_METAL: int
+
+# --- albedo ---
+def fit_in_plane_core(
+    intensity: np.ndarray,
+    sun_cam: np.ndarray,
+    irradiance: np.ndarray,
+    sky_profile: np.ndarray,
+    pole: np.ndarray,
+    mask: np.ndarray | None = None,
+    valid: np.ndarray | None = None,
+    bounce_profile: np.ndarray | None = None,
+    bounce: np.ndarray | None = None,
+    noise_sigma: float = 0.0,
+    min_lit: int = 4,
+    cast_sigmas: float = 4.0,
+    cast_fraction: float = 0.25,
+    bright_sigmas: float = 6.0,
+    bright_fraction: float = 0.1,
+    max_iterations: int = 15,
+) -> dict[str, Any]:
+    """Per pixel y_f = E_f max(0, m.s_f) + c g_f (- b h_f) with m in the path plane (pole).
+    intensity (F, H, W) float32; sun_cam (F, 3), irradiance, sky_profile, bounce_profile (F,),
+    pole (3,) float64; mask (H, W), valid (F, H, W) bool; bounce (H, W) float32. Returns "m"
+    (H, W, 3), "sky", "rms" (H, W) float32, "cov" (H, W, 6) float32, "lit", "sky_samples",
+    "flags" (H, W) uint16, "states" (F, H, W) uint8, "e1", "e2" (lists). ValueError on bad
+    input."""

@@ -54,6 +54,8 @@ __all__ = [
     "equinox_normals",
     "fit_in_plane",
     "material_segments",
+    "equinox_stage",
+    "lit_colour",
     "sky_view",
 ]
 
@@ -501,7 +503,12 @@ def _segment_albedo(
         rho_m = np.full((H, W), np.nan)
         if sel.any():
             rp, rm, _, _ = _sky_albedo(
-                mag[sel], mhat[sel], c[sel], pole, up, ground_albedo,
+                mag[sel],
+                mhat[sel],
+                c[sel],
+                pole,
+                up,
+                ground_albedo,
                 (var_c[sel] + (sky_err * c[sel]) ** 2) + 1e-12,
             )
             rho_p[sel], rho_m[sel] = rp, rm
@@ -510,8 +517,7 @@ def _segment_albedo(
         env = _robust_upper(mag[sel], q)
         mean_dir = np.median(mhat[sel], axis=0)
         mean_dir = mean_dir / max(np.linalg.norm(mean_dir), 1e-12)
-        # Robust spread of the in-plane directions: median angle to their median direction.
-        spread = float(np.degrees(np.median(np.arccos(np.clip(mhat[sel] @ mean_dir, -1, 1)))))
+        spread = _spread_deg(mhat[sel])
         row = {
             "segment": int(lab),
             "material": int(np.bincount(material[sel]).argmax()),
@@ -573,6 +579,13 @@ def _sky_validation(evidence, one, known, n1, min_pixels: int = 50):
     return float(agree.mean()), int(use.sum())
 
 
+def _spread_deg(dirs) -> float:
+    """Robust spread of unit vectors (N, 3): median angle to their median direction [deg]."""
+    d = np.median(dirs, axis=0)
+    d = d / max(np.linalg.norm(d), 1e-12)
+    return float(np.degrees(np.median(np.arccos(np.clip(dirs @ d, -1, 1)))))
+
+
 def _pieces(ambiguous, regions, segment):
     """Integrability regions cut along the segments (connected parts), labels 1..; 0 for the
     kernel's boundary pixels (region 0)."""
@@ -590,8 +603,22 @@ def _pieces(ambiguous, regions, segment):
 
 
 def _decide(
-    res, n1f, n2f, normals, ambiguous, evidence, segment, planar, seg_table, one, known, n1,
-    evidence_min, min_pixels,
+    res,
+    n1f,
+    n2f,
+    normals,
+    ambiguous,
+    evidence,
+    segment,
+    planar,
+    seg_table,
+    one,
+    known,
+    n1,
+    evidence_min,
+    min_pixels,
+    mhat,
+    planar_piece_deg=8.0,
 ):
     """The final choice per piece (integrability region x segment); updates ``normals``.
 
@@ -602,7 +629,8 @@ def _decide(
     * Planar pieces: both candidate fields are planes, equally integrable (the kernel's
       integral then only prefers the candidate seen more frontally, whose gradients and so
       noise curl are smaller): the segment's sky costs of its two one-normal hypotheses
-      decide when they differ by ``evidence_min``; else undecided.
+      decide when they differ by ``evidence_min`` and the sky passed its visibility check;
+      else undecided. So is a flat piece of a curved segment.
 
     Returns ``(undecided (H, W) bool, rows for report.json, sky check dict)``.
     """
@@ -611,6 +639,7 @@ def _decide(
     sky_check = {"agreement_with_visibility": agreement, "pixels": n_check, "trusted": sky_ok}
     regions = np.asarray(res.regions)
     kernel_undecided = np.asarray(res.undecided, bool)
+
     pieces = _pieces(ambiguous, regions, segment)
     ev = np.nan_to_num(evidence)
     seg_rows = {r["segment"]: r for r in seg_table}
@@ -634,10 +663,20 @@ def _decide(
         if planar[sel].mean() > 0.5 and "sky_cost_plus" in seg_rows.get(seg, {}):
             d = seg_rows[seg]["sky_cost_minus"] - seg_rows[seg]["sky_cost_plus"]
             row["planar_sky_cost_difference"] = float(d)
-            if abs(d) >= evidence_min:
-                choice, by = (1 if d > 0 else 2), "sky (planar hypotheses)"
+            if sky_ok and abs(d) >= evidence_min:
+                choice, by = (1 if d > 0 else 2), "sky (planar hypotheses, validated)"
+            elif not sky_ok:
+                choice, by = -1, "undecided (planar; the sky model failed its visibility check)"
             else:
                 choice, by = -1, "undecided (planar: the sky does not tell the two planes apart)"
+        elif sel.sum() >= min_pixels and _spread_deg(mhat[sel]) < planar_piece_deg:
+            # Not a planar segment, but this piece of it is flat: both candidate fields are
+            # planes there, which integrability cannot tell apart.
+            choice, by = -1, "undecided (flat piece: both candidates integrable)"
+        elif seg <= 0:
+            # Fragments too small to be a segment borrow their material's albedo: their
+            # candidates are guesses, not evidence.
+            choice, by = -1, "undecided (fragment without its own albedo evidence)"
         elif kernel_undecided[sel].mean() <= 0.5:
             by = "integrability"
         elif sky_ok and abs(row["sky_evidence"]) >= evidence_min:
@@ -645,7 +684,7 @@ def _decide(
         elif sel.sum() >= min_pixels:
             choice, by = -1, "undecided"
         else:
-            by = "integrability (small piece, kernel's refined choice)"
+            by = "integrability (small piece, the kernel's refined choice)"
         if choice == 1:
             normals[sel] = n1f[sel]
         elif choice == 2:
@@ -836,8 +875,19 @@ def _solve(fit, m_, material, segment, p, up, ray, o) -> EquinoxNormals:
 
     # Per segment: the albedo (or, on a plane, the in-plane fraction r) from the evidence.
     albedo, r_plus, r_minus, seg_table = _segment_albedo(
-        mag, mhat, c, var_c, ok, material, segment, p, up, ground_albedo,
-        o["envelope_quantile"], sky_model_error, o["planar_deg"],
+        mag,
+        mhat,
+        c,
+        var_c,
+        ok,
+        material,
+        segment,
+        p,
+        up,
+        ground_albedo,
+        o["envelope_quantile"],
+        sky_model_error,
+        o["planar_deg"],
     )
     for row in seg_table:
         if row["source"].startswith("sky"):
@@ -924,8 +974,21 @@ def _solve(fit, m_, material, segment, p, up, ray, o) -> EquinoxNormals:
         )
         normals[ambiguous] = np.asarray(res.normals)[ambiguous]
         undecided, region_rows, sky_check = _decide(
-            res, n1f, n2f, normals, ambiguous, evidence, segment, planar, seg_table,
-            one, known, n1, o["evidence_min"], o["min_piece_pixels"],
+            res,
+            n1f,
+            n2f,
+            normals,
+            ambiguous,
+            evidence,
+            segment,
+            planar,
+            seg_table,
+            one,
+            known,
+            n1,
+            o["evidence_min"],
+            o["min_piece_pixels"],
+            mhat,
         )
         flags[undecided] |= np.uint16(EquinoxFlag.UNDECIDED)
         if o["undecided_unknown"]:
@@ -971,3 +1034,186 @@ def _solve(fit, m_, material, segment, p, up, ray, o) -> EquinoxNormals:
         resolution=res,
         report=report,
     )
+
+
+@dataclass
+class PipelineEquinox:
+    """What `equinox_stage` hands back to the outdoor pipeline (see `solargonio.outdoor`)."""
+
+    #: The normal fit with the equinox answer in it (same type as the pipeline's fit).
+    fit: object
+    #: The full result.
+    result: EquinoxNormals
+    #: Sun-only luminance ``y_f - c g_f`` (F, H, W) where the in-plane fit has an answer.
+    sun_luminance: np.ndarray
+    #: Day-mean sky luminance ``c mean(g)`` (H, W), NaN where unknown.
+    sky_luminance: np.ndarray
+    #: Two-fold pixels (after visibility) and the undecided ones (unknown), (H, W) bool.
+    two_fold: np.ndarray
+    undecided: np.ndarray
+    #: Stage statistics for report.json.
+    stats: dict
+
+    def region_resolution(self):
+        """The integrability resolution with this stage's undecided pixels marked UNDECIDED
+        (None when no pixel was two-fold)."""
+        import dataclasses
+
+        from solargonio.ambiguity import AmbiguityFlag
+
+        res = self.result.resolution
+        if res is None:
+            return None
+        fl = np.asarray(res.flags).copy()
+        fl[self.undecided] |= np.uint8(AmbiguityFlag.UNDECIDED)
+        return dataclasses.replace(res, flags=fl)
+
+
+def equinox_stage(
+    fit,
+    luminance_with_sky,
+    frames,
+    sun_cam,
+    mask,
+    valid,
+    *,
+    up_cam=None,
+    view=None,
+    irradiance_prior=None,
+    sky_ratio=None,
+    chroma=None,
+    noise_sigma=None,
+    min_lit: int = 4,
+    tau_deg: float | None = None,
+    ground_albedo: float = 0.2,
+) -> PipelineEquinox:
+    """The outdoor pipeline's step for a near-great-circle path: `equinox_normals` on the frames
+    *with* their sky (the per-pixel offset is identifiable there; the pipeline's sky stage,
+    which needs the full normal, is not), its answer put into the pipeline's normal fit.
+
+    Parameters
+    ----------
+    fit : solargonio.normals.NormalsFit
+        The pipeline's least-squares fit (its irradiance scale is kept for the albedo units).
+    luminance_with_sky : (F, H, W)
+        Luminance of the frames before the sky removal.
+    frames : (F, H, W, 3) or None
+        Colour frames (for the materials' chromaticity when ``chroma`` is None).
+    sun_cam : (F, 3)
+    mask : (H, W) bool
+    valid : (F, H, W) bool
+        Samples the normal fit may use.
+    up_cam : (3,), optional
+    view : (H, W, 3), optional
+        Rays into the scene (``Camera.view_rays()``); default orthographic.
+    irradiance_prior : (F,), optional
+        Clear-sky direct-normal irradiance (the start of ``E_f``).
+    sky_ratio : (F,), optional
+        Clear-sky DHI/DNI per frame (the start of the sky profile ``g_f = ratio E_f``).
+    chroma : (H, W, 3), optional
+        Diffuse colour (the separation's K_D).
+    noise_sigma, min_lit, tau_deg, ground_albedo
+        As in `equinox_normals`.
+    """
+    import dataclasses
+
+    from solargonio.normals import FitFlag
+
+    lum = np.asarray(luminance_with_sky, np.float32)
+    F, H, W = lum.shape
+    E0 = None if irradiance_prior is None else np.asarray(irradiance_prior, np.float64)
+    g0 = None
+    if sky_ratio is not None:
+        base = np.ones(F) if E0 is None else E0 / max(float(E0.mean()), 1e-12)
+        g0 = np.asarray(sky_ratio, np.float64) * base
+    kw = {} if tau_deg is None else {"tau_deg": float(tau_deg)}
+    eq = equinox_normals(
+        lum,
+        sun_cam,
+        mask=mask,
+        valid=valid,
+        irradiance=E0,
+        sky_profile=g0,
+        chroma=chroma if chroma is not None else lit_colour(frames, valid),
+        view=view,
+        up_cam=up_cam,
+        ground_albedo=ground_albedo,
+        noise_sigma=noise_sigma,
+        min_lit=min_lit,
+        **kw,
+    )
+    ef = eq.fit
+    known = np.isfinite(eq.normals[..., 0])
+    undecided = (eq.flags & EquinoxFlag.UNDECIDED) != 0
+    two_fold = eq.ambiguous & mask
+    # The pipeline's albedo units: intensity per unit of its own irradiance scale.
+    scale = 1.0 / max(float(np.mean(np.asarray(fit.irradiance, np.float64))), 1e-12)
+    albedo = (eq.albedo * scale).astype(np.float32)
+    if np.asarray(fit.albedo).ndim == 3:
+        albedo = np.repeat(albedo[..., None], np.asarray(fit.albedo).shape[2], axis=2)
+    flags = np.zeros((H, W), np.uint16)
+    flags[~mask] |= np.uint16(FitFlag.OUTSIDE_MASK)
+    flags[mask & ((eq.flags & (EquinoxFlag.TOO_FEW_LIT | EquinoxFlag.NO_ALBEDO)) != 0)] |= (
+        np.uint16(FitFlag.TOO_FEW_LIT)
+    )
+    flags[mask & ((eq.flags & EquinoxFlag.LOW_SIGNAL) != 0)] |= np.uint16(FitFlag.LOW_SIGNAL)
+    flags[mask & ((eq.flags & EquinoxFlag.ILL_CONDITIONED) != 0)] |= np.uint16(
+        FitFlag.ILL_CONDITIONED
+    )
+    flags[mask & ((eq.flags & EquinoxFlag.FACING_AWAY) != 0)] |= np.uint16(FitFlag.FACING_AWAY)
+    flags[mask & ((eq.flags & EquinoxFlag.BY_VISIBILITY) != 0)] |= np.uint16(
+        FitFlag.RESOLVED_BY_VISIBILITY
+    )
+    flags[two_fold] |= np.uint16(FitFlag.AMBIGUOUS | FitFlag.ALBEDO_FROM_PRIOR)
+    unc = eq.uncertainty_deg
+    conf = np.where(known, 1.0 / (1.0 + (np.nan_to_num(unc, nan=90.0) / 5.0) ** 2), 0.0)
+    conf = np.where(two_fold, 0.5 * conf, conf).astype(np.float32)
+    new_fit = dataclasses.replace(
+        fit,
+        normals=eq.normals,
+        albedo=albedo,
+        uncertainty_deg=unc,
+        lit_count=ef.lit.astype(np.asarray(fit.lit_count).dtype),
+        n1=np.where(known[..., None], eq.normals, eq.n1).astype(np.float32),
+        n2=np.where(known[..., None], eq.normals, eq.n2).astype(np.float32),
+        ambiguous=np.zeros((H, W), bool),  # decided here (or unknown): nothing left two-fold
+        flags=flags,
+        confidence=conf,
+        residual_rms=ef.rms,
+        evidence=eq.evidence,
+    )
+    fin = np.isfinite(ef.sky)
+    sun_lum = np.where(fin[None], lum - ef.sky[None] * ef.sky_profile[:, None, None], lum)
+    sky_l = np.where(fin, ef.sky * float(np.mean(ef.sky_profile)), np.nan).astype(np.float32)
+    big_rows = [r for r in eq.report.get("region_decisions", []) if r["pixels"] >= 20]
+    stats = {
+        "evidence": "in-plane fit with per-pixel sky offset; albedo per material segment "
+        "(envelope, or the sky ratio on planar segments); visibility; integrability "
+        "(EQ51-53) per region; sky evidence where validated",
+        **{k: v for k, v in eq.report.items() if k not in ("region_decisions", "segments")},
+        "segments": eq.segments,
+        "pieces": big_rows,
+        "small_pieces": len(eq.report.get("region_decisions", [])) - len(big_rows),
+        "decided_pixels": int((known & two_fold).sum()),
+        "undecided_pixels": int((undecided & mask).sum()),
+    }
+    return PipelineEquinox(
+        fit=new_fit,
+        result=eq,
+        sun_luminance=sun_lum.astype(np.float32),
+        sky_luminance=sky_l,
+        two_fold=two_fold,
+        undecided=undecided & mask,
+        stats=stats,
+    )
+
+
+def lit_colour(frames, valid=None) -> np.ndarray:
+    """Per pixel the summed colour of its brighter valid samples (above half its brightest),
+    (H, W, 3): under the sun mostly the diffuse colour, for the materials' chromaticity."""
+    a = np.asarray(frames)
+    lum = np.tensordot(a, _LUMA, axes=([-1], [0]))
+    ok = np.isfinite(lum) & (np.ones_like(lum, bool) if valid is None else np.asarray(valid))
+    lum_ok = np.where(ok, lum, -np.inf)
+    bright = ok & (lum_ok >= 0.5 * lum_ok.max(axis=0, keepdims=True))
+    return np.einsum("fhw,fhwc->hwc", bright.astype(np.float32), np.nan_to_num(a))

@@ -795,6 +795,7 @@ _STAGE_NAMES = (
     "illuminant",
     "highlights",
     "normals",
+    "albedo",
     "ambiguity",
     "confidence",
     "height",
@@ -1114,6 +1115,14 @@ def _run(
     else:
         st.done("skipped", f"sky model {sky_model!r} needs no shadow frames")
 
+    # Near a great-circle path the albedo stage refits the frames *with* their sky.
+    from solargonio.sun import sun_path_geometry
+
+    lum_with_sky = colour_with_sky = None
+    if sun_path_geometry(sun_cam).ambiguous:
+        from solargonio.albedo import lit_colour
+
+        lum_with_sky, colour_with_sky = lum, lit_colour(frames, valid)
     # ---------------------------------------------------------------- 4. sky
     st.start("sky")
     sky_est = None
@@ -1368,9 +1377,44 @@ def _run(
         sky_refinement=irr_info_refine if normals_method != "thesis" else None,
     )
 
+    # ---------------------------------------------------------------- 7b. albedo (equinox)
+    st.start("albedo")
+    equinox = None
+    if fit is not None and lum_with_sky is not None:
+        from solargonio.albedo import equinox_stage
+
+        equinox = equinox_stage(
+            fit,
+            lum_with_sky,
+            frames,
+            sun_cam,
+            mask,
+            dvalid,
+            up_cam=inp.up_cam(),
+            view=view,
+            irradiance_prior=E_prior if elev is not None else None,
+            sky_ratio=clear_sky_ratio(elev) if elev is not None else None,
+            chroma=colour_with_sky,
+            noise_sigma=noise,
+            min_lit=min_lit,
+            tau_deg=tau,
+        )
+        fit = equinox.fit
+        dlum = np.where(dvalid, equinox.sun_luminance, 0.0).astype(np.float32)
+        old = np.nan_to_num(sky_term) @ _LUMA
+        tint = np.where(
+            (old > 0)[..., None], np.nan_to_num(sky_term) / np.maximum(old, 1e-12)[..., None], 1.0
+        )
+        new = np.isfinite(equinox.sky_luminance) & mask
+        sky_term[new] = (tint * np.nan_to_num(equinox.sky_luminance)[..., None])[new]
+        st.done(
+            reason="sun path near a great circle: albedo evidence decides |n_p|", **equinox.stats
+        )
+    else:
+        st.done("skipped", "sun path not near a great circle (or no least-squares fit)")
+
     # ---------------------------------------------------------------- 8. ambiguity
     st.start("ambiguity")
-    from solargonio.sun import sun_path_geometry
 
     geometry = sun_path_geometry(sun_cam)
     geo_stats = {
@@ -1428,10 +1472,16 @@ def _run(
     else:
         st.done(
             "skipped",
-            "sun path well conditioned: per-pixel normals are unique "
-            f"(condition {geometry.condition:.3f})",
+            (
+                "two-fold pixels decided in the albedo stage "
+                if equinox is not None
+                else "sun path well conditioned: per-pixel normals are unique "
+            )
+            + f"(condition {geometry.condition:.3f})",
             **geo_stats,
         )
+    if equinox is not None:  # its regions and undecided pixels feed the flags below
+        amb, amb_mask = equinox.region_resolution(), equinox.two_fold
     if thesis is not None and fit is not None:
         thesis_normals_resolved = _resolve_thesis(thesis, mask, tau)
     else:

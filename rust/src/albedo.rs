@@ -195,10 +195,10 @@ fn solve_states(
         }
     }
     let tr = a[0][0] + a[1][1] + a[2][2];
-    if !(tr > 0.0) {
+    if tr.is_nan() || tr <= 0.0 {
         return None;
     }
-    if !free_sky || !(a[2][2] > 1e-9 * tr) {
+    if !free_sky || a[2][2].is_nan() || a[2][2] <= 1e-9 * tr {
         // c fixed at 0: a 2x2 problem, embedded in 3x3 with a unit diagonal.
         a[0][2] = 0.0;
         a[1][2] = 0.0;
@@ -352,7 +352,7 @@ pub fn fit_in_plane(input: &InPlaneInput<'_>, params: &InPlaneParams) -> KernelR
             input.sky_profile.len()
         )));
     }
-    if input.intensity.len() % frames != 0 {
+    if !input.intensity.len().is_multiple_of(frames) {
         return Err(KernelError::InvalidInput(
             "intensity: length is not a multiple of the frame count".into(),
         ));
@@ -591,9 +591,17 @@ mod tests {
                     out.m[p * 3 + k]
                 );
             }
-            assert!((out.sky[p] as f64 - skyc[p]).abs() < 2e-3, "pixel {p} sky {}", out.sky[p]);
+            assert!(
+                (out.sky[p] as f64 - skyc[p]).abs() < 2e-3,
+                "pixel {p} sky {}",
+                out.sky[p]
+            );
             // m lies in the path plane
-            let m = [out.m[p * 3] as f64, out.m[p * 3 + 1] as f64, out.m[p * 3 + 2] as f64];
+            let m = [
+                out.m[p * 3] as f64,
+                out.m[p * 3 + 1] as f64,
+                out.m[p * 3 + 2] as f64,
+            ];
             assert!(dot(m, pole).abs() < 1e-5);
         }
         assert_eq!(out.states[8 * pixels + 2], sample_state::CAST);
