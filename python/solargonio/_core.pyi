@@ -274,3 +274,63 @@ def fit_in_plane_core(
     (H, W, 3), "sky", "rms" (H, W) float32, "cov" (H, W, 6) float32, "lit", "sky_samples",
     "flags" (H, W) uint16, "states" (F, H, W) uint8, "e1", "e2" (lists). ValueError on bad
     input."""
+
+# --- sky ---
+def sky_subtract(
+    frames: np.ndarray,  # (F, H, W, 3) float32, C-contiguous, modified in place
+    sky: dict,  # profile (F, 3), term (H, W, 3) float32; optional normal model: coeffs
+    # (F, K, 3) float32, order int, normals (H, W, 3), albedo (H, W, 3), scale (H, W) | None,
+    # use_model (H, W) bool
+    *,
+    previous: dict | None = None,  # the same for a first round: bound as a residual
+    extra: np.ndarray | None = None,  # (F, H, W, 3) float32, gets the same term subtracted
+    noise_sigma: float = 0.0,
+) -> None:
+    """Subtract a sky term frame by frame in place: bounded to [0, max(I + 3 sigma, 0)], or
+    with ``previous`` to [-S1 - 3 sigma, max(I, 0) + 3 sigma]. ValueError on bad shapes."""
+
+def sky_own_scale(
+    frames: np.ndarray,  # (F, H, W, 3) float32
+    obs: np.ndarray,  # (F, H, W) bool shadow samples to use
+    normals: np.ndarray,  # (H, W, 3) float32
+    albedo: np.ndarray,  # (H, W, 3) float32
+    coeffs: np.ndarray,  # (F, K, 3) float32
+    order: int,
+    min_frames: int,
+) -> np.ndarray:
+    """(H, W) float64 per-pixel multiplier of the normal-dependent sky in [0, 3] (one robust
+    pass at 3 sigma); NaN where fewer than ``min_frames`` samples."""
+
+def sky_shadow_frames(
+    normals: np.ndarray,  # (H, W, 3) float32
+    sun: np.ndarray,  # (F, 3) float32
+    consider: np.ndarray,  # (H, W) bool
+    margin_sin: np.ndarray,  # (H, W) float32 sine of the attached margin
+    irradiance: np.ndarray,  # (F,) float32
+    *,
+    frames: np.ndarray | None = None,  # (F, H, W, 3) float32
+    albedo: np.ndarray | None = None,  # (H, W) float32 luminance albedo
+    sky_luminance: np.ndarray | None = None,  # (F, H, W) float32
+    sky_u: np.ndarray | None = None,  # (F, J) float32 ...
+    sky_v: np.ndarray | None = None,  # ... times (H, W, J) float32
+    saturated: np.ndarray | None = None,  # (F, H, W) bool
+    noise: float = 0.0,
+    max_over_sky: float = 3.0,
+    cast_ratio: float = 0.3,
+    min_lit_cos: float = 0.2,
+) -> np.ndarray:
+    """(F, H, W) bool attached/cast shadow frames (see solargonio.sky.shadow_frames)."""
+
+def sky_time_stats(frames: np.ndarray, quantiles: list[float]) -> dict[str, np.ndarray]:
+    """Per-pixel luminance over time of (F, H, W, 3) float32: peak, mean (H, W) float32 and
+    quantiles (H, W, Q) float32 (linear interpolation, as numpy.quantile)."""
+
+def sky_lit_colour_sums(
+    frames: np.ndarray,  # (F, H, W, 3) float32 (NaN counts as 0)
+    valid: np.ndarray,  # (F, H, W) bool
+    normals: np.ndarray,  # (H, W, 3) float32 (NaN: never lit)
+    sun: np.ndarray,  # (F, 3) float32
+    min_cos: float = 0.3,
+) -> dict[str, np.ndarray]:
+    """lit_sum (H, W, 3) over valid frames with n.s > min_cos, all_sum (H, W, 3) over valid
+    frames (float32), lit_count (H, W) int32."""

@@ -18,7 +18,7 @@ viewer, so that common viewers show the object upright and front-facing.
 Per-vertex normals come from the normal map (falling back to the mesh's own
 where a normal is missing), per-vertex colours from an albedo image.
 
-`Mesh.save` writes binary little-endian PLY through plyfile, or Wavefront OBJ
+`Mesh.save` writes binary little-endian PLY (the layout plyfile reads), or Wavefront OBJ
 through the small writer in this module: no well-kept OBJ writer is among the
 dependencies, and meshio (the candidate) does not write per-vertex colours; OBJ
 is a plain text format of three record types, tested by reading it back.
@@ -143,30 +143,40 @@ def _srgb8(colors: np.ndarray, scale: float | None) -> np.ndarray:
 
 
 def _write_ply(path: Path, mesh: Mesh, rgb8: np.ndarray | None) -> None:
-    from plyfile import PlyData, PlyElement
+    """Binary little-endian PLY, the layout plyfile writes (and reads back).
 
-    fields = [("x", "f4"), ("y", "f4"), ("z", "f4")]
+    Written with numpy, not plyfile: plyfile encodes the face list property row by row in
+    Python, 20 s for the 2 M triangles of a 1 MP grid mesh (bench/bench_outdoor.py part 2)
+    against 0.1 s for one packed record array.
+    """
+    fields = [("x", "<f4"), ("y", "<f4"), ("z", "<f4")]
     if mesh.normals is not None:
-        fields += [("nx", "f4"), ("ny", "f4"), ("nz", "f4")]
+        fields += [("nx", "<f4"), ("ny", "<f4"), ("nz", "<f4")]
     if rgb8 is not None:
         fields += [("red", "u1"), ("green", "u1"), ("blue", "u1")]
-    vert = np.empty(mesh.n_vertices, dtype=fields)
-    vert["x"], vert["y"], vert["z"] = mesh.vertices.T
+    vert = np.empty(mesh.n_vertices, dtype=fields)  # packed (align=False), as PLY stores it
+    vert["x"], vert["y"], vert["z"] = np.asarray(mesh.vertices).T
     if mesh.normals is not None:
-        vert["nx"], vert["ny"], vert["nz"] = mesh.normals.T
+        vert["nx"], vert["ny"], vert["nz"] = np.asarray(mesh.normals).T
     if rgb8 is not None:
         vert["red"], vert["green"], vert["blue"] = rgb8.T
-    face = np.empty(mesh.n_triangles, dtype=[("vertex_indices", "i4", (3,))])
+    face = np.empty(mesh.n_triangles, dtype=[("n", "u1"), ("vertex_indices", "<i4", (3,))])
+    face["n"] = 3
     face["vertex_indices"] = mesh.faces
-    elements = [
-        PlyElement.describe(vert, "vertex"),
-        PlyElement.describe(
-            face, "face", len_types={"vertex_indices": "u1"}, val_types={"vertex_indices": "i4"}
-        ),
+    ply_type = {"<f4": "float", "u1": "uchar"}
+    header = [
+        "ply",
+        "format binary_little_endian 1.0",
+        f"comment solargonio mesh, frame {mesh.frame}",
     ]
-    PlyData(
-        elements, text=False, byte_order="<", comments=[f"solargonio mesh, frame {mesh.frame}"]
-    ).write(str(path))
+    header.append(f"element vertex {mesh.n_vertices}")
+    header += [f"property {ply_type[t]} {name}" for name, t in fields]
+    header.append(f"element face {mesh.n_triangles}")
+    header += ["property list uchar int vertex_indices", "end_header"]
+    with open(path, "wb") as fh:
+        fh.write(("\n".join(header) + "\n").encode("ascii"))
+        fh.write(vert.tobytes())
+        fh.write(face.tobytes())
 
 
 def _write_obj(path: Path, mesh: Mesh, rgb8: np.ndarray | None) -> None:

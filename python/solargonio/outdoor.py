@@ -104,6 +104,13 @@ FLAG_BITS = {
 
 _LUMA = np.array([0.2126, 0.7152, 0.0722], dtype=np.float32)
 
+#: Compression of the per-frame diffuse/ and specular/ EXRs. Measured on 1 MP float32 frames
+#: with sensor-like noise (bench_outdoor part 2 data): none 31 ms / 12.0 MB, RLE 63 ms / 11.6 MB
+#: (diffuse) and 6.5 MB (specular, half zeros), ZIPS 187 ms, ZIP 224 ms / 11.2 and 6.4 MB.
+#: Noisy float mantissas do not deflate, so ZIP costs 3.5x the time of RLE for 3-7 % smaller
+#: files; RLE still packs the zero and NaN runs (specular, background). Lossless either way.
+FRAME_COMPRESSION = "rle"
+
 
 # ---------------------------------------------------------------------------------------------
 # Input
@@ -446,12 +453,21 @@ class OutdoorResult:
             spec[self.mask] = 0.0
         return spec.astype(np.float32)
 
-    def save(self, out, *, html: bool = True, per_frame: bool = True) -> Path:
+    def save(
+        self,
+        out,
+        *,
+        html: bool = True,
+        per_frame: bool = True,
+        frame_compression: str = FRAME_COMPRESSION,
+    ) -> Path:
         """Write the output contract into ``out`` atomically (nothing half-written).
 
         Files: normals.exr (RGB = xyz), albedo.exr, confidence.exr, flags.exr, sky.exr,
         height.exr, mesh.ply, diffuse/NNNN.exr, specular/NNNN.exr, report.json, report.html.
-        Every map has the frames' width and height.
+        Every map has the frames' width and height. Maps are ZIP-compressed; the per-frame
+        files use ``frame_compression`` (any `solargonio.io.write_exr` compression; default
+        `FRAME_COMPRESSION`, lossless).
         """
         from solargonio.io import write_exr
 
@@ -477,8 +493,16 @@ class OutdoorResult:
                     range(self.diffuse.shape[0]), "writing frames", unit="frame"
                 )
                 for f in bar:
-                    write_exr(stage / "diffuse" / f"{f:04d}.exr", self.diffuse[f])
-                    write_exr(stage / "specular" / f"{f:04d}.exr", self.specular_frame(f))
+                    write_exr(
+                        stage / "diffuse" / f"{f:04d}.exr",
+                        self.diffuse[f],
+                        compression=frame_compression,
+                    )
+                    write_exr(
+                        stage / "specular" / f"{f:04d}.exr",
+                        self.specular_frame(f),
+                        compression=frame_compression,
+                    )
             rep = dict(self.report)
             rep["files"] = (
                 sorted(str(p.relative_to(stage)) for p in stage.rglob("*") if p.is_file())
@@ -1079,14 +1103,15 @@ def _run(
         )
         E0 = _fit_irradiance(fit0)
         E0 = E_prior if E0 is None else E0
-        sky_lum0 = None
+        sky_lum0 = sky_factors0 = None
         if k_sky is not None:
+            # The kernel's isotropic sky + ground bounce, E_f a (k_f (1 + n.u) / 2 +
+            # rho (u.s_f + k_f) (1 - n.u) / 2), as a rank-2 product: no (F, H, W) array.
             nu = np.nan_to_num(n0) @ up_cam.astype(np.float32)
             us = np.clip(sun_cam @ up_cam, 0, None)
-            sky_lum0 = (a0[None] * E0[:, None, None]) * (
-                k_sky[:, None, None] * (1 + nu[None]) / 2
-                + rho * (us + k_sky)[:, None, None] * (1 - nu[None]) / 2
-            )
+            u = np.stack([E0 * k_sky / 2, E0 * rho * (us + k_sky) / 2], axis=1)
+            v = np.stack([a0 * (1 + nu), a0 * (1 - nu)], axis=-1)
+            sky_factors0 = (u.astype(np.float32), v.astype(np.float32))
         elif "ambient" in kwargs:
             sky_lum0 = kwargs["ambient"]
         # Pixels whose first fit is poor (residual far above the typical) give no shadow frames.
@@ -1103,10 +1128,10 @@ def _run(
             mask=reliable,
             saturated=saturated,
             sky_luminance=sky_lum0,
+            sky_luminance_factors=sky_factors0,
             uncertainty_deg=unc0,
         )
         # RGB albedo for the normal-dependent sky: the pixel's mean colour over clearly lit frames.
-        ns0 = np.einsum("fk,hwk->fhw", sun_cam.astype(np.float32), np.nan_to_num(n0))
         albedo0_rgb = _rgb_albedo(a0, n0, sun_cam, frames, valid & mask[None])
         st.done(
             shadow_samples=int(shadow.sum()),
@@ -1721,21 +1746,18 @@ def _rgb_albedo(albedo_lum, normals, sun_cam, stack, valid) -> np.ndarray:
     Lit = ``n . s > 0.3`` by the given normals; a pixel with no such frame (a failed normal)
     takes its colour over all valid frames. NaN where the luminance albedo is unknown.
     """
-    sun = np.asarray(sun_cam, np.float32)
-    n = np.nan_to_num(np.asarray(normals, np.float32))
-    H, W = n.shape[:2]
-    colsum = np.zeros((H, W, 3), np.float32)
-    allsum = np.zeros((H, W, 3), np.float32)
-    nlit = np.zeros((H, W), np.int32)
-    for f in range(stack.shape[0]):  # frame by frame: O(H W) memory, no copy of the stack
-        data = np.nan_to_num(stack[f])
-        v = valid[f]
-        lit = v & ((n @ sun[f]) > 0.3)
-        colsum += data * lit[..., None]
-        allsum += data * v[..., None]
-        nlit += lit
-    none_lit = (nlit == 0)[..., None]
-    colsum = np.where(none_lit, allsum, colsum)
+    from solargonio import _core
+
+    # One pass over the stack per pixel (Rust): no per-frame (H, W, 3) temporaries.
+    sums = _core.sky_lit_colour_sums(
+        np.ascontiguousarray(stack, dtype=np.float32),
+        np.ascontiguousarray(valid, dtype=bool),
+        np.ascontiguousarray(normals, dtype=np.float32),
+        np.ascontiguousarray(sun_cam, dtype=np.float32),
+        0.3,
+    )
+    none_lit = (sums["lit_count"] == 0)[..., None]
+    colsum = np.where(none_lit, sums["all_sum"], sums["lit_sum"])
     lum = colsum @ _LUMA
     chroma = np.where((lum > 0)[..., None], colsum / np.maximum(lum, 1e-12)[..., None], 1.0)
     # An ill-conditioned fit can return an absurd albedo; the sky model scales with it.
@@ -1786,17 +1808,9 @@ def _refine_sky(fit, frames, diffuse, separated, sun_cam, mask, saturated, sky_e
     )
     if est2.model == "none":
         return None
-    for f in range(frames.shape[0]):
-        # A residual: may be negative (round 1 removed too much), never below minus what
-        # round 1 removed, never more than the pixel shows.
-        t = est2.frame_term(f)
-        s1 = np.nan_to_num(sky_est.frame_term(f))
-        t = np.clip(
-            t, -s1 - 3.0 * est2.noise_sigma, np.maximum(frames[f], 0) + 3.0 * est2.noise_sigma
-        )
-        frames[f] -= t
-        if separated:
-            diffuse[f] -= t
+    # A residual: may be negative (round 1 removed too much), never below minus what round 1
+    # removed, never more than the pixel shows (per pixel in Rust, in place).
+    est2.subtract_residual(frames, sky_est, extra=diffuse if separated else None)
     return est2, {
         "shadow_samples": int(shadow2.sum()),
         "pixels_with_shadow": int(shadow2.any(axis=0).sum()),
@@ -1899,7 +1913,10 @@ def _sample_pixels(res: OutdoorResult, n: int = 4) -> list[tuple[int, int]]:
     picks: list[tuple[int, int]] = []
     if not ok.any():
         return picks
-    spec_energy = np.nansum(res.frames_no_sky - np.nan_to_num(res.diffuse), axis=(0, 3))
+    spec_energy = np.zeros(ok.shape, np.float32)
+    for f in range(res.frames_no_sky.shape[0]):  # frame by frame: no (F, H, W, 3) temporary
+        d = res.frames_no_sky[f] - np.nan_to_num(res.diffuse[f])
+        spec_energy += np.nansum(d, axis=-1)
     spec_energy[~ok] = -np.inf
     picks.append(tuple(int(v) for v in np.unravel_index(np.argmax(spec_energy), ok.shape)))
     conf = np.where(ok, np.nan_to_num(res.confidence), -1)
@@ -1996,35 +2013,41 @@ def _html_report(res: OutdoorResult):
             ax.set_title("goniochromatic coefficients (EQ33) per frame", fontsize=9)
         rep.figure(fig, "Sample pixels: sequences, separation and the fitted Lambertian curve")
 
-    # Maps.
+    # Maps, drawn from every k-th pixel: a figure panel shows ~400 pixels across, and
+    # matplotlib's resampling of full 1 MP maps cost 6 s of the save (bench_outdoor part 2).
+    k = max(1, int(math.ceil(max(res.mask.shape) / 512)))
+
+    def shown(a):
+        return np.asarray(a)[::k, ::k]
+
     fig, axes = plt.subplots(2, 3, figsize=(13, 8), layout="constrained")
-    axes[0, 0].imshow(normal_map_rgb(res.normals))
+    axes[0, 0].imshow(normal_map_rgb(shown(res.normals)))
     axes[0, 0].set_title("normals ((n+1)/2)")
-    alb = res.albedo / max(np.nanpercentile(res.albedo, 99), 1e-12)
+    alb = shown(res.albedo) / max(np.nanpercentile(shown(res.albedo), 99), 1e-12)
     axes[0, 1].imshow(np.clip(np.nan_to_num(alb, nan=0.5), 0, 1))
     axes[0, 1].set_title("albedo")
-    im = axes[0, 2].imshow(res.confidence, vmin=0, vmax=1, cmap="magma")
+    im = axes[0, 2].imshow(shown(res.confidence), vmin=0, vmax=1, cmap="magma")
     axes[0, 2].set_title("confidence")
     fig.colorbar(im, ax=axes[0, 2], fraction=0.046)
     if res.height is not None:
-        im = axes[1, 0].imshow(res.height, cmap="viridis")
+        im = axes[1, 0].imshow(shown(res.height), cmap="viridis")
         fig.colorbar(im, ax=axes[1, 0], fraction=0.046)
     axes[1, 0].set_title("height (toward the camera)")
-    skyl = res.sky @ _LUMA
+    skyl = shown(res.sky) @ _LUMA
     im = axes[1, 1].imshow(skyl, cmap="Blues")
     fig.colorbar(im, ax=axes[1, 1], fraction=0.046)
     axes[1, 1].set_title(f"sky term ({r['statistics']['sky_model']})")
     if res.ambiguity is not None:
-        axes[1, 2].imshow(np.asarray(res.ambiguity.regions), cmap="tab20", interpolation="nearest")
+        axes[1, 2].imshow(shown(res.ambiguity.regions), cmap="tab20", interpolation="nearest")
         axes[1, 2].set_title("ambiguity regions")
     else:
-        axes[1, 2].imshow((res.flags & FLAG_AMBIGUOUS) != 0, cmap="gray")
+        axes[1, 2].imshow(shown((res.flags & FLAG_AMBIGUOUS) != 0), cmap="gray")
         axes[1, 2].set_title("ambiguity regions (none: unique normals)")
     for ax in axes.ravel():
         ax.set_axis_off()
     rep.figure(fig, "Normal, albedo, confidence, height, sky and ambiguity maps")
     rep.figure(
-        needle_figure(res.normals, title="needle map (image-plane part of the normals)"),
+        needle_figure(shown(res.normals), title="needle map (image-plane part of the normals)"),
         "Needle map",
     )
     rep.heading("Flag bits")

@@ -49,6 +49,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy import ndimage
 
+from solargonio import _core
 from solargonio.errors import DegenerateSceneError, InputError
 
 __all__ = [
@@ -227,11 +228,10 @@ def find_shadow_region(
     where = _mask_or_all(mask, (H, W))
     if saturated is not None:
         where = where & ~np.asarray(saturated, dtype=bool).any(axis=0)
-    lum = _luminance(frames)  # (F, H, W)
-    peak = lum.max(axis=0)
-    hi = np.quantile(lum, 0.95, axis=0)
-    lo = np.quantile(lum, 0.05, axis=0)
-    mean = lum.mean(axis=0)
+    # Per-pixel luminance statistics over time in one pass (no (F, H, W) luminance copy).
+    stats = _core.sky_time_stats(np.ascontiguousarray(frames, dtype=np.float32), [0.05, 0.95])
+    peak, mean = stats["peak"], stats["mean"]
+    lo, hi = stats["quantiles"][..., 0], stats["quantiles"][..., 1]
     noise = _noise_sigma(frames, where)
     ok = where & (lo > max(3.0 * noise, 1e-12))
     if ok.sum() < min_pixels:
@@ -387,6 +387,7 @@ def shadow_frames(
     mask=None,
     saturated=None,
     sky_luminance=None,
+    sky_luminance_factors=None,
     uncertainty_deg=None,
     max_over_sky: float = 3.0,
     attached_margin_deg: float = 3.0,
@@ -420,6 +421,9 @@ def shadow_frames(
     sky_luminance : float or (H, W) or (F, H, W), optional
         Sky luminance still in ``frames`` (e.g. of `constant_sky`), removed before the cast
         shadow test; default 0 (frames already without sky).
+    sky_luminance_factors : ((F, J), (H, W, J)) float, optional
+        The same as a low-rank product ``sum_j u[f, j] v[h, w, j]`` (e.g. an isotropic sky and
+        ground bounce: J = 2), without an (F, H, W) array; instead of ``sky_luminance``.
     uncertainty_deg : (H, W) float, optional
         Per-pixel normal uncertainty [degrees]; twice it is added to the attached margin, so
         that an uncertain normal does not turn lit frames into "shadow" ones.
@@ -437,37 +441,55 @@ def shadow_frames(
     -------
     (F, H, W) bool
     """
-    normals = np.asarray(normals, dtype=np.float32)
-    sun = np.asarray(sun_cam, dtype=np.float32)
+    normals = np.ascontiguousarray(normals, dtype=np.float32)
+    sun = np.ascontiguousarray(sun_cam, dtype=np.float32)
     H, W, _ = normals.shape
+    F = sun.shape[0]
     where = _mask_or_all(mask, (H, W)) & np.all(np.isfinite(normals), axis=-1)
-    cos = np.einsum("fk,hwk->fhw", sun, np.nan_to_num(normals))
     margin = np.full((H, W), float(attached_margin_deg))
     if uncertainty_deg is not None:
         margin = margin + 2.0 * np.nan_to_num(np.asarray(uncertainty_deg, float), nan=45.0)
-    margin = np.clip(margin, 0.0, 60.0)
-    out = (cos < -np.sin(np.radians(margin))[None]) & where[None]
-    lum = None
-    if frames is not None and sky_luminance is not None:
-        lum = _luminance(np.asarray(frames))
-        expected = np.broadcast_to(np.asarray(sky_luminance, dtype=np.float32), lum.shape)
-        noise = _noise_sigma(np.asarray(frames), where)
-        out &= lum <= max_over_sky * np.maximum(expected, 0) + 3.0 * noise
-    if frames is not None and albedo is not None:
-        alb = np.asarray(albedo, dtype=np.float32)
-        if alb.ndim == 3:
-            alb = np.tensordot(alb, _LUMA, axes=([-1], [0]))
-        E = np.ones(len(sun), np.float32) if irradiance is None else np.asarray(irradiance)
-        pred = alb[None] * E[:, None, None] * np.clip(cos, 0, None)
-        if lum is None:
-            lum = _luminance(np.asarray(frames))
-        if sky_luminance is not None:
-            lum = lum - np.asarray(sky_luminance, dtype=np.float32)
-        cast = (cos >= min_lit_cos) & (lum < cast_ratio * pred) & np.isfinite(pred)
-        out |= cast & where[None]
+    margin_sin = np.sin(np.radians(np.clip(margin, 0.0, 60.0))).astype(np.float32)
+    kw: dict = {}
+    if frames is not None:
+        kw["frames"] = np.ascontiguousarray(frames, dtype=np.float32)
+        if sky_luminance is not None and sky_luminance_factors is not None:
+            raise InputError("shadow_frames: give sky_luminance or sky_luminance_factors, not both")
+        if sky_luminance_factors is not None:
+            u, v = sky_luminance_factors
+            kw["sky_u"] = np.ascontiguousarray(u, dtype=np.float32)
+            kw["sky_v"] = np.ascontiguousarray(v, dtype=np.float32)
+        elif sky_luminance is not None:
+            sl = np.asarray(sky_luminance, dtype=np.float32)
+            if sl.ndim == 0:  # one level everywhere: rank one, no (F, H, W) array
+                kw["sky_u"] = np.full((F, 1), float(sl), np.float32)
+                kw["sky_v"] = np.ones((H, W, 1), np.float32)
+            elif sl.shape == (H, W):
+                kw["sky_u"] = np.ones((F, 1), np.float32)
+                kw["sky_v"] = np.ascontiguousarray(sl[..., None])
+            else:
+                kw["sky_luminance"] = np.ascontiguousarray(np.broadcast_to(sl, (F, H, W)))
+        if "sky_u" in kw or "sky_luminance" in kw:
+            kw["noise"] = _noise_sigma(kw["frames"], where)
+        if albedo is not None:
+            alb = np.asarray(albedo, dtype=np.float32)
+            if alb.ndim == 3:
+                alb = np.tensordot(alb, _LUMA, axes=([-1], [0]))
+            kw["albedo"] = np.ascontiguousarray(alb, dtype=np.float32)
     if saturated is not None:
-        out &= ~np.asarray(saturated, dtype=bool)
-    return out
+        kw["saturated"] = np.ascontiguousarray(saturated, dtype=bool)
+    E = np.ones(F, np.float32) if irradiance is None else np.asarray(irradiance, np.float32)
+    return _core.sky_shadow_frames(
+        normals,
+        sun,
+        where,
+        margin_sin,
+        np.ascontiguousarray(E, dtype=np.float32),
+        max_over_sky=float(max_over_sky),
+        cast_ratio=float(cast_ratio),
+        min_lit_cos=float(min_lit_cos),
+        **kw,
+    )
 
 
 # ---------------------------------------------------------------------------------------------
@@ -504,9 +526,13 @@ def _subsample(sel: np.ndarray, max_n: int, seed: int = 0) -> np.ndarray:
     n = int(sel.sum())
     if n <= max_n:
         return sel
-    # Bernoulli thinning (about max_n kept): far cheaper than a permutation of n indices.
-    keep = np.random.default_rng(seed).random(sel.shape, dtype=np.float32) < (max_n / n)
-    return sel & keep
+    # Bernoulli thinning (about max_n kept) of the True entries only: far cheaper than a
+    # permutation of n indices or a random number for every sample of the stack.
+    idx = np.flatnonzero(sel)
+    keep = np.random.default_rng(seed).random(n, dtype=np.float32) < (max_n / n)
+    out = np.zeros(sel.shape, dtype=bool)
+    out.reshape(-1)[idx[keep]] = True
+    return out
 
 
 def _tukey(r: np.ndarray, scale: float, c: float = 4.685) -> np.ndarray:
@@ -826,26 +852,19 @@ def _own_scale(frames, obs, model, normals, albedo, min_frames, saturated=None) 
     prediction; one robust pass drops samples beyond 3 sigma. NaN where fewer than
     ``min_frames`` samples or no prediction; clipped to [0, 3].
     """
-    F, H, W, _ = frames.shape
     o = obs if saturated is None else obs & ~np.asarray(saturated, bool)
-    fi, yi, xi = np.nonzero(o)
-    out = np.full((H, W), np.nan)
-    if fi.size == 0:
-        return out
-    P = model.predict(fi, yi, xi, normals, albedo)
-    obs_vals = frames[fi, yi, xi].astype(np.float64)
-    lin = yi * W + xi
-    for it in range(2):
-        num = np.bincount(lin, (obs_vals * P).sum(1), minlength=H * W)
-        den = np.bincount(lin, (P * P).sum(1), minlength=H * W)
-        cnt = np.bincount(lin, minlength=H * W)
-        s = np.where((den > 0) & (cnt >= min_frames), num / np.where(den > 0, den, 1), np.nan)
-        if it == 0:
-            r = (obs_vals - s[lin, None] * P).sum(1)
-            sig = _robust_sigma(r)
-            keep = np.abs(r) <= 3 * max(sig, 1e-12)
-            obs_vals, P, lin = obs_vals[keep], P[keep], lin[keep]
-    return np.clip(s.reshape(H, W), 0.0, 3.0)
+    alb = np.asarray(albedo, dtype=np.float32)
+    if alb.ndim == 2:
+        alb = np.repeat(alb[..., None], 3, axis=-1)
+    return _core.sky_own_scale(
+        np.ascontiguousarray(frames, dtype=np.float32),
+        np.ascontiguousarray(o, dtype=bool),
+        np.ascontiguousarray(normals, dtype=np.float32),
+        np.ascontiguousarray(alb),
+        np.ascontiguousarray(model.coeffs, dtype=np.float32),
+        int(model.order),
+        int(min_frames),
+    )
 
 
 # ---------------------------------------------------------------------------------------------
@@ -932,19 +951,63 @@ class SkyEstimate:
         upper = np.asarray(frame, np.float32) + 3.0 * float(self.noise_sigma)
         return np.clip(t, 0.0, np.maximum(upper, 0.0)).astype(np.float32)
 
+    def kernel_field(self) -> dict:
+        """The sky term as the arrays `solargonio._core.sky_subtract` evaluates (``frame_term``
+        of every frame, without building it)."""
+        d = {
+            "profile": np.ascontiguousarray(self.profile, dtype=np.float32),
+            "term": np.ascontiguousarray(self.term, dtype=np.float32),
+        }
+        if self.normal_model is not None and self._normals is not None:
+            nm = (self.source == SOURCE_NORMAL_MODEL) | (self.source == SOURCE_OWN_SHADOW)
+            if nm.any():
+                alb = np.nan_to_num(np.asarray(self._albedo, dtype=np.float32))
+                if alb.ndim == 2:
+                    alb = np.repeat(alb[..., None], 3, axis=-1)
+                d.update(
+                    coeffs=np.ascontiguousarray(self.normal_model.coeffs, dtype=np.float32),
+                    order=int(self.normal_model.order),
+                    normals=np.ascontiguousarray(self._normals, dtype=np.float32),
+                    albedo=np.ascontiguousarray(alb),
+                    scale=None
+                    if self.scale is None
+                    else np.ascontiguousarray(self.scale, dtype=np.float32),
+                    use_model=np.ascontiguousarray(nm),
+                )
+        return d
+
     def subtract(self, frames, out=None) -> np.ndarray:
         """``frames - S`` frame by frame (``out=frames`` works in place), float32; S is
-        `bounded_frame_term`."""
+        `bounded_frame_term` (evaluated per pixel in Rust, no per-frame temporaries)."""
         frames = np.asarray(frames)
         if out is None:
-            out = np.empty(frames.shape, dtype=np.float32)
+            out = np.array(frames, dtype=np.float32, copy=True)
+        elif out is not frames:
+            out[...] = frames
         if self.model == "none":
-            if out is not frames:
-                out[...] = frames
             return out
-        for f in range(frames.shape[0]):
-            np.subtract(frames[f], self.bounded_frame_term(f, frames[f]), out=out[f])
+        if out.dtype != np.float32 or not out.flags.c_contiguous:
+            raise InputError("subtract: out must be a C-contiguous float32 (F, H, W, 3) array")
+        _core.sky_subtract(out, self.kernel_field(), noise_sigma=float(self.noise_sigma))
         return out
+
+    def subtract_residual(self, frames, previous: SkyEstimate, extra=None) -> None:
+        """Remove this estimate as a residual of ``previous`` from ``frames`` in place (and
+        from ``extra``, e.g. the diffuse component, when given).
+
+        The residual may be negative (``previous`` removed too much), never below minus what
+        ``previous`` removed (its unbounded `frame_term`) less 3 sigma, never more than the
+        pixel shows (``max(I, 0) + 3 sigma``); sigma is this estimate's ``noise_sigma``.
+        """
+        if self.model == "none":
+            return
+        _core.sky_subtract(
+            frames,
+            self.kernel_field(),
+            previous=previous.kernel_field(),
+            extra=extra,
+            noise_sigma=float(self.noise_sigma),
+        )
 
     def summary(self) -> dict:
         """JSON-ready description for report.json."""
@@ -974,8 +1037,12 @@ class SkyEstimate:
 
 def _heldout_split(obs: np.ndarray) -> np.ndarray:
     """Assign each shadow observation of a pixel alternately to fold 0 / 1 (by time rank)."""
-    rank = np.cumsum(obs, axis=0) - 1
-    return (rank % 2 == 1) & obs
+    out = np.zeros(obs.shape, dtype=bool)
+    odd = np.zeros(obs.shape[1:], dtype=bool)  # parity of the observations before frame f
+    for f in range(obs.shape[0]):
+        np.logical_and(obs[f], odd, out=out[f])
+        odd ^= obs[f]
+    return out
 
 
 def estimate_sky(

@@ -26,6 +26,8 @@ pub mod mesh;
 pub mod normals;
 /// Goniochromatic space analysis: diffuse/specular separation (Sec 3.2-3.4).
 pub mod separation;
+/// Outdoor sky stage: per-pixel sky terms, shadow frames, time statistics (Sec 6.3).
+pub mod sky;
 
 #[cfg(feature = "python")]
 mod bindings;

@@ -12,6 +12,7 @@ mod integrate;
 mod mesh;
 mod normals;
 mod separation;
+mod sky;
 
 pub(crate) mod common;
 
@@ -26,5 +27,6 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     mesh::register(m)?;
     indoor::register(m)?;
     albedo::register(m)?;
+    sky::register(m)?;
     Ok(())
 }

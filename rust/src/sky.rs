@@ -1,0 +1,968 @@
+//! Per-pixel kernels of the outdoor sky stage (thesis Sec 6.3, EQ45-EQ47, and beyond).
+//!
+//! `solargonio.sky` chooses and fits the sky models; these kernels do the per-pixel,
+//! per-frame work over the whole stack that NumPy would do with (F, H, W, ...) temporaries:
+//!
+//! * [`subtract_sky`]: evaluate a sky term frame by frame and subtract it from the stack in
+//!   place, bounded by what light allows (`0 <= S <= I + 3 sigma`) or, for a second round, as
+//!   a residual bounded by the first round's term.
+//! * [`own_scale`]: the per-pixel visibility of the normal-dependent sky model from the
+//!   pixel's own shadow frames (least squares, one robust pass).
+//! * [`shadow_frames`]: which frames of each pixel are in attached or cast shadow of the sun.
+//! * [`luminance_time_stats`]: per-pixel peak, mean and quantiles of the luminance over time.
+//! * [`lit_colour_sums`]: per-pixel colour sums over clearly lit frames (the RGB albedo the
+//!   normal-dependent sky needs).
+//!
+//! Layout: stacks are (F, P, 3) float32 with P = H W pixels, frame-major (the (F, H, W, 3)
+//! C-contiguous convention); per-sample masks are (F, P); per-pixel maps (P) or (P, 3).
+//! Normals are unit vectors in the OpenCV camera frame, sun vectors point toward the sun.
+
+use crate::error::{KernelError, KernelResult};
+use rayon::prelude::*;
+
+/// Rec. 709 luminance weights (the Python side's `_LUMA`).
+pub const LUMA: [f32; 3] = [0.2126, 0.7152, 0.0722];
+
+/// Pixels per rayon task.
+const CHUNK: usize = 4096;
+
+fn invalid(msg: String) -> KernelError {
+    KernelError::InvalidInput(msg)
+}
+
+fn check_len(name: &str, len: usize, expected: usize) -> KernelResult<()> {
+    if len != expected {
+        return Err(invalid(format!(
+            "{name}: expected {expected} values, got {len}"
+        )));
+    }
+    Ok(())
+}
+
+#[inline]
+fn luminance(rgb: &[f32]) -> f32 {
+    rgb[0] * LUMA[0] + rgb[1] * LUMA[1] + rgb[2] * LUMA[2]
+}
+
+/// Number of spherical-harmonic terms of `order` (0, 1 or 2): 1, 4 or 9.
+pub fn sh_len(order: usize) -> KernelResult<usize> {
+    match order {
+        0 => Ok(1),
+        1 => Ok(4),
+        2 => Ok(9),
+        _ => Err(invalid(format!(
+            "order: spherical-harmonic order must be 0, 1 or 2, got {order}"
+        ))),
+    }
+}
+
+/// Unnormalised real spherical-harmonic basis of irradiance (the Python `sh_basis`):
+/// `[1]`, then `[x, y, z]`, then `[xy, yz, xz, x^2 - y^2, 3 z^2 - 1]`.
+#[inline]
+pub fn sh_basis(n: [f64; 3], order: usize) -> [f64; 9] {
+    let [x, y, z] = n;
+    let mut out = [0.0; 9];
+    out[0] = 1.0;
+    if order >= 1 {
+        out[1] = x;
+        out[2] = y;
+        out[3] = z;
+    }
+    if order >= 2 {
+        out[4] = x * y;
+        out[5] = y * z;
+        out[6] = x * z;
+        out[7] = x * x - y * y;
+        out[8] = 3.0 * z * z - 1.0;
+    }
+    out
+}
+
+#[inline]
+fn finite_or_zero(v: f64) -> f64 {
+    if v.is_finite() {
+        v
+    } else {
+        0.0
+    }
+}
+
+/// The normal-dependent sky model evaluated at pixels:
+/// `S(f, p, c) = albedo(p, c) scale(p) sum_k coeffs[f, k, c] Y_k(n_p)`.
+#[derive(Clone, Copy)]
+pub struct NormalSky<'a> {
+    /// (P, 3) unit normals; NaN is read as 0 (as the Python side's `nan_to_num`).
+    pub normals: &'a [f32],
+    /// (P, 3) albedo per channel.
+    pub albedo: &'a [f32],
+    /// (P,) per-pixel multiplier, or None for 1.
+    pub scale: Option<&'a [f32]>,
+    /// (F, K, 3) irradiance coefficients per frame.
+    pub coeffs: &'a [f32],
+    /// Spherical-harmonic order (K = 1, 4 or 9).
+    pub order: usize,
+}
+
+impl NormalSky<'_> {
+    fn check(&self, frames: usize, pixels: usize) -> KernelResult<()> {
+        let k = sh_len(self.order)?;
+        check_len("normals", self.normals.len(), pixels * 3)?;
+        check_len("albedo", self.albedo.len(), pixels * 3)?;
+        if let Some(s) = self.scale {
+            check_len("scale", s.len(), pixels)?;
+        }
+        check_len("coeffs", self.coeffs.len(), frames * k * 3)
+    }
+
+    /// What the model needs of pixel `p` for every frame: its basis and albedo x scale.
+    #[inline]
+    fn prepare(&self, p: usize) -> PixelBasis {
+        let n = &self.normals[3 * p..3 * p + 3];
+        let y = sh_basis(
+            [
+                finite_or_zero(n[0] as f64),
+                finite_or_zero(n[1] as f64),
+                finite_or_zero(n[2] as f64),
+            ],
+            self.order,
+        );
+        let scale = self.scale.map_or(1.0, |s| s[p] as f64);
+        let a = &self.albedo[3 * p..3 * p + 3];
+        PixelBasis {
+            y,
+            k: sh_len(self.order).unwrap_or(1),
+            gain: [
+                a[0] as f64 * scale,
+                a[1] as f64 * scale,
+                a[2] as f64 * scale,
+            ],
+        }
+    }
+
+    /// Sky at frame `f` of a prepared pixel (without NaN clean-up).
+    #[inline]
+    fn eval(&self, f: usize, px: &PixelBasis) -> [f64; 3] {
+        let k = px.k;
+        let co = &self.coeffs[f * k * 3..(f + 1) * k * 3];
+        let mut irr = [0.0f64; 3];
+        for j in 0..k {
+            let yj = px.y[j];
+            irr[0] += yj * co[3 * j] as f64;
+            irr[1] += yj * co[3 * j + 1] as f64;
+            irr[2] += yj * co[3 * j + 2] as f64;
+        }
+        [
+            px.gain[0] * irr[0],
+            px.gain[1] * irr[1],
+            px.gain[2] * irr[2],
+        ]
+    }
+}
+
+/// One pixel's spherical-harmonic basis and albedo x scale (see `NormalSky::prepare`).
+#[derive(Clone, Copy)]
+struct PixelBasis {
+    y: [f64; 9],
+    k: usize,
+    gain: [f64; 3],
+}
+
+/// One pixel of a [`SkyField`] ready for evaluation at every frame.
+#[derive(Clone, Copy)]
+enum PixelSky {
+    Model(PixelBasis),
+    Term([f32; 3]),
+}
+
+/// A sky term over the stack: `profile[f] * term[p]` channel-wise, replaced by a
+/// [`NormalSky`] at the pixels where `use_model` is true (the Python `SkyEstimate`).
+#[derive(Clone, Copy)]
+pub struct SkyField<'a> {
+    /// F.
+    pub frames: usize,
+    /// P = H W.
+    pub pixels: usize,
+    /// (F, 3) sky intensity profile.
+    pub profile: &'a [f32],
+    /// (P, 3) day-mean sky term; NaN is read as 0.
+    pub term: &'a [f32],
+    /// The normal-dependent model and the (P,) pixels that take it.
+    pub model: Option<(NormalSky<'a>, &'a [bool])>,
+}
+
+impl SkyField<'_> {
+    /// Check every slice's length against F and P.
+    pub fn check(&self) -> KernelResult<()> {
+        check_len("profile", self.profile.len(), self.frames * 3)?;
+        check_len("term", self.term.len(), self.pixels * 3)?;
+        if let Some((m, use_model)) = &self.model {
+            m.check(self.frames, self.pixels)?;
+            check_len("use_model", use_model.len(), self.pixels)?;
+        }
+        Ok(())
+    }
+
+    #[inline]
+    fn prepare(&self, p: usize) -> PixelSky {
+        if let Some((m, use_model)) = &self.model {
+            if use_model[p] {
+                return PixelSky::Model(m.prepare(p));
+            }
+        }
+        let t = &self.term[3 * p..3 * p + 3];
+        let clean = |v: f32| if v.is_finite() { v } else { 0.0 };
+        PixelSky::Term([clean(t[0]), clean(t[1]), clean(t[2])])
+    }
+
+    #[inline]
+    fn value_prepared(&self, f: usize, px: &PixelSky) -> [f32; 3] {
+        match px {
+            PixelSky::Model(b) => {
+                let m = &self.model.as_ref().expect("model pixel without a model").0;
+                let v = m.eval(f, b);
+                [
+                    finite_or_zero(v[0]) as f32,
+                    finite_or_zero(v[1]) as f32,
+                    finite_or_zero(v[2]) as f32,
+                ]
+            }
+            PixelSky::Term(t) => {
+                let pr = &self.profile[3 * f..3 * f + 3];
+                [t[0] * pr[0], t[1] * pr[1], t[2] * pr[2]]
+            }
+        }
+    }
+
+    /// Sky at frame `f`, pixel `p` [frame units]; 0 where unknown (never NaN).
+    #[inline]
+    pub fn value(&self, f: usize, p: usize) -> [f32; 3] {
+        self.value_prepared(f, &self.prepare(p))
+    }
+}
+
+/// How [`subtract_sky`] bounds the term it removes.
+#[derive(Clone, Copy)]
+pub enum SkyBound<'a> {
+    /// `0 <= S <= max(I + 3 sigma, 0)`: the sun only adds light, so no pixel holds more sky
+    /// than it shows (the Python `SkyEstimate.bounded_frame_term`).
+    Light,
+    /// A second-round residual: `-S1 - 3 sigma <= S <= max(I, 0) + 3 sigma`, S1 the first
+    /// round's term (never remove less than nothing, never more than the pixel shows).
+    Residual(&'a SkyField<'a>),
+}
+
+/// Subtract `sky` from `frames` (F, P, 3) in place, frame by frame, bounded by `bound`;
+/// the same term is subtracted from `extra` (e.g. the diffuse component) when given.
+///
+/// `noise_sigma` is the frames' noise level [frame units].
+pub fn subtract_sky(
+    frames: &mut [f32],
+    extra: Option<&mut [f32]>,
+    sky: &SkyField,
+    bound: SkyBound,
+    noise_sigma: f32,
+) -> KernelResult<()> {
+    sky.check()?;
+    let (nf, np) = (sky.frames, sky.pixels);
+    check_len("frames", frames.len(), nf * np * 3)?;
+    if let Some(e) = extra.as_deref() {
+        check_len("extra", e.len(), nf * np * 3)?;
+    }
+    if let SkyBound::Residual(prev) = bound {
+        prev.check()?;
+        if prev.frames != nf || prev.pixels != np {
+            return Err(invalid(format!(
+                "previous sky: expected {nf} frames of {np} pixels, got {} of {}",
+                prev.frames, prev.pixels
+            )));
+        }
+    }
+    let three_sigma = 3.0 * noise_sigma;
+    // Pixel chunks across all frames, so that each pixel's basis is computed once: gather
+    // the chunk's slice of every frame (disjoint borrows of the stack).
+    let nchunks = np.div_ceil(CHUNK);
+    let mut chunks: Vec<Vec<&mut [f32]>> = (0..nchunks).map(|_| Vec::with_capacity(nf)).collect();
+    for fr in frames.chunks_mut(np * 3) {
+        for (k, c) in fr.chunks_mut(CHUNK * 3).enumerate() {
+            chunks[k].push(c);
+        }
+    }
+    let mut extra_chunks: Vec<Vec<&mut [f32]>> = (0..nchunks).map(|_| Vec::new()).collect();
+    if let Some(e) = extra {
+        for fr in e.chunks_mut(np * 3) {
+            for (k, c) in fr.chunks_mut(CHUNK * 3).enumerate() {
+                extra_chunks[k].push(c);
+            }
+        }
+    }
+    chunks
+        .into_par_iter()
+        .zip(extra_chunks.into_par_iter())
+        .enumerate()
+        .for_each(|(k, (mut frs, mut exs))| {
+            let p0 = k * CHUNK;
+            let len = frs.first().map_or(0, |c| c.len() / 3);
+            // Each pixel's basis once, then frame by frame over the chunk (streaming access).
+            let px: Vec<PixelSky> = (p0..p0 + len).map(|p| sky.prepare(p)).collect();
+            let prev: Option<(&SkyField, Vec<PixelSky>)> = match bound {
+                SkyBound::Residual(s1) => {
+                    Some((s1, (p0..p0 + len).map(|p| s1.prepare(p)).collect()))
+                }
+                SkyBound::Light => None,
+            };
+            for (f, fr) in frs.iter_mut().enumerate() {
+                let mut ex = exs.get_mut(f);
+                for i in 0..len {
+                    let t = sky.value_prepared(f, &px[i]);
+                    let s1 = prev.as_ref().map(|(s1, pp)| s1.value_prepared(f, &pp[i]));
+                    let v = &mut fr[3 * i..3 * i + 3];
+                    for c in 0..3 {
+                        let tc = match s1 {
+                            None => t[c].max(0.0).min((v[c] + three_sigma).max(0.0)),
+                            Some(s1) => t[c]
+                                .max(-s1[c] - three_sigma)
+                                .min(v[c].max(0.0) + three_sigma),
+                        };
+                        v[c] -= tc;
+                        if let Some(e) = ex.as_deref_mut() {
+                            e[3 * i + c] -= tc;
+                        }
+                    }
+                }
+            }
+        });
+    Ok(())
+}
+
+/// Median of `v` (reordered), the mean of the two middle values for an even count
+/// (numpy's `median`); NaN for an empty slice.
+fn median(v: &mut [f64]) -> f64 {
+    let n = v.len();
+    if n == 0 {
+        return f64::NAN;
+    }
+    let (_, hi, _) = v.select_nth_unstable_by(n / 2, |a, b| a.total_cmp(b));
+    let hi = *hi;
+    if n % 2 == 1 {
+        return hi;
+    }
+    let lo = v[..n / 2].iter().copied().fold(f64::NEG_INFINITY, f64::max);
+    (lo + hi) / 2.0
+}
+
+/// `1.4826 MAD` of the finite values (the Python `_robust_sigma`); 0 when none is finite.
+pub fn robust_sigma(values: &[f64]) -> f64 {
+    let mut v: Vec<f64> = values.iter().copied().filter(|x| x.is_finite()).collect();
+    if v.is_empty() {
+        return 0.0;
+    }
+    let med = median(&mut v);
+    for x in v.iter_mut() {
+        *x = (*x - med).abs();
+    }
+    1.4826 * median(&mut v)
+}
+
+/// Per-pixel multiplier of a [`NormalSky`] (its own `scale` ignored) from the pixel's own
+/// shadow samples: `scale = sum I P / sum P^2` over the pixel's samples and channels, P the
+/// model's prediction. One robust pass drops samples whose channel-summed residual is beyond
+/// 3 sigma (sigma the MAD of all samples' residuals), then the fit is repeated; a pixel
+/// whose first pass an outlier ruined loses every sample there and gets no scale.
+///
+/// `frames` (F, P, 3), `obs` (F, P) the samples to use. Returns (P,) in [0, 3]; NaN where the
+/// pixel has fewer than `min_frames` samples or no prediction (the Python `_own_scale`).
+pub fn own_scale(
+    frames: &[f32],
+    obs: &[bool],
+    nframes: usize,
+    npixels: usize,
+    model: &NormalSky,
+    min_frames: usize,
+) -> KernelResult<Vec<f64>> {
+    let model = NormalSky {
+        scale: None,
+        ..*model
+    };
+    model.check(nframes, npixels)?;
+    check_len("frames", frames.len(), nframes * npixels * 3)?;
+    check_len("obs", obs.len(), nframes * npixels)?;
+    let ranges = chunk_ranges(npixels);
+    // One chunk's fit over its pixels' samples, frame by frame (streaming access): all
+    // samples, or with `keep = (first-pass scales, limit)` those whose residual is within it.
+    let fit = |p0: usize, len: usize, keep: Option<(&[f64], f64)>| -> Vec<f64> {
+        let basis: Vec<PixelBasis> = (p0..p0 + len).map(|p| model.prepare(p)).collect();
+        let mut num = vec![0.0f64; len];
+        let mut den = vec![0.0f64; len];
+        let mut cnt = vec![0usize; len];
+        for f in 0..nframes {
+            let ob = &obs[f * npixels + p0..f * npixels + p0 + len];
+            for i in (0..len).filter(|&i| ob[i]) {
+                let pred = model.eval(f, &basis[i]);
+                let q = (f * npixels + p0 + i) * 3;
+                let px = &frames[q..q + 3];
+                if let Some((first, limit)) = keep {
+                    let r: f64 = (0..3).map(|c| px[c] as f64 - first[p0 + i] * pred[c]).sum();
+                    // Kept when |r| <= limit; NaN (no first-pass scale) never is.
+                    let kept = matches!(
+                        r.abs().partial_cmp(&limit),
+                        Some(std::cmp::Ordering::Less | std::cmp::Ordering::Equal)
+                    );
+                    if !kept {
+                        continue;
+                    }
+                }
+                num[i] += (0..3).map(|c| px[c] as f64 * pred[c]).sum::<f64>();
+                den[i] += pred.iter().map(|v| v * v).sum::<f64>();
+                cnt[i] += 1;
+            }
+        }
+        (0..len)
+            .map(|i| {
+                if den[i] > 0.0 && cnt[i] >= min_frames {
+                    num[i] / den[i]
+                } else {
+                    f64::NAN
+                }
+            })
+            .collect()
+    };
+    let first: Vec<f64> = ranges
+        .par_iter()
+        .flat_map_iter(|&(p0, len)| fit(p0, len, None))
+        .collect();
+    // Residuals of every sample at its pixel's first-pass scale, for one global sigma.
+    let residuals: Vec<f64> = ranges
+        .par_iter()
+        .flat_map_iter(|&(p0, len)| {
+            let mut out = Vec::new();
+            for f in 0..nframes {
+                let ob = &obs[f * npixels + p0..f * npixels + p0 + len];
+                for i in (0..len).filter(|&i| ob[i]) {
+                    let pred = model.eval(f, &model.prepare(p0 + i));
+                    let q = (f * npixels + p0 + i) * 3;
+                    let px = &frames[q..q + 3];
+                    out.push(
+                        (0..3)
+                            .map(|c| px[c] as f64 - first[p0 + i] * pred[c])
+                            .sum::<f64>(),
+                    );
+                }
+            }
+            out
+        })
+        .collect();
+    if residuals.is_empty() {
+        return Ok(vec![f64::NAN; npixels]);
+    }
+    let limit = 3.0 * robust_sigma(&residuals).max(1e-12);
+    Ok(ranges
+        .par_iter()
+        .flat_map_iter(|&(p0, len)| fit(p0, len, Some((&first, limit))))
+        .map(|v| v.clamp(0.0, 3.0))
+        .collect())
+}
+
+/// `(start, length)` of the pixel chunks of `npixels`.
+fn chunk_ranges(npixels: usize) -> Vec<(usize, usize)> {
+    (0..npixels)
+        .step_by(CHUNK)
+        .map(|p0| (p0, CHUNK.min(npixels - p0)))
+        .collect()
+}
+
+/// Expected sky luminance per sample for [`shadow_frames`].
+#[derive(Clone, Copy)]
+pub enum SkyLuminance<'a> {
+    /// No sky in the frames.
+    None,
+    /// (F, P) values.
+    Dense(&'a [f32]),
+    /// `sum_j u[f, j] v[p, j]` with u (F, J) and v (P, J): a low-rank model (e.g. an
+    /// isotropic sky plus ground bounce) without an (F, P) array.
+    Factors {
+        /// (F, J).
+        u: &'a [f32],
+        /// (P, J).
+        v: &'a [f32],
+        /// J.
+        rank: usize,
+    },
+}
+
+impl SkyLuminance<'_> {
+    #[inline]
+    fn at(&self, f: usize, p: usize, npixels: usize) -> Option<f32> {
+        match self {
+            SkyLuminance::None => None,
+            SkyLuminance::Dense(d) => Some(d[f * npixels + p]),
+            SkyLuminance::Factors { u, v, rank } => {
+                let mut s = 0.0f32;
+                for j in 0..*rank {
+                    s += u[f * rank + j] * v[p * rank + j];
+                }
+                Some(s)
+            }
+        }
+    }
+}
+
+/// Inputs of [`shadow_frames`].
+pub struct ShadowInputs<'a> {
+    /// F.
+    pub frames_n: usize,
+    /// P.
+    pub pixels: usize,
+    /// (P, 3) unit normals (NaN read as 0; such pixels should be out of `consider`).
+    pub normals: &'a [f32],
+    /// (F, 3) unit vectors toward the sun.
+    pub sun: &'a [f32],
+    /// (P,) pixels to consider.
+    pub consider: &'a [bool],
+    /// (P,) sine of the attached-shadow margin below the terminator.
+    pub margin_sin: &'a [f32],
+    /// (F, P, 3) observed radiance, for the sky bound and the cast-shadow test.
+    pub frames: Option<&'a [f32]>,
+    /// (P,) sun-diffuse luminance albedo (luminance = albedo E[f] n.s), for cast shadows.
+    pub albedo: Option<&'a [f32]>,
+    /// (F,) sun irradiance per frame.
+    pub irradiance: &'a [f32],
+    /// Sky still in `frames`.
+    pub sky: SkyLuminance<'a>,
+    /// (F, P) clipped samples (never shadow frames).
+    pub saturated: Option<&'a [bool]>,
+    /// Noise level of the frames [frame units].
+    pub noise: f32,
+    /// A shadow sample brighter than this many times the expected sky (+ 3 noise) is lit.
+    pub max_over_sky: f32,
+    /// Observed / predicted luminance under which a lit frame is a cast shadow.
+    pub cast_ratio: f32,
+    /// Smallest `n . s` at which a cast shadow is tested.
+    pub min_lit_cos: f32,
+}
+
+/// Frames of each pixel in attached or cast shadow of the sun, (F, P) (the Python
+/// `solargonio.sky.shadow_frames`).
+///
+/// Attached: `n . s < -margin_sin[p]`, and with a sky and frames, the observed luminance at
+/// most `max_over_sky` times the expected sky plus 3 noise. Cast (with frames and albedo):
+/// `n . s >= min_lit_cos` while the sky-free luminance is below `cast_ratio` of the predicted
+/// sun-diffuse luminance. Clipped samples never count.
+pub fn shadow_frames(inp: &ShadowInputs) -> KernelResult<Vec<bool>> {
+    let (nf, np) = (inp.frames_n, inp.pixels);
+    check_len("normals", inp.normals.len(), np * 3)?;
+    check_len("sun", inp.sun.len(), nf * 3)?;
+    check_len("consider", inp.consider.len(), np)?;
+    check_len("margin_sin", inp.margin_sin.len(), np)?;
+    check_len("irradiance", inp.irradiance.len(), nf)?;
+    if let Some(fr) = inp.frames {
+        check_len("frames", fr.len(), nf * np * 3)?;
+    }
+    if let Some(a) = inp.albedo {
+        check_len("albedo", a.len(), np)?;
+    }
+    if let Some(s) = inp.saturated {
+        check_len("saturated", s.len(), nf * np)?;
+    }
+    match inp.sky {
+        SkyLuminance::None => {}
+        SkyLuminance::Dense(d) => check_len("sky_luminance", d.len(), nf * np)?,
+        SkyLuminance::Factors { u, v, rank } => {
+            check_len("sky factors u", u.len(), nf * rank)?;
+            check_len("sky factors v", v.len(), np * rank)?;
+        }
+    }
+    let mut out = vec![false; nf * np];
+    let three_noise = 3.0 * inp.noise;
+    for f in 0..nf {
+        let s = &inp.sun[3 * f..3 * f + 3];
+        let e = inp.irradiance[f];
+        out[f * np..(f + 1) * np]
+            .par_chunks_mut(CHUNK)
+            .enumerate()
+            .for_each(|(k, chunk)| {
+                for (i, o) in chunk.iter_mut().enumerate() {
+                    let p = k * CHUNK + i;
+                    if !inp.consider[p] {
+                        continue;
+                    }
+                    if let Some(sat) = inp.saturated {
+                        if sat[f * np + p] {
+                            continue;
+                        }
+                    }
+                    let n = &inp.normals[3 * p..3 * p + 3];
+                    let nz = |v: f32| if v.is_nan() { 0.0 } else { v };
+                    let cos = s[0] * nz(n[0]) + s[1] * nz(n[1]) + s[2] * nz(n[2]);
+                    let lum = inp
+                        .frames
+                        .map(|fr| luminance(&fr[(f * np + p) * 3..(f * np + p) * 3 + 3]));
+                    let sky = inp.sky.at(f, p, np);
+                    let mut shadow = cos < -inp.margin_sin[p];
+                    if let (Some(l), Some(sk)) = (lum, sky) {
+                        // NaN sky (unknown albedo) is no evidence of shadow, as in NumPy.
+                        let sk = if sk.is_nan() { sk } else { sk.max(0.0) };
+                        shadow &= l <= inp.max_over_sky * sk + three_noise;
+                    }
+                    if let (Some(l), Some(alb)) = (lum, inp.albedo) {
+                        let pred = alb[p] * e * cos.max(0.0);
+                        let l = l - sky.unwrap_or(0.0);
+                        if cos >= inp.min_lit_cos && pred.is_finite() && l < inp.cast_ratio * pred {
+                            shadow = true;
+                        }
+                    }
+                    *o = shadow;
+                }
+            });
+    }
+    Ok(out)
+}
+
+/// Per-pixel luminance statistics over time of a stack (F, P, 3): `(peak, mean, quantiles)`
+/// with quantiles (P, Q) by numpy's default linear interpolation between order statistics.
+pub fn luminance_time_stats(
+    frames: &[f32],
+    nframes: usize,
+    npixels: usize,
+    quantiles: &[f64],
+) -> KernelResult<(Vec<f32>, Vec<f32>, Vec<f32>)> {
+    check_len("frames", frames.len(), nframes * npixels * 3)?;
+    if nframes == 0 {
+        return Err(invalid("frames: need at least one frame".into()));
+    }
+    if let Some(q) = quantiles.iter().find(|q| !(0.0..=1.0).contains(*q)) {
+        return Err(invalid(format!("quantiles: must be in [0, 1], got {q}")));
+    }
+    let nq = quantiles.len();
+    let mut peak = vec![0.0f32; npixels];
+    let mut mean = vec![0.0f32; npixels];
+    let mut qout = vec![0.0f32; npixels * nq];
+    peak.par_chunks_mut(CHUNK)
+        .zip(mean.par_chunks_mut(CHUNK))
+        .zip(qout.par_chunks_mut(CHUNK * nq.max(1)))
+        .enumerate()
+        .for_each(|(k, ((pk, mn), qo))| {
+            let (p0, len) = (k * CHUNK, pk.len());
+            // Gather the chunk's luminance frame by frame (streaming), then per pixel.
+            let mut lum = vec![0.0f32; len * nframes];
+            for f in 0..nframes {
+                let fr = &frames[(f * npixels + p0) * 3..(f * npixels + p0 + len) * 3];
+                for (i, px) in fr.chunks_exact(3).enumerate() {
+                    lum[i * nframes + f] = luminance(px);
+                }
+            }
+            for (i, seq) in lum.chunks_exact_mut(nframes).enumerate() {
+                let sum: f64 = seq.iter().map(|&v| v as f64).sum();
+                mn[i] = (sum / nframes as f64) as f32;
+                seq.sort_unstable_by(|a, b| a.total_cmp(b));
+                pk[i] = seq[nframes - 1];
+                for (j, &q) in quantiles.iter().enumerate() {
+                    let pos = q * (nframes - 1) as f64;
+                    let lo = pos.floor() as usize;
+                    let hi = (lo + 1).min(nframes - 1);
+                    let t = pos - lo as f64;
+                    let (a, b) = (seq[lo] as f64, seq[hi] as f64);
+                    // numpy's _lerp: from the nearer end, exact at both.
+                    let v = if t >= 0.5 {
+                        b - (b - a) * (1.0 - t)
+                    } else {
+                        a + (b - a) * t
+                    };
+                    qo[i * nq + j] = v as f32;
+                }
+            }
+        });
+    Ok((peak, mean, qout))
+}
+
+/// Per-pixel colour sums over a stack (F, P, 3): `(lit_sum (P, 3), all_sum (P, 3),
+/// lit_count (P))` where a sample counts when `valid[f, p]` and, for `lit_sum`, also
+/// `n_p . s_f > min_cos`. NaN samples count as 0 and NaN normals as 0 (never lit).
+pub fn lit_colour_sums(
+    frames: &[f32],
+    valid: &[bool],
+    normals: &[f32],
+    sun: &[f32],
+    nframes: usize,
+    npixels: usize,
+    min_cos: f32,
+) -> KernelResult<(Vec<f32>, Vec<f32>, Vec<i32>)> {
+    check_len("frames", frames.len(), nframes * npixels * 3)?;
+    check_len("valid", valid.len(), nframes * npixels)?;
+    check_len("normals", normals.len(), npixels * 3)?;
+    check_len("sun", sun.len(), nframes * 3)?;
+    let mut lit = vec![0.0f32; npixels * 3];
+    let mut all = vec![0.0f32; npixels * 3];
+    let mut count = vec![0i32; npixels];
+    lit.par_chunks_mut(CHUNK * 3)
+        .zip(all.par_chunks_mut(CHUNK * 3))
+        .zip(count.par_chunks_mut(CHUNK))
+        .enumerate()
+        .for_each(|(k, ((lit_c, all_c), cnt_c))| {
+            let (p0, len) = (k * CHUNK, cnt_c.len());
+            let nz = |v: f32| if v.is_nan() { 0.0 } else { v };
+            for f in 0..nframes {
+                let s = &sun[3 * f..3 * f + 3];
+                let va = &valid[f * npixels + p0..f * npixels + p0 + len];
+                let fr = &frames[(f * npixels + p0) * 3..(f * npixels + p0 + len) * 3];
+                for i in (0..len).filter(|&i| va[i]) {
+                    let n = &normals[3 * (p0 + i)..3 * (p0 + i) + 3];
+                    let cos = nz(n[0]) * s[0] + nz(n[1]) * s[1] + nz(n[2]) * s[2];
+                    let is_lit = cos > min_cos;
+                    for c in 0..3 {
+                        let v = nz(fr[3 * i + c]);
+                        all_c[3 * i + c] += v;
+                        if is_lit {
+                            lit_c[3 * i + c] += v;
+                        }
+                    }
+                    cnt_c[i] += is_lit as i32;
+                }
+            }
+        });
+    Ok((lit, all, count))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn unit(v: [f64; 3]) -> [f32; 3] {
+        let n = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
+        [(v[0] / n) as f32, (v[1] / n) as f32, (v[2] / n) as f32]
+    }
+
+    #[test]
+    fn sh_basis_matches_the_polynomials() {
+        let y = sh_basis([0.6, 0.0, -0.8], 2);
+        let want = [1.0, 0.6, 0.0, -0.8, 0.0, 0.0, -0.48, 0.36, 3.0 * 0.64 - 1.0];
+        for (a, b) in y.iter().zip(want) {
+            assert!((a - b).abs() < 1e-12, "{a} vs {b}");
+        }
+        assert!(sh_len(3).is_err());
+    }
+
+    #[test]
+    fn median_and_robust_sigma_follow_numpy() {
+        assert_eq!(median(&mut [3.0, 1.0, 2.0]), 2.0);
+        assert_eq!(median(&mut [4.0, 1.0, 3.0, 2.0]), 2.5);
+        // MAD of 1..=5 is 1 (|x - 3| = 2 1 0 1 2 -> median 1).
+        let s = robust_sigma(&[1.0, 2.0, 3.0, 4.0, 5.0, f64::NAN]);
+        assert!((s - 1.4826).abs() < 1e-12);
+        assert_eq!(robust_sigma(&[f64::NAN]), 0.0);
+    }
+
+    /// Two pixels, two frames: pixel 0 takes the normal model, pixel 1 the profile x term.
+    fn field<'a>(
+        normals: &'a [f32],
+        albedo: &'a [f32],
+        coeffs: &'a [f32],
+        use_model: &'a [bool],
+        profile: &'a [f32],
+        term: &'a [f32],
+    ) -> SkyField<'a> {
+        SkyField {
+            frames: 2,
+            pixels: 2,
+            profile,
+            term,
+            model: Some((
+                NormalSky {
+                    normals,
+                    albedo,
+                    scale: None,
+                    coeffs,
+                    order: 1,
+                },
+                use_model,
+            )),
+        }
+    }
+
+    #[test]
+    fn sky_field_evaluates_model_and_profile() {
+        let normals = [0.0, 0.0, -1.0, f32::NAN, f32::NAN, f32::NAN];
+        let albedo = [0.5, 0.4, 0.3, 1.0, 1.0, 1.0];
+        // Frame 0: constant 1 in every channel; frame 1: 2 - z (z = -1 -> 3).
+        let mut coeffs = vec![0.0f32; 2 * 4 * 3];
+        for c in 0..3 {
+            coeffs[c] = 1.0;
+            coeffs[12 + c] = 2.0;
+            coeffs[12 + 9 + c] = -1.0;
+        }
+        let use_model = [true, false];
+        let profile = [1.0, 1.0, 1.0, 0.5, 2.0, 1.0];
+        let term = [0.1, 0.2, f32::NAN, 0.1, 0.2, 0.3];
+        let sky = field(&normals, &albedo, &coeffs, &use_model, &profile, &term);
+        sky.check().unwrap();
+        let v = sky.value(1, 0);
+        assert!(
+            (v[0] - 1.5).abs() < 1e-6 && (v[2] - 0.9).abs() < 1e-6,
+            "{v:?}"
+        );
+        let v = sky.value(1, 1);
+        assert!((v[0] - 0.05).abs() < 1e-7 && (v[1] - 0.4).abs() < 1e-7 && v[2] == 0.3);
+    }
+
+    #[test]
+    fn subtract_bounds_by_light_and_by_the_first_round() {
+        let profile = [1.0f32; 3];
+        let term = [0.5, 0.5, 0.5, 0.5, 0.5, 0.5];
+        let sky = SkyField {
+            frames: 1,
+            pixels: 2,
+            profile: &profile,
+            term: &term,
+            model: None,
+        };
+        // Pixel 0 shows more than the sky, pixel 1 less (bounded to I + 3 sigma).
+        let mut frames = vec![1.0, 1.0, 1.0, 0.2, 0.2, 0.2];
+        subtract_sky(&mut frames, None, &sky, SkyBound::Light, 0.01).unwrap();
+        assert!((frames[0] - 0.5).abs() < 1e-7);
+        assert!((frames[3] - -0.03).abs() < 1e-6, "{}", frames[3]);
+        // Residual round: a negative term down to -S1 - 3 sigma, subtracted from `extra` too.
+        let neg = [-2.0f32, -2.0, -2.0, 0.1, 0.1, 0.1];
+        let resid = SkyField { term: &neg, ..sky };
+        let mut frames = vec![1.0, 1.0, 1.0, 0.2, 0.2, 0.2];
+        let mut extra = vec![0.0f32; 6];
+        subtract_sky(
+            &mut frames,
+            Some(&mut extra),
+            &resid,
+            SkyBound::Residual(&sky),
+            0.01,
+        )
+        .unwrap();
+        assert!((frames[0] - 1.53).abs() < 1e-6, "{}", frames[0]);
+        assert!((extra[0] - 0.53).abs() < 1e-6 && (frames[3] - 0.1).abs() < 1e-6);
+        let mut short = vec![0.0f32; 3];
+        assert!(subtract_sky(&mut short, None, &sky, SkyBound::Light, 0.0).is_err());
+    }
+
+    #[test]
+    fn own_scale_recovers_a_visibility_and_drops_an_outlier() {
+        // One pixel, six shadow frames of an order-0 sky that changes per frame; the pixel
+        // sees 0.6 of it, one frame is a mis-detected lit sample (far too bright).
+        let nf = 6;
+        let normals = [0.0f32, 0.0, -1.0];
+        let albedo = [0.5f32, 0.5, 0.5];
+        let coeffs: Vec<f32> = (0..nf).flat_map(|f| [1.0 + f as f32 * 0.1; 3]).collect();
+        let model = NormalSky {
+            normals: &normals,
+            albedo: &albedo,
+            scale: None,
+            coeffs: &coeffs,
+            order: 0,
+        };
+        // Several pixels so the global sigma is meaningful: copies with small noise.
+        let np = 8;
+        let normals_p: Vec<f32> = normals.repeat(np);
+        let albedo_p: Vec<f32> = albedo.repeat(np);
+        let model_p = NormalSky {
+            normals: &normals_p,
+            albedo: &albedo_p,
+            ..model
+        };
+        let mut frames = vec![0.0f32; nf * np * 3];
+        for f in 0..nf {
+            for p in 0..np {
+                let noise = 0.002 * (((f * 7 + p * 3) % 5) as f32 - 2.0);
+                let v = 0.6 * 0.5 * (1.0 + f as f32 * 0.1) + noise;
+                for c in 0..3 {
+                    frames[(f * np + p) * 3 + c] = v;
+                }
+            }
+        }
+        for c in 0..3 {
+            frames[(2 * np) * 3 + c] = 5.0; // pixel 0, frame 2: lit after all
+        }
+        let obs = vec![true; nf * np];
+        let s = own_scale(&frames, &obs, nf, np, &model_p, 3).unwrap();
+        for (p, v) in s.iter().enumerate().skip(1) {
+            assert!((v - 0.6).abs() < 0.01, "pixel {p}: {v}");
+        }
+        // The outlier ruins pixel 0's first pass, so every one of its samples is beyond
+        // 3 sigma of the scene's residuals: no scale (the model's own prediction is used).
+        assert!(s[0].is_nan(), "{}", s[0]);
+        // Too few samples: NaN.
+        let few: Vec<bool> = (0..nf * np).map(|i| i / np < 2).collect();
+        assert!(own_scale(&frames, &few, nf, np, &model_p, 3).unwrap()[0].is_nan());
+    }
+
+    #[test]
+    fn shadow_frames_attached_cast_and_sky_bound() {
+        // Pixel 0 faces +x; pixel 1 faces -z (the camera). Frame 0: sun from +x (both lit,
+        // pixel 1 grazing: cos 0); frame 1: sun from -x (pixel 0 in attached shadow).
+        let normals = [1.0f32, 0.0, 0.0, 0.0, 0.0, -1.0];
+        let s = unit([-1.0, 0.0, -1.0]);
+        let sun = [1.0f32, 0.0, 0.0, s[0], s[1], s[2]];
+        let consider = [true, true];
+        let margin = [0.05f32, 0.05];
+        // Frame 0: pixel 0 is dark although lit (cast shadow); frame 1: pixel 0 shows sky.
+        let frames = [
+            0.01f32, 0.01, 0.01, 0.2, 0.2, 0.2, 0.02, 0.02, 0.02, 0.5, 0.5, 0.5,
+        ];
+        let albedo = [1.0f32, 1.0];
+        let irr = [1.0f32, 1.0];
+        let mut inp = ShadowInputs {
+            frames_n: 2,
+            pixels: 2,
+            normals: &normals,
+            sun: &sun,
+            consider: &consider,
+            margin_sin: &margin,
+            frames: Some(&frames),
+            albedo: Some(&albedo),
+            irradiance: &irr,
+            sky: SkyLuminance::None,
+            saturated: None,
+            noise: 0.001,
+            max_over_sky: 3.0,
+            cast_ratio: 0.3,
+            min_lit_cos: 0.2,
+        };
+        assert_eq!(shadow_frames(&inp).unwrap(), vec![true, false, true, false]);
+        // A sky of 0.001 makes frame 1's 0.02 far too bright for shadow: lit after all.
+        let u = [1.0f32, 1.0];
+        let v = [0.001f32, 0.001];
+        inp.sky = SkyLuminance::Factors {
+            u: &u,
+            v: &v,
+            rank: 1,
+        };
+        assert_eq!(
+            shadow_frames(&inp).unwrap(),
+            vec![true, false, false, false]
+        );
+        let sat = [true, false, false, false];
+        inp.saturated = Some(&sat);
+        assert_eq!(shadow_frames(&inp).unwrap(), vec![false; 4]);
+    }
+
+    #[test]
+    fn time_stats_match_linear_quantiles() {
+        // One pixel, grey values 0..=4 over five frames (luminance = value).
+        let frames: Vec<f32> = [3.0f32, 0.0, 4.0, 1.0, 2.0]
+            .iter()
+            .flat_map(|v| [*v; 3])
+            .collect();
+        let (peak, mean, q) = luminance_time_stats(&frames, 5, 1, &[0.0, 0.05, 0.5, 0.95]).unwrap();
+        assert!((peak[0] - 4.0).abs() < 1e-5 && (mean[0] - 2.0).abs() < 1e-5);
+        let want = [0.0, 0.2, 2.0, 3.8];
+        for (a, b) in q.iter().zip(want) {
+            assert!((*a as f64 - b).abs() < 1e-5, "{a} vs {b}");
+        }
+        assert!(luminance_time_stats(&frames, 5, 1, &[1.5]).is_err());
+    }
+
+    #[test]
+    fn lit_colour_sums_count_lit_frames() {
+        let normals = [0.0f32, 0.0, -1.0];
+        let sun = [0.0f32, 0.0, -1.0, 1.0, 0.0, 0.0];
+        let frames = [0.2f32, 0.4, 0.6, 1.0, f32::NAN, 1.0];
+        let valid = [true, true];
+        let (lit, all, n) = lit_colour_sums(&frames, &valid, &normals, &sun, 2, 1, 0.3).unwrap();
+        assert_eq!(n, vec![1]);
+        assert_eq!(lit, vec![0.2, 0.4, 0.6]);
+        assert_eq!(all, vec![1.2, 0.4, 1.6]);
+    }
+}
