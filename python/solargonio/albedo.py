@@ -476,7 +476,20 @@ def _candidates(mhat, r, pole):
 
 
 def _segment_albedo(
-    mag, mhat, c, var_c, ok, material, segment, pole, up, ground_albedo, q, sky_err, planar_deg
+    mag,
+    mhat,
+    c,
+    var_c,
+    ok,
+    material,
+    segment,
+    pole,
+    up,
+    ground_albedo,
+    q,
+    sky_err,
+    planar_deg,
+    fold_test=True,
 ):
     """Per segment the albedo from the evidence; on a planar segment its one in-plane fraction.
 
@@ -547,11 +560,32 @@ def _segment_albedo(
             row.update(source="sky (planar segment: one normal per side)")
             row["albedo"] = float(np.median(albedo[sel]))
         else:
+            fold = _has_fold(mag, sel, env) if fold_test else True
+            row["fold"] = bool(fold)
             albedo[sel] = env
-            row.update(source="envelope", albedo=env)
+            row.update(source="envelope" if fold else "envelope (no fold: a lower bound)")
+            row["albedo"] = env
             if "sky_albedo_plus" in row and env > 0:
                 row["sky_to_envelope"] = max(row["sky_albedo_plus"], row["sky_albedo_minus"]) / env
         table.append(row)
+    # A curved segment without a fold: its envelope only bounds the albedo from below; the
+    # albedo of the same material where a fold shows it takes its place, else it stays unknown.
+    for row in table:
+        if row["source"] != "envelope (no fold: a lower bound)":
+            continue
+        sel = ok & (segment == row["segment"])
+        vals = [
+            r["albedo"]
+            for r in table
+            if r["material"] == row["material"] and r["source"] == "envelope"
+        ]
+        if vals and max(vals) >= row["envelope"]:
+            row["albedo"] = float(max(np.median(vals), row["envelope"]))
+            row["source"] = "material (envelope of its folded segments)"
+            albedo[sel] = row["albedo"]
+        else:
+            row["source"] = "none (no fold, no folded segment of its material)"
+            albedo[sel] = np.nan
     # Parts too small to judge alone take their material's median segment albedo.
     small = ok & (segment == 0)
     for k in np.unique(material[small]):
@@ -560,6 +594,24 @@ def _segment_albedo(
         if vals:
             albedo[sel] = float(np.median(vals))
     return albedo, r_plus, r_minus, table
+
+
+def _has_fold(mag, sel, env, near: float = 0.97, min_depth: float = 2.0) -> bool:
+    """Whether a segment's normals cross the path plane inside it (a fold of ``|m|``).
+
+    Where the normals cross the plane ``|m| = rho`` is a ridge with ``|m|`` falling to both
+    sides, so the pixels near the envelope lie inside the segment. When the segment never
+    reaches the plane its largest ``|m|`` sit on its rim (the part closest to the plane) and
+    the envelope is only a lower bound of the albedo. Test: the median distance to the
+    segment's rim of the pixels within ``near`` of the envelope is at least ``min_depth`` px.
+    """
+    from scipy import ndimage
+
+    top = sel & (mag >= near * env)
+    if top.sum() < 5:
+        return False
+    depth = ndimage.distance_transform_edt(sel)
+    return bool(np.median(depth[top]) >= min_depth)
 
 
 def _sky_validation(evidence, one, known, n1, min_pixels: int = 50):
@@ -718,6 +770,7 @@ def equinox_normals(
     resolve: bool = True,
     tau_deg: float = 10.0,
     planar_deg: float = 4.0,
+    fold_test: bool = True,
     albedo_slack: float = 0.25,
     evidence_clip: float = 4.0,
     evidence_min: float = 9.0,
@@ -805,6 +858,7 @@ def equinox_normals(
         resolve=resolve,
         tau_deg=tau_deg,
         planar_deg=planar_deg,
+        fold_test=fold_test,
         albedo_slack=albedo_slack,
         evidence_clip=evidence_clip,
         evidence_min=evidence_min,
@@ -1176,7 +1230,9 @@ def equinox_stage(
         lit_count=ef.lit.astype(np.asarray(fit.lit_count).dtype),
         n1=np.where(known[..., None], eq.normals, eq.n1).astype(np.float32),
         n2=np.where(known[..., None], eq.normals, eq.n2).astype(np.float32),
-        ambiguous=np.zeros((H, W), bool),  # decided here (or unknown): nothing left two-fold
+        # Two-fold before the choice (visibility, integrability, sky): decided here, so the
+        # pipeline's ambiguity stage does not run again on them.
+        ambiguous=mask & (two_fold | ((eq.flags & EquinoxFlag.BY_VISIBILITY) != 0)),
         flags=flags,
         confidence=conf,
         residual_rms=ef.rms,

@@ -1470,7 +1470,7 @@ def _run(
             **geo_stats,
             ambiguous_pixels=int(amb_mask.sum()),
         )
-    elif amb_mask.any() and n1 is not None and n2 is not None:
+    elif amb_mask.any() and n1 is not None and n2 is not None and equinox is None:
         import inspect
 
         kwargs = {} if tau is None else {"tau_deg": tau}
