@@ -3,10 +3,16 @@
 24 frames x 1 MP (1000 x 1000) of a textured, multicoloured scene under a moving light
 (solargonio.synth, 0.5 % noise, 12-bit quantization, clipped highlights), tiled from a
 250 x 250 render so that the scene renders in seconds. Prints, each the median of several
-runs: the machine's copy bandwidth (np.copyto of a buffer the size of the stack), the Rust
-kernel's time and effective bandwidth (bytes read + written / time) as a fraction of the copy
-bandwidth, the NumPy implementation's time, the ratio, and the diffuse PSNR of both against
-the renderer's ground truth.
+runs: the machine's copy bandwidth (single-threaded np.copyto of a buffer the size of the
+stack into a preallocated target), the Rust kernel's time and effective bandwidth (bytes read
++ written / time) as a fraction of the copy bandwidth, the NumPy implementation's time, the
+ratio, and the diffuse PSNR of both against the renderer's ground truth.
+
+The Rust kernel is timed twice: with fresh outputs (it allocates the 2 x 288 MB diffuse and
+specular arrays on every call, so the time includes the kernel zeroing those pages on first
+touch) and with reused outputs (``diffuse_out=`` / ``specular_out=``: a user separating many
+stacks writes into the same buffers). The reused case is the fair comparison with copyto,
+whose target is preallocated too; the copy is single-threaded, the kernel uses every core.
 
 Run: ``python bench/bench_separation.py [--repeats N] [--size 1000] [--frames 24]``
 """
@@ -231,8 +237,19 @@ def main() -> None:
     def rust():
         return _core.separate_stack(stack, ks, mask, sat, noise_floor=floor)
 
-    rust()  # warm up (thread pool, page faults of the first allocation)
+    rust()  # warm up (thread pool)
     t_rust, c_rust, r = timed(rust, args.repeats)
+    d_buf, s_buf = np.empty_like(stack), np.empty_like(stack)
+
+    def rust_reused():
+        return _core.separate_stack(
+            stack, ks, mask, sat, noise_floor=floor, diffuse_out=d_buf, specular_out=s_buf
+        )
+
+    rust_reused()  # first touch of the buffers
+    t_reuse, c_reuse, r_reuse = timed(rust_reused, args.repeats)
+    assert r_reuse["diffuse"] is d_buf
+    same = np.array_equal(r_reuse["diffuse"], r["diffuse"], equal_nan=True)
     moved = (
         stack.nbytes
         + sat.nbytes
@@ -245,9 +262,10 @@ def main() -> None:
         )
     )
     rust_bw = moved / t_rust
+    reuse_bw = moved / t_reuse
     select = mask[None] & ~sat
     psnr_rust = psnr(r["diffuse"], sc["diffuse"], select)
-    del r
+    del r, r_reuse
 
     t_np, c_np, (d_np, _, _) = timed(
         lambda: numpy_separate(stack, ks, mask, sat, floor), args.numpy_repeats
@@ -261,17 +279,22 @@ def main() -> None:
         f"{copy_bw / 1e9:6.2f} GB/s (read+write)"
     )
     print(
-        f"rust separate_stack   {t_rust * 1e3:8.1f} ms [{c_rust * 1e3:7.1f}]   "
+        f"rust, fresh outputs   {t_rust * 1e3:8.1f} ms [{c_rust * 1e3:7.1f}]   "
         f"{rust_bw / 1e9:6.2f} GB/s = {100 * rust_bw / copy_bw:5.1f} % of copy   "
         f"diffuse PSNR {psnr_rust:5.2f} dB"
+    )
+    print(
+        f"rust, reused outputs  {t_reuse * 1e3:8.1f} ms [{c_reuse * 1e3:7.1f}]   "
+        f"{reuse_bw / 1e9:6.2f} GB/s = {100 * reuse_bw / copy_bw:5.1f} % of copy   "
+        f"same result: {same}"
     )
     print(
         f"numpy (same math)     {t_np * 1e3:8.1f} ms [{c_np * 1e3:7.1f}]   "
         f"{' ' * 31}diffuse PSNR {psnr_np:5.2f} dB"
     )
     print(
-        f"speed-up rust/numpy   {t_np / t_rust:8.1f} x wall, {c_np / c_rust:.1f} x CPU   "
-        f"(targets: >= 30 x, >= 40 % of copy)"
+        f"speed-up rust/numpy   {t_np / t_rust:8.1f} x wall, {c_np / c_rust:.1f} x CPU (fresh); "
+        f"{t_np / t_reuse:.1f} x wall (reused)   (targets: >= 30 x, >= 40 % of copy)"
     )
 
 

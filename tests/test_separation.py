@@ -275,6 +275,60 @@ def test_mask_and_requested_outputs(textured_sphere):
     assert np.isnan(full.diffuse[:, ~sc.mask]).all() and np.isnan(full.confidence[~sc.mask]).all()
 
 
+def test_caller_buffers_give_the_allocating_result(textured_sphere):
+    sc = textured_sphere
+    args = (sc.frames, sc.illuminant[0], sc.mask)
+    fresh = separate(*args, saturated=sc.saturated)
+    # Garbage in the buffers first: every element must be overwritten.
+    d_buf = np.full(sc.frames.shape, 7.0, np.float32)
+    s_buf = np.full(sc.frames.shape, -3.0, np.float32)
+    for _ in range(2):  # reused: the second call writes over the first's results
+        reused = separate(*args, saturated=sc.saturated, diffuse_out=d_buf, specular_out=s_buf)
+        assert reused.diffuse is d_buf and reused.specular is s_buf
+        # Same kernel, same inputs: bit-identical (NaN where the fresh result is NaN).
+        np.testing.assert_array_equal(reused.diffuse, fresh.diffuse)
+        np.testing.assert_array_equal(reused.specular, fresh.specular)
+        np.testing.assert_array_equal(reused.kd, fresh.kd)
+        np.testing.assert_array_equal(reused.flags, fresh.flags)
+    # One buffer only; the other component allocated or skipped.
+    only = separate(*args, saturated=sc.saturated, outputs=("specular",), specular_out=s_buf)
+    assert only.diffuse is None and only.specular is s_buf
+    np.testing.assert_array_equal(s_buf, fresh.specular)
+    mixed = separate(*args, saturated=sc.saturated, diffuse_out=d_buf)
+    np.testing.assert_array_equal(mixed.specular, fresh.specular)
+
+
+def test_bad_caller_buffers_are_rejected_by_name():
+    stack = np.full((4, 3, 5, 3), 0.5, np.float32)
+    good = np.empty_like(stack)
+    cases = [
+        ({"diffuse_out": np.empty(stack.shape, np.float64)}, "diffuse_out: expected dtype float32"),
+        ({"specular_out": np.empty((4, 3, 5), np.float32)}, "specular_out: expected shape"),
+        ({"diffuse_out": np.empty((4, 5, 3, 3), np.float32).transpose(0, 2, 1, 3)}, "C-contiguous"),
+        ({"diffuse_out": stack.tolist()}, "diffuse_out: expected a numpy array"),
+        ({"diffuse_out": stack}, "diffuse_out: overlaps the input stack"),
+        ({"diffuse_out": good, "specular_out": good}, "specular_out: overlaps diffuse_out"),
+        ({"specular_out": good, "outputs": ("diffuse",)}, "specular_out: given, but"),
+    ]
+    ro = np.empty_like(stack)
+    ro.flags.writeable = False
+    cases.append(({"diffuse_out": ro}, "diffuse_out: array is read-only"))
+    for kwargs, message in cases:
+        with pytest.raises(InputError) as info:
+            separate(stack, (1, 1, 1), **kwargs)
+        assert message in str(info.value), (kwargs.keys(), str(info.value))
+    # The compiled function checks too (it is public in _core).
+    from solargonio import _core
+
+    ks = np.ones(3, np.float32)
+    with pytest.raises(ValueError, match=r"diffuse_out: expected shape \(4, 3, 5, 3\)"):
+        _core.separate_stack(stack, ks, diffuse_out=np.empty((4, 3, 5, 2), np.float32))
+    with pytest.raises(ValueError, match="specular_out: array must be C-contiguous"):
+        _core.separate_stack(stack, ks, specular_out=np.empty((4, 3, 5, 6), np.float32)[..., ::2])
+    with pytest.raises(ValueError, match="diffuse_out: given, but"):
+        _core.separate_stack(stack, ks, want_diffuse=False, diffuse_out=good)
+
+
 # --------------------------------------------------------------------------- bad input
 
 

@@ -25,13 +25,17 @@ def separate_stack(
     saturation_level: float = ...,
     want_diffuse: bool = True,
     want_specular: bool = True,
+    diffuse_out: np.ndarray | None = None,
+    specular_out: np.ndarray | None = None,
 ) -> dict[str, np.ndarray | None]:
     """Per-pixel goniochromatic separation (Sec 3.2-3.4) of a (F, H, W, 3) float32 stack.
 
     illuminant: (3,) or (F, 3) float32, finite positive. mask: (H, W) bool;
     saturated: (F, H, W) bool. Returns diffuse, specular ((F, H, W, 3) or None), kd
     (H, W, 3) unit sum, confidence, angle_rad, residual (H, W) float32, flags (H, W)
-    uint8, valid_count (H, W) uint32. ValueError on bad input.
+    uint8, valid_count (H, W) uint32. diffuse_out / specular_out: float32 (F, H, W, 3)
+    C-contiguous writable arrays written in place and returned as diffuse / specular.
+    ValueError on bad input.
     """
 
 def separation_flag_bits() -> dict[str, int]:

@@ -250,6 +250,27 @@ class Separation:
         return Path(out)
 
 
+def _output_buffer(name: str, buf, requested: bool, stack: np.ndarray) -> np.ndarray | None:
+    """Check a caller's output array: (F, H, W, 3) float32, C-contiguous, writable, apart."""
+    if buf is None:
+        return None
+    if not requested:
+        raise InputError(f"{name}: given, but that component is not in `outputs`")
+    if not isinstance(buf, np.ndarray):
+        raise InputError(f"{name}: expected a numpy array, got {type(buf).__name__}")
+    if buf.dtype != np.float32:
+        raise InputError(f"{name}: expected dtype float32, got {buf.dtype}")
+    if buf.shape != stack.shape:
+        raise InputError(f"{name}: expected shape {stack.shape} (the stack's), got {buf.shape}")
+    if not buf.flags.c_contiguous:
+        raise InputError(f"{name}: array must be C-contiguous (e.g. numpy.empty(shape, 'f4'))")
+    if not buf.flags.writeable:
+        raise InputError(f"{name}: array is read-only")
+    if np.may_share_memory(buf, stack):
+        raise InputError(f"{name}: overlaps the input stack; give a separate array")
+    return buf
+
+
 def separate(
     stack,
     illuminant=None,
@@ -262,6 +283,8 @@ def separate(
     saturation="auto",
     max_residual: float = 0.02,
     min_valid: int = 3,
+    diffuse_out: np.ndarray | None = None,
+    specular_out: np.ndarray | None = None,
 ) -> Separation:
     """Separate the diffuse and specular reflection of an image sequence, per pixel.
 
@@ -298,6 +321,11 @@ def separate(
         Relative out-of-plane energy above which a pixel is flagged HIGH_RESIDUAL.
     min_valid : int
         Pixels with fewer valid samples are flagged FEW_SAMPLES (confidence 0).
+    diffuse_out, specular_out : (F, H, W, 3) float32 C-contiguous writable arrays, optional
+        Write the component into this array instead of a new one (it becomes
+        ``Separation.diffuse`` / ``.specular``). Separating many stacks into the same
+        buffers saves allocating and first touching (page-faulting) fresh memory each time.
+        Must not overlap the stack or each other; the component must be in `outputs`.
 
     Returns
     -------
@@ -335,6 +363,10 @@ def separate(
     unknown = [o for o in outputs if o not in _OUTPUTS]
     if unknown:
         raise InputError(f"outputs: unknown component(s) {unknown}; choose from {list(_OUTPUTS)}")
+    d_buf = _output_buffer("diffuse_out", diffuse_out, "diffuse" in outputs, frames)
+    s_buf = _output_buffer("specular_out", specular_out, "specular" in outputs, frames)
+    if d_buf is not None and s_buf is not None and np.may_share_memory(d_buf, s_buf):
+        raise InputError("specular_out: overlaps diffuse_out; give two separate arrays")
     mask_arr = as_mask(mask, (h, w))
     sat_arr = as_saturated(saturated, (f, h, w))
     try:
@@ -379,6 +411,8 @@ def separate(
         saturation_level=level,
         want_diffuse="diffuse" in outputs,
         want_specular="specular" in outputs,
+        diffuse_out=d_buf,
+        specular_out=s_buf,
     )
     ks_rows = np.broadcast_to(ks / ks.sum(axis=-1, keepdims=True), (f, 3)).astype(np.float32)
     return Separation(

@@ -239,17 +239,74 @@ enum PixelMode {
     Split([f32; 3]),
 }
 
+/// Pixels estimated at once, one per SIMD lane: the K_D estimate runs on
+/// `LANES` pixels in lock-step (structure of arrays) so that the compiler
+/// vectorises across pixels instead of along one pixel's short sample list.
+const LANES: usize = lanes8::N;
+
+/// Per-worker scratch. Chunk arrays are frame-major within the chunk
+/// (index `f * width + j`, j the pixel in the chunk); group arrays hold the
+/// `LANES` pixels being estimated (index `f * LANES + l`), they stay in L1.
 struct Scratch {
-    samples: Vec<f32>,
-    saturated: Vec<bool>,
+    /// Chunk width (pixels, a multiple of LANES).
+    width: usize,
+    red: Vec<f32>,
+    green: Vec<f32>,
+    blue: Vec<f32>,
+    /// Saturated samples, lane masks (all bits set = saturated).
+    saturated: Vec<u32>,
+    /// Per pixel of the chunk: unit K_D (0 where not split).
+    kd: [Vec<f32>; 3],
+    /// Per pixel (constant K_S): K_D.K_S and 1 / (1 - (K_D.K_S)^2).
+    split_c: Vec<f32>,
+    split_inv_det: Vec<f32>,
+    /// Per pixel, lane masks: not split (diffuse = observation, specular = 0).
+    pass_through: Vec<u32>,
+    /// Per pixel, lane masks: outside the mask (every output NaN).
+    masked: Vec<u32>,
+    /// Group arrays: valid samples (zero where not valid), their norms, seed keys.
+    work_red: Vec<f32>,
+    work_green: Vec<f32>,
+    work_blue: Vec<f32>,
+    work_norm: Vec<f32>,
+    work_key: Vec<f32>,
+    /// One pixel's samples (pixel-major) for the scalar estimate.
+    pixel_samples: Vec<f32>,
+    pixel_saturated: Vec<bool>,
     valid: Vec<u32>,
     order: Vec<(f32, u32)>,
     beta: Vec<f32>,
     inv_norms: Vec<f32>,
-    modes: Vec<PixelMode>,
-    /// Per pixel (constant K_S): K_D.K_S and 1 / (1 - (K_D.K_S)^2).
-    split_c: Vec<f32>,
-    split_inv_det: Vec<f32>,
+}
+
+impl Scratch {
+    fn new(width: usize, frames: usize) -> Self {
+        let chunk = || vec![0f32; width * frames];
+        let group = || vec![0f32; LANES * frames];
+        Scratch {
+            width,
+            red: chunk(),
+            green: chunk(),
+            blue: chunk(),
+            saturated: vec![0; width * frames],
+            kd: [vec![0.0; width], vec![0.0; width], vec![0.0; width]],
+            split_c: vec![0.0; width],
+            split_inv_det: vec![0.0; width],
+            pass_through: vec![0; width],
+            masked: vec![0; width],
+            work_red: group(),
+            work_green: group(),
+            work_blue: group(),
+            work_norm: group(),
+            work_key: group(),
+            pixel_samples: vec![0.0; frames * 3],
+            pixel_saturated: vec![false; frames],
+            valid: Vec::with_capacity(frames),
+            order: Vec::with_capacity(frames),
+            beta: Vec::with_capacity(frames),
+            inv_norms: Vec::with_capacity(frames),
+        }
+    }
 }
 
 /// Unit K_S per frame (F x 3), validated.
@@ -900,8 +957,10 @@ pub fn separate_into(
         expect("specular", d.len(), frames * npix * 3)?;
     }
 
-    // ~64K floats of scratch per chunk: stays in L2 while it is used twice.
-    let chunk = (16384 / frames).clamp(16, 1024);
+    // Chunk planes of ~32K samples (R, G, B, saturation: ~512 KB of scratch)
+    // stay in L2 from the gather to the split; long runs per frame keep the
+    // hardware prefetchers streaming.
+    let chunk = ((32768 / frames) / LANES * LANES).clamp(4 * LANES, 4096);
     let n_chunks = npix.div_ceil(chunk);
     let mut diffuse_slices = frame_slices(diffuse, frames, npix, chunk, n_chunks);
     let mut specular_slices = frame_slices(specular, frames, npix, chunk, n_chunks);
@@ -931,24 +990,852 @@ pub fn separate_into(
     }
 
     chunks.into_par_iter().try_for_each_init(
-        || Scratch {
-            samples: vec![0.0; chunk * frames * 3],
-            saturated: vec![false; chunk * frames],
-            valid: Vec::with_capacity(frames),
-            order: Vec::with_capacity(frames),
-            beta: Vec::with_capacity(frames),
-            inv_norms: Vec::with_capacity(frames),
-            modes: Vec::with_capacity(chunk),
-            split_c: Vec::with_capacity(chunk),
-            split_inv_det: Vec::with_capacity(chunk),
-        },
+        || Scratch::new(chunk, frames),
         |scr, mut ch| process_chunk(inp, p, &ks, ks_constant, scr, &mut ch),
     )
 }
 
+/// Portable 8-lane vectors for the per-pixel estimate: every operation is
+/// an 8-iteration loop on a fixed array, which LLVM's SLP vectoriser turns
+/// into one AVX2 instruction (two SSE2 ones in the baseline build), so the
+/// code needs neither `std::arch` intrinsics in the math nor `-C target-cpu`.
+mod lanes8 {
+    use std::ops::{Add, AddAssign, BitAnd, BitOr, Div, Mul, Neg, Not, Sub};
+
+    pub const N: usize = 8;
+
+    #[derive(Clone, Copy, Debug)]
+    #[repr(align(32))]
+    pub struct F8(pub [f32; N]);
+
+    #[derive(Clone, Copy, Debug)]
+    #[repr(align(32))]
+    pub struct F64x8(pub [f64; N]);
+
+    /// Lane mask: all bits set (true) or zero (false).
+    #[derive(Clone, Copy, Debug)]
+    #[repr(align(32))]
+    pub struct M8(pub [u32; N]);
+
+    /// Lane counters.
+    #[derive(Clone, Copy, Debug)]
+    #[repr(align(32))]
+    pub struct U8(pub [u32; N]);
+
+    macro_rules! map {
+        ($t:ident, |$l:ident| $e:expr) => {{
+            let mut out = [Default::default(); N];
+            for $l in 0..N {
+                out[$l] = $e;
+            }
+            $t(out)
+        }};
+    }
+
+    #[inline(always)]
+    fn mask(b: bool) -> u32 {
+        (b as u32).wrapping_neg()
+    }
+
+    impl F8 {
+        #[inline(always)]
+        pub fn splat(v: f32) -> Self {
+            F8([v; N])
+        }
+        #[inline(always)]
+        pub fn load(s: &[f32], at: usize) -> Self {
+            F8(s[at..at + N].try_into().expect("8 lanes"))
+        }
+        #[inline(always)]
+        pub fn store(self, s: &mut [f32], at: usize) {
+            s[at..at + N].copy_from_slice(&self.0);
+        }
+        #[inline(always)]
+        pub fn sqrt(self) -> Self {
+            map!(F8, |l| self.0[l].sqrt())
+        }
+        #[inline(always)]
+        pub fn abs(self) -> Self {
+            map!(F8, |l| self.0[l].abs())
+        }
+        /// max without NaN care (maxps semantics: the second operand on NaN).
+        #[inline(always)]
+        pub fn max(self, o: Self) -> Self {
+            map!(F8, |l| if self.0[l] > o.0[l] {
+                self.0[l]
+            } else {
+                o.0[l]
+            })
+        }
+        #[inline(always)]
+        pub fn min(self, o: Self) -> Self {
+            map!(F8, |l| if self.0[l] < o.0[l] {
+                self.0[l]
+            } else {
+                o.0[l]
+            })
+        }
+        #[inline(always)]
+        pub fn lt(self, o: Self) -> M8 {
+            map!(M8, |l| mask(self.0[l] < o.0[l]))
+        }
+        #[inline(always)]
+        pub fn le(self, o: Self) -> M8 {
+            map!(M8, |l| mask(self.0[l] <= o.0[l]))
+        }
+        #[inline(always)]
+        pub fn gt(self, o: Self) -> M8 {
+            map!(M8, |l| mask(self.0[l] > o.0[l]))
+        }
+        #[inline(always)]
+        pub fn ge(self, o: Self) -> M8 {
+            map!(M8, |l| mask(self.0[l] >= o.0[l]))
+        }
+        /// Lanes of `self` where `m`, else 0 (a bitwise and: no blend).
+        #[inline(always)]
+        pub fn keep(self, m: M8) -> Self {
+            map!(F8, |l| f32::from_bits(self.0[l].to_bits() & m.0[l]))
+        }
+        #[inline(always)]
+        pub fn is_finite(self) -> M8 {
+            map!(M8, |l| mask(self.0[l].abs() < f32::INFINITY))
+        }
+        /// Split 8 interleaved triples (r g b r g b ...) into three vectors.
+        #[inline(always)]
+        pub fn deinterleave3(v: &[f32; 3 * N]) -> [F8; 3] {
+            [
+                map!(F8, |l| v[3 * l]),
+                map!(F8, |l| v[3 * l + 1]),
+                map!(F8, |l| v[3 * l + 2]),
+            ]
+        }
+        /// `deinterleave3` with AVX2 blends and one permute per channel.
+        ///
+        /// # Safety
+        /// The CPU must support AVX2 (call only from AVX2-enabled code).
+        #[cfg(target_arch = "x86_64")]
+        #[inline(always)]
+        pub unsafe fn deinterleave3_avx2(v: &[f32; 3 * N]) -> [F8; 3] {
+            use std::arch::x86_64::*;
+            // Lane k of channel c is element 3k + c. Blending the three
+            // loads puts every wanted element of a channel in a distinct
+            // lane; one permute orders them.
+            let a = _mm256_loadu_ps(v.as_ptr());
+            let b = _mm256_loadu_ps(v.as_ptr().add(8));
+            let c = _mm256_loadu_ps(v.as_ptr().add(16));
+            let x = _mm256_blend_ps::<0x24>(_mm256_blend_ps::<0x92>(a, b), c);
+            let y = _mm256_blend_ps::<0x49>(_mm256_blend_ps::<0x24>(a, b), c);
+            let z = _mm256_blend_ps::<0x92>(_mm256_blend_ps::<0x49>(a, b), c);
+            let x = _mm256_permutevar8x32_ps(x, _mm256_setr_epi32(0, 3, 6, 1, 4, 7, 2, 5));
+            let y = _mm256_permutevar8x32_ps(y, _mm256_setr_epi32(1, 4, 7, 2, 5, 0, 3, 6));
+            let z = _mm256_permutevar8x32_ps(z, _mm256_setr_epi32(2, 5, 0, 3, 6, 1, 4, 7));
+            let mut out = [F8([0.0; N]); 3];
+            _mm256_storeu_ps(out[0].0.as_mut_ptr(), x);
+            _mm256_storeu_ps(out[1].0.as_mut_ptr(), y);
+            _mm256_storeu_ps(out[2].0.as_mut_ptr(), z);
+            out
+        }
+
+        /// `interleave3` with AVX2 (the inverse of `deinterleave3_avx2`).
+        ///
+        /// # Safety
+        /// The CPU must support AVX2 (call only from AVX2-enabled code).
+        #[cfg(target_arch = "x86_64")]
+        #[inline(always)]
+        pub unsafe fn interleave3_avx2(v: [F8; 3]) -> [f32; 3 * N] {
+            use std::arch::x86_64::*;
+            let x = _mm256_loadu_ps(v[0].0.as_ptr());
+            let y = _mm256_loadu_ps(v[1].0.as_ptr());
+            let z = _mm256_loadu_ps(v[2].0.as_ptr());
+            let x = _mm256_permutevar8x32_ps(x, _mm256_setr_epi32(0, 3, 6, 1, 4, 7, 2, 5));
+            let y = _mm256_permutevar8x32_ps(y, _mm256_setr_epi32(5, 0, 3, 6, 1, 4, 7, 2));
+            let z = _mm256_permutevar8x32_ps(z, _mm256_setr_epi32(2, 5, 0, 3, 6, 1, 4, 7));
+            let a = _mm256_blend_ps::<0x24>(_mm256_blend_ps::<0x92>(x, y), z);
+            let b = _mm256_blend_ps::<0x49>(_mm256_blend_ps::<0x24>(x, y), z);
+            let c = _mm256_blend_ps::<0x92>(_mm256_blend_ps::<0x49>(x, y), z);
+            let mut out = [0f32; 3 * N];
+            _mm256_storeu_ps(out.as_mut_ptr(), a);
+            _mm256_storeu_ps(out.as_mut_ptr().add(8), b);
+            _mm256_storeu_ps(out.as_mut_ptr().add(16), c);
+            out
+        }
+
+        /// Interleave three vectors into 8 triples.
+        #[inline(always)]
+        pub fn interleave3(v: [F8; 3]) -> [f32; 3 * N] {
+            let mut out = [0f32; 3 * N];
+            for l in 0..N {
+                for c in 0..3 {
+                    out[3 * l + c] = v[c].0[l];
+                }
+            }
+            out
+        }
+        #[inline(always)]
+        pub fn to_f64(self) -> F64x8 {
+            map!(F64x8, |l| self.0[l] as f64)
+        }
+    }
+
+    impl M8 {
+        #[inline(always)]
+        pub fn load(s: &[u32], at: usize) -> Self {
+            M8(s[at..at + N].try_into().expect("8 lanes"))
+        }
+        #[inline(always)]
+        pub fn store(self, s: &mut [u32], at: usize) {
+            s[at..at + N].copy_from_slice(&self.0);
+        }
+        #[inline(always)]
+        pub fn all(self) -> bool {
+            self.0.iter().fold(u32::MAX, |a, &m| a & m) != 0
+        }
+        #[inline(always)]
+        pub fn from_bools(b: &[bool], at: usize) -> Self {
+            let b: &[bool; N] = b[at..at + N].try_into().expect("8 lanes");
+            map!(M8, |l| mask(b[l]))
+        }
+        #[inline(always)]
+        pub fn splat(b: bool) -> Self {
+            M8([mask(b); N])
+        }
+        #[inline(always)]
+        pub fn select(self, a: F8, b: F8) -> F8 {
+            map!(F8, |l| f32::from_bits(
+                (a.0[l].to_bits() & self.0[l]) | (b.0[l].to_bits() & !self.0[l])
+            ))
+        }
+        #[inline(always)]
+        pub fn any(self) -> bool {
+            self.0.iter().fold(0, |a, &m| a | m) != 0
+        }
+        #[inline(always)]
+        pub fn lane(self, l: usize) -> bool {
+            self.0[l] != 0
+        }
+        /// 1 in true lanes (for counting).
+        #[inline(always)]
+        pub fn ones(self) -> U8 {
+            map!(U8, |l| self.0[l] & 1)
+        }
+        /// `v` in true lanes, 0 elsewhere.
+        #[inline(always)]
+        pub fn pick(self, v: u32) -> U8 {
+            map!(U8, |l| self.0[l] & v)
+        }
+    }
+
+    impl F64x8 {
+        #[inline(always)]
+        pub fn splat(v: f64) -> Self {
+            F64x8([v; N])
+        }
+    }
+
+    macro_rules! binop {
+        ($t:ident, $tr:ident, $f:ident, $op:tt) => {
+            impl $tr for $t {
+                type Output = $t;
+                #[inline(always)]
+                fn $f(self, o: $t) -> $t {
+                    map!($t, |l| self.0[l] $op o.0[l])
+                }
+            }
+        };
+    }
+    binop!(F8, Add, add, +);
+    binop!(F8, Sub, sub, -);
+    binop!(F8, Mul, mul, *);
+    binop!(F8, Div, div, /);
+    binop!(F64x8, Add, add, +);
+    binop!(F64x8, Sub, sub, -);
+    binop!(F64x8, Mul, mul, *);
+    binop!(F64x8, Div, div, /);
+    binop!(M8, BitAnd, bitand, &);
+    binop!(M8, BitOr, bitor, |);
+
+    impl Mul<F8> for f32 {
+        type Output = F8;
+        #[inline(always)]
+        fn mul(self, o: F8) -> F8 {
+            F8::splat(self) * o
+        }
+    }
+    impl Neg for F8 {
+        type Output = F8;
+        #[inline(always)]
+        fn neg(self) -> F8 {
+            map!(F8, |l| -self.0[l])
+        }
+    }
+    impl Not for M8 {
+        type Output = M8;
+        #[inline(always)]
+        fn not(self) -> M8 {
+            map!(M8, |l| !self.0[l])
+        }
+    }
+    impl AddAssign for F8 {
+        #[inline(always)]
+        fn add_assign(&mut self, o: F8) {
+            *self = *self + o;
+        }
+    }
+    impl AddAssign for F64x8 {
+        #[inline(always)]
+        fn add_assign(&mut self, o: F64x8) {
+            *self = *self + o;
+        }
+    }
+    impl AddAssign for U8 {
+        #[inline(always)]
+        fn add_assign(&mut self, o: U8) {
+            *self = map!(U8, |l| self.0[l].wrapping_add(o.0[l]));
+        }
+    }
+}
+
+use lanes8::{F64x8, F8, M8, U8};
+
+/// Newton steps of the smallest scatter eigenvalue (monotone from below).
+const NEWTON_STEPS: usize = 10;
+
+// ---------------------------------------------------------------- chunk kernel
+
+/// `LANES` consecutive values of `s` from `start`, as a fixed-size array
+/// (one bounds check, then the lane loops compile to vector code).
+#[inline(always)]
+fn lanes<T>(s: &[T], start: usize) -> &[T; LANES] {
+    s[start..start + LANES].try_into().expect("LANES values")
+}
+
+/// arccos on [-1, 1] without a library call, so that it vectorises:
+/// Abramowitz & Stegun 4.4.46, acos(x) = sqrt(1 - x) P7(x) for x >= 0,
+/// |error| <= 2e-8 rad (plus float32 rounding).
+#[inline(always)]
+fn acos_poly(x: f32) -> f32 {
+    let a = x.abs();
+    let p = std::f32::consts::FRAC_PI_2
+        + a * (-0.214_598_8
+            + a * (0.088_978_99
+                + a * (-0.050_174_3
+                    + a * (0.030_891_88
+                        + a * (-0.017_088_126 + a * (0.006_670_09 + a * -0.001_262_491))))));
+    let r = (1.0 - a).max(0.0).sqrt() * p;
+    if x < 0.0 {
+        std::f32::consts::PI - r
+    } else {
+        r
+    }
+}
+
+/// Hash of frame f for the window-membership checksum of the mean-shift.
+#[inline(always)]
+fn frame_hash(f: usize) -> u32 {
+    ((f as u32).wrapping_add(1)).wrapping_mul(0x9E37_79B1) | 1
+}
+
+/// Per-lane results of the vectorised K_D estimate (constant K_S).
+struct GroupEstimate {
+    /// Lanes the vector path could not decide (degenerate geometry, empty
+    /// window): they are estimated again by the scalar `estimate_pixel`.
+    fallback: [bool; LANES],
+    kd: [[f32; LANES]; 3],
+    confidence: [f32; LANES],
+    angle: [f32; LANES],
+    residual: [f32; LANES],
+    flags: [u8; LANES],
+    valid: [u32; LANES],
+    split: [bool; LANES],
+    /// Unit-length K_D where split.
+    unit: [[f32; LANES]; 3],
+}
+
+/// Unit normal of span(kd, ks) per lane and where it exists (|kd x ks|^2 > 1e-12).
+#[inline(always)]
+fn plane_normals8(kd: [F8; 3], ks: [F8; 3]) -> ([F8; 3], M8) {
+    let cr = cross8(kd, ks);
+    let n2 = dot8(cr, cr);
+    let inv = F8::splat(1.0) / n2.sqrt();
+    (
+        [cr[0] * inv, cr[1] * inv, cr[2] * inv],
+        n2.gt(F8::splat(1e-12)),
+    )
+}
+
+#[inline(always)]
+fn dot8(a: [F8; 3], b: [F8; 3]) -> F8 {
+    a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+}
+
+#[inline(always)]
+fn cross8(a: [F8; 3], b: [F8; 3]) -> [F8; 3] {
+    [
+        a[1] * b[2] - a[2] * b[1],
+        a[2] * b[0] - a[0] * b[2],
+        a[0] * b[1] - a[1] * b[0],
+    ]
+}
+
+/// Unit vectors per lane and where the norm is positive and finite.
+#[inline(always)]
+fn normalized8(a: [F8; 3]) -> ([F8; 3], M8) {
+    let a2 = dot8(a, a);
+    let inv = F8::splat(1.0) / a2.sqrt();
+    let ok = a2.gt(F8::splat(0.0)) & a2.lt(F8::splat(f32::INFINITY));
+    ([a[0] * inv, a[1] * inv, a[2] * inv], ok)
+}
+
+/// The robust K_D estimate of `estimate_pixel` (constant K_S) for the
+/// `LANES` pixels of the chunk from `l0`, in lock-step. Invalid samples are
+/// zeroed in the group's work arrays so that every sample loop is
+/// branch-free: a zero sample adds nothing to any sum and, for the window
+/// checksum, is always "inside" (a constant).
+#[inline(always)]
+#[allow(clippy::needless_range_loop)]
+fn estimate_group(
+    scr: &mut Scratch,
+    l0: usize,
+    frames: usize,
+    ks: [f32; 3],
+    p: &SeparationParams,
+) -> GroupEstimate {
+    const L: usize = LANES;
+    let w = scr.width;
+    let zero = F8::splat(0.0);
+    let one = F8::splat(1.0);
+    let ksv = [F8::splat(ks[0]), F8::splat(ks[1]), F8::splat(ks[2])];
+    let floor = F8::splat(p.noise_floor);
+    let mut sat_any = M8::splat(false);
+    let mut unsat_any = M8::splat(false);
+    let mut sc = [F64x8::splat(0.0); 6];
+    let mut n0 = U8([0; L]);
+    // Pass 1: validity (unsaturated, above the floor), scatter matrix.
+    for f in 0..frames {
+        let at = f * w + l0;
+        let (r, g, b) = (
+            F8::load(&scr.red, at),
+            F8::load(&scr.green, at),
+            F8::load(&scr.blue, at),
+        );
+        let s = M8::load(&scr.saturated, at);
+        let m2 = r * r + g * g + b * b;
+        let v0 = !s & (r + g + b).gt(floor) & m2.gt(zero);
+        sat_any = sat_any | s;
+        unsat_any = unsat_any | !s;
+        let (x, y, z) = (
+            r.keep(v0).to_f64(),
+            g.keep(v0).to_f64(),
+            b.keep(v0).to_f64(),
+        );
+        sc[0] += x * x;
+        sc[1] += x * y;
+        sc[2] += x * z;
+        sc[3] += y * y;
+        sc[4] += y * z;
+        sc[5] += z * z;
+        n0 += v0.ones();
+        m2.keep(v0).store(&mut scr.work_norm, f * L);
+    }
+    // Preliminary noise (see estimate_pixel).
+    let lam = sym3_min_eigenvalue_newton8(sc);
+    let mut sigma_pre = [0f32; L];
+    for l in 0..L {
+        let dof = (n0.0[l].max(3) - 2) as f64;
+        sigma_pre[l] = (lam.0[l].max(0.0) / dof).sqrt() as f32;
+    }
+    // Pass 2: drop samples whose angular noise is too large; seed keys (lower
+    // confidence bound of the angle from K_S); zero the invalid samples.
+    let sp = F8(sigma_pre);
+    let sp2 = sp * sp;
+    let two_sp = F8::splat(2.0) * sp;
+    let noise2 = F8::splat(MAX_ANGULAR_NOISE * MAX_ANGULAR_NOISE);
+    let neg_inf = F8::splat(f32::NEG_INFINITY);
+    let mut n = U8([0; L]);
+    for f in 0..frames {
+        let at = f * w + l0;
+        let (r, g, b) = (
+            F8::load(&scr.red, at),
+            F8::load(&scr.green, at),
+            F8::load(&scr.blue, at),
+        );
+        let m2 = F8::load(&scr.work_norm, f * L);
+        let valid = m2.gt(zero) & sp2.le(noise2 * m2);
+        let norm = m2.sqrt();
+        let inv = one / norm;
+        let cos_b = dot8([r, g, b], ksv) * inv;
+        let sin_b = (one - cos_b * cos_b).max(zero).sqrt();
+        let lcb = -(cos_b + two_sp * inv * sin_b);
+        valid.select(lcb, neg_inf).store(&mut scr.work_key, f * L);
+        r.keep(valid).store(&mut scr.work_red, f * L);
+        g.keep(valid).store(&mut scr.work_green, f * L);
+        b.keep(valid).store(&mut scr.work_blue, f * L);
+        norm.keep(valid).store(&mut scr.work_norm, f * L);
+        n += valid.ones();
+    }
+    let mut dof = [0f32; L];
+    let mut seed_n = [0u32; L];
+    for l in 0..L {
+        dof[l] = (n.0[l].max(3) - 2) as f32;
+        let x = p.seed_fraction * n.0[l] as f32;
+        let t = x as u32;
+        let ceil = t + ((t as f32) < x) as u32;
+        seed_n[l] = ceil.max(3).min(n.0[l]);
+    }
+    let dof = F8(dof);
+    // Seed (EQ34): the seed_n largest keys, found as the seed_n-th largest
+    // key by repeated maxima below the previous one (ties are all taken).
+    let rounds = seed_n.iter().copied().max().unwrap_or(0);
+    let mut threshold = F8::splat(f32::INFINITY);
+    for round in 0..rounds {
+        let mut best = neg_inf;
+        for f in 0..frames {
+            let key = F8::load(&scr.work_key, f * L);
+            best = best.max(key.lt(threshold).select(key, neg_inf));
+        }
+        let mut update = M8([0; L]);
+        for l in 0..L {
+            update.0[l] = ((round < seed_n[l]) as u32).wrapping_neg();
+        }
+        threshold = update.select(best, threshold);
+    }
+    let mut acc = [zero; 3];
+    for f in 0..frames {
+        let sel = F8::load(&scr.work_key, f * L).ge(threshold);
+        acc[0] += F8::load(&scr.work_red, f * L).keep(sel);
+        acc[1] += F8::load(&scr.work_green, f * L).keep(sel);
+        acc[2] += F8::load(&scr.work_blue, f * L).keep(sel);
+    }
+    let (mut kd, ok_seed) = normalized8(acc);
+    let (nv, ok_plane) = plane_normals8(kd, ksv);
+    let mut e = zero;
+    for f in 0..frames {
+        let m = [
+            F8::load(&scr.work_red, f * L),
+            F8::load(&scr.work_green, f * L),
+            F8::load(&scr.work_blue, f * L),
+        ];
+        let d = dot8(m, nv);
+        e += d * d;
+    }
+    let mut sigma = (e / dof).sqrt();
+    let mut some = M8([0; L]);
+    for l in 0..L {
+        some.0[l] = ((n.0[l] > 0) as u32).wrapping_neg();
+    }
+    let mut fallback = some & !(ok_seed & ok_plane);
+    let mut active = some & !fallback;
+
+    // Trimmed mean-shift (see estimate_pixel).
+    let lo = F8::splat(-p.window_sigmas);
+    let hi = F8::splat((1.5 * p.window_sigmas).max(3.0));
+    let floor4 = F8::splat(1e-4);
+    let mut window_weight2 = zero;
+    let mut prev_count = U8([u32::MAX; L]);
+    let mut prev_checksum = U8([0; L]);
+    for _ in 0..40 {
+        if !active.any() {
+            break;
+        }
+        // frame_basis per lane: tangent away from K_S and the plane normal.
+        let c = dot8(kd, ksv);
+        let cr = cross8(kd, ksv);
+        let s = dot8(cr, cr).sqrt();
+        let ok_basis = s.gt(F8::splat(1e-6));
+        let inv = one / s;
+        let t = [
+            (kd[0] * c - ksv[0]) * inv,
+            (kd[1] * c - ksv[1]) * inv,
+            (kd[2] * c - ksv[2]) * inv,
+        ];
+        let nv = [cr[0] * inv, cr[1] * inv, cr[2] * inv];
+        fallback = fallback | (active & !ok_basis);
+        active = active & ok_basis;
+        let mut acc = [zero; 3];
+        let mut count = U8([0; L]);
+        let mut checksum = U8([0; L]);
+        let mut w2 = zero;
+        let mut e_out = zero;
+        for f in 0..frames {
+            let m = [
+                F8::load(&scr.work_red, f * L),
+                F8::load(&scr.work_green, f * L),
+                F8::load(&scr.work_blue, f * L),
+            ];
+            let norm = F8::load(&scr.work_norm, f * L);
+            // Offsets from K_D in and out of the plane times |m|; the window
+            // sig |m| = max(sigma, 1e-4 |m|) (estimate_pixel divides by |m|).
+            let d_in = dot8(m, t);
+            let d_out = dot8(m, nv);
+            let s = sigma.max(floor4 * norm);
+            let hs = hi * s;
+            let inside = d_in.ge(lo * s) & d_in.le(hs) & d_out.abs().le(hs);
+            e_out += d_out * d_out;
+            acc[0] += m[0].keep(inside);
+            acc[1] += m[1].keep(inside);
+            acc[2] += m[2].keep(inside);
+            count += inside.ones();
+            checksum += inside.pick(frame_hash(f));
+            w2 += (norm * norm).keep(inside);
+        }
+        let (next, ok_next) = normalized8(acc);
+        // Empty window: the scalar path restarts from the farthest sample.
+        fallback = fallback | (active & !ok_next);
+        let update = active & ok_next;
+        sigma = update.select((e_out / dof).sqrt(), sigma);
+        for c in 0..3 {
+            kd[c] = update.select(next[c], kd[c]);
+        }
+        window_weight2 = update.select(w2, window_weight2);
+        let mut same = M8([0; L]);
+        for l in 0..L {
+            same.0[l] =
+                ((count.0[l] == prev_count.0[l]) & (checksum.0[l] == prev_checksum.0[l])) as u32;
+            same.0[l] = same.0[l].wrapping_neg();
+        }
+        active = update & !same;
+        prev_count = count;
+        prev_checksum = checksum;
+    }
+
+    // Residual outside the final plane.
+    let (nv, ok_plane) = plane_normals8(kd, ksv);
+    fallback = fallback | (some & !ok_plane);
+    let mut e_out = zero;
+    let mut e_all = zero;
+    for f in 0..frames {
+        let m = [
+            F8::load(&scr.work_red, f * L),
+            F8::load(&scr.work_green, f * L),
+            F8::load(&scr.work_blue, f * L),
+        ];
+        let norm = F8::load(&scr.work_norm, f * L);
+        let d = dot8(m, nv);
+        e_out += d * d;
+        e_all += norm * norm;
+    }
+
+    let mut out = GroupEstimate {
+        fallback: [false; L],
+        kd: [[f32::NAN; L]; 3],
+        confidence: [0.0; L],
+        angle: [f32::NAN; L],
+        residual: [f32::NAN; L],
+        flags: [0; L],
+        valid: n.0,
+        split: [false; L],
+        unit: [kd[0].0, kd[1].0, kd[2].0],
+    };
+    for l in 0..L {
+        out.fallback[l] = fallback.lane(l);
+        let nl = n.0[l] as usize;
+        let mut fl = if sat_any.lane(l) { flags::SATURATED } else { 0 };
+        if nl == 0 {
+            fl |= flags::FEW_SAMPLES | flags::UNSEPARATED;
+            if unsat_any.lane(l) {
+                fl |= flags::DARK;
+            }
+            out.flags[l] = fl;
+            continue;
+        }
+        if nl < p.min_valid {
+            fl |= flags::FEW_SAMPLES;
+        }
+        let k = [kd[0].0[l], kd[1].0[l], kd[2].0[l]];
+        let cos = dot(k, ks).clamp(-1.0, 1.0);
+        let angle = acos_poly(cos);
+        let residual = if e_all.0[l] > 0.0 {
+            e_out.0[l] / e_all.0[l]
+        } else {
+            f32::NAN
+        };
+        if residual > p.max_residual {
+            fl |= flags::HIGH_RESIDUAL;
+        }
+        let sum = k[0] + k[1] + k[2];
+        if !(sum > 0.0) {
+            out.flags[l] = fl | flags::UNSEPARATED;
+            continue;
+        }
+        for c in 0..3 {
+            out.kd[c][l] = k[c] / sum;
+        }
+        out.angle[l] = angle;
+        out.residual[l] = residual;
+        if angle < p.min_angle_rad {
+            out.flags[l] = fl | flags::UNSEPARATED;
+            continue;
+        }
+        out.flags[l] = fl;
+        out.split[l] = true;
+        // Confidence as in estimate_pixel; sin(angle) = sqrt(1 - cos^2).
+        let ww2 = window_weight2.0[l];
+        let sigma_kd = if ww2 > 0.0 {
+            sigma.0[l] / ww2.sqrt()
+        } else {
+            f32::INFINITY
+        };
+        let split_error = sigma_kd / (1.0 - cos * cos).max(0.0).sqrt().max(1e-6);
+        let rel = split_error / 0.01;
+        let c_err = 1.0 / (1.0 + rel * rel);
+        let c_angle = if p.min_angle_rad > 0.0 {
+            ((angle - p.min_angle_rad) / p.min_angle_rad).clamp(0.0, 1.0)
+        } else {
+            1.0
+        };
+        let c_res = p.max_residual / (p.max_residual + residual.max(0.0));
+        let c_n = if nl < p.min_valid {
+            0.0
+        } else {
+            ((nl - p.min_valid + 1) as f32 / p.min_valid as f32).min(1.0)
+        };
+        out.confidence[l] = (c_err * c_angle * c_res * c_n).clamp(0.0, 1.0);
+    }
+    out
+}
+
+/// `sym3_min_eigenvalue_newton` on 8 lanes.
+#[inline(always)]
+fn sym3_min_eigenvalue_newton8(a: [F64x8; 6]) -> F64x8 {
+    let [xx, xy, xz, yy, yz, zz] = a;
+    let tr = xx + yy + zz;
+    let c2 = (xx * yy - xy * xy) + (xx * zz - xz * xz) + (yy * zz - yz * yz);
+    let det = xx * (yy * zz - yz * yz) - xy * (xy * zz - yz * xz) + xz * (xy * yz - yy * xz);
+    let (two, three) = (F64x8::splat(2.0), F64x8::splat(3.0));
+    let mut l = F64x8::splat(0.0);
+    for _ in 0..NEWTON_STEPS {
+        let p = det - l * (c2 - l * (tr - l));
+        let dp = l * (two * tr - three * l) - c2;
+        l = l - p / dp;
+    }
+    let mut out = F64x8::splat(0.0);
+    for i in 0..LANES {
+        if det.0[i] > 0.0 && c2.0[i] > 0.0 && l.0[i].is_finite() {
+            out.0[i] = l.0[i];
+        }
+    }
+    out
+}
+
+/// The scalar estimate of pixel j of the chunk (masked, per-frame K_S, or a
+/// lane the vector path could not decide).
+fn estimate_lane(
+    scr: &mut Scratch,
+    j: usize,
+    masked: bool,
+    frames: usize,
+    ks: &[[f32; 3]],
+    ks_constant: bool,
+    p: &SeparationParams,
+) -> PixelEstimate {
+    if masked {
+        return PixelEstimate {
+            mode: PixelMode::Masked,
+            kd_unit_sum: [f32::NAN; 3],
+            confidence: f32::NAN,
+            angle: f32::NAN,
+            residual: f32::NAN,
+            flags: flags::MASKED,
+            valid: 0,
+        };
+    }
+    let w = scr.width;
+    for f in 0..frames {
+        scr.pixel_samples[3 * f] = scr.red[f * w + j];
+        scr.pixel_samples[3 * f + 1] = scr.green[f * w + j];
+        scr.pixel_samples[3 * f + 2] = scr.blue[f * w + j];
+        scr.pixel_saturated[f] = scr.saturated[f * w + j] != 0;
+    }
+    estimate_pixel(
+        &scr.pixel_samples,
+        &scr.pixel_saturated,
+        ks,
+        ks_constant,
+        p,
+        &mut scr.valid,
+        &mut scr.order,
+        &mut scr.beta,
+        &mut scr.inv_norms,
+    )
+}
+
+/// Gather, estimate and split one chunk; AVX2 code where the CPU has it
+/// (the same source, compiled twice: `-C target-cpu` is not needed and the
+/// library runs on any x86-64).
+fn process_chunk(
+    inp: &SeparationInputs,
+    p: &SeparationParams,
+    ks: &[[f32; 3]],
+    ks_constant: bool,
+    scr: &mut Scratch,
+    ch: &mut Chunk,
+) -> KernelResult<()> {
+    #[cfg(target_arch = "x86_64")]
+    {
+        #[cfg(test)]
+        let portable_only = tests::PORTABLE_ONLY.load(std::sync::atomic::Ordering::Relaxed);
+        #[cfg(not(test))]
+        let portable_only = false;
+        if !portable_only && std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU supports AVX2 (checked just above).
+            return unsafe { process_chunk_avx2(inp, p, ks, ks_constant, scr, ch) };
+        }
+    }
+    process_chunk_impl::<false>(inp, p, ks, ks_constant, scr, ch)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn process_chunk_avx2(
+    inp: &SeparationInputs,
+    p: &SeparationParams,
+    ks: &[[f32; 3]],
+    ks_constant: bool,
+    scr: &mut Scratch,
+    ch: &mut Chunk,
+) -> KernelResult<()> {
+    process_chunk_impl::<true>(inp, p, ks, ks_constant, scr, ch)
+}
+
+/// Write one block of 8 pixels' colours (or the first dst.len() / 3 of them)
+/// interleaved into `dst`; fixed-size stores for whole blocks (a variable
+/// length would call memcpy).
+#[inline(always)]
+fn put_block<const AVX2: bool>(dst: &mut [f32], v: [F8; 3]) {
+    let v = if AVX2 {
+        // SAFETY: AVX2 is true only in process_chunk_avx2 (CPU checked).
+        unsafe { F8::interleave3_avx2(v) }
+    } else {
+        F8::interleave3(v)
+    };
+    if dst.len() == 3 * LANES {
+        #[cfg(target_arch = "x86_64")]
+        if AVX2 && (dst.as_ptr() as usize).is_multiple_of(16) {
+            // Streaming stores: the outputs are not read again here, and
+            // bypassing the cache saves reading each line before writing it.
+            // SAFETY: AVX2 (hence SSE) is available (process_chunk_avx2);
+            // dst holds 24 floats from a 16-byte aligned address.
+            unsafe {
+                use std::arch::x86_64::*;
+                let d = dst.as_mut_ptr();
+                for q in 0..6 {
+                    _mm_stream_ps(d.add(4 * q), _mm_loadu_ps(v.as_ptr().add(4 * q)));
+                }
+            }
+            return;
+        }
+        let dst: &mut [f32; 3 * LANES] = dst.try_into().expect("one block");
+        *dst = v;
+    } else {
+        let n = dst.len();
+        dst.copy_from_slice(&v[..n]);
+    }
+}
+
 // Index loops over frames and pixels read clearer than zipped iterators here.
 #[allow(clippy::needless_range_loop)]
-fn process_chunk(
+#[inline(always)]
+fn process_chunk_impl<const AVX2: bool>(
     inp: &SeparationInputs,
     p: &SeparationParams,
     ks: &[[f32; 3]],
@@ -959,14 +1846,49 @@ fn process_chunk(
     let s = inp.stack;
     let (frames, npix) = (s.frames, s.pixels());
     let (p0, np) = (ch.first_pixel, ch.pixels);
+    let w = scr.width;
 
-    // Gather frame by frame (contiguous reads) into pixel-major scratch.
+    // Gather frame by frame (contiguous reads) into the chunk's planes,
+    // testing finiteness (branch-free, the offending sample is located only
+    // on failure) and saturation on the way.
+    let level = F8::splat(p.saturation_level);
+    let blocks = np / LANES;
     for f in 0..frames {
         let src = &s.data[(f * npix + p0) * 3..(f * npix + p0 + np) * 3];
-        // Branch-free finiteness test of the whole slice (vectorises); the
-        // offending sample is located only on failure.
-        let all_finite = src.iter().fold(true, |ok, v| ok & v.is_finite());
-        if !all_finite {
+        let row = f * w;
+        let mut finite = M8::splat(true);
+        for bi in 0..blocks {
+            let blk: &[f32; 3 * LANES] = src[3 * LANES * bi..3 * LANES * (bi + 1)]
+                .try_into()
+                .expect("one block");
+            let [r, g, b] = if AVX2 {
+                // SAFETY: AVX2 is true only in process_chunk_avx2 (CPU checked).
+                unsafe { F8::deinterleave3_avx2(blk) }
+            } else {
+                F8::deinterleave3(blk)
+            };
+            finite = finite & r.is_finite() & g.is_finite() & b.is_finite();
+            let at = row + LANES * bi;
+            r.store(&mut scr.red, at);
+            g.store(&mut scr.green, at);
+            b.store(&mut scr.blue, at);
+            r.max(g).max(b).ge(level).store(&mut scr.saturated, at);
+        }
+        let mut tail_finite = true;
+        for j in LANES * blocks..w {
+            let v = if j < np {
+                [src[3 * j], src[3 * j + 1], src[3 * j + 2]]
+            } else {
+                [0.0; 3] // padding lanes of the last chunk (masked below)
+            };
+            tail_finite &= v.iter().all(|x| x.is_finite());
+            scr.red[row + j] = v[0];
+            scr.green[row + j] = v[1];
+            scr.blue[row + j] = v[2];
+            scr.saturated[row + j] =
+                ((j < np) & (v[0].max(v[1]).max(v[2]) >= p.saturation_level)) as u32 * u32::MAX;
+        }
+        if !(finite.all() && tail_finite) {
             let bad = src.iter().position(|v| !v.is_finite()).unwrap_or(0) / 3;
             let pix = p0 + bad;
             return Err(KernelError::InvalidInput(format!(
@@ -976,104 +1898,150 @@ fn process_chunk(
                 pix % s.width
             )));
         }
-        let level = p.saturation_level;
-        for (j, v) in src.chunks_exact(3).enumerate() {
-            let dst = (j * frames + f) * 3;
-            scr.samples[dst..dst + 3].copy_from_slice(v);
-            scr.saturated[j * frames + f] = v[0].max(v[1]).max(v[2]) >= level;
-        }
-        if let Some(sat) = inp.saturated {
-            let src = &sat[f * npix + p0..f * npix + p0 + np];
-            for (j, &flag) in src.iter().enumerate() {
-                scr.saturated[j * frames + f] |= flag;
+        if let Some(flags_in) = inp.saturated {
+            let src = &flags_in[f * npix + p0..f * npix + p0 + np];
+            for (d, &flag) in scr.saturated[row..row + np].iter_mut().zip(src) {
+                *d |= (flag as u32).wrapping_neg();
             }
         }
     }
-
-    // K_D and quality per pixel.
-    scr.modes.clear();
-    scr.split_c.clear();
-    scr.split_inv_det.clear();
-    for j in 0..np {
-        let masked = inp.mask.is_some_and(|m| !m[p0 + j]);
-        let est = if masked {
-            PixelEstimate {
-                mode: PixelMode::Masked,
-                kd_unit_sum: [f32::NAN; 3],
-                confidence: f32::NAN,
-                angle: f32::NAN,
-                residual: f32::NAN,
-                flags: flags::MASKED,
-                valid: 0,
-            }
-        } else {
-            estimate_pixel(
-                &scr.samples[j * frames * 3..(j + 1) * frames * 3],
-                &scr.saturated[j * frames..(j + 1) * frames],
-                ks,
-                ks_constant,
-                p,
-                &mut scr.valid,
-                &mut scr.order,
-                &mut scr.beta,
-                &mut scr.inv_norms,
-            )
-        };
-        ch.kd[3 * j..3 * j + 3].copy_from_slice(&est.kd_unit_sum);
-        ch.confidence[j] = est.confidence;
-        ch.angle[j] = est.angle;
-        ch.residual[j] = est.residual;
-        ch.flags[j] = est.flags;
-        ch.valid_count[j] = est.valid;
-        let (c, inv_det) = match est.mode {
-            PixelMode::Split(kd) => {
-                let c = dot(kd, ks[0]);
-                (c, 1.0 / (1.0 - c * c))
-            }
-            _ => (0.0, 0.0),
-        };
-        scr.split_c.push(c);
-        scr.split_inv_det.push(inv_det);
-        scr.modes.push(est.mode);
+    for j in 0..w {
+        let masked = j >= np || inp.mask.is_some_and(|m| !m[p0 + j]);
+        scr.masked[j] = (masked as u32).wrapping_neg();
     }
 
-    // Per frame: G = M K^+ with g >= 0 (EQ33), then EQ35 and EQ36.
+    // K_D and quality per pixel, LANES at a time.
+    for l0 in (0..w).step_by(LANES) {
+        let mut group_masked = [false; LANES];
+        for (g, &m) in group_masked.iter_mut().zip(lanes(&scr.masked, l0)) {
+            *g = m != 0;
+        }
+        let vector = ks_constant && !group_masked.iter().all(|&m| m);
+        let est = vector.then(|| estimate_group(scr, l0, frames, ks[0], p));
+        for l in 0..LANES {
+            let j = l0 + l;
+            if j >= np {
+                break;
+            }
+            let (kd_unit_sum, confidence, angle, residual, fl, valid, kd) = match &est {
+                Some(e) if !group_masked[l] && !e.fallback[l] => {
+                    let kd = e.split[l].then(|| [e.unit[0][l], e.unit[1][l], e.unit[2][l]]);
+                    (
+                        [e.kd[0][l], e.kd[1][l], e.kd[2][l]],
+                        e.confidence[l],
+                        e.angle[l],
+                        e.residual[l],
+                        e.flags[l],
+                        e.valid[l],
+                        kd,
+                    )
+                }
+                _ => {
+                    let e = estimate_lane(scr, j, group_masked[l], frames, ks, ks_constant, p);
+                    let kd = match e.mode {
+                        PixelMode::Split(kd) => Some(kd),
+                        _ => None,
+                    };
+                    (
+                        e.kd_unit_sum,
+                        e.confidence,
+                        e.angle,
+                        e.residual,
+                        e.flags,
+                        e.valid,
+                        kd,
+                    )
+                }
+            };
+            ch.kd[3 * j..3 * j + 3].copy_from_slice(&kd_unit_sum);
+            ch.confidence[j] = confidence;
+            ch.angle[j] = angle;
+            ch.residual[j] = residual;
+            ch.flags[j] = fl;
+            ch.valid_count[j] = valid;
+            let kd = kd.unwrap_or([0.0; 3]);
+            let c = dot(kd, ks[0]);
+            for c2 in 0..3 {
+                scr.kd[c2][j] = kd[c2];
+            }
+            scr.split_c[j] = c;
+            scr.split_inv_det[j] = 1.0 / (1.0 - c * c);
+            scr.pass_through[j] =
+                ((fl & (flags::UNSEPARATED | flags::MASKED) != 0) as u32).wrapping_neg();
+        }
+    }
+
+    // Per frame: G = M K^+ with g >= 0 (EQ33, the exact non-negative
+    // solution of nnls2), then EQ35 and EQ36; LANES pixels at a time.
     let want_d = !ch.diffuse.is_empty();
     let want_s = !ch.specular.is_empty();
     if !(want_d || want_s) {
         return Ok(());
     }
+    let zero = F8::splat(0.0);
+    let one = F8::splat(1.0);
+    let nan = F8::splat(f32::NAN);
     for f in 0..frames {
-        let k = ks[f];
-        for j in 0..np {
-            let src = (j * frames + f) * 3;
-            let m = [scr.samples[src], scr.samples[src + 1], scr.samples[src + 2]];
-            let (d, sp) = if scr.saturated[j * frames + f] {
-                ([f32::NAN; 3], [f32::NAN; 3])
+        let kv = [
+            F8::splat(ks[f][0]),
+            F8::splat(ks[f][1]),
+            F8::splat(ks[f][2]),
+        ];
+        let row = f * w;
+        for j0 in (0..np).step_by(LANES) {
+            let m = [
+                F8::load(&scr.red, row + j0),
+                F8::load(&scr.green, row + j0),
+                F8::load(&scr.blue, row + j0),
+            ];
+            let kd = [
+                F8::load(&scr.kd[0], j0),
+                F8::load(&scr.kd[1], j0),
+                F8::load(&scr.kd[2], j0),
+            ];
+            let (c, inv_det) = if ks_constant {
+                (F8::load(&scr.split_c, j0), F8::load(&scr.split_inv_det, j0))
             } else {
-                match scr.modes[j] {
-                    PixelMode::Masked => ([f32::NAN; 3], [f32::NAN; 3]),
-                    PixelMode::Unseparated => (m, [0.0; 3]),
-                    PixelMode::Split(kd) => {
-                        let (gd, gs) = if ks_constant {
-                            nnls2_pre(m, kd, k, scr.split_c[j], scr.split_inv_det[j])
-                        } else {
-                            nnls2(m, kd, k, dot(kd, k))
-                        };
-                        (
-                            [gd * kd[0], gd * kd[1], gd * kd[2]],
-                            [gs * k[0], gs * k[1], gs * k[2]],
-                        )
-                    }
-                }
+                let c = dot8(kd, kv);
+                (c, one / (one - c * c))
             };
+            let b0 = dot8(kd, m);
+            let b1 = dot8(kv, m);
+            let gd = (b0 - c * b1) * inv_det;
+            let gs = (b1 - c * b0) * inv_det;
+            let feasible = gd.ge(zero) & gs.ge(zero);
+            let bd = b0.max(zero);
+            let bs = b1.max(zero);
+            let pick_d = bd.ge(bs);
+            let gd = feasible.select(gd, bd.keep(pick_d));
+            let gs = feasible.select(gs, bs.keep(!pick_d));
+            let pass = M8::load(&scr.pass_through, j0);
+            let unknown = M8::load(&scr.saturated, row + j0) | M8::load(&scr.masked, j0);
+            let keep = !pass;
+            let d = [
+                unknown.select(nan, pass.select(m[0], gd * kd[0])),
+                unknown.select(nan, pass.select(m[1], gd * kd[1])),
+                unknown.select(nan, pass.select(m[2], gd * kd[2])),
+            ];
+            let sp = [
+                unknown.select(nan, (gs * kv[0]).keep(keep)),
+                unknown.select(nan, (gs * kv[1]).keep(keep)),
+                unknown.select(nan, (gs * kv[2]).keep(keep)),
+            ];
+            let n = 3 * (np - j0).min(LANES);
             if want_d {
-                ch.diffuse[f][3 * j..3 * j + 3].copy_from_slice(&d);
+                put_block::<AVX2>(&mut ch.diffuse[f][3 * j0..3 * j0 + n], d);
             }
             if want_s {
-                ch.specular[f][3 * j..3 * j + 3].copy_from_slice(&sp);
+                put_block::<AVX2>(&mut ch.specular[f][3 * j0..3 * j0 + n], sp);
             }
         }
+    }
+    #[cfg(target_arch = "x86_64")]
+    if AVX2 {
+        // SAFETY: SSE is available; orders the streaming stores before the
+        // chunk is reported done to other threads.
+        unsafe { std::arch::x86_64::_mm_sfence() };
     }
     Ok(())
 }
@@ -1106,6 +2074,17 @@ pub fn large_zeroed(len: usize) -> Vec<f32> {
     v
 }
 
+/// Where a component (diffuse or specular) goes.
+pub enum Output<'a> {
+    /// Not computed.
+    Skip,
+    /// Into a new buffer, returned in [`Separation`].
+    Allocate,
+    /// Into the caller's buffer (F*H*W*3, frame-major): reusing one buffer
+    /// over many stacks saves the page faults of fresh memory.
+    Into(&'a mut [f32]),
+}
+
 /// Separate a stack, allocating the outputs (`want_diffuse`, `want_specular`).
 pub fn separate(
     inp: &SeparationInputs,
@@ -1113,11 +2092,31 @@ pub fn separate(
     want_diffuse: bool,
     want_specular: bool,
 ) -> KernelResult<Separation> {
+    let pick = |want: bool| if want { Output::Allocate } else { Output::Skip };
+    separate_to(inp, p, pick(want_diffuse), pick(want_specular))
+}
+
+/// Separate a stack into the given outputs; the per-pixel maps are allocated.
+/// `Separation::diffuse` / `specular` hold only allocated components.
+pub fn separate_to(
+    inp: &SeparationInputs,
+    p: &SeparationParams,
+    diffuse: Output,
+    specular: Output,
+) -> KernelResult<Separation> {
     let s = inp.stack;
     let npix = s.pixels();
     let total = s.frames * npix * 3;
-    let mut diffuse = want_diffuse.then(|| large_zeroed(total));
-    let mut specular = want_specular.then(|| large_zeroed(total));
+    let mut owned_d = matches!(diffuse, Output::Allocate).then(|| large_zeroed(total));
+    let mut owned_s = matches!(specular, Output::Allocate).then(|| large_zeroed(total));
+    let diffuse_buf = match diffuse {
+        Output::Into(b) => Some(b),
+        _ => owned_d.as_deref_mut(),
+    };
+    let specular_buf = match specular {
+        Output::Into(b) => Some(b),
+        _ => owned_s.as_deref_mut(),
+    };
     let mut kd = vec![0f32; npix * 3];
     let mut confidence = vec![0f32; npix];
     let mut angle = vec![0f32; npix];
@@ -1135,12 +2134,12 @@ pub fn separate(
             flags: &mut flags,
             valid_count: &mut valid_count,
         },
-        diffuse.as_deref_mut(),
-        specular.as_deref_mut(),
+        diffuse_buf,
+        specular_buf,
     )?;
     Ok(Separation {
-        diffuse,
-        specular,
+        diffuse: owned_d,
+        specular: owned_s,
         kd,
         confidence,
         angle,
@@ -1154,6 +2153,52 @@ pub fn separate(
 #[allow(clippy::needless_range_loop)]
 mod tests {
     use super::*;
+
+    /// Forces the portable (non-AVX2) build of the chunk kernel.
+    pub(super) static PORTABLE_ONLY: std::sync::atomic::AtomicBool =
+        std::sync::atomic::AtomicBool::new(false);
+
+    #[test]
+    fn portable_and_avx2_builds_agree_bitwise() {
+        // The same IEEE operations in the same order (Rust never fuses
+        // multiply-adds): the two builds must give identical bits.
+        let frames = 17;
+        let ks = [0.4f32, 0.33, 0.27];
+        let mut rng = Rng(41);
+        let seqs: Vec<Vec<f32>> = (0..301)
+            .map(|i| {
+                let kd = [
+                    0.1 + 0.8 * rng.uniform() as f32,
+                    0.3,
+                    0.2 + 0.5 * (i % 3) as f32 / 3.0,
+                ];
+                pixel_sequence(frames, kd, &[ks], 0.7, 0.004, &mut rng).0
+            })
+            .collect();
+        let stack = to_stack(&seqs, frames);
+        let w = seqs.len();
+        let mask: Vec<bool> = (0..w).map(|x| x % 11 != 3).collect();
+        let p = SeparationParams {
+            noise_floor: 0.01,
+            ..Default::default()
+        };
+        let fast = run(&stack, frames, w, &ks, Some(&mask), None, &p);
+        PORTABLE_ONLY.store(true, std::sync::atomic::Ordering::Relaxed);
+        let portable = run(&stack, frames, w, &ks, Some(&mask), None, &p);
+        PORTABLE_ONLY.store(false, std::sync::atomic::Ordering::Relaxed);
+        let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        assert_eq!(
+            bits(fast.diffuse.as_ref().unwrap()),
+            bits(portable.diffuse.as_ref().unwrap())
+        );
+        assert_eq!(
+            bits(fast.specular.as_ref().unwrap()),
+            bits(portable.specular.as_ref().unwrap())
+        );
+        assert_eq!(bits(&fast.kd), bits(&portable.kd));
+        assert_eq!(bits(&fast.confidence), bits(&portable.confidence));
+        assert_eq!(fast.flags, portable.flags);
+    }
 
     /// Deterministic normal deviates (splitmix64 + Box-Muller).
     struct Rng(u64);
@@ -1249,6 +2294,134 @@ mod tests {
         // Rank 2 (samples in a plane): zero.
         let a = [1.0, 1.0, 0.0, 1.0, 0.0, 1.0];
         assert!(sym3_min_eigenvalue(a).abs() < 1e-12);
+    }
+
+    #[test]
+    fn newton_eigenvalue_matches_trigonometric_solution() {
+        let mut rng = Rng(21);
+        for _ in 0..500 {
+            // Scatter of a noisy plane of samples (the use case) and of random ones.
+            let mut lanes = [F64x8::splat(0.0); 6];
+            let mut reference = [0f64; LANES];
+            for l in 0..LANES {
+                let noise = [1e-4, 1e-3, 1e-2, 0.1, 1.0, 0.0, 0.5, 3e-3][l];
+                let mut a = [0f64; 6];
+                for _ in 0..24 {
+                    let (u, v) = (rng.uniform(), rng.uniform());
+                    let m = [
+                        u + noise * rng.normal(),
+                        0.5 * u + v + noise * rng.normal(),
+                        0.2 * v + noise * rng.normal(),
+                    ];
+                    let k = [(0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2)];
+                    for (i, (p, q)) in k.iter().enumerate() {
+                        a[i] += m[*p] * m[*q];
+                    }
+                }
+                for i in 0..6 {
+                    lanes[i].0[l] = a[i];
+                }
+                reference[l] = sym3_min_eigenvalue(a).max(0.0);
+            }
+            let got = sym3_min_eigenvalue_newton8(lanes);
+            for l in 0..LANES {
+                let scale = lanes[0].0[l] + lanes[3].0[l] + lanes[5].0[l];
+                // 1e-3 relative (the noise estimate needs far less) or 1e-12 of the trace.
+                assert!(
+                    (got.0[l] - reference[l]).abs() <= 1e-3 * reference[l] + 1e-12 * scale,
+                    "lane {l}: {} vs {}",
+                    got.0[l],
+                    reference[l]
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn polynomial_arccos_is_accurate() {
+        for i in 0..=20000 {
+            let x = -1.0 + i as f64 / 10000.0;
+            let x = x as f32;
+            let err = (acos_poly(x) as f64 - (x as f64).acos()).abs();
+            // A&S 4.4.46 is good to 2e-8; float32 rounding adds up to ~3e-7.
+            assert!(err < 5e-7, "acos({x}): error {err}");
+        }
+    }
+
+    #[test]
+    fn interleave_shuffles_match_portable_code() {
+        let v: [f32; 24] = std::array::from_fn(|i| i as f32);
+        let [r, g, b] = F8::deinterleave3(&v);
+        for l in 0..LANES {
+            assert_eq!(
+                [r.0[l], g.0[l], b.0[l]],
+                [v[3 * l], v[3 * l + 1], v[3 * l + 2]]
+            );
+        }
+        assert_eq!(F8::interleave3([r, g, b]), v);
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: AVX2 checked just above.
+            let [r2, g2, b2] = unsafe { F8::deinterleave3_avx2(&v) };
+            assert_eq!((r2.0, g2.0, b2.0), (r.0, g.0, b.0));
+            assert_eq!(unsafe { F8::interleave3_avx2([r, g, b]) }, v);
+        }
+    }
+
+    #[test]
+    fn vector_estimate_matches_scalar_reference() {
+        // Noisy pixels of many colours, some dark, some saturated, some grey:
+        // the 8-lane estimate must agree with estimate_pixel (the reference)
+        // to float32 rounding on K_D, flags, angle and confidence.
+        let frames = 24;
+        let ks = [0.4f32, 0.35, 0.25];
+        let mut rng = Rng(31);
+        let mut seqs = Vec::new();
+        for i in 0..203 {
+            let kd = [
+                0.05 + 0.9 * rng.uniform() as f32,
+                0.05 + 0.9 * rng.uniform() as f32,
+                0.05 + 0.9 * rng.uniform() as f32,
+            ];
+            let kd = if i % 17 == 0 { ks } else { kd };
+            let noise = [0.0, 0.002, 0.005, 0.02][i % 4];
+            let (mut m, _, _) = pixel_sequence(frames, kd, &[ks], 0.8, noise, &mut rng);
+            if i % 13 == 0 {
+                m.iter_mut().for_each(|v| *v *= 1e-3);
+            }
+            seqs.push(m);
+        }
+        let w = seqs.len();
+        let stack = to_stack(&seqs, frames);
+        let p = SeparationParams {
+            noise_floor: 0.01,
+            saturation_level: 0.9,
+            ..Default::default()
+        };
+        let r = run(&stack, frames, w, &ks, None, None, &p);
+        let ksu = unit_illuminant(&ks, frames).unwrap();
+        let (mut valid, mut order, mut beta, mut inv) = (vec![], vec![], vec![], vec![]);
+        let mut agree = 0;
+        for (x, seq) in seqs.iter().enumerate() {
+            let sat: Vec<bool> = (0..frames)
+                .map(|f| seq[3 * f..3 * f + 3].iter().any(|&v| v >= 0.9))
+                .collect();
+            let e = estimate_pixel(
+                seq, &sat, &ksu, true, &p, &mut valid, &mut order, &mut beta, &mut inv,
+            );
+            let same_flags = e.flags == r.flags[x];
+            let close =
+                |a: f32, b: f32, tol: f32| (a.is_nan() && b.is_nan()) || (a - b).abs() <= tol;
+            let same = same_flags
+                && (0..3).all(|c| close(e.kd_unit_sum[c], r.kd[3 * x + c], 1e-4))
+                && close(e.angle, r.angle[x], 1e-4)
+                && close(e.confidence, r.confidence[x], 1e-3)
+                && close(e.residual, r.residual[x], 1e-4 * e.residual.abs().max(1e-3))
+                && e.valid == r.valid_count[x];
+            agree += same as usize;
+        }
+        // Rounding may flip a window membership on a rare pixel.
+        assert!(agree * 100 >= 98 * w, "{agree} of {w} pixels agree");
     }
 
     #[test]

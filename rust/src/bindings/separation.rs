@@ -1,22 +1,64 @@
 //! Bindings of the `separation` kernels (Sec 3.2-3.4).
 
-use crate::bindings::common::{contiguous, optional_shaped, stack_dims, to_numpy, to_py_err};
-use crate::separation::{self, SeparationInputs, SeparationParams, StackView};
-use numpy::{PyReadonlyArrayDyn, PyUntypedArrayMethods};
+use crate::bindings::common::{
+    check_shape, contiguous, optional_shaped, stack_dims, to_numpy, to_py_err,
+};
+use crate::separation::{self, Output, SeparationInputs, SeparationParams, StackView};
+use numpy::{
+    PyArrayDyn, PyArrayMethods, PyReadonlyArrayDyn, PyReadwriteArrayDyn, PyUntypedArrayMethods,
+};
 use pyo3::exceptions::PyValueError;
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
+
+/// A caller's output buffer, borrowed writable after checking its shape and
+/// layout (a ValueError names the argument).
+fn output_buffer<'py>(
+    name: &str,
+    arr: &Option<Bound<'py, PyArrayDyn<f32>>>,
+    want: bool,
+    shape: &[usize],
+) -> PyResult<Option<PyReadwriteArrayDyn<'py, f32>>> {
+    let Some(a) = arr else { return Ok(None) };
+    if !want {
+        return Err(PyValueError::new_err(format!(
+            "{name}: given, but that component is not requested"
+        )));
+    }
+    check_shape(name, a.shape(), shape)?;
+    if !a.is_c_contiguous() {
+        return Err(PyValueError::new_err(format!(
+            "{name}: array must be C-contiguous"
+        )));
+    }
+    a.try_readwrite().map(Some).map_err(|e| {
+        PyValueError::new_err(format!(
+            "{name}: array is not writable or overlaps another argument ({e})"
+        ))
+    })
+}
+
+/// The kernel's destination for one component.
+fn output_target<'a>(buf: &'a mut Option<PyReadwriteArrayDyn<'_, f32>>, want: bool) -> Output<'a> {
+    match buf {
+        Some(b) => Output::Into(b.as_slice_mut().expect("checked C-contiguous")),
+        None if want => Output::Allocate,
+        None => Output::Skip,
+    }
+}
 
 /// Per-pixel goniochromatic separation of a stack (F, H, W, 3).
 ///
 /// Returns a dict with diffuse and specular (F, H, W, 3) or None, kd (H, W, 3),
 /// confidence, angle_rad, residual (H, W) float32, flags (H, W) uint8 and
-/// valid_count (H, W) uint32.
+/// valid_count (H, W) uint32. `diffuse_out` / `specular_out`: float32
+/// (F, H, W, 3) C-contiguous arrays to write into (returned as the results).
 #[pyfunction]
 #[pyo3(signature = (
     stack, illuminant, mask=None, saturated=None, *, noise_floor=0.0, min_angle_deg=3.0,
     min_valid=3, max_residual=0.02, seed_fraction=0.2, window_sigmas=2.0,
-    saturation_level=f32::INFINITY, want_diffuse=true, want_specular=true
+    saturation_level=f32::INFINITY, want_diffuse=true, want_specular=true,
+    diffuse_out=None, specular_out=None
 ))]
 #[allow(clippy::too_many_arguments)]
 fn separate_stack<'py>(
@@ -34,6 +76,8 @@ fn separate_stack<'py>(
     saturation_level: f32,
     want_diffuse: bool,
     want_specular: bool,
+    diffuse_out: Option<Bound<'py, PyArrayDyn<f32>>>,
+    specular_out: Option<Bound<'py, PyArrayDyn<f32>>>,
 ) -> PyResult<Bound<'py, PyDict>> {
     let (frames, height, width) = stack_dims(stack.shape())?;
     let data = contiguous("stack", &stack)?;
@@ -66,19 +110,26 @@ fn separate_stack<'py>(
         mask: mask_slice,
         saturated: sat_slice,
     };
+    let stack_shape = [frames, height, width, 3];
+    let mut d_buf = output_buffer("diffuse_out", &diffuse_out, want_diffuse, &stack_shape)?;
+    let mut s_buf = output_buffer("specular_out", &specular_out, want_specular, &stack_shape)?;
+    let d_target = output_target(&mut d_buf, want_diffuse);
+    let s_target = output_target(&mut s_buf, want_specular);
     let result = py
-        .allow_threads(|| separation::separate(&inputs, &params, want_diffuse, want_specular))
+        .allow_threads(|| separation::separate_to(&inputs, &params, d_target, s_target))
         .map_err(to_py_err)?;
+    drop((d_buf, s_buf));
 
     let out = PyDict::new(py);
-    let stack_shape = [frames, height, width, 3];
-    match result.diffuse {
-        Some(d) => out.set_item("diffuse", to_numpy(py, d, &stack_shape)?)?,
-        None => out.set_item("diffuse", py.None())?,
+    match (result.diffuse, diffuse_out) {
+        (Some(d), _) => out.set_item("diffuse", to_numpy(py, d, &stack_shape)?)?,
+        (None, Some(given)) => out.set_item("diffuse", given)?,
+        (None, None) => out.set_item("diffuse", py.None())?,
     }
-    match result.specular {
-        Some(s) => out.set_item("specular", to_numpy(py, s, &stack_shape)?)?,
-        None => out.set_item("specular", py.None())?,
+    match (result.specular, specular_out) {
+        (Some(s), _) => out.set_item("specular", to_numpy(py, s, &stack_shape)?)?,
+        (None, Some(given)) => out.set_item("specular", given)?,
+        (None, None) => out.set_item("specular", py.None())?,
     }
     out.set_item("kd", to_numpy(py, result.kd, &[height, width, 3])?)?;
     out.set_item(
