@@ -385,14 +385,16 @@ def material_segments(
     segment[mask] = 0
     nxt = 1
     for k in np.unique(material[mask]):
-        lab, n = ndimage.label(material == k, structure=np.ones((3, 3), bool))
+        here = material == k
+        lab, n = ndimage.label(here, structure=np.ones((3, 3), bool))
         if n == 0:
             continue
-        sizes = np.bincount(lab.ravel())
-        for j in range(1, n + 1):
-            if sizes[j] >= min_pixels:
-                segment[lab == j] = nxt
-                nxt += 1
+        sizes = np.bincount(lab.ravel(), minlength=n + 1)
+        big = np.flatnonzero(sizes[1:] >= min_pixels) + 1
+        relabel = np.zeros(n + 1, np.int32)
+        relabel[big] = np.arange(nxt, nxt + big.size, dtype=np.int32)
+        segment[here] = relabel[lab[here]]
+        nxt += big.size
     return material, segment
 
 
@@ -452,20 +454,27 @@ def _robust_upper(values: np.ndarray, q: float) -> float:
     return float(min(0.5 * (edges[k] + edges[k + 1]), upper))
 
 
-def _sky_albedo(mag, mhat, c, pole, up, ground_albedo, var_c):
+def _sky_albedo(mag, mhat, c, pole, up, ground_albedo, var_c, chunk: int = 16384):
     """Per pixel, for each sign, the albedo ``rho`` that makes ``rho V(n(rho))`` equal the sky
     coefficient ``c`` (grid over ``r = |m|/rho``). Returns (rho_plus, rho_minus, cost_plus,
-    cost_minus) arrays (N,)."""
+    cost_minus) arrays (N,). Works in chunks of ``chunk`` pixels (bounded memory)."""
     rs = np.linspace(0.05, 1.0, 96)
-    out = []
-    for sg in (1.0, -1.0):
-        n = mhat[:, None, :] * rs[None, :, None] + sg * np.sqrt(1 - rs**2)[None, :, None] * pole
-        V = sky_view(n, up, ground_albedo)  # (N, R)
-        rho = mag[:, None] / rs[None]
-        cost = (c[:, None] - rho * V) ** 2 / var_c[:, None]
-        k = np.argmin(cost, axis=1)
-        out.append((rho[np.arange(len(k)), k], cost[np.arange(len(k)), k]))
-    return out[0][0], out[1][0], out[0][1], out[1][1]
+    n_all = len(mag)
+    out = np.full((4, n_all), np.nan)
+    for a in range(0, n_all, chunk):
+        b = min(n_all, a + chunk)
+        for j, sg in enumerate((1.0, -1.0)):
+            n = mhat[a:b, None, :] * rs[None, :, None] + sg * np.sqrt(1 - rs**2)[
+                None, :, None
+            ] * np.asarray(pole)
+            V = sky_view(n, up, ground_albedo)  # (n, R)
+            rho = mag[a:b, None] / rs[None]
+            cost = (c[a:b, None] - rho * V) ** 2 / var_c[a:b, None]
+            k = np.argmin(cost, axis=1)
+            ar = np.arange(b - a)
+            out[j, a:b] = rho[ar, k]
+            out[2 + j, a:b] = cost[ar, k]
+    return out[0], out[1], out[2], out[3]
 
 
 def _candidates(mhat, r, pole):
@@ -503,66 +512,80 @@ def _segment_albedo(
     ``r_minus`` (H, W) are the in-plane fractions of the hypotheses on the pole's side and
     the other (NaN elsewhere: there ``r = |m| / albedo`` for both).
     """
+    from scipy import ndimage
+
     H, W = mag.shape
-    albedo = np.full((H, W), np.nan)
-    r_plus = np.full((H, W), np.nan)
-    r_minus = np.full((H, W), np.nan)
+    albedo = np.full(H * W, np.nan)
+    r_plus = np.full(H * W, np.nan)
+    r_minus = np.full(H * W, np.nan)
     table = []
     sky_ok = up is not None
-    if sky_ok:
-        sel = ok & np.isfinite(c) & (c > 0)
-        var_rel = var_c / np.maximum(c, 1e-12) ** 2 + sky_err**2
-        rho_p = np.full((H, W), np.nan)
-        rho_m = np.full((H, W), np.nan)
-        if sel.any():
-            rp, rm, _, _ = _sky_albedo(
-                mag[sel],
-                mhat[sel],
-                c[sel],
-                pole,
-                up,
-                ground_albedo,
-                (var_c[sel] + (sky_err * c[sel]) ** 2) + 1e-12,
-            )
-            rho_p[sel], rho_m[sel] = rp, rm
-    for lab in [v for v in np.unique(segment[ok]) if v > 0]:
-        sel = ok & (segment == lab)
-        env = _robust_upper(mag[sel], q)
-        mean_dir = np.median(mhat[sel], axis=0)
+    mag_f, mhat_f, c_f, var_f = mag.ravel(), mhat.reshape(-1, 3), c.ravel(), var_c.ravel()
+    seg_ok = np.where(ok, segment, 0)
+    seg_f = seg_ok.ravel()
+    # Pixel indices per segment (one sort, no full-image pass per segment).
+    idx_all = np.flatnonzero(seg_f > 0)
+    order = idx_all[np.argsort(seg_f[idx_all], kind="stable")]
+    labs, starts = np.unique(seg_f[order], return_index=True)
+    ends = np.r_[starts[1:], len(order)]
+    boxes = ndimage.find_objects(seg_ok)
+    members = {}
+    for lab, i0, i1 in zip(labs, starts, ends, strict=True):
+        idx = order[i0:i1]
+        members[int(lab)] = idx
+        mg = mag_f[idx]
+        env = _robust_upper(mg, q)
+        mean_dir = np.median(mhat_f[idx], axis=0)
         mean_dir = mean_dir / max(np.linalg.norm(mean_dir), 1e-12)
-        spread = _spread_deg(mhat[sel])
+        spread = _spread_deg(mhat_f[idx])
         row = {
             "segment": int(lab),
-            "material": int(np.bincount(material[sel]).argmax()),
-            "pixels": int(sel.sum()),
+            "material": int(np.bincount(material.ravel()[idx]).argmax()),
+            "pixels": int(idx.size),
             "in_plane_spread_deg": spread,
             "envelope": env,
         }
+        planar = sky_ok and spread < planar_deg
+        s2 = np.empty(0, np.int64)
         if sky_ok:
-            s2 = sel & np.isfinite(rho_p)
-            if s2.sum() >= 4:
-                row["sky_albedo_plus"] = float(np.median(rho_p[s2]))
-                row["sky_albedo_minus"] = float(np.median(rho_m[s2]))
-        if sky_ok and spread < planar_deg and "sky_albedo_plus" in row:
-            s2 = sel & np.isfinite(rho_p)
-            qobs = np.log(c[s2] / np.maximum(mag[s2], 1e-12))
+            s2 = idx[np.isfinite(c_f[idx]) & (c_f[idx] > 0)]
+            if not planar and s2.size > 4000:  # only reported: a regular subsample will do
+                s2 = s2[:: int(math.ceil(s2.size / 4000))]
+        if s2.size >= 4:
+            rp, rm, _, _ = _sky_albedo(
+                mag_f[s2],
+                mhat_f[s2],
+                c_f[s2],
+                pole,
+                up,
+                ground_albedo,
+                (var_f[s2] + (sky_err * c_f[s2]) ** 2) + 1e-12,
+            )
+            row["sky_albedo_plus"] = float(np.median(rp))
+            row["sky_albedo_minus"] = float(np.median(rm))
+        if planar and "sky_albedo_plus" in row:
+            var_rel = var_f[s2] / np.maximum(c_f[s2], 1e-12) ** 2 + sky_err**2
+            qobs = np.log(c_f[s2] / np.maximum(mag_f[s2], 1e-12))
             # One normal per hypothesis (the plane's): r from the median sky ratio.
-            for sign, rho, r_map in ((1.0, rho_p, r_plus), (-1.0, rho_m, r_minus)):
-                r_s = float(np.clip(np.median(mag[s2] / rho[s2]), 0.0, 1.0))
+            for sign, rho, r_map in ((1.0, rp, r_plus), (-1.0, rm, r_minus)):
+                r_s = float(np.clip(np.median(mag_f[s2] / rho), 0.0, 1.0))
                 n_s = mean_dir * r_s + sign * np.sqrt(max(0.0, 1.0 - r_s**2)) * pole
                 qp = np.log(sky_view(n_s, up, ground_albedo) / max(r_s, 1e-3))
-                cost = float(np.sum(np.minimum((qobs - qp) ** 2 / var_rel[s2], 16.0)))
-                r_map[sel] = r_s
+                cost = float(np.sum(np.minimum((qobs - qp) ** 2 / var_rel, 16.0)))
+                r_map[idx] = r_s
                 key = "plus" if sign > 0 else "minus"
                 row[f"r_{key}"] = r_s
                 row[f"sky_cost_{key}"] = cost
-            albedo[sel] = mag[sel] / max(row["r_plus"], 1e-3)
+            albedo[idx] = mag_f[idx] / max(row["r_plus"], 1e-3)
             row.update(source="sky (planar segment: one normal per side)")
-            row["albedo"] = float(np.median(albedo[sel]))
+            row["albedo"] = float(np.median(albedo[idx]))
         else:
-            fold = _has_fold(mag, sel, env) if fold_test else True
+            fold = True
+            if fold_test:
+                box = boxes[int(lab) - 1]
+                fold = _has_fold(mag[box], seg_ok[box] == lab, env)
             row["fold"] = bool(fold)
-            albedo[sel] = env
+            albedo[idx] = env
             row.update(source="envelope" if fold else "envelope (no fold: a lower bound)")
             row["albedo"] = env
             if "sky_albedo_plus" in row and env > 0:
@@ -570,30 +593,34 @@ def _segment_albedo(
         table.append(row)
     # A curved segment without a fold: its envelope only bounds the albedo from below; the
     # albedo of the same material where a fold shows it takes its place, else it stays unknown.
+    folded = {}
+    for r in table:
+        if r["source"] == "envelope":
+            folded.setdefault(r["material"], []).append(r["albedo"])
     for row in table:
         if row["source"] != "envelope (no fold: a lower bound)":
             continue
-        sel = ok & (segment == row["segment"])
-        vals = [
-            r["albedo"]
-            for r in table
-            if r["material"] == row["material"] and r["source"] == "envelope"
-        ]
+        idx = members[row["segment"]]
+        vals = folded.get(row["material"], [])
         if vals and max(vals) >= row["envelope"]:
             row["albedo"] = float(max(np.median(vals), row["envelope"]))
             row["source"] = "material (envelope of its folded segments)"
-            albedo[sel] = row["albedo"]
+            albedo[idx] = row["albedo"]
         else:
             row["source"] = "none (no fold, no folded segment of its material)"
-            albedo[sel] = np.nan
+            albedo[idx] = np.nan
     # Parts too small to judge alone take their material's median segment albedo.
-    small = ok & (segment == 0)
-    for k in np.unique(material[small]):
-        vals = [r["albedo"] for r in table if r["material"] == k and r["source"] == "envelope"]
-        sel = small & (material == k)
-        if vals:
-            albedo[sel] = float(np.median(vals))
-    return albedo, r_plus, r_minus, table
+    small = (ok & (segment == 0)).ravel()
+    mat_f = material.ravel()
+    for k in np.unique(mat_f[small]):
+        if folded.get(int(k)):
+            albedo[small & (mat_f == k)] = float(np.median(folded[int(k)]))
+    return (
+        albedo.reshape(H, W),
+        r_plus.reshape(H, W),
+        r_minus.reshape(H, W),
+        table,
+    )
 
 
 def _has_fold(mag, sel, env, near: float = 0.97, min_depth: float = 2.0) -> bool:
@@ -645,12 +672,21 @@ def _pieces(ambiguous, regions, segment):
 
     key = np.where(ambiguous & (regions > 0), regions.astype(np.int64) * 100003 + segment, -1)
     out = np.zeros(ambiguous.shape, np.int64)
+    valid = key >= 0
+    if not valid.any():
+        return out
+    _, inv = np.unique(key[valid], return_inverse=True)
+    compact = np.zeros(ambiguous.shape, np.int64)
+    compact[valid] = inv + 1
     nxt = 1
-    for k in np.unique(key[key >= 0]):
-        lab, n = ndimage.label(key == k, structure=np.ones((3, 3), bool))
-        for j in range(1, n + 1):
-            out[lab == j] = nxt
-            nxt += 1
+    for k, sl in enumerate(ndimage.find_objects(compact), start=1):
+        if sl is None:
+            continue
+        lab, n = ndimage.label(compact[sl] == k, structure=np.ones((3, 3), bool))
+        if n:
+            box = out[sl]
+            box[lab > 0] = lab[lab > 0] + (nxt - 1)
+            nxt += n
     return out
 
 
@@ -693,26 +729,39 @@ def _decide(
     kernel_undecided = np.asarray(res.undecided, bool)
 
     pieces = _pieces(ambiguous, regions, segment)
-    ev = np.nan_to_num(evidence)
+    ev = np.nan_to_num(evidence).ravel()
     seg_rows = {r["segment"]: r for r in seg_table}
     table = {int(r["label"]): r for r in res.region_table}
-    undecided = np.zeros(ambiguous.shape, bool)
+    H, W = ambiguous.shape
+    undecided = np.zeros(H * W, bool)
     rows = []
-    for lab in np.unique(pieces[pieces > 0]):
-        sel = pieces == lab
-        seg = int(np.bincount(np.maximum(segment[sel], 0)).argmax())
-        reg = int(np.bincount(np.maximum(regions[sel], 0)).argmax())
+    pf, seg_f, reg_f = (
+        pieces.ravel(),
+        np.maximum(segment, 0).ravel(),
+        np.maximum(regions, 0).ravel(),
+    )
+    planar_f, kund_f, mhat_f = planar.ravel(), kernel_undecided.ravel(), mhat.reshape(-1, 3)
+    nf, n1_f, n2_f = normals.reshape(-1, 3), n1f.reshape(-1, 3), n2f.reshape(-1, 3)
+    # Pixel indices per piece from one sort (no full-image pass per piece).
+    idx_all = np.flatnonzero(pf > 0)
+    order = idx_all[np.argsort(pf[idx_all], kind="stable")]
+    labs, starts = np.unique(pf[order], return_index=True)
+    ends = np.r_[starts[1:], len(order)]
+    for lab, i0, i1 in zip(labs, starts, ends, strict=True):
+        sel = order[i0:i1]
+        seg = int(np.bincount(seg_f[sel]).argmax())
+        reg = int(np.bincount(reg_f[sel]).argmax())
         kr = table.get(reg)
         row = {
             "piece": int(lab),
             "region": reg,
             "segment": seg,
-            "pixels": int(sel.sum()),
+            "pixels": int(sel.size),
             "integrability_margin": None if kr is None else float(kr["margin"]),
             "sky_evidence": float(ev[sel].sum()),
         }
         choice = 0  # 0: the kernel's choice stands; 1/2: this candidate; -1: undecided
-        if planar[sel].mean() > 0.5 and "sky_cost_plus" in seg_rows.get(seg, {}):
+        if planar_f[sel].mean() > 0.5 and "sky_cost_plus" in seg_rows.get(seg, {}):
             d = seg_rows[seg]["sky_cost_minus"] - seg_rows[seg]["sky_cost_plus"]
             row["planar_sky_cost_difference"] = float(d)
             if sky_ok and abs(d) >= evidence_min:
@@ -721,7 +770,7 @@ def _decide(
                 choice, by = -1, "undecided (planar; the sky model failed its visibility check)"
             else:
                 choice, by = -1, "undecided (planar: the sky does not tell the two planes apart)"
-        elif sel.sum() >= min_pixels and _spread_deg(mhat[sel]) < planar_piece_deg:
+        elif sel.size >= min_pixels and _spread_deg(mhat_f[sel]) < planar_piece_deg:
             # Not a planar segment, but this piece of it is flat: both candidate fields are
             # planes there, which integrability cannot tell apart.
             choice, by = -1, "undecided (flat piece: both candidates integrable)"
@@ -729,22 +778,24 @@ def _decide(
             # Fragments too small to be a segment borrow their material's albedo: their
             # candidates are guesses, not evidence.
             choice, by = -1, "undecided (fragment without its own albedo evidence)"
-        elif kernel_undecided[sel].mean() <= 0.5:
+        elif kund_f[sel].mean() <= 0.5:
             by = "integrability"
         elif sky_ok and abs(row["sky_evidence"]) >= evidence_min:
             choice, by = (1 if row["sky_evidence"] > 0 else 2), "sky (validated by visibility)"
-        elif sel.sum() >= min_pixels:
+        elif sel.size >= min_pixels:
             choice, by = -1, "undecided"
         else:
             by = "integrability (small piece, the kernel's refined choice)"
         if choice == 1:
-            normals[sel] = n1f[sel]
+            nf[sel] = n1_f[sel]
         elif choice == 2:
-            normals[sel] = n2f[sel]
+            nf[sel] = n2_f[sel]
         elif choice == -1:
-            undecided |= sel
+            undecided[sel] = True
         row.update(decided_by=by, choice=int(choice))
         rows.append(row)
+    normals[...] = nf.reshape(H, W, 3)  # (a no-op when reshape gave a view)
+    undecided = undecided.reshape(H, W)
     return undecided, rows, sky_check
 
 
