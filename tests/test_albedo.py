@@ -132,6 +132,21 @@ def test_uniform_sphere_at_the_equinox():
     assert len(eq.segments) == 1 and eq.segments[0]["source"] == "envelope"
 
 
+def test_uniform_sphere_at_65_deg_reaches_the_equinox_mae_target():
+    # At 65 deg N the path plane is steep and the sphere's fold line long: the in-plane data
+    # and the envelope give candidates of 2.6 deg (oracle choice). A gap in the boundary band
+    # merged both sides into one region with the kernel's default threshold (30 deg MAE,
+    # half the pixels wrong); the wider band, chosen because its field is more integrable,
+    # gives MAE 3.1, median 2.1 deg, right 0.94 (the 98 % is not reached: the wrong
+    # pixels are at the fold, where the two candidates nearly coincide).
+    scene = _scene(latitude_deg=65.0)
+    eq = _equinox(scene)
+    mae, med, cov, right = _summary(eq, scene)
+    assert mae <= 5.0 and med <= 3.0, (mae, med)
+    assert cov >= 0.95 and right >= 0.9, (cov, right)
+    assert eq.report["boundary"]["tau_deg"] == 20.0
+
+
 def test_multi_material_sphere():
     # Five body colours: five materials, an envelope each (a segment whose normals do not
     # cross the path plane borrows its material's). Measured: MAE 14.8, median 9.8,

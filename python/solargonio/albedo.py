@@ -637,7 +637,8 @@ def _has_fold(mag, sel, env, near: float = 0.97, min_depth: float = 2.0) -> bool
     top = sel & (mag >= near * env)
     if top.sum() < 5:
         return False
-    depth = ndimage.distance_transform_edt(sel)
+    # Padded: a segment cut out of a bigger image by its bounding box still has its rim there.
+    depth = ndimage.distance_transform_edt(np.pad(sel, 1))[1:-1, 1:-1]
     return bool(np.median(depth[top]) >= min_depth)
 
 
@@ -663,6 +664,20 @@ def _spread_deg(dirs) -> float:
     d = np.median(dirs, axis=0)
     d = d / max(np.linalg.norm(d), 1e-12)
     return float(np.degrees(np.median(np.arccos(np.clip(dirs @ d, -1, 1)))))
+
+
+def _total_curl(n, ambiguous) -> float:
+    """Mean squared curl ``(p_y - q_x)^2`` (EQ52/53) over the cells touching a two-fold pixel,
+    orthographic gradients with slopes clipped at 80 deg as in the ambiguity kernel."""
+    fin = np.all(np.isfinite(n), -1)
+    nn = np.where(fin[..., None], n, np.array([0.0, 0.0, -1.0]))
+    nz = np.minimum(nn[..., 2], -0.17)
+    p = -nn[..., 0] / nz
+    q = -nn[..., 1] / nz
+    curl = (np.diff(p, axis=0)[:, :-1] - np.diff(q, axis=1)[:-1, :]) ** 2
+    ok = fin[:-1, :-1] & fin[1:, :-1] & fin[:-1, 1:]
+    ok &= ambiguous[:-1, :-1] | ambiguous[1:, :-1] | ambiguous[:-1, 1:]
+    return float(curl[ok].sum() / max(int(ok.sum()), 1))
 
 
 def _pieces(ambiguous, regions, segment):
@@ -1068,15 +1083,31 @@ def _solve(fit, m_, material, segment, p, up, ray, o) -> EquinoxNormals:
 
         n1f = np.where(good[..., None], np.where(ambiguous[..., None], n1, known), np.nan)
         n2f = np.where(good[..., None], np.where(ambiguous[..., None], n2, known), np.nan)
-        res = resolve_ambiguity(
-            n1f.astype(np.float32),
-            n2f.astype(np.float32),
-            good & ~both,
-            o["tau_deg"],
-            ambiguous=ambiguous,
-            normals=np.nan_to_num(known).astype(np.float32),
-            evidence=np.where(ambiguous, np.nan_to_num(evidence), 0.0).astype(np.float32),
-        )
+        # Two boundary thresholds: a gap in the boundary band (noisy candidates near the
+        # path plane, a limb) merges both sides of a surface into one region, which then gets
+        # one choice and is half wrong; a wider band closes such gaps but may swallow small
+        # regions. The resolution whose whole field is more integrable (total EQ52/53 curl
+        # over the two-fold cells, 10 % lower) is kept.
+        tried = []
+        for tau in (o["tau_deg"], 2.0 * o["tau_deg"]):
+            r_k = resolve_ambiguity(
+                n1f.astype(np.float32),
+                n2f.astype(np.float32),
+                good & ~both,
+                min(tau, 60.0),
+                ambiguous=ambiguous,
+                normals=np.nan_to_num(known).astype(np.float32),
+                evidence=np.where(ambiguous, np.nan_to_num(evidence), 0.0).astype(np.float32),
+            )
+            field = normals.copy()
+            field[ambiguous] = np.asarray(r_k.normals)[ambiguous]
+            tried.append((_total_curl(field, ambiguous), r_k, float(min(tau, 60.0))))
+        pick = 1 if tried[1][0] < 0.9 * tried[0][0] else 0
+        res = tried[pick][1]
+        tau_info = {
+            "tau_deg": tried[pick][2],
+            "curl_per_cell": {f"{t[2]:g}": t[0] for t in tried},
+        }
         normals[ambiguous] = np.asarray(res.normals)[ambiguous]
         undecided, region_rows, sky_check = _decide(
             res,
@@ -1100,6 +1131,7 @@ def _solve(fit, m_, material, segment, p, up, ray, o) -> EquinoxNormals:
             normals[undecided] = np.nan
     else:
         sky_check = {}
+        tau_info = {}
     # The albedo of the chosen side (planar segments: each side has its own).
     on1 = np.sum(np.nan_to_num(normals) * p, -1) >= 0
     alb_out = np.where(planar, mag / np.maximum(np.where(on1, r1, r2), 1e-3), albedo)
@@ -1119,6 +1151,7 @@ def _solve(fit, m_, material, segment, p, up, ray, o) -> EquinoxNormals:
         "region_decisions": region_rows,
         "undecided_pixels": int(((flags & EquinoxFlag.UNDECIDED) != 0).sum()),
         "sky_check": sky_check,
+        "boundary": tau_info,
         "median_margin": float(np.median(res.margins))
         if res is not None and res.n_regions
         else None,
