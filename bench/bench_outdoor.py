@@ -25,7 +25,7 @@ stack's size (target <= 3x).
 
 Part 3 — skip logic: a Lambertian scene (no highlights) vs the same with highlights: time saved.
 
-Usage: ``python bench/bench_outdoor.py [--size 96] [--repeat 3] [--no-1mp]``.
+Usage: ``python bench/bench_outdoor.py [--size 96] [--repeat 3] [--no-1mp | --only-1mp]``.
 """
 
 from __future__ import annotations
@@ -303,7 +303,9 @@ def part2(repeat):
         folder = synth.write_timelapse_folder(big, Path(tmp) / "tl", fmt="exr")
         dec = [_spawn("decode", folder) for _ in range(repeat)]
         runs = [_spawn("run", folder, Path(tmp) / f"out{i}") for i in range(repeat)]
-        stage_s = json.loads((Path(tmp) / "out0" / "report.json").read_text())["timings_s"]
+        report0 = json.loads((Path(tmp) / "out0" / "report.json").read_text())
+        stage_s = report0["timings_s"]
+        stage_peak_mb = report0.get("peak_rss_mb", {})
         base_rss = _spawn("idle")[1]
     t_dec = statistics.median(d[0] for d in dec)
     nbytes = dec[0][2]
@@ -322,6 +324,8 @@ def part2(repeat):
         "(run_peak - interpreter) / stack": (rss_run - base_rss) / nbytes,
         "exit_codes": [r[2] for r in runs],
         "stage_s": stage_s,
+        "stage_peak_rss_MB (process peak so far, run 0)": stage_peak_mb,
+        "load_average_1min": os.getloadavg()[0],
     }
 
 
@@ -357,11 +361,19 @@ def part3(size, repeat):
     return out
 
 
+def _print_part2(repeat):
+    print("\n# Part 2: 24 frames x 1 MP end to end (solargonio run, all outputs written)")
+    p2 = part2(max(1, min(repeat, 2)))
+    for k, v in p2.items():
+        print(f"{k:40s} {v if not isinstance(v, float) else round(v, 3)}")
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--size", type=int, default=96, help="image size of part 1 [pixels]")
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--no-1mp", action="store_true", help="skip part 2")
+    ap.add_argument("--only-1mp", action="store_true", help="run part 2 alone")
     ap.add_argument("--child", nargs="+", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.child:
@@ -370,6 +382,9 @@ def main():
 
     import importlib.util
 
+    if args.only_1mp:
+        _print_part2(args.repeat)
+        return
     print(f"# Part 1: accuracy vs time, {args.size}x{args.size}, 24 frames, all realism on")
     if importlib.util.find_spec("solargonio.ambiguity") is None:
         print(
@@ -400,10 +415,7 @@ def main():
         f"({100 * in_stages / p3['shiny']['time_s']:.0f} % of its time)"
     )
     if not args.no_1mp:
-        print("\n# Part 2: 24 frames x 1 MP end to end (solargonio run, all outputs written)")
-        p2 = part2(max(1, min(args.repeat, 2)))
-        for k, v in p2.items():
-            print(f"{k:40s} {v if not isinstance(v, float) else round(v, 3)}")
+        _print_part2(args.repeat)
     print(
         f"\n(peak RSS of this process {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MB)"
     )

@@ -512,6 +512,9 @@ class OutdoorResult:
             rep["timings_s"] = dict(
                 rep.get("timings_s", {}), save=round(time.perf_counter() - t0, 4)
             )
+            peak = _peak_rss_mb()
+            if peak is not None:
+                rep["peak_rss_mb"] = dict(rep.get("peak_rss_mb", {}), save=round(peak, 1))
             (stage / "report.json").write_text(json.dumps(_jsonable(rep), indent=2))
             if html:
                 _html_report(self).save(stage / "report.html")
@@ -534,6 +537,35 @@ class OutdoorResult:
 
 def _luminance(stack: np.ndarray) -> np.ndarray:
     return np.tensordot(stack, _LUMA, axes=([-1], [0])).astype(np.float32, copy=False)
+
+
+def _masked_luminance(stack: np.ndarray, valid: np.ndarray, out=None):
+    """``(lum, valid & isfinite(lum))`` with ``lum`` 0 at the invalid samples, frame by frame
+    (F, H, W) float32 and bool; ``out`` (a previous ``lum``) is reused: no stack-sized
+    temporaries besides the result."""
+    F = stack.shape[0]
+    lum = np.empty(stack.shape[:3], np.float32) if out is None else out
+    ok = np.empty(stack.shape[:3], bool)
+    for f in range(F):
+        np.matmul(stack[f], _LUMA, out=lum[f])
+        np.isfinite(lum[f], out=ok[f])
+        ok[f] &= valid[f]
+        lum[f][~ok[f]] = 0.0
+    return lum, ok
+
+
+def _lit_counts(normals, sun_cam, valid, saturated, min_cos=0.05):
+    """Per pixel, frames with ``n . s > min_cos`` that are valid / saturated: ((H, W), (H, W))
+    int32, frame by frame (no (F, H, W) cosine array)."""
+    n = np.nan_to_num(np.asarray(normals, np.float32))
+    sun = np.asarray(sun_cam, np.float32)
+    lit_valid = np.zeros(n.shape[:2], np.int32)
+    lit_sat = np.zeros(n.shape[:2], np.int32)
+    for f in range(sun.shape[0]):
+        lit = (n @ sun[f]) > min_cos
+        lit_valid += lit & valid[f]
+        lit_sat += lit & saturated[f]
+    return lit_valid, lit_sat
 
 
 def _noise_sigma(frames: np.ndarray, mask: np.ndarray) -> float:
@@ -623,11 +655,10 @@ def _first_fit(lum, sun_cam, E_prior, mask, valid, view, min_lit, max_unc, kwarg
     h, w = H // b, W // b
 
     def blocks(a, how):
-        a = a[:, : h * b, : w * b] if a.ndim == 3 else a[: h * b, : w * b]
-        shp = (a.shape[0], h, b, w, b) if a.ndim == 3 else (h, b, w, b)
-        r = a.reshape(shp)
-        ax = (2, 4) if a.ndim == 3 else (1, 3)
-        return r.mean(axis=ax) if how == "mean" else r.all(axis=ax)
+        if a.ndim == 3:  # frame by frame: the cropped stack would be copied whole to reshape
+            return np.stack([blocks(a[f], how) for f in range(a.shape[0])])
+        r = a[: h * b, : w * b].reshape(h, b, w, b)
+        return r.mean(axis=(1, 3)) if how == "mean" else r.all(axis=(1, 3))
 
     lum_b = np.ascontiguousarray(blocks(lum, "mean"), dtype=np.float32)
     valid_b = blocks(valid, "all")
@@ -679,7 +710,9 @@ def _merge_fits(base, new, where):
         b = getattr(new, name, None)
         if a is None or b is None:
             continue
-        a = np.array(a, copy=True)
+        a = np.asarray(a)
+        if not a.flags.writeable:  # the fits' maps are ours: update in place where we can
+            a = a.copy()
         a[where] = np.asarray(b)[where]
         fields[name] = a
     if dataclasses.is_dataclass(base):
@@ -788,11 +821,25 @@ def _highlight_evidence(frames, mask, saturated, lit, noise, drift) -> dict:
 # ---------------------------------------------------------------------------------------------
 
 
+def _peak_rss_mb() -> float | None:
+    """Peak resident memory of this process so far [MiB] (None where unknown)."""
+    try:
+        import resource
+        import sys
+
+        peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+        return peak / 2**20 if sys.platform == "darwin" else peak / 2**10  # bytes vs KiB
+    except (ImportError, OSError):  # pragma: no cover - not POSIX
+        return None
+
+
 class _Stages:
-    """Times stages and records them; drives the progress bar."""
+    """Times stages and records them (and the process's peak memory so far); drives the
+    progress bar."""
 
     def __init__(self, names):
         self.records: list[StageRecord] = []
+        self.peak_rss_mb: dict[str, float] = {}
         self.bar = progress.stage_bar("outdoor pipeline", total=len(names), unit="stage")
         self._t = None
 
@@ -804,6 +851,9 @@ class _Stages:
     def done(self, status="run", reason="", **stats) -> StageRecord:
         rec = StageRecord(self._name, status, reason, time.perf_counter() - self._t, stats)
         self.records.append(rec)
+        peak = _peak_rss_mb()
+        if peak is not None:
+            self.peak_rss_mb[self._name] = round(peak, 1)
         self.bar.update(1)
         return rec
 
@@ -998,8 +1048,9 @@ def _run(
             "(camera looks toward the sun); check the camera orientation in scene.toml"
         )
     keep &= ~behind
-    if not np.all(np.isfinite(frames)):
-        bad = np.argwhere(~np.isfinite(frames))[0]
+    bad_frame = next((f for f in range(F) if not np.isfinite(frames[f]).all()), None)
+    if bad_frame is not None:  # frame by frame: no (F, H, W, 3) bool temporary
+        bad = (bad_frame, *np.argwhere(~np.isfinite(frames[bad_frame]))[0])
         raise InputError(
             f"{inp.source}: frame {bad[0]} pixel (row {bad[1]}, col {bad[2]}) is not finite; "
             "fix or drop the frame"
@@ -1184,19 +1235,22 @@ def _run(
             sky_est.subtract(frames, out=frames)  # in place: frames is ours
             sky_term = np.where(mask[..., None], sky_est.term, np.nan).astype(np.float32)
             st.done(reason=sky_est.reason, **_without(sky_est.summary(), "reason"))
-    lum = _luminance(frames)
+    shadow = None  # (F, H, W) bool: only the sky needed it
+    if lum_with_sky is None:
+        del lum  # the sky-free luminance is computed below where it is needed
 
     # ---------------------------------------------------------------- 5. illuminant
     st.start("illuminant")
-    if fit0 is not None:
-        ns0 = np.einsum("fk,hwk->fhw", sun_cam.astype(np.float32), np.nan_to_num(n0))
-        lit0 = ns0 > 0.3
-    else:
-        lit0 = lum > 0.3 * lum.max(axis=0, keepdims=True)
     # Both are global answers: a regular subsample of at most ~60 000 pixels is plenty.
     step = max(1, int(math.ceil(math.sqrt(H * W / 60_000))))
     sub = (slice(None), slice(step // 2, None, step), slice(step // 2, None, step))
-    fr_s, m_s, sat_s, lit_s = frames[sub], mask[sub[1:]], saturated[sub], lit0[sub]
+    fr_s, m_s, sat_s = frames[sub], mask[sub[1:]], saturated[sub]
+    if fit0 is not None:  # lit by the first fit's normals, on the subsample only
+        n0_s = np.nan_to_num(n0[sub[1:]])
+        lit_s = np.einsum("fk,hwk->fhw", sun_cam.astype(np.float32), n0_s) > 0.3
+    else:
+        lum_s = _luminance(fr_s)
+        lit_s = lum_s > 0.3 * lum_s.max(axis=0, keepdims=True)
     drift, drift_unc = _illuminant_drift(fr_s, m_s, sat_s, lit_s, noise)
     drift_chroma = drift / drift.sum(axis=1, keepdims=True)
     dev = float(np.max(np.abs(drift_chroma - drift_chroma.mean(axis=0, keepdims=True))))
@@ -1317,11 +1371,7 @@ def _run(
         share = highlight.sum(axis=0) / np.maximum(bright.sum(axis=0), 1)
         highlight &= (share <= 0.4)[None]
         fit_stack = frames
-    dlum = _luminance(fit_stack)
-    dvalid = valid & np.isfinite(dlum)
-    if highlight is not None:
-        dvalid &= ~highlight
-    dlum = np.where(dvalid, dlum, 0.0).astype(np.float32)
+    dlum, dvalid = _masked_luminance(fit_stack, valid if highlight is None else valid & ~highlight)
 
     # ---------------------------------------------------------------- 7. normals
     st.start("normals")
@@ -1340,11 +1390,9 @@ def _run(
         if refine is not None:
             est2, refine_stats = refine
             sky_term = sky_term + np.where(mask[..., None], est2.term, np.nan).astype(np.float32)
-            dlum = _luminance(fit_stack)
-            dvalid = valid & np.isfinite(dlum)
-            if highlight is not None:
-                dvalid &= ~highlight
-            dlum = np.where(dvalid, dlum, 0.0).astype(np.float32)
+            dlum, dvalid = _masked_luminance(
+                fit_stack, valid if highlight is None else valid & ~highlight, out=dlum
+            )
             # Refit only where the residual sky matters (above 1 % of the pixel's sun-diffuse
             # peak or 2 noise sigma), with the irradiance of the first fit: the rest keep it.
             resid = np.abs(np.nan_to_num(est2.term) @ _LUMA)
@@ -1518,8 +1566,7 @@ def _run(
     flags[~mask] |= FLAG_OUTSIDE
     src_fit = fit if fit is not None else thesis
     unc_deg = np.asarray(getattr(src_fit, "uncertainty_deg", np.full((H, W), 2.0)), np.float32)
-    ns = np.einsum("fk,hwk->fhw", sun_cam.astype(np.float32), np.nan_to_num(normals))
-    lit_frames = ((ns > 0.05) & dvalid).sum(axis=0)
+    lit_frames, sat_lit = _lit_counts(normals, sun_cam, dvalid, saturated, 0.05)
     lit_count = np.asarray(getattr(src_fit, "lit_count", lit_frames), np.int32)
     if fit is not None:
         alb_l = _albedo_of(fit)
@@ -1550,7 +1597,6 @@ def _run(
     dark = mask & np.isfinite(alb_peak) & (alb_peak < 5.0 * noise)
     flags[dark] |= FLAG_DARK
     flags[mask & (unc_deg > max_unc)] |= FLAG_ILL_CONDITIONED
-    sat_lit = (saturated & (ns > 0.05)).sum(axis=0)
     flags[mask & (sat_lit * 3 > np.maximum(lit_frames, 1))] |= FLAG_SATURATED
     flags[unsep & mask] |= FLAG_UNSEPARATED
     if sky_est is not None:
@@ -1595,8 +1641,16 @@ def _run(
         bad = np.ones((H, W), bool)
         chroma = np.zeros((H, W, 3), np.float32)
     if bad.any():
-        w = ((ns > 0.3) & dvalid).astype(np.float32)
-        cs = np.einsum("fhw,fhwc->hwc", w, np.nan_to_num(diffuse))
+        from solargonio import _core
+
+        # Sum of the diffuse colour over each pixel's clearly lit valid frames (NaN as 0).
+        cs = _core.sky_lit_colour_sums(
+            np.ascontiguousarray(diffuse, dtype=np.float32),
+            np.ascontiguousarray(dvalid),
+            np.ascontiguousarray(np.nan_to_num(normals), dtype=np.float32),
+            np.ascontiguousarray(sun_cam, dtype=np.float32),
+            0.3,
+        )["lit_sum"]
         alt = cs / np.maximum(cs @ _LUMA, 1e-12)[..., None]
         chroma[bad] = alt[bad]
     albedo = (chroma * np.nan_to_num(alb_l)[..., None]).astype(np.float32)
@@ -1698,6 +1752,8 @@ def _run(
         "stages": [s.to_dict() for s in st.records],
         "skipped": {s.name: s.reason for s in st.records if s.status == "skipped"},
         "timings_s": {s.name: round(s.seconds, 4) for s in st.records},
+        # ru_maxrss after each stage: the process's peak so far, so a rise names the stage.
+        "peak_rss_mb": dict(st.peak_rss_mb),
         "statistics": stats,
         "flag_bits": FLAG_BITS,
         "illuminant_rgb": ill_frames.tolist(),

@@ -526,12 +526,13 @@ def _subsample(sel: np.ndarray, max_n: int, seed: int = 0) -> np.ndarray:
     n = int(sel.sum())
     if n <= max_n:
         return sel
-    # Bernoulli thinning (about max_n kept) of the True entries only: far cheaper than a
-    # permutation of n indices or a random number for every sample of the stack.
-    idx = np.flatnonzero(sel)
-    keep = np.random.default_rng(seed).random(n, dtype=np.float32) < (max_n / n)
+    # Bernoulli thinning (about max_n kept) of the True entries only, frame by frame: far
+    # cheaper than a permutation of n indices or a random number for every sample.
+    rng = np.random.default_rng(seed)
     out = np.zeros(sel.shape, dtype=bool)
-    out.reshape(-1)[idx[keep]] = True
+    for f in range(sel.shape[0]):
+        idx = np.flatnonzero(sel[f])
+        out[f].reshape(-1)[idx[rng.random(idx.size, dtype=np.float32) < (max_n / n)]] = True
     return out
 
 
@@ -662,6 +663,35 @@ def sh_basis(normals, order: int = 1) -> np.ndarray:
     return np.stack(cols, axis=-1)
 
 
+def _sh_terms(normals, order: int):
+    """The columns of `sh_basis` one at a time, float64 (..., ): no (..., K) array."""
+    n = np.asarray(normals)
+    x, y, z = (n[..., i].astype(np.float64) for i in range(3))
+    yield np.ones_like(x)
+    if order >= 1:
+        yield x
+        yield y
+        yield z
+    if order >= 2:
+        yield x * y
+        yield y * z
+        yield x * z
+        yield x * x - y * y
+        yield 3.0 * z * z - 1.0
+
+
+def _sh_irradiance(normals, coeffs) -> np.ndarray:
+    """``sh_basis(normals) @ coeffs`` for coeffs (K, 3), (..., 3) float64, accumulated term by
+    term (an order-2 basis of a 1 MP image is 72 MB, twice over while it is stacked)."""
+    coeffs = np.asarray(coeffs, dtype=np.float64)
+    order = {1: 0, 4: 1, 9: 2}[coeffs.shape[0]]
+    out = None
+    for k, yk in enumerate(_sh_terms(normals, order)):
+        term = yk[..., None] * coeffs[k]
+        out = term if out is None else out + term
+    return out
+
+
 @dataclass
 class NormalSkyModel:
     """Sky (and ground bounce) irradiance as a function of the normal, per frame, for all pixels.
@@ -702,8 +732,7 @@ class NormalSkyModel:
 
     def mean_term(self, normals, albedo, scale=None) -> np.ndarray:
         """Sky term averaged over frames, (H, W, 3) float32 [frame units]."""
-        Y = sh_basis(np.nan_to_num(normals), self.order)
-        irr = Y @ self.coeffs.mean(axis=0).astype(np.float64)
+        irr = _sh_irradiance(np.nan_to_num(normals), self.coeffs.mean(axis=0))
         alb = np.asarray(albedo, dtype=np.float64)
         alb = alb[..., None] if alb.ndim == 2 else alb
         out = alb * irr
@@ -1219,7 +1248,8 @@ def estimate_sky(
     # choice. The level is three times the typical shadow sample's brightness.
     sel_all = obs & scorable[None]
     if sel_all.any():
-        vals = np.linalg.norm(frames[sel_all], axis=-1)
+        # Frame by frame: the shadow samples of a 1 MP stack gathered at once are ~100 MB.
+        vals = np.concatenate([np.linalg.norm(frames[f][sel_all[f]], axis=-1) for f in range(F)])
         clip = 3.0 * float(np.median(vals)) + 3.0 * noise
     else:
         clip = np.inf
@@ -1388,9 +1418,10 @@ def estimate_sky(
         fill = where & ~ok
         # Profile of the mean sky over the mask (for the report and the rank-1 fallback).
         # mean_p(alb scale Y(n_p)) . coeffs[f]: linear in the coefficients, so one pass.
-        Yok = sh_basis(normals[ok], nm_full.order)  # (P, K)
         albok = (albedo[..., None] if albedo.ndim == 2 else albedo)[ok] * scale[ok][:, None]
-        u = np.einsum("pk,pc->kc", Yok, albok) / max(int(ok.sum()), 1)  # (K, 3)
+        # u[k] = mean_p Y_k(n_p) albok[p], one basis column at a time.
+        u = np.stack([yk @ albok for yk in _sh_terms(normals[ok], nm_full.order)])
+        u /= max(int(ok.sum()), 1)  # (K, 3)
         prof = np.einsum("kc,fkc->fc", u, nm_full.coeffs.astype(np.float64))
         profile = prof / np.maximum(prof.mean(0, keepdims=True), 1e-12)
     else:

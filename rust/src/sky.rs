@@ -352,7 +352,12 @@ fn median(v: &mut [f64]) -> f64 {
 
 /// `1.4826 MAD` of the finite values (the Python `_robust_sigma`); 0 when none is finite.
 pub fn robust_sigma(values: &[f64]) -> f64 {
-    let mut v: Vec<f64> = values.iter().copied().filter(|x| x.is_finite()).collect();
+    robust_sigma_owned(values.to_vec())
+}
+
+/// [`robust_sigma`] reusing the buffer (no copy of millions of residuals).
+fn robust_sigma_owned(mut v: Vec<f64>) -> f64 {
+    v.retain(|x| x.is_finite());
     if v.is_empty() {
         return 0.0;
     }
@@ -454,7 +459,7 @@ pub fn own_scale(
     if residuals.is_empty() {
         return Ok(vec![f64::NAN; npixels]);
     }
-    let limit = 3.0 * robust_sigma(&residuals).max(1e-12);
+    let limit = 3.0 * robust_sigma_owned(residuals).max(1e-12);
     Ok(ranges
         .par_iter()
         .flat_map_iter(|&(p0, len)| fit(p0, len, Some((&first, limit))))
