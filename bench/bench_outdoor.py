@@ -259,8 +259,20 @@ def _child(mode: str, *args: str) -> None:
         import solargonio.outdoor  # noqa: F401
 
         t, extra = 0.0, 0
-    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
-    print(f"RESULT {t} {rss} {extra}")
+    print(f"RESULT {t} {_peak_rss_bytes()} {extra}")
+
+
+def _peak_rss_bytes() -> int:
+    """Peak resident memory of this process [bytes]: VmHWM on Linux (ru_maxrss survives
+    execve, so a child of this big bench process would report at least the parent's size)."""
+    try:
+        with open("/proc/self/status") as fh:
+            for line in fh:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
 
 
 def _spawn(mode: str, *args) -> tuple[float, int, int]:
@@ -301,6 +313,7 @@ def part2(repeat):
     )
     with tempfile.TemporaryDirectory() as tmp:
         folder = synth.write_timelapse_folder(big, Path(tmp) / "tl", fmt="exr")
+        del base, big  # the children's memory is what is measured, not this process's
         dec = [_spawn("decode", folder) for _ in range(repeat)]
         runs = [_spawn("run", folder, Path(tmp) / f"out{i}") for i in range(repeat)]
         report0 = json.loads((Path(tmp) / "out0" / "report.json").read_text())

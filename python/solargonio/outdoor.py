@@ -822,7 +822,18 @@ def _highlight_evidence(frames, mask, saturated, lit, noise, drift) -> dict:
 
 
 def _peak_rss_mb() -> float | None:
-    """Peak resident memory of this process so far [MiB] (None where unknown)."""
+    """Peak resident memory of this process so far [MiB] (None where unknown).
+
+    Linux: VmHWM of /proc/self/status (ru_maxrss survives execve, so a process started by a
+    big parent would report the parent's size); elsewhere ru_maxrss.
+    """
+    try:
+        with open("/proc/self/status") as fh:
+            for line in fh:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 2**10  # kB
+    except OSError:
+        pass
     try:
         import resource
         import sys
@@ -1149,9 +1160,11 @@ def _run(
             kwargs = dict(sky_ratio=k_sky, up_cam=up_cam, ground_albedo=rho)
         else:
             kwargs = dict(ambient=0.5 * lum.min(axis=0))
+        t_sub = time.perf_counter()
         fit0, n0, a0, unc0, rr0 = _first_fit(
             lum, sun_cam, E_prior, mask, valid, view, min_lit, max_unc, kwargs
         )
+        first_fit_s = time.perf_counter() - t_sub
         E0 = _fit_irradiance(fit0)
         E0 = E_prior if E0 is None else E0
         sky_lum0 = sky_factors0 = None
@@ -1187,6 +1200,10 @@ def _run(
         st.done(
             shadow_samples=int(shadow.sum()),
             pixels_with_shadow=int(shadow.any(axis=0).sum()),
+            first_fit_s=round(first_fit_s, 4),
+            first_fit_pixels=int(
+                np.asarray(fit0.normals).shape[0] * np.asarray(fit0.normals).shape[1]
+            ),
         )
     else:
         st.done("skipped", f"sky model {sky_model!r} needs no shadow frames")
@@ -1380,13 +1397,18 @@ def _run(
     fit = None
     thesis = None
     irr_info: dict = {}
+    normals_parts_s: dict = {}
     if normals_method in ("least-squares", "both"):
         E_start = _fit_irradiance(fit0) if fit0 is not None else None
         E_start = E_prior if E_start is None else E_start
+        t_sub = time.perf_counter()
         fit = _call_fit(dlum, sun_cam, E_start, mask, dvalid, view, min_lit, max_unc)
+        normals_parts_s = {"fit": time.perf_counter() - t_sub, "fit_pixels": int(mask.sum())}
+        t_sub = time.perf_counter()
         refine = _refine_sky(
             fit, frames, diffuse, separation is not None, sun_cam, mask, saturated, sky_est, dvalid
         )
+        normals_parts_s["sky_refinement"] = time.perf_counter() - t_sub
         if refine is not None:
             est2, refine_stats = refine
             sky_term = sky_term + np.where(mask[..., None], est2.term, np.nan).astype(np.float32)
@@ -1397,6 +1419,7 @@ def _run(
             # peak or 2 noise sigma), with the irradiance of the first fit: the rest keep it.
             resid = np.abs(np.nan_to_num(est2.term) @ _LUMA)
             changed = mask & (resid > np.maximum(0.01 * dlum.max(axis=0), 2.0 * noise))
+            t_sub = time.perf_counter()
             if changed.any():
                 fit2 = _call_fit(
                     dlum,
@@ -1410,6 +1433,8 @@ def _run(
                     estimate_irradiance=False,
                 )
                 fit = _merge_fits(fit, fit2, changed)
+            normals_parts_s["refit"] = time.perf_counter() - t_sub
+            normals_parts_s["refit_pixels"] = int(changed.sum())
             refine_stats["refit_pixels"] = int(changed.sum())
             irr_info_refine = refine_stats
         else:
@@ -1448,6 +1473,8 @@ def _run(
         irradiance_info=irr_info,
         method=normals_method,
         sky_refinement=irr_info_refine if normals_method != "thesis" else None,
+        # Where the stage's time goes [s] (and how many pixels each fit saw).
+        parts_s={k: round(v, 4) if isinstance(v, float) else v for k, v in normals_parts_s.items()},
     )
 
     # ---------------------------------------------------------------- 7b. albedo (equinox)

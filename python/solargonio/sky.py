@@ -832,9 +832,13 @@ def fit_normal_sky_model(
     sc = np.ones(fi.size) if scale is None else np.asarray(scale, float)[yi, xi]
     coeffs = np.zeros((F, K, 3))
     res = []
+    # One gather of the samples' colours and albedos (flat indices), not one per channel.
+    pix = yi * W + xi
+    vals = frames.reshape(-1, 3)[fi * (H * W) + pix].astype(np.float64)  # (N, 3)
+    albs = alb.reshape(-1, 3)[pix].astype(np.float64)
     for c in range(3):
-        y = frames[fi, yi, xi, c].astype(np.float64)
-        w_alb = alb[yi, xi, c].astype(np.float64) * sc
+        y = vals[:, c]
+        w_alb = albs[:, c] * sc
         A = w_alb[:, None] * Y
         # Step 1: day environment G times the profile.
         A1 = A * a[fi, c][:, None]
@@ -1251,8 +1255,11 @@ def estimate_sky(
         # Frame by frame: the shadow samples of a 1 MP stack gathered at once are ~100 MB.
         vals = np.concatenate([np.linalg.norm(frames[f][sel_all[f]], axis=-1) for f in range(F)])
         clip = 3.0 * float(np.median(vals)) + 3.0 * noise
+        del vals
     else:
         clip = np.inf
+    eval_pool = sel_all  # the scorable shadow samples (subsampled below)
+    del sel_all
 
     def sse(pred_fn, sel) -> tuple[float, int]:
         fi, yi, xi = np.nonzero(sel)
@@ -1270,7 +1277,8 @@ def estimate_sky(
         return float(np.sqrt(tot / cnt)) if cnt else float("nan")
 
     # Score on at most 300 000 samples (a fixed subset): enough for a 1 % comparison.
-    eval_all = _subsample(obs & scorable[None], 300_000, seed=1)
+    eval_all = _subsample(eval_pool, 300_000, seed=1)
+    del eval_pool
     skip_scoring = method != "auto" and order is not None
     if skip_scoring:
         eval_all = np.zeros_like(eval_all)
@@ -1350,6 +1358,8 @@ def estimate_sky(
 
     candidates = {k: v for k, v in scores.items() if k in SKY_MODELS and np.isfinite(v)}
     n_eval = int(eval_all.sum())
+    # The held-out folds (3 (F, H, W) masks) are done with: free them before the final fits.
+    del eval_all, folds, fold0, fold1
     if method == "auto":
         if not candidates or n_eval == 0:
             chosen = "constant" if const is not None else "none"
