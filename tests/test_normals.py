@@ -142,6 +142,34 @@ def test_fit_equinox_is_ambiguous_with_right_candidates(lat):
     assert np.all((fit.n1[amb] @ p) >= -1e-6) and np.all((fit.n2[amb] @ p) <= 1e-6)
 
 
+def test_equinox_keeps_a_given_irradiance_prior():
+    # On a near-great-circle path a given irradiance is kept (the joint estimate drifts
+    # from a good prior on realistic scenes, bench_outdoor equinox); with the true
+    # profile as the prior the candidates are as good as with the estimate (~1.3 deg).
+    sc = scene(40, EQUINOX)
+    e_true = relative_irradiance(sc)
+    fit = fit_normals(noisy_diffuse(sc), sc.light_dirs, e_true, mask=sc.mask, view=-sc.view)
+    assert fit.path_condition < 0.1
+    assert not fit.irradiance_estimated
+    np.testing.assert_allclose(fit.irradiance / fit.irradiance.mean(), e_true / e_true.mean())
+    v = fit.valid & sc.mask
+    assert v.sum() >= 0.9 * sc.mask.sum()
+    assert best_of(fit.n1, fit.n2, sc.normals)[v].mean() <= 3.0
+    # At the solstice the same prior is only the start: the data decide.
+    sol = scene(40, SOLSTICE)
+    fit_s = fit_normals(
+        noisy_diffuse(sol),
+        sol.light_dirs,
+        np.ones(len(sol.light_dirs)),
+        mask=sol.mask,
+        view=-sol.view,
+        estimate_irradiance=True,
+    )
+    assert fit_s.irradiance_estimated
+    e_s = fit_s.irradiance / fit_s.irradiance.max()  # scale: the prior's mean
+    np.testing.assert_allclose(e_s, relative_irradiance(sol), rtol=0.03)
+
+
 def test_cast_shadows_rejected():
     # Composite scene: spheres and a cylinder on the ground cast shadows on each other
     # and the ground. Frames in cast shadow must be rejected, not fitted.

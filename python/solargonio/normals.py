@@ -597,7 +597,12 @@ def fit_normals(
         uniform, the mean of the in-plane magnitudes between their 97th and 99.5th
         percentiles (the thesis's brightest-pixel rule).
     estimate_irradiance : bool, optional
-        See ``irradiance``.
+        See ``irradiance``. On a near-great-circle path (``path_condition < 0.1``, the
+        equinox) a given ``irradiance`` is kept whatever this says: a smooth change of E
+        over the day is partly taken up there by the normals' free component along the
+        pole, and the joint estimate drifts from a good prior on realistic scenes.
+        Without one, E is still estimated. ``NormalsFit.irradiance_estimated`` says
+        which happened.
     noise_sigma : float, optional
         Noise sigma of the channel-summed intensity; default: the median of the
         per-pixel residual scales.

@@ -1618,6 +1618,10 @@ fn solve_gauge_fixed(h: &[f64], b: &[f64], e: &[f64], n: usize) -> Option<Vec<f6
     x.iter().all(|v| v.is_finite()).then_some(x)
 }
 
+/// Below this path condition (`sqrt(lambda_min/lambda_max)` of the sun directions) a
+/// given irradiance prior is kept rather than estimated (see [`fit_normals`]).
+pub const IRRADIANCE_MIN_CONDITION: f64 = 0.1;
+
 /// Thesis-free, robust per-pixel normals with joint per-frame irradiance (see module docs).
 pub fn fit_normals(input: &FitInput<'_>, params: &FitParams) -> KernelResult<FitOutput> {
     let (frames, pixels, channels) = (input.frames, input.pixels, input.channels);
@@ -1734,7 +1738,15 @@ pub fn fit_normals(input: &FitInput<'_>, params: &FitParams) -> KernelResult<Fit
     // a plain alternation crawls because the normals absorb most of a change in
     // E). The scale of E is a gauge, fixed by the convention below.
     let mut rounds = 0;
-    let do_estimate = params.estimate_irradiance;
+    // On a near-great-circle path (the equinox) a smooth change of E over the day is
+    // partly taken up by the normals' component along the pole, which the data leave
+    // free: on a realistic scene (sky residue, highlights, cast shadows) the joint
+    // estimate then drifts from a good prior (bench_outdoor equinox lat 0: 53 -> 38 deg
+    // MAE, coverage 0.44 -> 0.61 when the clear-sky prior is kept). A given prior is
+    // therefore kept there; without one (a flat start, surely wrong) E is estimated.
+    // `irradiance_estimated` says which happened.
+    let do_estimate = params.estimate_irradiance
+        && (input.irradiance.is_none() || path.condition >= IRRADIANCE_MIN_CONDITION);
     let iters = if do_estimate {
         params.irradiance_iters.max(1)
     } else {
@@ -1770,7 +1782,7 @@ pub fn fit_normals(input: &FitInput<'_>, params: &FitParams) -> KernelResult<Fit
         normalise(&mut out);
         Some((out, change))
     };
-    let ridge = if do_estimate && path.condition < 0.1 {
+    let ridge = if do_estimate && path.condition < IRRADIANCE_MIN_CONDITION {
         Some((path.pole, 1e-4))
     } else {
         None
