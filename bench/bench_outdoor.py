@@ -7,8 +7,12 @@ material). For each scene, in one run:
 
     (d) baseline: plain Lambertian least squares on the raw frames (what a user tries first:
         every frame above 5 % of the pixel's maximum, I = rho n.s, no sky, no separation);
-    (a) the thesis method (Sec 6.5: peak of I over the path, two candidates, integrability)
-        on what the pipeline's normal stage sees (sky-free frames, highlight samples out);
+    (a) the thesis method (Sec 6.5: peak of I over the path, two candidates; K_D^sun by
+        the brightest-peak rule per body colour; candidates chosen by visibility and the
+        whole sequence where decisive, by integrability elsewhere) on what the pipeline's
+        normal stage sees (sky-free frames, highlight samples out);
+    (a+) the same with (b)'s per-pixel albedo as K_D^sun: the thesis's construction
+        without its uniform-albedo assumption (the scenes are textured, 35 % stripes);
     (b) robust least squares with per-frame irradiance (`fit_normals`) on the same, one pass
         (no second sky round);
     (c) the full pipeline `run_outdoor` end to end (sky, illuminant, separation, normals,
@@ -25,7 +29,12 @@ stack's size (target <= 3x).
 
 Part 3 — skip logic: a Lambertian scene (no highlights) vs the same with highlights: time saved.
 
-Usage: ``python bench/bench_outdoor.py [--size 96] [--repeat 3] [--no-1mp | --only-1mp]``.
+``--breakdown`` adds, per scene, the full pipeline's error by pixel category against ground
+truth (unique / two-fold, right / wrong candidate, sunlit frames, cast shadows, uncertainty,
+highlights, sky left over, object): where the mean's tail comes from.
+
+Usage: ``python bench/bench_outdoor.py [--size 96] [--repeat 3] [--no-1mp | --only-1mp]
+[--breakdown]``.
 """
 
 from __future__ import annotations
@@ -223,7 +232,71 @@ def _one_scene(lat, label, date, size, repeat):
                 "condition": res.geometry.condition,
             }
         )
+    rows[-1]["breakdown"] = breakdown(res, scene)
     return rows
+
+
+def breakdown(res, scene):
+    """Where the full pipeline's error comes from, by pixel category, with ground truth.
+
+    Rows: (name, pixels, share of the scored pixels, MAE, share of the summed error).
+    Categories: unique vs two-fold (the fit's verdict); right vs wrong candidate (the
+    mirror about the path plane is closer to the truth by > 2 deg); truly sunlit frames
+    (``scene.shadow``); near a cast-shadow boundary (the truth has >= 1 cast frame); the
+    fit's uncertainty; highlight pixels (rendered specular > 20 % of the direct diffuse
+    at some lit frame); the sky left in the sky-free frames (its day sum over the direct
+    diffuse's, from the rendered ambient); the object.
+    """
+    from solargonio.normals import FitFlag
+
+    luma = np.array([0.2126, 0.7152, 0.0722], np.float32)
+    n, truth, mask = res.normals, scene.normals, scene.mask
+    ok = mask & np.all(np.isfinite(n), -1) & np.all(np.isfinite(truth), -1)
+    err = np.full(mask.shape, np.nan)
+    err[ok] = angular_error_deg(n, truth, ok)
+    pole = res.geometry.pole
+    e_mirror = np.full(mask.shape, np.nan)
+    e_mirror[ok] = angular_error_deg(mirror(n, pole), truth, ok)
+    fit = res.fit
+    amb = np.asarray(fit.ambiguous, bool)
+    ns = np.einsum("fk,hwk->fhw", res.sun_cam, np.nan_to_num(truth))
+    sunlit = ((ns > 0) & ~scene.shadow).sum(axis=0)
+    cast = ((ns > 0) & scene.shadow).any(axis=0)
+    unc = np.asarray(fit.uncertainty_deg)
+    direct = scene.diffuse @ luma
+    spec = scene.specular @ luma
+    highlight = ((spec > 0.2 * np.maximum(direct, 1e-6)) & (direct > 0)).any(axis=0)
+    left = (scene.ambient - (scene.frames - res.frames_no_sky)) @ luma
+    left_ratio = left.sum(axis=0) / np.maximum(direct.sum(axis=0), 1e-6)
+    total = np.nansum(err[ok])
+    cats = [
+        ("all", ok),
+        ("unique (fit)", ~amb),
+        ("two-fold (fit)", amb),
+        ("wrong candidate (mirror closer by > 2 deg)", e_mirror + 2 < err),
+        ("sunlit frames < 6", sunlit < 6),
+        ("sunlit frames 6-11", (sunlit >= 6) & (sunlit < 12)),
+        ("sunlit frames >= 12", sunlit >= 12),
+        ("cast shadow in some frame", cast),
+        ("no cast shadow", ~cast),
+        ("fit uncertainty < 3 deg", unc < 3),
+        ("fit uncertainty 3-10 deg", (unc >= 3) & (unc < 10)),
+        ("fit uncertainty >= 10 deg", unc >= 10),
+        ("fit rejected a bright outlier", (fit.flags & FitFlag.BRIGHT_OUTLIER) != 0),
+        ("highlight pixel (specular > 20 % direct)", highlight),
+        ("sky left over > +10 % of direct", left_ratio > 0.1),
+        ("sky over-subtracted < -10 % of direct", left_ratio < -0.1),
+        ("sky left within +-10 %", np.abs(left_ratio) <= 0.1),
+    ]
+    for o in np.unique(scene.object_id[mask]):
+        cats.append((f"object {o}", scene.object_id == o))
+    out = []
+    for name, sel in cats:
+        sel = sel & ok
+        k = int(sel.sum())
+        mae = float(np.nanmean(err[sel])) if k else float("nan")
+        out.append((name, k, k / max(ok.sum(), 1), mae, float(np.nansum(err[sel])) / total))
+    return out
 
 
 def part1(size, repeat):
@@ -387,6 +460,9 @@ def main():
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--no-1mp", action="store_true", help="skip part 2")
     ap.add_argument("--only-1mp", action="store_true", help="run part 2 alone")
+    ap.add_argument(
+        "--breakdown", action="store_true", help="error of (c) by pixel category (part 1)"
+    )
     ap.add_argument("--child", nargs="+", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.child:
@@ -413,6 +489,14 @@ def main():
             f"{r['median_deg']:7.2f} {r['coverage']:6.3f} "
             f"{'' if right is None else f'{right:6.3f}':>6s} {r['sky_model']:>12s}"
         )
+    if args.breakdown:
+        for r in rows:
+            if "breakdown" not in r:
+                continue
+            print(f"\n# (c) error by pixel category, {r['scene']} (ground truth)")
+            print(f"{'category':44s} {'pixels':>7s} {'share':>6s} {'MAE':>7s} {'of error':>8s}")
+            for name, k, share, mae, contrib in r["breakdown"]:
+                print(f"{name:44s} {k:7d} {share:6.3f} {mae:7.2f} {contrib:8.3f}")
     print("\n# Part 3: skip logic (time saved when a scene needs less)")
     p3 = part3(args.size, args.repeat)
     for k, v in p3.items():
