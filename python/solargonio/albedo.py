@@ -873,7 +873,8 @@ def equinox_normals(
     noise_sigma : float, optional
     min_lit : int
     envelope_quantile : float
-        Quantile of ``|m|`` taken as a segment's albedo (robust upper envelope).
+        Cap of a segment's albedo: the quantile of ``|m|`` above the envelope's mode (see
+        `_robust_upper`).
     sky_model_error : float
         Relative error of the sky-view model, added to the sky coefficient's variance.
     facing_tolerance : float
@@ -883,11 +884,43 @@ def equinox_normals(
     resolve : bool
         Resolve the remaining two-fold pixels by integrability (`resolve_ambiguity`).
     tau_deg : float
-        Boundary threshold of the integrability regions [degrees].
+        Boundary threshold of the integrability regions [degrees]; ``2 tau_deg`` is tried too
+        and kept when its resolved field is 10 % more integrable.
+    planar_deg : float
+        A segment whose in-plane directions agree within this (median angle) [degrees] is
+        planar: one normal per side of the path plane, from the sky ratio.
+    fold_test : bool
+        Take a curved segment's envelope as its albedo only where its normals cross the path
+        plane inside it (`_has_fold`); else its material's, else unknown.
+    albedo_slack : float
+        Visibility rejects a candidate only if it also faces away with ``r (1 + slack)``
+        (an albedo that much lower).
+    evidence_clip, evidence_min : float
+        Per-pixel sky log-likelihood ratios are clipped at ``evidence_clip``; a region's sum
+        decides when at least ``evidence_min`` and the sky passed its visibility check.
+    min_piece_pixels : int
+        Pieces (integrability region x segment) at least this big are judged on their own.
+    undecided_unknown : bool
+        Undecided pixels get NaN normals (else the integrability kernel's guess, flagged).
+    bounce_rounds_max : int
+        Rounds of refitting with the light of the sunlit ground modelled from the current
+        normals (``bounce`` of `fit_in_plane`). Default 0: measured on a shiny 64 px sphere at
+        40 deg N with ground bounce, one round raised the MAE from 8.9 to 20.7 deg and the
+        oracle-choice error from 8.8 to 11.4 deg (the ground's light on a face depends on
+        the very sign being decided, and its strength on the ground's unknown albedo).
 
     Returns
     -------
     EquinoxNormals
+
+    Notes
+    -----
+    What one day at the equinox allows (measured, 64 px spheres with sky, bounce and noise):
+    a uniform albedo gives 3-9 deg; several body colours ~15 deg; a multiplicative texture
+    ~25 deg (the envelope bounds a textured albedo, it does not give it); a plane stays
+    two-fold (both mirror planes are integrable, and the sky model's bias is larger than
+    the difference it would have to see). Frames of several days remove the ambiguity: the
+    pipeline then does not call this function.
     """
     stack = np.asarray(intensity)
     if stack.ndim == 4 and stack.shape[-1] == 3:
