@@ -1690,6 +1690,10 @@ def _run(
         median_uncertainty_deg=float(np.nanmedian(unc_deg[lit_mask])) if lit_mask.any() else None,
     )
 
+    # The fit's (F, H, W) luminance and the unclipped-sample mask are done with: free them
+    # before the height and mesh stages (their solvers are the next memory peak).
+    del dlum, valid, lum_with_sky, colour_with_sky
+
     # ---------------------------------------------------------------- 10. height
     st.start("height")
     integration = None
