@@ -156,8 +156,8 @@ def _outdoor():
 
 @pytest.mark.xfail(
     strict=False,
-    reason="main at 7c25bee (outdoor 01039fa) gives mean 16.1 deg, median 7.1 deg, coverage "
-    "87.8 %: the sky (24 % of the light on sunlit samples, 0.6-1.2x its day mean) and the "
+    reason="main at d9379ce gives mean 13.9 deg, median 7.4 deg, coverage 85.3 % (16.1 / 7.1 / "
+    "87.8 % at 7c25bee): the sky (24 % of the light on sunlit samples, 0.6-1.2x its day mean) and the "
     "highlight stage (sun colour estimated 0.52 off) are the largest error sources, never-lit "
     "pixels come back with ~100 deg errors (bench/pbr/RESULTS.md)",
 )
