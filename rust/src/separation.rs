@@ -29,6 +29,17 @@
 //!    some specular light (rough surfaces: about `window_sigmas` deviations
 //!    at worst, a trade-off measured on synthetic scenes).
 //!
+//! ## Speed
+//! Each worker gathers a chunk of ~1400 consecutive pixels (all frames) into
+//! planes of R, G, B and saturation (L2-resident), estimates K_D for 8
+//! pixels at once, one per SIMD lane (`estimate_group`, the same algorithm
+//! as the scalar `estimate_pixel`, which stays the reference and handles
+//! per-frame K_S and the rare lanes the vector code cannot decide), then
+//! splits frame by frame and writes the outputs with streaming stores. The
+//! 8-lane vectors (`lanes8`) are plain arrays that LLVM vectorises; the
+//! chunk kernel is compiled twice, for baseline x86-64 and for AVX2 (chosen
+//! at run time), so no `-C target-cpu` is needed.
+//!
 //! ## Outputs and flags
 //! `kd` is the body colour with unit sum (its magnitude is confounded with
 //! irradiance and shading), NaN where no valid sample exists. Pixels flagged
@@ -1694,7 +1705,13 @@ fn estimate_group(
     out
 }
 
-/// `sym3_min_eigenvalue_newton` on 8 lanes.
+/// Smallest eigenvalue of 8 symmetric positive semi-definite 3x3 matrices
+/// [xx, xy, xz, yy, yz, zz] by Newton's method on the characteristic cubic
+/// p(l) = det - c2 l + tr l^2 - l^3 from l = 0: p is convex and decreasing on
+/// [0, l_min], so the iterates rise monotonically to l_min (quadratically for
+/// a simple root, halving the error at a double one). Branch-free, so it
+/// vectorises across pixels, unlike the trigonometric solution
+/// (`sym3_min_eigenvalue`, the reference of the tests). Zero where rank-deficient.
 #[inline(always)]
 fn sym3_min_eigenvalue_newton8(a: [F64x8; 6]) -> F64x8 {
     let [xx, xy, xz, yy, yz, zz] = a;
