@@ -166,10 +166,12 @@ def default_noise_floor(stack: np.ndarray, mask: np.ndarray | None) -> float:
     flat = stack.reshape(frames, height * width, 3)
     step = max(1, (frames * height * width) // 400_000)
     sums = []
-    idx = np.flatnonzero(mask.reshape(-1)) if mask is not None else None
+    # Sub-sample the pixel index before gathering: gathering every masked pixel of every frame
+    # first cost more than the separation kernel itself at 24 x 1 MP. Same samples either way.
+    idx = np.flatnonzero(mask.reshape(-1))[::step] if mask is not None else None
     for f in range(frames):
-        pix = flat[f] if idx is None else flat[f, idx]
-        sums.append(pix[::step].sum(axis=1))
+        pix = flat[f, ::step] if idx is None else flat[f, idx]
+        sums.append(pix.sum(axis=1))
     s = np.concatenate(sums)
     s = s[np.isfinite(s) & (s > 0)]
     if s.size == 0:
