@@ -291,6 +291,16 @@ struct Scratch {
 }
 
 impl Scratch {
+    /// The group's valid samples of frame `f`, one pixel per lane (R, G, B).
+    #[inline(always)]
+    fn group_sample(&self, f: usize) -> [F8; 3] {
+        [
+            F8::load(&self.work_red, f * LANES),
+            F8::load(&self.work_green, f * LANES),
+            F8::load(&self.work_blue, f * LANES),
+        ]
+    }
+
     fn new(width: usize, frames: usize) -> Self {
         let chunk = || vec![0f32; width * frames];
         let group = || vec![0f32; LANES * frames];
@@ -1513,19 +1523,16 @@ fn estimate_group(
     let mut acc = [zero; 3];
     for f in 0..frames {
         let sel = F8::load(&scr.work_key, f * L).ge(threshold);
-        acc[0] += F8::load(&scr.work_red, f * L).keep(sel);
-        acc[1] += F8::load(&scr.work_green, f * L).keep(sel);
-        acc[2] += F8::load(&scr.work_blue, f * L).keep(sel);
+        let m = scr.group_sample(f);
+        acc[0] += m[0].keep(sel);
+        acc[1] += m[1].keep(sel);
+        acc[2] += m[2].keep(sel);
     }
     let (mut kd, ok_seed) = normalized8(acc);
     let (nv, ok_plane) = plane_normals8(kd, ksv);
     let mut e = zero;
     for f in 0..frames {
-        let m = [
-            F8::load(&scr.work_red, f * L),
-            F8::load(&scr.work_green, f * L),
-            F8::load(&scr.work_blue, f * L),
-        ];
+        let m = scr.group_sample(f);
         let d = dot8(m, nv);
         e += d * d;
     }
@@ -1568,11 +1575,7 @@ fn estimate_group(
         let mut w2 = zero;
         let mut e_out = zero;
         for f in 0..frames {
-            let m = [
-                F8::load(&scr.work_red, f * L),
-                F8::load(&scr.work_green, f * L),
-                F8::load(&scr.work_blue, f * L),
-            ];
+            let m = scr.group_sample(f);
             let norm = F8::load(&scr.work_norm, f * L);
             // Offsets from K_D in and out of the plane times |m|; the window
             // sig |m| = max(sigma, 1e-4 |m|) (estimate_pixel divides by |m|).
@@ -1615,11 +1618,7 @@ fn estimate_group(
     let mut e_out = zero;
     let mut e_all = zero;
     for f in 0..frames {
-        let m = [
-            F8::load(&scr.work_red, f * L),
-            F8::load(&scr.work_green, f * L),
-            F8::load(&scr.work_blue, f * L),
-        ];
+        let m = scr.group_sample(f);
         let norm = F8::load(&scr.work_norm, f * L);
         let d = dot8(m, nv);
         e_out += d * d;
