@@ -209,3 +209,25 @@ def test_subtract_removes_the_sky():
     # In shadow only the sky was there: what is left is noise (0.002) plus fit error.
     left = clean[s["shadow"]]
     assert np.sqrt(np.mean(left**2)) < 0.006
+
+
+def test_pixels_without_a_normal_take_the_nearest_term_when_the_constant_is_poor():
+    # A band of the cap's flank has no first normal. The shadow box's constant is ground under
+    # the full sky dome (visibility 1) while the flank sees half of it: the constant is ~94 %
+    # off there and its held-out RMS is >10x the normal model's, so the nearest pixel with a
+    # term of its own is used instead.
+    s = _scene(textured=True)
+    normals = s["normals"].copy()
+    yy, xx = np.mgrid[0:H, 0:W]
+    d = np.hypot(yy - 28.0, xx - 40.0)
+    hole = (d > 10) & (d < 14) & (xx > 44)
+    normals[hole] = np.nan
+    est = sky.estimate_sky(s["frames"], shadow=s["shadow"], normals=normals, albedo=s["albedo"])
+    assert est.scores["constant"] > 3.0 * est.scores[est.model], est.scores
+    assert (est.source[hole] == sky.SOURCE_NEAREST).all()
+    assert est.summary()["pixels_by_source"]["nearest_pixel"] == int(hole.sum())
+    rel = np.abs(est.term[hole] - s["sky_term"][hole]) / s["sky_term"][hole]
+    # The neighbour's texture cell (3-4 px checker) differs from the pixel's at some band
+    # pixels (band 4 px wide, nearest neighbour <= 2 px away): median within 15 % (measured
+    # 6 %; the constant gives 94 %).
+    assert np.median(rel) < 0.15

@@ -85,7 +85,7 @@ FLAG_DARK = 128
 FLAG_UNSEPARATED = 256
 #: The normal fit returned no answer inside the mask.
 FLAG_FIT_FAILED = 512
-#: The pixel's sky term is a fallback (constant or median), not its own or its normal's.
+#: The pixel's sky term is a fallback (constant or nearest pixel's), not its own or its normal's.
 FLAG_SKY_FALLBACK = 1024
 
 FLAG_BITS = {
@@ -1629,7 +1629,7 @@ def _run(
     if sky_est is not None:
         flags[
             mask
-            & (sky_est.source == sky.SOURCE_CONSTANT)
+            & np.isin(sky_est.source, (sky.SOURCE_CONSTANT, sky.SOURCE_NEAREST))
             & (sky_est.model in ("per-pixel", "normal-model"))
         ] |= FLAG_SKY_FALLBACK
     low_margin = np.zeros((H, W), bool)

@@ -76,6 +76,7 @@ SOURCE_NONE = 0  #: no sky term (background, or model "none")
 SOURCE_CONSTANT = 1  #: the constant K_sky of the shadow region
 SOURCE_OWN_SHADOW = 2  #: fitted on the pixel's own shadow frames
 SOURCE_NORMAL_MODEL = 3  #: predicted from the pixel's normal and albedo
+SOURCE_NEAREST = 4  #: fallback: the term of the nearest pixel with a source 2 or 3 term
 
 _LUMA = np.array([0.2126, 0.7152, 0.0722], dtype=np.float32)  # Rec. 709 luminance weights
 
@@ -925,7 +926,9 @@ class SkyEstimate:
         model is ``"none"``.
     source : (H, W) uint8
         Where each pixel's term comes from: 0 none, 1 constant, 2 own shadow frames (rank-1 fit,
-        or the normal model scaled by the pixel's own shadow frames), 3 normal-dependent model.
+        or the normal model scaled by the pixel's own shadow frames), 3 normal-dependent model,
+        4 the nearest source-2/3 pixel's term (pixels without a normal, when the constant's
+        held-out RMS is over 3x the chosen model's).
     scale : (H, W) float32 or None
         Per-pixel multiplier of the normal model (1 where the pixel has no shadow frames).
     constant : ConstantSky or None
@@ -1055,6 +1058,7 @@ class SkyEstimate:
                 "constant": int((src == SOURCE_CONSTANT).sum()),
                 "own_shadow_frames": int((src == SOURCE_OWN_SHADOW).sum()),
                 "normal_model": int((src == SOURCE_NORMAL_MODEL).sum()),
+                "nearest_pixel": int((src == SOURCE_NEAREST).sum()),
             },
             "profile_rgb": np.round(self.profile, 5).tolist(),
         }
@@ -1444,9 +1448,26 @@ def estimate_sky(
         fill = where & ~own
         profile = pp.profile
     if fill.any():
-        if const is not None:
+        known = np.isfinite(term[..., 0]) & where
+        # The shadow region's constant is one region's colour; where the held-out test found it
+        # far worse than the chosen model (at 0 deg N, solstice: RMS 0.092 vs 0.0066) it is no
+        # evidence for other surfaces, and the pixels without a first normal (mostly ground
+        # beside the objects, in cast shadow much of the day) are better served by the nearest
+        # pixel whose term is known (bench_outdoor, 0 deg N solstice: those 513 pixels 35.4 ->
+        # 16.7 deg, full pipeline 7.2 -> 6.1 deg at the same coverage).
+        s_const, s_chosen = scores.get("constant", np.nan), scores.get(chosen, np.nan)
+        const_poor = bool(
+            np.isfinite(s_const) and np.isfinite(s_chosen) and s_const > 3.0 * s_chosen
+        )
+        if const is not None and not (const_poor and known.any()):
             term[fill] = const.rgb
             source[fill] = SOURCE_CONSTANT
+        elif const_poor and known.any():
+            from scipy.ndimage import distance_transform_edt
+
+            _, (iy, ix) = distance_transform_edt(~known, return_indices=True)
+            term[fill] = term[iy[fill], ix[fill]]
+            source[fill] = SOURCE_NEAREST
         else:
             # No better evidence for these pixels: the median of the known per-pixel terms.
             known = np.isfinite(term[..., 0]) & where
