@@ -1035,6 +1035,12 @@ struct PixelWork {
     w: Vec<f64>,
     r: Vec<f64>,
     tmp: Vec<f64>,
+    /// Scratch of `fit_pixel` (kept here so the per-pixel loop does not allocate):
+    /// the valid frames, the frames by decreasing y, the initial set, `m . s_f`.
+    valid: Vec<usize>,
+    order: Vec<usize>,
+    init: Vec<usize>,
+    ms: Vec<f64>,
 }
 
 impl PixelWork {
@@ -1045,6 +1051,10 @@ impl PixelWork {
             w: vec![0.0; frames],
             r: vec![0.0; frames],
             tmp: Vec::with_capacity(frames),
+            valid: Vec::with_capacity(frames),
+            order: Vec::with_capacity(frames),
+            init: Vec::with_capacity(frames),
+            ms: vec![0.0; frames],
         }
     }
 }
@@ -1085,8 +1095,29 @@ fn median_abs(values: &mut [f64]) -> f64 {
         return 0.0;
     }
     let k = values.len() / 2;
+    if values.len() <= 48 {
+        // A frame count's worth: insertion sort beats the introselect's overhead, and
+        // gives the same element (the values are |residuals|: `<` orders them as
+        // `total_cmp` does, a NaN (never produced) would only stay in place).
+        insertion_sort_by(values, |a, b| a < b);
+        return values[k];
+    }
     let (_, v, _) = values.select_nth_unstable_by(k, |a, b| a.total_cmp(b));
     *v
+}
+
+/// Stable insertion sort (`less(a, b)`: a before b); for the short per-pixel lists.
+#[inline]
+fn insertion_sort_by<T: Copy>(v: &mut [T], less: impl Fn(&T, &T) -> bool) {
+    for i in 1..v.len() {
+        let x = v[i];
+        let mut j = i;
+        while j > 0 && less(&x, &v[j - 1]) {
+            v[j] = v[j - 1];
+            j -= 1;
+        }
+        v[j] = x;
+    }
 }
 
 /// Robust per-pixel fit of `y_f = E_f (max(0, m.s_f) + |m| c_f + (m.u) d_f)`.
@@ -1101,9 +1132,34 @@ fn fit_pixel(
     pole_ridge: Option<(V3, f64)>,
 ) -> Option<PixelFit> {
     let frames = terms.len();
-    let valid: Vec<usize> = (0..frames)
-        .filter(|&f| work.state[f] != S_INVALID)
-        .collect();
+    let mut valid = std::mem::take(&mut work.valid);
+    valid.clear();
+    valid.extend((0..frames).filter(|&f| work.state[f] != S_INVALID));
+    let out = fit_pixel_on(
+        work,
+        &valid,
+        terms,
+        up,
+        noise,
+        params,
+        reject_bright,
+        pole_ridge,
+    );
+    work.valid = valid;
+    out
+}
+
+#[allow(clippy::too_many_arguments)]
+fn fit_pixel_on(
+    work: &mut PixelWork,
+    valid: &[usize],
+    terms: &[FrameTerm],
+    up: V3,
+    noise: f64,
+    params: &FitParams,
+    reject_bright: bool,
+    pole_ridge: Option<(V3, f64)>,
+) -> Option<PixelFit> {
     if valid.len() < params.min_lit {
         return None;
     }
@@ -1111,6 +1167,51 @@ fn fit_pixel(
     if !(ymax > 0.0) {
         return None;
     }
+    // Initial linear fit on the bright frames (surely lit, not cast-shadowed).
+    let mut order = std::mem::take(&mut work.order);
+    let mut init = std::mem::take(&mut work.init);
+    order.clear();
+    order.extend_from_slice(valid);
+    {
+        let y = &work.y;
+        insertion_sort_by(&mut order, |&a, &b| y[a].total_cmp(&y[b]).is_gt());
+    }
+    init.clear();
+    init.extend(order.iter().copied().filter(|&f| work.y[f] >= 0.5 * ymax));
+    if init.len() < 3 {
+        init.clear();
+        init.extend(order.iter().copied().take(3));
+    }
+    let out = fit_pixel_from(
+        work,
+        valid,
+        &init,
+        ymax,
+        terms,
+        up,
+        noise,
+        params,
+        reject_bright,
+        pole_ridge,
+    );
+    work.order = order;
+    work.init = init;
+    out
+}
+
+#[allow(clippy::too_many_arguments)]
+fn fit_pixel_from(
+    work: &mut PixelWork,
+    valid: &[usize],
+    init: &[usize],
+    ymax: f64,
+    terms: &[FrameTerm],
+    up: V3,
+    noise: f64,
+    params: &FitParams,
+    reject_bright: bool,
+    pole_ridge: Option<(V3, f64)>,
+) -> Option<PixelFit> {
     // Scale floor: the noise and a relative model error (irradiance colour,
     // sky residue), so that a 1% misfit is not mistaken for an outlier.
     let sigma_floor = noise.hypot(params.model_error * ymax);
@@ -1119,22 +1220,11 @@ fn fit_pixel(
     } else {
         f64::INFINITY
     };
-    // Initial linear fit on the bright frames (surely lit, not cast-shadowed).
-    let mut order: Vec<usize> = valid.clone();
-    order.sort_by(|&a, &b| work.y[b].total_cmp(&work.y[a]));
-    let mut init: Vec<usize> = order
-        .iter()
-        .copied()
-        .filter(|&f| work.y[f] >= 0.5 * ymax)
-        .collect();
-    if init.len() < 3 {
-        init = order.iter().copied().take(3).collect();
-    }
     let mut m = {
         let mut a = [[0.0; 3]; 3];
         let mut b = [0.0; 3];
         let mut tr = 0.0;
-        for &f in &init {
+        for &f in init {
             let t = &terms[f];
             let j = scale(t.s, t.e);
             for i in 0..3 {
@@ -1154,29 +1244,43 @@ fn fit_pixel(
         return None;
     }
     // States: start with the init set as inliers for the first scale estimate.
-    for &f in &valid {
+    for &f in valid {
         work.state[f] = S_CAST; // placeholder "not yet inlier"
     }
-    for &f in &init {
+    for &f in init {
         work.state[f] = S_INLIER;
     }
     let mut converged = false;
     let mut sigma = sigma_floor;
     for _iter in 0..params.max_iter {
-        // Residuals and robust scale from the current inliers.
+        // Residuals and robust scale from the current inliers. `m` is fixed in the
+        // iteration: |m|, m.u and m.s_f are computed once (as `predict` and
+        // `jacobian` would, so the arithmetic is the same).
+        let mn = norm(m);
+        let mn_j = mn.max(1e-300);
+        let mu = dot(m, up);
         work.tmp.clear();
-        for &f in &valid {
-            work.r[f] = work.y[f] - predict(m, &terms[f], up);
+        for &f in valid {
+            let t = &terms[f];
+            let ms = dot(m, t.s);
+            work.ms[f] = ms;
+            work.r[f] = work.y[f] - t.e * (ms.max(0.0) + mn * t.c + t.d * mu);
             if work.state[f] == S_INLIER {
                 work.tmp.push(work.r[f].abs());
             }
         }
         sigma = (1.4826 * median_abs(&mut work.tmp)).max(sigma_floor);
-        // Classify.
+        // Classify, and accumulate the Gauss-Newton system of the new inliers.
         let mut changed = false;
-        for &f in &valid {
+        let mut a = [[0.0; 3]; 3];
+        let mut b = [0.0; 3];
+        let mut tr = 0.0;
+        let mut lit = 0;
+        let huber = 1.345 * sigma;
+        for &f in valid {
             let t = &terms[f];
-            let direct = t.e * dot(m, t.s).max(0.0);
+            let ms = work.ms[f];
+            let direct = t.e * ms.max(0.0);
             let r = work.r[f];
             let st = if direct > 0.0
                 && r < -params.cast_sigmas * sigma
@@ -1192,37 +1296,31 @@ fn fit_pixel(
                 changed = true;
                 work.state[f] = st;
             }
-            work.w[f] = if st == S_INLIER {
-                let k = 1.345 * sigma;
-                if r.abs() <= k {
-                    1.0
-                } else {
-                    k / r.abs()
-                }
+            if st != S_INLIER {
+                work.w[f] = 0.0;
+                continue;
+            }
+            let w = if r.abs() <= huber {
+                1.0
+            } else {
+                huber / r.abs()
+            };
+            work.w[f] = w;
+            let litf = if ms > 0.0 {
+                lit += 1;
+                1.0
             } else {
                 0.0
             };
-        }
-        // Gauss-Newton step.
-        let mut a = [[0.0; 3]; 3];
-        let mut b = [0.0; 3];
-        let mut tr = 0.0;
-        let mut lit = 0;
-        for &f in &valid {
-            if work.state[f] != S_INLIER {
-                continue;
+            let mut j = [0.0; 3];
+            for k in 0..3 {
+                j[k] = t.e * (litf * t.s[k] + t.c * m[k] / mn_j + t.d * up[k]);
             }
-            let t = &terms[f];
-            if dot(m, t.s) > 0.0 {
-                lit += 1;
-            }
-            let j = jacobian(m, t, up);
-            let w = work.w[f];
             for i in 0..3 {
                 for k in 0..3 {
                     a[i][k] += w * j[i] * j[k];
                 }
-                b[i] += w * j[i] * work.r[f];
+                b[i] += w * j[i] * r;
             }
             tr += w * dot(j, j);
         }
@@ -1261,7 +1359,7 @@ fn fit_pixel(
     // Final statistics at m.
     let mut a = [[0.0; 3]; 3];
     let (mut rss, mut n_in, mut lit, mut cast, mut bright) = (0.0, 0usize, 0usize, 0usize, 0usize);
-    for &f in &valid {
+    for &f in valid {
         let t = &terms[f];
         match work.state[f] {
             S_INLIER => {
