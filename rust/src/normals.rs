@@ -1095,12 +1095,20 @@ fn median_abs(values: &mut [f64]) -> f64 {
         return 0.0;
     }
     let k = values.len() / 2;
-    if values.len() <= 48 {
-        // A frame count's worth: insertion sort beats the introselect's overhead, and
-        // gives the same element (the values are |residuals|: `<` orders them as
-        // `total_cmp` does, a NaN (never produced) would only stay in place).
-        insertion_sort_by(values, |a, b| a < b);
-        return values[k];
+    if values.len() <= 48 && values.iter().all(|v| !v.is_nan()) {
+        // A frame count's worth: the element of rank k by branch-free counting
+        // (no data-dependent branches to mispredict, unlike a sort or introselect);
+        // the same element as the selection below.
+        for &v in values.iter() {
+            let (mut below, mut at_most) = (0usize, 0usize);
+            for &u in values.iter() {
+                below += (u < v) as usize;
+                at_most += (u <= v) as usize;
+            }
+            if below <= k && k < at_most {
+                return v;
+            }
+        }
     }
     let (_, v, _) = values.select_nth_unstable_by(k, |a, b| a.total_cmp(b));
     *v
