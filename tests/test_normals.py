@@ -408,3 +408,15 @@ def test_bad_input_is_reported():
         fit_normals(intensity, sc.light_dirs, mask=np.zeros_like(sc.mask))
     with pytest.raises(InputError, match="view"):
         fit_normals(intensity, sc.light_dirs, mask=sc.mask, view=sc.view)  # toward the camera
+
+
+def test_joint_irradiance_fit_is_reproducible_run_to_run():
+    # The per-frame irradiance system is summed over pixels in parallel; the sum must not
+    # depend on how the threads split the work, or thresholds flip in a few pixels from one
+    # run to the next. Five runs on the same input must agree to the bit.
+    sc = scene(40, SOLSTICE, size=(64, 64))
+    intensity = noisy_diffuse(sc)
+    runs = [fit_normals(intensity, sc.light_dirs, mask=sc.mask, view=-sc.view) for _ in range(5)]
+    for other in runs[1:]:
+        np.testing.assert_array_equal(other.irradiance, runs[0].irradiance)
+        np.testing.assert_array_equal(other.normals, runs[0].normals)

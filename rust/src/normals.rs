@@ -2007,14 +2007,18 @@ pub fn fit_normals(input: &FitInput<'_>, params: &FitParams) -> KernelResult<Fit
             }
         }
         lambda = (lambda / 3.0).max(1e-7);
-        // Reduced normal equations H dE = b.
-        let (h, b) = ok
-            .par_iter()
-            .zip(balance.par_iter())
-            .filter(|(x, _)| x.0.lit > params.min_lit)
-            .fold(
-                || (vec![0.0; frames * frames], vec![0.0; frames]),
-                |(mut h, mut b), (x, wb)| {
+        // Reduced normal equations H dE = b. Partial sums over fixed chunks of
+        // pixels, added in chunk order: rayon's fold/reduce tree depends on work
+        // stealing, and its different summation order flipped thresholds in a few
+        // pixels from one run to the next.
+        const REDUCE_CHUNK: usize = 512;
+        let partials: Vec<(Vec<f64>, Vec<f64>)> = ok
+            .par_chunks(REDUCE_CHUNK)
+            .zip(balance.par_chunks(REDUCE_CHUNK))
+            .map(|(xs, wbs)| {
+                let mut h = vec![0.0; frames * frames];
+                let mut b = vec![0.0; frames];
+                for (x, wb) in xs.iter().zip(wbs).filter(|(x, _)| x.0.lit > params.min_lit) {
                     let (fit, state, hw, y) = (&x.0, &x.1, &x.2, &x.3);
                     let inv_var = wb / fit.sigma.max(noise).powi(2);
                     let inl: Vec<usize> = (0..frames).filter(|&f| state[f] == S_INLIER).collect();
@@ -2048,17 +2052,16 @@ pub fn fit_normals(input: &FitInput<'_>, params: &FitParams) -> KernelResult<Fit
                             }
                         }
                     }
-                    (h, b)
-                },
-            )
-            .reduce(
-                || (vec![0.0; frames * frames], vec![0.0; frames]),
-                |(mut h1, mut b1), (h2, b2)| {
-                    h1.iter_mut().zip(h2).for_each(|(a, b)| *a += b);
-                    b1.iter_mut().zip(b2).for_each(|(a, b)| *a += b);
-                    (h1, b1)
-                },
-            );
+                }
+                (h, b)
+            })
+            .collect();
+        let mut h = vec![0.0; frames * frames];
+        let mut b = vec![0.0; frames];
+        for (hp, bp) in &partials {
+            h.iter_mut().zip(hp).for_each(|(a, v)| *a += v);
+            b.iter_mut().zip(bp).for_each(|(a, v)| *a += v);
+        }
         let Some((e_new, change)) = lm_step(&e, &h, &b, lambda) else {
             break;
         };
