@@ -432,28 +432,20 @@ pub fn resolve(
         }
     }
     let ms = params.max_slope;
-    // Gradients of both sets and the neutral value.
-    let g1: Vec<(f64, f64)> = (0..np)
-        .map(|i| match (fixed_n[i], cand[i]) {
-            (Some(n), _) => gradient(n, ms),
-            (None, Some((a, _))) => gradient(a, ms),
-            _ => (f64::NAN, f64::NAN),
-        })
-        .collect();
-    let g2: Vec<(f64, f64)> = (0..np)
-        .map(|i| match (fixed_n[i], cand[i]) {
-            (Some(n), _) => gradient(n, ms),
-            (None, Some((_, b))) => gradient(b, ms),
-            _ => (f64::NAN, f64::NAN),
-        })
-        .collect();
-    let g0: Vec<(f64, f64)> = (0..np)
-        .map(|i| match (fixed_n[i], cand[i]) {
-            (Some(n), _) => gradient(n, ms),
-            (None, Some(_)) => gradient(neutral(i).unwrap(), ms),
-            _ => (f64::NAN, f64::NAN),
-        })
-        .collect();
+    // Gradients of both sets and the neutral value: fixed pixels keep their one
+    // normal, two-fold pixels take the candidate `pick` chooses.
+    let gradients = |pick: &dyn Fn(usize, (V3, V3)) -> V3| -> Vec<(f64, f64)> {
+        (0..np)
+            .map(|i| match (fixed_n[i], cand[i]) {
+                (Some(n), _) => gradient(n, ms),
+                (None, Some(pair)) => gradient(pick(i, pair), ms),
+                _ => (f64::NAN, f64::NAN),
+            })
+            .collect()
+    };
+    let g1 = gradients(&|_, (a, _)| a);
+    let g2 = gradients(&|_, (_, b)| b);
+    let g0 = gradients(&|i, _| neutral(i).unwrap());
 
     // Cell weights, the same for both sets: the smaller n_z^2 of the two
     // candidates (cos^2 of the slope). Steep and grazing cells, where sampled
