@@ -460,6 +460,8 @@ def material_labels(
     array (H, W) int32
         Label 0.. per pixel, -1 outside the mask or without a lit sample.
     """
+    from scipy.cluster.vq import kmeans2
+
     a = np.asarray(frames)
     if a.ndim != 4 or a.shape[3] != 3:
         raise InputError(f"frames: expected shape (F, H, W, 3), got {a.shape}")
@@ -496,25 +498,11 @@ def material_labels(
     fit_pts = pts[rng.choice(pts.shape[0], min(sample, pts.shape[0]), replace=False)]
 
     def kmeans(k):
-        # k-means++ seeding, then Lloyd iterations.
-        cents = [fit_pts[rng.integers(fit_pts.shape[0])]]
-        for _ in range(1, k):
-            d2 = np.min(((fit_pts[:, None] - np.array(cents)[None]) ** 2).sum(-1), axis=1)
-            if d2.sum() <= 0:
-                break
-            cents.append(fit_pts[rng.choice(fit_pts.shape[0], p=d2 / d2.sum())])
-        c = np.array(cents)
-        for _ in range(30):
-            lab = np.argmin(((fit_pts[:, None] - c[None]) ** 2).sum(-1), axis=1)
-            new = np.array(
-                [
-                    fit_pts[lab == j].mean(axis=0) if np.any(lab == j) else c[j]
-                    for j in range(len(c))
-                ]
-            )
-            if np.allclose(new, c, atol=1e-6):
-                break
-            c = new
+        # scipy's k-means++ seeding and Lloyd iterations (the same as albedo's clustering).
+        if k == 1:
+            c = fit_pts.mean(axis=0, keepdims=True)
+        else:
+            c, _ = kmeans2(fit_pts, k, minit="++", seed=rng)
         d2 = np.min(((fit_pts[:, None] - c[None]) ** 2).sum(-1), axis=1)
         return c, float(np.sqrt(d2.mean()))
 
