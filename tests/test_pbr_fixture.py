@@ -154,21 +154,65 @@ def _outdoor():
         pytest.skip(f"solargonio.outdoor is not on this branch yet ({err})")
 
 
+@pytest.fixture(scope="module")
+def outdoor_run(truth):
+    """The pipeline on the fixture with the true object mask (one run for the tests below)."""
+    return _outdoor().run_outdoor(FIXTURE, mask=truth["mask"], mesh="none", html=False)
+
+
+def _true_sunlit_frames(truth):
+    """Per pixel, frames in which the renderer's direct-sun pass shows the sun: n.s > 0.05 and
+    the direct-sun body radiance above 0.3x a Lambertian surface's (not in cast shadow)."""
+    n_true = np.nan_to_num(truth["normals"].astype(np.float64))
+    cos = np.einsum("hwk,fk->fhw", n_true, truth["sun_cam"].astype(np.float64))
+    e = truth["sun_rgb"].astype(np.float64) @ LUMA
+    direct = truth["pass_sun_direct"].astype(np.float64) @ LUMA
+    alb = truth["albedo"].astype(np.float64) @ LUMA
+    return ((cos > 0.05) & (direct > 0.3 * alb * e[:, None, None] * cos / np.pi)).sum(axis=0)
+
+
+def test_outdoor_never_sunlit_pixels_are_unknown_on_pbr_fixture(truth, outdoor_run):
+    """Numerical honesty on an independent renderer: the undersides of the spheres and the
+    cylinder, lit only by the ground and the sky (0-3 sunlit frames of 14), follow the ground's
+    irradiance curve like a dark upward-facing surface in the sun. The pipeline must return
+    them as unknown (NaN, confidence 0, flagged NEVER_LIT / FEW_LIT / GRAZING_ONLY), not as
+    confident 100-150 deg errors. Measured 2026-12-13: 1 of the 39 such pixels is returned
+    (main before: 11, with a mean error of 120 deg); tolerance 3, i.e. <= 8 %. And of all
+    the returned object pixels at most 1 % may be more than 90 deg off (measured 1 of 590;
+    before: 16 of 611)."""
+    outdoor = _outdoor()
+    mask = truth["mask"]
+    res = outdoor_run
+    never = mask & (_true_sunlit_frames(truth) <= 3)
+    assert never.sum() >= 30  # the fixture has them (39): the test would be vacuous otherwise
+    known = np.all(np.isfinite(res.normals), -1)
+    returned = never & known
+    assert returned.sum() <= 3, f"{returned.sum()} of {never.sum()} never-sunlit pixels returned"
+    unknown_bits = outdoor.FLAG_NEVER_LIT | outdoor.FLAG_FEW_LIT | outdoor.FLAG_GRAZING_ONLY
+    flagged = never & ~known & ((res.flags & unknown_bits) != 0)
+    assert flagged.sum() >= never.sum() - 3 - returned.sum()
+    assert np.all(res.confidence[never & ~known] == 0.0)
+    ang, _ = _angles(res.normals, truth["normals"], mask)
+    assert (ang > 90.0).mean() <= 0.01, f"{(ang > 90).sum()} of {ang.size} returned > 90 deg off"
+
+
 @pytest.mark.xfail(
     strict=False,
-    reason="main at d9379ce gives mean 13.9 deg, median 7.4 deg, coverage 85.3 % (16.1 / 7.1 / "
-    "87.8 % at 7c25bee): the sky (24 % of the light on sunlit samples, 0.6-1.2x its day mean) and the "
-    "highlight stage (sun colour estimated 0.52 off) are the largest error sources, never-lit "
-    "pixels come back with ~100 deg errors (bench/pbr/RESULTS.md)",
+    reason="measured 2026-12-13 (never-sunlit and grazing-only pixels now unknown): mean 11.1 deg, "
+    "median 6.9 deg, coverage 82.4 % (13.9 / 7.4 / 85.3 % before; 16.1 / 7.1 / 87.8 % at 7c25bee). "
+    "Left: pixels facing the sky at 20-60 deg elevation (the sky, 24 % of the light on sunlit "
+    "samples and 0.6-1.2x its day mean, is not removed exactly) and the body's Fresnel "
+    "transmission; coverage: 7 % of the sunlit object pixels fit a normal facing away from the "
+    "camera (bench/pbr/RESULTS.md)",
 )
-def test_outdoor_normals_on_pbr_fixture(truth):
+def test_outdoor_normals_on_pbr_fixture(truth, outdoor_run):
     """issue 5 on an independent renderer. Target: the issue's solstice MAE <= 3 deg is for
     our own synthetic data; here the body's Fresnel transmission alone costs 5-7 deg to any
     Lambertian method (see the direct-sun test), so the stated tolerance is mean <= 8 deg,
-    median <= 6 deg, over >= 90 % of the object pixels."""
-    outdoor = _outdoor()
+    median <= 6 deg, over >= 90 % of the object pixels (the never-sunlit 5 % excluded from
+    the mean by being unknown, see the test above)."""
     mask = truth["mask"]
-    res = outdoor.run_outdoor(FIXTURE, mask=mask, mesh="none", html=False)
+    res = outdoor_run
     assert res.normals.shape == mask.shape + (3,)
     ang, cover = _angles(res.normals, truth["normals"], mask)
     assert cover >= 0.90, f"coverage {cover:.1%}"

@@ -50,6 +50,7 @@ __all__ = [
     "FLAG_DARK",
     "FLAG_FEW_LIT",
     "FLAG_FIT_FAILED",
+    "FLAG_GRAZING_ONLY",
     "FLAG_ILL_CONDITIONED",
     "FLAG_LOW_MARGIN",
     "FLAG_NEVER_LIT",
@@ -87,6 +88,9 @@ FLAG_UNSEPARATED = 256
 FLAG_FIT_FAILED = 512
 #: The pixel's sky term is a fallback (constant or nearest pixel's), not its own or its normal's.
 FLAG_SKY_FALLBACK = 1024
+#: The fitted normal sees the sun only at grazing incidence (n.s < 0.35 in every valid frame)
+#: and needs an albedo far above the scene's: a reading the data do not support (normal NaN).
+FLAG_GRAZING_ONLY = 2048
 
 FLAG_BITS = {
     "OUTSIDE": FLAG_OUTSIDE,
@@ -100,6 +104,7 @@ FLAG_BITS = {
     "UNSEPARATED": FLAG_UNSEPARATED,
     "FIT_FAILED": FLAG_FIT_FAILED,
     "SKY_FALLBACK": FLAG_SKY_FALLBACK,
+    "GRAZING_ONLY": FLAG_GRAZING_ONLY,
 }
 
 _LUMA = np.array([0.2126, 0.7152, 0.0722], dtype=np.float32)
@@ -1616,9 +1621,12 @@ def _run(
     sky_l = np.nan_to_num(sky_term) @ _LUMA
     never = mask & (sun_peak < np.maximum(5.0 * noise, 0.5 * sky_l))
     never |= _no_direct_sun_evidence(
-        dlum, dvalid, sun_cam, irradiance_raw, inp.up_cam(), alb_l, mask & known, noise
+        dlum, dvalid, sun_cam, irradiance_raw, inp.up_cam(), alb_l, mask & known, noise, normals
     )
     flags[never] |= FLAG_NEVER_LIT
+    flags[_grazing_only_evidence(normals, sun_cam, dvalid, alb_l, mask & known)] |= (
+        FLAG_GRAZING_ONLY
+    )
     # Near-black: even the brightest sun of the day would leave it within 5 noise sigma.
     alb_peak = np.asarray(alb_l, np.float64) * float(np.max(irradiance_raw))
     dark = mask & np.isfinite(alb_peak) & (alb_peak < 5.0 * noise)
@@ -1649,7 +1657,15 @@ def _run(
             low_margin |= amb_mask & np.asarray(und, bool)
         flags[low_margin] |= FLAG_LOW_MARGIN
     unknown = (
-        flags & (FLAG_OUTSIDE | FLAG_FIT_FAILED | FLAG_FEW_LIT | FLAG_NEVER_LIT | FLAG_DARK)
+        flags
+        & (
+            FLAG_OUTSIDE
+            | FLAG_FIT_FAILED
+            | FLAG_FEW_LIT
+            | FLAG_NEVER_LIT
+            | FLAG_DARK
+            | FLAG_GRAZING_ONLY
+        )
     ) != 0
     normals[unknown] = np.nan
     conf = 1.0 / (1.0 + (np.nan_to_num(unc_deg, nan=90.0) / 5.0) ** 2)
@@ -1906,20 +1922,46 @@ def _refine_sky(fit, frames, diffuse, separated, sun_cam, mask, saturated, sky_e
     }
 
 
-def _no_direct_sun_evidence(dlum, valid, sun_cam, irradiance, up_cam, albedo, known, noise):
+#: Never-sunlit test, second reading (see `_no_direct_sun_evidence`): the ground's irradiance
+#: curve explains the sequence within this factor of the sun fit's own residual RMS ...
+NEVER_LIT_RESIDUAL_RATIO = 3.0
+#: ... the albedo is below this fraction of the scene's median (a surface lit by the ground,
+#: albedo ~0.2, shows ~0.2-0.35 of its albedo under the sun reading) ...
+NEVER_LIT_ALBEDO_RATIO = 0.4
+#: ... and the sun reading's normal faces the sky (n.u above this): the curve it mimics is the
+#: ground's irradiance, max(0, u.s_f), so the normal it gets is near the zenith.
+NEVER_LIT_MIN_UP = 0.3
+#: Grazing-only test (`_grazing_only_evidence`): the largest n.s over the valid frames ...
+GRAZING_MAX_COS = 0.35
+#: ... and an albedo above this many times the scene's 95th percentile.
+GRAZING_ALBEDO_RATIO = 1.5
+
+
+def _no_direct_sun_evidence(
+    dlum, valid, sun_cam, irradiance, up_cam, albedo, known, noise, normals=None
+):
     """Pixels whose sequence shows no evidence of direct sun (never sunlit): (H, W) bool.
 
     A pixel the sun never reaches (the underside of a sphere, lit by the ground bounce and the
     sky) follows the ground's irradiance ``E_f max(0, u.s_f)``: exactly the curve of an
     upward-facing, darker surface in the sun, so the fit returns it with a confident normal
     100-150 deg off (bench/pbr/RESULTS.md, error source 4). Per pixel the two readings are
-    confounded; the evidence that decides is (a) bounce + a constant explains the pixel's
-    sequence (least squares on ``[E_f max(0, u.s_f), 1]``: residual RMS within 3 noise sigma,
-    or below 0.2x the sequence's own spread about its median) and (b) the fitted albedo is
-    below 0.5x the median of the scene's known pixels (a surface lit at ~rho, the ground
-    albedo ~0.2, of the sun's strength). Both hold: no direct-sun evidence, the normal is
-    unknown (flagged NEVER_LIT, NaN, confidence 0). A dark, upward-facing sunlit pixel meets
-    both too and is lost: unknown is the honest answer for a reading the data cannot decide.
+    confounded; the evidence that decides is that bounce + a constant explains the sequence
+    (least squares on ``[E_f max(0, u.s_f), 1]``) about as well as the sun does, and that the
+    albedo the sun reading needs is what a surface lit by the ground shows. Two readings of
+    "explains" and "dark", either suffices:
+
+    * residual RMS within 3 noise sigma, or below 0.2x the sequence's own spread about its
+      median, and the fitted albedo below 0.5x the median of the scene's known pixels;
+    * (with ``normals``) residual RMS within ``NEVER_LIT_RESIDUAL_RATIO`` x the sun fit's own
+      residual on the same frames, the albedo below ``NEVER_LIT_ALBEDO_RATIO`` x the median,
+      and the sun reading's normal facing the sky (``n.u > NEVER_LIT_MIN_UP``). On the Mitsuba
+      renders (object masks) this second reading finds 2-17 more never-sunlit pixels per scene
+      (96 % of them with 30-150 deg errors) and no pixel with an error below 15 deg.
+
+    No direct-sun evidence: the normal is unknown (flagged NEVER_LIT, NaN, confidence 0). A
+    dark, upward-facing sunlit pixel meets both too and is lost: unknown is the honest answer
+    for a reading the data cannot decide.
     """
     H, W = dlum.shape[1:]
     out = np.zeros((H, W), bool)
@@ -1927,13 +1969,15 @@ def _no_direct_sun_evidence(dlum, valid, sun_cam, irradiance, up_cam, albedo, kn
     ok = known & np.isfinite(alb)
     if up_cam is None or ok.sum() < 16:
         return out
-    ground = np.asarray(irradiance, np.float64) * np.clip(
-        np.asarray(sun_cam, np.float64) @ np.asarray(up_cam, np.float64), 0.0, None
-    )
-    low = ok & (alb < 0.5 * float(np.median(alb[ok])))
+    up = np.asarray(up_cam, np.float64)
+    e = np.asarray(irradiance, np.float64)
+    sun = np.asarray(sun_cam, np.float64)
+    ground = e * np.clip(sun @ up, 0.0, None)
+    med = float(np.median(alb[ok]))
+    low = ok & (alb < 0.5 * med)
     if not low.any():
         return out
-    y = dlum[:, low].astype(np.float64)  # (F, N)
+    y = dlum[:, low].astype(np.float64)  # (F, N): only the dark pixels, never (F, H, W)
     w = np.asarray(valid)[:, low].astype(np.float64)
     x = np.stack([ground, np.ones_like(ground)], axis=1)  # (F, 2)
     a = np.einsum("fn,fi,fj->nij", w, x, x) + 1e-12 * np.eye(2)
@@ -1945,8 +1989,43 @@ def _no_direct_sun_evidence(dlum, valid, sun_cam, irradiance, up_cam, albedo, kn
     spread = (y - np.median(y, axis=0, keepdims=True)) * w
     rms_flat = np.sqrt((spread**2).sum(axis=0) / n_used)
     explained = (rms_bounce <= 3.0 * noise) | (rms_bounce <= 0.2 * rms_flat)
+    if normals is not None:
+        n = np.nan_to_num(np.asarray(normals, np.float64)[low])  # (N, 3)
+        direct = alb[low][None] * e[:, None] * np.clip(sun @ n.T, 0.0, None)  # (F, N)
+        rms_sun = np.sqrt((((y - direct) * w) ** 2).sum(axis=0) / np.maximum(n_used - 1.0, 1.0))
+        explained |= (
+            (rms_bounce <= NEVER_LIT_RESIDUAL_RATIO * rms_sun)
+            & (alb[low] < NEVER_LIT_ALBEDO_RATIO * med)
+            & (n @ up > NEVER_LIT_MIN_UP)
+        )
     out[low] = explained & (coef[:, 0] > 0)
     return out
+
+
+def _grazing_only_evidence(normals, sun_cam, valid, albedo, known):
+    """Pixels whose fitted normal sees the sun only at grazing incidence with an implausible
+    albedo: (H, W) bool (flagged GRAZING_ONLY, normal NaN).
+
+    ``max_f n.s_f < GRAZING_MAX_COS`` over the pixel's valid frames, and an albedo above
+    ``GRAZING_ALBEDO_RATIO`` x the 95th percentile of the scene's known pixels. That pair is
+    the fit trading a large albedo for the angle: a pixel as bright as its sun-facing
+    neighbours read as a very bright surface seen edge-on by the sun, where real bodies are
+    also 20-40 % darker than Lambert (Fresnel transmission, roughness) and a Lambertian fit
+    has least support. On the Mitsuba renders 14 of the 16 pixels this flags have errors of
+    45-65 deg (true n.s up to 0.9-0.99), none below 15 deg; on the synthetic scenes it flags
+    none. Frame by frame: no (F, H, W) temporary.
+    """
+    n = np.nan_to_num(np.asarray(normals, np.float32))
+    sun = np.asarray(sun_cam, np.float32)
+    max_cos = np.full(n.shape[:2], -1.0, np.float32)
+    for f in range(sun.shape[0]):
+        np.maximum(max_cos, np.where(valid[f], n @ sun[f], -1.0), out=max_cos)
+    alb = np.asarray(albedo, np.float64)
+    ok = known & np.isfinite(alb)
+    if ok.sum() < 16:
+        return np.zeros(n.shape[:2], bool)
+    bright = alb > GRAZING_ALBEDO_RATIO * float(np.percentile(alb[ok], 95))
+    return ok & (max_cos < GRAZING_MAX_COS) & bright
 
 
 def _without(d: dict, *keys) -> dict:
