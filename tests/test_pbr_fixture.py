@@ -196,6 +196,28 @@ def test_outdoor_never_sunlit_pixels_are_unknown_on_pbr_fixture(truth, outdoor_r
     assert (ang > 90.0).mean() <= 0.01, f"{(ang > 90).sum()} of {ang.size} returned > 90 deg off"
 
 
+def test_outdoor_confidence_ranks_errors_on_pbr_fixture(truth, outdoor_run):
+    """The confidence map must say where the normals are wrong: on the renderer's scene (model
+    errors the pipeline does not know: the coating's highlights and sky reflection, its
+    Fresnel transmission, interreflection) the more confident pixels must be the more accurate.
+    Measured 2026-12-13 with the model-fit term (residual RMS vs the fit's typical residual):
+    Spearman rank correlation of confidence with angular error -0.68 (-0.64 without it), mean
+    error of the most confident half 5.2 deg (5.9 without; all returned pixels: 11.1).
+    Tolerances -0.66 and 5.6 deg: a deterministic run, and both fail without the term."""
+    from scipy.stats import spearmanr
+
+    mask = truth["mask"]
+    res = outdoor_run
+    known = mask & np.all(np.isfinite(res.normals), -1)
+    ang, _ = _angles(res.normals, truth["normals"], known)
+    conf = res.confidence[known]
+    rho = spearmanr(conf, ang)[0]
+    assert rho <= -0.66, f"rank correlation {rho:.3f}"
+    top = conf >= np.median(conf)
+    assert ang[top].mean() <= 5.6, f"most confident half: {ang[top].mean():.2f} deg"
+    assert ang[top].mean() < 0.6 * ang.mean()
+
+
 @pytest.mark.xfail(
     strict=False,
     reason="measured 2026-12-13 (never-sunlit and grazing-only pixels now unknown): mean 11.1 deg, "

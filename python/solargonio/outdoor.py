@@ -394,8 +394,10 @@ class OutdoorResult:
     confidence : (H, W) float32
         In [0, 1]; NaN outside the mask. Product of a conditioning term
         ``1 / (1 + (uncertainty_deg / 5)^2)``, a lit-frames term ``min(1, lit / (2 min_lit))``,
-        0.5 for a low ambiguity margin, 0.5 for an unseparated or saturated pixel; 0 where the
-        normal is unknown.
+        a model-fit term ``1 / (1 + (residual_rms / (3 sigma))^2)`` (sigma the fit's typical
+        residual: the uncertainty assumes the Lambertian model holds, the residual says where
+        it does not), 0.5 for a low ambiguity margin, 0.5 for an unseparated or saturated
+        pixel; 0 where the normal is unknown.
     flags : (H, W) uint16
         ``FLAG_*`` bits.
     sky : (H, W, 3) float32
@@ -1670,6 +1672,7 @@ def _run(
     normals[unknown] = np.nan
     conf = 1.0 / (1.0 + (np.nan_to_num(unc_deg, nan=90.0) / 5.0) ** 2)
     conf *= np.minimum(1.0, lit_count / (2.0 * min_lit))
+    conf *= _model_fit_confidence(fit)
     conf = np.where(low_margin, 0.5 * conf, conf)
     conf = np.where((flags & (FLAG_UNSEPARATED | FLAG_SATURATED)) != 0, 0.5 * conf, conf)
     conf = np.where(unknown, 0.0, conf)
@@ -2026,6 +2029,33 @@ def _grazing_only_evidence(normals, sun_cam, valid, albedo, known):
         return np.zeros(n.shape[:2], bool)
     bright = alb > GRAZING_ALBEDO_RATIO * float(np.percentile(alb[ok], 95))
     return ok & (max_cos < GRAZING_MAX_COS) & bright
+
+
+#: Residual RMS, in units of the fit's typical residual, at which the model-fit term of the
+#: confidence is 0.5 (`_model_fit_confidence`).
+CONFIDENCE_RESIDUAL_SCALE = 3.0
+
+
+def _model_fit_confidence(fit) -> np.ndarray | float:
+    """The model-fit term of the confidence: ``1 / (1 + (rms / (3 sigma))^2)``, (H, W) or 1.0.
+
+    ``rms`` is the pixel's inlier residual RMS and ``sigma`` the fit's noise scale (the median
+    of the per-pixel residual scales). The angular uncertainty comes from the conditioning of
+    the lit directions and assumes the model holds; a residual far above the typical one says
+    it does not (highlight residue, sky left over, interreflection, a wrong shadow decision).
+    Measured on the Mitsuba solstice renders (bench/pbr/RESULTS.md): Spearman correlation of
+    confidence with angular error -0.64 / -0.42 / -0.36 / -0.59 -> -0.68 / -0.48 / -0.42 /
+    -0.68 (fixture, lat40, lat65, lat0), mean error of the most confident half 5.9 / 8.2 / 5.3
+    / 6.8 -> 5.2 / 7.7 / 5.1 / 6.2 deg; synthetic scenes -0.43 / -0.21 -> -0.43 / -0.25.
+    """
+    if fit is None:
+        return 1.0
+    rr = getattr(fit, "residual_rms", None)
+    sigma = float(getattr(fit, "noise_sigma", float("nan")))
+    if rr is None or not (np.isfinite(sigma) and sigma > 0):
+        return 1.0
+    ratio = np.nan_to_num(np.asarray(rr, np.float64), nan=0.0) / (CONFIDENCE_RESIDUAL_SCALE * sigma)
+    return 1.0 / (1.0 + ratio**2)
 
 
 def _without(d: dict, *keys) -> dict:
