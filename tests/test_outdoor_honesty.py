@@ -114,7 +114,7 @@ def _day_sun(frames=14):
     return np.stack([np.sin(az) * np.cos(el), np.cos(az) * np.cos(el), np.sin(el)], axis=1)
 
 
-def test_bounce_lit_pixel_read_as_upward_surface_is_never_lit():
+def test_bounce_lit_pixel_read_as_upward_surface_is_never_lit(monkeypatch):
     # A never-sunlit pixel (lit by the ground, E_f max(0, u.s_f), plus a sky residue that
     # drifts over the day) fitted as an upward-facing surface of 0.26x the scene's median
     # albedo: the ground curve explains it as well as the sun fit does, so it is unknown.
@@ -148,6 +148,12 @@ def test_bounce_lit_pixel_read_as_upward_surface_is_never_lit():
     assert never[:, :4].all()
     assert not never[:, 4:6].any()  # normal albedo: a sunlit upward surface
     assert not never[:, 6:].any()  # dark but sideways (the sun reading is the evidence), bright
+    # The dark pixels are processed in chunks (bounded memory): the same verdicts in chunks of 5.
+    monkeypatch.setattr(outdoor, "NEVER_LIT_CHUNK", 5)
+    chunked = outdoor._no_direct_sun_evidence(
+        dlum.astype(np.float32), valid, sun, e, up, albedo, known, 0.002, normals
+    )
+    np.testing.assert_array_equal(chunked, never)
     # Without the fitted normals only the first reading applies: a sky residue drifting over
     # the day (+-0.015, 7 noise sigma) is beyond its tolerances (3 sigma, 0.2x the spread),
     # which is the Mitsuba case the second reading is for.

@@ -1934,6 +1934,8 @@ NEVER_LIT_ALBEDO_RATIO = 0.4
 #: ... and the sun reading's normal faces the sky (n.u above this): the curve it mimics is the
 #: ground's irradiance, max(0, u.s_f), so the normal it gets is near the zenith.
 NEVER_LIT_MIN_UP = 0.3
+#: Dark pixels per chunk of the never-sunlit test (bounds its (F, chunk) temporaries).
+NEVER_LIT_CHUNK = 65536
 #: Grazing-only test (`_grazing_only_evidence`): the largest n.s over the valid frames ...
 GRAZING_MAX_COS = 0.35
 #: ... and an albedo above this many times the scene's 95th percentile.
@@ -1980,28 +1982,37 @@ def _no_direct_sun_evidence(
     low = ok & (alb < 0.5 * med)
     if not low.any():
         return out
-    y = dlum[:, low].astype(np.float64)  # (F, N): only the dark pixels, never (F, H, W)
-    w = np.asarray(valid)[:, low].astype(np.float64)
     x = np.stack([ground, np.ones_like(ground)], axis=1)  # (F, 2)
-    a = np.einsum("fn,fi,fj->nij", w, x, x) + 1e-12 * np.eye(2)
-    b = np.einsum("fn,fi,fn->ni", w, x, y)
-    coef = np.linalg.solve(a, b[..., None])[..., 0]  # (N, 2)
-    res = (y - x @ coef.T) * w
-    n_used = np.maximum(w.sum(axis=0) - 2.0, 1.0)
-    rms_bounce = np.sqrt((res**2).sum(axis=0) / n_used)
-    spread = (y - np.median(y, axis=0, keepdims=True)) * w
-    rms_flat = np.sqrt((spread**2).sum(axis=0) / n_used)
-    explained = (rms_bounce <= 3.0 * noise) | (rms_bounce <= 0.2 * rms_flat)
-    if normals is not None:
-        n = np.nan_to_num(np.asarray(normals, np.float64)[low])  # (N, 3)
-        direct = alb[low][None] * e[:, None] * np.clip(sun @ n.T, 0.0, None)  # (F, N)
-        rms_sun = np.sqrt((((y - direct) * w) ** 2).sum(axis=0) / np.maximum(n_used - 1.0, 1.0))
-        explained |= (
-            (rms_bounce <= NEVER_LIT_RESIDUAL_RATIO * rms_sun)
-            & (alb[low] < NEVER_LIT_ALBEDO_RATIO * med)
-            & (n @ up > NEVER_LIT_MIN_UP)
-        )
-    out[low] = explained & (coef[:, 0] > 0)
+    low_idx = np.flatnonzero(low.ravel())
+    flat_lum = dlum.reshape(dlum.shape[0], -1)
+    flat_valid = np.asarray(valid).reshape(dlum.shape[0], -1)
+    flat_n = None if normals is None else np.asarray(normals, np.float64).reshape(-1, 3)
+    alb_flat = alb.ravel()
+    verdict = np.zeros(low_idx.size, bool)
+    # Chunks of the dark pixels: (F, chunk) float64 temporaries, never (F, H, W).
+    for start in range(0, low_idx.size, NEVER_LIT_CHUNK):
+        idx = low_idx[start : start + NEVER_LIT_CHUNK]
+        y = flat_lum[:, idx].astype(np.float64)  # (F, N)
+        w = flat_valid[:, idx].astype(np.float64)
+        a = np.einsum("fn,fi,fj->nij", w, x, x) + 1e-12 * np.eye(2)
+        b = np.einsum("fn,fi,fn->ni", w, x, y)
+        coef = np.linalg.solve(a, b[..., None])[..., 0]  # (N, 2)
+        n_used = np.maximum(w.sum(axis=0) - 2.0, 1.0)
+        rms_bounce = np.sqrt((((y - x @ coef.T) * w) ** 2).sum(axis=0) / n_used)
+        spread = (y - np.median(y, axis=0, keepdims=True)) * w
+        rms_flat = np.sqrt((spread**2).sum(axis=0) / n_used)
+        explained = (rms_bounce <= 3.0 * noise) | (rms_bounce <= 0.2 * rms_flat)
+        if flat_n is not None:
+            n = np.nan_to_num(flat_n[idx])  # (N, 3)
+            direct = alb_flat[idx][None] * e[:, None] * np.clip(sun @ n.T, 0.0, None)  # (F, N)
+            rms_sun = np.sqrt((((y - direct) * w) ** 2).sum(axis=0) / np.maximum(n_used - 1.0, 1.0))
+            explained |= (
+                (rms_bounce <= NEVER_LIT_RESIDUAL_RATIO * rms_sun)
+                & (alb_flat[idx] < NEVER_LIT_ALBEDO_RATIO * med)
+                & (n @ up > NEVER_LIT_MIN_UP)
+            )
+        verdict[start : start + idx.size] = explained & (coef[:, 0] > 0)
+    out.ravel()[low_idx] = verdict
     return out
 
 
