@@ -30,6 +30,7 @@ camera frame (x right, y down, z forward), pointing out of the surface; unknown 
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -42,6 +43,7 @@ import numpy as np
 
 from solargonio import progress, sky
 from solargonio._atomic import OutputDir
+from solargonio._spill import SpilledStack
 from solargonio.errors import DegenerateSceneError, InputError
 
 __all__ = [
@@ -115,6 +117,10 @@ _LUMA = np.array([0.2126, 0.7152, 0.0722], dtype=np.float32)
 #: Noisy float mantissas do not deflate, so ZIP costs 3.5x the time of RLE for 3-7 % smaller
 #: files; RLE still packs the zero and NaN runs (specular, background). Lossless either way.
 FRAME_COMPRESSION = "rle"
+
+#: ``spill="auto"`` keeps the diffuse stack and the sky-free frames on disk from this size of
+#: one stack up [bytes]: 24 frames of about 0.2 MP. Below it they stay in memory (plain arrays).
+SPILL_MIN_BYTES = 64 * 2**20
 
 
 # ---------------------------------------------------------------------------------------------
@@ -405,10 +411,15 @@ class OutdoorResult:
     height : (H, W) float32 or None
         Height toward the camera [pixel units orthographic], NaN where unknown.
     mesh : solargonio.mesh.Mesh or None
-    diffuse : (F, H, W, 3) float32
-        Sun-diffuse component (sky removed, highlights removed); NaN outside the mask.
-    frames_no_sky : (F, H, W, 3) float32
-        The frames with the sky removed (specular = frames_no_sky - diffuse).
+    diffuse : (F, H, W, 3) float32 ndarray or numpy.memmap
+        Sun-diffuse component (sky removed, highlights removed); NaN outside the mask. A
+        ``numpy.memmap`` of an anonymous temporary file when the run spilled its stacks (see
+        ``spill`` in `run_outdoor`): read it like an array (``result.diffuse[f]``); it is not
+        in memory until read, and ``np.array(result.diffuse)`` loads all of it. Writing into it
+        changes what `save` writes. The file is deleted with the result.
+    frames_no_sky : (F, H, W, 3) float32 ndarray or numpy.memmap
+        The frames with the sky removed (specular = frames_no_sky - diffuse); spilled like
+        ``diffuse``.
     illuminant : (F, 3) float32
         Sun colour per frame (unit sum) used as K_S.
     irradiance : (F,) float32
@@ -447,14 +458,28 @@ class OutdoorResult:
     integration: Any = None
     geometry: Any = None
     fit_valid: np.ndarray | None = None
+    spills: dict = field(default_factory=dict, repr=False)
+    """The `solargonio._spill.SpilledStack` behind each spilled stack attribute (by name)."""
 
     def stage(self, name: str) -> StageRecord | None:
         """The record of stage ``name``."""
         return next((s for s in self.stages if s.name == name), None)
 
+    def frame_of(self, name: str, f: int) -> np.ndarray:
+        """Frame ``f`` (H, W, 3) of the stack attribute ``name`` ("diffuse" or
+        "frames_no_sky") as an in-memory array. A spilled stack is read from its file without
+        mapping it, so reading every frame in turn keeps one frame in memory."""
+        arr = getattr(self, name)
+        spill = self.spills.get(name)
+        if spill is not None and spill.backs(arr):
+            return spill.read_frame(f)
+        return np.asarray(arr[f])
+
     def specular_frame(self, f: int) -> np.ndarray:
         """Specular component of frame ``f`` (H, W, 3): sky-free frame minus diffuse."""
-        spec = self.frames_no_sky[f] - np.nan_to_num(self.diffuse[f], nan=0.0)
+        spec = self.frame_of("frames_no_sky", f) - np.nan_to_num(
+            self.frame_of("diffuse", f), nan=0.0
+        )
         spec[~self.mask] = np.nan
         if self.separation is None:
             spec[self.mask] = 0.0
@@ -502,7 +527,7 @@ class OutdoorResult:
                 for f in bar:
                     write_exr(
                         stage / "diffuse" / f"{f:04d}.exr",
-                        self.diffuse[f],
+                        self.frame_of("diffuse", f),
                         compression=frame_compression,
                     )
                     write_exr(
@@ -851,9 +876,32 @@ def _peak_rss_mb() -> float | None:
         return None
 
 
+_malloc_trim = None
+
+
+def _release_freed_memory() -> None:
+    """Hand the C heap's free memory back to the system (glibc ``malloc_trim``).
+
+    Arrays below glibc's mmap threshold (which rises to 32 MB after the first large frees)
+    and the kernels' buffers live on the heap; freed, they stay resident for reuse, and at
+    1 MP the pipeline left 100-250 MB so between stages. A no-op where there is no glibc.
+    """
+    global _malloc_trim
+    if _malloc_trim is None:
+        try:
+            import ctypes
+
+            _malloc_trim = ctypes.CDLL(None).malloc_trim
+            _malloc_trim.argtypes = [ctypes.c_size_t]
+        except (OSError, AttributeError):  # not glibc (musl, macOS, Windows)
+            _malloc_trim = False
+    if _malloc_trim:
+        _malloc_trim(0)
+
+
 class _Stages:
     """Times stages and records them (and the process's peak memory so far); drives the
-    progress bar."""
+    progress bar. Freed heap memory is handed back to the system before each stage."""
 
     def __init__(self, names):
         self.records: list[StageRecord] = []
@@ -864,6 +912,7 @@ class _Stages:
     def start(self, name: str) -> None:
         self.bar.set_description(f"outdoor: {name}")
         self._t = time.perf_counter()
+        _release_freed_memory()
         self._name = name
 
     def done(self, status="run", reason="", **stats) -> StageRecord:
@@ -914,6 +963,7 @@ def run_outdoor(
     ground_bounce: bool = True,
     mesh: str = "grid",
     html: bool = True,
+    spill="auto",
 ) -> OutdoorResult:
     """Run the outdoor pipeline: timelapse -> sky -> highlights -> normals -> height -> mesh.
 
@@ -963,6 +1013,17 @@ def run_outdoor(
     mesh : {"grid", "adaptive", "none"}
     html : bool
         Write report.html with ``out``.
+    spill : "auto", bool or path
+        Keep the two stack-sized results (``diffuse`` and ``frames_no_sky``) in anonymous
+        temporary files instead of memory: the separation writes the diffuse component row
+        block by row block, the later passes over it go block by block, and the sky-free frames
+        follow once the last stage that reads them is done. The result's stacks are then
+        ``numpy.memmap`` arrays and ``save`` reads them frame by frame. A path names the
+        folder for the files; True and "auto" use ``out``'s parent folder when ``out`` is given,
+        else the system's temporary folder (choose a disk, not a RAM-backed tmpfs). "auto"
+        spills stacks of `SPILL_MIN_BYTES` and more; False keeps everything in memory. Results
+        are bit-identical either way. Only the default ``normals_input="frames"`` spills (the
+        others read the whole diffuse stack in the normal fit).
 
     Returns
     -------
@@ -988,6 +1049,19 @@ def run_outdoor(
         raise InputError(f"highlights {highlights!r}: use auto, on or off")
     if mesh not in ("grid", "adaptive", "none"):
         raise InputError(f"mesh {mesh!r}: use grid, adaptive or none")
+    if spill in (True, "auto"):
+        spill_dir = Path(out).resolve().parent if out is not None else None
+        if spill_dir is not None:
+            spill_dir.mkdir(parents=True, exist_ok=True)
+    elif spill is False or spill is None:
+        spill_dir = None
+    else:
+        spill_dir = Path(spill)
+        if not spill_dir.is_dir():
+            raise InputError(f"spill {spill_dir}: not a folder; give an existing folder or False")
+    spill_mode = "auto" if isinstance(spill, str) and spill == "auto" else spill is not False
+    if spill is None or normals_input != "frames":
+        spill_mode = False
     t_total = time.perf_counter()
     st = _Stages(_STAGE_NAMES)
     try:
@@ -1008,6 +1082,7 @@ def run_outdoor(
             mesh,
             highlights,
             normals_input,
+            (spill_mode, spill_dir),
         )
     finally:
         st.close()
@@ -1034,6 +1109,7 @@ def _run(
     mesh_kind,
     highlights_mode="auto",
     normals_input="frames",
+    spill_arg=(False, None),
 ) -> OutdoorResult:
     # ---------------------------------------------------------------- 1. inputs
     st.start("inputs")
@@ -1085,6 +1161,9 @@ def _run(
             f"need at least {max(4, min_lit)} lit frames"
         )
     elev = None if inp.sun_elevation_deg is None else inp.sun_elevation_deg[keep]
+    # Stack-sized results on disk instead of in memory (see ``spill`` in `run_outdoor`).
+    spill_mode, spill_dir = spill_arg
+    spilling = spill_mode is True or (spill_mode == "auto" and frames.nbytes >= SPILL_MIN_BYTES)
     times = None
     if inp.times is not None:
         times = [t for t, k in zip(inp.times, keep, strict=True) if k]
@@ -1135,6 +1214,7 @@ def _run(
         excluded_clipped=int(excluded_clipped.sum()),
         noise_sigma=noise,
     )
+    del peak, sat_frac, excluded_dark, excluded_clipped
 
     # Clear-sky priors (pvlib) for the sun's irradiance and the sky's profile.
     if elev is not None:
@@ -1150,7 +1230,7 @@ def _run(
     # ---------------------------------------------------------------- 3. shadows (first fit)
     st.start("shadows")
     shadow = None
-    fit0 = None
+    fit0 = n0 = None
     albedo0_rgb = None
     need_joint_sky = sky_model in ("auto", "per-pixel", "normal-model")
     if need_joint_sky:
@@ -1223,6 +1303,11 @@ def _run(
         from solargonio.albedo import lit_colour
 
         lum_with_sky, colour_with_sky = lum, lit_colour(frames, valid)
+    del lum  # the sky-free luminance is computed below where it is needed
+    # The first fit's maps needed later: its irradiance (the normal fit's start) and normals
+    # (lit frames of the illuminant stage); the rest goes after the sky stage.
+    fit0_irradiance = _fit_irradiance(fit0) if fit0 is not None else None
+    fit0 = a0 = unc0 = rr0 = sky_factors0 = sky_lum0 = reliable = v = nu = None
     # ---------------------------------------------------------------- 4. sky
     st.start("sky")
     sky_est = None
@@ -1240,7 +1325,7 @@ def _run(
                 mask=mask,
                 saturated=saturated,
                 shadow=shadow,
-                normals=None if fit0 is None else n0,
+                normals=n0,
                 albedo=albedo0_rgb,
                 prior_profile=sky_prior,
             )
@@ -1259,9 +1344,7 @@ def _run(
             sky_est.subtract(frames, out=frames)  # in place: frames is ours
             sky_term = np.where(mask[..., None], sky_est.term, np.nan).astype(np.float32)
             st.done(reason=sky_est.reason, **_without(sky_est.summary(), "reason"))
-    shadow = None  # (F, H, W) bool: only the sky needed it
-    if lum_with_sky is None:
-        del lum  # the sky-free luminance is computed below where it is needed
+    shadow = albedo0_rgb = None  # only the sky needed them
 
     # ---------------------------------------------------------------- 5. illuminant
     st.start("illuminant")
@@ -1269,7 +1352,7 @@ def _run(
     step = max(1, int(math.ceil(math.sqrt(H * W / 60_000))))
     sub = (slice(None), slice(step // 2, None, step), slice(step // 2, None, step))
     fr_s, m_s, sat_s = frames[sub], mask[sub[1:]], saturated[sub]
-    if fit0 is not None:  # lit by the first fit's normals, on the subsample only
+    if n0 is not None:  # lit by the first fit's normals, on the subsample only
         n0_s = np.nan_to_num(n0[sub[1:]])
         lit_s = np.einsum("fk,hwk->fhw", sun_cam.astype(np.float32), n0_s) > 0.3
     else:
@@ -1334,6 +1417,7 @@ def _run(
             else "constant (per-frame illuminant off)"
         )
     ill_frames = (ill_frames / ill_frames.sum(axis=1, keepdims=True)).astype(np.float32)
+    n0 = None  # the first fit is done with
     st.done(
         reason=ill_reason,
         k_s=ks.tolist(),
@@ -1352,14 +1436,19 @@ def _run(
     if run_sep:
         from solargonio.separation import separate
 
-        separation = separate(
-            frames, illuminant=ill_frames, mask=mask, saturated=saturated, outputs=("diffuse",)
-        )
-        diffuse = separation.diffuse
-        unsep = _unseparated_mask(separation)
-        if unsep.any():
-            # K_D parallel to K_S: the split is noise; keep the sky-free frames there.
-            diffuse[:, unsep] = frames[:, unsep]
+        if spilling:
+            # Row block by row block into a file: the diffuse stack is never whole in memory.
+            separation, diffuse = _separate_spilled(frames, ill_frames, mask, saturated, spill_dir)
+            unsep = _unseparated_mask(separation)
+        else:
+            separation = separate(
+                frames, illuminant=ill_frames, mask=mask, saturated=saturated, outputs=("diffuse",)
+            )
+            diffuse = separation.diffuse
+            unsep = _unseparated_mask(separation)
+            if unsep.any():
+                # K_D parallel to K_S: the split is noise; keep the sky-free frames there.
+                diffuse[:, unsep] = frames[:, unsep]
         st.done(
             reason="highlights found" if highlights_mode == "auto" else "separation requested",
             **hl,
@@ -1406,8 +1495,7 @@ def _run(
     irr_info: dict = {}
     normals_parts_s: dict = {}
     if normals_method in ("least-squares", "both"):
-        E_start = _fit_irradiance(fit0) if fit0 is not None else None
-        E_start = E_prior if E_start is None else E_start
+        E_start = E_prior if fit0_irradiance is None else fit0_irradiance
         t_sub = time.perf_counter()
         fit = _call_fit(dlum, sun_cam, E_start, mask, dvalid, view, min_lit, max_unc)
         normals_parts_s = {"fit": time.perf_counter() - t_sub, "fit_pixels": int(mask.sum())}
@@ -1444,6 +1532,8 @@ def _run(
             normals_parts_s["refit_pixels"] = int(changed.sum())
             refine_stats["refit_pixels"] = int(changed.sum())
             irr_info_refine = refine_stats
+            # Only the residual term (added to sky_term above) is kept of the second round.
+            refine = est2 = fit2 = resid = changed = None
         else:
             irr_info_refine = None
         irradiance_raw = np.asarray(fit.irradiance, np.float64)  # the albedo's units
@@ -1687,16 +1777,8 @@ def _run(
         bad = np.ones((H, W), bool)
         chroma = np.zeros((H, W, 3), np.float32)
     if bad.any():
-        from solargonio import _core
-
         # Sum of the diffuse colour over each pixel's clearly lit valid frames (NaN as 0).
-        cs = _core.sky_lit_colour_sums(
-            np.ascontiguousarray(diffuse, dtype=np.float32),
-            np.ascontiguousarray(dvalid),
-            np.ascontiguousarray(np.nan_to_num(normals), dtype=np.float32),
-            np.ascontiguousarray(sun_cam, dtype=np.float32),
-            0.3,
-        )["lit_sum"]
+        cs = _lit_colour_sums(diffuse, dvalid, np.nan_to_num(normals), sun_cam, 0.3)["lit_sum"]
         alt = cs / np.maximum(cs @ _LUMA, 1e-12)[..., None]
         chroma[bad] = alt[bad]
     albedo = (chroma * np.nan_to_num(alb_l)[..., None]).astype(np.float32)
@@ -1712,6 +1794,18 @@ def _run(
     # The fit's (F, H, W) luminance and the unclipped-sample mask are done with: free them
     # before the height and mesh stages (their solvers are the next memory peak).
     del dlum, valid, lum_with_sky, colour_with_sky
+    lit_frames = sat_lit = lit_count = alb_l = known = few = sun_peak = sky_l = never = None
+    alb_peak = dark = low_margin = kd = kd_l = chroma = bad = cs = alt = fflags = None
+    spills: dict = {}
+    if spilling:
+        # No stage reads the frames from here on: they and the diffuse stack go to disk, and
+        # the height and mesh solvers run without them in memory.
+        frames_out, diffuse_out, spills = _spilled_outputs(
+            frames, diffuse, separation, mask, spill_dir
+        )
+        del frames, diffuse, fit_stack, fr_s
+        if not isinstance(src, OutdoorInput):
+            inp.frames = None  # our own copy of the caller's data: nothing else refers to it
 
     # ---------------------------------------------------------------- 10. height
     st.start("height")
@@ -1810,13 +1904,23 @@ def _run(
         "irradiance": irradiance.tolist(),
         "sun_cam": sun_cam.tolist(),
     }
-    if separation is None and mask.all():
+    if spilling:
+        memory = {"spilled": True, "spill_folder": str(spill_dir or "system temporary")}
+        memory["spill_MB"] = round(sum(v.nbytes for v in set(spills.values())) / 2**20, 1)
+    elif separation is None and mask.all():
+        frames_out = frames
         diffuse_out = diffuse  # the sky-free frames themselves: no copy of the stack
+        memory = {"spilled": False}
     elif separation is None:
+        frames_out = frames
         diffuse_out = np.where(mask[None, ..., None], diffuse, np.nan).astype(np.float32)
+        memory = {"spilled": False}
     else:
+        frames_out = frames
         diffuse_out = diffuse
         diffuse_out[:, ~mask] = np.nan
+        memory = {"spilled": False}
+    report["memory"] = memory
     res = OutdoorResult(
         normals=normals,
         albedo=albedo,
@@ -1826,7 +1930,7 @@ def _run(
         height=height,
         mesh=mesh_obj,
         diffuse=diffuse_out,
-        frames_no_sky=frames,
+        frames_no_sky=frames_out,
         illuminant=ill_frames,
         irradiance=np.asarray(irradiance, np.float32),
         sun_cam=sun_cam,
@@ -1841,9 +1945,155 @@ def _run(
         integration=integration,
         geometry=geometry,
         fit_valid=dvalid,
+        spills=spills,
     )
     res.thesis_normals = thesis_normals_resolved
     return res
+
+
+def _separate_spilled(frames, ill_frames, mask, saturated, directory):
+    """`solargonio.separation.separate` row block by row block into a `SpilledStack`.
+
+    Each block is separated on its own (the kernel works per pixel; the noise floor, the one
+    quantity it takes from the whole stack, is computed once here as `separate` would), K_D
+    parallel to K_S keeps the sky-free frames as in the in-memory path. Returns
+    ``(Separation with .diffuse the spill's memmap, SpilledStack)``.
+    """
+    from solargonio.illuminant import default_noise_floor
+    from solargonio.separation import separate
+
+    disk = SpilledStack(frames.shape, directory)
+    floor = default_noise_floor(frames, mask)
+    parts = []
+    for r0, r1 in _masked_row_blocks(disk, mask):
+        block = np.ascontiguousarray(frames[:, r0:r1])
+        part = separate(
+            block,
+            illuminant=ill_frames,
+            mask=mask[r0:r1],
+            saturated=saturated[:, r0:r1],
+            outputs=("diffuse",),
+            noise_floor=floor,
+        )
+        d = part.diffuse
+        unsep = _unseparated_mask(part)
+        if unsep.any():
+            d[:, unsep] = block[:, unsep]
+        disk.write_rows(r0, d)
+        parts.append(dataclasses.replace(part, diffuse=None))
+        del block, d, part
+    maps = {
+        name: np.concatenate([getattr(p, name) for p in parts])
+        for name in ("kd", "confidence", "angle_deg", "residual", "flags", "valid_count")
+    }
+    return dataclasses.replace(parts[0], diffuse=disk.array, **maps), disk
+
+
+def _masked_row_blocks(disk: SpilledStack, mask: np.ndarray) -> list[tuple[int, int]]:
+    """`SpilledStack.row_blocks`, each with at least one mask pixel (empty ones merged into
+    a neighbour): `separate` refuses an empty mask."""
+    rows_used = mask.any(axis=1)
+    blocks: list[list[int]] = []
+    for r0, r1 in disk.row_blocks():
+        if blocks and not rows_used[blocks[-1][0] : blocks[-1][1]].any():
+            blocks[-1][1] = r1  # the previous block had no mask pixel: grow it
+        else:
+            blocks.append([r0, r1])
+    if len(blocks) > 1 and not rows_used[blocks[-1][0] : blocks[-1][1]].any():
+        last = blocks.pop()
+        blocks[-1][1] = last[1]
+    return [(a, b) for a, b in blocks]
+
+
+def _lit_colour_sums(stack, valid, normals, sun_cam, min_cos: float) -> dict:
+    """`solargonio._core.sky_lit_colour_sums` of an in-memory or spilled stack (per pixel, so
+    row blocks give the same sums)."""
+    from solargonio import _core
+
+    sun = np.ascontiguousarray(sun_cam, dtype=np.float32)
+    if not isinstance(stack, SpilledStack):
+        return _core.sky_lit_colour_sums(
+            np.ascontiguousarray(stack, dtype=np.float32),
+            np.ascontiguousarray(valid, dtype=bool),
+            np.ascontiguousarray(normals, dtype=np.float32),
+            sun,
+            min_cos,
+        )
+    parts = [
+        _core.sky_lit_colour_sums(
+            stack.read_rows(r0, r1),
+            np.ascontiguousarray(valid[:, r0:r1], dtype=bool),
+            np.ascontiguousarray(normals[r0:r1], dtype=np.float32),
+            sun,
+            min_cos,
+        )
+        for r0, r1 in stack.row_blocks()
+    ]
+    return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+
+
+#: Entries of `solargonio.sky.SkyEstimate.kernel_field` that are per pixel (H, W, ...); the
+#: others (profile, coefficients, order) are per frame or global.
+_PER_PIXEL_SKY_FIELDS = ("term", "normals", "albedo", "scale", "use_model")
+
+
+def _sky_field_rows(fld: dict, r0: int, r1: int, hw: tuple[int, int]) -> dict:
+    out = {}
+    for k, v in fld.items():
+        if k in _PER_PIXEL_SKY_FIELDS and v is not None:
+            out[k] = np.ascontiguousarray(v[r0:r1])
+        elif isinstance(v, np.ndarray) and v.ndim >= 2 and v.shape[:2] == hw:
+            raise RuntimeError(f"sky field {k!r} looks per pixel: add it to _PER_PIXEL_SKY_FIELDS")
+        else:
+            out[k] = v
+    return out
+
+
+def _subtract_residual_spilled(est2, previous, frames, disk: SpilledStack) -> None:
+    """`SkyEstimate.subtract_residual(frames, previous, extra=diffuse)` with the diffuse stack
+    on disk: the same per-pixel kernel, row block by row block (frames in place)."""
+    from solargonio import _core
+
+    if est2.model == "none":
+        return
+    hw = frames.shape[1:3]
+    fld, prev = est2.kernel_field(), previous.kernel_field()
+    for r0, r1 in disk.row_blocks():
+        block = np.ascontiguousarray(frames[:, r0:r1])
+        d = disk.read_rows(r0, r1)
+        _core.sky_subtract(
+            block,
+            _sky_field_rows(fld, r0, r1, hw),
+            previous=_sky_field_rows(prev, r0, r1, hw),
+            extra=d,
+            noise_sigma=float(est2.noise_sigma),
+        )
+        frames[:, r0:r1] = block
+        disk.write_rows(r0, d)
+
+
+def _spilled_outputs(frames, diffuse, separation, mask, directory):
+    """The result's two stacks on disk: ``(frames_no_sky, diffuse, spills)``, as the
+    in-memory path makes them (diffuse NaN outside the mask; the sky-free frames themselves
+    where nothing was separated). ``frames`` may be freed afterwards."""
+    frames_disk = SpilledStack.from_array(frames, directory)
+    spills = {"frames_no_sky": frames_disk}
+    if separation is not None:
+        outside = ~mask
+        if outside.any():
+            for r0, r1 in diffuse.row_blocks():
+                d = diffuse.read_rows(r0, r1)
+                d[:, outside[r0:r1]] = np.nan
+                diffuse.write_rows(r0, d)
+        spills["diffuse"] = diffuse
+    elif mask.all():
+        spills["diffuse"] = frames_disk  # the sky-free frames themselves
+    else:
+        d_disk = SpilledStack(frames.shape, directory)
+        for f in range(frames.shape[0]):
+            d_disk.write_frame(f, np.where(mask[..., None], frames[f], np.nan))
+        spills["diffuse"] = d_disk
+    return frames_disk.array, spills["diffuse"].array, spills
 
 
 def _rgb_albedo(albedo_lum, normals, sun_cam, stack, valid) -> np.ndarray:
@@ -1852,16 +2102,8 @@ def _rgb_albedo(albedo_lum, normals, sun_cam, stack, valid) -> np.ndarray:
     Lit = ``n . s > 0.3`` by the given normals; a pixel with no such frame (a failed normal)
     takes its colour over all valid frames. NaN where the luminance albedo is unknown.
     """
-    from solargonio import _core
-
     # One pass over the stack per pixel (Rust): no per-frame (H, W, 3) temporaries.
-    sums = _core.sky_lit_colour_sums(
-        np.ascontiguousarray(stack, dtype=np.float32),
-        np.ascontiguousarray(valid, dtype=bool),
-        np.ascontiguousarray(normals, dtype=np.float32),
-        np.ascontiguousarray(sun_cam, dtype=np.float32),
-        0.3,
-    )
+    sums = _lit_colour_sums(stack, valid, normals, sun_cam, 0.3)
     none_lit = (sums["lit_count"] == 0)[..., None]
     colsum = np.where(none_lit, sums["all_sum"], sums["lit_sum"])
     lum = colsum @ _LUMA
@@ -1916,7 +2158,10 @@ def _refine_sky(fit, frames, diffuse, separated, sun_cam, mask, saturated, sky_e
         return None
     # A residual: may be negative (round 1 removed too much), never below minus what round 1
     # removed, never more than the pixel shows (per pixel in Rust, in place).
-    est2.subtract_residual(frames, sky_est, extra=diffuse if separated else None)
+    if separated and isinstance(diffuse, SpilledStack):
+        _subtract_residual_spilled(est2, sky_est, frames, diffuse)
+    else:
+        est2.subtract_residual(frames, sky_est, extra=diffuse if separated else None)
     return est2, {
         "shadow_samples": int(shadow2.sum()),
         "pixels_with_shadow": int(shadow2.any(axis=0).sum()),
@@ -2122,7 +2367,7 @@ def _sample_pixels(res: OutdoorResult, n: int = 4) -> list[tuple[int, int]]:
         return picks
     spec_energy = np.zeros(ok.shape, np.float32)
     for f in range(res.frames_no_sky.shape[0]):  # frame by frame: no (F, H, W, 3) temporary
-        d = res.frames_no_sky[f] - np.nan_to_num(res.diffuse[f])
+        d = res.frame_of("frames_no_sky", f) - np.nan_to_num(res.frame_of("diffuse", f))
         spec_energy += np.nansum(d, axis=-1)
     spec_energy[~ok] = -np.inf
     picks.append(tuple(int(v) for v in np.unravel_index(np.argmax(spec_energy), ok.shape)))
