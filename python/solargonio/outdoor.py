@@ -402,8 +402,9 @@ class OutdoorResult:
         ``1 / (1 + (uncertainty_deg / 5)^2)``, a lit-frames term ``min(1, lit / (2 min_lit))``,
         a model-fit term ``1 / (1 + (residual_rms / (3 sigma))^2)`` (sigma the fit's typical
         residual: the uncertainty assumes the Lambertian model holds, the residual says where
-        it does not), 0.5 for a low ambiguity margin, 0.5 for an unseparated or saturated
-        pixel; 0 where the normal is unknown.
+        it does not), 0.5 where the normal rests on the albedo prior (two-fold pixel), 0.5 for
+        a low ambiguity margin, 0.5 for an unseparated or saturated pixel; 0 where the normal
+        is unknown.
     flags : (H, W) uint16
         ``FLAG_*`` bits.
     sky : (H, W, 3) float32
@@ -1763,6 +1764,14 @@ def _run(
     conf = 1.0 / (1.0 + (np.nan_to_num(unc_deg, nan=90.0) / 5.0) ** 2)
     conf *= np.minimum(1.0, lit_count / (2.0 * min_lit))
     conf *= _model_fit_confidence(fit)
+    if fit is not None:
+        # A normal resting on the albedo prior (two-fold per pixel: the data give only its
+        # in-plane part) is halved, as the normals kernel's own confidence is: its uncertainty
+        # is conditional on the prior. Measured (bench/pbr/RESULTS.md): such pixels are worse
+        # than the others in 9 of 10 scenes, and at the equinox (most pixels) the rank
+        # correlation of confidence with error was positive (lat65: +0.72 -> +0.22).
+        prior_based = (fflags & int(FitFlag.ALBEDO_FROM_PRIOR)) != 0
+        conf = np.where(prior_based, 0.5 * conf, conf)
     conf = np.where(low_margin, 0.5 * conf, conf)
     conf = np.where((flags & (FLAG_UNSEPARATED | FLAG_SATURATED)) != 0, 0.5 * conf, conf)
     conf = np.where(unknown, 0.0, conf)
