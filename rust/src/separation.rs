@@ -261,26 +261,32 @@ const LANES: usize = lanes8::N;
 struct Scratch {
     /// Chunk width (pixels, a multiple of LANES).
     width: usize,
+    /// The chunk's samples, NaN where saturated.
     red: Vec<f32>,
     green: Vec<f32>,
     blue: Vec<f32>,
-    /// Saturated samples, lane masks (all bits set = saturated).
-    saturated: Vec<u32>,
-    /// Per pixel of the chunk: unit K_D (0 where not split).
+    /// Per pixel of the chunk: unit K_D (0 where not split, NaN where masked).
     kd: [Vec<f32>; 3],
+    /// The same, interleaved (r g b per pixel).
+    kd_interleaved: Vec<f32>,
     /// Per pixel (constant K_S): K_D.K_S and 1 / (1 - (K_D.K_S)^2).
     split_c: Vec<f32>,
     split_inv_det: Vec<f32>,
     /// Per pixel, lane masks: not split (diffuse = observation, specular = 0).
     pass_through: Vec<u32>,
+    /// Per block of LANES pixels: any pixel passes through.
+    block_pass: Vec<bool>,
     /// Per pixel, lane masks: outside the mask (every output NaN).
     masked: Vec<u32>,
-    /// Group arrays: valid samples (zero where not valid), their norms, seed keys.
-    work_red: Vec<f32>,
-    work_green: Vec<f32>,
-    work_blue: Vec<f32>,
+    /// Group arrays of the projected estimate: coordinates in the plane (a
+    /// along u, b along K_S), out of it (d), norms, seed keys and window bounds.
+    work_a: Vec<f32>,
+    work_b: Vec<f32>,
+    work_d: Vec<f32>,
     work_norm: Vec<f32>,
     work_key: Vec<f32>,
+    work_lo: Vec<f32>,
+    work_hi: Vec<f32>,
     /// One pixel's samples (pixel-major) for the scalar estimate.
     pixel_samples: Vec<f32>,
     pixel_saturated: Vec<bool>,
@@ -288,19 +294,10 @@ struct Scratch {
     order: Vec<(f32, u32)>,
     beta: Vec<f32>,
     inv_norms: Vec<f32>,
+    projected: Vec<[f32; 5]>,
 }
 
 impl Scratch {
-    /// The group's valid samples of frame `f`, one pixel per lane (R, G, B).
-    #[inline(always)]
-    fn group_sample(&self, f: usize) -> [F8; 3] {
-        [
-            F8::load(&self.work_red, f * LANES),
-            F8::load(&self.work_green, f * LANES),
-            F8::load(&self.work_blue, f * LANES),
-        ]
-    }
-
     fn new(width: usize, frames: usize) -> Self {
         let chunk = || vec![0f32; width * frames];
         let group = || vec![0f32; LANES * frames];
@@ -309,25 +306,36 @@ impl Scratch {
             red: chunk(),
             green: chunk(),
             blue: chunk(),
-            saturated: vec![0; width * frames],
             kd: [vec![0.0; width], vec![0.0; width], vec![0.0; width]],
+            kd_interleaved: vec![0.0; 3 * width],
             split_c: vec![0.0; width],
             split_inv_det: vec![0.0; width],
             pass_through: vec![0; width],
+            block_pass: vec![false; width / LANES],
             masked: vec![0; width],
-            work_red: group(),
-            work_green: group(),
-            work_blue: group(),
+            work_a: group(),
+            work_b: group(),
+            work_d: group(),
             work_norm: group(),
             work_key: group(),
+            work_lo: group(),
+            work_hi: group(),
             pixel_samples: vec![0.0; frames * 3],
             pixel_saturated: vec![false; frames],
             valid: Vec::with_capacity(frames),
             order: Vec::with_capacity(frames),
             beta: Vec::with_capacity(frames),
             inv_norms: Vec::with_capacity(frames),
+            projected: Vec::with_capacity(frames),
         }
     }
+}
+
+/// A constant K_S (unit) and an orthonormal basis of the plane orthogonal to it.
+struct KsBasis {
+    s: [f32; 3],
+    e1: [f32; 3],
+    e2: [f32; 3],
 }
 
 /// Unit K_S per frame (F x 3), validated.
@@ -449,6 +457,7 @@ fn check_inputs(inp: &SeparationInputs, p: &SeparationParams) -> KernelResult<()
 }
 
 /// Results of the K_D estimate of one pixel.
+#[derive(Clone)]
 struct PixelEstimate {
     mode: PixelMode,
     kd_unit_sum: [f32; 3],
@@ -904,6 +913,419 @@ fn degenerate_kd(flags: u8, n: usize) -> PixelEstimate {
     }
 }
 
+// ------------------------------------------------ projected estimate (constant K_S)
+
+/// An orthonormal basis (e1, e2) of the plane orthogonal to unit `s`.
+fn complement_basis(s: [f32; 3]) -> ([f32; 3], [f32; 3]) {
+    // Cross with the coordinate axis least aligned with s (well conditioned).
+    let a = [s[0].abs(), s[1].abs(), s[2].abs()];
+    let axis = if a[0] <= a[1] && a[0] <= a[2] {
+        [1.0, 0.0, 0.0]
+    } else if a[1] <= a[2] {
+        [0.0, 1.0, 0.0]
+    } else {
+        [0.0, 0.0, 1.0]
+    };
+    let c = cross(s, axis);
+    let e1 = normalized([c[0] as f64, c[1] as f64, c[2] as f64]).expect("s is a unit vector");
+    let c = cross(s, e1);
+    let e2 = normalized([c[0] as f64, c[1] as f64, c[2] as f64]).expect("s is a unit vector");
+    (e1, e2)
+}
+
+/// Principal axis of the samples projected orthogonally to K_S, from their
+/// 2x2 scatter [xx xy; xy yy] and their sum (sx, sy) in the basis (e1, e2):
+/// the unit (v0, v1) whose projection on the sum is positive, and the
+/// smallest eigenvalue, which is the energy outside the plane through K_S
+/// closest to the samples. None when there is no axis (every sample along K_S).
+#[inline(always)]
+fn projected_axis(xx: f32, xy: f32, yy: f32, sx: f32, sy: f32) -> Option<([f32; 2], f32)> {
+    let (xx, xy, yy) = (xx as f64, xy as f64, yy as f64);
+    let h = 0.5 * (xx - yy);
+    let r = (h * h + xy * xy).sqrt();
+    let l_max = 0.5 * (xx + yy) + r;
+    // l_min = det / l_max: no cancellation (the products of f32 are exact in f64).
+    let l_min = if l_max > 0.0 {
+        ((xx * yy - xy * xy) / l_max).max(0.0)
+    } else {
+        0.0
+    };
+    let (mut v0, mut v1) = if r > 0.0 {
+        if h >= 0.0 {
+            (h + r, xy)
+        } else {
+            (xy, r - h)
+        }
+    } else {
+        (sx as f64, sy as f64) // isotropic: the mean direction
+    };
+    if v0 * (sx as f64) + v1 * (sy as f64) < 0.0 {
+        v0 = -v0;
+        v1 = -v1;
+    }
+    let nv = (v0 * v0 + v1 * v1).sqrt();
+    if !(nv > 0.0 && nv.is_finite()) {
+        return None;
+    }
+    Some(([(v0 / nv) as f32, (v1 / nv) as f32], l_min as f32))
+}
+
+/// max with the maxps convention of `lanes8::F8::max` (the second operand on NaN).
+#[inline(always)]
+fn max_ps(a: f32, b: f32) -> f32 {
+    if a > b {
+        a
+    } else {
+        b
+    }
+}
+
+/// Number of seed samples for `n` valid samples: ceil(seed_fraction n), at least 3, at most n.
+#[inline(always)]
+fn seed_count(seed_fraction: f32, n: u32) -> u32 {
+    let x = seed_fraction * n as f32;
+    let t = x as u32;
+    let ceil = t + ((t as f32) < x) as u32;
+    ceil.max(3).min(n)
+}
+
+/// The quality maps and mode of a pixel from its final K_D (unit, 3-D) and
+/// the sums of the estimate; shared by the scalar and the 8-lane paths.
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+fn finish_pixel(
+    kd: [f32; 3],
+    ks: [f32; 3],
+    sigma: f32,
+    window_weight2: f32,
+    e_out: f32,
+    e_all: f32,
+    n: u32,
+    mut fl: u8,
+    p: &SeparationParams,
+) -> PixelEstimate {
+    let nl = n as usize;
+    if nl < p.min_valid {
+        fl |= flags::FEW_SAMPLES;
+    }
+    let cos = dot(kd, ks).clamp(-1.0, 1.0);
+    let angle = acos_poly(cos);
+    let residual = if e_all > 0.0 { e_out / e_all } else { f32::NAN };
+    if residual > p.max_residual {
+        fl |= flags::HIGH_RESIDUAL;
+    }
+    let sum = kd[0] + kd[1] + kd[2];
+    if !(sum > 0.0) {
+        return degenerate_kd(fl, nl);
+    }
+    let kd_unit_sum = [kd[0] / sum, kd[1] / sum, kd[2] / sum];
+    let mut out = PixelEstimate {
+        mode: PixelMode::Unseparated,
+        kd_unit_sum,
+        confidence: 0.0,
+        angle,
+        residual,
+        flags: fl | flags::UNSEPARATED,
+        valid: n,
+    };
+    if angle < p.min_angle_rad {
+        return out;
+    }
+    // Confidence: expected relative error of the split (angular error of K_D
+    // over the sine of the K_D-K_S angle), margin above the angle threshold,
+    // model residual and sample count.
+    let sigma_kd = if window_weight2 > 0.0 {
+        sigma / window_weight2.sqrt()
+    } else {
+        f32::INFINITY
+    };
+    let split_error = sigma_kd / (1.0 - cos * cos).max(0.0).sqrt().max(1e-6);
+    let rel = split_error / 0.01;
+    let c_err = 1.0 / (1.0 + rel * rel);
+    let c_angle = if p.min_angle_rad > 0.0 {
+        ((angle - p.min_angle_rad) / p.min_angle_rad).clamp(0.0, 1.0)
+    } else {
+        1.0
+    };
+    let c_res = p.max_residual / (p.max_residual + residual.max(0.0));
+    let c_n = if nl < p.min_valid {
+        0.0
+    } else {
+        ((nl - p.min_valid + 1) as f32 / p.min_valid as f32).min(1.0)
+    };
+    out.confidence = (c_err * c_angle * c_res * c_n).clamp(0.0, 1.0);
+    out.flags = fl;
+    out.mode = PixelMode::Split(kd);
+    out
+}
+
+/// Robust K_D of one pixel under a constant K_S (thesis Sec 3.4, EQ34): the
+/// reference of the 8-lane `estimate_group`, which performs the same f32
+/// operations in the same order (so the two agree to the bit). `samples` are
+/// pixel-major RGB, NaN where saturated.
+///
+/// Projected orthogonally to K_S, a sample g_D K_D + g_S K_S becomes
+/// g_D P(K_D): every sample, whatever its specular part, lies on one ray, so
+/// the dichromatic plane is span(K_S, u) with u the principal axis of the
+/// projected samples (one pass, a 2x2 eigenproblem; its small eigenvalue is
+/// the out-of-plane noise). Inside that fixed plane, K_D's angle from K_S is
+/// a 1-D robust problem: the seed is the mean of the `seed_fraction` samples
+/// farthest in angle from K_S (by a lower confidence bound of the angle,
+/// EQ34 from several samples), then the trimmed mean-shift of the module
+/// docs, whose window is fixed per sample, converges on the pure-diffuse
+/// cluster. K_D is the mean of the samples of the final window in 3-D, so an
+/// error of the given K_S tilts the plane but not K_D.
+fn estimate_pixel_constant(
+    samples: &[f32],
+    ks: [f32; 3],
+    p: &SeparationParams,
+    work: &mut Vec<[f32; 5]>,
+) -> PixelEstimate {
+    let frames = samples.len() / 3;
+    let (e1, e2) = complement_basis(ks);
+    let mut fl = 0u8;
+    let mut any_unsaturated = false;
+    // Pass 1: valid samples, their coordinates (x, y) orthogonal to K_S and
+    // z along it, the projected scatter.
+    work.clear();
+    let (mut xx, mut xy, mut yy, mut sx, mut sy) = (0f32, 0f32, 0f32, 0f32, 0f32);
+    let mut n0 = 0u32;
+    for f in 0..frames {
+        let m = [samples[3 * f], samples[3 * f + 1], samples[3 * f + 2]];
+        if m[0].is_nan() {
+            fl |= flags::SATURATED;
+            continue;
+        }
+        any_unsaturated = true;
+        let m2 = m[0] * m[0] + m[1] * m[1] + m[2] * m[2];
+        if !(m[0] + m[1] + m[2] > p.noise_floor && m2 > 0.0) {
+            continue;
+        }
+        let x = dot(m, e1);
+        let y = dot(m, e2);
+        let z = dot(m, ks);
+        xx += x * x;
+        xy += x * y;
+        yy += y * y;
+        sx += x;
+        sy += y;
+        n0 += 1;
+        work.push([x, y, z, m2, 0.0]);
+    }
+    let no_sample = |fl: u8| PixelEstimate {
+        mode: PixelMode::Unseparated,
+        kd_unit_sum: [f32::NAN; 3],
+        confidence: 0.0,
+        angle: f32::NAN,
+        residual: f32::NAN,
+        flags: fl
+            | flags::FEW_SAMPLES
+            | flags::UNSEPARATED
+            | if any_unsaturated { flags::DARK } else { 0 },
+        valid: 0,
+    };
+    if n0 == 0 {
+        return no_sample(fl);
+    }
+    let Some((v, l_min)) = projected_axis(xx, xy, yy, sx, sy) else {
+        // Every valid sample lies along K_S: K_D is parallel to it.
+        let mut e_all = 0f32;
+        for w in work.iter() {
+            e_all += w[3];
+        }
+        return finish_parallel(ks, e_all, n0, fl, p);
+    };
+    // Preliminary noise and the angular-noise cut (see estimate_pixel).
+    let sigma_pre = (l_min / (n0.max(3) - 2) as f32).sqrt();
+    let sp2 = sigma_pre * sigma_pre;
+    let two_sp = 2.0 * sigma_pre;
+    // Pass 2: in-plane coordinate a along u, out-of-plane d, noise, seed keys.
+    let (mut e_out, mut e_all, mut n) = (0f32, 0f32, 0u32);
+    work.retain_mut(|w| {
+        let [x, y, z, m2, _] = *w;
+        if !(sp2 <= MAX_ANGULAR_NOISE * MAX_ANGULAR_NOISE * m2) {
+            return false;
+        }
+        let a = x * v[0] + y * v[1];
+        let d = y * v[0] - x * v[1];
+        e_out += d * d;
+        e_all += m2;
+        n += 1;
+        let norm = m2.sqrt();
+        let inv = 1.0 / norm;
+        let cos_b = z * inv;
+        let sin_b = max_ps(1.0 - cos_b * cos_b, 0.0).sqrt();
+        let key = -(cos_b + two_sp * inv * sin_b);
+        *w = [a, z, d, norm, key];
+        true
+    });
+    if n == 0 {
+        return no_sample(fl);
+    }
+    let sigma = (e_out / (n.max(3) - 2) as f32).sqrt();
+    // Seed (EQ34): the samples whose keys are among the seed_count largest
+    // (repeated maxima, so ties are all taken).
+    let mut threshold = f32::INFINITY;
+    for _ in 0..seed_count(p.seed_fraction, n) {
+        let mut best = f32::NEG_INFINITY;
+        for w in work.iter() {
+            best = max_ps(
+                best,
+                if w[4] < threshold {
+                    w[4]
+                } else {
+                    f32::NEG_INFINITY
+                },
+            );
+        }
+        threshold = best;
+    }
+    let (mut sa, mut sb) = (0f32, 0f32);
+    for w in work.iter() {
+        if w[4] >= threshold {
+            sa += w[0];
+            sb += w[1];
+        }
+    }
+    // Fixed window per sample: [-lo, +hi] angular noise deviations in the
+    // plane (as offsets times |m|), and within hi out of it.
+    let lo = -p.window_sigmas;
+    let hi = (1.5 * p.window_sigmas).max(3.0);
+    let bounds = |w: &[f32; 5]| -> (f32, f32) {
+        let sig = max_ps(sigma, 1e-4 * w[3]);
+        let hs = hi * sig;
+        let lo_w = if w[2].abs() <= hs {
+            lo * sig
+        } else {
+            f32::INFINITY
+        };
+        (lo_w, hs)
+    };
+    let window = |k: [f32; 2]| -> (f32, f32, f32, f32) {
+        let (mut a, mut b, mut d, mut w2) = (0f32, 0f32, 0f32, 0f32);
+        for w in work.iter() {
+            let (lo_w, hi_w) = bounds(w);
+            // In-plane offset from K_D = (ka u + kb s), positive away from K_S.
+            let d_in = w[0] * k[1] - w[1] * k[0];
+            if d_in >= lo_w && d_in <= hi_w {
+                a += w[0];
+                b += w[1];
+                d += w[2];
+                w2 += w[3] * w[3];
+            }
+        }
+        (a, b, d, w2)
+    };
+    let unit2 = |a: f32, b: f32| -> Option<[f32; 2]> {
+        let nn = (a * a + b * b).sqrt();
+        let inv = 1.0 / nn;
+        (nn > 0.0 && nn < f32::INFINITY).then_some([a * inv, b * inv])
+    };
+    let farthest = || {
+        let mut best = (f32::NEG_INFINITY, 0usize);
+        for (i, w) in work.iter().enumerate() {
+            if w[4] > best.0 {
+                best = (w[4], i);
+            }
+        }
+        unit2(work[best.1][0], work[best.1][1])
+    };
+    // Trimmed mean-shift; the same window gives the same K_D, so an
+    // unchanged K_D has converged. An empty window (a mixed seed in
+    // noise-free data) restarts once from the single farthest sample.
+    let mut restarted = false;
+    let mut k = match unit2(sa, sb) {
+        Some(k) => k,
+        None => {
+            restarted = true;
+            match farthest() {
+                Some(k) => k,
+                None => return degenerate_kd(fl, n as usize),
+            }
+        }
+    };
+    for _ in 0..40 {
+        let (a, b, _, _) = window(k);
+        match unit2(a, b) {
+            Some(next) => {
+                let same = next == k;
+                k = next;
+                if same {
+                    break;
+                }
+            }
+            None => {
+                if restarted {
+                    break;
+                }
+                restarted = true;
+                match farthest() {
+                    Some(next) => k = next,
+                    None => break,
+                }
+            }
+        }
+    }
+    // K_D: the mean of the final window in 3-D.
+    let (a, b, d, w2) = window(k);
+    let u = [
+        v[0] * e1[0] + v[1] * e2[0],
+        v[0] * e1[1] + v[1] * e2[1],
+        v[0] * e1[2] + v[1] * e2[2],
+    ];
+    let nrm = [
+        v[0] * e2[0] - v[1] * e1[0],
+        v[0] * e2[1] - v[1] * e1[1],
+        v[0] * e2[2] - v[1] * e1[2],
+    ];
+    let kd3 = [
+        a * u[0] + b * ks[0] + d * nrm[0],
+        a * u[1] + b * ks[1] + d * nrm[1],
+        a * u[2] + b * ks[2] + d * nrm[2],
+    ];
+    let kd = unit3(kd3).unwrap_or([
+        k[0] * u[0] + k[1] * ks[0],
+        k[0] * u[1] + k[1] * ks[1],
+        k[0] * u[2] + k[1] * ks[2],
+    ]);
+    finish_pixel(kd, ks, sigma, w2, e_out, e_all, n, fl, p)
+}
+
+/// f32 unit vector (the same operations as `normalized8`), None if the norm is 0 or not finite.
+#[inline(always)]
+fn unit3(a: [f32; 3]) -> Option<[f32; 3]> {
+    let a2 = a[0] * a[0] + a[1] * a[1] + a[2] * a[2];
+    let inv = 1.0 / a2.sqrt();
+    (a2 > 0.0 && a2 < f32::INFINITY).then_some([a[0] * inv, a[1] * inv, a[2] * inv])
+}
+
+/// A pixel whose valid samples all lie along K_S: K_D is parallel to K_S,
+/// so it is flagged and left unseparated.
+fn finish_parallel(
+    ks: [f32; 3],
+    e_all: f32,
+    n: u32,
+    fl: u8,
+    p: &SeparationParams,
+) -> PixelEstimate {
+    let sum = ks[0] + ks[1] + ks[2];
+    PixelEstimate {
+        mode: PixelMode::Unseparated,
+        kd_unit_sum: [ks[0] / sum, ks[1] / sum, ks[2] / sum],
+        confidence: 0.0,
+        angle: 0.0,
+        residual: if e_all > 0.0 { 0.0 } else { f32::NAN },
+        flags: fl
+            | flags::UNSEPARATED
+            | if (n as usize) < p.min_valid {
+                flags::FEW_SAMPLES
+            } else {
+                0
+            },
+        valid: n,
+    }
+}
+
 /// One chunk of consecutive pixels: its per-pixel maps and, per frame, its
 /// slice of the diffuse and specular outputs.
 struct Chunk<'a> {
@@ -1010,9 +1432,13 @@ pub fn separate_into(
         }
     }
 
+    let basis = ks_constant.then(|| {
+        let (e1, e2) = complement_basis(ks[0]);
+        KsBasis { s: ks[0], e1, e2 }
+    });
     chunks.into_par_iter().try_for_each_init(
         || Scratch::new(chunk, frames),
-        |scr, mut ch| process_chunk(inp, p, &ks, ks_constant, scr, &mut ch),
+        |scr, mut ch| process_chunk(inp, p, &ks, basis.as_ref(), scr, &mut ch),
     )
 }
 
@@ -1028,10 +1454,6 @@ mod lanes8 {
     #[derive(Clone, Copy, Debug)]
     #[repr(align(32))]
     pub struct F8(pub [f32; N]);
-
-    #[derive(Clone, Copy, Debug)]
-    #[repr(align(32))]
-    pub struct F64x8(pub [f64; N]);
 
     /// Lane mask: all bits set (true) or zero (false).
     #[derive(Clone, Copy, Debug)]
@@ -1112,6 +1534,11 @@ mod lanes8 {
         pub fn ge(self, o: Self) -> M8 {
             map!(M8, |l| mask(self.0[l] >= o.0[l]))
         }
+        /// Equal (false where either is NaN).
+        #[inline(always)]
+        pub fn eq(self, o: Self) -> M8 {
+            map!(M8, |l| mask(self.0[l] == o.0[l]))
+        }
         /// Lanes of `self` where `m`, else 0 (a bitwise and: no blend).
         #[inline(always)]
         pub fn keep(self, m: M8) -> Self {
@@ -1181,6 +1608,35 @@ mod lanes8 {
             out
         }
 
+        /// Each lane repeated three times: g0 g0 g0 g1 g1 g1 ... (24 floats).
+        #[inline(always)]
+        pub fn broadcast3(self) -> [F8; 3] {
+            [
+                map!(F8, |l| self.0[l / 3]),
+                map!(F8, |l| self.0[(l + N) / 3]),
+                map!(F8, |l| self.0[(l + 2 * N) / 3]),
+            ]
+        }
+
+        /// `broadcast3` with one AVX2 permute per output vector.
+        ///
+        /// # Safety
+        /// The CPU must support AVX2 (call only from AVX2-enabled code).
+        #[cfg(target_arch = "x86_64")]
+        #[inline(always)]
+        pub unsafe fn broadcast3_avx2(self) -> [F8; 3] {
+            use std::arch::x86_64::*;
+            let g = _mm256_loadu_ps(self.0.as_ptr());
+            let x = _mm256_permutevar8x32_ps(g, _mm256_setr_epi32(0, 0, 0, 1, 1, 1, 2, 2));
+            let y = _mm256_permutevar8x32_ps(g, _mm256_setr_epi32(2, 3, 3, 3, 4, 4, 4, 5));
+            let z = _mm256_permutevar8x32_ps(g, _mm256_setr_epi32(5, 5, 6, 6, 6, 7, 7, 7));
+            let mut out = [F8([0.0; N]); 3];
+            _mm256_storeu_ps(out[0].0.as_mut_ptr(), x);
+            _mm256_storeu_ps(out[1].0.as_mut_ptr(), y);
+            _mm256_storeu_ps(out[2].0.as_mut_ptr(), z);
+            out
+        }
+
         /// Interleave three vectors into 8 triples.
         #[inline(always)]
         pub fn interleave3(v: [F8; 3]) -> [f32; 3 * N] {
@@ -1191,10 +1647,6 @@ mod lanes8 {
                 }
             }
             out
-        }
-        #[inline(always)]
-        pub fn to_f64(self) -> F64x8 {
-            map!(F64x8, |l| self.0[l] as f64)
         }
     }
 
@@ -1246,13 +1698,6 @@ mod lanes8 {
         }
     }
 
-    impl F64x8 {
-        #[inline(always)]
-        pub fn splat(v: f64) -> Self {
-            F64x8([v; N])
-        }
-    }
-
     macro_rules! binop {
         ($t:ident, $tr:ident, $f:ident, $op:tt) => {
             impl $tr for $t {
@@ -1268,10 +1713,6 @@ mod lanes8 {
     binop!(F8, Sub, sub, -);
     binop!(F8, Mul, mul, *);
     binop!(F8, Div, div, /);
-    binop!(F64x8, Add, add, +);
-    binop!(F64x8, Sub, sub, -);
-    binop!(F64x8, Mul, mul, *);
-    binop!(F64x8, Div, div, /);
     binop!(M8, BitAnd, bitand, &);
     binop!(M8, BitOr, bitor, |);
 
@@ -1302,12 +1743,6 @@ mod lanes8 {
             *self = *self + o;
         }
     }
-    impl AddAssign for F64x8 {
-        #[inline(always)]
-        fn add_assign(&mut self, o: F64x8) {
-            *self = *self + o;
-        }
-    }
     impl AddAssign for U8 {
         #[inline(always)]
         fn add_assign(&mut self, o: U8) {
@@ -1316,10 +1751,7 @@ mod lanes8 {
     }
 }
 
-use lanes8::{F64x8, F8, M8, U8};
-
-/// Newton steps of the smallest scatter eigenvalue (monotone from below).
-const NEWTON_STEPS: usize = 10;
+use lanes8::{F8, M8, U8};
 
 // ---------------------------------------------------------------- chunk kernel
 
@@ -1350,52 +1782,17 @@ fn acos_poly(x: f32) -> f32 {
     }
 }
 
-/// Hash of frame f for the window-membership checksum of the mean-shift.
-#[inline(always)]
-fn frame_hash(f: usize) -> u32 {
-    ((f as u32).wrapping_add(1)).wrapping_mul(0x9E37_79B1) | 1
-}
-
 /// Per-lane results of the vectorised K_D estimate (constant K_S).
 struct GroupEstimate {
-    /// Lanes the vector path could not decide (degenerate geometry, empty
-    /// window): they are estimated again by the scalar `estimate_pixel`.
+    /// Lanes the vector path could not decide (no projected axis, an empty
+    /// window): they are estimated again by the scalar reference.
     fallback: [bool; LANES],
-    kd: [[f32; LANES]; 3],
-    confidence: [f32; LANES],
-    angle: [f32; LANES],
-    residual: [f32; LANES],
-    flags: [u8; LANES],
-    valid: [u32; LANES],
-    split: [bool; LANES],
-    /// Unit-length K_D where split.
-    unit: [[f32; LANES]; 3],
-}
-
-/// Unit normal of span(kd, ks) per lane and where it exists (|kd x ks|^2 > 1e-12).
-#[inline(always)]
-fn plane_normals8(kd: [F8; 3], ks: [F8; 3]) -> ([F8; 3], M8) {
-    let cr = cross8(kd, ks);
-    let n2 = dot8(cr, cr);
-    let inv = F8::splat(1.0) / n2.sqrt();
-    (
-        [cr[0] * inv, cr[1] * inv, cr[2] * inv],
-        n2.gt(F8::splat(1e-12)),
-    )
+    est: [Option<PixelEstimate>; LANES],
 }
 
 #[inline(always)]
 fn dot8(a: [F8; 3], b: [F8; 3]) -> F8 {
     a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
-}
-
-#[inline(always)]
-fn cross8(a: [F8; 3], b: [F8; 3]) -> [F8; 3] {
-    [
-        a[1] * b[2] - a[2] * b[1],
-        a[2] * b[0] - a[0] * b[2],
-        a[0] * b[1] - a[1] * b[0],
-    ]
 }
 
 /// Unit vectors per lane and where the norm is positive and finite.
@@ -1407,103 +1804,125 @@ fn normalized8(a: [F8; 3]) -> ([F8; 3], M8) {
     ([a[0] * inv, a[1] * inv, a[2] * inv], ok)
 }
 
-/// The robust K_D estimate of `estimate_pixel` (constant K_S) for the
-/// `LANES` pixels of the chunk from `l0`, in lock-step. Invalid samples are
-/// zeroed in the group's work arrays so that every sample loop is
-/// branch-free: a zero sample adds nothing to any sum and, for the window
-/// checksum, is always "inside" (a constant).
+/// The projected K_D estimate of `estimate_pixel_constant` for the `LANES`
+/// pixels of the chunk from `l0`, in lock-step, with the same f32 operations
+/// in the same order. Invalid samples are zeroed in the group's arrays and
+/// get an empty window, so every sample loop is branch-free. Lanes marked
+/// `fallback` (no projected axis, an empty window) are left to the scalar
+/// reference.
 #[inline(always)]
 #[allow(clippy::needless_range_loop)]
 fn estimate_group(
     scr: &mut Scratch,
     l0: usize,
     frames: usize,
-    ks: [f32; 3],
+    basis: &KsBasis,
     p: &SeparationParams,
 ) -> GroupEstimate {
     const L: usize = LANES;
     let w = scr.width;
     let zero = F8::splat(0.0);
     let one = F8::splat(1.0);
-    let ksv = [F8::splat(ks[0]), F8::splat(ks[1]), F8::splat(ks[2])];
+    let ks = basis.s;
+    let sv = [F8::splat(ks[0]), F8::splat(ks[1]), F8::splat(ks[2])];
+    let e1 = [
+        F8::splat(basis.e1[0]),
+        F8::splat(basis.e1[1]),
+        F8::splat(basis.e1[2]),
+    ];
+    let e2 = [
+        F8::splat(basis.e2[0]),
+        F8::splat(basis.e2[1]),
+        F8::splat(basis.e2[2]),
+    ];
     let floor = F8::splat(p.noise_floor);
     let mut sat_any = M8::splat(false);
     let mut unsat_any = M8::splat(false);
-    let mut sc = [F64x8::splat(0.0); 6];
+    let (mut xx, mut xy, mut yy, mut sx, mut sy) = (zero, zero, zero, zero, zero);
     let mut n0 = U8([0; L]);
-    // Pass 1: validity (unsaturated, above the floor), scatter matrix.
+    // Pass 1: validity, coordinates orthogonal to (x, y) and along (z) K_S,
+    // the projected scatter.
     for f in 0..frames {
         let at = f * w + l0;
-        let (r, g, b) = (
+        let m = [
             F8::load(&scr.red, at),
             F8::load(&scr.green, at),
             F8::load(&scr.blue, at),
-        );
-        let s = M8::load(&scr.saturated, at);
-        let m2 = r * r + g * g + b * b;
-        let v0 = !s & (r + g + b).gt(floor) & m2.gt(zero);
-        sat_any = sat_any | s;
-        unsat_any = unsat_any | !s;
-        let (x, y, z) = (
-            r.keep(v0).to_f64(),
-            g.keep(v0).to_f64(),
-            b.keep(v0).to_f64(),
-        );
-        sc[0] += x * x;
-        sc[1] += x * y;
-        sc[2] += x * z;
-        sc[3] += y * y;
-        sc[4] += y * z;
-        sc[5] += z * z;
+        ];
+        let known = m[0].eq(m[0]); // NaN = saturated
+        sat_any = sat_any | !known;
+        unsat_any = unsat_any | known;
+        let m2 = dot8(m, m);
+        let v0 = (m[0] + m[1] + m[2]).gt(floor) & m2.gt(zero);
+        let x = dot8(m, e1).keep(v0);
+        let y = dot8(m, e2).keep(v0);
+        xx += x * x;
+        xy += x * y;
+        yy += y * y;
+        sx += x;
+        sy += y;
         n0 += v0.ones();
+        x.store(&mut scr.work_a, f * L);
+        y.store(&mut scr.work_d, f * L);
+        dot8(m, sv).keep(v0).store(&mut scr.work_b, f * L);
         m2.keep(v0).store(&mut scr.work_norm, f * L);
     }
-    // Preliminary noise (see estimate_pixel).
-    let lam = sym3_min_eigenvalue_newton8(sc);
+    let mut fallback = [false; L];
+    let mut v = [[0f32; L]; 2];
     let mut sigma_pre = [0f32; L];
     for l in 0..L {
-        let dof = (n0.0[l].max(3) - 2) as f64;
-        sigma_pre[l] = (lam.0[l].max(0.0) / dof).sqrt() as f32;
+        if n0.0[l] == 0 {
+            continue;
+        }
+        match projected_axis(xx.0[l], xy.0[l], yy.0[l], sx.0[l], sy.0[l]) {
+            Some((axis, l_min)) => {
+                v[0][l] = axis[0];
+                v[1][l] = axis[1];
+                sigma_pre[l] = (l_min / (n0.0[l].max(3) - 2) as f32).sqrt();
+            }
+            None => fallback[l] = true,
+        }
     }
-    // Pass 2: drop samples whose angular noise is too large; seed keys (lower
-    // confidence bound of the angle from K_S); zero the invalid samples.
+    // Pass 2: the angular-noise cut, in-plane (a) and out-of-plane (d)
+    // coordinates, noise energy, seed keys.
+    let (v0, v1) = (F8(v[0]), F8(v[1]));
     let sp = F8(sigma_pre);
     let sp2 = sp * sp;
     let two_sp = F8::splat(2.0) * sp;
     let noise2 = F8::splat(MAX_ANGULAR_NOISE * MAX_ANGULAR_NOISE);
     let neg_inf = F8::splat(f32::NEG_INFINITY);
+    let (mut e_out, mut e_all) = (zero, zero);
     let mut n = U8([0; L]);
     for f in 0..frames {
-        let at = f * w + l0;
-        let (r, g, b) = (
-            F8::load(&scr.red, at),
-            F8::load(&scr.green, at),
-            F8::load(&scr.blue, at),
-        );
-        let m2 = F8::load(&scr.work_norm, f * L);
+        let at = f * L;
+        let x = F8::load(&scr.work_a, at);
+        let y = F8::load(&scr.work_d, at);
+        let z = F8::load(&scr.work_b, at);
+        let m2 = F8::load(&scr.work_norm, at);
         let valid = m2.gt(zero) & sp2.le(noise2 * m2);
+        let a = x * v0 + y * v1;
+        let d = y * v0 - x * v1;
+        e_out += (d * d).keep(valid);
+        e_all += m2.keep(valid);
+        n += valid.ones();
         let norm = m2.sqrt();
         let inv = one / norm;
-        let cos_b = dot8([r, g, b], ksv) * inv;
+        let cos_b = z * inv;
         let sin_b = (one - cos_b * cos_b).max(zero).sqrt();
-        let lcb = -(cos_b + two_sp * inv * sin_b);
-        valid.select(lcb, neg_inf).store(&mut scr.work_key, f * L);
-        r.keep(valid).store(&mut scr.work_red, f * L);
-        g.keep(valid).store(&mut scr.work_green, f * L);
-        b.keep(valid).store(&mut scr.work_blue, f * L);
-        norm.keep(valid).store(&mut scr.work_norm, f * L);
-        n += valid.ones();
+        let key = -(cos_b + two_sp * inv * sin_b);
+        valid.select(key, neg_inf).store(&mut scr.work_key, at);
+        a.keep(valid).store(&mut scr.work_a, at);
+        d.keep(valid).store(&mut scr.work_d, at);
+        z.keep(valid).store(&mut scr.work_b, at);
+        norm.keep(valid).store(&mut scr.work_norm, at);
     }
     let mut dof = [0f32; L];
     let mut seed_n = [0u32; L];
     for l in 0..L {
         dof[l] = (n.0[l].max(3) - 2) as f32;
-        let x = p.seed_fraction * n.0[l] as f32;
-        let t = x as u32;
-        let ceil = t + ((t as f32) < x) as u32;
-        seed_n[l] = ceil.max(3).min(n.0[l]);
+        seed_n[l] = seed_count(p.seed_fraction, n.0[l]);
     }
-    let dof = F8(dof);
+    let sigma = (e_out / F8(dof)).sqrt();
     // Seed (EQ34): the seed_n largest keys, found as the seed_n-th largest
     // key by repeated maxima below the previous one (ties are all taken).
     let rounds = seed_n.iter().copied().max().unwrap_or(0);
@@ -1520,217 +1939,141 @@ fn estimate_group(
         }
         threshold = update.select(best, threshold);
     }
-    let mut acc = [zero; 3];
-    for f in 0..frames {
-        let sel = F8::load(&scr.work_key, f * L).ge(threshold);
-        let m = scr.group_sample(f);
-        acc[0] += m[0].keep(sel);
-        acc[1] += m[1].keep(sel);
-        acc[2] += m[2].keep(sel);
-    }
-    let (mut kd, ok_seed) = normalized8(acc);
-    let (nv, ok_plane) = plane_normals8(kd, ksv);
-    let mut e = zero;
-    for f in 0..frames {
-        let m = scr.group_sample(f);
-        let d = dot8(m, nv);
-        e += d * d;
-    }
-    let mut sigma = (e / dof).sqrt();
-    let mut some = M8([0; L]);
-    for l in 0..L {
-        some.0[l] = ((n.0[l] > 0) as u32).wrapping_neg();
-    }
-    let mut fallback = some & !(ok_seed & ok_plane);
-    let mut active = some & !fallback;
-
-    // Trimmed mean-shift (see estimate_pixel).
+    // Pass 3: the seed's sums and each sample's fixed window.
     let lo = F8::splat(-p.window_sigmas);
     let hi = F8::splat((1.5 * p.window_sigmas).max(3.0));
     let floor4 = F8::splat(1e-4);
-    let mut window_weight2 = zero;
-    let mut prev_count = U8([u32::MAX; L]);
-    let mut prev_checksum = U8([0; L]);
+    let inf = F8::splat(f32::INFINITY);
+    let (mut sa, mut sb) = (zero, zero);
+    for f in 0..frames {
+        let at = f * L;
+        let a = F8::load(&scr.work_a, at);
+        let b = F8::load(&scr.work_b, at);
+        let d = F8::load(&scr.work_d, at);
+        let norm = F8::load(&scr.work_norm, at);
+        let sel = F8::load(&scr.work_key, at).ge(threshold);
+        sa += a.keep(sel);
+        sb += b.keep(sel);
+        let sig = sigma.max(floor4 * norm);
+        let hs = hi * sig;
+        let inside_plane = d.abs().le(hs) & norm.gt(zero);
+        inside_plane
+            .select(lo * sig, inf)
+            .store(&mut scr.work_lo, at);
+        hs.store(&mut scr.work_hi, at);
+    }
+    let mut some = M8([0; L]);
+    for l in 0..L {
+        some.0[l] = ((n.0[l] > 0 && !fallback[l]) as u32).wrapping_neg();
+    }
+    let (mut k, ok_seed) = unit2_8(sa, sb);
+    let mut lost = some & !ok_seed;
+    let mut active = some & ok_seed;
+    // Trimmed mean-shift (see estimate_pixel_constant).
     for _ in 0..40 {
         if !active.any() {
             break;
         }
-        // frame_basis per lane: tangent away from K_S and the plane normal.
-        let c = dot8(kd, ksv);
-        let cr = cross8(kd, ksv);
-        let s = dot8(cr, cr).sqrt();
-        let ok_basis = s.gt(F8::splat(1e-6));
-        let inv = one / s;
-        let t = [
-            (kd[0] * c - ksv[0]) * inv,
-            (kd[1] * c - ksv[1]) * inv,
-            (kd[2] * c - ksv[2]) * inv,
-        ];
-        let nv = [cr[0] * inv, cr[1] * inv, cr[2] * inv];
-        fallback = fallback | (active & !ok_basis);
-        active = active & ok_basis;
-        let mut acc = [zero; 3];
-        let mut count = U8([0; L]);
-        let mut checksum = U8([0; L]);
-        let mut w2 = zero;
-        let mut e_out = zero;
+        let (mut a_sum, mut b_sum) = (zero, zero);
         for f in 0..frames {
-            let m = scr.group_sample(f);
-            let norm = F8::load(&scr.work_norm, f * L);
-            // Offsets from K_D in and out of the plane times |m|; the window
-            // sig |m| = max(sigma, 1e-4 |m|) (estimate_pixel divides by |m|).
-            let d_in = dot8(m, t);
-            let d_out = dot8(m, nv);
-            let s = sigma.max(floor4 * norm);
-            let hs = hi * s;
-            let inside = d_in.ge(lo * s) & d_in.le(hs) & d_out.abs().le(hs);
-            e_out += d_out * d_out;
-            acc[0] += m[0].keep(inside);
-            acc[1] += m[1].keep(inside);
-            acc[2] += m[2].keep(inside);
-            count += inside.ones();
-            checksum += inside.pick(frame_hash(f));
-            w2 += (norm * norm).keep(inside);
+            let at = f * L;
+            let a = F8::load(&scr.work_a, at);
+            let b = F8::load(&scr.work_b, at);
+            let d_in = a * k[1] - b * k[0];
+            let inside = d_in.ge(F8::load(&scr.work_lo, at)) & d_in.le(F8::load(&scr.work_hi, at));
+            a_sum += a.keep(inside);
+            b_sum += b.keep(inside);
         }
-        let (next, ok_next) = normalized8(acc);
-        // Empty window: the scalar path restarts from the farthest sample.
-        fallback = fallback | (active & !ok_next);
-        let update = active & ok_next;
-        sigma = update.select((e_out / dof).sqrt(), sigma);
-        for c in 0..3 {
-            kd[c] = update.select(next[c], kd[c]);
-        }
-        window_weight2 = update.select(w2, window_weight2);
-        let mut same = M8([0; L]);
-        for l in 0..L {
-            same.0[l] =
-                ((count.0[l] == prev_count.0[l]) & (checksum.0[l] == prev_checksum.0[l])) as u32;
-            same.0[l] = same.0[l].wrapping_neg();
-        }
+        let (next, ok) = unit2_8(a_sum, b_sum);
+        lost = lost | (active & !ok);
+        let update = active & ok;
+        let same = next[0].eq(k[0]) & next[1].eq(k[1]);
+        k[0] = update.select(next[0], k[0]);
+        k[1] = update.select(next[1], k[1]);
         active = update & !same;
-        prev_count = count;
-        prev_checksum = checksum;
     }
-
-    // Residual outside the final plane.
-    let (nv, ok_plane) = plane_normals8(kd, ksv);
-    fallback = fallback | (some & !ok_plane);
-    let mut e_out = zero;
-    let mut e_all = zero;
+    // The final window, in 3-D.
+    let (mut a_sum, mut b_sum, mut d_sum, mut w2) = (zero, zero, zero, zero);
     for f in 0..frames {
-        let m = scr.group_sample(f);
-        let norm = F8::load(&scr.work_norm, f * L);
-        let d = dot8(m, nv);
-        e_out += d * d;
-        e_all += norm * norm;
+        let at = f * L;
+        let a = F8::load(&scr.work_a, at);
+        let b = F8::load(&scr.work_b, at);
+        let d_in = a * k[1] - b * k[0];
+        let inside = d_in.ge(F8::load(&scr.work_lo, at)) & d_in.le(F8::load(&scr.work_hi, at));
+        let norm = F8::load(&scr.work_norm, at);
+        a_sum += a.keep(inside);
+        b_sum += b.keep(inside);
+        d_sum += F8::load(&scr.work_d, at).keep(inside);
+        w2 += (norm * norm).keep(inside);
     }
+    let u = [
+        v0 * e1[0] + v1 * e2[0],
+        v0 * e1[1] + v1 * e2[1],
+        v0 * e1[2] + v1 * e2[2],
+    ];
+    let nrm = [
+        v0 * e2[0] - v1 * e1[0],
+        v0 * e2[1] - v1 * e1[1],
+        v0 * e2[2] - v1 * e1[2],
+    ];
+    let kd3 = [
+        a_sum * u[0] + b_sum * sv[0] + d_sum * nrm[0],
+        a_sum * u[1] + b_sum * sv[1] + d_sum * nrm[1],
+        a_sum * u[2] + b_sum * sv[2] + d_sum * nrm[2],
+    ];
+    let (kd, ok_kd) = normalized8(kd3);
+    lost = lost | (some & !ok_kd);
 
     let mut out = GroupEstimate {
-        fallback: [false; L],
-        kd: [[f32::NAN; L]; 3],
-        confidence: [0.0; L],
-        angle: [f32::NAN; L],
-        residual: [f32::NAN; L],
-        flags: [0; L],
-        valid: n.0,
-        split: [false; L],
-        unit: [kd[0].0, kd[1].0, kd[2].0],
+        fallback,
+        est: std::array::from_fn(|_| None),
     };
     for l in 0..L {
-        out.fallback[l] = fallback.lane(l);
-        let nl = n.0[l] as usize;
+        if lost.lane(l) {
+            out.fallback[l] = true;
+        }
+        if out.fallback[l] {
+            continue;
+        }
         let mut fl = if sat_any.lane(l) { flags::SATURATED } else { 0 };
-        if nl == 0 {
+        if n.0[l] == 0 {
             fl |= flags::FEW_SAMPLES | flags::UNSEPARATED;
             if unsat_any.lane(l) {
                 fl |= flags::DARK;
             }
-            out.flags[l] = fl;
+            out.est[l] = Some(PixelEstimate {
+                mode: PixelMode::Unseparated,
+                kd_unit_sum: [f32::NAN; 3],
+                confidence: 0.0,
+                angle: f32::NAN,
+                residual: f32::NAN,
+                flags: fl,
+                valid: 0,
+            });
             continue;
         }
-        if nl < p.min_valid {
-            fl |= flags::FEW_SAMPLES;
-        }
-        let k = [kd[0].0[l], kd[1].0[l], kd[2].0[l]];
-        let cos = dot(k, ks).clamp(-1.0, 1.0);
-        let angle = acos_poly(cos);
-        let residual = if e_all.0[l] > 0.0 {
-            e_out.0[l] / e_all.0[l]
-        } else {
-            f32::NAN
-        };
-        if residual > p.max_residual {
-            fl |= flags::HIGH_RESIDUAL;
-        }
-        let sum = k[0] + k[1] + k[2];
-        if !(sum > 0.0) {
-            out.flags[l] = fl | flags::UNSEPARATED;
-            continue;
-        }
-        for c in 0..3 {
-            out.kd[c][l] = k[c] / sum;
-        }
-        out.angle[l] = angle;
-        out.residual[l] = residual;
-        if angle < p.min_angle_rad {
-            out.flags[l] = fl | flags::UNSEPARATED;
-            continue;
-        }
-        out.flags[l] = fl;
-        out.split[l] = true;
-        // Confidence as in estimate_pixel; sin(angle) = sqrt(1 - cos^2).
-        let ww2 = window_weight2.0[l];
-        let sigma_kd = if ww2 > 0.0 {
-            sigma.0[l] / ww2.sqrt()
-        } else {
-            f32::INFINITY
-        };
-        let split_error = sigma_kd / (1.0 - cos * cos).max(0.0).sqrt().max(1e-6);
-        let rel = split_error / 0.01;
-        let c_err = 1.0 / (1.0 + rel * rel);
-        let c_angle = if p.min_angle_rad > 0.0 {
-            ((angle - p.min_angle_rad) / p.min_angle_rad).clamp(0.0, 1.0)
-        } else {
-            1.0
-        };
-        let c_res = p.max_residual / (p.max_residual + residual.max(0.0));
-        let c_n = if nl < p.min_valid {
-            0.0
-        } else {
-            ((nl - p.min_valid + 1) as f32 / p.min_valid as f32).min(1.0)
-        };
-        out.confidence[l] = (c_err * c_angle * c_res * c_n).clamp(0.0, 1.0);
+        out.est[l] = Some(finish_pixel(
+            [kd[0].0[l], kd[1].0[l], kd[2].0[l]],
+            ks,
+            sigma.0[l],
+            w2.0[l],
+            e_out.0[l],
+            e_all.0[l],
+            n.0[l],
+            fl,
+            p,
+        ));
     }
     out
 }
 
-/// Smallest eigenvalue of 8 symmetric positive semi-definite 3x3 matrices
-/// [xx, xy, xz, yy, yz, zz] by Newton's method on the characteristic cubic
-/// p(l) = det - c2 l + tr l^2 - l^3 from l = 0: p is convex and decreasing on
-/// [0, l_min], so the iterates rise monotonically to l_min (quadratically for
-/// a simple root, halving the error at a double one). Branch-free, so it
-/// vectorises across pixels, unlike the trigonometric solution
-/// (`sym3_min_eigenvalue`, the reference of the tests). Zero where rank-deficient.
+/// Unit 2-D vectors per lane (as `unit2` of the scalar path) and where the norm is positive and finite.
 #[inline(always)]
-fn sym3_min_eigenvalue_newton8(a: [F64x8; 6]) -> F64x8 {
-    let [xx, xy, xz, yy, yz, zz] = a;
-    let tr = xx + yy + zz;
-    let c2 = (xx * yy - xy * xy) + (xx * zz - xz * xz) + (yy * zz - yz * yz);
-    let det = xx * (yy * zz - yz * yz) - xy * (xy * zz - yz * xz) + xz * (xy * yz - yy * xz);
-    let (two, three) = (F64x8::splat(2.0), F64x8::splat(3.0));
-    let mut l = F64x8::splat(0.0);
-    for _ in 0..NEWTON_STEPS {
-        let p = det - l * (c2 - l * (tr - l));
-        let dp = l * (two * tr - three * l) - c2;
-        l = l - p / dp;
-    }
-    let mut out = F64x8::splat(0.0);
-    for i in 0..LANES {
-        if det.0[i] > 0.0 && c2.0[i] > 0.0 && l.0[i].is_finite() {
-            out.0[i] = l.0[i];
-        }
-    }
-    out
+fn unit2_8(a: F8, b: F8) -> ([F8; 2], M8) {
+    let nn = (a * a + b * b).sqrt();
+    let inv = F8::splat(1.0) / nn;
+    let ok = nn.gt(F8::splat(0.0)) & nn.lt(F8::splat(f32::INFINITY));
+    ([a * inv, b * inv], ok)
 }
 
 /// The scalar estimate of pixel j of the chunk (masked, per-frame K_S, or a
@@ -1741,7 +2084,7 @@ fn estimate_lane(
     masked: bool,
     frames: usize,
     ks: &[[f32; 3]],
-    ks_constant: bool,
+    basis: Option<&KsBasis>,
     p: &SeparationParams,
 ) -> PixelEstimate {
     if masked {
@@ -1760,13 +2103,16 @@ fn estimate_lane(
         scr.pixel_samples[3 * f] = scr.red[f * w + j];
         scr.pixel_samples[3 * f + 1] = scr.green[f * w + j];
         scr.pixel_samples[3 * f + 2] = scr.blue[f * w + j];
-        scr.pixel_saturated[f] = scr.saturated[f * w + j] != 0;
+        scr.pixel_saturated[f] = scr.red[f * w + j].is_nan();
+    }
+    if let Some(b) = basis {
+        return estimate_pixel_constant(&scr.pixel_samples, b.s, p, &mut scr.projected);
     }
     estimate_pixel(
         &scr.pixel_samples,
         &scr.pixel_saturated,
         ks,
-        ks_constant,
+        false,
         p,
         &mut scr.valid,
         &mut scr.order,
@@ -1782,7 +2128,7 @@ fn process_chunk(
     inp: &SeparationInputs,
     p: &SeparationParams,
     ks: &[[f32; 3]],
-    ks_constant: bool,
+    basis: Option<&KsBasis>,
     scr: &mut Scratch,
     ch: &mut Chunk,
 ) -> KernelResult<()> {
@@ -1794,10 +2140,10 @@ fn process_chunk(
         let portable_only = false;
         if !portable_only && std::arch::is_x86_feature_detected!("avx2") {
             // SAFETY: the CPU supports AVX2 (checked just above).
-            return unsafe { process_chunk_avx2(inp, p, ks, ks_constant, scr, ch) };
+            return unsafe { process_chunk_avx2(inp, p, ks, basis, scr, ch) };
         }
     }
-    process_chunk_impl::<false>(inp, p, ks, ks_constant, scr, ch)
+    process_chunk_impl::<false>(inp, p, ks, basis, scr, ch)
 }
 
 #[cfg(target_arch = "x86_64")]
@@ -1806,45 +2152,79 @@ unsafe fn process_chunk_avx2(
     inp: &SeparationInputs,
     p: &SeparationParams,
     ks: &[[f32; 3]],
-    ks_constant: bool,
+    basis: Option<&KsBasis>,
     scr: &mut Scratch,
     ch: &mut Chunk,
 ) -> KernelResult<()> {
-    process_chunk_impl::<true>(inp, p, ks, ks_constant, scr, ch)
+    process_chunk_impl::<true>(inp, p, ks, basis, scr, ch)
 }
 
-/// Write one block of 8 pixels' colours (or the first dst.len() / 3 of them)
-/// interleaved into `dst`; fixed-size stores for whole blocks (a variable
-/// length would call memcpy).
+/// Three vectors (r, g, b of 8 pixels) interleaved into 24 floats (r g b r g b ...).
 #[inline(always)]
-fn put_block<const AVX2: bool>(dst: &mut [f32], v: [F8; 3]) {
-    let v = if AVX2 {
+fn interleave<const AVX2: bool>(v: [F8; 3]) -> [F8; 3] {
+    let a = if AVX2 {
         // SAFETY: AVX2 is true only in process_chunk_avx2 (CPU checked).
         unsafe { F8::interleave3_avx2(v) }
     } else {
         F8::interleave3(v)
     };
+    [
+        F8::load(&a, 0),
+        F8::load(&a, LANES),
+        F8::load(&a, 2 * LANES),
+    ]
+}
+
+/// Each lane of `g` repeated three times (g0 g0 g0 g1 g1 g1 ...), 24 floats.
+#[inline(always)]
+fn broadcast3<const AVX2: bool>(g: F8) -> [F8; 3] {
+    if AVX2 {
+        // SAFETY: AVX2 is true only in process_chunk_avx2 (CPU checked).
+        unsafe { F8::broadcast3_avx2(g) }
+    } else {
+        F8::broadcast3(g)
+    }
+}
+
+/// Write one block of 8 pixels' interleaved colours (or the first
+/// dst.len() / 3 of them) into `dst`; fixed-size stores for whole blocks (a
+/// variable length would call memcpy).
+#[inline(always)]
+fn put_block<const AVX2: bool>(dst: &mut [f32], v: [F8; 3]) {
     if dst.len() == 3 * LANES {
         #[cfg(target_arch = "x86_64")]
         if AVX2 && (dst.as_ptr() as usize).is_multiple_of(16) {
             // Streaming stores: the outputs are not read again here, and
             // bypassing the cache saves reading each line before writing it.
             // SAFETY: AVX2 (hence SSE) is available (process_chunk_avx2);
-            // dst holds 24 floats from a 16-byte aligned address.
+            // dst holds 24 floats from a 16-byte (or 32-byte) aligned address.
             unsafe {
                 use std::arch::x86_64::*;
                 let d = dst.as_mut_ptr();
-                for q in 0..6 {
-                    _mm_stream_ps(d.add(4 * q), _mm_loadu_ps(v.as_ptr().add(4 * q)));
+                if (d as usize).is_multiple_of(32) {
+                    for q in 0..3 {
+                        _mm256_stream_ps(d.add(LANES * q), _mm256_loadu_ps(v[q].0.as_ptr()));
+                    }
+                } else {
+                    for q in 0..3 {
+                        let h = v[q].0.as_ptr();
+                        _mm_stream_ps(d.add(LANES * q), _mm_loadu_ps(h));
+                        _mm_stream_ps(d.add(LANES * q + 4), _mm_loadu_ps(h.add(4)));
+                    }
                 }
             }
             return;
         }
-        let dst: &mut [f32; 3 * LANES] = dst.try_into().expect("one block");
-        *dst = v;
+        for q in 0..3 {
+            v[q].store(dst, LANES * q);
+        }
     } else {
+        let mut all = [0f32; 3 * LANES];
+        for q in 0..3 {
+            v[q].store(&mut all, LANES * q);
+        }
         let n = dst.len();
-        dst.copy_from_slice(&v[..n]);
+        dst.copy_from_slice(&all[..n]);
     }
 }
 
@@ -1855,7 +2235,7 @@ fn process_chunk_impl<const AVX2: bool>(
     inp: &SeparationInputs,
     p: &SeparationParams,
     ks: &[[f32; 3]],
-    ks_constant: bool,
+    basis: Option<&KsBasis>,
     scr: &mut Scratch,
     ch: &mut Chunk,
 ) -> KernelResult<()> {
@@ -1864,15 +2244,22 @@ fn process_chunk_impl<const AVX2: bool>(
     let (p0, np) = (ch.first_pixel, ch.pixels);
     let w = scr.width;
 
-    // Gather frame by frame (contiguous reads) into the chunk's planes,
-    // testing finiteness (branch-free, the offending sample is located only
-    // on failure) and saturation on the way.
+    // Gather frame by frame (contiguous reads) into the chunk's planes. A
+    // saturated sample (at the level or flagged) becomes NaN in all three
+    // planes: it is then invalid for every estimate and NaN in both outputs
+    // without a test of its own. Finiteness of the input: x - x is 0 for a
+    // finite x and NaN otherwise, summed over the frame (the offending
+    // sample is located only on failure).
     let level = F8::splat(p.saturation_level);
+    let nan = F8::splat(f32::NAN);
     let blocks = np / LANES;
     for f in 0..frames {
         let src = &s.data[(f * npix + p0) * 3..(f * npix + p0 + np) * 3];
+        let flags_in = inp
+            .saturated
+            .map(|fl| &fl[f * npix + p0..f * npix + p0 + np]);
         let row = f * w;
-        let mut finite = M8::splat(true);
+        let mut finite = F8::splat(0.0);
         for bi in 0..blocks {
             let blk: &[f32; 3 * LANES] = src[3 * LANES * bi..3 * LANES * (bi + 1)]
                 .try_into()
@@ -1883,12 +2270,15 @@ fn process_chunk_impl<const AVX2: bool>(
             } else {
                 F8::deinterleave3(blk)
             };
-            finite = finite & r.is_finite() & g.is_finite() & b.is_finite();
+            finite += (r - r) + (g - g) + (b - b);
+            let mut sat = r.max(g).max(b).ge(level);
+            if let Some(fl) = flags_in {
+                sat = sat | M8::from_bools(fl, LANES * bi);
+            }
             let at = row + LANES * bi;
-            r.store(&mut scr.red, at);
-            g.store(&mut scr.green, at);
-            b.store(&mut scr.blue, at);
-            r.max(g).max(b).ge(level).store(&mut scr.saturated, at);
+            sat.select(nan, r).store(&mut scr.red, at);
+            sat.select(nan, g).store(&mut scr.green, at);
+            sat.select(nan, b).store(&mut scr.blue, at);
         }
         let mut tail_finite = true;
         for j in LANES * blocks..w {
@@ -1898,13 +2288,15 @@ fn process_chunk_impl<const AVX2: bool>(
                 [0.0; 3] // padding lanes of the last chunk (masked below)
             };
             tail_finite &= v.iter().all(|x| x.is_finite());
+            let sat = j < np
+                && (v[0].max(v[1]).max(v[2]) >= p.saturation_level
+                    || flags_in.is_some_and(|fl| fl[j]));
+            let v = if sat { [f32::NAN; 3] } else { v };
             scr.red[row + j] = v[0];
             scr.green[row + j] = v[1];
             scr.blue[row + j] = v[2];
-            scr.saturated[row + j] =
-                ((j < np) & (v[0].max(v[1]).max(v[2]) >= p.saturation_level)) as u32 * u32::MAX;
         }
-        if !(finite.all() && tail_finite) {
+        if !(finite.eq(F8::splat(0.0)).all() && tail_finite) {
             let bad = src.iter().position(|v| !v.is_finite()).unwrap_or(0) / 3;
             let pix = p0 + bad;
             return Err(KernelError::InvalidInput(format!(
@@ -1913,12 +2305,6 @@ fn process_chunk_impl<const AVX2: bool>(
                 pix / s.width,
                 pix % s.width
             )));
-        }
-        if let Some(flags_in) = inp.saturated {
-            let src = &flags_in[f * npix + p0..f * npix + p0 + np];
-            for (d, &flag) in scr.saturated[row..row + np].iter_mut().zip(src) {
-                *d |= (flag as u32).wrapping_neg();
-            }
         }
     }
     for j in 0..w {
@@ -1932,59 +2318,45 @@ fn process_chunk_impl<const AVX2: bool>(
         for (g, &m) in group_masked.iter_mut().zip(lanes(&scr.masked, l0)) {
             *g = m != 0;
         }
-        let vector = ks_constant && !group_masked.iter().all(|&m| m);
-        let est = vector.then(|| estimate_group(scr, l0, frames, ks[0], p));
+        let est = match basis {
+            Some(b) if !group_masked.iter().all(|&m| m) => {
+                Some(estimate_group(scr, l0, frames, b, p))
+            }
+            _ => None,
+        };
+        let mut block_pass = false;
         for l in 0..LANES {
             let j = l0 + l;
-            if j >= np {
-                break;
-            }
-            let (kd_unit_sum, confidence, angle, residual, fl, valid, kd) = match &est {
-                Some(e) if !group_masked[l] && !e.fallback[l] => {
-                    let kd = e.split[l].then(|| [e.unit[0][l], e.unit[1][l], e.unit[2][l]]);
-                    (
-                        [e.kd[0][l], e.kd[1][l], e.kd[2][l]],
-                        e.confidence[l],
-                        e.angle[l],
-                        e.residual[l],
-                        e.flags[l],
-                        e.valid[l],
-                        kd,
-                    )
-                }
-                _ => {
-                    let e = estimate_lane(scr, j, group_masked[l], frames, ks, ks_constant, p);
-                    let kd = match e.mode {
-                        PixelMode::Split(kd) => Some(kd),
-                        _ => None,
-                    };
-                    (
-                        e.kd_unit_sum,
-                        e.confidence,
-                        e.angle,
-                        e.residual,
-                        e.flags,
-                        e.valid,
-                        kd,
-                    )
-                }
+            let e = match est.as_ref().and_then(|e| e.est[l].as_ref()) {
+                Some(e) if !group_masked[l] => e.clone(),
+                _ => estimate_lane(scr, j, group_masked[l] || j >= np, frames, ks, basis, p),
             };
-            ch.kd[3 * j..3 * j + 3].copy_from_slice(&kd_unit_sum);
-            ch.confidence[j] = confidence;
-            ch.angle[j] = angle;
-            ch.residual[j] = residual;
-            ch.flags[j] = fl;
-            ch.valid_count[j] = valid;
-            let kd = kd.unwrap_or([0.0; 3]);
+            if j < np {
+                ch.kd[3 * j..3 * j + 3].copy_from_slice(&e.kd_unit_sum);
+                ch.confidence[j] = e.confidence;
+                ch.angle[j] = e.angle;
+                ch.residual[j] = e.residual;
+                ch.flags[j] = e.flags;
+                ch.valid_count[j] = e.valid;
+            }
+            // Split coefficients: masked pixels get NaN (every output NaN),
+            // pixels left unseparated pass through (diffuse = observation).
+            let (kd, pass) = match e.mode {
+                PixelMode::Split(kd) => (kd, false),
+                PixelMode::Unseparated => ([0.0; 3], true),
+                PixelMode::Masked => ([f32::NAN; 3], false),
+            };
             let c = dot(kd, ks[0]);
             for c2 in 0..3 {
                 scr.kd[c2][j] = kd[c2];
+                scr.kd_interleaved[3 * j + c2] = kd[c2];
             }
             scr.split_c[j] = c;
             scr.split_inv_det[j] = 1.0 / (1.0 - c * c);
-            scr.pass_through[j] =
-                ((fl & (flags::UNSEPARATED | flags::MASKED) != 0) as u32).wrapping_neg();
+            scr.pass_through[j] = (pass as u32).wrapping_neg();
+            block_pass |= pass;
         }
+        scr.block_pass[l0 / LANES] = block_pass;
     }
 
     // Per frame: G = M K^+ with g >= 0 (EQ33, the exact non-negative
@@ -1996,13 +2368,25 @@ fn process_chunk_impl<const AVX2: bool>(
     }
     let zero = F8::splat(0.0);
     let one = F8::splat(1.0);
-    let nan = F8::splat(f32::NAN);
+    let ks_constant = basis.is_some();
     for f in 0..frames {
         let kv = [
             F8::splat(ks[f][0]),
             F8::splat(ks[f][1]),
             F8::splat(ks[f][2]),
         ];
+        // K_S interleaved (r g b r g b ...) for the specular output.
+        let ks_il = {
+            let mut pat = [0f32; 3 * LANES];
+            for (i, v) in pat.iter_mut().enumerate() {
+                *v = ks[f][i % 3];
+            }
+            [
+                F8::load(&pat, 0),
+                F8::load(&pat, LANES),
+                F8::load(&pat, 2 * LANES),
+            ]
+        };
         let row = f * w;
         for j0 in (0..np).step_by(LANES) {
             let m = [
@@ -2025,31 +2409,62 @@ fn process_chunk_impl<const AVX2: bool>(
             let b1 = dot8(kv, m);
             let gd = (b0 - c * b1) * inv_det;
             let gs = (b1 - c * b0) * inv_det;
-            let feasible = gd.ge(zero) & gs.ge(zero);
+            // NaN (unknown samples, masked pixels) is "feasible": it stays NaN.
+            let infeasible = gd.lt(zero) | gs.lt(zero);
             let bd = b0.max(zero);
             let bs = b1.max(zero);
             let pick_d = bd.ge(bs);
-            let gd = feasible.select(gd, bd.keep(pick_d));
-            let gs = feasible.select(gs, bs.keep(!pick_d));
-            let pass = M8::load(&scr.pass_through, j0);
-            let unknown = M8::load(&scr.saturated, row + j0) | M8::load(&scr.masked, j0);
-            let keep = !pass;
-            let d = [
-                unknown.select(nan, pass.select(m[0], gd * kd[0])),
-                unknown.select(nan, pass.select(m[1], gd * kd[1])),
-                unknown.select(nan, pass.select(m[2], gd * kd[2])),
-            ];
-            let sp = [
-                unknown.select(nan, (gs * kv[0]).keep(keep)),
-                unknown.select(nan, (gs * kv[1]).keep(keep)),
-                unknown.select(nan, (gs * kv[2]).keep(keep)),
-            ];
+            let gd = infeasible.select(bd.keep(pick_d), gd);
+            let gs = infeasible.select(bs.keep(!pick_d), gs);
             let n = 3 * (np - j0).min(LANES);
-            if want_d {
-                put_block::<AVX2>(&mut ch.diffuse[f][3 * j0..3 * j0 + n], d);
-            }
-            if want_s {
-                put_block::<AVX2>(&mut ch.specular[f][3 * j0..3 * j0 + n], sp);
+            if scr.block_pass[j0 / LANES] {
+                // Some pixels pass through: diffuse = observation, specular 0
+                // (NaN where the observation is unknown).
+                let pass = M8::load(&scr.pass_through, j0);
+                let d = [
+                    pass.select(m[0], gd * kd[0]),
+                    pass.select(m[1], gd * kd[1]),
+                    pass.select(m[2], gd * kd[2]),
+                ];
+                let sp = [
+                    pass.select(m[0] - m[0], gs * kv[0]),
+                    pass.select(m[1] - m[1], gs * kv[1]),
+                    pass.select(m[2] - m[2], gs * kv[2]),
+                ];
+                if want_d {
+                    put_block::<AVX2>(
+                        &mut ch.diffuse[f][3 * j0..3 * j0 + n],
+                        interleave::<AVX2>(d),
+                    );
+                }
+                if want_s {
+                    put_block::<AVX2>(
+                        &mut ch.specular[f][3 * j0..3 * j0 + n],
+                        interleave::<AVX2>(sp),
+                    );
+                }
+            } else {
+                // Interleaved outputs straight from g broadcast to its three
+                // channels times the interleaved K_D / K_S (no transpose).
+                if want_d {
+                    let g3 = broadcast3::<AVX2>(gd);
+                    let k3 = [
+                        F8::load(&scr.kd_interleaved, 3 * j0),
+                        F8::load(&scr.kd_interleaved, 3 * j0 + LANES),
+                        F8::load(&scr.kd_interleaved, 3 * j0 + 2 * LANES),
+                    ];
+                    put_block::<AVX2>(
+                        &mut ch.diffuse[f][3 * j0..3 * j0 + n],
+                        [g3[0] * k3[0], g3[1] * k3[1], g3[2] * k3[2]],
+                    );
+                }
+                if want_s {
+                    let g3 = broadcast3::<AVX2>(gs);
+                    put_block::<AVX2>(
+                        &mut ch.specular[f][3 * j0..3 * j0 + n],
+                        [g3[0] * ks_il[0], g3[1] * ks_il[1], g3[2] * ks_il[2]],
+                    );
+                }
             }
         }
     }
@@ -2313,44 +2728,63 @@ mod tests {
     }
 
     #[test]
-    fn newton_eigenvalue_matches_trigonometric_solution() {
+    fn projected_axis_matches_angle_scan() {
+        // The principal axis and smallest energy of samples projected
+        // orthogonally to K_S, against a brute-force scan of directions.
         let mut rng = Rng(21);
-        for _ in 0..500 {
-            // Scatter of a noisy plane of samples (the use case) and of random ones.
-            let mut lanes = [F64x8::splat(0.0); 6];
-            let mut reference = [0f64; LANES];
-            for l in 0..LANES {
-                let noise = [1e-4, 1e-3, 1e-2, 0.1, 1.0, 0.0, 0.5, 3e-3][l];
-                let mut a = [0f64; 6];
-                for _ in 0..24 {
-                    let (u, v) = (rng.uniform(), rng.uniform());
-                    let m = [
-                        u + noise * rng.normal(),
-                        0.5 * u + v + noise * rng.normal(),
-                        0.2 * v + noise * rng.normal(),
-                    ];
-                    let k = [(0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2)];
-                    for (i, (p, q)) in k.iter().enumerate() {
-                        a[i] += m[*p] * m[*q];
-                    }
-                }
-                for i in 0..6 {
-                    lanes[i].0[l] = a[i];
-                }
-                reference[l] = sym3_min_eigenvalue(a).max(0.0);
+        let ks = normalized([0.4, 0.35, 0.25]).unwrap();
+        let (e1, e2) = complement_basis(ks);
+        assert!(dot(e1, ks).abs() < 1e-6 && dot(e2, ks).abs() < 1e-6 && dot(e1, e2).abs() < 1e-6);
+        for trial in 0..300 {
+            let noise = [1e-4, 1e-3, 1e-2, 0.1][trial % 4];
+            let kd = normalized([rng.uniform(), rng.uniform(), rng.uniform()]).unwrap();
+            let (mut xx, mut xy, mut yy, mut sx, mut sy) = (0f32, 0f32, 0f32, 0f32, 0f32);
+            let mut proj = Vec::new();
+            for _ in 0..24 {
+                let (gd, gs) = (rng.uniform() as f32, 2.0 * rng.uniform() as f32);
+                let m: [f32; 3] = std::array::from_fn(|c| {
+                    gd * kd[c] + gs * ks[c] + (noise * rng.normal()) as f32
+                });
+                let (x, y) = (dot(m, e1), dot(m, e2));
+                xx += x * x;
+                xy += x * y;
+                yy += y * y;
+                sx += x;
+                sy += y;
+                proj.push((x as f64, y as f64));
             }
-            let got = sym3_min_eigenvalue_newton8(lanes);
-            for l in 0..LANES {
-                let scale = lanes[0].0[l] + lanes[3].0[l] + lanes[5].0[l];
-                // 1e-3 relative (the noise estimate needs far less) or 1e-12 of the trace.
-                assert!(
-                    (got.0[l] - reference[l]).abs() <= 1e-3 * reference[l] + 1e-12 * scale,
-                    "lane {l}: {} vs {}",
-                    got.0[l],
-                    reference[l]
-                );
+            let (v, l_min) = projected_axis(xx, xy, yy, sx, sy).unwrap();
+            let energy = |t: f64| -> f64 {
+                proj.iter()
+                    .map(|(x, y)| (x * t.cos() + y * t.sin()).powi(2))
+                    .sum()
+            };
+            let steps = 20000;
+            let (mut best, mut lowest) = ((f64::MIN, 0.0), f64::MAX);
+            for i in 0..steps {
+                let t = std::f64::consts::PI * i as f64 / steps as f64;
+                let e = energy(t);
+                if e > best.0 {
+                    best = (e, t);
+                }
+                lowest = lowest.min(e);
             }
+            // Axis to the scan's step (1.6e-4 rad) up to sign; the sign
+            // points along the samples' projected mean.
+            let (bx, by) = (best.1.cos(), best.1.sin());
+            let cross = (v[0] as f64 * by - v[1] as f64 * bx).abs();
+            assert!(cross < 1e-3, "trial {trial}: axis off by {cross}");
+            assert!(v[0] * sx + v[1] * sy > 0.0);
+            // Smallest energy: the scan's minimum is within 1e-6 relative of
+            // the true one at this step; f32 sums add about 1e-6 of the largest.
+            let scale = energy(best.1);
+            assert!(
+                (l_min as f64 - lowest).abs() <= 1e-3 * lowest + 1e-5 * scale,
+                "trial {trial}: {l_min} vs {lowest}"
+            );
         }
+        // Every sample along K_S: no axis.
+        assert!(projected_axis(0.0, 0.0, 0.0, 0.0, 0.0).is_none());
     }
 
     #[test]
@@ -2387,7 +2821,7 @@ mod tests {
     #[test]
     fn vector_estimate_matches_scalar_reference() {
         // Noisy pixels of many colours, some dark, some saturated, some grey:
-        // the 8-lane estimate must agree with estimate_pixel (the reference)
+        // the 8-lane estimate must agree with estimate_pixel_constant (the reference)
         // to float32 rounding on K_D, flags, angle and confidence.
         let frames = 24;
         let ks = [0.4f32, 0.35, 0.25];
@@ -2415,16 +2849,18 @@ mod tests {
             ..Default::default()
         };
         let r = run(&stack, frames, w, &ks, None, None, &p);
-        let ksu = unit_illuminant(&ks, frames).unwrap();
-        let (mut valid, mut order, mut beta, mut inv) = (vec![], vec![], vec![], vec![]);
+        let ksu = unit_illuminant(&ks, frames).unwrap()[0];
+        let mut work = vec![];
         let mut agree = 0;
         for (x, seq) in seqs.iter().enumerate() {
-            let sat: Vec<bool> = (0..frames)
-                .map(|f| seq[3 * f..3 * f + 3].iter().any(|&v| v >= 0.9))
-                .collect();
-            let e = estimate_pixel(
-                seq, &sat, &ksu, true, &p, &mut valid, &mut order, &mut beta, &mut inv,
-            );
+            // The reference takes saturated samples as NaN (as the chunk planes hold them).
+            let mut seq = seq.clone();
+            for f in 0..frames {
+                if seq[3 * f..3 * f + 3].iter().any(|&v| v >= 0.9) {
+                    seq[3 * f..3 * f + 3].fill(f32::NAN);
+                }
+            }
+            let e = estimate_pixel_constant(&seq, ksu, &p, &mut work);
             let same_flags = e.flags == r.flags[x];
             let close =
                 |a: f32, b: f32, tol: f32| (a.is_nan() && b.is_nan()) || (a - b).abs() <= tol;
