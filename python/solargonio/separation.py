@@ -344,7 +344,10 @@ def separate(
     K_D is estimated per pixel (Sec 3.4, EQ34, robust form): the mean direction of the
     samples farthest in angle from their frame's K_S seeds a mean-shift whose window is a few
     angular noise deviations wide (noise measured from the energy outside the dichromatic
-    plane); it converges on the pure-diffuse samples. The split per sample is the exact
+    plane); it converges on the pure-diffuse samples. With a constant K_S the dichromatic plane
+    is fixed first, as the plane through K_S closest to the samples (projected orthogonally to
+    K_S every sample lies on one ray, whatever its specular part), and the mean-shift runs on
+    the angle inside it; K_D is the mean of its final window. The split per sample is the exact
     non-negative least-squares solution of ``m = g_D K_D + g_S K_S``. A pixel must see at
     least one sample free of specular reflection; where the highlight covers every frame
     (very rough surfaces) K_D is biased towards K_S.

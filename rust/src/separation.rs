@@ -14,31 +14,46 @@
 //! sample carries all its noise into every frame of the separation, so:
 //! 1. valid samples are unsaturated, inside the pixel mask and brighter than the
 //!    noise floor (R+G+B);
-//! 2. a seed is the magnitude-weighted mean direction of the `seed_fraction`
-//!    of valid samples farthest in angle from their frame's K_S (per frame, so
-//!    a K_S that changes over the sequence is handled: a diffuse-only sample is
-//!    parallel to K_D whatever K_S was in its frame);
-//! 3. the per-sample noise is measured from the energy outside the dichromatic
-//!    plane(s) span(K_D, K_S,f), which is pure noise under the model;
-//! 4. trimmed mean-shift: K_D is the magnitude-weighted mean direction of the
+//! 2. the dichromatic plane (constant K_S): projected orthogonally to K_S, a
+//!    sample g_D K_D + g_S K_S becomes g_D P(K_D), so every sample lies on one
+//!    ray whatever its specular part. The plane is span(K_S, u), u the
+//!    principal axis of the projected samples (a 2x2 eigenproblem from one
+//!    pass), the plane through K_S closest to the samples; its small
+//!    eigenvalue is the energy outside it, pure noise under the model. Samples
+//!    whose angular noise exceeds `MAX_ANGULAR_NOISE` are dropped;
+//! 3. a seed is the mean of the `seed_fraction` of valid samples farthest in
+//!    angle from K_S (by a lower confidence bound of the angle);
+//! 4. trimmed mean-shift on the angle inside the plane: K_D is the mean of the
 //!    samples whose angle from K_S lies within [-`window_sigmas`, +max(3,
 //!    1.5 `window_sigmas`)] angular noise deviations of K_D's own angle (and
-//!    near the plane), iterated. It converges on the cluster of pure-diffuse
-//!    samples without the upward bias of picking extremes of noisy angles;
-//!    the tighter side towards K_S limits the pull of samples that still hold
-//!    some specular light (rough surfaces: about `window_sigmas` deviations
-//!    at worst, a trade-off measured on synthetic scenes).
+//!    within the upper width out of the plane), iterated until the window no
+//!    longer changes. It converges on the cluster of pure-diffuse samples
+//!    without the upward bias of picking extremes of noisy angles; the tighter
+//!    side towards K_S limits the pull of samples that still hold some
+//!    specular light (rough surfaces: about `window_sigmas` deviations at
+//!    worst, a trade-off measured on synthetic scenes). K_D is the mean of
+//!    the final window in 3-D, so an error of the given K_S tilts the plane
+//!    but does not bias K_D towards the highlights.
+//!
+//! With one K_S per frame the samples are not coplanar: `estimate_pixel`
+//! seeds from the angles to each frame's K_S (and to the mean K_S), measures
+//! the noise outside the planes span(K_D, K_S,f) and runs the mean-shift in
+//! 3-D, re-estimating the noise at each step.
 //!
 //! ## Speed
 //! Each worker gathers a chunk of ~1400 consecutive pixels (all frames) into
-//! planes of R, G, B and saturation (L2-resident), estimates K_D for 8
-//! pixels at once, one per SIMD lane (`estimate_group`, the same algorithm
-//! as the scalar `estimate_pixel`, which stays the reference and handles
-//! per-frame K_S and the rare lanes the vector code cannot decide), then
-//! splits frame by frame and writes the outputs with streaming stores. The
+//! planes of R, G, B (L2-resident; a saturated sample is NaN there, so it is
+//! invalid for the estimate and NaN in both outputs without a test of its
+//! own), estimates K_D for 8 pixels at once, one per SIMD lane
+//! (`estimate_group`, the same f32 operations in the same order as the
+//! scalar reference `estimate_pixel_constant`, which also takes the rare
+//! lanes the vector code cannot decide), then splits frame by frame and
+//! writes the interleaved outputs with streaming stores (g broadcast to its
+//! three channels times the interleaved K_D or K_S: no transpose). The
 //! 8-lane vectors (`lanes8`) are plain arrays that LLVM vectorises; the
 //! chunk kernel is compiled twice, for baseline x86-64 and for AVX2 (chosen
-//! at run time), so no `-C target-cpu` is needed.
+//! at run time), so no `-C target-cpu` is needed. Per-frame K_S is
+//! estimated by the scalar `estimate_pixel`.
 //!
 //! ## Outputs and flags
 //! `kd` is the body colour with unit sum (its magnitude is confounded with
@@ -516,7 +531,10 @@ fn out_of_plane2(m: [f32; 3], kd: [f32; 3], normal: Option<[f32; 3]>) -> f32 {
     }
 }
 
-/// Estimate K_D and the quality of one pixel from its F samples (pixel-major).
+/// Estimate K_D and the quality of one pixel from its F samples
+/// (pixel-major) by the 3-D mean-shift: the estimator of a per-frame K_S.
+/// With `ks_constant` it is the previous constant-K_S estimator, which the
+/// tests hold the projected one (`estimate_pixel_constant`) against.
 #[allow(clippy::too_many_arguments, clippy::needless_range_loop)]
 fn estimate_pixel(
     samples: &[f32],
@@ -2189,6 +2207,7 @@ fn broadcast3<const AVX2: bool>(g: F8) -> [F8; 3] {
 /// Write one block of 8 pixels' interleaved colours (or the first
 /// dst.len() / 3 of them) into `dst`; fixed-size stores for whole blocks (a
 /// variable length would call memcpy).
+#[allow(clippy::needless_range_loop)]
 #[inline(always)]
 fn put_block<const AVX2: bool>(dst: &mut [f32], v: [F8; 3]) {
     if dst.len() == 3 * LANES {
@@ -2228,8 +2247,9 @@ fn put_block<const AVX2: bool>(dst: &mut [f32], v: [F8; 3]) {
     }
 }
 
-// Index loops over frames and pixels read clearer than zipped iterators here.
-#[allow(clippy::needless_range_loop)]
+// Index loops over frames and pixels read clearer than zipped iterators
+// here; x - x is deliberate (0 if x is finite, NaN otherwise).
+#[allow(clippy::needless_range_loop, clippy::eq_op)]
 #[inline(always)]
 fn process_chunk_impl<const AVX2: bool>(
     inp: &SeparationInputs,
@@ -2815,6 +2835,16 @@ mod tests {
             let [r2, g2, b2] = unsafe { F8::deinterleave3_avx2(&v) };
             assert_eq!((r2.0, g2.0, b2.0), (r.0, g.0, b.0));
             assert_eq!(unsafe { F8::interleave3_avx2([r, g, b]) }, v);
+            let b2 = unsafe { r.broadcast3_avx2() };
+            let b1 = r.broadcast3();
+            for q in 0..3 {
+                assert_eq!(b2[q].0, b1[q].0);
+            }
+        }
+        // broadcast3: each lane three times.
+        let b1 = r.broadcast3();
+        for i in 0..3 * LANES {
+            assert_eq!(b1[i / LANES].0[i % LANES], r.0[i / 3]);
         }
     }
 
@@ -2874,6 +2904,94 @@ mod tests {
         }
         // Rounding may flip a window membership on a rare pixel.
         assert!(agree * 100 >= 98 * w, "{agree} of {w} pixels agree");
+    }
+
+    #[test]
+    fn projected_estimate_agrees_with_3d_mean_shift() {
+        // The projected estimator (fixed plane, 1-D mean-shift) against the
+        // 3-D mean-shift it replaced for a constant K_S, on noisy pixels of
+        // many colours and highlight strengths: the same flags, and K_D
+        // chromaticities within a fraction of the estimation noise.
+        let frames = 24;
+        let ks = [0.4f32, 0.35, 0.25];
+        let ksu = unit_illuminant(&ks, frames).unwrap();
+        let mut rng = Rng(77);
+        let p = SeparationParams {
+            noise_floor: 0.01,
+            ..Default::default()
+        };
+        let (mut valid, mut order, mut beta, mut inv, mut work) =
+            (vec![], vec![], vec![], vec![], vec![]);
+        let (mut same_flags, mut se, mut count) = (0, 0f64, 0);
+        let pixels = 400;
+        for i in 0..pixels {
+            let kd = [
+                0.05 + 0.9 * rng.uniform() as f32,
+                0.05 + 0.9 * rng.uniform() as f32,
+                0.05 + 0.9 * rng.uniform() as f32,
+            ];
+            let spec = [0.2, 0.8, 2.0][i % 3];
+            let (m, _, _) = pixel_sequence(frames, kd, &[ks], spec, 0.005, &mut rng);
+            let sat = vec![false; frames];
+            let old = estimate_pixel(
+                &m, &sat, &ksu, true, &p, &mut valid, &mut order, &mut beta, &mut inv,
+            );
+            let new = estimate_pixel_constant(&m, ksu[0], &p, &mut work);
+            same_flags += (old.flags == new.flags) as usize;
+            if old.flags & flags::UNSEPARATED == 0 {
+                for c in 0..3 {
+                    se += ((old.kd_unit_sum[c] - new.kd_unit_sum[c]) as f64).powi(2);
+                }
+                count += 3;
+            }
+        }
+        let rms = (se / count as f64).sqrt();
+        // Measured: flags identical on every pixel, RMS 0.0006 (the
+        // estimates' own error against the truth is about 0.002 at this noise).
+        assert!(same_flags * 100 >= 98 * pixels, "{same_flags} of {pixels}");
+        assert!(rms < 0.001, "K_D chromaticity RMS difference {rms}");
+    }
+
+    #[test]
+    fn kd_is_robust_to_a_wrong_illuminant() {
+        // K_S given 1 degree off the true illuminant: the highlights then
+        // leave the plane through the given K_S, and K_D must still come from
+        // the diffuse samples (the mean of the final window in 3-D), not be
+        // pulled towards the highlights.
+        let frames = 24;
+        let ks_true = normalized([0.4, 0.35, 0.25]).unwrap();
+        let off = normalized([0.2, -0.5, 0.3]).unwrap();
+        let tilt = 1f32.to_radians();
+        let ks_given: [f32; 3] =
+            std::array::from_fn(|c| ks_true[c] + tilt * (off[c] - dot(off, ks_true) * ks_true[c]));
+        let mut rng = Rng(13);
+        let p = SeparationParams::default();
+        let mut work = vec![];
+        let mut se = 0f64;
+        let pixels = 200;
+        for i in 0..pixels {
+            let kd = [
+                0.1 + 0.8 * rng.uniform() as f32,
+                0.1 + 0.8 * rng.uniform() as f32,
+                0.1 + 0.8 * rng.uniform() as f32,
+            ];
+            let spec = [0.8, 2.0][i % 2];
+            let (m, _, _) = pixel_sequence(frames, kd, &[ks_true], spec, 0.002, &mut rng);
+            let e = estimate_pixel_constant(&m, normalized_f32(ks_given), &p, &mut work);
+            let s: f32 = kd.iter().sum();
+            for c in 0..3 {
+                se += ((e.kd_unit_sum[c] - kd[c] / s) as f64).powi(2);
+            }
+        }
+        let rms = (se / (3 * pixels) as f64).sqrt();
+        // Measured 0.0009; K_D taken inside the fitted plane instead (pulled
+        // by the highlights, up to 2x the diffuse peak and 1 degree off it)
+        // measured 0.0022.
+        assert!(rms < 0.002, "K_D chromaticity RMS error {rms}");
+    }
+
+    fn normalized_f32(a: [f32; 3]) -> [f32; 3] {
+        normalized([a[0] as f64, a[1] as f64, a[2] as f64]).unwrap()
     }
 
     #[test]
