@@ -236,6 +236,24 @@ def _one_scene(lat, label, date, size, repeat):
     return rows
 
 
+def circumsolar(scene, aerosol_depth=0.10):
+    """The circumsolar part of ``scene.ambient`` (F, H, W, 3) of a `sun_path_scene`.
+
+    The renderer shades the circumsolar sky like the sun (same direction, same cast shadows,
+    irradiance ``circumsolar_h / sin(elevation)`` per band), so it is the direct component
+    (diffuse + specular) times ``circumsolar_h / (sin(el) beam)`` per frame and band, from
+    `synth.atmosphere` at the scene's sun elevations (the bench renders with the default
+    aerosol depth).
+    """
+    el = np.degrees(np.arcsin(np.clip(scene.sun_enu[:, 2], -1.0, 1.0)))
+    atm = synth.atmosphere(el, scene.site[2], aerosol_depth)
+    sin_el = np.clip(np.sin(np.radians(el)), 1e-3, None)[:, None]
+    ratio = np.where(
+        atm["beam"] > 0, atm["circumsolar_h"] / (sin_el * np.maximum(atm["beam"], 1e-12)), 0.0
+    )
+    return (scene.diffuse + scene.specular) * ratio[:, None, None, :].astype(np.float32)
+
+
 def breakdown(res, scene):
     """Where the full pipeline's error comes from, by pixel category, with ground truth.
 
@@ -245,7 +263,8 @@ def breakdown(res, scene):
     (``scene.shadow``); near a cast-shadow boundary (the truth has >= 1 cast frame); the
     fit's uncertainty; highlight pixels (rendered specular > 20 % of the direct diffuse
     at some lit frame); the sky left in the sky-free frames (its day sum over the direct
-    diffuse's, from the rendered ambient); the object.
+    diffuse's, from the rendered ambient less its circumsolar part, which is shadowed with
+    the sun and taken by the fit's E_f); the object.
     """
     from solargonio.normals import FitFlag
 
@@ -266,7 +285,9 @@ def breakdown(res, scene):
     direct = scene.diffuse @ luma
     spec = scene.specular @ luma
     highlight = ((spec > 0.2 * np.maximum(direct, 1e-6)) & (direct > 0)).any(axis=0)
-    left = (scene.ambient - (scene.frames - res.frames_no_sky)) @ luma
+    # The rendered ambient holds the circumsolar sky, which is shadowed with the sun and
+    # belongs to its irradiance (the fit's E_f takes it): not sky left over.
+    left = (scene.ambient - circumsolar(scene) - (scene.frames - res.frames_no_sky)) @ luma
     left_ratio = left.sum(axis=0) / np.maximum(direct.sum(axis=0), 1e-6)
     total = np.nansum(err[ok])
     cats = [

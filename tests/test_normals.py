@@ -182,7 +182,40 @@ def test_cast_shadows_rejected():
     assert v.sum() > 300
     assert ((fit.flags & FitFlag.CAST_SHADOW) != 0)[v].mean() > 0.9
     err = angle_deg(fit.normals, sc.normals)[v]
-    assert err.mean() <= 3.5, err.mean()
+    # Measured 2.01 deg with the cast runs grown in time (3.04 without).
+    assert err.mean() <= 2.5, err.mean()
+
+
+def test_cast_shadow_runs_grow_in_time():
+    # A cast shadow covers consecutive frames. Its frames next to the terminator are
+    # dark but barely below a model that tilts its terminator onto the shadow's edge;
+    # kept as inliers they drag the normal. Growing the run over dark neighbouring frames
+    # removes that pull (measured on this scene, cast-shadow pixels valid in both fits:
+    # 2.39 -> 1.99 deg).
+    sc = scene(40, SOLSTICE, shape="composite", size=(64, 64))
+    lit = np.einsum("hwc,fc->fhw", sc.normals, sc.light_dirs) > 0.1
+    cast = (sc.shadow & lit).any(0) & sc.mask
+    intensity = noisy_diffuse(sc)
+    grown = fit_normals(intensity, sc.light_dirs, mask=sc.mask, view=-sc.view)
+    plain = fit_normals(
+        intensity,
+        sc.light_dirs,
+        mask=sc.mask,
+        view=-sc.view,
+        cast_grow_sigmas=np.inf,
+        cast_dark_sigmas=np.inf,
+    )
+    check_invariants(plain, sc.mask)
+    v = grown.valid & plain.valid & cast
+    assert v.sum() > 300
+    e_grown = angle_deg(grown.normals, sc.normals)[v].mean()
+    e_plain = angle_deg(plain.normals, sc.normals)[v].mean()
+    assert e_grown <= e_plain - 0.25, (e_grown, e_plain)
+    # Pixels without a cast shadow lose nothing (they only see the joint irradiance move).
+    none = sc.mask & ~(sc.shadow & lit).any(0) & grown.valid & plain.valid
+    e_none_grown = angle_deg(grown.normals, sc.normals)[none].mean()
+    e_none_plain = angle_deg(plain.normals, sc.normals)[none].mean()
+    assert e_none_grown <= e_none_plain + 0.1, (e_none_grown, e_none_plain)
 
 
 def test_saturated_samples_excluded():

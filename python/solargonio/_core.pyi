@@ -112,6 +112,8 @@ def fit_normals_core(
     nan_uncertainty_deg: float = 45.0,
     cast_sigmas: float = 4.0,
     cast_fraction: float = 0.25,
+    cast_grow_sigmas: float = 2.5,
+    cast_dark_sigmas: float = 3.0,
     bright_sigmas: float = 6.0,
     irradiance_iters: int = 15,
     irradiance_sample: int = 30000,

@@ -538,6 +538,8 @@ def fit_normals(
     nan_uncertainty_deg: float = 45.0,
     cast_sigmas: float = 4.0,
     cast_fraction: float = 0.25,
+    cast_grow_sigmas: float = 2.5,
+    cast_dark_sigmas: float = 3.0,
     bright_sigmas: float = 6.0,
     irradiance_sample: int = 30000,
 ) -> NormalsFit:
@@ -604,6 +606,13 @@ def fit_normals(
     cast_sigmas, cast_fraction : float
         A lit frame is a cast shadow when its residual is below ``-cast_sigmas``
         sigma and below ``-cast_fraction`` times the direct prediction.
+    cast_grow_sigmas, cast_dark_sigmas : float
+        A cast shadow covers consecutive frames (the occluder's shadow sweeps over the
+        pixel with the sun), so ``intensity`` must be in time order: a frame next to a
+        cast-shadow frame joins it when it is below the model by more than
+        ``cast_grow_sigmas`` sigma (a penumbra) or no brighter than the model's sky-only
+        part plus ``cast_dark_sigmas`` sigma (dark: as an inlier it would pull the
+        normal's terminator onto the shadow's edge). ``inf`` turns the growth off.
     bright_sigmas : float
         Frames above the model by more than this many sigma are rejected.
     irradiance_sample : int
@@ -678,6 +687,8 @@ def fit_normals(
         nan_uncertainty_deg=float(nan_uncertainty_deg),
         cast_sigmas=float(cast_sigmas),
         cast_fraction=float(cast_fraction),
+        cast_grow_sigmas=float(cast_grow_sigmas),
+        cast_dark_sigmas=float(cast_dark_sigmas),
         bright_sigmas=float(bright_sigmas),
         irradiance_sample=int(irradiance_sample),
     )

@@ -628,6 +628,14 @@ def clear_sky_irradiance(elevation_deg) -> tuple[np.ndarray, np.ndarray]:
 FIRST_PASS_GROUND_ALBEDO = 0.2
 
 
+#: The first-pass fit does not grow cast-shadow runs over neighbouring dark frames (the final
+#: fit does, `fit_normals`'s ``cast_grow_sigmas``): its data still hold the sky, which its
+#: clear-sky model only approximates, so "dark" is ill defined there. Measured on the bench
+#: scenes (solstice, 4 seeds): growing in the first pass too made the pixels without a cast
+#: shadow worse at 0 deg N (4.83 -> 5.22 deg mean) through the sky stage.
+FIRST_PASS_CAST_RUNS = {"cast_grow_sigmas": math.inf, "cast_dark_sigmas": math.inf}
+
+
 def clear_sky_ratio(elevation_deg) -> np.ndarray:
     """Clear-sky diffuse-horizontal over direct-normal irradiance, DHI/DNI (pvlib simplified
     Solis), per frame [-]; the sky's strength relative to the sun for the first-pass fit."""
@@ -1248,6 +1256,7 @@ def _run(
             kwargs = dict(sky_ratio=k_sky, up_cam=up_cam, ground_albedo=rho)
         else:
             kwargs = dict(ambient=0.5 * lum.min(axis=0))
+        kwargs.update(FIRST_PASS_CAST_RUNS)
         t_sub = time.perf_counter()
         fit0, n0, a0, unc0, rr0 = _first_fit(
             lum, sun_cam, E_prior, mask, valid, view, min_lit, max_unc, kwargs

@@ -869,6 +869,17 @@ pub struct FitParams {
     /// `-cast_sigmas * sigma` and below `-cast_fraction * direct prediction`.
     pub cast_sigmas: f64,
     pub cast_fraction: f64,
+    /// A cast shadow covers a run of consecutive frames (the occluder's shadow
+    /// sweeps over the pixel as the sun moves). A lit-or-attached inlier next
+    /// in time to a cast frame joins the run when it is still shadow-like:
+    /// below the model by more than `cast_grow_sigmas * sigma` (a penumbra
+    /// edge), or no brighter than the model's sky-only part plus
+    /// `cast_dark_sigmas * sigma` (dark: it cannot tell an attached shadow
+    /// from the occlusion, so it must not pull the terminator). Infinite
+    /// values turn the growth off. Frames must be in time order. Applied in
+    /// the final per-pixel pass, not in the joint irradiance rounds.
+    pub cast_grow_sigmas: f64,
+    pub cast_dark_sigmas: f64,
     /// Frames above the model by more than this many sigma are rejected
     /// (highlight residue); Huber weights (k = 1.345) below.
     pub bright_sigmas: f64,
@@ -908,6 +919,8 @@ impl Default for FitParams {
             noise_sigma: None,
             cast_sigmas: 4.0,
             cast_fraction: 0.25,
+            cast_grow_sigmas: 2.5,
+            cast_dark_sigmas: 3.0,
             bright_sigmas: 6.0,
             ambiguity_chi2: 9.0,
             max_uncertainty_deg: 10.0,
@@ -1278,22 +1291,18 @@ fn fit_pixel_from(
             }
         }
         sigma = (1.4826 * median_abs(&mut work.tmp)).max(sigma_floor);
-        // Classify, and accumulate the Gauss-Newton system of the new inliers.
+        // Classify, then accumulate the Gauss-Newton system of the new inliers.
         let mut changed = false;
-        let mut a = [[0.0; 3]; 3];
-        let mut b = [0.0; 3];
-        let mut tr = 0.0;
-        let mut lit = 0;
-        let huber = 1.345 * sigma;
+        let mut any_cast = false;
         for &f in valid {
             let t = &terms[f];
-            let ms = work.ms[f];
-            let direct = t.e * ms.max(0.0);
+            let direct = t.e * work.ms[f].max(0.0);
             let r = work.r[f];
             let st = if direct > 0.0
                 && r < -params.cast_sigmas * sigma
                 && r < -params.cast_fraction * direct
             {
+                any_cast = true;
                 S_CAST
             } else if r > bright_sigmas * sigma {
                 S_BRIGHT
@@ -1304,7 +1313,23 @@ fn fit_pixel_from(
                 changed = true;
                 work.state[f] = st;
             }
-            if st != S_INLIER {
+        }
+        // Not in the joint irradiance rounds (`reject_bright` false there): runs grown from
+        // their provisional fits took frames unevenly off the ends of the day and biased E
+        // (bench, 40 deg N solstice: pixels without a cast shadow 4.10 -> 4.67 deg).
+        if any_cast && reject_bright {
+            changed |= grow_cast_runs(work, valid, terms, mn, mu, sigma, params);
+        }
+        let mut a = [[0.0; 3]; 3];
+        let mut b = [0.0; 3];
+        let mut tr = 0.0;
+        let mut lit = 0;
+        let huber = 1.345 * sigma;
+        for &f in valid {
+            let t = &terms[f];
+            let ms = work.ms[f];
+            let r = work.r[f];
+            if work.state[f] != S_INLIER {
                 work.w[f] = 0.0;
                 continue;
             }
@@ -1411,6 +1436,52 @@ fn fit_pixel_from(
         normal_matrix: a,
         ymax,
     })
+}
+
+/// Extends each run of cast-shadow frames (`S_CAST`) into the neighbouring
+/// inlier frames (in time order over `valid`) that are still shadow-like: far
+/// below the model (`cast_grow_sigmas`, a penumbra) or dark, i.e. no brighter
+/// than the model's sky-only part `E_f (|m| c_f + d_f m.u)` plus
+/// `cast_dark_sigmas` sigma. Such a frame is equally an attached shadow of a
+/// tilted normal or part of the occlusion; kept as an inlier it drags the
+/// terminator onto the shadow's edge. `r` holds the residuals at `m` (norm
+/// `mn`, `m . up = mu`). Returns whether any state changed.
+#[allow(clippy::too_many_arguments)]
+fn grow_cast_runs(
+    work: &mut PixelWork,
+    valid: &[usize],
+    terms: &[FrameTerm],
+    mn: f64,
+    mu: f64,
+    sigma: f64,
+    params: &FitParams,
+) -> bool {
+    let grow = params.cast_grow_sigmas * sigma;
+    let dark = params.cast_dark_sigmas * sigma;
+    if !(grow.is_finite() || dark.is_finite()) {
+        return false;
+    }
+    let shadow_like = |work: &PixelWork, f: usize| -> bool {
+        let t = &terms[f];
+        work.r[f] < -grow || (dark.is_finite() && work.y[f] - t.e * (mn * t.c + t.d * mu) < dark)
+    };
+    let mut changed = false;
+    // A forward sweep carries runs later in time, a backward sweep earlier.
+    for i in 1..valid.len() {
+        let (prev, f) = (valid[i - 1], valid[i]);
+        if work.state[prev] == S_CAST && work.state[f] == S_INLIER && shadow_like(work, f) {
+            work.state[f] = S_CAST;
+            changed = true;
+        }
+    }
+    for i in (0..valid.len().saturating_sub(1)).rev() {
+        let (next, f) = (valid[i + 1], valid[i]);
+        if work.state[next] == S_CAST && work.state[f] == S_INLIER && shadow_like(work, f) {
+            work.state[f] = S_CAST;
+            changed = true;
+        }
+    }
+    changed
 }
 
 /// Best RSS of the mirror hypothesis: start from the reflection of `m` about the
@@ -2749,6 +2820,49 @@ mod tests {
         }
         let amb = out.ambiguous.iter().filter(|&&a| a).count();
         assert!(amb * 20 < n, "{amb} ambiguous of {n} at the solstice");
+    }
+
+    #[test]
+    fn cast_runs_grow_over_dark_and_penumbra_frames_only() {
+        // Eight frames, no sky model: y and residuals r at a fit; frames 5 and 6 were
+        // classified cast. Frame 4 is dark (attached or cast, the data cannot say) and
+        // frame 7 half-lit (a penumbra, far below the model): both join the run. Frame 3
+        // is lit and fits: the run stops there; frame 0 is dark but not next to the run.
+        let frames = 8;
+        let terms: Vec<FrameTerm> = (0..frames)
+            .map(|_| FrameTerm {
+                s: [0.0, 0.0, -1.0],
+                e: 1.0,
+                c: 0.0,
+                d: 0.0,
+            })
+            .collect();
+        let mut w = PixelWork::new(frames);
+        w.y = vec![0.001, 0.5, 0.6, 0.7, 0.002, 0.0, 0.0, 0.3];
+        w.r = vec![0.001, 0.0, 0.01, -0.01, -0.02, -0.7, -0.7, -0.3];
+        w.state = vec![S_INLIER; frames];
+        w.state[5] = S_CAST;
+        w.state[6] = S_CAST;
+        let valid: Vec<usize> = (0..frames).collect();
+        let params = FitParams::default();
+        let sigma = 0.01;
+        assert!(grow_cast_runs(
+            &mut w, &valid, &terms, 1.0, 0.0, sigma, &params
+        ));
+        let cast: Vec<usize> = (0..frames).filter(|&f| w.state[f] == S_CAST).collect();
+        assert_eq!(cast, vec![4, 5, 6, 7]);
+        // Off: infinite thresholds change nothing.
+        w.state = vec![S_INLIER; frames];
+        w.state[5] = S_CAST;
+        let off = FitParams {
+            cast_grow_sigmas: f64::INFINITY,
+            cast_dark_sigmas: f64::INFINITY,
+            ..FitParams::default()
+        };
+        assert!(!grow_cast_runs(
+            &mut w, &valid, &terms, 1.0, 0.0, sigma, &off
+        ));
+        assert_eq!((0..frames).filter(|&f| w.state[f] == S_CAST).count(), 1);
     }
 
     #[test]

@@ -110,7 +110,8 @@ fn thesis_normals_core<'py>(
                     albedo_prior_scalar=None, albedo_prior_map=None, estimate_irradiance=true,
                     noise_sigma=None, min_lit=3, max_iter=20, ambiguity_chi2=9.0,
                     max_uncertainty_deg=10.0, nan_uncertainty_deg=45.0, cast_sigmas=4.0,
-                    cast_fraction=0.25, bright_sigmas=6.0, irradiance_iters=15,
+                    cast_fraction=0.25, cast_grow_sigmas=2.5, cast_dark_sigmas=3.0,
+                    bright_sigmas=6.0, irradiance_iters=15,
                     irradiance_sample=30000, kd_quantiles=(0.97, 0.995),
                     min_condition=0.02, model_error=0.005))]
 #[allow(clippy::too_many_arguments)]
@@ -137,6 +138,8 @@ fn fit_normals_core<'py>(
     nan_uncertainty_deg: f64,
     cast_sigmas: f64,
     cast_fraction: f64,
+    cast_grow_sigmas: f64,
+    cast_dark_sigmas: f64,
     bright_sigmas: f64,
     irradiance_iters: usize,
     irradiance_sample: usize,
@@ -242,6 +245,8 @@ fn fit_normals_core<'py>(
         noise_sigma,
         cast_sigmas,
         cast_fraction,
+        cast_grow_sigmas,
+        cast_dark_sigmas,
         bright_sigmas,
         ambiguity_chi2,
         max_uncertainty_deg,
