@@ -180,23 +180,6 @@ def test_full_pipeline_beats_plain_lambertian_baseline():
     assert e_pipe < 0.75 * e_base, (e_pipe, e_base)
 
 
-def test_dark_ground_stripes_are_not_read_as_bounce_lit_undersides():
-    # At 65 deg N on the solstice the first fit's ground-bounce term explains dark ground
-    # stripes as well as the sun does, with a downward normal lit by bounce alone: all their
-    # frames then look like shadow, the sky stage takes their whole signal for sky, and they
-    # are lost. The shadows stage refits such pixels without bounce and keeps the refit where
-    # the neighbours' normals agree with it. Measured on this scene (48 x 48, seed 7): ground
-    # coverage 0.848 -> 0.981 and its error 3.08 -> 2.01 deg (whole object 3.57 -> 3.06 deg).
-    scene = _scene(latitude_deg=65.0, n_frames=24, size=(48, 48), seed=7)
-    res = run_outdoor(input_from_scene(scene), mesh="none")
-    assert res.stage("shadows").stats["bounce_only_refit"] > 50
-    ground = scene.mask & (scene.object_id == scene.object_id.max())
-    ok = np.all(np.isfinite(res.normals), -1)
-    assert ok[ground].mean() >= 0.95, ok[ground].mean()
-    err = _angles(res.normals, scene.normals, ground & ok)
-    assert err.mean() <= 2.5, err.mean()
-
-
 def test_sky_model_choice_follows_the_scene():
     # Without sky and bounce almost nothing is left to remove (the synthetic ambient is then
     # about 1 % of the direct light): whatever model wins, the term it removes must stay that

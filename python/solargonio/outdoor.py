@@ -730,70 +730,6 @@ def _first_fit(lum, sun_cam, E_prior, mask, valid, view, min_lit, max_unc, kwarg
     )
 
 
-#: A first-fit normal whose sun-lit frames (``n . s`` above this) are fewer than ``min_lit``
-#: counts as lit by nothing but the modelled ground bounce.
-BOUNCE_ONLY_MAX_COS = 0.05
-
-
-def _refit_bounce_only(
-    lum, sun_cam, E0, mask, valid, view, min_lit, max_unc, kwargs, up_cam, n0, a0, unc0, rr0
-):
-    """Refit, without the ground-bounce term, the pixels the first fit lit by bounce alone.
-
-    The bounce term ``rho E_f (u.s_f + k_f) (1 - n.u) / 2`` has the time profile of a sunlit
-    horizontal surface, so a dark upward-facing pixel (a dark ground-texture stripe) is
-    explained as well by a downward normal with ``1/rho`` times its albedo, lit only by
-    bounce. The first fit then calls all its frames attached shadow, the sky stage takes its
-    whole signal for sky, and the pixel is lost. Its own data cannot tell the two readings
-    apart; its neighbours can. Such pixels (normal below the horizon, fewer than ``min_lit``
-    frames with ``n.s > BOUNCE_ONLY_MAX_COS``) are refitted with ``ground_albedo = 0`` and the
-    irradiance of the first fit, and take the refit where it has enough lit frames and is
-    closer than the bounce reading to the mean normal of the unsuspected pixels around (a
-    window of 8 % of the image): a dark stripe of the ground lies among upward normals, the
-    underside of a sphere or an overhang among downward and sideways ones (those keep their
-    bounce reading).
-
-    Returns ``(n0, a0, unc0, rr0, number of pixels that took the refit)``.
-    """
-    finite = np.all(np.isfinite(n0), axis=-1)
-    n_f = np.nan_to_num(n0)
-    below = (n_f @ np.asarray(up_cam, np.float32)) < 0
-    lit = np.zeros(mask.shape, np.int32)
-    for s_f in np.asarray(sun_cam, np.float32):
-        lit += (n_f @ s_f) > BOUNCE_ONLY_MAX_COS
-    suspect = mask & finite & below & (lit < min_lit)
-    if not suspect.any():
-        return n0, a0, unc0, rr0, 0
-    kw = dict(kwargs, ground_albedo=0.0, estimate_irradiance=False)
-    _, n1, a1, unc1, rr1 = _first_fit(lum, sun_cam, E0, suspect, valid, view, min_lit, max_unc, kw)
-    n1_f = np.nan_to_num(n1)
-    lit1 = np.zeros(mask.shape, np.int32)
-    for s_f in np.asarray(sun_cam, np.float32):
-        lit1 += (n1_f @ s_f) > BOUNCE_ONLY_MAX_COS
-    # The neighbours decide: a dark stripe of the ground lies among upward normals, the
-    # underside of a sphere among downward and sideways ones. Mean normal of the
-    # unsuspected pixels in a window (a few percent of the image; texture stripes are
-    # narrower than objects).
-    from scipy.ndimage import uniform_filter
-
-    good = (mask & finite & ~suspect).astype(np.float32)
-    size = max(7, int(round(0.08 * min(mask.shape))) | 1)
-    around = np.stack(
-        [uniform_filter(n_f[..., k] * good, size=size, mode="constant") for k in range(3)], -1
-    )
-    around /= np.maximum(np.linalg.norm(around, axis=-1, keepdims=True), 1e-12)
-    closer = np.einsum("hwk,hwk->hw", around, n1_f) > np.einsum("hwk,hwk->hw", around, n_f)
-    take = suspect & np.all(np.isfinite(n1), axis=-1) & (lit1 >= min_lit) & closer
-    take &= uniform_filter(good, size=size, mode="constant") > 0
-    n0 = np.where(take[..., None], n1, n0).astype(np.float32)
-    a0 = np.where(take, a1, a0).astype(np.float32)
-    if unc0 is not None and unc1 is not None:
-        unc0 = np.where(take, unc1, unc0).astype(np.float32)
-    if rr0 is not None and rr1 is not None:
-        rr0 = np.where(take, rr1, rr0)
-    return n0, a0, unc0, rr0, int(take.sum())
-
-
 def _merge_fits(base, new, where):
     """``base`` with the per-pixel maps of ``new`` where ``where`` (same type as ``base``)."""
     import dataclasses
@@ -1325,27 +1261,9 @@ def _run(
         fit0, n0, a0, unc0, rr0 = _first_fit(
             lum, sun_cam, E_prior, mask, valid, view, min_lit, max_unc, kwargs
         )
+        first_fit_s = time.perf_counter() - t_sub
         E0 = _fit_irradiance(fit0)
         E0 = E_prior if E0 is None else E0
-        bounce_only_refit = 0
-        if rho > 0:
-            n0, a0, unc0, rr0, bounce_only_refit = _refit_bounce_only(
-                lum,
-                sun_cam,
-                E0,
-                mask,
-                valid,
-                view,
-                min_lit,
-                max_unc,
-                kwargs,
-                up_cam,
-                n0,
-                a0,
-                unc0,
-                rr0,
-            )
-        first_fit_s = time.perf_counter() - t_sub
         sky_lum0 = sky_factors0 = None
         if k_sky is not None:
             # The kernel's isotropic sky + ground bounce, E_f a (k_f (1 + n.u) / 2 +
@@ -1380,8 +1298,6 @@ def _run(
             shadow_samples=int(shadow.sum()),
             pixels_with_shadow=int(shadow.any(axis=0).sum()),
             first_fit_s=round(first_fit_s, 4),
-            # Pixels the first fit lit by ground bounce alone, refitted without it.
-            bounce_only_refit=int(bounce_only_refit),
             first_fit_pixels=int(
                 np.asarray(fit0.normals).shape[0] * np.asarray(fit0.normals).shape[1]
             ),
