@@ -164,6 +164,43 @@ pub(crate) fn sym3_eigen(a: &M3) -> ([f64; 3], [V3; 3]) {
     (vals, vecs)
 }
 
+/// Eigenvalues (ascending) of a symmetric 3x3 matrix: the rotations of
+/// `sym3_eigen` without accumulating the eigenvectors (the same values, bit for
+/// bit, at two thirds of the work; the per-pixel fits need only the values).
+pub(crate) fn sym3_eigenvalues(a: &M3) -> [f64; 3] {
+    let mut m = *a;
+    for _sweep in 0..50 {
+        let off = m[0][1].abs() + m[0][2].abs() + m[1][2].abs();
+        let diag = m[0][0].abs() + m[1][1].abs() + m[2][2].abs();
+        if off <= 1e-15 * diag.max(1e-300) {
+            break;
+        }
+        for (p, q) in [(0usize, 1usize), (0, 2), (1, 2)] {
+            if m[p][q].abs() < 1e-300 {
+                continue;
+            }
+            let theta = (m[q][q] - m[p][p]) / (2.0 * m[p][q]);
+            let t = theta.signum() / (theta.abs() + (theta * theta + 1.0).sqrt());
+            let t = if theta == 0.0 { 1.0 } else { t };
+            let c = 1.0 / (t * t + 1.0).sqrt();
+            let s = t * c;
+            for k in 0..3 {
+                let (mkp, mkq) = (m[k][p], m[k][q]);
+                m[k][p] = c * mkp - s * mkq;
+                m[k][q] = s * mkp + c * mkq;
+            }
+            for k in 0..3 {
+                let (mpk, mqk) = (m[p][k], m[q][k]);
+                m[p][k] = c * mpk - s * mqk;
+                m[q][k] = s * mpk + c * mqk;
+            }
+        }
+    }
+    let mut vals = [m[0][0], m[1][1], m[2][2]];
+    vals.sort_by(|a, b| a.total_cmp(b));
+    vals
+}
+
 /// Quantile of a slice by selection (`q` in [0, 1]); NaN for an empty slice.
 pub(crate) fn quantile(values: &mut [f64], q: f64) -> f64 {
     if values.is_empty() {
@@ -222,7 +259,7 @@ pub fn path_geometry(sun: &[V3]) -> KernelResult<PathGeometry> {
         }
     }
     let (_, vecs) = sym3_eigen(&covariance);
-    let (vals, _) = sym3_eigen(&scatter);
+    let vals = sym3_eigenvalues(&scatter);
     let mut pole = vecs[0];
     if dot(pole, motion) < 0.0 {
         pole = scale(pole, -1.0);
@@ -2068,6 +2105,18 @@ pub fn fit_normals(input: &FitInput<'_>, params: &FitParams) -> KernelResult<Fit
                     break;
                 }
                 match lm_step(e_acc, h_acc, b_acc, lambda) {
+                    // Converged: the damped step from the accepted point has shrunk
+                    // below the tolerance on E (the test an accepted step passes)
+                    // without lowering the robust cost (piecewise in E: samples change
+                    // class), so the accepted point is the minimum to that precision.
+                    // Without this test the loop ran to the round cap raising the
+                    // damping (1 MP bench: 14-15 rounds, the last 4-5 on steps below
+                    // 1e-4). A looser 1e-3 saves 2-3 rounds more but moved the 96-px
+                    // bench's lat 65 solstice MAE by 0.25 deg.
+                    Some((_, change)) if change < params.irradiance_tol => {
+                        e = e_acc.clone();
+                        break;
+                    }
                     Some((e_new, _)) => e = e_new,
                     None => {
                         e = e_acc.clone();
@@ -2234,7 +2283,7 @@ pub fn fit_normals(input: &FitInput<'_>, params: &FitParams) -> KernelResult<Fit
                         }
                     }
                 }
-                let (sv, _) = sym3_eigen(&sdir);
+                let sv = sym3_eigenvalues(&sdir);
                 let kappa = (sv[0].max(0.0) / sv[2].max(1e-300)).sqrt();
                 // Mirror test (likelihood ratio with the same inlier frames).
                 let (rss_m, _) = mirror_rss(w, &terms, up, fit.m, pole);
@@ -2266,7 +2315,7 @@ pub fn fit_normals(input: &FitInput<'_>, params: &FitParams) -> KernelResult<Fit
                             cov[i][k] = s * sig * sig / (a * a);
                         }
                     }
-                    let (vals, _) = sym3_eigen(&cov);
+                    let vals = sym3_eigenvalues(&cov);
                     px.unc = vals[2]
                         .max(0.0)
                         .sqrt()
@@ -2518,7 +2567,7 @@ pub fn fit_normals(input: &FitInput<'_>, params: &FitParams) -> KernelResult<Fit
                             cov[i][k] = s;
                         }
                     }
-                    let (vals, _) = sym3_eigen(&cov);
+                    let vals = sym3_eigenvalues(&cov);
                     uncertainty = if vals[2].is_finite() {
                         vals[2]
                             .max(0.0)
@@ -2683,6 +2732,7 @@ mod tests {
     fn eigen_of_diagonal_and_rotated() {
         let a = [[2.0, 1.0, 0.0], [1.0, 2.0, 0.0], [0.0, 0.0, 5.0]];
         let (vals, vecs) = sym3_eigen(&a);
+        assert_eq!(sym3_eigenvalues(&a), vals);
         assert!(
             (vals[0] - 1.0).abs() < 1e-12
                 && (vals[1] - 3.0).abs() < 1e-12
@@ -2863,6 +2913,77 @@ mod tests {
             &mut w, &valid, &terms, 1.0, 0.0, sigma, &off
         ));
         assert_eq!((0..frames).filter(|&f| w.state[f] == S_CAST).count(), 1);
+    }
+
+    #[test]
+    fn joint_irradiance_stops_when_damped_steps_are_below_tolerance() {
+        // Noisy samples (sigma 0.5 % of the peak, a fixed LCG) make the robust cost
+        // piecewise in E: once at its minimum, Levenberg-Marquardt steps are rejected and
+        // damped. The estimate must stop there (at the accepted point), not run to the
+        // round cap raising the damping, and still recover E and the normals.
+        let sun = daily_path(23.4f64.to_radians(), 80f64.to_radians(), 24);
+        let (normals, mask) = sphere_normals(40);
+        let f = sun.len();
+        let e_true: Vec<f64> = (0..f)
+            .map(|i| {
+                let t = i as f64 / (f - 1) as f64 * 2.0 - 1.0;
+                1.0 - 0.5 * t * t
+            })
+            .collect();
+        let mut img = render(&normals, &mask, &sun, &e_true, 0.7);
+        let mut state = 12345u64;
+        for v in img.iter_mut() {
+            // Sum of 4 uniforms: near-Gaussian, sd 1 after scaling.
+            let mut u = 0.0;
+            for _ in 0..4 {
+                state = state
+                    .wrapping_mul(6364136223846793005)
+                    .wrapping_add(1442695040888963407);
+                u += (state >> 11) as f64 / (1u64 << 53) as f64 - 0.5;
+            }
+            *v += (0.0035 * u * 3f64.sqrt()) as f32;
+        }
+        let input = FitInput {
+            intensity: &img,
+            frames: f,
+            pixels: normals.len(),
+            channels: 1,
+            sun: &sun,
+            irradiance: None,
+            mask: Some(&mask),
+            valid: None,
+            view: None,
+            ambient: None,
+            ambient_per_frame: false,
+            sky: None,
+            albedo_prior: AlbedoPrior::Estimate,
+            width: 40,
+        };
+        let params = FitParams::default();
+        let out = fit_normals(&input, &params).unwrap();
+        assert!(
+            out.irradiance_rounds < params.irradiance_iters,
+            "{} rounds: ran to the cap",
+            out.irradiance_rounds
+        );
+        let (mae, n) = mean_angle_deg(&out.normals, &normals, &mask);
+        let masked = mask.iter().filter(|&&m| m).count();
+        // The sphere's limb is lit by few frames at grazing incidence: noise makes those
+        // normals unknown (80 % at sigma 0.35 % of the peak).
+        assert!(n as f64 > 0.7 * masked as f64, "coverage {n}/{masked}");
+        // Noise 0.5 % of the peak: about 0.5 deg per pixel near the centre, several
+        // degrees at the limb (1.45 deg measured on the whole disc).
+        assert!(mae < 2.0, "MAE {mae} deg");
+        let scale = out.irradiance.iter().cloned().fold(0.0, f64::max);
+        for i in 0..f {
+            // 1 %: E's error from 0.5 % noise on ~1000 pixels is far smaller.
+            assert!(
+                (out.irradiance[i] / scale - e_true[i]).abs() < 0.01,
+                "E[{i}] {} vs {}",
+                out.irradiance[i] / scale,
+                e_true[i]
+            );
+        }
     }
 
     #[test]
