@@ -220,8 +220,9 @@ def test_outdoor_confidence_ranks_errors_on_pbr_fixture(truth, outdoor_run):
 
 @pytest.mark.xfail(
     strict=False,
-    reason="measured 2026-12-13 (never-sunlit and grazing-only pixels now unknown): mean 11.1 deg, "
-    "median 6.9 deg, coverage 82.4 % (13.9 / 7.4 / 85.3 % before; 16.1 / 7.1 / 87.8 % at 7c25bee). "
+    reason="measured 2026-12-13 at f055598 (never-sunlit and grazing-only pixels unknown since "
+    "bd2c172): mean 10.9 deg, median 6.85 deg, coverage 81.6 % (13.9 / 7.4 / 85.3 % before bd2c172; "
+    "16.1 / 7.1 / 87.8 % at 7c25bee). "
     "Left: pixels facing the sky at 20-60 deg elevation (the sky, 24 % of the light on sunlit "
     "samples and 0.6-1.2x its day mean, is not removed exactly) and the body's Fresnel "
     "transmission; coverage: 7 % of the sunlit object pixels fit a normal facing away from the "
