@@ -203,7 +203,7 @@ def test_outdoor_confidence_ranks_errors_on_pbr_fixture(truth, outdoor_run):
     Measured 2026-12-13 with the model-fit term (residual RMS vs the fit's typical residual):
     Spearman rank correlation of confidence with angular error -0.67 (-0.64 without it), mean
     error of the most confident half 5.2 deg (5.9 without; all returned pixels: 11.1); at
-    c66a24f -0.65 / 5.4 deg (-0.61 / 5.7 without). Tolerances -0.60 (a confidence that ranks)
+    1595c6e -0.67 / 5.2 deg (-0.62 / 5.9 without). Tolerances -0.60 (a confidence that ranks)
     and 5.6 deg (fails without the term)."""
     from scipy.stats import spearmanr
 
@@ -221,8 +221,8 @@ def test_outdoor_confidence_ranks_errors_on_pbr_fixture(truth, outdoor_run):
 
 @pytest.mark.xfail(
     strict=False,
-    reason="measured 2026-12-13 at c66a24f (never-sunlit and grazing-only pixels unknown since "
-    "bd2c172): mean 11.0 deg, median 7.15 deg, coverage 80.2 % (13.9 / 7.4 / 85.3 % before bd2c172; "
+    reason="measured 2026-12-13 at 1595c6e (never-sunlit and grazing-only pixels unknown since "
+    "bd2c172): mean 10.9 deg, median 6.85 deg, coverage 81.6 % (13.9 / 7.4 / 85.3 % before bd2c172; "
     "16.1 / 7.1 / 87.8 % at 7c25bee). "
     "Left: pixels facing the sky at 20-60 deg elevation (the sky, 24 % of the light on sunlit "
     "samples and 0.6-1.2x its day mean, is not removed exactly) and the body's Fresnel "
