@@ -101,6 +101,29 @@ def test_spilled_run_is_bit_identical_without_separation_and_partial_mask(tmp_pa
     assert np.isnan(disk.diffuse[:, :, :6]).all()
 
 
+@pytest.mark.parametrize(
+    "scene_kw, run_kw",
+    [
+        # Near a great circle: the equinox stage reads the frames after the normal fits.
+        (dict(latitude_deg=0.0, date="2026-03-20", seed=3), {}),
+        # The thesis method reads them too (its K_D^sun clusters).
+        (dict(seed=14), dict(normals_method="both")),
+    ],
+    ids=["equinox-stage", "thesis-and-least-squares"],
+)
+def test_spilled_run_is_bit_identical_when_late_stages_read_the_frames(
+    tmp_path, small_blocks, scene_kw, run_kw
+):
+    scene = _scene(**scene_kw)
+    mem = run_outdoor(scene, mesh="none", spill=False, **run_kw)
+    disk = run_outdoor(scene, mesh="none", spill=tmp_path, **run_kw)
+    if "normals_method" in run_kw:
+        assert _equal(mem.thesis_normals, disk.thesis_normals)
+    else:
+        assert mem.stage("albedo").status == "run"
+    _assert_same(mem, disk)
+
+
 def test_spilled_save_writes_the_same_files(tmp_path, small_blocks):
     scene = _scene(seed=12)
     mem = run_outdoor(scene, mesh="none", spill=False)
@@ -140,4 +163,11 @@ def test_spilled_stack_round_trip(tmp_path):
         disk.write_rows(0, stack[:2, :2])
     with pytest.raises(IndexError):
         disk.read_frame(3)
+    assert np.array_equal(disk.read_pixel(4, 2), stack[:, 4, 2])
+    assert np.array_equal(disk[1], disk.read_all()[1])
+    parked = _spill.SpilledArrays({"a": stack[0], "b": stack[1, :, :, 0] > 0}, tmp_path)
+    assert parked.names == ["a", "b"]
+    back = parked.restore()
+    assert np.array_equal(back["a"], stack[0]) and back["b"].dtype == bool
+    assert np.array_equal(back["b"], stack[1, :, :, 0] > 0)
     assert list(tmp_path.iterdir()) == []

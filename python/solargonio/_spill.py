@@ -99,6 +99,27 @@ class SpilledStack:
         _pread_into(self._fd, memoryview(out).cast("B"), self._offset(f % self.shape[0], 0))
         return out
 
+    def __getitem__(self, f):
+        """``stack[f]`` for a frame index: `read_frame` (frame loops read the file as they go)."""
+        if isinstance(f, (int, np.integer)):
+            return self.read_frame(int(f))
+        raise TypeError("SpilledStack: index one frame (stack[f]); use .array for slices")
+
+    def read_pixel(self, y: int, x: int) -> np.ndarray:
+        """The (F, C) sequence of one pixel, a new array."""
+        out = np.empty((self.shape[0], self.shape[3]), self.dtype)
+        at = (y * self.shape[2] + x) * self.shape[3] * self.dtype.itemsize
+        for f in range(self.shape[0]):
+            _pread_into(self._fd, memoryview(out[f]).cast("B"), f * self.frame_bytes + at)
+        return out
+
+    def read_all(self) -> np.ndarray:
+        """The whole stack, a new in-memory (F, H, W, C) array."""
+        out = np.empty(self.shape, self.dtype)
+        for f in range(self.shape[0]):
+            _pread_into(self._fd, memoryview(out[f]).cast("B"), self._offset(f, 0))
+        return out
+
     @property
     def array(self) -> np.memmap:
         """The whole stack as a writable ``numpy.memmap`` (shared with the file: what is
@@ -117,6 +138,50 @@ class SpilledStack:
         out = cls(stack.shape, directory)
         for f in range(stack.shape[0]):
             out.write_frame(f, stack[f])
+        return out
+
+
+class SpilledArrays:
+    """Named arrays parked in one anonymous temporary file until `restore` (a stage that does
+    not need them runs without them in memory).
+
+    Parameters
+    ----------
+    arrays : mapping of name -> numpy.ndarray
+    directory : path, optional
+        As for `SpilledStack`.
+    """
+
+    def __init__(self, arrays, directory=None):
+        self._file = tempfile.TemporaryFile(
+            prefix=".solargonio-spill.", dir=None if directory is None else os.fspath(directory)
+        )
+        fd = self._file.fileno()
+        self._meta: dict[str, tuple[int, tuple, np.dtype]] = {}
+        offset = 0
+        for name, arr in arrays.items():
+            arr = np.ascontiguousarray(arr)
+            self._meta[name] = (offset, arr.shape, arr.dtype)
+            if arr.nbytes:
+                _pwrite_all(fd, memoryview(arr.reshape(-1)).cast("B"), offset)
+            offset += arr.nbytes
+        self.nbytes = offset
+
+    @property
+    def names(self) -> list[str]:
+        """The parked arrays' names."""
+        return list(self._meta)
+
+    def restore(self) -> dict:
+        """The arrays again (new, writable copies with the same values); closes the file."""
+        out = {}
+        fd = self._file.fileno()
+        for name, (offset, shape, dtype) in self._meta.items():
+            arr = np.empty(shape, dtype)
+            if arr.nbytes:
+                _pread_into(fd, memoryview(arr.reshape(-1)).cast("B"), offset)
+            out[name] = arr
+        self._file.close()
         return out
 
 

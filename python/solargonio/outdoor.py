@@ -43,7 +43,7 @@ import numpy as np
 
 from solargonio import progress, sky
 from solargonio._atomic import OutputDir
-from solargonio._spill import SpilledStack
+from solargonio._spill import SpilledArrays, SpilledStack
 from solargonio.errors import DegenerateSceneError, InputError
 
 __all__ = [
@@ -476,6 +476,15 @@ class OutdoorResult:
             return spill.read_frame(f)
         return np.asarray(arr[f])
 
+    def pixel_of(self, name: str, y: int, x: int) -> np.ndarray:
+        """The (F, 3) sequence of pixel (row ``y``, column ``x``) of the stack attribute
+        ``name``, read like `frame_of` (a spilled stack is not mapped)."""
+        arr = getattr(self, name)
+        spill = self.spills.get(name)
+        if spill is not None and spill.backs(arr):
+            return spill.read_pixel(y, x)
+        return np.array(arr[:, y, x])
+
     def specular_frame(self, f: int) -> np.ndarray:
         """Specular component of frame ``f`` (H, W, 3): sky-free frame minus diffuse."""
         spec = self.frame_of("frames_no_sky", f) - np.nan_to_num(
@@ -506,6 +515,7 @@ class OutdoorResult:
 
         out = Path(out)
         t0 = time.perf_counter()
+        _release_freed_memory()
         with OutputDir(out) as stage:
             write_exr(stage / "normals.exr", self.normals, header={"frame": "opencv-camera"})
             write_exr(stage / "albedo.exr", self.albedo)
@@ -728,6 +738,26 @@ def _first_fit(lum, sun_cam, E_prior, mask, valid, view, min_lit, max_unc, kwarg
         None if unc is None else up(unc).astype(np.float32),
         None if rr is None else up(rr).astype(float),
     )
+
+
+#: `solargonio.separation.Separation` maps (parked on disk during the normal fits, spill mode).
+_SEPARATION_MAPS = ("kd", "confidence", "angle_deg", "residual", "flags", "valid_count")
+
+#: `NormalsFit` maps the sky refinement does not read (parked on disk meanwhile, spill mode).
+_FIT_MAPS_PARKED = (
+    "n1",
+    "n2",
+    "ambiguous",
+    "flags",
+    "confidence",
+    "residual_rms",
+    "evidence",
+    "lit_count",
+)
+
+
+def _is_array(a) -> bool:
+    return isinstance(a, np.ndarray) and a.ndim >= 2
 
 
 def _merge_fits(base, new, where):
@@ -1318,6 +1348,7 @@ def _run(
     # (lit frames of the illuminant stage); the rest goes after the sky stage.
     fit0_irradiance = _fit_irradiance(fit0) if fit0 is not None else None
     fit0 = a0 = unc0 = rr0 = sky_factors0 = sky_lum0 = reliable = v = nu = None
+    valid = None  # ~saturated, made again where needed
     # ---------------------------------------------------------------- 4. sky
     st.start("sky")
     sky_est = None
@@ -1427,7 +1458,7 @@ def _run(
             else "constant (per-frame illuminant off)"
         )
     ill_frames = (ill_frames / ill_frames.sum(axis=1, keepdims=True)).astype(np.float32)
-    n0 = None  # the first fit is done with
+    n0 = fr_s = None  # the first fit is done with; fr_s is a view of the frames
     st.done(
         reason=ill_reason,
         k_s=ks.tolist(),
@@ -1494,7 +1525,26 @@ def _run(
         share = highlight.sum(axis=0) / np.maximum(bright.sum(axis=0), 1)
         highlight &= (share <= 0.4)[None]
         fit_stack = frames
-    dlum, dvalid = _masked_luminance(fit_stack, valid if highlight is None else valid & ~highlight)
+    dlum, dvalid = _masked_luminance(
+        fit_stack, ~saturated if highlight is None else ~saturated & ~highlight
+    )
+
+    # Spill mode: the sky-free frames go to disk for good once nothing changes them any more
+    # (after the sky refinement) and no stage reads them (the thesis method and the equinox
+    # stage do); everything after runs without them in memory.
+    frames_disk = None
+    frames_needed_late = normals_method in ("thesis", "both") or lum_with_sky is not None
+
+    def park_frames() -> None:
+        nonlocal frames, fit_stack, diffuse, frames_disk
+        if not spilling or frames_disk is not None:
+            return
+        frames_disk = SpilledStack.from_array(frames, spill_dir)
+        if diffuse is frames:  # nothing separated: the diffuse output is the frames
+            diffuse = frames_disk
+        frames = fit_stack = None
+        if not isinstance(src, OutdoorInput):
+            inp.frames = None  # our own copy of the caller's data: nothing else refers to it
 
     # ---------------------------------------------------------------- 7. normals
     st.start("normals")
@@ -1507,19 +1557,83 @@ def _run(
     if normals_method in ("least-squares", "both"):
         E_start = E_prior if fit0_irradiance is None else fit0_irradiance
         t_sub = time.perf_counter()
+        parked = None
+        maps_parked = None
+        if spilling:
+            # Nothing in this stage reads the separation's maps or the sky term until the end.
+            maps = {"sky_term": sky_term}
+            if separation is not None:
+                maps.update({k: getattr(separation, k) for k in _SEPARATION_MAPS})
+            maps_parked = SpilledArrays(maps, spill_dir)
+            sky_term = None
+            if separation is not None:
+                separation = dataclasses.replace(separation, **dict.fromkeys(_SEPARATION_MAPS))
+            del maps
+            # The fit reads only the luminance: the frames wait on disk meanwhile.
+            parked = SpilledStack.from_array(frames, spill_dir)
+            sep_free = diffuse is frames
+            frames = fit_stack = None
+            if sep_free:
+                diffuse = None
+            if not isinstance(src, OutdoorInput):
+                inp.frames = None
         fit = _call_fit(dlum, sun_cam, E_start, mask, dvalid, view, min_lit, max_unc)
         normals_parts_s = {"fit": time.perf_counter() - t_sub, "fit_pixels": int(mask.sum())}
         t_sub = time.perf_counter()
+        if parked is not None:
+            frames = fit_stack = parked.read_all()
+            if sep_free:
+                diffuse = frames
+            parked = None
+            dlum = None  # made again from the frames below, as the sky refinement may change them
+        fit_parked = None
+        refine_valid = dvalid
+        if spilling:
+            # The sky refinement reads only the fit's normals, albedo and uncertainty: the other
+            # maps wait on disk, and the fit's valid samples (made again below) go once used.
+            fit_parked = SpilledArrays(
+                {k: getattr(fit, k) for k in _FIT_MAPS_PARKED if _is_array(getattr(fit, k, None))},
+                spill_dir,
+            )
+            fit = dataclasses.replace(fit, **dict.fromkeys(fit_parked.names))
+            refine_valid, dvalid = [dvalid], None
+            _release_freed_memory()
         refine = _refine_sky(
-            fit, frames, diffuse, separation is not None, sun_cam, mask, saturated, sky_est, dvalid
+            fit,
+            frames,
+            diffuse,
+            separation is not None,
+            sun_cam,
+            mask,
+            saturated,
+            sky_est,
+            refine_valid,
         )
+        refine_valid = None
+        if fit_parked is not None:
+            fit = dataclasses.replace(fit, **fit_parked.restore())
+            fit_parked = None
         normals_parts_s["sky_refinement"] = time.perf_counter() - t_sub
+        if not frames_needed_late:
+            # The refit and all after need only the luminance (read back frame by frame).
+            _release_freed_memory()
+            park_frames()
+            fit_stack = frames_disk if spilling else fit_stack
+        if refine is not None or dlum is None:
+            # Again from the frames: the sky refinement changed them (or, spilling, the fit's
+            # input was freed and the frames are as it saw them).
+            dlum, dvalid = _masked_luminance(
+                fit_stack, ~saturated if highlight is None else ~saturated & ~highlight, out=dlum
+            )
+        if maps_parked is not None:
+            maps = maps_parked.restore()
+            sky_term = maps.pop("sky_term")
+            if separation is not None:
+                separation = dataclasses.replace(separation, **maps)
+            maps_parked = maps = None
         if refine is not None:
             est2, refine_stats = refine
             sky_term = sky_term + np.where(mask[..., None], est2.term, np.nan).astype(np.float32)
-            dlum, dvalid = _masked_luminance(
-                fit_stack, valid if highlight is None else valid & ~highlight, out=dlum
-            )
             # Refit only where the residual sky matters (above 1 % of the pixel's sun-diffuse
             # peak or 2 noise sigma), with the irradiance of the first fit: the rest keep it.
             resid = np.abs(np.nan_to_num(est2.term) @ _LUMA)
@@ -1584,6 +1698,8 @@ def _run(
         parts_s={k: round(v, 4) if isinstance(v, float) else v for k, v in normals_parts_s.items()},
     )
 
+    if lum_with_sky is None:
+        park_frames()  # the thesis method read them; the equinox stage will not run
     # ---------------------------------------------------------------- 7b. albedo (equinox)
     st.start("albedo")
     equinox = None
@@ -1620,6 +1736,7 @@ def _run(
     else:
         st.done("skipped", "sun path not near a great circle (or no least-squares fit)")
 
+    park_frames()  # the equinox stage read them last (spill mode)
     # ---------------------------------------------------------------- 8. ambiguity
     st.start("ambiguity")
 
@@ -1814,16 +1931,7 @@ def _run(
     del dlum, valid, lum_with_sky, colour_with_sky
     lit_frames = sat_lit = lit_count = alb_l = known = few = sun_peak = sky_l = never = None
     alb_peak = dark = low_margin = kd = kd_l = chroma = bad = cs = alt = fflags = None
-    spills: dict = {}
-    if spilling:
-        # No stage reads the frames from here on: they and the diffuse stack go to disk, and
-        # the height and mesh solvers run without them in memory.
-        frames_out, diffuse_out, spills = _spilled_outputs(
-            frames, diffuse, separation, mask, spill_dir
-        )
-        del frames, diffuse, fit_stack, fr_s
-        if not isinstance(src, OutdoorInput):
-            inp.frames = None  # our own copy of the caller's data: nothing else refers to it
+    park_frames()  # no stage reads the frames from here on (spill mode)
 
     # ---------------------------------------------------------------- 10. height
     st.start("height")
@@ -1922,7 +2030,11 @@ def _run(
         "irradiance": irradiance.tolist(),
         "sun_cam": sun_cam.tolist(),
     }
+    spills: dict = {}
     if spilling:
+        frames_out, diffuse_out, spills = _spilled_outputs(
+            frames_disk, diffuse, separation, mask, spill_dir
+        )
         memory = {"spilled": True, "spill_folder": str(spill_dir or "system temporary")}
         memory["spill_MB"] = round(sum(v.nbytes for v in set(spills.values())) / 2**20, 1)
     elif separation is None and mask.all():
@@ -2090,11 +2202,10 @@ def _subtract_residual_spilled(est2, previous, frames, disk: SpilledStack) -> No
         disk.write_rows(r0, d)
 
 
-def _spilled_outputs(frames, diffuse, separation, mask, directory):
+def _spilled_outputs(frames_disk, diffuse, separation, mask, directory):
     """The result's two stacks on disk: ``(frames_no_sky, diffuse, spills)``, as the
     in-memory path makes them (diffuse NaN outside the mask; the sky-free frames themselves
-    where nothing was separated). ``frames`` may be freed afterwards."""
-    frames_disk = SpilledStack.from_array(frames, directory)
+    where nothing was separated)."""
     spills = {"frames_no_sky": frames_disk}
     if separation is not None:
         outside = ~mask
@@ -2107,9 +2218,9 @@ def _spilled_outputs(frames, diffuse, separation, mask, directory):
     elif mask.all():
         spills["diffuse"] = frames_disk  # the sky-free frames themselves
     else:
-        d_disk = SpilledStack(frames.shape, directory)
-        for f in range(frames.shape[0]):
-            d_disk.write_frame(f, np.where(mask[..., None], frames[f], np.nan))
+        d_disk = SpilledStack(frames_disk.shape, directory)
+        for f in range(frames_disk.shape[0]):
+            d_disk.write_frame(f, np.where(mask[..., None], frames_disk.read_frame(f), np.nan))
         spills["diffuse"] = d_disk
     return frames_disk.array, spills["diffuse"].array, spills
 
@@ -2160,7 +2271,11 @@ def _refine_sky(fit, frames, diffuse, separated, sun_cam, mask, saturated, sky_e
     )
     if not shadow2.any():
         return None
+    if isinstance(dvalid, list):  # the caller's only reference: free it once used
+        dvalid = dvalid.pop()
     alb_rgb = _rgb_albedo(a1, n1, sun_cam, diffuse, dvalid & mask[None])
+    dvalid = None
+    _release_freed_memory()  # the estimate's gathers are the stage's memory peak
     order = sky_est.normal_model.order if sky_est.normal_model is not None else 1
     est2 = sky.estimate_sky(
         frames,
@@ -2459,8 +2574,8 @@ def _html_report(res: OutdoorResult):
             len(picks), 2, figsize=(10, 2.8 * len(picks)), squeeze=False, layout="constrained"
         )
         for i, (y, x) in enumerate(picks):
-            obs = res.frames_no_sky[:, y, x]
-            dif = np.nan_to_num(res.diffuse[:, y, x])
+            obs = res.pixel_of("frames_no_sky", y, x)
+            dif = np.nan_to_num(res.pixel_of("diffuse", y, x))
             spec = obs - dif
             ax = axes[i, 0]
             for c, col in enumerate("rgb"):

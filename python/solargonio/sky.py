@@ -732,14 +732,27 @@ class NormalSkyModel:
         return np.nan_to_num(out).astype(np.float32)
 
     def mean_term(self, normals, albedo, scale=None) -> np.ndarray:
-        """Sky term averaged over frames, (H, W, 3) float32 [frame units]."""
-        irr = _sh_irradiance(np.nan_to_num(normals), self.coeffs.mean(axis=0))
-        alb = np.asarray(albedo, dtype=np.float64)
-        alb = alb[..., None] if alb.ndim == 2 else alb
-        out = alb * irr
-        if scale is not None:
-            out = out * np.asarray(scale, np.float64)[..., None]
-        return np.nan_to_num(out).astype(np.float32)
+        """Sky term averaged over frames, (H, W, 3) float32 [frame units].
+
+        Evaluated in blocks of rows (every step is per pixel, so the values are the same):
+        whole, its float64 temporaries were ~120 MB at 1 MP, the sky refinement's peak.
+        """
+        coeffs = self.coeffs.mean(axis=0)
+        normals = np.asarray(normals)
+        albedo = np.asarray(albedo)
+        out = np.empty(normals.shape[:-1] + (3,), np.float32)
+        rows = max(1, 65536 // max(1, int(np.prod(normals.shape[1:-1]))))
+        for r0 in range(0, normals.shape[0], rows):
+            r = slice(r0, r0 + rows)
+            irr = _sh_irradiance(np.nan_to_num(normals[r]), coeffs)
+            alb = np.asarray(albedo[r], dtype=np.float64)
+            alb = alb[..., None] if alb.ndim == normals.ndim - 1 else alb
+            block = alb * irr
+            if scale is not None:
+                sc = np.asarray(scale, np.float64)
+                block = block * (sc[r] if sc.ndim else sc)[..., None]
+            out[r] = np.nan_to_num(block)
+        return out
 
     def predict(self, fi, yi, xi, normals, albedo, scale=None) -> np.ndarray:
         """Sky at samples (frame fi, row yi, column xi), (N, 3) [frame units]."""
