@@ -135,6 +135,12 @@ def test_spilled_save_writes_the_same_files(tmp_path, small_blocks):
     assert any(str(n).startswith("specular/") for n in names)
     for n in names:
         assert _equal(read_exr(a / n)[0], read_exr(b / n)[0]), n
+    # Frames written on one thread or several: the same files, report.html too.
+    one = disk.save(tmp_path / "one", html=True, frame_threads=1)
+    two = disk.save(tmp_path / "two", html=True, frame_threads=3)
+    for n in names:
+        assert _equal(read_exr(one / n)[0], read_exr(two / n)[0]), n
+    assert (one / "report.html").stat().st_size > 0 and (two / "report.html").is_file()
     # Writing into the memory map is what save writes (the map is the file).
     disk.diffuse[0, 0, 0] = 7.0
     c = disk.save(tmp_path / "edited", html=False, per_frame=True)
@@ -171,3 +177,20 @@ def test_spilled_stack_round_trip(tmp_path):
     assert np.array_equal(back["a"], stack[0]) and back["b"].dtype == bool
     assert np.array_equal(back["b"], stack[1, :, :, 0] > 0)
     assert list(tmp_path.iterdir()) == []
+
+
+def test_exr_writes_from_threads_share_the_output_capture(tmp_path, capfd):
+    # write_exr silences OpenEXR by redirecting fds 1 and 2 process-wide; threads writing at
+    # once must neither lose a file nor leave the redirection in place.
+    from concurrent.futures import ThreadPoolExecutor
+
+    from solargonio.io import write_exr
+
+    rng = np.random.default_rng(1)
+    images = [rng.random((64, 48, 3), dtype=np.float32) for _ in range(16)]
+    with ThreadPoolExecutor(4) as pool:
+        list(pool.map(lambda i: write_exr(tmp_path / f"{i}.exr", images[i]), range(16)))
+    for i, img in enumerate(images):
+        assert np.array_equal(read_exr(tmp_path / f"{i}.exr")[0], img)
+    print("still on stdout")
+    assert "still on stdout" in capfd.readouterr().out

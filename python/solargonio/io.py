@@ -63,6 +63,7 @@ import math
 import os
 import sys
 import tempfile
+import threading
 import warnings
 from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -556,38 +557,80 @@ def _read_jpeg(path: Path, color: str | float, saturation: float | None) -> Imag
     return _integer_result(path, "jpeg", samples, encoding, source, saturation)
 
 
+class _CCapture:
+    """The process-wide redirection of fds 1 and 2 (and ``sys.stdout``/``sys.stderr``) behind
+    `_captured_c_output`, shared by the threads inside it at once: the first one in redirects,
+    the last one out restores. A thread's lines are what reached the sink while it was inside
+    (with concurrent writers, theirs too: the text is only used for error messages)."""
+
+    def __init__(self):
+        self.lock = threading.Lock()
+        self.depth = 0
+        self.sink = None
+        self.saved: list[tuple[int, int]] = []
+        self.python_side = None
+        self.old_streams = None
+
+    def enter(self) -> tuple[int, int]:
+        with self.lock:
+            if self.depth == 0:
+                sys.stdout.flush()
+                sys.stderr.flush()
+                self.sink = tempfile.TemporaryFile(mode="w+b")
+                self.saved = []
+                try:
+                    for fd in (1, 2):
+                        self.saved.append((fd, os.dup(fd)))
+                        os.dup2(self.sink.fileno(), fd)
+                except OSError:  # no real fds (embedded interpreter): just run
+                    self._restore_fds()
+                # pybind11's py::print goes through sys.stdout
+                self.python_side = _stdio.StringIO()
+                self.old_streams = (sys.stdout, sys.stderr)
+                sys.stdout = sys.stderr = self.python_side
+            self.depth += 1
+            return os.fstat(self.sink.fileno()).st_size, len(self.python_side.getvalue())
+
+    def leave(self, mark: tuple[int, int]) -> list[str]:
+        with self.lock:
+            self.depth -= 1
+            fd_text = b""
+            size = os.fstat(self.sink.fileno()).st_size
+            if size > mark[0]:
+                fd_text = os.pread(self.sink.fileno(), size - mark[0], mark[0])
+            py_text = self.python_side.getvalue()[mark[1] :]
+            if self.depth == 0:
+                sys.stdout, sys.stderr = self.old_streams
+                self._restore_fds()
+                self.sink.close()
+                self.sink = self.python_side = self.old_streams = None
+        text = fd_text.decode("utf-8", "replace") + "\n" + py_text
+        return [line.strip() for line in text.splitlines() if line.strip()]
+
+    def _restore_fds(self) -> None:
+        for fd, copy in self.saved:
+            os.dup2(copy, fd)
+            os.close(copy)
+        self.saved = []
+
+
+_C_CAPTURE = _CCapture()
+
+
 @contextlib.contextmanager
 def _captured_c_output() -> Iterator[list[str]]:
     """Capture what C++ code prints on fds 1 and 2 (OpenEXR prints warnings there).
 
     Yields a list that receives the captured lines after the block. Without this, a corrupt
     EXR would print two stray lines, one onto stdout (which would break ``--json`` output).
+    Thread-safe: threads reading or writing EXR files at once share one redirection.
     """
     lines: list[str] = []
-    sys.stdout.flush()
-    sys.stderr.flush()
-    saved = []
-    with tempfile.TemporaryFile(mode="w+b") as sink:
-        try:
-            for fd in (1, 2):
-                saved.append((fd, os.dup(fd)))
-                os.dup2(sink.fileno(), fd)
-        except OSError:  # no real fds (embedded interpreter): just run
-            for fd, copy in saved:
-                os.dup2(copy, fd)
-                os.close(copy)
-            saved = []
-        python_side = _stdio.StringIO()  # pybind11's py::print goes through sys.stdout
-        try:
-            with contextlib.redirect_stdout(python_side), contextlib.redirect_stderr(python_side):
-                yield lines
-        finally:
-            for fd, copy in saved:
-                os.dup2(copy, fd)
-                os.close(copy)
-            sink.seek(0)
-            text = sink.read().decode("utf-8", "replace") + "\n" + python_side.getvalue()
-            lines.extend(line.strip() for line in text.splitlines() if line.strip())
+    mark = _C_CAPTURE.enter()
+    try:
+        yield lines
+    finally:
+        lines.extend(_C_CAPTURE.leave(mark))
 
 
 def _open_exr(path: Path, header_only: bool = False) -> OpenEXR.File:

@@ -118,6 +118,12 @@ _LUMA = np.array([0.2126, 0.7152, 0.0722], dtype=np.float32)
 #: files; RLE still packs the zero and NaN runs (specular, background). Lossless either way.
 FRAME_COMPRESSION = "rle"
 
+#: Threads writing the per-frame EXRs in `OutdoorResult.save`. OpenEXR's Python binding
+#: releases the GIL for part of a write and ``fsync`` for all of it: 24 x 2 frames of 1 MP
+#: (RLE) took 10.75 s on one thread and 9.71 s on two (median of 3, load average 8 on the
+#: 2-core machine, so the overlap had little CPU to use).
+FRAME_WRITE_THREADS = 2
+
 #: ``spill="auto"`` keeps the diffuse stack and the sky-free frames on disk from this size of
 #: one stack up [bytes]: 24 frames of about 0.2 MP. Below it they stay in memory (plain arrays).
 SPILL_MIN_BYTES = 64 * 2**20
@@ -487,9 +493,10 @@ class OutdoorResult:
 
     def specular_frame(self, f: int) -> np.ndarray:
         """Specular component of frame ``f`` (H, W, 3): sky-free frame minus diffuse."""
-        spec = self.frame_of("frames_no_sky", f) - np.nan_to_num(
-            self.frame_of("diffuse", f), nan=0.0
-        )
+        return self._specular(self.frame_of("frames_no_sky", f), self.frame_of("diffuse", f))
+
+    def _specular(self, no_sky: np.ndarray, diffuse: np.ndarray) -> np.ndarray:
+        spec = no_sky - np.nan_to_num(diffuse, nan=0.0)
         spec[~self.mask] = np.nan
         if self.separation is None:
             spec[self.mask] = 0.0
@@ -502,6 +509,7 @@ class OutdoorResult:
         html: bool = True,
         per_frame: bool = True,
         frame_compression: str = FRAME_COMPRESSION,
+        frame_threads: int | None = None,
     ) -> Path:
         """Write the output contract into ``out`` atomically (nothing half-written).
 
@@ -509,7 +517,8 @@ class OutdoorResult:
         height.exr, mesh.ply, diffuse/NNNN.exr, specular/NNNN.exr, report.json, report.html.
         Every map has the frames' width and height. Maps are ZIP-compressed; the per-frame
         files use ``frame_compression`` (any `solargonio.io.write_exr` compression; default
-        `FRAME_COMPRESSION`, lossless).
+        `FRAME_COMPRESSION`, lossless). ``frame_threads`` writes the per-frame files on that
+        many threads (default `FRAME_WRITE_THREADS`).
         """
         from solargonio.io import write_exr
 
@@ -529,23 +538,45 @@ class OutdoorResult:
             write_exr(stage / "height.exr", height.astype(np.float32))
             if self.mesh is not None:
                 self.mesh.save(stage / "mesh.ply")
+            spec_energy = None
             if per_frame:
                 (stage / "diffuse").mkdir()
                 (stage / "specular").mkdir()
-                bar = progress.progress(
-                    range(self.diffuse.shape[0]), "writing frames", unit="frame"
-                )
-                for f in bar:
+
+                def write_frame(f: int) -> np.ndarray:
+                    diffuse = self.frame_of("diffuse", f)
                     write_exr(
-                        stage / "diffuse" / f"{f:04d}.exr",
-                        self.frame_of("diffuse", f),
-                        compression=frame_compression,
+                        stage / "diffuse" / f"{f:04d}.exr", diffuse, compression=frame_compression
                     )
+                    no_sky = self.frame_of("frames_no_sky", f)
                     write_exr(
                         stage / "specular" / f"{f:04d}.exr",
-                        self.specular_frame(f),
+                        self._specular(no_sky, diffuse),
                         compression=frame_compression,
                     )
+                    # The report's specular energy per pixel (`_sample_pixels`), while the
+                    # frame is at hand: no second pass over the stacks.
+                    return np.nansum(no_sky - np.nan_to_num(diffuse), axis=-1)
+
+                frames = range(self.diffuse.shape[0])
+                workers = FRAME_WRITE_THREADS if frame_threads is None else int(frame_threads)
+                if workers > 1:
+                    from concurrent.futures import ThreadPoolExecutor
+
+                    # The bar counts finished frames (its text may be held back while the
+                    # writers silence OpenEXR's output on the process's stderr).
+                    with ThreadPoolExecutor(workers) as pool:
+                        done = pool.map(write_frame, frames)
+                        bar = progress.progress(done, "writing frames", len(frames), "frame")
+                        energies = list(bar)
+                else:
+                    bar = progress.progress(frames, "writing frames", unit="frame")
+                    energies = [write_frame(f) for f in bar]
+                if html:
+                    spec_energy = np.zeros(self.mask.shape, np.float32)
+                    for e in energies:  # in frame order, as `_sample_pixels` sums
+                        spec_energy += e
+                del energies
             rep = dict(self.report)
             rep["files"] = (
                 sorted(str(p.relative_to(stage)) for p in stage.rglob("*") if p.is_file())
@@ -560,7 +591,7 @@ class OutdoorResult:
                 rep["peak_rss_mb"] = dict(rep.get("peak_rss_mb", {}), save=round(peak, 1))
             (stage / "report.json").write_text(json.dumps(_jsonable(rep), indent=2))
             if html:
-                _html_report(self).save(stage / "report.html")
+                _html_report(self, spec_energy).save(stage / "report.html")
         return out
 
     def summary(self) -> dict:
@@ -2492,16 +2523,19 @@ def _version() -> str:
 # ---------------------------------------------------------------------------------------------
 
 
-def _sample_pixels(res: OutdoorResult, n: int = 4) -> list[tuple[int, int]]:
+def _sample_pixels(res: OutdoorResult, n: int = 4, spec_energy=None) -> list[tuple[int, int]]:
     """A few pixels to plot: the most specular, a bright diffuse one, a steep one, a shadowed one."""
     ok = np.isfinite(res.normals[..., 0])
     picks: list[tuple[int, int]] = []
     if not ok.any():
         return picks
-    spec_energy = np.zeros(ok.shape, np.float32)
-    for f in range(res.frames_no_sky.shape[0]):  # frame by frame: no (F, H, W, 3) temporary
-        d = res.frame_of("frames_no_sky", f) - np.nan_to_num(res.frame_of("diffuse", f))
-        spec_energy += np.nansum(d, axis=-1)
+    if spec_energy is None:
+        spec_energy = np.zeros(ok.shape, np.float32)
+        for f in range(res.frames_no_sky.shape[0]):  # frame by frame: no (F, H, W, 3) temporary
+            d = res.frame_of("frames_no_sky", f) - np.nan_to_num(res.frame_of("diffuse", f))
+            spec_energy += np.nansum(d, axis=-1)
+    else:
+        spec_energy = np.array(spec_energy, np.float32)
     spec_energy[~ok] = -np.inf
     picks.append(tuple(int(v) for v in np.unravel_index(np.argmax(spec_energy), ok.shape)))
     conf = np.where(ok, np.nan_to_num(res.confidence), -1)
@@ -2518,7 +2552,7 @@ def _sample_pixels(res: OutdoorResult, n: int = 4) -> list[tuple[int, int]]:
     return uniq[:n]
 
 
-def _html_report(res: OutdoorResult):
+def _html_report(res: OutdoorResult, spec_energy=None):
     import matplotlib
 
     matplotlib.use("Agg", force=False)
@@ -2568,7 +2602,7 @@ def _html_report(res: OutdoorResult):
     rep.figure(fig, "Sun path and per-frame irradiance/colour used")
 
     # Goniochromatic plots and fitted curves for sample pixels.
-    picks = _sample_pixels(res)
+    picks = _sample_pixels(res, spec_energy=spec_energy)
     if picks:
         fig, axes = plt.subplots(
             len(picks), 2, figsize=(10, 2.8 * len(picks)), squeeze=False, layout="constrained"
