@@ -10,7 +10,9 @@ Two estimators, both Rust kernels parallel over pixels:
 * `fit_normals`: robust per-pixel least squares with the exact sun direction of
   every frame, ``I_f = a E_f max(0, n . s_f)`` (plus an optional sky /
   ground-bounce model), with attached shadows in the model, cast-shadow and
-  bright-outlier frames rejected iteratively, saturated samples excluded, a
+  bright-outlier frames rejected iteratively (a cast shadow's run of frames is
+  grown in time over the dark and penumbra frames next to it, so that they do not
+  pull the terminator onto the shadow's edge), saturated samples excluded, a
   per-pixel albedo and angular uncertainty, and the per-frame sun irradiance
   ``E_f`` estimated jointly over all pixels (variable projection). A
   likelihood-ratio test against the mirror image about the path plane marks

@@ -14,7 +14,8 @@
 //! * [`fit_normals`]: robust per-pixel least squares with the exact sun
 //!   direction of every frame, `I_f = a E_f g(n; s_f)`, attached shadows by
 //!   the model's `max(0, n . s_f)`, cast-shadow and outlier frames rejected
-//!   iteratively, per-pixel albedo and angular uncertainty from the
+//!   iteratively (cast runs grown in time over dark and penumbra neighbours,
+//!   `grow_cast_runs`), per-pixel albedo and angular uncertainty from the
 //!   covariance, and the per-frame sun irradiance `E_f` estimated jointly over
 //!   pixels by alternation. A likelihood-ratio test against the mirror image
 //!   about the path plane says whether a pixel's normal is unique or two-fold.
