@@ -231,3 +231,32 @@ def test_pixels_without_a_normal_take_the_nearest_term_when_the_constant_is_poor
     # pixels (band 4 px wide, nearest neighbour <= 2 px away): median within 15 % (measured
     # 6 %; the constant gives 94 %).
     assert np.median(rel) < 0.15
+
+
+def test_normal_sky_model_recovers_known_coefficients_despite_outliers():
+    # Shadow samples built here from an order-1 irradiance I_c(n) = g0 + g . n per channel,
+    # varying over the day as a known profile, times each pixel's albedo; 3 % of the samples
+    # are lit samples mis-detected as shadow (+0.5). The robust fit must return the
+    # coefficients; noise 1e-4 on ~1200 samples per frame gives errors ~1e-5.
+    rng = np.random.default_rng(3)
+    F, h, w = 6, 40, 50
+    n = rng.normal(size=(h, w, 3))
+    n /= np.linalg.norm(n, axis=-1, keepdims=True)
+    alb = rng.uniform(0.2, 0.8, size=(h, w, 3))
+    g = np.array(
+        [[0.30, 0.32, 0.36], [0.05, 0.04, 0.03], [-0.02, -0.01, 0.0], [-0.10, -0.12, -0.15]]
+    )
+    profile = np.linspace(0.6, 1.4, F)[:, None] * np.ones(3)
+    truth = profile[:, None, :] * g[None]  # (F, 4, 3)
+    basis = np.concatenate([np.ones((h, w, 1)), n], axis=-1)  # [1, x, y, z]
+    frames = np.einsum("hwk,fkc->fhwc", basis, truth) * alb[None]
+    frames += rng.normal(scale=1e-4, size=frames.shape)
+    shadow = rng.random((F, h, w)) < 0.6
+    frames[shadow & (rng.random((F, h, w)) < 0.03)] += 0.5
+    m = sky.fit_normal_sky_model(
+        frames.astype(np.float32), shadow, n.astype(np.float32), alb, order=1, profile=profile
+    )
+    assert m.order == 1 and m.coeffs.shape == (F, 4, 3)
+    np.testing.assert_allclose(m.coeffs, truth, atol=2e-4)
+    # The residual scale is the noise (1e-4), not the outliers.
+    assert m.residual_rms < 3e-4

@@ -307,6 +307,18 @@ def sky_own_scale(
     """(H, W) float64 per-pixel multiplier of the normal-dependent sky in [0, 3] (one robust
     pass at 3 sigma); NaN where fewer than ``min_frames`` samples."""
 
+def sky_fit_normal_model(
+    colour: np.ndarray,  # (N, 3) float64 shadow samples' colours
+    albedo: np.ndarray,  # (N, 3) float64 their pixels' albedo (times the scale)
+    normals: np.ndarray,  # (N, 3) float64 their pixels' unit normals
+    frame: np.ndarray,  # (N,) int64 frame of each sample, non-decreasing
+    profile: np.ndarray,  # (F, 3) float64 day profile of the sky
+    order: int,
+    ridge: float,
+) -> tuple[np.ndarray, float]:
+    """(F, K, 3) float64 coefficients of the normal-dependent sky and the robust residual RMS
+    (see solargonio.sky.fit_normal_sky_model). ValueError on bad shapes or unsorted frames."""
+
 def sky_shadow_frames(
     normals: np.ndarray,  # (H, W, 3) float32
     sun: np.ndarray,  # (F, 3) float32

@@ -524,17 +524,40 @@ class PerPixelSky:
 
 def _subsample(sel: np.ndarray, max_n: int, seed: int = 0) -> np.ndarray:
     """``sel`` with at most ``max_n`` True entries kept (a fixed random subset)."""
-    n = int(sel.sum())
-    if n <= max_n:
+    if int(sel.sum()) <= max_n:
         return sel
-    # Bernoulli thinning (about max_n kept) of the True entries only, frame by frame: far
-    # cheaper than a permutation of n indices or a random number for every sample.
-    rng = np.random.default_rng(seed)
     out = np.zeros(sel.shape, dtype=bool)
-    for f in range(sel.shape[0]):
-        idx = np.flatnonzero(sel[f])
-        out[f].reshape(-1)[idx[rng.random(idx.size, dtype=np.float32) < (max_n / n)]] = True
+    fi, pix = _subsample_indices(sel, max_n, seed)
+    out.reshape(sel.shape[0], -1)[fi, pix] = True
     return out
+
+
+def _subsample_indices(sel, max_n: int, seed: int = 0, where=None, exclude=None):
+    """The entries `_subsample` keeps, as indices ``(frame, flat pixel)`` in frame-major
+    order (``np.nonzero`` order), without building the (F, H, W) masks.
+
+    ``sel`` (F, H, W) bool; the entries used are ``sel & where[None] & ~exclude`` (``where``
+    (H, W) and ``exclude`` (F, H, W) optional), combined frame by frame. The same random
+    subset as ``_subsample`` of the combined mask (same generator calls).
+    """
+    F = sel.shape[0]
+    w = None if where is None else np.asarray(where, bool).reshape(-1)
+    idx = []
+    for f in range(F):
+        m = np.asarray(sel[f], bool).reshape(-1)
+        if w is not None:
+            m = m & w
+        if exclude is not None:
+            m = m & ~np.asarray(exclude[f], bool).reshape(-1)
+        idx.append(np.flatnonzero(m))
+    n = sum(i.size for i in idx)
+    if n > max_n:
+        # Bernoulli thinning (about max_n kept) of the True entries only, frame by frame: far
+        # cheaper than a permutation of n indices or a random number for every sample.
+        rng = np.random.default_rng(seed)
+        idx = [i[rng.random(i.size, dtype=np.float32) < (max_n / n)] for i in idx]
+    fi = np.concatenate([np.full(i.size, f, np.intp) for f, i in enumerate(idx)])
+    return fi, np.concatenate(idx).astype(np.intp, copy=False)
 
 
 def _tukey(r: np.ndarray, scale: float, c: float = 4.685) -> np.ndarray:
@@ -833,63 +856,35 @@ def fit_normal_sky_model(
     where = _mask_or_all(mask, (H, W)) & np.all(np.isfinite(n), -1) & np.all(np.isfinite(alb), -1)
     if pixel_subset is not None:
         where &= np.asarray(pixel_subset, bool)
-    obs = np.asarray(shadow, bool) & where[None]
-    if saturated is not None:
-        obs &= ~np.asarray(saturated, bool)
-    fi, yi, xi = np.nonzero(_subsample(obs, max_samples))  # fi is sorted: frame-major
-    Y = sh_basis(n[yi, xi], order)  # (N, K)
-    K = Y.shape[1]
+    # The samples, frame-major (fi sorted), without (F, H, W) temporaries.
+    fi, pix = _subsample_indices(
+        np.asarray(shadow, bool),
+        max_samples,
+        where=where,
+        exclude=None if saturated is None else np.asarray(saturated, bool),
+    )
+    K = {0: 1, 1: 4, 2: 9}[int(order)]
     if fi.size < 3 * K:
         return None
     a = np.ones((F, 3)) if profile is None else np.asarray(profile, float).reshape(F, -1)
-    a = np.broadcast_to(a, (F, 3))
-    sc = np.ones(fi.size) if scale is None else np.asarray(scale, float)[yi, xi]
-    coeffs = np.zeros((F, K, 3))
-    res = []
-    # One gather of the samples' colours and albedos (flat indices), not one per channel.
-    pix = yi * W + xi
+    a = np.ascontiguousarray(np.broadcast_to(a, (F, 3)), dtype=np.float64)
+    # One gather of the samples' colours, albedos (times the scale) and normals; the robust
+    # fits run in Rust (`_core.sky_fit_normal_model`, the same arithmetic: ~10x faster than the
+    # numpy passes over the (N, K) design it replaces, 1 MP bench).
     vals = frames.reshape(-1, 3)[fi * (H * W) + pix].astype(np.float64)  # (N, 3)
     albs = alb.reshape(-1, 3)[pix].astype(np.float64)
-    for c in range(3):
-        y = vals[:, c]
-        w_alb = albs[:, c] * sc
-        A = w_alb[:, None] * Y
-        # Step 1: day environment G times the profile.
-        A1 = A * a[fi, c][:, None]
-        wts = np.ones(y.size)
-        G = np.zeros(K)
-        for _ in range(3):
-            # Normal equations: K <= 9 unknowns, far faster than an SVD of the tall matrix.
-            Aw = A1 * wts[:, None]
-            lhs = Aw.T @ A1
-            G = np.linalg.solve(lhs + 1e-12 * np.trace(lhs) * np.eye(K), Aw.T @ y)
-            r = y - A1 @ G
-            s = _robust_sigma(r)
-            if s <= 0:
-                break
-            wts = _tukey(r, s)
-        lam = ridge * float(np.mean(w_alb**2))
-        # Step 2: per frame, ridge toward the day environment (rows are frame-contiguous).
-        bounds = np.searchsorted(fi, np.arange(F + 1))
-        pred = np.empty(y.size)
-        for f in range(F):
-            rows = slice(bounds[f], bounds[f + 1])
-            prior = a[f, c] * G
-            if bounds[f + 1] == bounds[f]:
-                coeffs[f, :, c] = prior
-                continue
-            Ar = A[rows]
-            Af = Ar * wts[rows, None]
-            lhs = Af.T @ Ar + lam * np.eye(K)
-            rhs = Af.T @ y[rows] + lam * prior
-            coeffs[f, :, c] = np.linalg.solve(lhs, rhs)
-            pred[rows] = Ar @ coeffs[f, :, c]
-        res.append(y - pred)
-    return NormalSkyModel(
-        coeffs=coeffs.astype(np.float32),
-        order=int(order),
-        residual_rms=_robust_sigma(np.concatenate(res)),
+    if scale is not None:
+        albs *= np.asarray(scale, float).reshape(-1)[pix][:, None]
+    coeffs, rms = _core.sky_fit_normal_model(
+        np.ascontiguousarray(vals),
+        np.ascontiguousarray(albs),
+        np.ascontiguousarray(n.reshape(-1, 3)[pix], dtype=np.float64),
+        np.ascontiguousarray(fi, dtype=np.int64),
+        a,
+        int(order),
+        float(ridge),
     )
+    return NormalSkyModel(coeffs=coeffs.astype(np.float32), order=int(order), residual_rms=rms)
 
 
 def _own_scale(frames, obs, model, normals, albedo, min_frames, saturated=None) -> np.ndarray:
@@ -1275,11 +1270,24 @@ def estimate_sky(
         del vals
     else:
         clip = np.inf
-    eval_pool = sel_all  # the scorable shadow samples (subsampled below)
+    skip_scoring = method != "auto" and order is not None
+    # Score on at most 300 000 of the scorable shadow samples (a fixed subset): enough for a 1 %
+    # comparison. Held as indices (frame-major, the order of np.nonzero): each score selects
+    # from them with a boolean vector, not with an (F, H, W) mask and its np.nonzero.
+    if skip_scoring:
+        ev_f = ev_y = ev_x = np.zeros(0, np.intp)
+    else:
+        ev_f, ev_pix = _subsample_indices(sel_all, 300_000, seed=1)
+        ev_y, ev_x = np.divmod(ev_pix, W)
+        del ev_pix
     del sel_all
 
-    def sse(pred_fn, sel) -> tuple[float, int]:
-        fi, yi, xi = np.nonzero(sel)
+    def sse(pred_fn, keep=None) -> tuple[float, int]:
+        """Clipped squared residual sum and count over the evaluation samples ``keep``."""
+        if keep is None:
+            fi, yi, xi = ev_f, ev_y, ev_x
+        else:
+            fi, yi, xi = ev_f[keep], ev_y[keep], ev_x[keep]
         if fi.size == 0:
             return 0.0, 0
         pred = pred_fn(fi, yi, xi)
@@ -1288,22 +1296,18 @@ def estimate_sky(
         r2 = np.minimum(np.sum(r**2, axis=1), clip**2)
         return float(np.sum(r2)), int(ok.sum())
 
+    def at_samples(a) -> np.ndarray:
+        """An (F, H, W) or (H, W) array's values at the evaluation samples."""
+        return a[ev_f, ev_y, ev_x] if a.ndim == 3 else a[ev_y, ev_x]
+
     def rms(parts) -> float:
         tot = sum(p[0] for p in parts)
         cnt = sum(p[1] for p in parts)
         return float(np.sqrt(tot / cnt)) if cnt else float("nan")
 
-    # Score on at most 300 000 samples (a fixed subset): enough for a 1 % comparison.
-    eval_all = _subsample(eval_pool, 300_000, seed=1)
-    del eval_pool
-    skip_scoring = method != "auto" and order is not None
-    if skip_scoring:
-        eval_all = np.zeros_like(eval_all)
-    scores["none"] = rms([sse(lambda fi, yi, xi: np.zeros((fi.size, 3)), eval_all)])
+    scores["none"] = rms([sse(lambda fi, yi, xi: np.zeros((fi.size, 3)))])
     if const is not None:
-        scores["constant"] = rms(
-            [sse(lambda fi, yi, xi: const.rgb[None] * const.profile[fi], eval_all)]
-        )
+        scores["constant"] = rms([sse(lambda fi, yi, xi: const.rgb[None] * const.profile[fi])])
     best_order = order if skip_scoring and have_normals else None
     if have_normals and not skip_scoring:
         checker = (np.add.outer(np.arange(H), np.arange(W)) % 2).astype(bool)
@@ -1327,9 +1331,11 @@ def estimate_sky(
                     parts = []
                     break
                 models.append(m)
-                sel = eval_all & halves[1 - k][None]
                 parts.append(
-                    sse(lambda fi, yi, xi, m=m: m.predict(fi, yi, xi, normals, albedo), sel)
+                    sse(
+                        lambda fi, yi, xi, m=m: m.predict(fi, yi, xi, normals, albedo),
+                        at_samples(halves[1 - k]),
+                    )
                 )
             scores[f"normal-model-order{order}"] = rms(parts) if parts else float("nan")
             half_models[order] = models
@@ -1348,13 +1354,12 @@ def estimate_sky(
                 for j in range(2):
                     scl = _own_scale(frames, folds[j] & other, m, normals, albedo, half_min)
                     scl = np.where(np.isfinite(scl), scl, 1.0)
-                    sel = folds[1 - j] & eval_all & other
                     parts.append(
                         sse(
                             lambda fi, yi, xi, m=m, scl=scl: m.predict(
                                 fi, yi, xi, normals, albedo, scl
                             ),
-                            sel,
+                            at_samples(folds[1 - j]) & at_samples(halves[1 - k]),
                         )
                     )
             scores["per-pixel"] = rms(parts)
@@ -1364,19 +1369,22 @@ def estimate_sky(
             pp_k = fit_per_pixel_sky(
                 frames, folds[k], mask=where, profile=start_profile, min_frames=half_min
             )
-            sel = folds[1 - k] & eval_all & np.isfinite(pp_k.albedo_visibility[..., 0])[None]
+            keep = at_samples(folds[1 - k]) & at_samples(
+                np.isfinite(pp_k.albedo_visibility[..., 0])
+            )
             parts.append(
                 sse(
                     lambda fi, yi, xi, pp_k=pp_k: pp_k.albedo_visibility[yi, xi] * pp_k.profile[fi],
-                    sel,
+                    keep,
                 )
             )
         scores["per-pixel"] = rms(parts)
 
     candidates = {k: v for k, v in scores.items() if k in SKY_MODELS and np.isfinite(v)}
-    n_eval = int(eval_all.sum())
-    # The held-out folds (3 (F, H, W) masks) are done with: free them before the final fits.
-    del eval_all, folds, fold0, fold1
+    n_eval = int(ev_f.size)
+    # The held-out folds (2 (F, H, W) masks) are done with: free them before the final fits.
+    del folds, fold0, fold1
+    ev_f = ev_y = ev_x = None  # (the scores' closures hold them)
     if method == "auto":
         if not candidates or n_eval == 0:
             chosen = "constant" if const is not None else "none"

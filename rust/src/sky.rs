@@ -368,6 +368,220 @@ fn robust_sigma_owned(mut v: Vec<f64>) -> f64 {
     1.4826 * median(&mut v)
 }
 
+/// Solve the small dense system `a x = b` (n x n row-major, n <= 9) by Gaussian
+/// elimination with partial pivoting (LAPACK's gesv, as numpy's `linalg.solve`);
+/// None when singular.
+fn solve_small(a: &mut [f64], b: &mut [f64], n: usize) -> Option<()> {
+    for col in 0..n {
+        let piv = (col..n)
+            .max_by(|&i, &j| a[i * n + col].abs().total_cmp(&a[j * n + col].abs()))
+            .unwrap_or(col);
+        let pivot = a[piv * n + col].abs();
+        if pivot.is_nan() || pivot == 0.0 {
+            return None;
+        }
+        if piv != col {
+            for k in 0..n {
+                a.swap(piv * n + k, col * n + k);
+            }
+            b.swap(piv, col);
+        }
+        let d = a[col * n + col];
+        for row in col + 1..n {
+            let factor = a[row * n + col] / d;
+            if factor != 0.0 {
+                for k in col..n {
+                    a[row * n + k] -= factor * a[col * n + k];
+                }
+                b[row] -= factor * b[col];
+            }
+        }
+    }
+    for col in (0..n).rev() {
+        let mut s = b[col];
+        for k in col + 1..n {
+            s -= a[col * n + k] * b[k];
+        }
+        b[col] = s / a[col * n + col];
+    }
+    b.iter().all(|v| v.is_finite()).then_some(())
+}
+
+/// Tukey biweight of residual `r` at robust scale `scale` (c = 4.685, the Python `_tukey`).
+#[inline]
+fn tukey(r: f64, scale: f64) -> f64 {
+    let u = r / (scale * 4.685).max(1e-12);
+    if u.abs() < 1.0 {
+        let t = 1.0 - u * u;
+        t * t
+    } else {
+        0.0
+    }
+}
+
+/// Shadow samples for [`fit_normal_sky`]: N samples, frame-major (`frame` sorted).
+pub struct SkySamples<'a> {
+    /// (N, 3) observed colour of each sample [frame units].
+    pub colour: &'a [f64],
+    /// (N, 3) albedo of the sample's pixel, times its scale (visibility) when given.
+    pub albedo: &'a [f64],
+    /// (N, 3) unit normal of the sample's pixel (camera frame).
+    pub normals: &'a [f64],
+    /// (N,) frame index, non-decreasing.
+    pub frame: &'a [usize],
+}
+
+/// Result of [`fit_normal_sky`].
+pub struct NormalSkyFit {
+    /// (F, K, 3) per-frame irradiance coefficients per channel.
+    pub coeffs: Vec<f64>,
+    /// Robust RMS (1.4826 MAD) of all channels' residuals [frame units].
+    pub residual_rms: f64,
+}
+
+/// The numeric core of the Python `fit_normal_sky_model`: per channel, (1) a day-constant
+/// environment `G` times the sky `profile` (F, 3) by least squares over every sample, with
+/// three robust passes (Tukey weights at the MAD scale); (2) per frame, ridge regression of
+/// that frame's samples (same weights) toward `profile[f] G` with weight
+/// `ridge * mean(albedo^2)`. `order` 0, 1 or 2 (K = 1, 4, 9). The same arithmetic as the
+/// Python it replaces (numpy medians, pivoted solves), up to summation order.
+pub fn fit_normal_sky(
+    samples: &SkySamples<'_>,
+    profile: &[f64],
+    frames: usize,
+    order: usize,
+    ridge: f64,
+) -> KernelResult<NormalSkyFit> {
+    let k = sh_len(order)?;
+    let n = samples.frame.len();
+    check_len("colour", samples.colour.len(), n * 3)?;
+    check_len("albedo", samples.albedo.len(), n * 3)?;
+    check_len("normals", samples.normals.len(), n * 3)?;
+    check_len("profile", profile.len(), frames * 3)?;
+    if samples.frame.iter().any(|&f| f >= frames) {
+        return Err(invalid("frame: index beyond the frame count".into()));
+    }
+    if samples.frame.windows(2).any(|w| w[0] > w[1]) {
+        return Err(invalid(
+            "frame: samples must be frame-major (sorted)".into(),
+        ));
+    }
+    // Basis rows once for all channels.
+    let basis: Vec<[f64; 9]> = (0..n)
+        .map(|i| {
+            let q = &samples.normals[i * 3..i * 3 + 3];
+            sh_basis([q[0], q[1], q[2]], order)
+        })
+        .collect();
+    let mut bounds = vec![0usize; frames + 1];
+    {
+        let mut i = 0;
+        for (f, b) in bounds.iter_mut().enumerate().skip(1) {
+            while i < n && samples.frame[i] < f {
+                i += 1;
+            }
+            *b = i;
+        }
+        bounds[frames] = n;
+    }
+    let channel = |c: usize| -> (Vec<f64>, Vec<f64>) {
+        let y: Vec<f64> = (0..n).map(|i| samples.colour[i * 3 + c]).collect();
+        let w_alb: Vec<f64> = (0..n).map(|i| samples.albedo[i * 3 + c]).collect();
+        // Row i of A is w_alb[i] * Y_i; of A1, that times profile[frame_i, c].
+        let a1 = |i: usize, j: usize| w_alb[i] * basis[i][j] * profile[samples.frame[i] * 3 + c];
+        let mut wts = vec![1.0; n];
+        let mut g = vec![0.0; k];
+        let mut r = vec![0.0; n];
+        for _ in 0..3 {
+            let mut lhs = vec![0.0; k * k];
+            let mut rhs = vec![0.0; k];
+            for i in 0..n {
+                let wi = wts[i];
+                if wi == 0.0 {
+                    continue;
+                }
+                let row: [f64; 9] = std::array::from_fn(|j| if j < k { a1(i, j) } else { 0.0 });
+                for p in 0..k {
+                    let wp = wi * row[p];
+                    for q in 0..k {
+                        lhs[p * k + q] += wp * row[q];
+                    }
+                    rhs[p] += wp * y[i];
+                }
+            }
+            let tr: f64 = (0..k).map(|p| lhs[p * k + p]).sum();
+            for p in 0..k {
+                lhs[p * k + p] += 1e-12 * tr;
+            }
+            if solve_small(&mut lhs, &mut rhs, k).is_none() {
+                rhs.iter_mut().for_each(|v| *v = f64::NAN);
+            }
+            g = rhs;
+            for i in 0..n {
+                r[i] = y[i] - (0..k).map(|j| a1(i, j) * g[j]).sum::<f64>();
+            }
+            let s = robust_sigma(&r);
+            if s.is_nan() || s <= 0.0 {
+                break;
+            }
+            for i in 0..n {
+                wts[i] = tukey(r[i], s);
+            }
+        }
+        let lam = ridge * w_alb.iter().map(|v| v * v).sum::<f64>() / n.max(1) as f64;
+        let mut coeffs = vec![0.0; frames * k];
+        let mut res = vec![0.0; n];
+        for f in 0..frames {
+            let prior: Vec<f64> = g.iter().map(|v| profile[f * 3 + c] * v).collect();
+            let (lo, hi) = (bounds[f], bounds[f + 1]);
+            if lo == hi {
+                coeffs[f * k..(f + 1) * k].copy_from_slice(&prior);
+                continue;
+            }
+            let mut lhs = vec![0.0; k * k];
+            let mut rhs = vec![0.0; k];
+            for i in lo..hi {
+                let row: [f64; 9] =
+                    std::array::from_fn(|j| if j < k { w_alb[i] * basis[i][j] } else { 0.0 });
+                for p in 0..k {
+                    let wp = wts[i] * row[p];
+                    for q in 0..k {
+                        lhs[p * k + q] += wp * row[q];
+                    }
+                    rhs[p] += wp * y[i];
+                }
+            }
+            for p in 0..k {
+                lhs[p * k + p] += lam;
+                rhs[p] += lam * prior[p];
+            }
+            if solve_small(&mut lhs, &mut rhs, k).is_none() {
+                rhs.iter_mut().for_each(|v| *v = f64::NAN);
+            }
+            for i in lo..hi {
+                let pred: f64 = (0..k).map(|j| w_alb[i] * basis[i][j] * rhs[j]).sum();
+                res[i] = y[i] - pred;
+            }
+            coeffs[f * k..(f + 1) * k].copy_from_slice(&rhs);
+        }
+        (coeffs, res)
+    };
+    let per_channel: Vec<(Vec<f64>, Vec<f64>)> = (0..3).into_par_iter().map(channel).collect();
+    let mut coeffs = vec![0.0; frames * k * 3];
+    for (c, (cf, _)) in per_channel.iter().enumerate() {
+        for f in 0..frames {
+            for j in 0..k {
+                coeffs[(f * k + j) * 3 + c] = cf[f * k + j];
+            }
+        }
+    }
+    let all: Vec<f64> = per_channel.into_iter().flat_map(|(_, r)| r).collect();
+    Ok(NormalSkyFit {
+        coeffs,
+        residual_rms: robust_sigma_owned(all),
+    })
+}
+
 /// Per-pixel multiplier of a [`NormalSky`] (its own `scale` ignored) from the pixel's own
 /// shadow samples: `scale = sum I P / sum P^2` over the pixel's samples and channels, P the
 /// model's prediction. One robust pass drops samples whose channel-summed residual is beyond
@@ -781,6 +995,76 @@ mod tests {
                 use_model,
             )),
         }
+    }
+
+    #[test]
+    fn fit_normal_sky_recovers_coefficients_and_rejects_outliers() {
+        // Samples of an order-1 irradiance g0 + g . n per channel, times a day profile and
+        // the albedo, with every 25th sample an outlier (+0.5, a lit sample mis-detected).
+        let frames = 4;
+        let g = [
+            [0.3, 0.32, 0.36],
+            [0.05, 0.04, 0.03],
+            [-0.02, -0.01, 0.0],
+            [-0.1, -0.12, -0.15],
+        ];
+        let profile: Vec<f64> = (0..frames)
+            .flat_map(|f| [0.6 + 0.2 * f as f64; 3])
+            .collect();
+        let (mut colour, mut albedo, mut normals, mut frame) = (vec![], vec![], vec![], vec![]);
+        let mut state = 7u64;
+        let mut rnd = || {
+            state = state
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            (state >> 11) as f64 / (1u64 << 53) as f64
+        };
+        for f in 0..frames {
+            for i in 0..500 {
+                let z = 2.0 * rnd() - 1.0;
+                let phi = 2.0 * std::f64::consts::PI * rnd();
+                let r = (1.0 - z * z).sqrt();
+                let n = [r * phi.cos(), r * phi.sin(), z];
+                let a = [0.2 + 0.6 * rnd(), 0.2 + 0.6 * rnd(), 0.2 + 0.6 * rnd()];
+                for c in 0..3 {
+                    let irr = g[0][c] + g[1][c] * n[0] + g[2][c] * n[1] + g[3][c] * n[2];
+                    let out = if i % 25 == 0 { 0.5 } else { 0.0 };
+                    colour.push(a[c] * irr * profile[f * 3 + c] + out + 1e-5 * (rnd() - 0.5));
+                }
+                albedo.extend_from_slice(&a);
+                normals.extend_from_slice(&n);
+                frame.push(f);
+            }
+        }
+        let samples = SkySamples {
+            colour: &colour,
+            albedo: &albedo,
+            normals: &normals,
+            frame: &frame,
+        };
+        let fit = fit_normal_sky(&samples, &profile, frames, 1, 5.0).unwrap();
+        for f in 0..frames {
+            for (j, gj) in g.iter().enumerate() {
+                for c in 0..3 {
+                    let truth = profile[f * 3 + c] * gj[c];
+                    let got = fit.coeffs[(f * 4 + j) * 3 + c];
+                    assert!(
+                        (got - truth).abs() < 1e-5,
+                        "f {f} k {j} c {c}: {got} vs {truth}"
+                    );
+                }
+            }
+        }
+        assert!(fit.residual_rms < 1e-5, "rms {}", fit.residual_rms);
+        // Unsorted frames are refused.
+        let bad = [1usize, 0];
+        let s2 = SkySamples {
+            colour: &colour[..6],
+            albedo: &albedo[..6],
+            normals: &normals[..6],
+            frame: &bad,
+        };
+        assert!(fit_normal_sky(&s2, &profile, frames, 1, 5.0).is_err());
     }
 
     #[test]

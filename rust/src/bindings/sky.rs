@@ -347,9 +347,53 @@ fn sky_lit_colour_sums<'py>(
     Ok(out)
 }
 
+/// The normal-dependent sky model's coefficients (F, K, 3) float64 and robust residual RMS
+/// from shadow samples (see `solargonio.sky.fit_normal_sky_model`): `colour`, `albedo` (times
+/// the scale) and `normals` (N, 3) float64, `frame` (N,) int64 non-decreasing, `profile`
+/// (F, 3) float64.
+#[pyfunction]
+#[pyo3(signature = (colour, albedo, normals, frame, profile, order, ridge))]
+#[allow(clippy::too_many_arguments)]
+fn sky_fit_normal_model<'py>(
+    py: Python<'py>,
+    colour: PyReadonlyArrayDyn<'py, f64>,
+    albedo: PyReadonlyArrayDyn<'py, f64>,
+    normals: PyReadonlyArrayDyn<'py, f64>,
+    frame: PyReadonlyArrayDyn<'py, i64>,
+    profile: PyReadonlyArrayDyn<'py, f64>,
+    order: usize,
+    ridge: f64,
+) -> PyResult<(Bound<'py, numpy::PyArrayDyn<f64>>, f64)> {
+    let n = frame.shape().first().copied().unwrap_or(0);
+    check_shape("frame", frame.shape(), &[n])?;
+    check_shape("colour", colour.shape(), &[n, 3])?;
+    check_shape("albedo", albedo.shape(), &[n, 3])?;
+    check_shape("normals", normals.shape(), &[n, 3])?;
+    let nf = profile.shape().first().copied().unwrap_or(0);
+    check_shape("profile", profile.shape(), &[nf, 3])?;
+    let k = sky::sh_len(order).map_err(to_py_err)?;
+    let fr: Vec<usize> = contiguous("frame", &frame)?
+        .iter()
+        .map(|&f| usize::try_from(f))
+        .collect::<Result<_, _>>()
+        .map_err(|_| PyValueError::new_err("frame: expected non-negative frame indices"))?;
+    let samples = sky::SkySamples {
+        colour: contiguous("colour", &colour)?,
+        albedo: contiguous("albedo", &albedo)?,
+        normals: contiguous("normals", &normals)?,
+        frame: &fr,
+    };
+    let prof = contiguous("profile", &profile)?;
+    let out = py
+        .allow_threads(|| sky::fit_normal_sky(&samples, prof, nf, order, ridge))
+        .map_err(to_py_err)?;
+    Ok((to_numpy(py, out.coeffs, &[nf, k, 3])?, out.residual_rms))
+}
+
 pub(crate) fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(sky_subtract, m)?)?;
     m.add_function(wrap_pyfunction!(sky_own_scale, m)?)?;
+    m.add_function(wrap_pyfunction!(sky_fit_normal_model, m)?)?;
     m.add_function(wrap_pyfunction!(sky_shadow_frames, m)?)?;
     m.add_function(wrap_pyfunction!(sky_time_stats, m)?)?;
     m.add_function(wrap_pyfunction!(sky_lit_colour_sums, m)?)?;
