@@ -295,13 +295,13 @@ struct Scratch {
     masked: Vec<u32>,
     /// Group arrays of the projected estimate: coordinates in the plane (a
     /// along u, b along K_S), out of it (d), norms, seed keys and window bounds.
-    work_a: Vec<f32>,
-    work_b: Vec<f32>,
-    work_d: Vec<f32>,
-    work_norm: Vec<f32>,
-    work_key: Vec<f32>,
-    work_lo: Vec<f32>,
-    work_hi: Vec<f32>,
+    work_a: Vec<F8>,
+    work_b: Vec<F8>,
+    work_d: Vec<F8>,
+    work_norm: Vec<F8>,
+    work_key: Vec<F8>,
+    work_lo: Vec<F8>,
+    work_hi: Vec<F8>,
     /// One pixel's samples (pixel-major) for the scalar estimate.
     pixel_samples: Vec<f32>,
     pixel_saturated: Vec<bool>,
@@ -315,7 +315,6 @@ struct Scratch {
 impl Scratch {
     fn new(width: usize, frames: usize) -> Self {
         let chunk = || vec![0f32; width * frames];
-        let group = || vec![0f32; LANES * frames];
         Scratch {
             width,
             red: chunk(),
@@ -328,13 +327,13 @@ impl Scratch {
             pass_through: vec![0; width],
             block_pass: vec![false; width / LANES],
             masked: vec![0; width],
-            work_a: group(),
-            work_b: group(),
-            work_d: group(),
-            work_norm: group(),
-            work_key: group(),
-            work_lo: group(),
-            work_hi: group(),
+            work_a: vec![F8::splat(0.0); frames],
+            work_b: vec![F8::splat(0.0); frames],
+            work_d: vec![F8::splat(0.0); frames],
+            work_norm: vec![F8::splat(0.0); frames],
+            work_key: vec![F8::splat(0.0); frames],
+            work_lo: vec![F8::splat(0.0); frames],
+            work_hi: vec![F8::splat(0.0); frames],
             pixel_samples: vec![0.0; frames * 3],
             pixel_saturated: vec![false; frames],
             valid: Vec::with_capacity(frames),
@@ -1839,6 +1838,15 @@ fn estimate_group(
 ) -> GroupEstimate {
     const L: usize = LANES;
     let w = scr.width;
+    // The group's arrays, one vector per frame (exact lengths: no bounds checks in the loops).
+    let (red, green, blue) = (&scr.red[..], &scr.green[..], &scr.blue[..]);
+    let wa = &mut scr.work_a[..frames];
+    let wb = &mut scr.work_b[..frames];
+    let wd = &mut scr.work_d[..frames];
+    let wn = &mut scr.work_norm[..frames];
+    let wk = &mut scr.work_key[..frames];
+    let wlo = &mut scr.work_lo[..frames];
+    let whi = &mut scr.work_hi[..frames];
     let zero = F8::splat(0.0);
     let one = F8::splat(1.0);
     let ks = basis.s;
@@ -1862,11 +1870,7 @@ fn estimate_group(
     // the projected scatter.
     for f in 0..frames {
         let at = f * w + l0;
-        let m = [
-            F8::load(&scr.red, at),
-            F8::load(&scr.green, at),
-            F8::load(&scr.blue, at),
-        ];
+        let m = [F8::load(red, at), F8::load(green, at), F8::load(blue, at)];
         let known = m[0].eq(m[0]); // NaN = saturated
         sat_any = sat_any | !known;
         unsat_any = unsat_any | known;
@@ -1880,10 +1884,10 @@ fn estimate_group(
         sx += x;
         sy += y;
         n0 += v0.ones();
-        x.store(&mut scr.work_a, f * L);
-        y.store(&mut scr.work_d, f * L);
-        dot8(m, sv).keep(v0).store(&mut scr.work_b, f * L);
-        m2.keep(v0).store(&mut scr.work_norm, f * L);
+        wa[f] = x;
+        wd[f] = y;
+        wb[f] = dot8(m, sv).keep(v0);
+        wn[f] = m2.keep(v0);
     }
     let mut fallback = [false; L];
     let mut v = [[0f32; L]; 2];
@@ -1912,11 +1916,10 @@ fn estimate_group(
     let (mut e_out, mut e_all) = (zero, zero);
     let mut n = U8([0; L]);
     for f in 0..frames {
-        let at = f * L;
-        let x = F8::load(&scr.work_a, at);
-        let y = F8::load(&scr.work_d, at);
-        let z = F8::load(&scr.work_b, at);
-        let m2 = F8::load(&scr.work_norm, at);
+        let x = wa[f];
+        let y = wd[f];
+        let z = wb[f];
+        let m2 = wn[f];
         let valid = m2.gt(zero) & sp2.le(noise2 * m2);
         let a = x * v0 + y * v1;
         let d = y * v0 - x * v1;
@@ -1928,11 +1931,11 @@ fn estimate_group(
         let cos_b = z * inv;
         let sin_b = (one - cos_b * cos_b).max(zero).sqrt();
         let key = -(cos_b + two_sp * inv * sin_b);
-        valid.select(key, neg_inf).store(&mut scr.work_key, at);
-        a.keep(valid).store(&mut scr.work_a, at);
-        d.keep(valid).store(&mut scr.work_d, at);
-        z.keep(valid).store(&mut scr.work_b, at);
-        norm.keep(valid).store(&mut scr.work_norm, at);
+        wk[f] = valid.select(key, neg_inf);
+        wa[f] = a.keep(valid);
+        wd[f] = d.keep(valid);
+        wb[f] = z.keep(valid);
+        wn[f] = norm.keep(valid);
     }
     let mut dof = [0f32; L];
     let mut seed_n = [0u32; L];
@@ -1948,7 +1951,7 @@ fn estimate_group(
     for round in 0..rounds {
         let mut best = neg_inf;
         for f in 0..frames {
-            let key = F8::load(&scr.work_key, f * L);
+            let key = wk[f];
             best = best.max(key.lt(threshold).select(key, neg_inf));
         }
         let mut update = M8([0; L]);
@@ -1964,21 +1967,18 @@ fn estimate_group(
     let inf = F8::splat(f32::INFINITY);
     let (mut sa, mut sb) = (zero, zero);
     for f in 0..frames {
-        let at = f * L;
-        let a = F8::load(&scr.work_a, at);
-        let b = F8::load(&scr.work_b, at);
-        let d = F8::load(&scr.work_d, at);
-        let norm = F8::load(&scr.work_norm, at);
-        let sel = F8::load(&scr.work_key, at).ge(threshold);
+        let a = wa[f];
+        let b = wb[f];
+        let d = wd[f];
+        let norm = wn[f];
+        let sel = wk[f].ge(threshold);
         sa += a.keep(sel);
         sb += b.keep(sel);
         let sig = sigma.max(floor4 * norm);
         let hs = hi * sig;
         let inside_plane = d.abs().le(hs) & norm.gt(zero);
-        inside_plane
-            .select(lo * sig, inf)
-            .store(&mut scr.work_lo, at);
-        hs.store(&mut scr.work_hi, at);
+        wlo[f] = inside_plane.select(lo * sig, inf);
+        whi[f] = hs;
     }
     let mut some = M8([0; L]);
     for l in 0..L {
@@ -1994,11 +1994,10 @@ fn estimate_group(
         }
         let (mut a_sum, mut b_sum) = (zero, zero);
         for f in 0..frames {
-            let at = f * L;
-            let a = F8::load(&scr.work_a, at);
-            let b = F8::load(&scr.work_b, at);
+            let a = wa[f];
+            let b = wb[f];
             let d_in = a * k[1] - b * k[0];
-            let inside = d_in.ge(F8::load(&scr.work_lo, at)) & d_in.le(F8::load(&scr.work_hi, at));
+            let inside = d_in.ge(wlo[f]) & d_in.le(whi[f]);
             a_sum += a.keep(inside);
             b_sum += b.keep(inside);
         }
@@ -2013,15 +2012,14 @@ fn estimate_group(
     // The final window, in 3-D.
     let (mut a_sum, mut b_sum, mut d_sum, mut w2) = (zero, zero, zero, zero);
     for f in 0..frames {
-        let at = f * L;
-        let a = F8::load(&scr.work_a, at);
-        let b = F8::load(&scr.work_b, at);
+        let a = wa[f];
+        let b = wb[f];
         let d_in = a * k[1] - b * k[0];
-        let inside = d_in.ge(F8::load(&scr.work_lo, at)) & d_in.le(F8::load(&scr.work_hi, at));
-        let norm = F8::load(&scr.work_norm, at);
+        let inside = d_in.ge(wlo[f]) & d_in.le(whi[f]);
+        let norm = wn[f];
         a_sum += a.keep(inside);
         b_sum += b.keep(inside);
-        d_sum += F8::load(&scr.work_d, at).keep(inside);
+        d_sum += wd[f].keep(inside);
         w2 += (norm * norm).keep(inside);
     }
     let u = [
@@ -2338,7 +2336,7 @@ fn process_chunk_impl<const AVX2: bool>(
         for (g, &m) in group_masked.iter_mut().zip(lanes(&scr.masked, l0)) {
             *g = m != 0;
         }
-        let est = match basis {
+        let mut est = match basis {
             Some(b) if !group_masked.iter().all(|&m| m) => {
                 Some(estimate_group(scr, l0, frames, b, p))
             }
@@ -2347,8 +2345,8 @@ fn process_chunk_impl<const AVX2: bool>(
         let mut block_pass = false;
         for l in 0..LANES {
             let j = l0 + l;
-            let e = match est.as_ref().and_then(|e| e.est[l].as_ref()) {
-                Some(e) if !group_masked[l] => e.clone(),
+            let e = match est.as_mut().and_then(|e| e.est[l].take()) {
+                Some(e) if !group_masked[l] => e,
                 _ => estimate_lane(scr, j, group_masked[l] || j >= np, frames, ks, basis, p),
             };
             if j < np {
@@ -2408,19 +2406,23 @@ fn process_chunk_impl<const AVX2: bool>(
             ]
         };
         let row = f * w;
+        // Hoisted views (the loop then reloads no pointer from the scratch).
+        let (red, green, blue) = (
+            &scr.red[row..row + w],
+            &scr.green[row..row + w],
+            &scr.blue[row..row + w],
+        );
+        let (kd_r, kd_g, kd_b) = (&scr.kd[0][..w], &scr.kd[1][..w], &scr.kd[2][..w]);
+        let (split_c, split_inv_det) = (&scr.split_c[..w], &scr.split_inv_det[..w]);
+        let kd_il = &scr.kd_interleaved[..3 * w];
+        let (pass_through, block_pass) = (&scr.pass_through[..w], &scr.block_pass[..]);
+        let mut out_d = ch.diffuse.get_mut(f).map(|d| &mut **d);
+        let mut out_s = ch.specular.get_mut(f).map(|d| &mut **d);
         for j0 in (0..np).step_by(LANES) {
-            let m = [
-                F8::load(&scr.red, row + j0),
-                F8::load(&scr.green, row + j0),
-                F8::load(&scr.blue, row + j0),
-            ];
-            let kd = [
-                F8::load(&scr.kd[0], j0),
-                F8::load(&scr.kd[1], j0),
-                F8::load(&scr.kd[2], j0),
-            ];
+            let m = [F8::load(red, j0), F8::load(green, j0), F8::load(blue, j0)];
+            let kd = [F8::load(kd_r, j0), F8::load(kd_g, j0), F8::load(kd_b, j0)];
             let (c, inv_det) = if ks_constant {
-                (F8::load(&scr.split_c, j0), F8::load(&scr.split_inv_det, j0))
+                (F8::load(split_c, j0), F8::load(split_inv_det, j0))
             } else {
                 let c = dot8(kd, kv);
                 (c, one / (one - c * c))
@@ -2437,10 +2439,10 @@ fn process_chunk_impl<const AVX2: bool>(
             let gd = infeasible.select(bd.keep(pick_d), gd);
             let gs = infeasible.select(bs.keep(!pick_d), gs);
             let n = 3 * (np - j0).min(LANES);
-            if scr.block_pass[j0 / LANES] {
+            if block_pass[j0 / LANES] {
                 // Some pixels pass through: diffuse = observation, specular 0
                 // (NaN where the observation is unknown).
-                let pass = M8::load(&scr.pass_through, j0);
+                let pass = M8::load(pass_through, j0);
                 let d = [
                     pass.select(m[0], gd * kd[0]),
                     pass.select(m[1], gd * kd[1]),
@@ -2451,37 +2453,31 @@ fn process_chunk_impl<const AVX2: bool>(
                     pass.select(m[1] - m[1], gs * kv[1]),
                     pass.select(m[2] - m[2], gs * kv[2]),
                 ];
-                if want_d {
-                    put_block::<AVX2>(
-                        &mut ch.diffuse[f][3 * j0..3 * j0 + n],
-                        interleave::<AVX2>(d),
-                    );
+                if let Some(out) = out_d.as_deref_mut() {
+                    put_block::<AVX2>(&mut out[3 * j0..3 * j0 + n], interleave::<AVX2>(d));
                 }
-                if want_s {
-                    put_block::<AVX2>(
-                        &mut ch.specular[f][3 * j0..3 * j0 + n],
-                        interleave::<AVX2>(sp),
-                    );
+                if let Some(out) = out_s.as_deref_mut() {
+                    put_block::<AVX2>(&mut out[3 * j0..3 * j0 + n], interleave::<AVX2>(sp));
                 }
             } else {
                 // Interleaved outputs straight from g broadcast to its three
                 // channels times the interleaved K_D / K_S (no transpose).
-                if want_d {
+                if let Some(out) = out_d.as_deref_mut() {
                     let g3 = broadcast3::<AVX2>(gd);
                     let k3 = [
-                        F8::load(&scr.kd_interleaved, 3 * j0),
-                        F8::load(&scr.kd_interleaved, 3 * j0 + LANES),
-                        F8::load(&scr.kd_interleaved, 3 * j0 + 2 * LANES),
+                        F8::load(kd_il, 3 * j0),
+                        F8::load(kd_il, 3 * j0 + LANES),
+                        F8::load(kd_il, 3 * j0 + 2 * LANES),
                     ];
                     put_block::<AVX2>(
-                        &mut ch.diffuse[f][3 * j0..3 * j0 + n],
+                        &mut out[3 * j0..3 * j0 + n],
                         [g3[0] * k3[0], g3[1] * k3[1], g3[2] * k3[2]],
                     );
                 }
-                if want_s {
+                if let Some(out) = out_s.as_deref_mut() {
                     let g3 = broadcast3::<AVX2>(gs);
                     put_block::<AVX2>(
-                        &mut ch.specular[f][3 * j0..3 * j0 + n],
+                        &mut out[3 * j0..3 * j0 + n],
                         [g3[0] * ks_il[0], g3[1] * ks_il[1], g3[2] * ks_il[2]],
                     );
                 }
