@@ -2342,7 +2342,8 @@ fn process_chunk_impl<const AVX2: bool>(
             }
             _ => None,
         };
-        let mut block_pass = false;
+        let mut kd_lanes = [[0f32; LANES]; 3];
+        let mut pass_lanes = M8([0; LANES]);
         for l in 0..LANES {
             let j = l0 + l;
             let e = match est.as_mut().and_then(|e| e.est[l].take()) {
@@ -2364,17 +2365,31 @@ fn process_chunk_impl<const AVX2: bool>(
                 PixelMode::Unseparated => ([0.0; 3], true),
                 PixelMode::Masked => ([f32::NAN; 3], false),
             };
-            let c = dot(kd, ks[0]);
-            for c2 in 0..3 {
-                scr.kd[c2][j] = kd[c2];
-                scr.kd_interleaved[3 * j + c2] = kd[c2];
+            for c in 0..3 {
+                kd_lanes[c][l] = kd[c];
             }
-            scr.split_c[j] = c;
-            scr.split_inv_det[j] = 1.0 / (1.0 - c * c);
-            scr.pass_through[j] = (pass as u32).wrapping_neg();
-            block_pass |= pass;
+            pass_lanes.0[l] = (pass as u32).wrapping_neg();
         }
-        scr.block_pass[l0 / LANES] = block_pass;
+        // The group's split coefficients, 8 lanes at once.
+        let kd = [F8(kd_lanes[0]), F8(kd_lanes[1]), F8(kd_lanes[2])];
+        let ks0 = [
+            F8::splat(ks[0][0]),
+            F8::splat(ks[0][1]),
+            F8::splat(ks[0][2]),
+        ];
+        let c = dot8(kd, ks0);
+        let one = F8::splat(1.0);
+        for c2 in 0..3 {
+            kd[c2].store(&mut scr.kd[c2], l0);
+        }
+        let kd_il = interleave::<AVX2>(kd);
+        for q in 0..3 {
+            kd_il[q].store(&mut scr.kd_interleaved, 3 * l0 + LANES * q);
+        }
+        c.store(&mut scr.split_c, l0);
+        (one / (one - c * c)).store(&mut scr.split_inv_det, l0);
+        pass_lanes.store(&mut scr.pass_through, l0);
+        scr.block_pass[l0 / LANES] = pass_lanes.any();
     }
 
     // Per frame: G = M K^+ with g >= 0 (EQ33, the exact non-negative
@@ -2497,13 +2512,15 @@ fn process_chunk_impl<const AVX2: bool>(
 /// with transparent huge pages before it is first touched: writing a fresh
 /// 4 KiB-paged buffer costs a page fault per 4 KiB, which measured 3x the
 /// time of the writes themselves on the benchmark machine.
-pub fn large_zeroed(len: usize) -> Vec<f32> {
-    let v = vec![0f32; len];
+pub fn large_zeroed<T: Copy + Default>(len: usize) -> Vec<T> {
+    // T::default() is zero for the numeric types used: the allocation is
+    // then zeroed by the kernel (fresh pages), not written here.
+    let v = vec![T::default(); len];
     #[cfg(target_os = "linux")]
     {
         const HUGE: usize = 2 << 20;
         let start = v.as_ptr() as usize;
-        let end = start + len * std::mem::size_of::<f32>();
+        let end = start + len * std::mem::size_of::<T>();
         let first = start.div_ceil(HUGE) * HUGE;
         let last = end / HUGE * HUGE;
         if last > first {
@@ -2564,12 +2581,14 @@ pub fn separate_to(
         Output::Into(b) => Some(b),
         _ => owned_s.as_deref_mut(),
     };
-    let mut kd = vec![0f32; npix * 3];
-    let mut confidence = vec![0f32; npix];
-    let mut angle = vec![0f32; npix];
-    let mut residual = vec![0f32; npix];
-    let mut flags = vec![0u8; npix];
-    let mut valid_count = vec![0u32; npix];
+    // The maps too (29 MB at 1 MP): first-touch faults of 4 KiB pages were
+    // a few per cent of the kernel's time.
+    let mut kd = large_zeroed::<f32>(npix * 3);
+    let mut confidence = large_zeroed::<f32>(npix);
+    let mut angle = large_zeroed::<f32>(npix);
+    let mut residual = large_zeroed::<f32>(npix);
+    let mut flags = large_zeroed::<u8>(npix);
+    let mut valid_count = large_zeroed::<u32>(npix);
     separate_into(
         inp,
         p,
