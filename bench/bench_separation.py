@@ -13,6 +13,8 @@ specular arrays on every call, so the time includes the kernel zeroing those pag
 touch) and with reused outputs (``diffuse_out=`` / ``specular_out=``: a user separating many
 stacks writes into the same buffers). The reused case is the fair comparison with copyto,
 whose target is preallocated too; the copy is single-threaded, the kernel uses every core.
+One more row times the per-frame illuminant path ((F, 3), the scalar estimator) on the same
+scene with the same colour in every frame.
 
 Run: ``python bench/bench_separation.py [--repeats N] [--size 1000] [--frames 24]``
 """
@@ -85,24 +87,38 @@ def _normalize(v):
         return v / n
 
 
+def _complement_basis(s):
+    """Orthonormal e1, e2 orthogonal to unit s (as the Rust kernel builds them)."""
+    axis = np.zeros(3)
+    axis[int(np.argmin(np.abs(s)))] = 1.0  # first of the least aligned axes
+    e1 = np.cross(s, axis)
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(s, e1)
+    return e1, e2 / np.linalg.norm(e2)
+
+
 def numpy_separate(
     stack, ks, mask, saturated, noise_floor, min_angle_deg=3.0, window_sigmas=2.0, chunk=65536
 ):
     """Same math as rust/src/separation.rs (constant K_S), vectorized over pixel chunks.
 
-    Per pixel: valid samples (angular noise below 0.1 rad by a preliminary plane fit); seed
-    = mean of the 20 % (>= 3) farthest in angle from K_S by a lower confidence bound;
-    noise from the out-of-plane energy; trimmed mean-shift with window [-lo, +hi] noise
-    deviations in angle from K_S and hi out of the plane (up to 40 iterations, until every
-    pixel's window stops changing); NNLS split per sample. (The Rust kernel's restart from the single farthest
-    sample when the window empties never triggers on noisy data.)
+    Per pixel: valid samples; coordinates orthogonal to K_S (x, y) and along it (z); the
+    dichromatic plane span(K_S, u) with u the principal axis of the projected samples (2x2
+    scatter, closed form), its small eigenvalue the preliminary noise; samples with angular
+    noise above 0.1 rad dropped; seed = mean of the 20 % (>= 3) farthest in angle from K_S by a
+    lower confidence bound; noise from the energy outside the plane; trimmed mean-shift on the
+    in-plane angle with fixed per-sample windows [-lo, +hi] noise deviations (and hi out of the
+    plane), up to 40 iterations until every pixel's K_D stops changing; K_D = the 3-D mean of
+    the final window; NNLS split per sample. (The Rust kernel's restart from the single
+    farthest sample when the window empties never triggers on noisy data.)
     """
     F, H, W, _ = stack.shape
     npix = H * W
     flat = stack.reshape(F, npix, 3)
     sat_flat = saturated.reshape(F, npix)
     mask_flat = mask.reshape(npix)
-    ksn = (ks / np.linalg.norm(ks)).astype(np.float32)
+    ksn = (ks / np.linalg.norm(ks)).astype(np.float64)
+    e1, e2 = _complement_basis(ksn)
     diffuse = np.empty_like(stack)
     specular = np.empty_like(stack)
     kd_out = np.full((npix, 3), np.nan, np.float32)
@@ -116,65 +132,79 @@ def numpy_separate(
         sat = sat_flat[:, p0:p1].T
         inside = mask_flat[p0:p1]
         norm2 = (M * M).sum(-1)
-        norm = np.sqrt(norm2)
         valid = ~sat & (M.sum(-1) > noise_floor) & (norm2 > 0) & inside[:, None]
-        # Preliminary noise: smallest eigenvalue of the valid samples' scatter;
-        # samples with angular noise above 0.1 rad are not used for K_D.
-        Mv = M * valid[..., None]
-        scatter = np.einsum("pfi,pfj->pij", Mv.astype(np.float64), Mv.astype(np.float64))
-        lam_min = np.linalg.eigvalsh(scatter)[:, 0]
+        # Coordinates orthogonal to K_S and along it; the projected 2x2 scatter.
+        x = np.where(valid, M @ e1, 0)
+        y = np.where(valid, M @ e2, 0)
+        z = np.where(valid, M @ ksn, 0)
+        xx, xy, yy = (x * x).sum(1), (x * y).sum(1), (y * y).sum(1)
+        sx, sy = x.sum(1), y.sum(1)
+        h = 0.5 * (xx - yy)
+        r = np.hypot(h, xy)
+        l_max = 0.5 * (xx + yy) + r
+        with np.errstate(invalid="ignore", divide="ignore"):
+            l_min = np.where(l_max > 0, np.maximum((xx * yy - xy * xy) / l_max, 0), 0)
+        v0 = np.where(r > 0, np.where(h >= 0, h + r, xy), sx)
+        v1 = np.where(r > 0, np.where(h >= 0, xy, r - h), sy)
+        flip = v0 * sx + v1 * sy < 0
+        v0, v1 = np.where(flip, -v0, v0), np.where(flip, -v1, v1)
+        nv = np.hypot(v0, v1)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            v0, v1 = v0 / nv, v1 / nv
         n0 = valid.sum(1)
-        sigma_pre = np.sqrt(np.maximum(lam_min, 0) / np.maximum(n0 - 2, 1)).astype(np.float32)
+        sigma_pre = np.sqrt(l_min / (np.maximum(n0, 3) - 2))
         valid &= sigma_pre[:, None] ** 2 <= 0.01 * norm2
         n = valid.sum(1)
+        a = np.where(valid, x * v0[:, None] + y * v1[:, None], 0)
+        d = np.where(valid, y * v0[:, None] - x * v1[:, None], 0)
+        b = np.where(valid, z, 0)
+        sigma = np.sqrt((d * d).sum(1) / (np.maximum(n, 3) - 2))
+        norm = np.sqrt(norm2)
         with np.errstate(invalid="ignore", divide="ignore"):
-            cos_b = (M @ ksn) / norm
-        sin_b = np.sqrt(np.maximum(1 - cos_b**2, 0))
-        with np.errstate(invalid="ignore", divide="ignore"):
-            lcb = -(cos_b + 2 * sigma_pre[:, None] / norm * sin_b)  # lower bound of the angle
-        beta_sort = np.where(valid, lcb, -np.inf)
-        seed_n = np.clip(np.ceil(0.2 * n), 3, None)
-        seed_n = np.minimum(seed_n, n)
-        rank = np.argsort(np.argsort(-beta_sort, axis=1), axis=1)
+            cos_b = z / norm
+            sin_b = np.sqrt(np.maximum(1 - cos_b**2, 0))
+            key = -(cos_b + 2 * sigma_pre[:, None] / norm * sin_b)  # lower bound of the angle
+        key = np.where(valid, key, -np.inf)
+        seed_n = np.minimum(np.clip(np.ceil(0.2 * n), 3, None), n)
+        rank = np.argsort(np.argsort(-key, axis=1), axis=1)
         seed = valid & (rank < seed_n[:, None])
-        kd = _normalize((M * seed[..., None]).sum(1))
+        sig = np.maximum(sigma[:, None], 1e-4 * norm)
+        hs = hi * sig
+        lo_w = np.where(valid & (np.abs(d) <= hs), -lo * sig, np.inf)
 
-        nrm = _normalize(np.cross(kd, ksn))
-        oop = (M * nrm[:, None]).sum(-1)
-        sigma = np.sqrt((np.where(valid, oop, 0) ** 2).sum(1) / np.maximum(n - 2, 1))
-        w2 = np.zeros(p1 - p0)
-        prev_win = np.zeros_like(valid)
-        active = np.ones(p1 - p0, bool)
-        for _ in range(40):
-            # Offsets from K_D in and out of the plane (sines), as the kernel does.
-            c = kd @ ksn
-            cr = np.cross(kd, ksn)
-            s = np.linalg.norm(cr, axis=-1, keepdims=True)
+        def unit2(p, q):
+            nn = np.hypot(p, q)
             with np.errstate(invalid="ignore", divide="ignore"):
-                t = (kd * c[:, None] - ksn) / s
-                nrm = cr / s
-                sig = np.maximum(sigma[:, None] / norm, 1e-4)
-                d_in = (M * t[:, None]).sum(-1) / norm
-                d_out_raw = (M * nrm[:, None]).sum(-1)
-                d_out = np.abs(d_out_raw) / norm
-            win = valid & (d_in >= -lo * sig) & (d_in <= hi * sig) & (d_out <= hi * sig)
-            count = win.sum(1)
-            nxt = _normalize((M * win[..., None]).sum(1))
-            ok = active & (count > 0)
-            kd = np.where(ok[:, None], nxt, kd)
-            w2 = np.where(ok, (norm2 * win).sum(1), w2)
-            new_sigma = np.sqrt((np.where(valid, d_out_raw, 0) ** 2).sum(1) / np.maximum(n - 2, 1))
-            sigma = np.where(ok, new_sigma, sigma)
-            converged = (win == prev_win).all(1)  # same window, same K_D
-            active = ok & ~converged
-            prev_win = win
+                return p / nn, q / nn, nn > 0
+
+        ka, kb, active = unit2((a * seed).sum(1), (b * seed).sum(1))
+        for _ in range(40):
+            d_in = a * kb[:, None] - b * ka[:, None]
+            win = (d_in >= lo_w) & (d_in <= hs)
+            na, nb, ok = unit2((a * win).sum(1), (b * win).sum(1))
+            ok &= active
+            same = (na == ka) & (nb == kb)
+            ka, kb = np.where(ok, na, ka), np.where(ok, nb, kb)
+            active = ok & ~same
             if not active.any():
                 break
+        # K_D: the mean of the final window in 3-D.
+        d_in = a * kb[:, None] - b * ka[:, None]
+        win = (d_in >= lo_w) & (d_in <= hs)
+        u = v0[:, None] * e1 + v1[:, None] * e2
+        nrm = v0[:, None] * e2 - v1[:, None] * e1
+        kd = (
+            (a * win).sum(1)[:, None] * u
+            + (b * win).sum(1)[:, None] * ksn
+            + (d * win).sum(1)[:, None] * nrm
+        )
+        kd = _normalize(kd)
         cos_a = kd @ ksn
         angle = np.arccos(np.clip(cos_a, -1, 1))
         split = (n > 0) & (angle >= min_angle)
         kd_sum = kd.sum(-1, keepdims=True)
-        kd_out[p0:p1] = np.where((n > 0)[:, None], kd / kd_sum, np.nan)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            kd_out[p0:p1] = np.where((n > 0)[:, None], kd / kd_sum, np.nan)
         # NNLS per sample (EQ33 with g >= 0), then EQ35/EQ36.
         c = cos_a[:, None]
         b0 = (M * kd[:, None]).sum(-1)
@@ -266,6 +296,18 @@ def main() -> None:
     select = mask[None] & ~sat
     psnr_rust = psnr(r["diffuse"], sc["diffuse"], select)
     del r, r_reuse
+    # The per-frame K_S path (illuminant (F, 3); the scalar 3-D estimator), the same
+    # colour in every frame so that its accuracy compares.
+    ks_frames = np.ascontiguousarray(np.tile(ks, (F, 1)))
+
+    def rust_per_frame():
+        return _core.separate_stack(
+            stack, ks_frames, mask, sat, noise_floor=floor, diffuse_out=d_buf, specular_out=s_buf
+        )
+
+    t_pf, c_pf, r_pf = timed(rust_per_frame, max(1, args.repeats // 2))
+    psnr_pf = psnr(r_pf["diffuse"], sc["diffuse"], select)
+    del r_pf
 
     t_np, c_np, (d_np, _, _) = timed(
         lambda: numpy_separate(stack, ks, mask, sat, floor), args.numpy_repeats
@@ -287,6 +329,11 @@ def main() -> None:
         f"rust, reused outputs  {t_reuse * 1e3:8.1f} ms [{c_reuse * 1e3:7.1f}]   "
         f"{reuse_bw / 1e9:6.2f} GB/s = {100 * reuse_bw / copy_bw:5.1f} % of copy   "
         f"same result: {same}"
+    )
+    print(
+        f"rust, per-frame K_S   {t_pf * 1e3:8.1f} ms [{c_pf * 1e3:7.1f}]   "
+        f"{moved / t_pf / 1e9:6.2f} GB/s = {100 * moved / t_pf / copy_bw:5.1f} % of copy   "
+        f"diffuse PSNR {psnr_pf:5.2f} dB (scalar path, reused outputs)"
     )
     print(
         f"numpy (same math)     {t_np * 1e3:8.1f} ms [{c_np * 1e3:7.1f}]   "
