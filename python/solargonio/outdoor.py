@@ -1298,6 +1298,8 @@ def _run(
         view = inp.camera.view_rays()
 
     # ---------------------------------------------------------------- 3. shadows (first fit)
+    from solargonio.sun import sun_path_geometry
+
     st.start("shadows")
     shadow = None
     fit0 = n0 = None
@@ -1322,6 +1324,8 @@ def _run(
         fit0, n0, a0, unc0, rr0 = _first_fit(
             lum, sun_cam, E_prior, mask, valid, view, min_lit, max_unc, kwargs
         )
+        if not sun_path_geometry(sun_cam).ambiguous:
+            lum = None  # only the equinox stage reads the luminance with its sky again
         first_fit_s = time.perf_counter() - t_sub
         E0 = _fit_irradiance(fit0)
         E0 = E_prior if E0 is None else E0
@@ -1367,8 +1371,6 @@ def _run(
         st.done("skipped", f"sky model {sky_model!r} needs no shadow frames")
 
     # Near a great-circle path the albedo stage refits the frames *with* their sky.
-    from solargonio.sun import sun_path_geometry
-
     lum_with_sky = colour_with_sky = None
     if sun_path_geometry(sun_cam).ambiguous:
         from solargonio.albedo import lit_colour
