@@ -117,11 +117,10 @@ fn matvec(a: &M3, v: V3) -> V3 {
     [dot(a[0], v), dot(a[1], v), dot(a[2], v)]
 }
 
-/// Eigen-decomposition of a symmetric 3x3 matrix by cyclic Jacobi rotations.
-/// Returns eigenvalues ascending and the matching unit eigenvectors.
-pub(crate) fn sym3_eigen(a: &M3) -> ([f64; 3], [V3; 3]) {
-    let mut m = *a;
-    let mut v: M3 = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]];
+/// Cyclic Jacobi rotations of a symmetric 3x3 matrix until it is diagonal; the
+/// rotations are accumulated into `v` only when `VECS` (the values are the same,
+/// bit for bit, either way; skipping the vectors saves a third of the work).
+fn jacobi_diagonalise<const VECS: bool>(m: &mut M3, v: &mut M3) {
     for _sweep in 0..50 {
         let off = m[0][1].abs() + m[0][2].abs() + m[1][2].abs();
         let diag = m[0][0].abs() + m[1][1].abs() + m[2][2].abs();
@@ -147,13 +146,23 @@ pub(crate) fn sym3_eigen(a: &M3) -> ([f64; 3], [V3; 3]) {
                 m[p][k] = c * mpk - s * mqk;
                 m[q][k] = s * mpk + c * mqk;
             }
-            for row in v.iter_mut() {
-                let (vkp, vkq) = (row[p], row[q]);
-                row[p] = c * vkp - s * vkq;
-                row[q] = s * vkp + c * vkq;
+            if VECS {
+                for row in v.iter_mut() {
+                    let (vkp, vkq) = (row[p], row[q]);
+                    row[p] = c * vkp - s * vkq;
+                    row[q] = s * vkp + c * vkq;
+                }
             }
         }
     }
+}
+
+/// Eigen-decomposition of a symmetric 3x3 matrix by cyclic Jacobi rotations.
+/// Returns eigenvalues ascending and the matching unit eigenvectors.
+pub(crate) fn sym3_eigen(a: &M3) -> ([f64; 3], [V3; 3]) {
+    let mut m = *a;
+    let mut v: M3 = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]];
+    jacobi_diagonalise::<true>(&mut m, &mut v);
     let mut idx = [0usize, 1, 2];
     idx.sort_by(|&i, &j| m[i][i].total_cmp(&m[j][j]));
     let vals = [m[idx[0]][idx[0]], m[idx[1]][idx[1]], m[idx[2]][idx[2]]];
@@ -165,38 +174,12 @@ pub(crate) fn sym3_eigen(a: &M3) -> ([f64; 3], [V3; 3]) {
     (vals, vecs)
 }
 
-/// Eigenvalues (ascending) of a symmetric 3x3 matrix: the rotations of
-/// `sym3_eigen` without accumulating the eigenvectors (the same values, bit for
-/// bit, at two thirds of the work; the per-pixel fits need only the values).
+/// Eigenvalues (ascending) of a symmetric 3x3 matrix: `sym3_eigen`'s values
+/// without the eigenvectors (the per-pixel fits need only the values).
 pub(crate) fn sym3_eigenvalues(a: &M3) -> [f64; 3] {
     let mut m = *a;
-    for _sweep in 0..50 {
-        let off = m[0][1].abs() + m[0][2].abs() + m[1][2].abs();
-        let diag = m[0][0].abs() + m[1][1].abs() + m[2][2].abs();
-        if off <= 1e-15 * diag.max(1e-300) {
-            break;
-        }
-        for (p, q) in [(0usize, 1usize), (0, 2), (1, 2)] {
-            if m[p][q].abs() < 1e-300 {
-                continue;
-            }
-            let theta = (m[q][q] - m[p][p]) / (2.0 * m[p][q]);
-            let t = theta.signum() / (theta.abs() + (theta * theta + 1.0).sqrt());
-            let t = if theta == 0.0 { 1.0 } else { t };
-            let c = 1.0 / (t * t + 1.0).sqrt();
-            let s = t * c;
-            for k in 0..3 {
-                let (mkp, mkq) = (m[k][p], m[k][q]);
-                m[k][p] = c * mkp - s * mkq;
-                m[k][q] = s * mkp + c * mkq;
-            }
-            for k in 0..3 {
-                let (mpk, mqk) = (m[p][k], m[q][k]);
-                m[p][k] = c * mpk - s * mqk;
-                m[q][k] = s * mpk + c * mqk;
-            }
-        }
-    }
+    let mut unused: M3 = [[0.0; 3]; 3];
+    jacobi_diagonalise::<false>(&mut m, &mut unused);
     let mut vals = [m[0][0], m[1][1], m[2][2]];
     vals.sort_by(|a, b| a.total_cmp(b));
     vals
