@@ -2644,6 +2644,45 @@ pub fn fit_normals(input: &FitInput<'_>, params: &FitParams) -> KernelResult<Fit
 mod tests {
     use super::*;
 
+    /// A clear day's relative sun irradiance over `frames` frames: 1 at noon, 0.5 at
+    /// the ends (air mass), as a parabola in time.
+    fn air_mass_day(frames: usize) -> Vec<f64> {
+        (0..frames)
+            .map(|i| {
+                let t = i as f64 / (frames - 1) as f64 * 2.0 - 1.0;
+                1.0 - 0.5 * t * t
+            })
+            .collect()
+    }
+
+    /// A single-channel fit input over a `width`-wide sphere image, with no view,
+    /// ambient, sky or valid-sample arrays.
+    fn sphere_input<'a>(
+        img: &'a [f32],
+        sun: &'a [V3],
+        mask: &'a [bool],
+        width: usize,
+        irradiance: Option<&'a [f64]>,
+        albedo_prior: AlbedoPrior<'a>,
+    ) -> FitInput<'a> {
+        FitInput {
+            intensity: img,
+            frames: sun.len(),
+            pixels: mask.len(),
+            channels: 1,
+            sun,
+            irradiance,
+            mask: Some(mask),
+            valid: None,
+            view: None,
+            ambient: None,
+            ambient_per_frame: false,
+            sky: None,
+            albedo_prior,
+            width,
+        }
+    }
+
     /// Sun directions of one day at declination `delta` seen by a camera looking
     /// north at latitude 40 (x east, y down, z north), hour angles -h..h [rad].
     fn daily_path(delta: f64, h: f64, frames: usize) -> Vec<V3> {
@@ -2810,29 +2849,9 @@ mod tests {
         let sun = daily_path(23.4f64.to_radians(), 80f64.to_radians(), 24);
         let (normals, mask) = sphere_normals(32);
         let f = sun.len();
-        let e_true: Vec<f64> = (0..f)
-            .map(|i| {
-                let t = i as f64 / (f - 1) as f64 * 2.0 - 1.0;
-                1.0 - 0.5 * t * t
-            })
-            .collect();
+        let e_true = air_mass_day(f);
         let img = render(&normals, &mask, &sun, &e_true, 0.7);
-        let input = FitInput {
-            intensity: &img,
-            frames: f,
-            pixels: normals.len(),
-            channels: 1,
-            sun: &sun,
-            irradiance: None,
-            mask: Some(&mask),
-            valid: None,
-            view: None,
-            ambient: None,
-            ambient_per_frame: false,
-            sky: None,
-            albedo_prior: AlbedoPrior::Estimate,
-            width: 32,
-        };
+        let input = sphere_input(&img, &sun, &mask, 32, None, AlbedoPrior::Estimate);
         let params = FitParams {
             noise_sigma: Some(1e-4),
             irradiance_iters: 40,
@@ -2908,12 +2927,7 @@ mod tests {
         let sun = daily_path(23.4f64.to_radians(), 80f64.to_radians(), 24);
         let (normals, mask) = sphere_normals(40);
         let f = sun.len();
-        let e_true: Vec<f64> = (0..f)
-            .map(|i| {
-                let t = i as f64 / (f - 1) as f64 * 2.0 - 1.0;
-                1.0 - 0.5 * t * t
-            })
-            .collect();
+        let e_true = air_mass_day(f);
         let mut img = render(&normals, &mask, &sun, &e_true, 0.7);
         let mut state = 12345u64;
         for v in img.iter_mut() {
@@ -2927,22 +2941,7 @@ mod tests {
             }
             *v += (0.0035 * u * 3f64.sqrt()) as f32;
         }
-        let input = FitInput {
-            intensity: &img,
-            frames: f,
-            pixels: normals.len(),
-            channels: 1,
-            sun: &sun,
-            irradiance: None,
-            mask: Some(&mask),
-            valid: None,
-            view: None,
-            ambient: None,
-            ambient_per_frame: false,
-            sky: None,
-            albedo_prior: AlbedoPrior::Estimate,
-            width: 40,
-        };
+        let input = sphere_input(&img, &sun, &mask, 40, None, AlbedoPrior::Estimate);
         let params = FitParams::default();
         let out = fit_normals(&input, &params).unwrap();
         assert!(
@@ -2977,22 +2976,7 @@ mod tests {
         let f = sun.len();
         let e = vec![1.0; f];
         let img = render(&normals, &mask, &sun, &e, 0.6);
-        let input = FitInput {
-            intensity: &img,
-            frames: f,
-            pixels: normals.len(),
-            channels: 1,
-            sun: &sun,
-            irradiance: Some(&e),
-            mask: Some(&mask),
-            valid: None,
-            view: None,
-            ambient: None,
-            ambient_per_frame: false,
-            sky: None,
-            albedo_prior: AlbedoPrior::Scalar(0.6),
-            width: 32,
-        };
+        let input = sphere_input(&img, &sun, &mask, 32, Some(&e), AlbedoPrior::Scalar(0.6));
         let params = FitParams {
             noise_sigma: Some(1e-4),
             estimate_irradiance: false,
