@@ -13,6 +13,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from solargonio import _spill, synth
+from solargonio.errors import InputError
 from solargonio.io import read_exr
 from solargonio.outdoor import input_from_scene, run_outdoor
 
@@ -194,3 +195,24 @@ def test_exr_writes_from_threads_share_the_output_capture(tmp_path, capfd):
         assert np.array_equal(read_exr(tmp_path / f"{i}.exr")[0], img)
     print("still on stdout")
     assert "still on stdout" in capfd.readouterr().out
+
+
+def test_full_spill_disk_is_a_clear_error_before_any_work(tmp_path, monkeypatch):
+    """A spill folder without room: InputError naming the folder (the CLI's exit code 2) at
+    allocation, not an OSError (or SIGBUS through the map) in the middle of a stage, and no
+    OUT written."""
+    import errno
+    import os
+
+    def no_room(fd, offset, length):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(os, "posix_fallocate", no_room, raising=False)
+    with pytest.raises(InputError, match=f"spill folder {tmp_path}: no room for"):
+        _spill.SpilledStack((2, 4, 4, 3), tmp_path)
+    with pytest.raises(InputError, match="spill folder"):
+        _spill.SpilledArrays({"a": np.ones((4, 4), np.float32)}, tmp_path)
+    out = tmp_path / "out"
+    with pytest.raises(InputError, match="spill folder"):
+        run_outdoor(_scene(seed=13), out=out, spill=True, mesh="none", html=False)
+    assert not out.exists()

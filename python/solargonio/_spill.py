@@ -15,11 +15,14 @@ written back, reclaimable) resident memory only while mapped.
 
 from __future__ import annotations
 
+import errno
 import os
 import tempfile
 from collections.abc import Iterator
 
 import numpy as np
+
+from solargonio.errors import InputError
 
 #: Rows per block of the block-wise passes: about 1/16 of a 1 MP stack per block (18 MB for
 #: 24 frames), few enough calls that the per-call overhead is nothing.
@@ -49,7 +52,7 @@ class SpilledStack:
         self._fd = self._file.fileno()
         self.frame_bytes = int(np.prod(self.shape[1:])) * self.dtype.itemsize
         self.row_bytes = self.shape[2] * self.shape[3] * self.dtype.itemsize
-        os.ftruncate(self._fd, self.frame_bytes * self.shape[0])
+        _reserve(self._fd, self.frame_bytes * self.shape[0], directory)
         self._array: np.memmap | None = None
 
     @property
@@ -158,9 +161,10 @@ class SpilledArrays:
         )
         fd = self._file.fileno()
         self._meta: dict[str, tuple[int, tuple, np.dtype]] = {}
+        arrays = {name: np.ascontiguousarray(arr) for name, arr in arrays.items()}
+        _reserve(fd, sum(arr.nbytes for arr in arrays.values()), directory)
         offset = 0
         for name, arr in arrays.items():
-            arr = np.ascontiguousarray(arr)
             self._meta[name] = (offset, arr.shape, arr.dtype)
             if arr.nbytes:
                 _pwrite_all(fd, memoryview(arr.reshape(-1)).cast("B"), offset)
@@ -183,6 +187,28 @@ class SpilledArrays:
             out[name] = arr
         self._file.close()
         return out
+
+
+def _reserve(fd: int, nbytes: int, directory) -> None:
+    """Give the spill file its size with the disk space allocated now: a sparse file would
+    fail later, in the middle of a stage (or with SIGBUS through the memory map), when the
+    disk fills up. A full disk is a clear error naming the folder, before any work."""
+    try:
+        try:
+            os.posix_fallocate(fd, 0, max(nbytes, 1))
+        except (AttributeError, OSError) as err:
+            # No posix_fallocate (e.g. macOS) or a file system without it: the size at least.
+            if isinstance(err, OSError) and err.errno not in (errno.EOPNOTSUPP, errno.EINVAL):
+                raise
+            os.ftruncate(fd, nbytes)
+    except OSError as err:
+        if err.errno not in (errno.ENOSPC, errno.EDQUOT, errno.EFBIG):
+            raise
+        where = tempfile.gettempdir() if directory is None else os.fspath(directory)
+        raise InputError(
+            f"spill folder {where}: no room for {nbytes / 2**20:.0f} MB of temporary stack "
+            "data; free disk space there (or set TMPDIR) or run with spill=False"
+        ) from None
 
 
 def _preadv(fd: int, buf: memoryview, offset: int) -> int:
