@@ -522,12 +522,11 @@ mod tests {
         (0..frames)
             .map(|f| {
                 let h = (-75.0 + 150.0 * f as f64 / (frames - 1) as f64).to_radians();
-                let s = [
+                [
                     h.sin() * e1[0] + h.cos() * e2[0],
                     h.sin() * e1[1] + h.cos() * e2[1],
                     h.sin() * e1[2] + h.cos() * e2[2],
-                ];
-                s
+                ]
             })
             .collect()
     }
@@ -583,8 +582,8 @@ mod tests {
         let out = fit_in_plane(&input, &InPlaneParams::default()).unwrap();
         for p in 0..pixels {
             let n_perp = sub(normals[p], scale(pole, dot(normals[p], pole)));
-            for k in 0..3 {
-                let want = albedo[p] * n_perp[k];
+            for (k, &n_k) in n_perp.iter().enumerate() {
+                let want = albedo[p] * n_k;
                 assert!(
                     (out.m[p * 3 + k] as f64 - want).abs() < 1e-3,
                     "pixel {p} m[{k}] {} vs {want}",

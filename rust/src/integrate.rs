@@ -1303,7 +1303,7 @@ mod tests {
     #[test]
     fn empty_and_isolated_inputs_are_reported() {
         let (w, h) = (8, 8);
-        let n = vec![0.0f32, 0.0, -1.0].repeat(w * h);
+        let n = [0.0f32, 0.0, -1.0].repeat(w * h);
         let empty = vec![false; w * h];
         let err = integrate(
             &n,
