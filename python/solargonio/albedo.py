@@ -95,6 +95,9 @@ class EquinoxFlag(enum.IntFlag):
     UNDECIDED = 2048
     #: The segment is planar (its in-plane directions agree): one normal for the segment.
     PLANAR = 4096
+    #: Level-ground prior (`_ground_prior`): the pixel's in-plane part agrees with ``n = up``
+    #: on the large flat segment at the bottom of the image; its normal is the zenith.
+    GROUND_PRIOR = 8192
 
 
 @dataclass(frozen=True)
@@ -429,6 +432,8 @@ class EquinoxNormals:
     resolution: object | None = None
     #: Summary for report.json.
     report: dict = field(default_factory=dict)
+    #: Pixels whose normal is the level-ground prior's zenith (H, W) bool (see `_ground_prior`).
+    ground: np.ndarray | None = None
 
 
 def _robust_upper(values: np.ndarray, q: float) -> float:
@@ -642,6 +647,175 @@ def _has_fold(mag, sel, env, near: float = 0.97, min_depth: float = 2.0) -> bool
     return bool(np.median(depth[top]) >= min_depth)
 
 
+#: Level-ground prior (`_ground_prior`): a candidate region holds at least this fraction of the
+#: fitted pixels (and `GROUND_MIN_PIXELS`) ...
+GROUND_MIN_FRACTION = 0.05
+GROUND_MIN_PIXELS = 100
+#: ... and at least this share of the mask's lowest tenth of pixels (along the image's "down",
+#: the zenith's projection reversed): the surface the objects stand on.
+GROUND_MIN_LOW_SHARE = 0.25
+#: The prior runs only where the sky test excludes meridian tilts beyond this [degrees]
+#: (ground_sky_ratio 1.3: from about latitude 40 on at the equinox).
+GROUND_MAX_TILT_DEG = 25.0
+#: Largest turn of an area's in-plane direction across it (linear fit in the image, 5th to
+#: 95th percentile) [degrees]. Measured: level ground 0.1-3.2 (96 px composite scenes at 40 and
+#: 65 N), a 64 px sphere's strip through the zenith's direction 28.
+GROUND_MAX_TURN_DEG = 8.0
+#: Width of the opening that keeps only areas of agreeing directions [pixels]: a curved
+#: surface's strip whose in-plane direction happens to match the zenith's is narrower.
+GROUND_OPENING_PX = 5
+
+
+def _meridian_tilts_passing(up, pole, ground_albedo, lim):
+    """The tilts [deg] of a plane inside the meridian plane (toward the pole > 0) whose sky
+    ratio ``V(n) |u_perp| / |n_perp|`` stays within ``[1/lim, lim]`` of level's: what the
+    sky test cannot tell from level ground (the interval around 0)."""
+    w = pole - float(pole @ up) * up
+    if np.linalg.norm(w) < 1e-9:
+        return None
+    w = w / np.linalg.norm(w)
+    s = float(np.linalg.norm(up - float(up @ pole) * pole))
+    tilts = np.arange(0.0, 90.5, 0.5)
+    out = []
+    for sign in (1.0, -1.0):
+        last = 0.0
+        for t in tilts:
+            n = np.cos(np.radians(t)) * up + sign * np.sin(np.radians(t)) * w
+            n_perp = float(np.linalg.norm(n - float(n @ pole) * pole))
+            k = float(sky_view(n, up, ground_albedo)) * s / max(n_perp, 1e-9)
+            if not 1.0 / lim <= k <= lim:
+                break
+            last = t
+        out.append(sign * last)
+    return [out[1], out[0]]
+
+
+def _ground_prior(mag, mhat, c, var_mag, ok, pole, up, ray, o):
+    """Pixels a level-ground prior may decide: ``n = up`` where the data agree with it.
+
+    On a near-great-circle path a pixel shows only ``m = rho n_perp``; for level ground
+    ``n_perp`` is the zenith's in-plane part ``u_perp``, whatever the albedo. Material segments
+    are not used (a textured ground falls apart into many). Instead:
+
+    * per pixel, the in-plane direction ``m/|m|`` lies within ``max(ground_dir_deg, 3 sigma)``
+      of ``u_perp`` (sigma from the fit's covariance) and the zenith faces the camera; an
+      opening of `GROUND_OPENING_PX` keeps only areas of such pixels (a curved surface's strip
+      whose direction crosses the zenith's is narrower). A plane tilted with an east-west
+      component fails this (its ``n_perp`` turns by about ``tilt / |u_perp|``);
+    * a plane's in-plane direction is one vector: fitted linearly in the image, the signed
+      direction may turn by at most `GROUND_MAX_TURN_DEG` across an area (between its 5th and
+      95th percentile), which a curved surface's strip does not pass;
+    * per connected area: large (`GROUND_MIN_FRACTION` of the fitted pixels, at least
+      `GROUND_MIN_PIXELS`), its median direction within ``ground_dir_deg``, and consistent
+      with the sky. A tilt inside the meridian plane (toward the pole or away; a vertical
+      face toward the equator too) keeps ``m``'s direction and changes only ``|n_perp|``,
+      which the sky coefficient sees: for level ground ``c = rho V(up) = rho`` with
+      ``rho = |m| / |u_perp|``, so the median of ``c |u_perp| / |m|`` must lie within a factor
+      ``ground_sky_ratio`` of 1. The meridian tilts this cannot exclude are reported
+      (`_meridian_tilts_passing`; with 1.3 at latitude 40: -24..+14 deg, at 65: -8..+6 deg);
+      where they reach beyond `GROUND_MAX_TILT_DEG` (low latitudes) the prior does not run;
+    * one area must be low in the image (at least `GROUND_MIN_LOW_SHARE` of the mask's
+      lowest tenth along the image's "down", the zenith's projection reversed): the ground.
+      Then the other areas that pass the tests are taken as level too (the ground beyond an
+      object that cuts it; a level top face); without such a ground none is.
+
+    Needs the zenith (``up``) at least ~9 deg from the path's pole (``|u_perp| >= 0.15``).
+    Returns ``(ground (H, W) bool, info dict for report.json)``.
+    """
+    from scipy import ndimage
+
+    H, W = ok.shape
+    ground = np.zeros((H, W), bool)
+    info = {"enabled": True, "pixels": 0, "areas": []}
+    if up is None:
+        info["reason"] = "no camera orientation: the zenith is unknown"
+        return ground, info
+    u_perp = up - float(up @ pole) * pole
+    s = float(np.linalg.norm(u_perp))
+    info["zenith_in_plane"] = s
+    lim = o["ground_sky_ratio"]
+    info["meridian_tilt_not_excluded_deg"] = _meridian_tilts_passing(
+        up, pole, o["ground_albedo"], lim
+    )
+    if s < 0.15:
+        info["reason"] = "the zenith is within 9 deg of the path's pole (nothing to test)"
+        return ground, info
+    passing = info["meridian_tilt_not_excluded_deg"]
+    if passing is None or max(abs(passing[0]), abs(passing[1])) > GROUND_MAX_TILT_DEG:
+        # Near the equator the zenith lies almost in the path plane: a meridian tilt changes
+        # |n_perp| too little for the sky to see it.
+        info["reason"] = (
+            f"the sky cannot exclude meridian tilts beyond {GROUND_MAX_TILT_DEG:g} deg here "
+            "(the zenith is too close to the path plane)"
+        )
+        return ground, info
+    u_hat = u_perp / s
+    visible = np.sum(ray * up, -1) < -o["facing_tolerance"]
+    yy, xx = np.mgrid[0:H, 0:W]
+    down = -np.asarray(up[:2], np.float64)
+    if np.linalg.norm(down) > 0.2:  # the camera does not look straight down: "low" has a sense
+        t = (xx * down[0] + yy * down[1]) / np.linalg.norm(down)
+        lowest = ok & (t >= np.percentile(t[ok], 90)) if ok.any() else ok
+    else:
+        lowest = ok.copy()
+    with np.errstate(invalid="ignore", divide="ignore"):
+        ang = np.degrees(np.arccos(np.clip(mhat @ u_hat, -1.0, 1.0)))
+        sig = np.degrees(np.sqrt(np.maximum(var_mag, 0.0)) / np.maximum(mag, 1e-12))
+        ratio = c * s / np.maximum(mag, 1e-12)
+    tol = np.maximum(o["ground_dir_deg"], 3.0 * np.nan_to_num(sig, nan=90.0))
+    pix_ok = ok & visible & np.isfinite(ang) & (ang <= tol)
+    box = np.ones((GROUND_OPENING_PX, GROUND_OPENING_PX), bool)
+    area = ndimage.binary_opening(pix_ok, structure=box) & pix_ok
+    lab, n = ndimage.label(area, structure=np.ones((3, 3), bool))
+    min_px = max(GROUND_MIN_PIXELS, int(GROUND_MIN_FRACTION * ok.sum()))
+    n_low = max(int(lowest.sum()), 1)
+    sizes = np.bincount(lab.ravel(), minlength=n + 1)
+    rows = []
+    for k in np.flatnonzero(sizes[1:] >= min_px) + 1:
+        sel = lab == k
+        med = np.median(mhat[sel], axis=0)
+        med_ang = float(np.degrees(np.arccos(np.clip(med @ u_hat / np.linalg.norm(med), -1, 1))))
+        use_c = sel & np.isfinite(ratio) & (c > 0)
+        kr = float(np.median(ratio[use_c])) if use_c.sum() >= 10 else float("nan")
+        # A plane's in-plane direction is one vector; a curved surface's turns across the
+        # area (a sphere's strip through the zenith's direction): the signed angle about the
+        # pole, fitted linearly in the image, may change by at most GROUND_MAX_TURN_DEG.
+        phi = np.degrees(np.arctan2(np.cross(u_hat, mhat[sel]) @ pole, mhat[sel] @ u_hat))
+        a = np.stack([np.ones(phi.size), xx[sel], yy[sel]], axis=1).astype(np.float64)
+        coef = np.linalg.lstsq(a, phi, rcond=None)[0]
+        trend = a[:, 1:] @ coef[1:]
+        turn = float(np.percentile(trend, 95) - np.percentile(trend, 5))
+        row = {
+            "pixels": int(sel.sum()),
+            "low_share": float((lowest & sel).sum() / n_low),
+            "median_direction_deg": med_ang,
+            "direction_turn_deg": turn,
+            "sky_ratio": kr,
+            "accepted": False,
+        }
+        checks = {
+            "level": med_ang <= o["ground_dir_deg"] and turn <= GROUND_MAX_TURN_DEG,
+            "sky": bool(np.isfinite(kr) and 1.0 / lim <= kr <= lim),
+        }
+        row["failed"] = [name for name, v in checks.items() if not v]
+        if not row["failed"] and row["low_share"] >= GROUND_MIN_LOW_SHARE:
+            row["accepted"] = True
+            ground |= sel
+        elif not row["failed"]:
+            row["failed"] = ["low"]
+        rows.append((row, sel))
+    # Once the ground is found, other areas that pass the level and sky tests are level too
+    # (the ground beyond an object that cuts it, a level top face).
+    if ground.any():
+        for row, sel in rows:
+            if row["failed"] == ["low"]:
+                row.update(accepted=True, failed=[], joined="level area besides the ground")
+                ground |= sel
+    info["areas"] = [row for row, _ in rows]
+    info["pixels"] = int(ground.sum())
+    return ground, info
+
+
 def _sky_validation(evidence, one, known, n1, min_pixels: int = 50):
     """How often the sky evidence agrees with visibility where visibility decided.
 
@@ -843,6 +1017,9 @@ def equinox_normals(
     min_piece_pixels: int = 20,
     undecided_unknown: bool = True,
     bounce_rounds_max: int = 0,
+    ground_prior: bool = True,
+    ground_dir_deg: float = 3.0,
+    ground_sky_ratio: float = 1.3,
 ) -> EquinoxNormals:
     """Normals on a near-great-circle sun path from albedo evidence, visibility and integrability.
 
@@ -908,6 +1085,16 @@ def equinox_normals(
         40 deg N with ground bounce, one round raised the MAE from 8.9 to 20.7 deg and the
         oracle-choice error from 8.8 to 11.4 deg (the ground's light on a face depends on
         the very sign being decided, and its strength on the ground's unknown albedo).
+    ground_prior : bool
+        Level-ground prior (`_ground_prior`): on the large flat segment at the bottom of the
+        image whose in-plane directions agree with the zenith's and whose sky coefficient
+        agrees with a level surface, ``n = up`` (flagged GROUND_PRIOR). Needs ``up_cam``.
+    ground_dir_deg : float
+        Direction tolerance of the level-ground test (at least 3 sigma of the pixel's own)
+        [degrees].
+    ground_sky_ratio : float
+        Largest factor between the sky coefficient and a level surface's, ``c |u_perp| / |m|``
+        against 1 (the meridian-tilt test).
 
     Returns
     -------
@@ -963,6 +1150,9 @@ def equinox_normals(
         evidence_min=evidence_min,
         min_piece_pixels=min_piece_pixels,
         undecided_unknown=undecided_unknown,
+        ground_prior=bool(ground_prior),
+        ground_dir_deg=float(ground_dir_deg),
+        ground_sky_ratio=float(ground_sky_ratio),
     )
     fit_kw = dict(
         irradiance=irradiance,
@@ -1045,6 +1235,19 @@ def _solve(fit, m_, material, segment, p, up, ray, o) -> EquinoxNormals:
     for row in seg_table:
         if row["source"].startswith("sky"):
             flags[ok & (segment == row["segment"])] |= np.uint16(EquinoxFlag.ALBEDO_FROM_SKY)
+    # Level ground (its own evidence and tests, `_ground_prior`): n = up, rho = |m| / |u_perp|.
+    ground = np.zeros((H, W), bool)
+    ground_info = {"enabled": False}
+    if o["ground_prior"]:
+        var_m = np.maximum(fit.cov[..., 0] + fit.cov[..., 3], 0.0).astype(np.float64) / 2.0
+        ground, ground_info = _ground_prior(mag, mhat, c, var_m, ok, p, up, ray, o)
+    if ground.any():
+        u_perp_len = float(np.linalg.norm(up - float(up @ p) * p))
+        albedo = np.where(ground, mag / u_perp_len, albedo)
+        r_plus[ground] = np.nan
+        r_minus[ground] = np.nan
+        flags[ground] &= np.uint16(0xFFFF ^ int(EquinoxFlag.ALBEDO_FROM_SKY))
+        flags[ground] |= np.uint16(EquinoxFlag.GROUND_PRIOR)
     no_alb = ok & ~(np.isfinite(albedo) & (albedo > 0))
     flags[no_alb] |= np.uint16(EquinoxFlag.NO_ALBEDO)
     good = ok & ~no_alb
@@ -1065,6 +1268,8 @@ def _solve(fit, m_, material, segment, p, up, ray, o) -> EquinoxNormals:
     # in-plane direction, which may face the camera).
     n1h = _candidates(mhat, np.clip(r1 * (1.0 + o["albedo_slack"]), 0.0, 1.0), p)[0]
     n2h = _candidates(mhat, np.clip(r2 * (1.0 + o["albedo_slack"]), 0.0, 1.0), p)[1]
+    for cand in (n1, n2, n1h, n2h):  # the prior's one answer: not two-fold, faces the camera
+        cand[ground] = up
     away1 = (np.sum(n1 * ray, -1) > facing_tolerance) & (np.sum(n1h * ray, -1) > facing_tolerance)
     away2 = (np.sum(n2 * ray, -1) > facing_tolerance) & (np.sum(n2h * ray, -1) > facing_tolerance)
     # On a planar segment each side's r comes from the sky model alone, too uncertain for a
@@ -1104,6 +1309,11 @@ def _solve(fit, m_, material, segment, p, up, ray, o) -> EquinoxNormals:
     dang = np.minimum(dr / np.maximum(np_, 1e-6), np.sqrt(2.0 * dr))
     ddir = np.sqrt(var_mag) / np.maximum(mag, 1e-12)
     unc = np.degrees(np.hypot(dang, ddir))
+    if ground.any():
+        # The prior's error as far as the data see it: the in-plane direction's offset from
+        # the zenith's and its own noise (a meridian tilt is invisible here, see _ground_prior).
+        off = np.arccos(np.clip(mhat @ ((up - float(up @ p) * p) / u_perp_len), -1.0, 1.0))
+        unc = np.where(ground, np.degrees(np.hypot(off, ddir)), unc)
     unc[~good] = np.nan
     flags[good & (unc > o["max_uncertainty_deg"])] |= np.uint16(EquinoxFlag.ILL_CONDITIONED)
 
@@ -1126,7 +1336,9 @@ def _solve(fit, m_, material, segment, p, up, ray, o) -> EquinoxNormals:
             r_k = resolve_ambiguity(
                 n1f.astype(np.float32),
                 n2f.astype(np.float32),
-                good & ~both,
+                # The level ground is no neighbour of the objects' integrability: across
+                # their contact the surface is not continuous.
+                good & ~both & ~ground,
                 min(tau, 60.0),
                 ambiguous=ambiguous,
                 normals=np.nan_to_num(known).astype(np.float32),
@@ -1188,6 +1400,7 @@ def _solve(fit, m_, material, segment, p, up, ray, o) -> EquinoxNormals:
         "median_margin": float(np.median(res.margins))
         if res is not None and res.n_regions
         else None,
+        "ground_prior": ground_info,
     }
     return EquinoxNormals(
         normals=normals.astype(np.float32),
@@ -1204,6 +1417,7 @@ def _solve(fit, m_, material, segment, p, up, ray, o) -> EquinoxNormals:
         fit=fit,
         resolution=res,
         report=report,
+        ground=ground,
     )
 
 
@@ -1222,6 +1436,8 @@ class PipelineEquinox:
     #: Two-fold pixels (after visibility) and the undecided ones (unknown), (H, W) bool.
     two_fold: np.ndarray
     undecided: np.ndarray
+    #: Pixels decided by the level-ground prior (H, W) bool.
+    ground: np.ndarray
     #: Stage statistics for report.json.
     stats: dict
 
@@ -1257,6 +1473,7 @@ def equinox_stage(
     min_lit: int = 4,
     tau_deg: float | None = None,
     ground_albedo: float = 0.2,
+    ground_prior: bool = True,
 ) -> PipelineEquinox:
     """The outdoor pipeline's step for a near-great-circle path: `equinox_normals` on the frames
     *with* their sky (the per-pixel offset is identifiable there; the pipeline's sky stage,
@@ -1283,7 +1500,7 @@ def equinox_stage(
         Clear-sky DHI/DNI per frame (the start of the sky profile ``g_f = ratio E_f``).
     chroma : (H, W, 3), optional
         Diffuse colour (the separation's K_D).
-    noise_sigma, min_lit, tau_deg, ground_albedo
+    noise_sigma, min_lit, tau_deg, ground_albedo, ground_prior
         As in `equinox_normals`.
     """
     import dataclasses
@@ -1311,6 +1528,7 @@ def equinox_stage(
         ground_albedo=ground_albedo,
         noise_sigma=noise_sigma,
         min_lit=min_lit,
+        ground_prior=ground_prior,
         **kw,
     )
     ef = eq.fit
@@ -1336,9 +1554,12 @@ def equinox_stage(
         FitFlag.RESOLVED_BY_VISIBILITY
     )
     flags[two_fold] |= np.uint16(FitFlag.AMBIGUOUS | FitFlag.ALBEDO_FROM_PRIOR)
+    # Level ground: two-fold per pixel too, decided by a prior (its albedo follows from it).
+    ground = mask & np.asarray(eq.ground, bool) & known
+    flags[ground] |= np.uint16(FitFlag.AMBIGUOUS | FitFlag.ALBEDO_FROM_PRIOR)
     unc = eq.uncertainty_deg
     conf = np.where(known, 1.0 / (1.0 + (np.nan_to_num(unc, nan=90.0) / 5.0) ** 2), 0.0)
-    conf = np.where(two_fold, 0.5 * conf, conf).astype(np.float32)
+    conf = np.where(two_fold | ground, 0.5 * conf, conf).astype(np.float32)
     new_fit = dataclasses.replace(
         fit,
         normals=eq.normals,
@@ -1349,7 +1570,7 @@ def equinox_stage(
         n2=np.where(known[..., None], eq.normals, eq.n2).astype(np.float32),
         # Two-fold before the choice (visibility, integrability, sky): decided here, so the
         # pipeline's ambiguity stage does not run again on them.
-        ambiguous=mask & (two_fold | ((eq.flags & EquinoxFlag.BY_VISIBILITY) != 0)),
+        ambiguous=mask & (two_fold | ground | ((eq.flags & EquinoxFlag.BY_VISIBILITY) != 0)),
         flags=flags,
         confidence=conf,
         residual_rms=ef.rms,
@@ -1377,6 +1598,7 @@ def equinox_stage(
         sky_luminance=sky_l,
         two_fold=two_fold,
         undecided=undecided & mask,
+        ground=ground,
         stats=stats,
     )
 

@@ -53,6 +53,7 @@ __all__ = [
     "FLAG_FEW_LIT",
     "FLAG_FIT_FAILED",
     "FLAG_GRAZING_ONLY",
+    "FLAG_GROUND_PRIOR",
     "FLAG_ILL_CONDITIONED",
     "FLAG_LOW_MARGIN",
     "FLAG_NEVER_LIT",
@@ -93,6 +94,10 @@ FLAG_SKY_FALLBACK = 1024
 #: The fitted normal sees the sun only at grazing incidence (n.s < 0.35 in every valid frame)
 #: and needs an albedo far above the scene's: a reading the data do not support (normal NaN).
 FLAG_GRAZING_ONLY = 2048
+#: Near a great-circle sun path: the normal is the zenith by the level-ground prior (the large
+#: flat surface at the bottom of the image whose data agree with a level plane; see
+#: `solargonio.albedo._ground_prior`). ``run_outdoor(ground_prior=False)`` turns it off.
+FLAG_GROUND_PRIOR = 4096
 
 FLAG_BITS = {
     "OUTSIDE": FLAG_OUTSIDE,
@@ -107,6 +112,7 @@ FLAG_BITS = {
     "FIT_FAILED": FLAG_FIT_FAILED,
     "SKY_FALLBACK": FLAG_SKY_FALLBACK,
     "GRAZING_ONLY": FLAG_GRAZING_ONLY,
+    "GROUND_PRIOR": FLAG_GROUND_PRIOR,
 }
 
 _LUMA = np.array([0.2126, 0.7152, 0.0722], dtype=np.float32)
@@ -1031,6 +1037,7 @@ def run_outdoor(
     max_uncertainty_deg: float = 10.0,
     ambiguity_tau_deg: float | None = None,
     ground_bounce: bool = True,
+    ground_prior: bool = True,
     mesh: str = "grid",
     html: bool = True,
     spill="auto",
@@ -1080,6 +1087,10 @@ def run_outdoor(
         Boundary threshold angle(n1, n2) < tau for the ambiguity regions [degrees].
     ground_bounce : bool
         Include the ground-bounce term in the normal-dependent sky model.
+    ground_prior : bool
+        Near a great-circle sun path (the equinox), give the large flat surface at the bottom
+        of the image the zenith as its normal where its data agree with a level plane (flag
+        GROUND_PRIOR; `solargonio.albedo.equinox_normals`). Needs the camera's orientation.
     mesh : {"grid", "adaptive", "none"}
     html : bool
         Write report.html with ``out``.
@@ -1153,6 +1164,7 @@ def run_outdoor(
             highlights,
             normals_input,
             (spill_mode, spill_dir),
+            ground_prior,
         )
     finally:
         st.close()
@@ -1180,6 +1192,7 @@ def _run(
     highlights_mode="auto",
     normals_input="frames",
     spill_arg=(False, None),
+    ground_prior=True,
 ) -> OutdoorResult:
     # ---------------------------------------------------------------- 1. inputs
     st.start("inputs")
@@ -1754,6 +1767,7 @@ def _run(
             noise_sigma=noise,
             min_lit=min_lit,
             tau_deg=tau,
+            ground_prior=ground_prior,
         )
         fit = equinox.fit
         dlum = np.where(dvalid, equinox.sun_luminance, 0.0).astype(np.float32)
@@ -1837,8 +1851,10 @@ def _run(
             + f"(condition {geometry.condition:.3f})",
             **geo_stats,
         )
+    ground_prior_px = None
     if equinox is not None:  # its regions and undecided pixels feed the flags below
         amb, amb_mask = equinox.region_resolution(), equinox.two_fold
+        ground_prior_px = equinox.ground & mask
     if thesis is not None and fit is not None:
         thesis_normals_resolved = _resolve_thesis(thesis, mask, tau)
     else:
@@ -1920,6 +1936,8 @@ def _run(
         )
     ) != 0
     normals[unknown] = np.nan
+    if ground_prior_px is not None:  # where the normal survived the checks above
+        flags[ground_prior_px & ~unknown] |= FLAG_GROUND_PRIOR
     conf = 1.0 / (1.0 + (np.nan_to_num(unc_deg, nan=90.0) / 5.0) ** 2)
     conf *= np.minimum(1.0, lit_count / (2.0 * min_lit))
     conf *= _model_fit_confidence(fit)

@@ -111,6 +111,14 @@ def add_parser(subparsers) -> None:
         help="what the normal fit sees: sky-free frames (default), without the highlight "
         "samples, or the separated diffuse component (thesis EQ48)",
     )
+    p.add_argument(
+        "--no-ground-prior",
+        dest="ground_prior",
+        action="store_false",
+        help="near the equinox, do not give the level ground at the bottom of the image the "
+        "zenith as its normal (the level-ground prior, flag GROUND_PRIOR, is on by default "
+        "and applied only where the data agree with a level plane)",
+    )
     p.add_argument("--min-lit-frames", type=int, default=4, help="fewest lit frames per normal")
     p.add_argument("--mesh", default="grid", choices=["grid", "adaptive", "none"])
     p.add_argument("--no-html", action="store_true", help="skip report.html")
@@ -138,6 +146,7 @@ def run(args) -> int:
         min_sun_elevation_deg=args.min_sun_elevation,
         normals_method=args.normals,
         min_lit_frames=args.min_lit_frames,
+        ground_prior=args.ground_prior,
         mesh=args.mesh,
         html=not args.no_html,
     )

@@ -1,0 +1,145 @@
+"""Level-ground prior of the equinox stage (`solargonio.albedo._ground_prior`, flag GROUND_PRIOR).
+
+Ground truth: planes rendered here with a known normal (Lambertian, textured albedo, isotropic sky
+with the clear-sky DHI/DNI profile, noise) under the real equinox sun directions of a synthetic
+site, and the composite synthetic scene, whose ground is level. The prior must take a level plane
+and must refuse planes tilted where the data can see the tilt.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from solargonio import synth
+from solargonio.albedo import EquinoxFlag, equinox_normals, sky_view
+from solargonio.outdoor import (
+    FLAG_GROUND_PRIOR,
+    clear_sky_irradiance,
+    clear_sky_ratio,
+    input_from_scene,
+    run_outdoor,
+)
+from solargonio.sun import sun_path_geometry
+
+
+def _rotate(v, axis, deg):
+    a = np.radians(deg)
+    k = np.asarray(axis, float) / np.linalg.norm(axis)
+    return v * np.cos(a) + np.cross(k, v) * np.sin(a) + k * (k @ v) * (1.0 - np.cos(a))
+
+
+def _equinox_geometry(lat):
+    sc = synth.sun_path_scene(
+        latitude_deg=lat, longitude_deg=0.0, date="2026-03-20", n_frames=24, size=(8, 8), seed=1
+    )
+    inp = input_from_scene(sc)
+    el = np.degrees(np.arcsin(np.clip(sc.sun_enu[:, 2], -1.0, 1.0)))
+    e, _ = clear_sky_irradiance(el)
+    return np.asarray(inp.sun_cam, float), inp.up_cam(), e / e.mean(), clear_sky_ratio(el)
+
+
+def _plane(lat, tilt, seed=0, shape=(40, 48)):
+    """A textured Lambertian plane whose normal is the zenith tilted by ``tilt`` (kind, deg):
+    "ew" about the north-south axis (the in-plane direction turns), "meridian" toward the pole
+    (> 0) or away from it (the in-plane direction stays)."""
+    sun, up, e, k = _equinox_geometry(lat)
+    pole = sun_path_geometry(sun).pole
+    kind, deg = tilt
+    north = pole - (pole @ up) * up
+    if kind == "ew":
+        n = _rotate(up, north, deg)
+    else:
+        n = _rotate(up, np.cross(north, up), deg)  # positive: toward the pole
+    h, w = shape
+    yy, xx = np.mgrid[0:h, 0:w]
+    rho = 0.4 * (1.0 + 0.3 * np.sin(xx / 3.0) * np.cos(yy / 4.0))
+    shade = np.clip(sun @ n, 0.0, None)
+    sky = (k * e)[:, None, None] * rho[None] * float(sky_view(n, up, 0.2))
+    y = e[:, None, None] * rho[None] * shade[:, None, None] + sky
+    y = y + np.random.default_rng(seed).normal(0.0, 0.003, y.shape)
+    return y.astype(np.float32), sun, up, e, k, n
+
+
+def _flagged(lat, tilt):
+    y, sun, up, e, k, n = _plane(lat, tilt)
+    r = equinox_normals(y, sun, up_cam=up, irradiance=e, sky_profile=k * e)
+    return r, (r.flags & EquinoxFlag.GROUND_PRIOR) != 0, n
+
+
+@pytest.mark.parametrize("lat", [40.0, 65.0])
+def test_level_plane_takes_the_zenith(lat):
+    r, g, n = _flagged(lat, ("meridian", 0.0))
+    # Level: the data agree everywhere (noise 0.3 % of the signal); the opening trims no edge
+    # pixel of a plane that fills the image. 95 %: margin for the noisiest pixels.
+    assert g.mean() >= 0.95
+    err = np.degrees(np.arccos(np.clip(r.normals[g] @ n, -1.0, 1.0)))
+    assert err.max() < 0.01  # the prior's answer is the zenith itself
+    assert r.report["ground_prior"]["pixels"] == int(g.sum())
+
+
+@pytest.mark.parametrize(
+    ("lat", "tilt"),
+    [
+        (40.0, ("ew", 5.0)),  # the in-plane direction turns by ~6.5 deg: the level test sees it
+        (65.0, ("ew", 5.0)),  # ... by ~12 deg
+        (40.0, ("meridian", -35.0)),  # sky ratio 2.7 (limit 1.3)
+        (65.0, ("meridian", 20.0)),  # toward the pole: sky ratio 0.59
+        (65.0, ("meridian", -20.0)),  # away from it: 4.8
+    ],
+)
+def test_tilted_plane_is_not_taken(lat, tilt):
+    r, g, _ = _flagged(lat, tilt)
+    assert g.sum() == 0, r.report["ground_prior"]
+
+
+def test_low_latitude_does_not_run():
+    # At latitude 15 the zenith is 15 deg from the path plane: a meridian tilt of 60 deg would
+    # keep the sky ratio within 1.3, so the prior cannot be tested and stays off.
+    r, g, _ = _flagged(15.0, ("meridian", 0.0))
+    assert g.sum() == 0
+    assert "meridian tilts" in r.report["ground_prior"]["reason"]
+
+
+def test_pipeline_composite_ground():
+    """The composite scene at 65 N on the equinox: its ground (object 3) is level."""
+    sc = synth.sun_path_scene(
+        latitude_deg=65.0,
+        longitude_deg=0.0,
+        date="2026-03-20",
+        n_frames=24,
+        size=(64, 64),
+        texture=True,
+        multicolor=True,
+        material="shiny",
+        noise=0.005,
+        seed=7,
+    )
+    inp = input_from_scene(sc)
+    on = run_outdoor(inp, mesh="none", html=False)
+    off = run_outdoor(inp, mesh="none", html=False, ground_prior=False)
+    ground_truth = sc.mask & (sc.object_id == 3)
+    g = (on.flags & FLAG_GROUND_PRIOR) != 0
+    # Measured 0.72 of the ground (the rest: cast-shadow edges, contact with the objects,
+    # pixels whose direction misses by > 3 deg); 0.6 leaves margin.
+    assert g[ground_truth].mean() >= 0.6
+    assert not (g & ~ground_truth).any()  # never on an object
+    err = np.degrees(np.arccos(np.clip(np.sum(on.normals[g] * sc.normals[g], -1), -1, 1)))
+    assert np.percentile(err, 95) < 1.0  # the synthetic ground is exactly level
+    assert not ((off.flags & FLAG_GROUND_PRIOR) != 0).any()
+    # Without the prior the level ground stays two-fold and mostly unknown.
+    cov_on = np.isfinite(on.normals[ground_truth][:, 0]).mean()
+    cov_off = np.isfinite(off.normals[ground_truth][:, 0]).mean()
+    assert cov_on >= cov_off + 0.5
+    stats = on.stage("albedo").stats
+    # The stage's count; the pipeline's never-lit check may still take a few (measured 23 of
+    # 1720: dark stripes whose sequence the ground's irradiance curve explains as well).
+    assert 0.95 * stats["ground_prior"]["pixels"] <= g.sum() <= stats["ground_prior"]["pixels"]
+    assert on.report["flag_bits"]["GROUND_PRIOR"] == FLAG_GROUND_PRIOR
+
+
+def test_cli_switch():
+    from solargonio.cli import build_parser
+
+    p = build_parser()
+    assert p.parse_args(["run", "x", "--out", "y"]).ground_prior is True
+    assert p.parse_args(["run", "x", "--out", "y", "--no-ground-prior"]).ground_prior is False
