@@ -3,7 +3,9 @@
 Part 1 — synthetic sun paths (equinox and solstice; latitudes 0, 40 and 65 degrees) rendered by
 `solargonio.synth.sun_path_scene` with every realism option on (noise, quantisation, sky with
 circumsolar and ground bounce, air mass, cast shadows, texture, several body colours, shiny
-material). For each scene, in one run:
+material), and one coated scene (lat 40 solstice with synth's ``coating``: the glossy coat's
+image of the sky and ground and the body's grazing darkening, as a physically based renderer's
+plastic has them). For each scene, in one run:
 
     (d) baseline: plain Lambertian least squares on the raw frames (what a user tries first:
         every frame above 5 % of the pixel's maximum, I = rho n.s, no sky, no separation);
@@ -158,7 +160,7 @@ def _lsq(dlum, sun, mask, valid):
     return fit_normals(dlum, sun, irradiance=None, mask=mask, valid=valid)
 
 
-def _one_scene(lat, label, date, size, repeat):
+def _one_scene(lat, label, date, size, repeat, **scene_options):
     scene = synth.sun_path_scene(
         latitude_deg=lat,
         longitude_deg=0.0,
@@ -174,6 +176,7 @@ def _one_scene(lat, label, date, size, repeat):
         airmass=True,
         noise=0.005,
         seed=7,
+        **scene_options,
     )
     inp = input_from_scene(scene)
     mask = scene.mask
@@ -320,11 +323,22 @@ def breakdown(res, scene):
     return out
 
 
+# The coated scene: lat 40 solstice with the objects' dielectrics as a glossy coating over
+# the body (synth ``coating``: the coat mirrors the sky and ground, Fresnel-weighted and
+# blurred, and darkens the body at grazing angles; Fresnel on the sun's highlight too), as
+# Mitsuba's roughplastic renders them (bench/pbr/RESULTS.md): the renderer gap, every run.
+COATED_SCENE = (40.0, "solstice+coat", "2026-06-21")
+COATED_OPTIONS = dict(coating=True, reflectance="torrance_sparrow")
+
+
 def part1(size, repeat):
     rows = []
     for lat, label, date in SCENES:
         rows += _one_scene(lat, label, date, size, repeat)
         print(f"  done lat {lat:g} {label}", file=sys.stderr)
+    lat, label, date = COATED_SCENE
+    rows += _one_scene(lat, label, date, size, repeat, **COATED_OPTIONS)
+    print(f"  done lat {lat:g} {label}", file=sys.stderr)
     return rows
 
 
@@ -501,12 +515,12 @@ def main():
             "# (solargonio.ambiguity not installed: two-fold pixels are NOT resolved in (a), (c))"
         )
     rows = part1(args.size, args.repeat)
-    hdr = f"{'scene':18s} {'method':42s} {'time s':>8s} {'MAE deg':>8s} {'median':>7s} {'cover':>6s} {'right':>6s} {'sky':>12s}"
+    hdr = f"{'scene':22s} {'method':42s} {'time s':>8s} {'MAE deg':>8s} {'median':>7s} {'cover':>6s} {'right':>6s} {'sky':>12s}"
     print(hdr)
     for r in rows:
         right = r.get("right_candidate")
         print(
-            f"{r['scene']:18s} {r['method']:42s} {r['time_s']:8.3f} {r['mae_deg']:8.2f} "
+            f"{r['scene']:22s} {r['method']:42s} {r['time_s']:8.3f} {r['mae_deg']:8.2f} "
             f"{r['median_deg']:7.2f} {r['coverage']:6.3f} "
             f"{'' if right is None else f'{right:6.3f}':>6s} {r['sky_model']:>12s}"
         )

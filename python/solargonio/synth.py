@@ -974,7 +974,84 @@ def _fresnel_dielectric(c, n_ior=_IOR_DIELECTRIC):
     return 0.5 * a * a * (1 + b * b)
 
 
-def _shade(n, v, dirs, weights, vis, kd, ks, sig, ksc, metal, band_irr, model="eq27"):
+def _coat_transmission(c):
+    """Body light through a glossy dielectric coating at cos(theta) = c, 1 at normal incidence.
+
+    sqrt((1 - F(theta)) / (1 - F(0))), F the smooth interface's Fresnel reflectance
+    (IOR 1.5). A rough interface transmits more evenly than a smooth one; Mitsuba's
+    ``roughplastic`` (GGX alpha 0.12-0.3, tabulated rough transmittance) measures
+    0.72 / 0.81 / 0.87 / 0.92 / 0.98 at cos(i) 0.1 / 0.2 / 0.3 / 0.43 / 0.6 relative to
+    normal incidence (bench/pbr/RESULTS.md); the smooth factor gives 0.45 / 0.69 / 0.84 /
+    0.92 / 0.98 there, its square root 0.67 / 0.83 / 0.92 / 0.96 / 0.99.
+    """
+    f0 = _fresnel_dielectric(np.ones(1))
+    return np.sqrt(np.clip((1 - _fresnel_dielectric(c)) / (1 - f0), 0, None))
+
+
+# cosine-weighted hemispherical mean of _coat_transmission: the factor of the body's
+# share of light that arrives from all directions (sky, ground, other objects)
+_COAT_DIFFUSE_IN = float(
+    2 * np.mean(_coat_transmission((np.arange(2000) + 0.5) / 2000) * (np.arange(2000) + 0.5) / 2000)
+)
+
+# Unit 2D Gaussian samples (K, 2) for the blur of the coating's mirror image: radii at
+# the quantiles of a Rayleigh law, golden-angle azimuths (deterministic, no noise)
+_LOBE_K = 32
+_LOBE_RHO = np.sqrt(-2 * np.log(1 - (np.arange(_LOBE_K) + 0.5) / _LOBE_K))
+_LOBE_PHI = np.pi * (3 - math.sqrt(5)) * np.arange(_LOBE_K)
+
+
+def _coat_environment(prims, points, normals, views, sig, up, own, sky_model, chunk=4096):
+    """How much of the coating's mirror image of a pixel is open sky, and how much ground.
+
+    The sky and ground reflected by a glossy coating, blurred by its roughness: the
+    facet normals spread with width sigma around n, so the mirror direction
+    r = reflect(-v, n) spreads with width 2 sigma. Per pixel, `_LOBE_K` directions
+    around r (Gaussian of width 2 sigma); each that stays above the surface's tangent
+    plane sees the sky (weighted by its angular shape) when it points above the horizon
+    and no primitive blocks it, ground-like radiance otherwise (the ground, or another
+    object, below or in the way). Directions under the tangent plane see nothing (the
+    lobe's masking at grazing view).
+
+    Returns
+    -------
+    sky_gain, ground_gain : (N,) fractions of the lobe [unitless]; the reflected
+        radiance is sky_gain L_sky + ground_gain L_ground.
+    """
+    n_pix = len(points)
+    sky_gain = np.zeros(n_pix)
+    ground_gain = np.zeros(n_pix)
+    for i0 in range(0, n_pix, chunk):
+        sl = slice(i0, i0 + chunk)
+        n, v = normals[sl], views[sl]
+        r = 2 * (n * v).sum(1, keepdims=True) * n - v
+        # an orthonormal pair perpendicular to r
+        helper = np.where(np.abs(r[:, 2:3]) < 0.9, [[0.0, 0.0, 1.0]], [[1.0, 0.0, 0.0]])
+        t1 = np.cross(r, helper)
+        t1 /= np.linalg.norm(t1, axis=1, keepdims=True)
+        t2 = np.cross(r, t1)
+        theta = np.clip(2 * sig[sl, None] * _LOBE_RHO[None, :], 0, np.pi / 2)  # (c, K)
+        off = (
+            np.cos(_LOBE_PHI)[None, :, None] * t1[:, None]
+            + np.sin(_LOBE_PHI)[None, :, None] * t2[:, None]
+        )
+        d = np.cos(theta)[..., None] * r[:, None] + np.sin(theta)[..., None] * off  # (c, K, 3)
+        front = np.einsum("ckx,cx->ck", d, n) > 0
+        cos_up = d @ up
+        open_sky = front & (cos_up > 0)
+        if prims:
+            ii, kk = np.nonzero(open_sky)
+            p = points[sl][ii] + n[ii] * (10 * _EPS)
+            blocked = _occluded(prims, p, d[ii, kk], None if own is None else own[sl][ii])
+            open_sky[ii[blocked], kk[blocked]] = False
+        sky_gain[sl] = (open_sky * _sky_shape(cos_up, sky_model)).mean(axis=1)
+        ground_gain[sl] = (front & ~open_sky).mean(axis=1)
+    return sky_gain, ground_gain
+
+
+def _shade(
+    n, v, dirs, weights, vis, kd, ks, sig, ksc, metal, band_irr, model="eq27", coat_body=None
+):
     """Diffuse and specular (N,3) for a set of weighted directional sources.
 
     n, v: (N,3) unit normal and view (toward the camera); dirs (K,3); weights (K,);
@@ -984,6 +1061,8 @@ def _shade(n, v, dirs, weights, vis, kd, ks, sig, ksc, metal, band_irr, model="e
     lobe times Fresnel F(theta_d) / F(0) (exact for dielectrics of index 1.5,
     Schlick with F0 = the metal's colour) and the V-groove masking-shadowing G of
     Torrance & Sparrow (1967), so ks and K_S keep their normal-incidence meaning.
+    ``coat_body`` (N,) bool: those pixels' body light passes a glossy coating (incidence
+    factor `_coat_transmission` per source direction; the view factor is the caller's).
     Works in pixel chunks so that memory stays O(chunk x K).
     """
     chunk = max(1, 1_000_000 // len(dirs))
@@ -1002,6 +1081,7 @@ def _shade(n, v, dirs, weights, vis, kd, ks, sig, ksc, metal, band_irr, model="e
                 metal[i : i + chunk],
                 band_irr,
                 model,
+                None if coat_body is None else coat_body[i : i + chunk],
             )
             for i in range(0, len(n), chunk)
         ]
@@ -1009,7 +1089,10 @@ def _shade(n, v, dirs, weights, vis, kd, ks, sig, ksc, metal, band_irr, model="e
     cos_i = n @ dirs.T  # (N,K)
     lit = (cos_i > 0) & vis
     w = weights[None, :] * lit
-    diffuse = (w * np.clip(cos_i, 0, None)).sum(axis=1)[:, None] * kd * ~metal[:, None]
+    cos_body = np.clip(cos_i, 0, None)
+    if coat_body is not None and coat_body.any():
+        cos_body = np.where(coat_body[:, None], cos_body * _coat_transmission(cos_body), cos_body)
+    diffuse = (w * cos_body).sum(axis=1)[:, None] * kd * ~metal[:, None]
     if len(dirs) > 1 and np.ptp(v, axis=0).max() < 1e-9:
         # one view vector (orthographic): K half vectors instead of N x K
         half_k = dirs + v[0]
@@ -1154,6 +1237,10 @@ class SyntheticScene:
     ambient: np.ndarray
     #: (F,H,W) bool attached or cast shadow of the direct light's (centre) direction.
     shadow: np.ndarray
+    #: (F,H,W,3) float32 outdoor ``coating=True``: the part of ``ambient`` the specular
+    #: lobe reflects (the coating's image of the sky and ground, the circumsolar
+    #: highlight); ``ambient - ambient_specular`` is the body's. None otherwise.
+    ambient_specular: np.ndarray | None = None
     #: (F,) indoor light angles a [deg]; light direction (sin a, 0, -cos a).
     light_angles_deg: np.ndarray | None = None
     #: Outdoor: tz-aware frame times.
@@ -1234,9 +1321,16 @@ def _render(
     reflectance="eq27",
     interreflection=False,
     sky_model="isotropic",
+    coating=False,
     progress_desc="render",
 ):
-    """Render geometry and per-frame direct (and sky) light. Returns dict of arrays."""
+    """Render geometry and per-frame direct (and sky) light. Returns dict of arrays.
+
+    ``coating`` (outdoor): the objects' (not the surroundings') dielectrics carry a glossy
+    coating: body light through `_coat_transmission` at incidence and at view, and the
+    coating's image of the sky and ground blurred by its roughness (`_coat_environment`)
+    and Fresnel-weighted at the mirror angle.
+    """
     from solargonio.progress import progress
 
     h, w = cam.height, cam.width
@@ -1256,7 +1350,11 @@ def _render(
     diffuse = np.zeros((n_f, h * w, 3), np.float32)
     specular = np.zeros((n_f, h * w, 3), np.float32)
     ambient = np.zeros((n_f, h * w, 3), np.float32)
+    # the ambient light's specular part (circumsolar highlight, the sky's and ground's
+    # reflection), kept only for coated scenes: the coat's share of the frames
+    ambient_specular = np.zeros((n_f, h * w, 3), np.float32) if coating else None
     shadow = np.zeros((n_f, h * w), bool)
+    coat_body = None  # (N,) bool: pixels whose body light passes a coating (outdoor ``coating``)
     if outdoor_light is not None:
         env = _environment(
             prims if multi else [],
@@ -1284,6 +1382,26 @@ def _render(
             f_m = ksc + ((1 - c_r) ** 5)[:, None] * (1 - ksc)
             colour = np.where(metal[:, None], f_m, f_d)
         env_gain = lobe_integral[:, None] * colour
+        if coating:
+            is_object = np.array([not getattr(p, "surround", False) for p in prims], bool)
+            coated = is_object[own] & ~metal
+            coat_body = coated
+            # the coating's mirror image: blurred by the lobe, masked at grazing view,
+            # Fresnel-weighted at the mirror angle (theta_d = theta_r) for dielectrics
+            # (normal incidence = ks: the lobe's meaning kept), Schlick for metals
+            coat_sky, coat_ground = _coat_environment(
+                prims if multi else [], hp, hn, hv, sig, up, own, sky_model
+            )
+            c_r = np.clip((hn * hv).sum(1), 1e-6, 1)
+            f_d = (_fresnel_dielectric(c_r) / _fresnel_dielectric(np.ones(1)))[:, None] * ksc
+            f_m = ksc + ((1 - c_r) ** 5)[:, None] * (1 - ksc)
+            env_gain = lobe_integral[:, None] * np.where(metal[:, None], f_m, f_d)
+            sky_weight = np.where(is_object[own], coat_sky, sky_weight)
+            above_weight = np.where(is_object[own], 1 - coat_ground, above_weight)
+            # body: out through the coating toward the camera; in from the whole hemisphere
+            # for the ambient light (the sun's incidence factor is `_shade`'s)
+            body_view = np.where(coated, _coat_transmission(c_r), 1.0)[:, None]
+            body_ambient = body_view * np.where(coated, _COAT_DIFFUSE_IN, 1.0)[:, None]
     if diffuser is not None:
         # ring spacing at most 2/3 of the narrowest lobe: ripples about 0.5 % of the peak
         eps = math.acos(diffuser[0] / (diffuser[0] + diffuser[1]))
@@ -1310,7 +1428,11 @@ def _render(
         else:
             vis = np.ones((len(hn), len(dirs)), bool)
             centre_occ = np.zeros(len(hn), bool)
-        dif, spe = _shade(hn, hv, dirs, wts, vis, kd, ks, sig, ksc, metal, band_irr, reflectance)
+        dif, spe = _shade(
+            hn, hv, dirs, wts, vis, kd, ks, sig, ksc, metal, band_irr, reflectance, coat_body
+        )
+        if coat_body is not None:
+            dif = dif * body_view
         diffuse[f, hit] = dif
         specular[f, hit] = spe
         shadow[f, hit] = (hn @ s_world <= 0) | centre_occ
@@ -1343,10 +1465,16 @@ def _render(
                 metal,
                 sky["circumsolar_n"],
                 reflectance,
+                coat_body,
             )
+            if coat_body is not None:
+                diff_amb = diff_amb * body_ambient
+                cs_dif = cs_dif * body_view
             l_env = sky_weight[:, None] * l_sky + (1 - above_weight[:, None]) * l_gnd
             env_spec = env_gain * l_env
             ambient[f, hit] = diff_amb + cs_dif + cs_spe + env_spec
+            if ambient_specular is not None:
+                ambient_specular[f, hit] = cs_spe + env_spec
             # background: the sky seen directly, brighter toward the sun; ground below the horizon
             bd = d[~hit]
             cos_sun = np.clip(bd @ s_world, -1, 1)
@@ -1365,6 +1493,9 @@ def _render(
         "diffuse": diffuse.reshape(n_f, h, w, 3),
         "specular": specular.reshape(n_f, h, w, 3),
         "ambient": ambient.reshape(n_f, h, w, 3),
+        "ambient_specular": None
+        if ambient_specular is None
+        else ambient_specular.reshape(n_f, h, w, 3),
         "shadow": shadow.reshape(n_f, h, w),
     }
     for name, arr, fill in (
@@ -1435,6 +1566,7 @@ def _finish(
         diffuse=geo["diffuse"],
         specular=geo["specular"],
         ambient=geo["ambient"],
+        ambient_specular=geo.get("ambient_specular"),
         shadow=geo["shadow"],
         ks_color=geo["ks_color"].astype(np.float32),
         metal=geo["metal"],
@@ -1773,6 +1905,7 @@ def sun_path_scene(
     interreflection: bool = True,
     sky_model: str = "isotropic",
     reflectance: str = "eq27",
+    coating: bool = False,
     sun_scale: float = 0.65,
     auto_exposure: bool = False,
     base_exposure_s: float = 1 / 500,
@@ -1844,6 +1977,17 @@ def sun_path_scene(
         Default 0: a clear day.
     reflectance : {"eq27", "torrance_sparrow"}
         Specular model, as in `moving_light_scene`.
+    coating : bool
+        The objects' dielectrics as a glossy coating over a diffuse body (paint,
+        plastic, what Mitsuba's ``roughplastic`` renders), with its two effects beyond
+        EQ27: the coating's image of the sky and ground, blurred by the lobe's
+        roughness (width 2 sigma_alpha around the mirror direction, other objects
+        blocking the sky) and Fresnel-weighted at the mirror angle (4x at 70 degrees
+        of view, 14x at 84), so grazing and upward views mirror much more sky; and the
+        body's grazing darkening, ``sqrt((1 - F(theta)) / (1 - F(0)))`` at incidence
+        and at view (IOR 1.5; ``_coat_transmission``). Off (default): EQ27's body
+        (Lambertian) and the sky reflected unblurred at constant strength. The
+        ambient's specular part is returned in ``ambient_specular``.
     sun_scale : float
         Frame units of a unit (zenith-sun) beam: sets the exposure.
     auto_exposure : bool
@@ -1979,6 +2123,7 @@ def sun_path_scene(
         reflectance=reflectance,
         interreflection=interreflection,
         sky_model=sky_model,
+        coating=coating,
         progress_desc="synth sun path",
     )
     exposure = None
@@ -2039,6 +2184,7 @@ def sun_path_scene(
             interreflection=interreflection,
             sky_model=sky_model,
             reflectance=reflectance,
+            coating=coating,
             sky=sky,
             ground_bounce=ground_bounce,
             aerosol_depth=aerosol_depth,
