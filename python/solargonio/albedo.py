@@ -854,12 +854,18 @@ def _total_curl(n, ambiguous) -> float:
     return float(curl[ok].sum() / max(int(ok.sum()), 1))
 
 
-def _pieces(ambiguous, regions, segment):
+def _pieces(ambiguous, regions, segment, outside_kernel=None):
     """Integrability regions cut along the segments (connected parts), labels 1..; 0 for the
-    kernel's boundary pixels (region 0)."""
+    kernel's boundary pixels (region 0). Pixels ``outside_kernel`` (not given to the
+    integrability kernel) are cut along their segments alone."""
     from scipy import ndimage
 
-    key = np.where(ambiguous & (regions > 0), regions.astype(np.int64) * 100003 + segment, -1)
+    inside = regions > 0
+    if outside_kernel is not None:
+        inside = inside | outside_kernel
+    key = np.where(
+        ambiguous & inside, np.maximum(regions, 0).astype(np.int64) * 100003 + segment, -1
+    )
     out = np.zeros(ambiguous.shape, np.int64)
     valid = key >= 0
     if not valid.any():
@@ -917,7 +923,7 @@ def _decide(
     regions = np.asarray(res.regions)
     kernel_undecided = np.asarray(res.undecided, bool)
 
-    pieces = _pieces(ambiguous, regions, segment)
+    pieces = _pieces(ambiguous, regions, segment, outside_kernel=planar & ambiguous)
     ev = np.nan_to_num(evidence).ravel()
     seg_rows = {r["segment"]: r for r in seg_table}
     table = {int(r["label"]): r for r in res.region_table}
@@ -1336,9 +1342,11 @@ def _solve(fit, m_, material, segment, p, up, ray, o) -> EquinoxNormals:
             r_k = resolve_ambiguity(
                 n1f.astype(np.float32),
                 n2f.astype(np.float32),
-                # The level ground is no neighbour of the objects' integrability: across
-                # their contact the surface is not continuous.
-                good & ~both & ~ground,
+                # Planar segments are decided by their own sky costs (both of their
+                # candidate planes are integrable), the level ground by its prior: neither
+                # goes into the objects' regions, whose choice it would sway (across a
+                # contact the surface is not continuous).
+                good & ~both & ~ground & ~planar,
                 min(tau, 60.0),
                 ambiguous=ambiguous,
                 normals=np.nan_to_num(known).astype(np.float32),
