@@ -325,10 +325,11 @@ def breakdown(res, scene):
 
 # The coated scene: lat 40 solstice with the objects' dielectrics as a glossy coating over
 # the body (synth ``coating``: the coat mirrors the sky and ground, Fresnel-weighted and
-# blurred, and darkens the body at grazing angles; Fresnel on the sun's highlight too), as
-# Mitsuba's roughplastic renders them (bench/pbr/RESULTS.md): the renderer gap, every run.
+# blurred, and darkens the body at grazing angles), as Mitsuba's roughplastic renders them
+# (bench/pbr/RESULTS.md): the renderer gap, every run. The sun's highlight stays EQ27's and
+# the ground keeps its own (uncoated) gloss, as in the other rows.
 COATED_SCENE = (40.0, "solstice+coat", "2026-06-21")
-COATED_OPTIONS = dict(coating=True, reflectance="torrance_sparrow")
+COATED_OPTIONS = dict(coating=True)
 
 
 def part1(size, repeat):

@@ -150,3 +150,16 @@ def test_composite_coat_share_has_mitsubas_size():
     lit = obj[None] & ~s.shadow
     share = coat[lit].sum() / full[lit].sum()
     assert 0.07 < share < 0.2, share
+
+
+def test_surroundings_are_not_coated():
+    """The ground keeps its own (uncoated) reflection: only the objects wear the coat."""
+    kw = dict(shape="composite", size=(40, 40), n_frames=3, noise=0, seed=4)
+    plain, coated = synth.sun_path_scene(**kw), synth.sun_path_scene(coating=True, **kw)
+    ground = max(range(len(plain.primitives)), key=lambda k: plain.primitives[k]["kind"] == "rect")
+    g = plain.mask & (plain.object_id == ground)
+    assert g.sum() > 100
+    np.testing.assert_allclose(coated.diffuse[:, g], plain.diffuse[:, g], rtol=1e-6, atol=1e-9)
+    np.testing.assert_allclose(coated.ambient[:, g], plain.ambient[:, g], rtol=1e-5, atol=1e-8)
+    obj = plain.mask & (plain.object_id != ground)
+    assert np.abs(coated.ambient[:, obj] - plain.ambient[:, obj]).max() > 1e-3

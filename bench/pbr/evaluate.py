@@ -31,7 +31,9 @@ Run::
     python bench/pbr/evaluate.py /tmp/pbr/lat40_solstice /tmp/pbr/lat40_equinox [--synth]
 
 ``--synth`` also renders `solargonio.synth.sun_path_scene` at the same site, day, camera and
-frame count and evaluates it the same way, so the gap between the two renderers is visible.
+frame count and evaluates it the same way, so the gap between the two renderers is visible;
+``--synth-coated`` the same with synth's glossy coating (the coat's image of sky and ground, the
+body's grazing darkening); ``--skip-render`` evaluates only the synth equivalents.
 """
 
 from __future__ import annotations
@@ -296,8 +298,11 @@ def load_case(folder: Path) -> dict:
     return {"name": folder.name, "folder": folder, "tl": tl, "gt": gt, "meta": meta}
 
 
-def synth_case(meta: dict, workdir: Path) -> dict:
-    """The equivalent `solargonio.synth` scene: same site, day, frames, camera, image size."""
+def synth_case(meta: dict, workdir: Path, coated: bool = False) -> dict:
+    """The equivalent `solargonio.synth` scene: same site, day, frames, camera, image size.
+
+    ``coated``: the objects as a glossy coating over the body (synth ``coating=True``), as
+    Mitsuba's roughplastic."""
     from solargonio import synth
     from solargonio.timelapse import load_timelapse
 
@@ -311,19 +316,23 @@ def synth_case(meta: dict, workdir: Path) -> dict:
         camera_azimuth_deg=cam["azimuth_deg"], camera_elevation_deg=cam["elevation_deg"],
         fov_deg=spec["fov_deg"], multicolor=True, texture=True, ground_albedo=spec["ground_albedo"],
         min_elevation_deg=spec["min_elevation_deg"] - 1, seed=spec["seed"],
+        **(dict(coating=True) if coated else {}),
     )  # fmt: skip
-    folder = workdir / ("synth_" + spec["name"])
+    prefix = "synth_coated_" if coated else "synth_"
+    folder = workdir / (prefix + spec["name"])
     synth.write_timelapse_folder(sc, folder)
     tl = load_timelapse(folder)
     gt = {
         "normals": sc.normals, "mask": sc.mask,
-        "pass_diffuse": (sc.diffuse + sc.ambient).astype(np.float32),
+        # specular-free: the coat's image of the environment out too when it is known
+        "pass_diffuse": (sc.diffuse + sc.ambient - (0 if sc.ambient_specular is None
+                                                    else sc.ambient_specular)).astype(np.float32),
         "pass_full": (sc.diffuse + sc.specular + sc.ambient).astype(np.float32),
         "pass_sun_direct": sc.diffuse.astype(np.float32),
         "sun_cam": sc.light_dirs, "sun_rgb": (sc.illuminant * sc.irradiance[:, None] * 3),
         "albedo": sc.kd, "shadow": sc.shadow,
     }  # fmt: skip
-    return {"name": "synth_" + spec["name"], "folder": folder, "tl": tl, "gt": gt,
+    return {"name": prefix + spec["name"], "folder": folder, "tl": tl, "gt": gt,
             "meta": {}, "scene": sc}  # fmt: skip
 
 
@@ -510,19 +519,31 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("folders", nargs="+", type=Path)
     ap.add_argument("--synth", action="store_true", help="also evaluate synth's equivalent scene")
+    ap.add_argument(
+        "--synth-coated",
+        action="store_true",
+        help="also evaluate synth's equivalent with a glossy coating (synth coating=True)",
+    )
+    ap.add_argument(
+        "--skip-render",
+        action="store_true",
+        help="evaluate only the synth equivalents, not the folders' own frames",
+    )
     ap.add_argument("--json", type=Path, default=None, help="write all results here")
     args = ap.parse_args(argv)
     results = []
     with tempfile.TemporaryDirectory() as tmp:
         for folder in args.folders:
             case = load_case(folder)
-            r = evaluate(case)
-            print_report(r)
-            results.append(r)
-            if args.synth and case["meta"]:
-                sr = evaluate(synth_case(case["meta"], Path(tmp)))
-                print_report(sr)
-                results.append(sr)
+            if not args.skip_render:
+                r = evaluate(case)
+                print_report(r)
+                results.append(r)
+            for wanted, coated in ((args.synth, False), (args.synth_coated, True)):
+                if wanted and case["meta"]:
+                    sr = evaluate(synth_case(case["meta"], Path(tmp), coated=coated))
+                    print_report(sr)
+                    results.append(sr)
     if args.json:
         args.json.write_text(json.dumps(results, indent=1, default=float))
     return 0

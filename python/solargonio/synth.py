@@ -1395,7 +1395,9 @@ def _render(
             c_r = np.clip((hn * hv).sum(1), 1e-6, 1)
             f_d = (_fresnel_dielectric(c_r) / _fresnel_dielectric(np.ones(1)))[:, None] * ksc
             f_m = ksc + ((1 - c_r) ** 5)[:, None] * (1 - ksc)
-            env_gain = lobe_integral[:, None] * np.where(metal[:, None], f_m, f_d)
+            coat_gain = lobe_integral[:, None] * np.where(metal[:, None], f_m, f_d)
+            # the surroundings (ground, backdrop) keep their uncoated reflection
+            env_gain = np.where(is_object[own][:, None], coat_gain, env_gain)
             sky_weight = np.where(is_object[own], coat_sky, sky_weight)
             above_weight = np.where(is_object[own], 1 - coat_ground, above_weight)
             # body: out through the coating toward the camera; in from the whole hemisphere
