@@ -234,6 +234,59 @@ def component_budget(gt, mask) -> dict:
     return out
 
 
+def coat_budget(gt, mask, view, up_cam) -> dict:
+    """The glossy coat's share and its image of the environment (full - specular-free pass).
+
+    On the shadow samples (true normal away from the sun or no direct light) the coat shows
+    only its image of the sky and ground: its ratio to the sky's horizontal irradiance
+    (estimated from the body's sky on upward pixels: specular-free minus sun+bounce pass, per
+    albedo and (1 + n.up) / 2; reads ~15 % low, the body being ~0.85 of Lambert at normal view)
+    by cos(theta_r) and by whether the mirror direction r = reflect(-v, n) is above the
+    horizon; its colour and day profile; and the coat's share of the sunlit object light.
+    """
+    if "pass_full" not in gt or "pass_diffuse" not in gt or "pass_sun_diffuse" not in gt:
+        return {}
+    n = np.nan_to_num(gt["normals"]).astype(np.float64)
+    v = np.asarray(view, np.float64)
+    cos_r = np.einsum("hwk,hwk->hw", n, v)
+    r = 2 * cos_r[..., None] * n - v
+    r_up = r @ up_cam
+    n_up = n @ up_cam
+    full, dif = gt["pass_full"].astype(np.float64), gt["pass_diffuse"].astype(np.float64)
+    coat = (full - dif) @ LUMA
+    sky_body = (dif - gt["pass_sun_diffuse"]) @ LUMA
+    alb = gt["albedo"].astype(np.float64) @ LUMA
+    cos_i = np.einsum("hwk,fk->fhw", n, gt["sun_cam"])
+    pred = alb[None] * (gt["sun_rgb"] @ LUMA)[:, None, None] * np.clip(cos_i, 0, None) / np.pi
+    direct = gt["pass_sun_direct"].astype(np.float64) @ LUMA
+    shadow = mask[None] & ((cos_i < -0.05) | (direct < 0.05 * pred))
+    lit = mask[None] & ~shadow
+    upward = mask & (n_up > 0.3)
+    if not upward.any() or not shadow.any():
+        return {}
+    e_sky = np.array([
+        np.median((sky_body[f] / np.maximum(alb * (1 + n_up) / 2, 1e-3))[upward])
+        for f in range(len(coat))
+    ])  # fmt: skip
+    ratio = coat / np.maximum(e_sky, 1e-9)[:, None, None]
+    out = {"share_of_sunlit_light": float(coat[lit].sum() / (full @ LUMA)[lit].sum())}
+    by = {}
+    for lo, hi in ((0.0, 0.3), (0.3, 0.5), (0.5, 0.7), (0.7, 0.85), (0.85, 1.01)):
+        for label, above in (("below", False), ("above", True)):
+            sel = shadow & ((cos_r >= lo) & (cos_r < hi) & ((r_up > 0) == above))[None]
+            if sel.sum() >= 10:
+                by[f"cos_r {lo:.2f}-{hi:.2f}, mirror {label} horizon"] = round(
+                    float(np.median(ratio[sel])), 4)  # fmt: skip
+    out["coat_over_sky_irradiance_in_shadow"] = by
+    rgb = (full - dif)[shadow].sum(axis=0)
+    out["shadow_coat_chromaticity"] = np.round(rgb / rgb.sum(), 3).tolist()
+    # the image alone (shadow samples: no highlight), per frame, relative to its day mean
+    prof = np.array([coat[f][shadow[f]].mean() if shadow[f].any() else np.nan
+                     for f in range(len(coat))])  # fmt: skip
+    out["shadow_coat_per_frame_rel"] = np.round(prof / np.nanmean(prof), 2).tolist()
+    return out
+
+
 # --------------------------------------------------------------------------- runs
 
 
@@ -477,6 +530,11 @@ def evaluate(case: dict, quiet: bool = False) -> dict:
         ill_true = gt["sun_rgb"] / gt["sun_rgb"].sum(1, keepdims=True)
         notes["illuminant_err_max"] = float(np.abs(np.asarray(res.illuminant) - ill_true).max())
     budget = component_budget(gt, mask)
+    if budget:
+        coat = coat_budget(gt, mask, -tl.camera.view_rays().astype(np.float64),
+                           tl.camera.enu_to_camera(np.array([0.0, 0.0, 1.0])))  # fmt: skip
+        if coat:
+            budget["coat"] = coat
     best = (
         "outdoor"
         if "outdoor" in est_normals
@@ -511,6 +569,13 @@ def print_report(r: dict) -> None:
             f"  direct sun body reflection / Lambert (albedo E cos/pi): median "
             f"{b['direct_over_lambert_median']:.3f}, by cos(i) {b['direct_over_lambert_by_cos']}"
         )
+        if "coat" in b:
+            c = b["coat"]
+            print(f"  coat (full - specular-free): {c['share_of_sunlit_light']:.1%} of the sunlit "
+                  f"light; in shadow, colour {c['shadow_coat_chromaticity']}, per frame "
+                  f"{c['shadow_coat_per_frame_rel']}")  # fmt: skip
+            for k, val in c["coat_over_sky_irradiance_in_shadow"].items():
+                print(f"    coat / E_sky_h (shadow), {k}: {val}")
     for k, v in r["notes"].items():
         print(f"  {k}: {v}")
 
