@@ -1115,11 +1115,11 @@ fn predict(m: V3, t: &FrameTerm, up: V3) -> f64 {
 }
 
 fn jacobian(m: V3, t: &FrameTerm, up: V3) -> V3 {
-    let mn = norm(m).max(1e-300);
+    let m_hat = scale(m, 1.0 / norm(m).max(1e-300));
     let lit = if dot(m, t.s) > 0.0 { 1.0 } else { 0.0 };
     let mut j = [0.0; 3];
     for k in 0..3 {
-        j[k] = t.e * (lit * t.s[k] + t.c * m[k] / mn + t.d * up[k]);
+        j[k] = t.e * (lit * t.s[k] + t.c * m_hat[k] + t.d * up[k]);
     }
     j
 }
@@ -1299,7 +1299,9 @@ fn fit_pixel_from(
         // iteration: |m|, m.u and m.s_f are computed once (as `predict` and
         // `jacobian` would, so the arithmetic is the same).
         let mn = norm(m);
-        let mn_j = mn.max(1e-300);
+        // d|m|/dm, once per iteration (a division per frame and component was the
+        // fit's most expensive line).
+        let m_hat = scale(m, 1.0 / mn.max(1e-300));
         let mu = dot(m, up);
         work.tmp.clear();
         for &f in valid {
@@ -1368,18 +1370,25 @@ fn fit_pixel_from(
             };
             let mut j = [0.0; 3];
             for k in 0..3 {
-                j[k] = t.e * (litf * t.s[k] + t.c * m[k] / mn_j + t.d * up[k]);
+                j[k] = t.e * (litf * t.s[k] + t.c * m_hat[k] + t.d * up[k]);
             }
+            // The upper triangle only (the system is symmetric; mirrored below).
             for i in 0..3 {
-                for k in 0..3 {
-                    a[i][k] += w * j[i] * j[k];
+                let wj = w * j[i];
+                for k in i..3 {
+                    a[i][k] += wj * j[k];
                 }
-                b[i] += w * j[i] * r;
+                b[i] += wj * r;
             }
             tr += w * dot(j, j);
         }
         if lit < params.min_lit {
             return None;
+        }
+        for i in 1..3 {
+            for k in 0..i {
+                a[i][k] = a[k][i];
+            }
         }
         for (i, row) in a.iter_mut().enumerate() {
             row[i] += 1e-9 * tr;
