@@ -265,7 +265,8 @@ def breakdown(res, scene):
     mirror about the path plane is closer to the truth by > 2 deg); truly sunlit frames
     (``scene.shadow``); near a cast-shadow boundary (the truth has >= 1 cast frame); the
     fit's uncertainty; highlight pixels (rendered specular > 20 % of the direct diffuse
-    at some lit frame); the sky left in the sky-free frames (its day sum over the direct
+    at some lit frame); the sky left in the sky-free frames, or at the equinox in what the
+    equinox stage's own per-pixel sky leaves of the frames (its day sum over the direct
     diffuse's, from the rendered ambient less its circumsolar part, which is shadowed with
     the sun and taken by the fit's E_f); the object.
     """
@@ -290,7 +291,16 @@ def breakdown(res, scene):
     highlight = ((spec > 0.2 * np.maximum(direct, 1e-6)) & (direct > 0)).any(axis=0)
     # The rendered ambient holds the circumsolar sky, which is shadowed with the sun and
     # belongs to its irradiance (the fit's E_f takes it): not sky left over.
-    left = (scene.ambient - circumsolar(scene) - (scene.frames - res.frames_no_sky)) @ luma
+    removed = (scene.frames - res.frames_no_sky) @ luma
+    albedo_stage = res.stage("albedo")
+    if albedo_stage is not None and albedo_stage.status == "run":
+        # Near a great circle the normals come from the equinox stage's in-plane fit of the
+        # frames *with* their sky, which takes its own sky c g_f per pixel (res.sky holds its
+        # day mean c mean(g)): that is the sky the normals saw, not the sky stage's.
+        g = np.asarray(albedo_stage.stats["sky_profile"], np.float64)
+        day = np.nan_to_num(res.sky @ luma)
+        removed = day[None] * (g / max(float(g.mean()), 1e-12))[:, None, None]
+    left = (scene.ambient - circumsolar(scene)) @ luma - removed
     left_ratio = left.sum(axis=0) / np.maximum(direct.sum(axis=0), 1e-6)
     total = np.nansum(err[ok])
     cats = [
