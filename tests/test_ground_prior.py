@@ -135,6 +135,8 @@ def test_pipeline_composite_ground():
     # 1720: dark stripes whose sequence the ground's irradiance curve explains as well).
     assert 0.95 * stats["ground_prior"]["pixels"] <= g.sum() <= stats["ground_prior"]["pixels"]
     assert on.report["flag_bits"]["GROUND_PRIOR"] == FLAG_GROUND_PRIOR
+    assert on.report["statistics"]["ground_prior_pixels"] == int(g.sum())
+    assert off.report["statistics"]["ground_prior_pixels"] == 0
 
 
 def test_cli_switch():

@@ -2048,6 +2048,8 @@ def _run(
         "pixels_with_normal": int(lit_mask.sum()),
         "ambiguity_regions": int(len(getattr(amb, "margins", []))) if amb is not None else 0,
         "ambiguous_pixels": int(amb_mask.sum()),
+        # Normals from the level-ground prior (equinox stage; flag GROUND_PRIOR).
+        "ground_prior_pixels": int(((flags & FLAG_GROUND_PRIOR) != 0).sum()),
         "conditioning": geo_stats,
         "sky_model": sky_est.model if sky_est is not None else "none",
         "sky_reason": sky_est.reason if sky_est is not None else "sky model 'none' requested",
