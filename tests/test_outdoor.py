@@ -213,23 +213,25 @@ def test_skip_logic_recorded_for_a_scene_without_highlights():
 
 
 @pytest.mark.xfail(
-    reason="normals helper: on a one-day equinox path the albedo of a textured, multi-material "
-    "scene is not identifiable per pixel; the candidates from the uniform albedo prior are "
-    "~15 deg off (median) even with a perfect choice, so no resolver reaches 4 deg here yet",
+    reason="issue 5's equinox target on the objects is not met: on a one-day equinox path the "
+    "albedo of a textured, multi-material object is not identifiable per pixel (segment albedo "
+    "off by 0.83-1.44x), measured seed 8: objects 24.9 deg mean, 20.4 median, 14 % returned; "
+    "the level ground is decided by the ground prior (test_ground_prior.py)",
     strict=False,
 )
 def test_equinox_resolves_the_ambiguity():
-    pytest.importorskip("solargonio.ambiguity", reason="ambiguity stage not installed yet")
     scene = _scene(date="2026-03-20", seed=8)
     res = run_outdoor(scene, mesh="none")
-    amb = res.stage("ambiguity")
     assert res.geometry.ambiguous
-    assert amb.status == "run"
-    sel = scene.mask & np.all(np.isfinite(res.normals), -1)
+    # On a great-circle path the equinox stage decides |n_p| and the two-fold choice (its own
+    # integrability regions), not the ambiguity stage.
+    assert res.stage("albedo").status == "run"
+    objects = scene.mask & (scene.object_id != 3)  # 3: the ground plane
+    sel = objects & np.all(np.isfinite(res.normals), -1)
     err = _angles(res.normals, scene.normals, sel)
-    # Issue target at the equinox: MAE <= 5 deg (bench, 96 px); here 8 deg mean, 4 deg median.
-    assert np.median(err) <= 4.0, np.median(err)
-    assert np.mean(err) <= 8.0, np.mean(err)
+    # Issue target at the equinox: MAE <= 5 deg; and the objects must be mostly returned.
+    assert sel.sum() >= 0.8 * objects.sum(), sel.sum() / objects.sum()
+    assert np.mean(err) <= 5.0, np.mean(err)
 
 
 # ---------------------------------------------------------------------------------------------
