@@ -313,3 +313,34 @@ def test_api_rejects_sun_behind_every_surface():
     with pytest.raises(InputError, match="behind every surface"):
         run_outdoor(input_from_arrays(frames, sun))
     assert math.isfinite(float(frames.sum()))
+
+
+def test_reliable_first_fit_reads_residuals_absolute_or_relative_to_albedo():
+    """The first fit's reliability gate for shadow frames (`outdoor._reliable_first_fit`): a
+    large dark matte ground fits closely (residual 0.003 at albedo 0.2) and sets the mask's
+    typical absolute residual; bright glossy objects (0.012 at albedo 0.5: 4x the ground in
+    frame units, 1.6x relative to albedo) must stay reliable, a failed fit (0.2: 67x / 27x)
+    must not, nor an unknown residual or a pixel outside the mask. Without a residual map
+    every mask pixel is reliable."""
+    from solargonio.outdoor import _reliable_first_fit
+
+    h, w = 20, 30
+    mask = np.ones((h, w), bool)
+    mask[:, -2:] = False
+    rr = np.full((h, w), 0.003)
+    alb = np.full((h, w), 0.2)
+    objects = np.zeros((h, w), bool)
+    objects[2:8, 2:12] = True  # 60 of 560 mask pixels: the ground dominates the median
+    rr[objects], alb[objects] = 0.012, 0.5
+    rr[3, 3] = 0.2  # a failed fit on the object
+    rr[5, 5] = np.nan
+    rgb = np.repeat(alb[..., None], 3, axis=-1)  # RGB albedo: its luminance is used
+    for a in (alb, rgb):
+        rel = _reliable_first_fit(rr, a, mask)
+        assert rel[objects].sum() == objects.sum() - 2
+        assert not rel[3, 3] and not rel[5, 5]
+        assert rel[mask & ~objects].all()
+        assert not rel[~mask].any()
+    # The absolute reading alone (the gate before) drops every object pixel here.
+    assert not (rr[objects] <= 3.0 * np.median(rr[mask])).any()
+    assert _reliable_first_fit(None, alb, mask).sum() == mask.sum()

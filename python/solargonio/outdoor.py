@@ -777,6 +777,41 @@ def _first_fit(lum, sun_cam, E_prior, mask, valid, view, min_lit, max_unc, kwarg
     )
 
 
+#: A first-fit pixel gives no shadow frames when its residual RMS is more than this many times
+#: the mask's median both as it is and relative to its albedo (see `_reliable_first_fit`).
+FIRST_PASS_RELIABLE_RATIO = 3.0
+
+
+def _reliable_first_fit(residual_rms, albedo, mask) -> np.ndarray:
+    """Pixels whose first fit is good enough to say which frames are in shadow, (H, W) bool.
+
+    A fit is poor when its residual RMS is far above the typical one, `FIRST_PASS_RELIABLE_RATIO`
+    times the mask's median, both in frame units *and relative to the pixel's albedo*. The
+    absolute test alone takes its "typical" from the largest surface in the mask: a large dark
+    matte ground (the automatic mask takes it in) fits the first pass's model closely, while the
+    first fit's model error on glossy objects scales with their brightness. Measured on the
+    Mitsuba renders, lat40 solstice with the ground in the mask: 39 % of the object pixels
+    passed the absolute test (95 % without the ground), the median residual of the objects'
+    fits was 3.9x the ground's, relative to albedo 1.7x; the pixels that lost their shadow
+    frames took the shared sky model's term and came back 28.6 deg off (8.7 with the objects
+    alone). A pixel far off in both terms is still out.
+    """
+    if residual_rms is None:
+        return mask.copy()
+    rr = np.nan_to_num(np.asarray(residual_rms, np.float64), nan=np.inf)
+    alb = np.asarray(albedo, np.float64)
+    alb = alb @ _LUMA if alb.ndim == 3 else alb
+    with np.errstate(invalid="ignore", divide="ignore"):
+        rel = np.nan_to_num(np.where(alb > 0, rr / alb, np.inf), nan=np.inf)
+
+    def within(x):
+        fin = mask & np.isfinite(x)
+        typical = float(np.median(x[fin])) if fin.any() else np.inf
+        return x <= FIRST_PASS_RELIABLE_RATIO * typical
+
+    return mask & (within(rr) | within(rel))
+
+
 #: `solargonio.separation.Separation` maps (parked on disk during the normal fits, spill mode).
 _SEPARATION_MAPS = ("kd", "confidence", "angle_deg", "residual", "flags", "valid_count")
 
@@ -1354,10 +1389,7 @@ def _run(
         elif "ambient" in kwargs:
             sky_lum0 = kwargs["ambient"]
         # Pixels whose first fit is poor (residual far above the typical) give no shadow frames.
-        reliable = mask.copy()
-        if rr0 is not None:
-            typical = np.nanmedian(rr0[mask]) if np.isfinite(rr0[mask]).any() else np.inf
-            reliable &= np.nan_to_num(rr0, nan=np.inf) <= 3.0 * typical
+        reliable = _reliable_first_fit(rr0, a0, mask)
         shadow = sky.shadow_frames(
             n0,
             sun_cam,
