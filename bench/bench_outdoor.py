@@ -160,7 +160,7 @@ def _lsq(dlum, sun, mask, valid):
     return fit_normals(dlum, sun, irradiance=None, mask=mask, valid=valid)
 
 
-def _one_scene(lat, label, date, size, repeat, **scene_options):
+def _one_scene(lat, label, date, size, repeat, objects_alone=False, **scene_options):
     scene = synth.sun_path_scene(
         latitude_deg=lat,
         longitude_deg=0.0,
@@ -236,6 +236,35 @@ def _one_scene(lat, label, date, size, repeat, **scene_options):
             }
         )
     rows[-1]["breakdown"] = breakdown(res, scene)
+    if objects_alone:
+        rows += _ground_in_mask_rows(scene, inp, res, lat, label, repeat)
+    return rows
+
+
+def _ground_in_mask_rows(scene, inp, res, lat, label, repeat):
+    """The objects' normals with the ground in the mask (the scene's mask, as an automatic mask
+    takes it in) and with the objects' mask alone: what the ground does to the shared
+    estimates (on the Mitsuba renders objects 10.6 vs 16.4 deg at lat 40 solstice;
+    bench/pbr/RESULTS.md). The ground is the scene's last primitive."""
+    objects = scene.mask & (scene.object_id != scene.object_id.max())
+    alone = dataclasses.replace(inp, mask=objects)
+    t_o, res_o = median_time(partial(run_outdoor, alone, mesh="grid"), repeat)
+    scored = dataclasses.replace(scene, mask=objects)
+    rows = []
+    for name, t, r in (
+        ("(c) objects, the ground in the mask", float("nan"), res),
+        ("(c) objects, the objects' mask", t_o, res_o),
+    ):
+        rows.append(
+            {
+                "scene": f"lat {lat:g} {label}",
+                "method": name,
+                "time_s": t,
+                **score(r.normals, scored),
+                "sky_model": r.report["statistics"]["sky_model"],
+                "condition": r.geometry.condition,
+            }
+        )
     return rows
 
 
@@ -348,7 +377,7 @@ def part1(size, repeat):
         rows += _one_scene(lat, label, date, size, repeat)
         print(f"  done lat {lat:g} {label}", file=sys.stderr)
     lat, label, date = COATED_SCENE
-    rows += _one_scene(lat, label, date, size, repeat, **COATED_OPTIONS)
+    rows += _one_scene(lat, label, date, size, repeat, objects_alone=True, **COATED_OPTIONS)
     print(f"  done lat {lat:g} {label}", file=sys.stderr)
     return rows
 
