@@ -2336,7 +2336,9 @@ def _refine_sky(fit, frames, diffuse, separated, sun_cam, mask, saturated, sky_e
     The first round's shadow frames come from a fit that still had the sky in its data; pixels
     whose first normal was poor got none and took the shared model. With the refitted normals
     the shadow frames are found again on the sky-free frames, the residual sky is estimated with
-    the same model family and removed from the frames and the diffuse component (in place).
+    the same model family and removed from the frames and the diffuse component (in place);
+    last, each pixel's own shadow frames give its sky term a per-channel scale where that
+    pays on held-out frames (`_refine_sky_colour`: the sky's colour a glossy coat changes).
     Returns ``(estimate, stats)`` or None when the first round found no pixel-dependent sky.
     """
     if sky_est is None or sky_est.model not in ("normal-model", "per-pixel"):
@@ -2380,12 +2382,112 @@ def _refine_sky(fit, frames, diffuse, separated, sun_cam, mask, saturated, sky_e
         _subtract_residual_spilled(est2, sky_est, frames, diffuse)
     else:
         est2.subtract_residual(frames, sky_est, extra=diffuse if separated else None)
+    colour_stats = _refine_sky_colour(
+        frames, diffuse if separated else None, shadow2, saturated, mask, sky_est, est2
+    )
     return est2, {
         "shadow_samples": int(shadow2.sum()),
         "pixels_with_shadow": int(shadow2.any(axis=0).sum()),
         "residual_sky_mean": float(np.nanmean(est2.term[mask] @ _LUMA)),
         "model": est2.model,
+        "own_colour": colour_stats,
     }
+
+
+#: Per-pixel sky colour (`_refine_sky_colour`): pixels need this many own shadow frames ...
+SKY_COLOUR_MIN_FRAMES = 3
+#: ... the correction must lower the held-out residual of those frames below this fraction ...
+SKY_COLOUR_GATE = 0.98
+#: ... and each channel's sky term changes by a factor within these bounds. (Shrinking the
+#: factor toward 0 with a Gaussian prior of width 0.25 gave less: fixture 10.54 -> 10.64,
+#: lat40 10.47 -> 10.54, lat0 11.53 -> 11.66 deg; measured, RESULTS.md.)
+SKY_COLOUR_BOUNDS = (-0.5, 1.0)
+
+
+def _refine_sky_colour(frames, diffuse, shadow, saturated, mask, sky_est, est2) -> dict:
+    """Per-pixel, per-channel scale of the sky term from the pixel's own shadow frames.
+
+    The sky models' per-pixel terms are albedo-coloured (body reflection of the sky, scaled
+    by one number per pixel for its visibility); a glossy coating adds its image of the sky
+    and the sunlit ground, which is not (measured on Mitsuba's roughplastic: neutral in shadow
+    frames, ~10 % of the light; bench/pbr/RESULTS.md). What is left in a pixel's own shadow
+    frames after the two sky rounds is fitted, per channel, as a multiple c of the total sky
+    term S_f: ``I_f - S_f = c S_f`` (least squares over those frames), and ``c S_f`` is removed
+    from every frame (and from the diffuse component), never taking a sample below minus 3
+    noise sigma. Only where the pixel has at least
+    `SKY_COLOUR_MIN_FRAMES` shadow frames; c within `SKY_COLOUR_BOUNDS`; and only when, with c
+    fitted on alternate shadow frames and scored on the others, the residual's sum of squares
+    over all such pixels falls below `SKY_COLOUR_GATE` times that of no correction (the data
+    decide). Frames, diffuse (in memory or spilled) and ``est2.term`` (the residual sky term
+    the refit and report.json see) are updated in place.
+
+    Returns
+    -------
+    dict
+        ``pixels`` (with enough shadow frames), ``heldout_ratio`` (residual RMS with / without),
+        ``applied`` (bool) and ``median_scale`` (per channel, over those pixels).
+    """
+    F, H, W, _ = frames.shape
+    obs = np.asarray(shadow, bool) & mask[None]
+    if saturated is not None:
+        obs &= ~np.asarray(saturated, bool)
+
+    def total_term(f):
+        return (sky_est.frame_term(f) + est2.frame_term(f)).astype(np.float32)
+
+    # sums per fold (alternate shadow frames of each pixel): r.S, S.S, r.r; frame by frame
+    sums = np.zeros((2, 3, H, W, 3), np.float32)
+    fold = np.zeros((H, W), bool)
+    for f in range(F):
+        o = obs[f]
+        if not o.any():
+            continue
+        t = total_term(f)
+        r = np.asarray(frames[f], np.float32)
+        for k in (0, 1):
+            sel = o & (fold == bool(k))
+            sums[k, 0][sel] += (r * t)[sel]
+            sums[k, 1][sel] += (t * t)[sel]
+            sums[k, 2][sel] += (r * r)[sel]
+        fold ^= o
+    cand = mask & (obs.sum(axis=0) >= SKY_COLOUR_MIN_FRAMES)
+    stats = {"pixels": int(cand.sum()), "heldout_ratio": None, "applied": False}
+    if not cand.any():
+        return stats
+    lo, hi = SKY_COLOUR_BOUNDS
+    rt, tt, rr = (sums[:, i][:, cand].astype(np.float64) for i in range(3))  # (2, P, 3)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        c_fold = np.clip(np.where(tt > 0, rt / tt, 0.0), lo, hi)
+    e0 = float(rr.sum())
+    e1 = float(sum((rr[1 - k] - 2 * c_fold[k] * rt[1 - k] + c_fold[k] ** 2 * tt[1 - k]).sum()
+                   for k in (0, 1)))  # fmt: skip
+    ratio = math.sqrt(max(e1, 0.0) / e0) if e0 > 0 else None
+    stats["heldout_ratio"] = None if ratio is None else round(ratio, 4)
+    if ratio is None or ratio >= SKY_COLOUR_GATE:
+        return stats
+    with np.errstate(divide="ignore", invalid="ignore"):
+        tot = tt.sum(axis=0)
+        c_p = np.clip(np.where(tot > 0, rt.sum(axis=0) / tot, 0.0), lo, hi)  # (P, 3)
+    scale = np.zeros((H, W, 3), np.float32)
+    scale[cand] = c_p
+    mean_corr = np.zeros((H, W, 3), np.float64)
+    floor = -3.0 * float(getattr(est2, "noise_sigma", 0.0) or 0.0)
+    for f in range(F):
+        corr = scale * total_term(f)
+        # as the sky's own bound (`SkyEstimate.bounded_frame_term`): no pixel is left with
+        # less than minus 3 noise sigma (where it was above), no more light than it showed
+        corr = np.minimum(corr, np.maximum(frames[f] - floor, 0.0))
+        frames[f] -= corr
+        if isinstance(diffuse, SpilledStack):
+            diffuse.write_frame(f, diffuse.read_frame(f) - corr)
+        elif diffuse is not None and diffuse is not frames:
+            diffuse[f] -= corr
+        mean_corr += corr
+    est2.term = np.where(
+        mask[..., None], np.nan_to_num(est2.term) + (mean_corr / F), np.nan
+    ).astype(np.float32)
+    stats.update(applied=True, median_scale=np.round(np.median(c_p, axis=0), 4).tolist())
+    return stats
 
 
 #: Never-sunlit test, second reading (see `_no_direct_sun_evidence`): the ground's irradiance
