@@ -108,6 +108,7 @@ def fit_normals_core(
     min_lit: int = 3,
     max_iter: int = 20,
     ambiguity_chi2: float = 9.0,
+    mirror_min_direct: int = 0,
     max_uncertainty_deg: float = 10.0,
     nan_uncertainty_deg: float = 45.0,
     cast_sigmas: float = 4.0,

@@ -129,6 +129,11 @@ class FitFlag(enum.IntFlag):
     #: Ambiguous pixel whose in-plane magnitude exceeds the albedo prior: the
     #: candidates coincide on the path plane (prior too low for this pixel).
     PRIOR_EXCEEDED = 4096
+    #: Unique fit whose mirror image about the path plane explains the samples as well,
+    #: but only through the sky / ground-bounce model (the sun never reaches the mirror:
+    #: ``mirror_min_direct``); the normal is the directly lit reading. The two readings
+    #: differ by a ground-facing normal with a ~1/(rho (1 - n.u)/2) times larger albedo.
+    BOUNCE_MIRROR = 8192
 
 
 @dataclass(frozen=True)
@@ -536,6 +541,7 @@ def fit_normals(
     noise_sigma: float | None = None,
     min_lit: int = 3,
     ambiguity_chi2: float = 9.0,
+    mirror_min_direct: int = 0,
     max_uncertainty_deg: float = 10.0,
     nan_uncertainty_deg: float = 45.0,
     cast_sigmas: float = 4.0,
@@ -603,6 +609,10 @@ def fit_normals(
     ambiguity_chi2 : float
         The mirror hypothesis is accepted as equally good (ambiguous) when its
         residual sum exceeds the best one's by less than this times sigma^2.
+    mirror_min_direct : int
+        The mirror hypothesis makes a pixel ambiguous only when the sun lights the mirrored
+        normal in at least this many inlier frames; a mirror that fits through the sky /
+        ground-bounce model alone is flagged ``BOUNCE_MIRROR`` instead (0 = off).
     max_uncertainty_deg, nan_uncertainty_deg : float
         Flag ILL_CONDITIONED above the first [degrees]; NaN above the second.
     cast_sigmas, cast_fraction : float
@@ -685,6 +695,7 @@ def fit_normals(
         noise_sigma=None if noise_sigma is None else float(noise_sigma),
         min_lit=int(min_lit),
         ambiguity_chi2=float(ambiguity_chi2),
+        mirror_min_direct=int(mirror_min_direct),
         max_uncertainty_deg=float(max_uncertainty_deg),
         nan_uncertainty_deg=float(nan_uncertainty_deg),
         cast_sigmas=float(cast_sigmas),

@@ -723,20 +723,135 @@ def _call_fit(
 FIRST_PASS_MAX_PIXELS = 150_000
 
 
+#: The first fit's sky + ground-bounce model lets a ground-facing normal that the sun never
+#: reaches explain an up-facing pixel's samples (the bounce follows the ground's irradiance,
+#: which follows the sun): that mirror image makes a pixel "ambiguous" only when the sun lights
+#: it in at least this many frames (``fit_normals(mirror_min_direct=)``); otherwise the pixel
+#: is flagged ``BOUNCE_MIRROR`` and `_decide_bounce_readings` picks the reading. Measured
+#: (bench_outdoor scenes, 0/40/65 deg N solstice): the dark stripes of the ground's texture
+#: were read as bounce-lit undersides, given a sky ~6x too large and lost (65 deg N coverage
+#: 0.65).
+FIRST_PASS_MIRROR_MIN_DIRECT = 3
+
+#: Neighbour decision between the two readings of a ``BOUNCE_MIRROR`` pixel of the first fit
+#: (`_decide_bounce_readings`): a reading continues a decided 8-neighbour at the cost
+#: ``(angle / BOUNCE_NORMAL_SCALE_DEG)^2 + (ln(albedo ratio) / BOUNCE_ALBEDO_SCALE)^2``: the
+#: scales of a smooth surface (a few degrees per pixel) and of texture (ln 2); the two readings
+#: differ by far more (~100-150 deg, and a ~1/(rho (1 - n.u)/2) ~ 5x albedo).
+BOUNCE_NORMAL_SCALE_DEG = 20.0
+BOUNCE_ALBEDO_SCALE = math.log(2.0)
+
+
+def _bounce_reading(fit, lum, valid, sun_cam, kwargs) -> tuple[np.ndarray, np.ndarray]:
+    """The ground-facing reading of every pixel: the fit's normal mirrored about the path plane,
+    its albedo refitted on the valid samples under the kernel's sky + ground model
+    ``E_f (max(0, n.s_f) + k_f (1 + n.u)/2 + rho (max(0, u.s_f) + k_f) (1 - n.u)/2)``."""
+    n = np.nan_to_num(np.asarray(fit.normals, np.float64))
+    pole = np.asarray(fit.pole_cam, np.float64)
+    nb = n - 2.0 * (n @ pole)[..., None] * pole
+    up = np.asarray(kwargs["up_cam"], np.float64)
+    k = np.asarray(kwargs["sky_ratio"], np.float64)
+    rho = float(kwargs.get("ground_albedo", 0.0))
+    E = np.asarray(fit.irradiance, np.float64)
+    S = np.asarray(sun_cam, np.float64)
+    ground = rho * (np.clip(S @ up, 0.0, None) + k)
+    nu = nb @ up
+    num = np.zeros(nu.shape)
+    den = np.zeros(nu.shape)
+    for f in range(S.shape[0]):  # frame by frame: no (F, H, W) float64 temporaries
+        g = E[f] * (np.clip(nb @ S[f], 0.0, None) + k[f] * (1 + nu) / 2 + ground[f] * (1 - nu) / 2)
+        num += np.where(valid[f], g * lum[f], 0.0)
+        den += np.where(valid[f], g * g, 0.0)
+    alb = np.where(den > 0, num / np.maximum(den, 1e-300), np.nan)
+    return nb.astype(np.float32), np.where(alb > 0, alb, np.nan).astype(np.float32)
+
+
+def _shifted(x: np.ndarray, dy: int, dx: int, fill) -> np.ndarray:
+    """``x`` moved so that ``out[y, x] = x[y + dy, x + dx]`` (``fill`` off the image)."""
+    H, W = x.shape[:2]
+    out = np.full_like(x, fill)
+    ys, yd = (
+        (slice(dy, None), slice(None, H - dy)) if dy >= 0 else (slice(None, dy), slice(-dy, None))
+    )
+    xs, xd = (
+        (slice(dx, None), slice(None, W - dx)) if dx >= 0 else (slice(None, dx), slice(-dx, None))
+    )
+    out[yd, xd] = x[ys, xs]
+    return out
+
+
+def _decide_bounce_readings(fit, lum, valid, sun_cam, kwargs, max_unc):
+    """Normals and albedo of the first fit with each ``BOUNCE_MIRROR`` pixel set to the reading
+    (directly lit, or ground-facing and lit by the bounce alone) that continues its neighbours.
+
+    One pixel's samples cannot tell the two apart (both follow the ground's irradiance); the
+    surface around it can: a dark stripe of the ground's texture continues the up-facing ground
+    beside it with a similar albedo, an object's underside continues the object's lower side
+    (whose normals the sun determines) with the object's albedo. Pixels are decided in rings
+    grown from the determined ones (unique fit within ``max_unc``), each by its cheapest decided
+    8-neighbour (``BOUNCE_*_SCALE``); pixels no ring reaches keep the directly lit reading.
+
+    Returns ``(normals, albedo, bounce)``: (H, W, 3), (H, W) and the (H, W) bool map of the
+    pixels set to the ground-facing reading.
+    """
+    from solargonio.normals import FitFlag
+
+    n = np.array(fit.normals, np.float32)
+    a = np.array(_albedo_of(fit), np.float32)
+    pending = (np.asarray(fit.flags) & int(FitFlag.BOUNCE_MIRROR)) != 0
+    chose_bounce = np.zeros(pending.shape, bool)
+    if not pending.any() or "up_cam" not in kwargs or "sky_ratio" not in kwargs:
+        return n, a, chose_bounce
+    nb, ab = _bounce_reading(fit, lum, valid, sun_cam, kwargs)
+    unc = np.nan_to_num(np.asarray(fit.uncertainty_deg, np.float32), nan=np.inf)
+    finite = np.all(np.isfinite(n), -1) & (np.nan_to_num(a) > 0)
+    decided = ~pending & ~np.asarray(fit.ambiguous, bool) & finite & (unc <= max_unc)
+    pending &= finite
+    cands = ((n, a), (nb, ab))
+    scale = math.radians(BOUNCE_NORMAL_SCALE_DEG)
+    offsets = [(dy, dx) for dy in (-1, 0, 1) for dx in (-1, 0, 1) if dy or dx]
+    while True:
+        near = [_shifted(decided, dy, dx, False) for dy, dx in offsets]
+        front = pending & np.any(near, axis=0)
+        if not front.any():
+            break
+        best = np.full((2,) + pending.shape, np.inf)
+        for (dy, dx), dq in zip(offsets, near, strict=True):
+            dq = dq & front
+            if not dq.any():
+                continue
+            nq = _shifted(n, dy, dx, np.nan)
+            aq = _shifted(a, dy, dx, np.nan)
+            for c, (nc, ac) in enumerate(cands):
+                ang = np.arccos(np.clip(np.sum(nc * nq, -1), -1.0, 1.0)) / scale
+                la = np.log(np.maximum(ac, 1e-12) / np.maximum(aq, 1e-12)) / BOUNCE_ALBEDO_SCALE
+                cost = np.nan_to_num(ang * ang + la * la, nan=np.inf)
+                best[c] = np.where(dq, np.minimum(best[c], cost), best[c])
+        to_bounce = front & (best[1] < best[0])
+        n[to_bounce] = nb[to_bounce]
+        a[to_bounce] = ab[to_bounce]
+        chose_bounce |= to_bounce
+        decided |= front
+        pending &= ~front
+    return n, a, chose_bounce
+
+
 def _first_fit(lum, sun_cam, E_prior, mask, valid, view, min_lit, max_unc, kwargs):
     """First-pass fit for shadow frames, on b x b blocks of a large image (upsampled back).
 
-    Returns ``(fit, normals, albedo, uncertainty_deg, residual_rms)`` at full resolution.
+    Returns ``(fit, normals, albedo, uncertainty_deg, residual_rms)`` at full resolution, the
+    ``BOUNCE_MIRROR`` pixels decided by their neighbours (`_decide_bounce_readings`).
     """
     F, H, W = lum.shape
     b = max(1, int(math.ceil(math.sqrt(H * W / FIRST_PASS_MAX_PIXELS))))
     if b == 1:
         fit = _call_fit(lum, sun_cam, E_prior, mask, valid, view, min_lit, max_unc, **kwargs)
         rr = getattr(fit, "residual_rms", None)
+        n, alb, _ = _decide_bounce_readings(fit, lum, valid, sun_cam, kwargs, max_unc)
         return (
             fit,
-            np.asarray(fit.normals, np.float32),
-            _albedo_of(fit),
+            n,
+            alb,
             getattr(fit, "uncertainty_deg", None),
             None if rr is None else np.asarray(rr, float),
         )
@@ -762,8 +877,9 @@ def _first_fit(lum, sun_cam, E_prior, mask, valid, view, min_lit, max_unc, kwarg
         pad = [(0, H - a.shape[0]), (0, W - a.shape[1])] + [(0, 0)] * (a.ndim - 2)
         return np.pad(a, pad, mode="edge")
 
-    n = up(fit.normals).astype(np.float32)
-    alb = up(_albedo_of(fit)).astype(np.float32)
+    n_b, alb_b, _ = _decide_bounce_readings(fit, lum_b, valid_b, sun_cam, kw, max_unc)
+    n = up(n_b).astype(np.float32)
+    alb = up(alb_b).astype(np.float32)
     n[~mask] = np.nan
     alb[~mask] = np.nan
     unc = getattr(fit, "uncertainty_deg", None)
@@ -1364,7 +1480,12 @@ def _run(
         if up_cam is not None and elev is not None:
             k_sky = clear_sky_ratio(elev)
             rho = FIRST_PASS_GROUND_ALBEDO if ground_bounce else 0.0
-            kwargs = dict(sky_ratio=k_sky, up_cam=up_cam, ground_albedo=rho)
+            kwargs = dict(
+                sky_ratio=k_sky,
+                up_cam=up_cam,
+                ground_albedo=rho,
+                mirror_min_direct=FIRST_PASS_MIRROR_MIN_DIRECT,
+            )
         else:
             kwargs = dict(ambient=0.5 * lum.min(axis=0))
         kwargs.update(FIRST_PASS_CAST_RUNS)

@@ -297,6 +297,9 @@ fn view_ray(view: Option<&[f32]>, p: usize) -> V3 {
 /// beyond the silhouette, to tolerate noise at grazing views).
 pub const FACING_AWAY_COS: f64 = 0.05;
 
+/// `FitParams::mirror_min_direct` applies to readings within 15 deg of level (`n . up`).
+pub const MIRROR_LEVEL_COS: f64 = 0.9659;
+
 // ---------------------------------------------------------------------------
 // (a) The thesis method, Sec 6.5
 // ---------------------------------------------------------------------------
@@ -846,6 +849,12 @@ pub mod fit_flags {
     /// Ambiguous pixel whose projection onto the path plane exceeds the albedo
     /// prior: the two candidates coincide in the plane (prior too low).
     pub const PRIOR_EXCEEDED: u16 = 4096;
+    /// Unique fit whose mirror image about the path plane explains the samples
+    /// as well through the sky / ground-bounce model alone (the sun never
+    /// reaches the mirror: see `FitParams::mirror_min_direct`); the normal is
+    /// the directly lit reading, and the caller may decide between the two with
+    /// the neighbours (`solargonio.outdoor`'s first fit does).
+    pub const BOUNCE_MIRROR: u16 = 8192;
 }
 
 /// An optional normal-dependent sky and ground-bounce model, relative to the sun.
@@ -907,6 +916,17 @@ pub struct FitParams {
     /// Likelihood-ratio threshold (in sigma^2) under which the mirror image
     /// fits as well: ambiguous.
     pub ambiguity_chi2: f64,
+    /// The mirror hypothesis counts only when the mirrored normal is lit by the
+    /// sun (`n' . s_f > 0`) in at least this many of the fit's inlier frames.
+    /// With a sky / ground-bounce model a mirror that the sun never reaches can
+    /// still explain the samples through the bounce alone (an up-facing pixel lit
+    /// by the sun and sky, read as a downward face lit by the ground with a
+    /// ~1/(rho (1 - n.u)/2) times larger albedo): that is not the path's two-fold
+    /// ambiguity, its albedo-prior candidates are meaningless, and the free fit's
+    /// (directly lit) answer is kept and the pixel flagged `BOUNCE_MIRROR`
+    /// (only for a level reading, within 15 deg of up: an object's underside reads
+    /// up-ish, not level; and only where the mirror faces the camera). 0 = off.
+    pub mirror_min_direct: usize,
     /// Uncertainty flagged ill-conditioned above this [deg].
     pub max_uncertainty_deg: f64,
     /// Uncertainty above this makes the normal NaN [deg].
@@ -944,6 +964,7 @@ impl Default for FitParams {
             cast_dark_sigmas: 3.0,
             bright_sigmas: 6.0,
             ambiguity_chi2: 9.0,
+            mirror_min_direct: 0,
             max_uncertainty_deg: 10.0,
             nan_uncertainty_deg: 45.0,
             estimate_irradiance: true,
@@ -2279,8 +2300,18 @@ pub fn fit_normals(input: &FitInput<'_>, params: &FitParams) -> KernelResult<Fit
                 let sv = sym3_eigenvalues(&sdir);
                 let kappa = (sv[0].max(0.0) / sv[2].max(1e-300)).sqrt();
                 // Mirror test (likelihood ratio with the same inlier frames).
-                let (rss_m, _) = mirror_rss(w, &terms, up, fit.m, pole);
-                let mirror_fits = rss_m - fit.rss < params.ambiguity_chi2 * sig * sig;
+                let (rss_m, m_mirror) = mirror_rss(w, &terms, up, fit.m, pole);
+                let mirror_direct = (0..frames)
+                    .filter(|&f| w.state[f] == S_INLIER && dot(m_mirror, terms[f].s) > 0.0)
+                    .count();
+                let mirror_rss_close = rss_m - fit.rss < params.ambiguity_chi2 * sig * sig;
+                // A bounce-only mirror of a level reading (the ground and its texture; an
+                // object's underside reads up-ish but not level, and keeps the usual
+                // candidates) that the camera could see (one facing away is no reading).
+                let bounce_only = mirror_direct < params.mirror_min_direct
+                    && dot(fit.m, up) >= MIRROR_LEVEL_COS * norm(fit.m)
+                    && dot(m_mirror, view_ray(input.view, p)) < 0.0;
+                let mirror_fits = mirror_rss_close && !bounce_only;
                 let a = norm(fit.m);
                 let n = scale(fit.m, 1.0 / a);
                 let mut reg = fit.normal_matrix;
@@ -2323,6 +2354,9 @@ pub fn fit_normals(input: &FitInput<'_>, params: &FitParams) -> KernelResult<Fit
                 let mirror_angle = (2.0 * dot(n, pole).abs().min(1.0).asin()).to_degrees();
                 let close = mirror_angle <= (3.0 * px.unc).max(2.0);
                 px.ambiguous = kappa < params.min_condition || (mirror_fits && !close);
+                if mirror_rss_close && !mirror_fits && !close && !px.ambiguous {
+                    px.flags |= fit_flags::BOUNCE_MIRROR;
+                }
                 if px.ambiguous {
                     px.m_perp = in_plane_fit(w, &terms, up, fit.m, pole, e1, e2);
                 }
@@ -2976,6 +3010,108 @@ mod tests {
                 e_true[i]
             );
         }
+    }
+
+    /// Camera looking north, pitched down 20 deg (x east, y down, z forward), from ENU.
+    fn enu_to_tilted_cam(v: V3) -> V3 {
+        let (s, c) = 20f64.to_radians().sin_cos();
+        [v[0], -s * v[1] - c * v[2], c * v[1] - s * v[2]]
+    }
+
+    #[test]
+    fn bounce_only_mirror_is_not_an_ambiguity() {
+        // 65 deg N at the solstice: an up-facing ground pixel's mirror about the path plane
+        // faces the ground and the sun never reaches it; with the sky + ground-bounce model it
+        // still explains dark pixels (the bounce follows the ground's irradiance, which follows
+        // the sun). That is no two-fold ambiguity: the directly lit reading stays.
+        let (lat, dec) = (65f64.to_radians(), 23.44f64.to_radians());
+        let mut sun = Vec::new();
+        for i in 0..48 {
+            let t = (-180.0 + 7.5 * i as f64).to_radians();
+            let enu = [
+                -dec.cos() * t.sin(),
+                lat.cos() * dec.sin() - lat.sin() * dec.cos() * t.cos(),
+                lat.sin() * dec.sin() + lat.cos() * dec.cos() * t.cos(),
+            ];
+            if enu[2] > 10f64.to_radians().sin() {
+                sun.push(enu_to_tilted_cam(enu));
+            }
+        }
+        let f = sun.len();
+        let up = enu_to_tilted_cam([0.0, 0.0, 1.0]);
+        let sky = SkyModel {
+            ratio: vec![0.12; f],
+            up,
+            ground_albedo: 0.2,
+        };
+        let e = air_mass_day(f);
+        let terms = frame_terms(&sun, &e, Some(&sky));
+        // Dark texture (albedo 0.04-0.08) with noise sigma 0.003 (a fixed pseudo-random
+        // sequence), 64 pixels.
+        let p = 64;
+        let mut img = vec![0.0f32; f * p];
+        let mut seed = 12345u64;
+        let mut gauss = || {
+            let mut acc = 0.0;
+            for _ in 0..12 {
+                seed = seed
+                    .wrapping_mul(6364136223846793005)
+                    .wrapping_add(1442695040888963407);
+                acc += (seed >> 11) as f64 / (1u64 << 53) as f64;
+            }
+            acc - 6.0
+        };
+        for i in 0..p {
+            let a = 0.04 + 0.04 * (i % 8) as f64 / 7.0;
+            for (k, t) in terms.iter().enumerate() {
+                img[k * p + i] = (a * t.e * shading(up, t, up) + 0.0025 * gauss()) as f32;
+            }
+        }
+        let mask = vec![true; p];
+        let mut input = sphere_input(&img, &sun, &mask, 8, Some(&e), AlbedoPrior::Estimate);
+        input.sky = Some(&sky);
+        let run = |min_direct: usize| {
+            let params = FitParams {
+                noise_sigma: Some(0.0025),
+                estimate_irradiance: false,
+                mirror_min_direct: min_direct,
+                ..FitParams::default()
+            };
+            let out = fit_normals(&input, &params).unwrap();
+            let mut right = 0;
+            let mut bounce = 0;
+            for i in 0..p {
+                let n = [
+                    out.normals[3 * i] as f64,
+                    out.normals[3 * i + 1] as f64,
+                    out.normals[3 * i + 2] as f64,
+                ];
+                if n[0].is_finite() && angle_between(n, up).to_degrees() < 5.0 {
+                    right += 1;
+                }
+                if out.flags[i] & fit_flags::BOUNCE_MIRROR != 0 {
+                    // The directly lit reading, unique (measured: within 6 deg of up).
+                    bounce += 1;
+                    assert!(!out.ambiguous[i]);
+                    assert!(angle_between(n, up).to_degrees() < 10.0, "pixel {i}");
+                }
+            }
+            (right, bounce)
+        };
+        let (right_off, bounce_off) = run(0);
+        let (right_on, bounce_on) = run(3);
+        assert_eq!(bounce_off, 0);
+        // Off: the mirror test calls most of these dark pixels two-fold and the albedo prior
+        // builds wrong candidates for them (measured: 12 of 64 within 5 deg of up).
+        assert!(right_off <= 20, "rule off: {right_off} of {p} within 5 deg");
+        // On: the bounce-only mirrors are flagged and the directly lit reading kept (measured:
+        // 22 flagged, 32 within 5 deg; the rest have a mirror the sun reaches after its
+        // refit, a genuine two-fold reading, or too little signal).
+        assert!(bounce_on >= 15, "{bounce_on} flagged");
+        assert!(
+            right_on >= right_off + 15,
+            "rule on: {right_on}, off: {right_off}"
+        );
     }
 
     #[test]
