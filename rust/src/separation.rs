@@ -2211,7 +2211,7 @@ unsafe fn process_chunk_avx2(
 #[inline(always)]
 fn interleave<const AVX2: bool>(v: [F8; 3]) -> [F8; 3] {
     let a = if AVX2 {
-        // SAFETY: AVX2 is true only in process_chunk_avx2 (CPU checked).
+        // SAFETY: AVX2 is true only in the AVX2 and AVX-512 builds (CPU checked).
         unsafe { F8::interleave3_avx2(v) }
     } else {
         F8::interleave3(v)
@@ -2227,7 +2227,7 @@ fn interleave<const AVX2: bool>(v: [F8; 3]) -> [F8; 3] {
 #[inline(always)]
 fn broadcast3<const AVX2: bool>(g: F8) -> [F8; 3] {
     if AVX2 {
-        // SAFETY: AVX2 is true only in process_chunk_avx2 (CPU checked).
+        // SAFETY: AVX2 is true only in the AVX2 and AVX-512 builds (CPU checked).
         unsafe { F8::broadcast3_avx2(g) }
     } else {
         F8::broadcast3(g)
@@ -2315,7 +2315,7 @@ fn process_chunk_impl<const AVX2: bool>(
                 .try_into()
                 .expect("one block");
             let [r, g, b] = if AVX2 {
-                // SAFETY: AVX2 is true only in process_chunk_avx2 (CPU checked).
+                // SAFETY: AVX2 is true only in the AVX2 and AVX-512 builds (CPU checked).
                 unsafe { F8::deinterleave3_avx2(blk) }
             } else {
                 F8::deinterleave3(blk)
