@@ -260,3 +260,34 @@ def test_normal_sky_model_recovers_known_coefficients_despite_outliers():
     np.testing.assert_allclose(m.coeffs, truth, atol=2e-4)
     # The residual scale is the noise (1e-4), not the outliers.
     assert m.residual_rms < 3e-4
+
+
+def test_frame_term_at_matches_frame_term_on_its_pixels():
+    """`SkyEstimate.frame_term_at` (the sky at a subset of pixels, for per-pixel passes over the
+    frames) must give `frame_term`'s values there, for every source of the term (constant, own
+    shadow frames, the normal model with its per-pixel scale)."""
+    rng = np.random.default_rng(4)
+    F, H, W = 5, 6, 7
+    normals = rng.normal(size=(H, W, 3)).astype(np.float32)
+    normals /= np.linalg.norm(normals, axis=-1, keepdims=True)
+    normals[0, 0] = np.nan  # unknown normal: the model gives 0 there
+    model = sky.NormalSkyModel(
+        coeffs=rng.uniform(0.0, 0.1, (F, 4, 3)).astype(np.float32), order=1, residual_rms=0.0
+    )
+    source = rng.integers(0, 4, (H, W)).astype(np.uint8)
+    est = sky.SkyEstimate(
+        model="per-pixel",
+        profile=rng.uniform(0.5, 1.5, (F, 3)).astype(np.float32),
+        term=rng.uniform(0.0, 0.1, (H, W, 3)).astype(np.float32),
+        source=source,
+        normal_model=model,
+        scale=rng.uniform(0.5, 2.0, (H, W)).astype(np.float32),
+    )
+    est.term[1, 1] = np.nan
+    est._normals = normals
+    est._albedo = rng.uniform(0.1, 0.9, (H, W, 3)).astype(np.float32)
+    idx = np.flatnonzero(rng.random(H * W) < 0.6)
+    at = est.frame_term_at(idx)
+    for f in range(F):
+        want = est.frame_term(f).reshape(-1, 3)[idx]
+        np.testing.assert_allclose(at(f), want, rtol=1e-6, atol=1e-9)

@@ -23,6 +23,9 @@ class _Term:
     def frame_term(self, f):
         return self.stack[f]
 
+    def frame_term_at(self, idx):
+        return lambda f: self.stack[f].reshape(-1, 3)[idx]
+
 
 def _setup(seed=0, F=12, H=10, W=12):
     rng = np.random.default_rng(seed)

@@ -2552,31 +2552,42 @@ def _refine_sky_colour(frames, diffuse, shadow, saturated, mask, sky_est, est2) 
     obs = np.asarray(shadow, bool) & mask[None]
     if saturated is not None:
         obs &= ~np.asarray(saturated, bool)
-
-    def total_term(f):
-        return (sky_est.frame_term(f) + est2.frame_term(f)).astype(np.float32)
-
-    # sums per fold (alternate shadow frames of each pixel): r.S, S.S, r.r; frame by frame
-    sums = np.zeros((2, 3, H, W, 3), np.float32)
-    fold = np.zeros((H, W), bool)
-    for f in range(F):
-        o = obs[f]
-        if not o.any():
-            continue
-        t = total_term(f)
-        r = np.asarray(frames[f], np.float32)
-        for k in (0, 1):
-            sel = o & (fold == bool(k))
-            sums[k, 0][sel] += (r * t)[sel]
-            sums[k, 1][sel] += (t * t)[sel]
-            sums[k, 2][sel] += (r * r)[sel]
-        fold ^= o
+    # Only pixels with enough own shadow frames take part (the others keep scale 0), so every
+    # pass below runs on them alone: at 1 MP the full-image version spent 26 s in frame terms
+    # and ~350 MB in (H, W)-sized temporaries.
     cand = mask & (obs.sum(axis=0) >= SKY_COLOUR_MIN_FRAMES)
     stats = {"pixels": int(cand.sum()), "heldout_ratio": None, "applied": False}
     if not cand.any():
         return stats
+    idx = np.flatnonzero(cand)
+    obs_c = obs.reshape(F, -1)[:, idx]  # (F, P)
+    term_a, term_b = sky_est.frame_term_at(idx), est2.frame_term_at(idx)
+
+    def total_term(f):
+        return (term_a(f) + term_b(f)).astype(np.float32)
+
+    def frame_rows(f):
+        return np.asarray(frames[f], np.float32).reshape(-1, 3)[idx]
+
+    # sums per fold (alternate shadow frames of each pixel): r.S, S.S, r.r; frame by frame
+    P = idx.size
+    sums = np.zeros((2, 3, P, 3), np.float32)
+    fold = np.zeros(P, bool)
+    for f in range(F):
+        o = obs_c[f]
+        if not o.any():
+            continue
+        t = total_term(f)
+        r = frame_rows(f)
+        for k in (0, 1):
+            sel = (o & (fold == bool(k)))[:, None]
+            sums[k, 0] += np.where(sel, r * t, 0.0)
+            sums[k, 1] += np.where(sel, t * t, 0.0)
+            sums[k, 2] += np.where(sel, r * r, 0.0)
+        fold ^= o
     lo, hi = SKY_COLOUR_BOUNDS
-    rt, tt, rr = (sums[:, i][:, cand].astype(np.float64) for i in range(3))  # (2, P, 3)
+    rt, tt, rr = (sums[:, i].astype(np.float64) for i in range(3))  # (2, P, 3)
+    del sums
     with np.errstate(divide="ignore", invalid="ignore"):
         c_fold = np.clip(np.where(tt > 0, rt / tt, 0.0), lo, hi)
     e0 = float(rr.sum())
@@ -2589,24 +2600,27 @@ def _refine_sky_colour(frames, diffuse, shadow, saturated, mask, sky_est, est2) 
     with np.errstate(divide="ignore", invalid="ignore"):
         tot = tt.sum(axis=0)
         c_p = np.clip(np.where(tot > 0, rt.sum(axis=0) / tot, 0.0), lo, hi)  # (P, 3)
-    scale = np.zeros((H, W, 3), np.float32)
-    scale[cand] = c_p
-    mean_corr = np.zeros((H, W, 3), np.float64)
+    del rt, tt, rr, c_fold
+    scale = c_p.astype(np.float32)
+    mean_corr = np.zeros((P, 3), np.float64)
     floor = -3.0 * float(getattr(est2, "noise_sigma", 0.0) or 0.0)
+    rows, cols = np.divmod(idx, W)
     for f in range(F):
         corr = scale * total_term(f)
         # as the sky's own bound (`SkyEstimate.bounded_frame_term`): no pixel is left with
         # less than minus 3 noise sigma (where it was above), no more light than it showed
-        corr = np.minimum(corr, np.maximum(frames[f] - floor, 0.0))
-        frames[f] -= corr
+        corr = np.minimum(corr, np.maximum(frame_rows(f) - floor, 0.0))
+        frames[f][rows, cols] -= corr
         if isinstance(diffuse, SpilledStack):
-            diffuse.write_frame(f, diffuse.read_frame(f) - corr)
+            d = diffuse.read_frame(f)
+            d[rows, cols] -= corr
+            diffuse.write_frame(f, d)
         elif diffuse is not None and diffuse is not frames:
-            diffuse[f] -= corr
+            diffuse[f][rows, cols] -= corr
         mean_corr += corr
-    est2.term = np.where(
-        mask[..., None], np.nan_to_num(est2.term) + (mean_corr / F), np.nan
-    ).astype(np.float32)
+    term = np.where(mask[..., None], np.nan_to_num(est2.term), np.nan).astype(np.float32)
+    term[rows, cols] = (term[rows, cols].astype(np.float64) + mean_corr / F).astype(np.float32)
+    est2.term = term
     stats.update(applied=True, median_scale=np.round(np.median(c_p, axis=0), 4).tolist())
     return stats
 

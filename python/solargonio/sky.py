@@ -44,6 +44,7 @@ OpenCV camera frame, sun vectors point from the surface to the sun. Unknown valu
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -983,6 +984,47 @@ class SkyEstimate:
                 )
                 t[nm] = full[nm]
         return t.astype(np.float32)
+
+    def frame_term_at(self, idx) -> Callable[[int], np.ndarray]:
+        """`frame_term` at flat pixel indices ``idx`` only: ``at(f)`` gives (len(idx), 3) float32,
+        ``frame_term(f).reshape(-1, 3)[idx]``. The frame-invariant parts (the term, the normal
+        model's basis, albedo and scale at those pixels) are gathered once, so a pass over the
+        frames costs O(len(idx)) per frame instead of several full-image temporaries."""
+        idx = np.asarray(idx, np.intp)
+        term = np.nan_to_num(np.asarray(self.term).reshape(-1, 3)[idx])
+        profile = self.profile
+        model = self.normal_model
+        nm = None
+        if model is not None and self._normals is not None:
+            nm = (self.source == SOURCE_NORMAL_MODEL) | (self.source == SOURCE_OWN_SHADOW)
+            nm = nm.reshape(-1)[idx]
+            if nm.any():
+                rows = idx[nm]
+                if self._basis is not None:
+                    basis = self._basis.reshape(-1, self._basis.shape[-1])[rows]
+                else:
+                    normals = np.asarray(self._normals).reshape(-1, 3)[rows]
+                    basis = sh_basis(normals, model.order).astype(np.float32)
+                alb = np.asarray(np.nan_to_num(self._albedo), dtype=np.float32)
+                alb = alb[..., None] if alb.ndim == 2 else alb
+                alb = alb.reshape(-1, alb.shape[-1])[rows]
+                scale = None
+                if self.scale is not None:
+                    scale = np.asarray(self.scale, np.float64).reshape(-1)[rows]
+            else:
+                nm = None
+
+        def at(f: int) -> np.ndarray:
+            t = term * profile[f][None]
+            if nm is not None:
+                # as NormalSkyModel.frame_term, on the gathered rows
+                out = alb * (basis @ model.coeffs[f].astype(basis.dtype))
+                if scale is not None:
+                    out = out * scale[:, None]
+                t[nm] = np.nan_to_num(out)
+            return t.astype(np.float32)
+
+        return at
 
     def bounded_frame_term(self, f: int, frame) -> np.ndarray:
         """`frame_term` clipped to what light allows: ``0 <= S <= I + 3 sigma``.
