@@ -914,15 +914,16 @@ def _reliable_first_fit(residual_rms, albedo, mask) -> np.ndarray:
     """
     if residual_rms is None:
         return mask.copy()
-    rr = np.nan_to_num(np.asarray(residual_rms, np.float64), nan=np.inf)
+    # Unknown is +inf: it counts in the median as the worst fit (as measured, see above), and
+    # not as nan_to_num's default largest float, whose median overflows when it is the middle.
+    rr = np.nan_to_num(np.asarray(residual_rms, np.float64), nan=np.inf, posinf=np.inf)
     alb = np.asarray(albedo, np.float64)
     alb = alb @ _LUMA if alb.ndim == 3 else alb
     with np.errstate(invalid="ignore", divide="ignore"):
-        rel = np.nan_to_num(np.where(alb > 0, rr / alb, np.inf), nan=np.inf)
+        rel = np.nan_to_num(np.where(alb > 0, rr / alb, np.inf), nan=np.inf, posinf=np.inf)
 
     def within(x):
-        fin = mask & np.isfinite(x)
-        typical = float(np.median(x[fin])) if fin.any() else np.inf
+        typical = float(np.median(x[mask])) if mask.any() else np.inf
         return x <= FIRST_PASS_RELIABLE_RATIO * typical
 
     return mask & (within(rr) | within(rel))
