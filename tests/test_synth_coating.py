@@ -72,17 +72,23 @@ def test_coated_body_is_darkened_by_fresnel_transmission_in_and_out():
     assert worst_grazing < 0.8
 
 
-def test_coat_mirrors_the_sky_fresnel_weighted_and_blurred_at_the_horizon():
-    # a lone sphere, no ground light: the coat's image is sky (isotropic) or nothing
-    # a camera looking steeply down: many mirror directions point at the sky
-    s = _scene(ground_bounce=False, coating=True, aerosol_depth=0.02, camera_elevation_deg=-50.0)
+def _mirror(s):
+    """Per object pixel: normal, view vector, cos(n, v), the mirror direction's up component
+    and the coat's gain (the lobe's integral x Fresnel at the mirror angle, relative to F0)."""
     n = s.normals[s.mask].astype(float)
     v = s.view[s.mask].astype(float)
     cos_r = np.einsum("ij,ij->i", n, v)
     r = 2 * cos_r[:, None] * n - v
-    r_up = r @ _up_cam(s)
     sig, ks = MAT.sigma_alpha, MAT.ks
-    gain = 8 * math.pi * sig**2 * ks * fresnel_sp(cos_r) / F0  # lobe integral x Fresnel
+    return n, v, cos_r, r @ _up_cam(s), 8 * math.pi * sig**2 * ks * fresnel_sp(cos_r) / F0
+
+
+def test_coat_mirrors_the_sky_fresnel_weighted_and_blurred_at_the_horizon():
+    # a lone sphere, no ground light: the coat's image is sky (isotropic) or nothing
+    # a camera looking steeply down: many mirror directions point at the sky
+    s = _scene(ground_bounce=False, coating=True, aerosol_depth=0.02, camera_elevation_deg=-50.0)
+    n, v, cos_r, r_up, gain = _mirror(s)
+    sig = MAT.sigma_alpha
     for f in range(s.n_frames):
         refl = s.ambient_specular[f][s.mask].astype(float)
         l_sky = s.sky_irradiance[f] / math.pi
@@ -113,13 +119,8 @@ def test_coat_mirrors_the_sky_fresnel_weighted_and_blurred_at_the_horizon():
 
 def test_coat_reflects_the_ground_below_the_horizon():
     s = _scene(sky=False, coating=True, ground_albedo=0.3)
-    n = s.normals[s.mask].astype(float)
-    v = s.view[s.mask].astype(float)
-    cos_r = np.einsum("ij,ij->i", n, v)
-    r = 2 * cos_r[:, None] * n - v
-    r_up = r @ _up_cam(s)
-    sig, ks = MAT.sigma_alpha, MAT.ks
-    gain = 8 * math.pi * sig**2 * ks * fresnel_sp(cos_r) / F0
+    n, v, cos_r, r_up, gain = _mirror(s)
+    sig = MAT.sigma_alpha
     below = (r_up < -math.sin(6 * sig)) & (cos_r > math.sin(6 * sig))
     assert below.sum() > 30
     for f in range(s.n_frames):
