@@ -1017,7 +1017,8 @@ class SkyEstimate:
         def at(f: int) -> np.ndarray:
             t = term * profile[f][None]
             if nm is not None:
-                # as NormalSkyModel.frame_term, on the gathered rows
+                # NormalSkyModel.frame_term's arithmetic on the gathered rows (it cannot be
+                # called on them: an (N, 3) albedo would read as a grey (H, W) one)
                 out = alb * (basis @ model.coeffs[f].astype(basis.dtype))
                 if scale is not None:
                     out = out * scale[:, None]
