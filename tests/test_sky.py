@@ -288,6 +288,8 @@ def test_frame_term_at_matches_frame_term_on_its_pixels():
     est._albedo = rng.uniform(0.1, 0.9, (H, W, 3)).astype(np.float32)
     idx = np.flatnonzero(rng.random(H * W) < 0.6)
     at = est.frame_term_at(idx)
+    rows = np.flatnonzero(rng.random(idx.size) < 0.5)  # a frame's shadow samples, say
     for f in range(F):
         want = est.frame_term(f).reshape(-1, 3)[idx]
         np.testing.assert_allclose(at(f), want, rtol=1e-6, atol=1e-9)
+        np.testing.assert_allclose(at(f, rows), want[rows], rtol=1e-6, atol=1e-9)

@@ -24,7 +24,11 @@ class _Term:
         return self.stack[f]
 
     def frame_term_at(self, idx):
-        return lambda f: self.stack[f].reshape(-1, 3)[idx]
+        def at(f, rows=None):
+            t = self.stack[f].reshape(-1, 3)[idx]
+            return t if rows is None else t[rows]
+
+        return at
 
 
 def _setup(seed=0, F=12, H=10, W=12):

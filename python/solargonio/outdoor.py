@@ -2564,27 +2564,32 @@ def _refine_sky_colour(frames, diffuse, shadow, saturated, mask, sky_est, est2) 
     obs_c = obs.reshape(F, -1)[:, idx]  # (F, P)
     term_a, term_b = sky_est.frame_term_at(idx), est2.frame_term_at(idx)
 
-    def total_term(f):
-        return (term_a(f) + term_b(f)).astype(np.float32)
+    def total_term(f, rows=None):
+        return (term_a(f, rows) + term_b(f, rows)).astype(np.float32)
 
-    def frame_rows(f):
-        return np.asarray(frames[f], np.float32).reshape(-1, 3)[idx]
+    def frame_flat(f):  # frame f as (H * W, 3) rows, a view where the stack allows
+        return np.asarray(frames[f], np.float32).reshape(-1, 3)
 
-    # sums per fold (alternate shadow frames of each pixel): r.S, S.S, r.r; frame by frame
+    # sums per fold (alternate shadow frames of each pixel): r.S, S.S, r.r; frame by frame, the
+    # sky term evaluated at the frame's shadow samples alone (a quarter of the candidates at
+    # 1 MP: the whole term twice per frame was half of this step's time)
     P = idx.size
     sums = np.zeros((2, 3, P, 3), np.float32)
     fold = np.zeros(P, bool)
     for f in range(F):
         o = obs_c[f]
-        if not o.any():
+        pos = np.flatnonzero(o)
+        if pos.size == 0:
             continue
-        t = total_term(f)
-        r = frame_rows(f)
-        for k in (0, 1):
-            sel = (o & (fold == bool(k)))[:, None]
-            sums[k, 0] += np.where(sel, r * t, 0.0)
-            sums[k, 1] += np.where(sel, t * t, 0.0)
-            sums[k, 2] += np.where(sel, r * r, 0.0)
+        t = total_term(f, pos)
+        r = frame_flat(f)[idx[pos]]
+        in_fold1 = fold[pos]
+        for k, part in ((0, ~in_fold1), (1, in_fold1)):
+            at = pos[part]  # distinct pixels: the indexed += adds each once
+            tk, rk = t[part], r[part]
+            sums[k, 0][at] += rk * tk
+            sums[k, 1][at] += tk * tk
+            sums[k, 2][at] += rk * rk
         fold ^= o
     lo, hi = SKY_COLOUR_BOUNDS
     rt, tt, rr = (sums[:, i].astype(np.float64) for i in range(3))  # (2, P, 3)
@@ -2610,14 +2615,22 @@ def _refine_sky_colour(frames, diffuse, shadow, saturated, mask, sky_est, est2) 
         corr = scale * total_term(f)
         # as the sky's own bound (`SkyEstimate.bounded_frame_term`): no pixel is left with
         # less than minus 3 noise sigma (where it was above), no more light than it showed
-        corr = np.minimum(corr, np.maximum(frame_rows(f) - floor, 0.0))
-        frames[f][rows, cols] -= corr
+        fr = frame_flat(f)
+        corr = np.minimum(corr, np.maximum(fr[idx] - floor, 0.0))
+        if np.may_share_memory(fr, frames):  # a view: the flat rows are the frame's
+            fr[idx] -= corr
+        else:
+            frames[f][rows, cols] -= corr
         if isinstance(diffuse, SpilledStack):
             d = diffuse.read_frame(f)
             d[rows, cols] -= corr
             diffuse.write_frame(f, d)
         elif diffuse is not None and diffuse is not frames:
-            diffuse[f][rows, cols] -= corr
+            dflat = diffuse[f].reshape(-1, 3)
+            if np.may_share_memory(dflat, diffuse):
+                dflat[idx] -= corr
+            else:
+                diffuse[f][rows, cols] -= corr
         mean_corr += corr
     term = np.where(mask[..., None], np.nan_to_num(est2.term), np.nan).astype(np.float32)
     term[rows, cols] = (term[rows, cols].astype(np.float64) + mean_corr / F).astype(np.float32)

@@ -985,45 +985,60 @@ class SkyEstimate:
                 t[nm] = full[nm]
         return t.astype(np.float32)
 
-    def frame_term_at(self, idx) -> Callable[[int], np.ndarray]:
+    def frame_term_at(self, idx) -> Callable[..., np.ndarray]:
         """`frame_term` at flat pixel indices ``idx`` only: ``at(f)`` gives (len(idx), 3) float32,
-        ``frame_term(f).reshape(-1, 3)[idx]``. The frame-invariant parts (the term, the normal
+        ``frame_term(f).reshape(-1, 3)[idx]``; ``at(f, rows)`` the same at positions ``rows``
+        of ``idx`` alone (``at(f)[rows]``). The frame-invariant parts (the term, the normal
         model's basis, albedo and scale at those pixels) are gathered once, so a pass over the
-        frames costs O(len(idx)) per frame instead of several full-image temporaries."""
+        frames costs O(len(idx)) per frame (O(len(rows)) with ``rows``) instead of several
+        full-image temporaries."""
         idx = np.asarray(idx, np.intp)
         term = np.nan_to_num(np.asarray(self.term).reshape(-1, 3)[idx])
         profile = self.profile
         model = self.normal_model
-        nm = None
+        nm_pos = None  # positions in idx of the normal model's pixels
         if model is not None and self._normals is not None:
             nm = (self.source == SOURCE_NORMAL_MODEL) | (self.source == SOURCE_OWN_SHADOW)
             nm = nm.reshape(-1)[idx]
             if nm.any():
-                rows = idx[nm]
+                nm_pos = np.flatnonzero(nm)
+                rows_nm = idx[nm_pos]
                 if self._basis is not None:
-                    basis = self._basis.reshape(-1, self._basis.shape[-1])[rows]
+                    basis = self._basis.reshape(-1, self._basis.shape[-1])[rows_nm]
                 else:
-                    normals = np.asarray(self._normals).reshape(-1, 3)[rows]
+                    normals = np.asarray(self._normals).reshape(-1, 3)[rows_nm]
                     basis = sh_basis(normals, model.order).astype(np.float32)
                 alb = np.asarray(np.nan_to_num(self._albedo), dtype=np.float32)
                 alb = alb[..., None] if alb.ndim == 2 else alb
-                alb = alb.reshape(-1, alb.shape[-1])[rows]
+                alb = alb.reshape(-1, alb.shape[-1])[rows_nm]
                 scale = None
                 if self.scale is not None:
-                    scale = np.asarray(self.scale, np.float64).reshape(-1)[rows]
-            else:
-                nm = None
+                    scale = np.asarray(self.scale, np.float64).reshape(-1)[rows_nm]
+                # position in idx -> row of the gathered arrays (-1: not the model's pixel)
+                nm_row = np.full(idx.size, -1, np.intp)
+                nm_row[nm_pos] = np.arange(nm_pos.size)
 
-        def at(f: int) -> np.ndarray:
-            t = term * profile[f][None]
-            if nm is not None:
-                # NormalSkyModel.frame_term's arithmetic on the gathered rows (it cannot be
-                # called on them: an (N, 3) albedo would read as a grey (H, W) one)
-                out = alb * (basis @ model.coeffs[f].astype(basis.dtype))
-                if scale is not None:
-                    out = out * scale[:, None]
-                t[nm] = np.nan_to_num(out)
-            return t.astype(np.float32)
+        def model_term(f: int, g) -> np.ndarray:
+            # NormalSkyModel.frame_term's arithmetic on the gathered rows ``g`` (it cannot be
+            # called on them: an (N, 3) albedo would read as a grey (H, W) one)
+            out = alb[g] * (basis[g] @ model.coeffs[f].astype(basis.dtype))
+            if scale is not None:
+                out = out * scale[g][:, None]
+            return np.nan_to_num(out, copy=False)
+
+        def at(f: int, rows=None) -> np.ndarray:
+            if rows is None:
+                t = term * profile[f][None]
+                if nm_pos is not None:
+                    t[nm_pos] = model_term(f, slice(None))
+            else:
+                t = term[rows] * profile[f][None]
+                if nm_pos is not None:
+                    g = nm_row[rows]
+                    use = g >= 0
+                    if use.any():
+                        t[use] = model_term(f, g[use])
+            return t.astype(np.float32, copy=False)
 
         return at
 
