@@ -43,6 +43,7 @@ import numpy as np
 
 from solargonio import progress, sky
 from solargonio._atomic import OutputDir
+from solargonio._blas import single_threaded_blas
 from solargonio._spill import SpilledArrays, SpilledStack
 from solargonio.errors import DegenerateSceneError, InputError
 
@@ -531,7 +532,7 @@ class OutdoorResult:
         out = Path(out)
         t0 = time.perf_counter()
         _release_freed_memory()
-        with OutputDir(out) as stage:
+        with single_threaded_blas(), OutputDir(out) as stage:
             write_exr(stage / "normals.exr", self.normals, header={"frame": "opencv-camera"})
             write_exr(stage / "albedo.exr", self.albedo)
             write_exr(stage / "confidence.exr", self.confidence)
@@ -1297,29 +1298,30 @@ def run_outdoor(
         spill_mode = False
     t_total = time.perf_counter()
     st = _Stages(_STAGE_NAMES)
-    try:
-        result = _run(
-            st,
-            timelapse_or_folder,
-            mask,
-            sky_model,
-            sky_region,
-            illuminant,
-            per_frame_illuminant,
-            min_sun_elevation_deg,
-            normals_method,
-            min_lit_frames,
-            max_uncertainty_deg,
-            ambiguity_tau_deg,
-            ground_bounce,
-            mesh,
-            highlights,
-            normals_input,
-            (spill_mode, spill_dir),
-            ground_prior,
-        )
-    finally:
-        st.close()
+    with single_threaded_blas():  # thin products: one BLAS thread is faster (solargonio._blas)
+        try:
+            result = _run(
+                st,
+                timelapse_or_folder,
+                mask,
+                sky_model,
+                sky_region,
+                illuminant,
+                per_frame_illuminant,
+                min_sun_elevation_deg,
+                normals_method,
+                min_lit_frames,
+                max_uncertainty_deg,
+                ambiguity_tau_deg,
+                ground_bounce,
+                mesh,
+                highlights,
+                normals_input,
+                (spill_mode, spill_dir),
+                ground_prior,
+            )
+        finally:
+            st.close()
     result.report["timings_s"]["total"] = round(time.perf_counter() - t_total, 4)
     if out is not None:
         result.save(out, html=html)
