@@ -145,3 +145,62 @@ def test_cli_switch():
     p = build_parser()
     assert p.parse_args(["run", "x", "--out", "y"]).ground_prior is True
     assert p.parse_args(["run", "x", "--out", "y", "--no-ground-prior"]).ground_prior is False
+
+
+def _plane_and_sphere(lat, sky_scale, sphere=True, tilt=0.0, seed=0):
+    """A textured level (or meridian-tilted, toward the pole > 0) plane in the lower third of a
+    48x64 image, and above it a uniform Lambertian sphere whose normals cross the path plane,
+    under a sky ``sky_scale`` times the clear-sky profile the stage is given (a real sky's
+    DHI/DNI is not pvlib's: Mitsuba's Hosek-Wilkie sky reads 1.5x)."""
+    sun, up, e, k = _equinox_geometry(lat)
+    pole = sun_path_geometry(sun).pole
+    north = pole - (pole @ up) * up
+    n_plane = _rotate(up, np.cross(north, up), tilt)
+    h, w = 48, 64
+    yy, xx = np.mgrid[0:h, 0:w]
+    cx, cy, rad = 32.0, 15.0, 14.0
+    d2 = ((xx - cx) ** 2 + (yy - cy) ** 2) / rad**2
+    disk = (d2 < 0.95) & sphere
+    plane = (yy >= 32) & ~disk
+    n = np.broadcast_to(n_plane, (h, w, 3)).copy()
+    sph = np.stack([(xx - cx) / rad, (yy - cy) / rad, -np.sqrt(np.clip(1 - d2, 0, 1))], -1)
+    n[disk] = sph[disk]
+    rho = np.where(disk, 0.5, 0.3 * (1.0 + 0.3 * np.sin(xx / 3.0) * np.cos(yy / 4.0)))
+    shade = np.clip(np.einsum("fk,hwk->fhw", sun, n), 0.0, None)
+    sky = (sky_scale * k * e)[:, None, None] * rho * sky_view(n, up, 0.2)
+    y = e[:, None, None] * rho * shade + sky
+    y = y + np.random.default_rng(seed).normal(0.0, 0.003, y.shape)
+    chroma = np.where(disk[..., None], np.array([1.0, 0.5, 0.3]), np.array([1.0, 1.0, 1.0]))
+    r = equinox_normals(
+        y.astype(np.float32), sun, mask=disk | plane, up_cam=up, irradiance=e,
+        sky_profile=k * e, chroma=chroma,
+    )  # fmt: skip
+    return r, (r.flags & EquinoxFlag.GROUND_PRIOR) != 0, plane, disk
+
+
+@pytest.mark.parametrize("lat", [40.0, 65.0])
+def test_sky_scale_from_the_folds(lat):
+    """Under a sky 1.8x the clear-sky profile the sphere's folds measure the scale, and the level
+    plane is taken against it; without the sphere the plane is refused as before (its sky
+    ratio 1.8 is outside the model's 1.3)."""
+    r, g, plane, disk = _plane_and_sphere(lat, 1.8)
+    gp = r.report["ground_prior"]
+    # The fold pixels have n within ~14 deg of m/|m| (|m| >= 0.97 of the envelope): V(n) within
+    # a few per cent; measured 1.79 at both latitudes. 8 %: that bias plus noise.
+    assert gp["sky_scale"] == pytest.approx(1.8, rel=0.08)
+    assert gp["sky_scale_fold_pixels"] >= 30
+    assert g[plane].mean() >= 0.95
+    assert not (g & disk).any()
+    r0, g0, plane0, _ = _plane_and_sphere(lat, 1.8, sphere=False)
+    assert r0.report["ground_prior"]["sky_scale"] == 1.0  # no folds: the model's scale
+    assert g0.sum() == 0
+
+
+@pytest.mark.parametrize(("lat", "tilt"), [(40.0, -35.0), (65.0, 20.0), (65.0, -20.0)])
+def test_tilted_plane_refused_against_the_folds_scale(lat, tilt):
+    """The folds' scale replaces the model's where it refutes it: a plane tilted toward the pole
+    at 65 N (sky ratio 0.59 of level's) under a 1.8x sky reads 1.06, the model's scale, and must
+    still be refused."""
+    r, g, _, _ = _plane_and_sphere(lat, 1.8, tilt=tilt)
+    assert r.report["ground_prior"]["sky_scale"] == pytest.approx(1.8, rel=0.08)
+    assert g.sum() == 0, r.report["ground_prior"]

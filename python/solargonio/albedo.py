@@ -666,6 +666,46 @@ GROUND_MAX_TURN_DEG = 8.0
 GROUND_OPENING_PX = 5
 
 
+#: The scene's sky scale (`_fold_sky_scale`) needs at least this many fold pixels; with fewer
+#: the clear-sky profile's own scale stands (1).
+SKY_SCALE_MIN_PIXELS = 30
+#: A fold pixel lies within this fraction of its segment's envelope (``r >= 0.97``: the normal
+#: within ~14 deg of the path plane, ``V(n)`` within a few per cent of ``V(m/|m|)``); above
+#: ``1.05 x`` the envelope are outliers the envelope's mode left out.
+SKY_SCALE_FOLD_BAND = (0.97, 1.05)
+
+
+def _fold_sky_scale(mag, mhat, c, ok, segment, seg_table, up, ground_albedo):
+    """The scene's sky scale: the sky coefficient per unit of the sky model where the normal is
+    known, at the folds of the curved segments.
+
+    ``c`` is in the units of the sky profile ``g_f``, whose scale is the clear-sky model's
+    DHI/DNI (`fit_in_plane`: a gauge the data cannot fix); a real sky's differs by the
+    aerosols and the sky's anisotropy (Mitsuba's Hosek-Wilkie sky at turbidity 3: DHI/DNI
+    0.18 against pvlib's 0.12), and the joint estimation of ``g_f``'s shape moves it too. On a
+    segment whose normals cross the path plane (`_has_fold`, source "envelope") the pixels at
+    the envelope have ``|m| = rho`` and ``n = m/|m|``: there ``c = S rho V(n)`` gives the scale
+    ``S = c / (|m| V(m/|m|))`` with nothing unknown. Returns ``(S, pixels)``; ``(1.0, n)`` when
+    fewer than `SKY_SCALE_MIN_PIXELS` fold pixels exist (the clear-sky model's scale stands).
+    """
+    lo, hi = SKY_SCALE_FOLD_BAND
+    vals = []
+    for row in seg_table:
+        if row.get("source") != "envelope" or not np.isfinite(row.get("envelope", np.nan)):
+            continue
+        env = row["envelope"]
+        sel = ok & (segment == row["segment"]) & np.isfinite(c) & (c > 0)
+        sel &= (mag >= lo * env) & (mag <= hi * env)
+        if not sel.any():
+            continue
+        v = sky_view(mhat[sel], up, ground_albedo)
+        vals.append(c[sel] / np.maximum(mag[sel] * v, 1e-12))
+    n = int(sum(v.size for v in vals))
+    if n < SKY_SCALE_MIN_PIXELS:
+        return 1.0, n
+    return float(np.median(np.concatenate(vals))), n
+
+
 def _meridian_tilts_passing(up, pole, ground_albedo, lim):
     """The tilts [deg] of a plane inside the meridian plane (toward the pole > 0) whose sky
     ratio ``V(n) |u_perp| / |n_perp|`` stays within ``[1/lim, lim]`` of level's: what the
@@ -690,7 +730,7 @@ def _meridian_tilts_passing(up, pole, ground_albedo, lim):
     return [out[1], out[0]]
 
 
-def _ground_prior(mag, mhat, c, var_mag, ok, pole, up, ray, o):
+def _ground_prior(mag, mhat, c, var_mag, ok, pole, up, ray, o, sky_scale=1.0):
     """Pixels a level-ground prior may decide: ``n = up`` where the data agree with it.
 
     On a near-great-circle path a pixel shows only ``m = rho n_perp``; for level ground
@@ -709,9 +749,19 @@ def _ground_prior(mag, mhat, c, var_mag, ok, pole, up, ray, o):
       `GROUND_MIN_PIXELS`), its median direction within ``ground_dir_deg``, and consistent
       with the sky. A tilt inside the meridian plane (toward the pole or away; a vertical
       face toward the equator too) keeps ``m``'s direction and changes only ``|n_perp|``,
-      which the sky coefficient sees: for level ground ``c = rho V(up) = rho`` with
-      ``rho = |m| / |u_perp|``, so the median of ``c |u_perp| / |m|`` must lie within a factor
-      ``ground_sky_ratio`` of 1. The meridian tilts this cannot exclude are reported
+      which the sky coefficient sees: for level ground ``c = S rho V(up) = S rho`` with
+      ``rho = |m| / |u_perp|`` and ``S`` the sky's strength in the units of the sky profile,
+      so the median of ``c |u_perp| / |m|`` must lie within a factor ``ground_sky_ratio`` of
+      ``S``. ``S`` is not known: the clear-sky profile's own scale (1) is one reference, the
+      objects' folds another (``sky_scale``, `_fold_sky_scale`: where a curved surface's
+      normals cross the path plane ``n = m/|m|`` is known, and with it ``c / (|m| V(n)) = S``;
+      a real sky's DHI/DNI differs from pvlib's clear sky by the aerosols: Mitsuba's
+      Hosek-Wilkie sky at turbidity 3 has 0.18 against 0.12, and its ground reads 2.0-2.2
+      against the model's scale, 0.86-0.93 against the folds'). Where the folds refute the
+      model's scale (``S`` outside ``[1/lim, lim]``) the ratio must agree with ``S``; where
+      they agree with it, with either (the folds read 1.1-1.5x above a level ground next to
+      the objects, whose sky they partly hide: synth at 65 N, 1.18 against 0.80). The
+      meridian tilts it cannot exclude are reported
       (`_meridian_tilts_passing`; with 1.3 at latitude 40: -24..+14 deg, at 65: -8..+6 deg);
       where they reach beyond `GROUND_MAX_TILT_DEG` (low latitudes) the prior does not run;
     * one area must be low in the image (at least `GROUND_MIN_LOW_SHARE` of the mask's
@@ -750,6 +800,7 @@ def _ground_prior(mag, mhat, c, var_mag, ok, pole, up, ray, o):
         )
         return ground, info
     u_hat = u_perp / s
+    refs = {float(sky_scale)} if not 1.0 / lim <= sky_scale <= lim else {1.0, float(sky_scale)}
     visible = np.sum(ray * up, -1) < -o["facing_tolerance"]
     yy, xx = np.mgrid[0:H, 0:W]
     down = -np.asarray(up[:2], np.float64)
@@ -795,7 +846,7 @@ def _ground_prior(mag, mhat, c, var_mag, ok, pole, up, ray, o):
         }
         checks = {
             "level": med_ang <= o["ground_dir_deg"] and turn <= GROUND_MAX_TURN_DEG,
-            "sky": bool(np.isfinite(kr) and 1.0 / lim <= kr <= lim),
+            "sky": bool(np.isfinite(kr) and any(ref / lim <= kr <= ref * lim for ref in refs)),
         }
         row["failed"] = [name for name, v in checks.items() if not v]
         if not row["failed"] and row["low_share"] >= GROUND_MIN_LOW_SHARE:
@@ -1246,7 +1297,15 @@ def _solve(fit, m_, material, segment, p, up, ray, o) -> EquinoxNormals:
     ground_info = {"enabled": False}
     if o["ground_prior"]:
         var_m = np.maximum(fit.cov[..., 0] + fit.cov[..., 3], 0.0).astype(np.float64) / 2.0
-        ground, ground_info = _ground_prior(mag, mhat, c, var_m, ok, p, up, ray, o)
+        sky_scale, scale_px = (
+            _fold_sky_scale(mag, mhat, c, ok, segment, seg_table, up, ground_albedo)
+            if up is not None
+            else (1.0, 0)
+        )
+        ground, ground_info = _ground_prior(
+            mag, mhat, c, var_m, ok, p, up, ray, o, sky_scale=sky_scale
+        )
+        ground_info.update(sky_scale=sky_scale, sky_scale_fold_pixels=scale_px)
     if ground.any():
         u_perp_len = float(np.linalg.norm(up - float(up @ p) * p))
         albedo = np.where(ground, mag / u_perp_len, albedo)
