@@ -13,8 +13,12 @@ specular arrays on every call, so the time includes the kernel zeroing those pag
 touch) and with reused outputs (``diffuse_out=`` / ``specular_out=``: a user separating many
 stacks writes into the same buffers). The reused case is the fair comparison with copyto,
 whose target is preallocated too; the copy is single-threaded, the kernel uses every core.
-One more row times the per-frame illuminant path ((F, 3), the scalar estimator) on the same
-scene with the same colour in every frame.
+Two more rows time the per-frame illuminant path ((F, 3)) on the same scene lit by a light
+whose colour drifts over the sequence like the sun's (red and blue chromaticity +-0.05 about
+the mean; the frames and the true diffuse tinted per frame, the stack's own values x E_f): the
+default "tinted" model (samples divided by E_f, the 8-lane constant-K_S estimator) and the
+"fixed" body model (the scalar 3-D estimator, the only per-frame path before), with their
+ratio and their PSNR against the tinted truth.
 
 Run: ``python bench/bench_separation.py [--repeats N] [--size 1000] [--frames 24]``
 """
@@ -296,18 +300,34 @@ def main() -> None:
     select = mask[None] & ~sat
     psnr_rust = psnr(r["diffuse"], sc["diffuse"], select)
     del r, r_reuse
-    # The per-frame K_S path (illuminant (F, 3); the scalar 3-D estimator), the same
-    # colour in every frame so that its accuracy compares.
-    ks_frames = np.ascontiguousarray(np.tile(ks, (F, 1)))
+    # The per-frame K_S path (illuminant (F, 3)): the light's colour drifts like the sun's
+    # and tints the whole frame (body and highlights alike).
+    t_lin = np.linspace(-1.0, 1.0, F)
+    tint = np.stack([1 + 0.15 * t_lin, np.ones(F), 1 - 0.15 * t_lin], axis=1).astype(np.float32)
+    stack_t = stack * tint[:, None, None, :]
+    ks_frames = np.ascontiguousarray(ks[None] * tint)
+    truth_t = sc["diffuse"] * tint[:, None, None, :]
 
-    def rust_per_frame():
+    def rust_per_frame(model):
         return _core.separate_stack(
-            stack, ks_frames, mask, sat, noise_floor=floor, diffuse_out=d_buf, specular_out=s_buf
+            stack_t,
+            ks_frames,
+            mask,
+            sat,
+            noise_floor=floor,
+            diffuse_out=d_buf,
+            specular_out=s_buf,
+            per_frame_kd=model,
         )
 
-    t_pf, c_pf, r_pf = timed(rust_per_frame, max(1, args.repeats // 2))
-    psnr_pf = psnr(r_pf["diffuse"], sc["diffuse"], select)
-    del r_pf
+    pf_repeats = max(1, args.repeats // 2)
+    rust_per_frame("tinted")  # warm up
+    t_pf, c_pf, r_pf = timed(lambda: rust_per_frame("tinted"), args.repeats)
+    psnr_pf = psnr(r_pf["diffuse"], truth_t, select)
+    t_fix, c_fix, r_fix = timed(lambda: rust_per_frame("fixed"), pf_repeats)
+    psnr_fix = psnr(r_fix["diffuse"], truth_t, select)
+    del r_pf, r_fix
+    stack_t = truth_t = None  # free 576 MB before the NumPy run
 
     t_np, c_np, (d_np, _, _) = timed(
         lambda: numpy_separate(stack, ks, mask, sat, floor), args.numpy_repeats
@@ -333,7 +353,17 @@ def main() -> None:
     print(
         f"rust, per-frame K_S   {t_pf * 1e3:8.1f} ms [{c_pf * 1e3:7.1f}]   "
         f"{moved / t_pf / 1e9:6.2f} GB/s = {100 * moved / t_pf / copy_bw:5.1f} % of copy   "
-        f"diffuse PSNR {psnr_pf:5.2f} dB (scalar path, reused outputs)"
+        f"diffuse PSNR {psnr_pf:5.2f} dB (tinted, 8 lanes; reused outputs)"
+    )
+    print(
+        f"rust, per-frame fixed {t_fix * 1e3:8.1f} ms [{c_fix * 1e3:7.1f}]   "
+        f"{moved / t_fix / 1e9:6.2f} GB/s = {100 * moved / t_fix / copy_bw:5.1f} % of copy   "
+        f"diffuse PSNR {psnr_fix:5.2f} dB (fixed body, scalar path; reused outputs)"
+    )
+    print(
+        f"per-frame speed-up    {t_fix / t_pf:8.1f} x wall, {c_fix / c_pf:.1f} x CPU "
+        f"(tinted vs the fixed-body scalar path); tinted / constant K_S time "
+        f"{t_pf / t_reuse:.2f}"
     )
     print(
         f"numpy (same math)     {t_np * 1e3:8.1f} ms [{c_np * 1e3:7.1f}]   "

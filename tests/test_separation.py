@@ -103,9 +103,63 @@ def test_per_frame_illuminant_from_sun_path():
     np.testing.assert_allclose(per_frame.illuminant.sum(-1), 1.0, atol=1e-6)
 
 
+def test_per_frame_accuracy_on_a_reddening_sun():
+    # The sun path's sun reddens (air mass) and lights body and highlight alike, as it does
+    # outdoors. Against the renderer's truth (0.5 % noise, 12 bits, sky and bounce off), both
+    # per-frame models must meet the accuracy the old (fixed-body) code measured: diffuse
+    # PSNR 42.2 dB, K_D chromaticity error 0.026 at the 95th percentile of the confident
+    # pixels; the tinted model (default) measured 45.2 dB and 0.007.
+    sc = synth.sun_path_scene(
+        shape="sphere",
+        size=(64, 64),
+        multicolor=True,
+        texture=True,
+        sky=False,
+        ground_bounce=False,
+        n_frames=20,
+        seed=3,
+    )
+    frames = np.ascontiguousarray(sc.frames - sc.ambient, dtype=np.float32)
+    k = sc.illuminant / sc.illuminant.sum(1, keepdims=True)
+    assert np.ptp(k, axis=0).max() > 0.05  # a strong drift: ~0.1 in red and blue
+    select = sc.mask[None] & ~sc.saturated & (sc.diffuse.sum(-1) > 0)
+    lit = select[..., None].repeat(3, -1)
+    body = sc.kd * k.mean(0)  # the body colour under the mean sun colour
+    with np.errstate(invalid="ignore"):
+        truth = body / body.sum(-1, keepdims=True)
+    results = {}
+    for model in ("tinted", "fixed"):
+        sep = separate(frames, sc.illuminant, sc.mask, saturated=sc.saturated, per_frame_kd=model)
+        d = np.where(lit, sep.diffuse, 0)
+        results[model] = (psnr(d, np.where(lit, sc.diffuse, 0), select), sep)
+    confident = sc.mask & (results["tinted"][1].confidence > 0.5)
+    assert confident.sum() >= 0.3 * sc.mask.sum()  # measured 0.42
+    kd_p95 = {
+        m: float(np.percentile(np.abs(r[1].kd - truth)[confident].max(-1), 95))
+        for m, r in results.items()
+    }
+    for model in ("tinted", "fixed"):
+        assert results[model][0] >= 41.5, (model, results[model][0])
+        assert kd_p95[model] <= 0.03, (model, kd_p95[model])
+    # The tinted model fits these data: 2 dB better and half the K_D error at least.
+    assert results["tinted"][0] >= results["fixed"][0] + 2.0
+    assert kd_p95["tinted"] <= 0.5 * kd_p95["fixed"]
+    # Its components keep their colours: specular along K_S,f, diffuse along kd * E_f.
+    sep = results["tinted"][1]
+    spec = sep.specular[select]
+    ks_rows = np.broadcast_to(k[:, None, None], sep.specular.shape)[select]
+    strong = spec.sum(-1) > 1e-3
+    spec, ks_rows = spec[strong], ks_rows[strong]
+    cos = (
+        (spec * ks_rows).sum(-1) / np.linalg.norm(spec, axis=-1) / np.linalg.norm(ks_rows, axis=-1)
+    )
+    assert strong.sum() > 100 and np.all(cos > 1 - 1e-6)
+
+
 def test_per_frame_illuminant_is_used_exactly():
     # K_S swings from warm to cool over the sequence: a pixel with one pure-diffuse frame
-    # is split exactly only with the per-frame colours.
+    # is split exactly only with the per-frame colours. The body colour stays the same in
+    # every frame here: the "fixed" model's data.
     frames, n = 12, 5
     t = np.linspace(0, 1, frames)
     ks = np.stack([1.0 - 0.5 * t, 0.8 + 0 * t, 0.5 + 0.5 * t], axis=1)
@@ -119,11 +173,46 @@ def test_per_frame_illuminant_is_used_exactly():
     d = gd[..., None] * kd[None]
     s = gs[..., None] * ks[:, None]
     stack = (d + s).astype(np.float32)[:, None]
-    sep = separate(stack, ks, noise_floor=0.0, saturation=None)
+    sep = separate(stack, ks, noise_floor=0.0, saturation=None, per_frame_kd="fixed")
     np.testing.assert_allclose(sep.diffuse[:, 0], d, atol=3e-5)
     np.testing.assert_allclose(sep.specular[:, 0], s, atol=3e-5)
+    assert sep.per_frame_kd == "fixed" and sep.summary()["per_frame_kd"] == "fixed"
     mean_only = separate(stack, ks.mean(0), noise_floor=0.0, saturation=None)
     assert np.abs(mean_only.diffuse[:, 0] - d).max() > 0.02
+    assert mean_only.per_frame_kd is None
+
+
+def test_tinted_per_frame_illuminant_is_used_exactly():
+    # The default per-frame model: the light's colour tints the body too, K_D,f = K_D * E_f
+    # with E_f = k_f / mean(k) (unit-sum rows). Noise-free data of that model, with one
+    # pure-diffuse frame per pixel, is split exactly, and kd is the body colour under the
+    # mean light colour.
+    frames, n = 12, 5
+    t = np.linspace(0, 1, frames)
+    ks = np.stack([1.0 - 0.5 * t, 0.8 + 0 * t, 0.5 + 0.5 * t], axis=1)
+    k = ks / ks.sum(1, keepdims=True)
+    e = k / k.mean(0)
+    rng = np.random.default_rng(1)
+    kd = np.array(
+        [[0.7, 0.2, 0.1], [0.1, 0.6, 0.2], [0.2, 0.3, 0.7], [0.6, 0.5, 0.1], [0.3, 0.1, 0.5]]
+    )
+    gd = rng.uniform(0.2, 1.0, (frames, n))
+    gs = rng.uniform(0.0, 0.8, (frames, n))
+    gs[[0, -1]] = 0.0
+    d = gd[..., None] * kd[None] * e[:, None]
+    s = gs[..., None] * ks[:, None]
+    stack = (d + s).astype(np.float32)[:, None]
+    sep = separate(stack, ks, noise_floor=0.0, saturation=None)
+    # float32 rounding of values up to ~2 (the kernel divides by E_f and multiplies back)
+    np.testing.assert_allclose(sep.diffuse[:, 0], d, atol=3e-5)
+    np.testing.assert_allclose(sep.specular[:, 0], s, atol=3e-5)
+    np.testing.assert_allclose(sep.kd[0], kd / kd.sum(1, keepdims=True), atol=1e-5)
+    assert sep.per_frame_kd == "tinted"
+    # The fixed-body model cannot split these exactly (each diffuse sample leaves the plane).
+    fixed = separate(stack, ks, noise_floor=0.0, saturation=None, per_frame_kd="fixed")
+    assert np.abs(fixed.diffuse[:, 0] - d).max() > 0.01
+    with pytest.raises(InputError, match="per_frame_kd"):
+        separate(stack, ks, per_frame_kd="both")
 
 
 # ---------------------------------------------------------------------------- properties

@@ -27,6 +27,7 @@ def separate_stack(
     want_specular: bool = True,
     diffuse_out: np.ndarray | None = None,
     specular_out: np.ndarray | None = None,
+    per_frame_kd: str = "tinted",
 ) -> dict[str, np.ndarray | None]:
     """Per-pixel goniochromatic separation (Sec 3.2-3.4) of a (F, H, W, 3) float32 stack.
 
@@ -35,7 +36,9 @@ def separate_stack(
     (H, W, 3) unit sum, confidence, angle_rad, residual (H, W) float32, flags (H, W)
     uint8, valid_count (H, W) uint32. diffuse_out / specular_out: float32 (F, H, W, 3)
     C-contiguous writable arrays written in place and returned as diffuse / specular.
-    ValueError on bad input.
+    per_frame_kd: model of an (F, 3) illuminant, "tinted" (the light's colour tints the
+    body too: K_D,f = K_D * E_f, the 8-lane estimator) or "fixed" (K_D the same in every
+    frame: the scalar 3-D estimator). ValueError on bad input.
     """
 
 def separation_flag_bits() -> dict[str, int]:

@@ -97,8 +97,8 @@ class Separation:
     """(H, W) float32 in [0, 1]: how reliable the split is (K_D's angular uncertainty over the
     K_D-K_S angle, margin above ``min_angle_deg``, residual, sample count); NaN if masked."""
     angle_deg: np.ndarray
-    """(H, W) float32 angle between K_D and K_S (smallest over frames) [degrees]; NaN where
-    K_D is unknown."""
+    """(H, W) float32 angle between K_D and K_S [degrees] (per-frame K_S: under the mean light
+    colour for "tinted", the smallest over frames for "fixed"); NaN where K_D is unknown."""
     residual: np.ndarray
     """(H, W) float32 energy outside the dichromatic plane over total energy of the valid
     samples (0 = the model fits exactly); NaN where no valid sample."""
@@ -116,6 +116,9 @@ class Separation:
     """K_D-K_S angle below which pixels are left unseparated [degrees]."""
     illuminant_estimate: IlluminantEstimate | None = field(default=None, repr=False)
     """The automatic estimate when no illuminant was given, else None."""
+    per_frame_kd: str | None = None
+    """Model of a per-frame illuminant ("tinted" or "fixed", see `separate`); None when the
+    illuminant was one colour."""
 
     FLAG_BITS: ClassVar[dict[str, int]] = dict(_BITS)
 
@@ -147,6 +150,7 @@ class Separation:
             if math.isinf(self.saturation_level)
             else float(self.saturation_level),
             "min_angle_deg": float(self.min_angle_deg),
+            "per_frame_kd": self.per_frame_kd,
         }
         if self.illuminant_estimate is not None:
             out["illuminant_estimate"] = self.illuminant_estimate.to_dict()
@@ -285,6 +289,7 @@ def separate(
     min_valid: int = 3,
     diffuse_out: np.ndarray | None = None,
     specular_out: np.ndarray | None = None,
+    per_frame_kd: str = "tinted",
 ) -> Separation:
     """Separate the diffuse and specular reflection of an image sequence, per pixel.
 
@@ -326,6 +331,17 @@ def separate(
         ``Separation.diffuse`` / ``.specular``). Separating many stacks into the same
         buffers saves allocating and first touching (page-faulting) fresh memory each time.
         Must not overlap the stack or each other; the component must be in `outputs`.
+    per_frame_kd : {"tinted", "fixed"}
+        How a per-frame illuminant (F, 3) relates to the body colour (ignored for one colour).
+        "tinted" (default): K_S,f is the light's colour, which lights the body too, so the
+        camera sees the body colour ``K_D * E_f`` in frame f with ``E_f = k_f / k_ref``
+        componentwise (``k_f`` the unit-sum K_S,f, ``k_ref`` their mean; the diagonal model of
+        a change of the light's colour, as the sun reddens). Each sample is divided by E_f,
+        which makes K_S constant (= k_ref): the fast constant-K_S estimator runs, ``kd`` is the
+        body colour under the mean light colour, the diffuse component of frame f lies along
+        ``kd * E_f`` and the specular one along K_S,f. "fixed": K_D the same in every frame
+        and only K_S changing (EQ31 literally with a per-frame K_S, e.g. a specular colour
+        that changes while the body's light does not); several times slower.
 
     Returns
     -------
@@ -347,7 +363,10 @@ def separate(
     plane); it converges on the pure-diffuse samples. With a constant K_S the dichromatic plane
     is fixed first, as the plane through K_S closest to the samples (projected orthogonally to
     K_S every sample lies on one ray, whatever its specular part), and the mean-shift runs on
-    the angle inside it; K_D is the mean of its final window. The split per sample is the exact
+    the angle inside it; K_D is the mean of its final window. A tinted per-frame K_S becomes
+    a constant one once each sample is divided by its frame's E_f, and runs the same way
+    (as fast as a constant K_S; a fixed-body one uses a scalar 3-D mean-shift on the samples
+    as given). The split per sample is the exact
     non-negative least-squares solution of ``m = g_D K_D + g_S K_S``. A pixel must see at
     least one sample free of specular reflection; where the highlight covers every frame
     (very rough surfaces) K_D is biased towards K_S.
@@ -400,6 +419,8 @@ def separate(
         ks = np.ascontiguousarray(estimate.rgb, dtype=np.float32)
     else:
         ks = parse_illuminant(illuminant, frames=f)
+    if per_frame_kd not in ("tinted", "fixed"):
+        raise InputError(f"per_frame_kd: expected 'tinted' or 'fixed', got {per_frame_kd!r}")
 
     r = _kernel_call(
         _core.separate_stack,
@@ -416,6 +437,7 @@ def separate(
         want_specular="specular" in outputs,
         diffuse_out=d_buf,
         specular_out=s_buf,
+        per_frame_kd=per_frame_kd,
     )
     ks_rows = np.broadcast_to(ks / ks.sum(axis=-1, keepdims=True), (f, 3)).astype(np.float32)
     return Separation(
@@ -432,4 +454,5 @@ def separate(
         saturation_level=level,
         min_angle_deg=min_angle_deg,
         illuminant_estimate=estimate,
+        per_frame_kd=per_frame_kd if ks.ndim == 2 else None,
     )

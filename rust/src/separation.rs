@@ -35,10 +35,31 @@
 //!    the final window in 3-D, so an error of the given K_S tilts the plane
 //!    but does not bias K_D towards the highlights.
 //!
-//! With one K_S per frame the samples are not coplanar: `estimate_pixel`
-//! seeds from the angles to each frame's K_S (and to the mean K_S), measures
-//! the noise outside the planes span(K_D, K_S,f) and runs the mean-shift in
-//! 3-D, re-estimating the noise at each step.
+//! ## One K_S per frame (`PerFrameModel`)
+//! A per-frame K_S,f is the light's colour changing over the sequence (the
+//! sun reddens with air mass), and that light lights the body too. In the
+//! default `Tinted` model the camera's body colour in frame f is
+//! K_D (x) E_f, E_f = k_f / k_ref componentwise (k_f the unit-sum K_S,f,
+//! k_ref their mean): the diagonal (von Kries) model, exact where the colour
+//! is rendered or sensed in three narrow bands. The dichromatic model
+//! m_f = g_D K_D,f + g_S K_S,f is not invariant under a per-frame diagonal
+//! rescale when K_D is held fixed, but with K_D,f tinted like K_S,f it is:
+//! m_f / E_f = g_D K_D + g_S' k_ref, a constant-K_S problem. So each sample
+//! is divided by E_f where the chunk is gathered (after the saturation test,
+//! on the camera's values), the constant-K_S estimator and split run
+//! unchanged with K_S = k_ref, and the components are multiplied back by
+//! E_f as they are written (an unseparated pixel's diffuse is the camera's
+//! own value, not a rounded round trip). `kd` is then the body colour under
+//! the mean light colour; the angle, residual and confidence are measured in
+//! that frame. On the synthetic sun path (sun colour drifting ~0.1 in red and
+//! blue chromaticity, body tinted alike) it gains 3 dB of diffuse PSNR and
+//! a quarter of the K_D error over the `FixedBody` model.
+//!
+//! `FixedBody` keeps K_D the same in every frame (EQ31 with a per-frame K_S
+//! literally). Its samples are not coplanar: `estimate_pixel` seeds from the
+//! angles to each frame's K_S (and to the mean K_S), measures the noise
+//! outside the planes span(K_D, K_S,f) and runs the mean-shift in 3-D,
+//! re-estimating the noise at each step; it is scalar, several times slower.
 //!
 //! ## Speed
 //! Each worker gathers a chunk of ~1400 consecutive pixels (all frames) into
@@ -52,8 +73,10 @@
 //! three channels times the interleaved K_D or K_S: no transpose). The
 //! 8-lane vectors (`lanes8`) are plain arrays that LLVM vectorises; the
 //! chunk kernel is compiled three times, for baseline x86-64, AVX2 and
-//! AVX-512 (chosen at run time), so no `-C target-cpu` is needed. Per-frame K_S is
-//! estimated by the scalar `estimate_pixel`.
+//! AVX-512 (chosen at run time), so no `-C target-cpu` is needed. A tinted
+//! per-frame K_S runs the same code (plus a multiply per sample at the gather
+//! and per output value); a fixed-body one is estimated by the scalar
+//! `estimate_pixel`.
 //!
 //! ## Outputs and flags
 //! `kd` is the body colour with unit sum (its magnitude is confounded with
@@ -146,6 +169,28 @@ pub struct SeparationParams {
     /// Samples with any channel at or above this are saturated (INFINITY: none),
     /// in addition to those marked in `saturated` [frame units].
     pub saturation_level: f32,
+    /// How a per-frame K_S relates to the body colour (ignored for a constant K_S).
+    pub per_frame: PerFrameModel,
+}
+
+/// The model of a per-frame specular colour K_S,f (an illuminant of shape (F, 3)).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum PerFrameModel {
+    /// K_S,f is the colour of the light, which lights the body too: the
+    /// camera's body colour in frame f is K_D,f = K_D (x) E_f with
+    /// E_f = k_f / k_ref componentwise (k_f the unit-sum K_S,f, k_ref their
+    /// mean), the diagonal (von Kries) model of a colour change of the light,
+    /// exact for RGB rendering and for narrow-band sensors. Dividing each
+    /// sample by E_f maps the stack exactly onto a constant-K_S problem with
+    /// K_S = k_ref, so the 8-lane projected estimator runs; K_D is the body
+    /// colour under the mean light colour, and the components are mapped
+    /// back per frame (diffuse along K_D (x) E_f, specular along K_S,f).
+    #[default]
+    Tinted,
+    /// K_D is the same in every frame and only K_S changes (EQ31 literally
+    /// with a per-frame K_S): the samples are not coplanar, K_D comes from
+    /// the scalar 3-D mean-shift (`estimate_pixel`), several times slower.
+    FixedBody,
 }
 
 impl Default for SeparationParams {
@@ -158,6 +203,7 @@ impl Default for SeparationParams {
             seed_fraction: 0.2,
             window_sigmas: 2.0,
             saturation_level: f32::INFINITY,
+            per_frame: PerFrameModel::Tinted,
         }
     }
 }
@@ -179,7 +225,8 @@ pub struct PixelMaps<'a> {
     pub kd: &'a mut [f32],
     /// Confidence in [0, 1].
     pub confidence: &'a mut [f32],
-    /// Smallest K_D-K_S angle over the frames [rad]; NaN where K_D is unknown.
+    /// K_D-K_S angle [rad] (tinted per-frame K_S: under the mean light colour;
+    /// fixed body: the smallest over the frames); NaN where K_D is unknown.
     pub angle: &'a mut [f32],
     /// Energy outside the dichromatic plane / total energy, valid samples; NaN if none.
     pub residual: &'a mut [f32],
@@ -350,6 +397,51 @@ struct KsBasis {
     s: [f32; 3],
     e1: [f32; 3],
     e2: [f32; 3],
+}
+
+/// The per-frame light colour of the `Tinted` model: samples of frame f are
+/// divided by `scale[f]` (multiplied by `inv_scale[f]`) into the frame of the
+/// reference colour `reference` (unit length), where K_S is constant.
+struct Tint {
+    /// E_f = k_f / k_ref componentwise (unit-sum chromaticities).
+    scale: Vec<[f32; 3]>,
+    /// 1 / E_f, componentwise.
+    inv_scale: Vec<[f32; 3]>,
+    /// k_ref, the mean unit-sum K_S,f, at unit length.
+    reference: [f32; 3],
+}
+
+impl Tint {
+    /// From a validated (F x 3) illuminant (positive finite parts).
+    fn new(illuminant: &[f32], frames: usize) -> Tint {
+        let chroma: Vec<[f64; 3]> = (0..frames)
+            .map(|f| {
+                let k = &illuminant[3 * f..3 * f + 3];
+                let sum = k[0] as f64 + k[1] as f64 + k[2] as f64;
+                [k[0] as f64 / sum, k[1] as f64 / sum, k[2] as f64 / sum]
+            })
+            .collect();
+        let mut mean = [0f64; 3];
+        for k in &chroma {
+            for c in 0..3 {
+                mean[c] += k[c];
+            }
+        }
+        // Rows all alike give E_f = 1 exactly (the mean of equal f64 values
+        // is that value): the constant-K_S result to the bit.
+        let reference_sum = mean.map(|v| (v / frames as f64) as f32);
+        let scale: Vec<[f32; 3]> = chroma
+            .iter()
+            .map(|k| std::array::from_fn(|c| (k[c] as f32) / reference_sum[c]))
+            .collect();
+        let inv_scale = scale.iter().map(|e| e.map(|v| 1.0 / v)).collect();
+        let reference = normalized(reference_sum.map(|v| v as f64)).expect("positive parts");
+        Tint {
+            scale,
+            inv_scale,
+            reference,
+        }
+    }
 }
 
 /// Unit K_S per frame (F x 3), validated.
@@ -1449,14 +1541,41 @@ pub fn separate_into(
         }
     }
 
-    let basis = ks_constant.then(|| {
+    // The tinted per-frame model runs in the frame of the reference colour,
+    // where K_S is constant (see `PerFrameModel::Tinted`).
+    let tint = (!ks_constant && p.per_frame == PerFrameModel::Tinted)
+        .then(|| Tint::new(inp.illuminant, frames));
+    let ks = match &tint {
+        Some(t) => vec![t.reference; frames],
+        None => ks,
+    };
+    let basis = (ks_constant || tint.is_some()).then(|| {
         let (e1, e2) = complement_basis(ks[0]);
         KsBasis { s: ks[0], e1, e2 }
     });
+    let ctx = ChunkContext {
+        inp,
+        p,
+        ks: &ks,
+        basis: basis.as_ref(),
+        tint: tint.as_ref(),
+    };
     chunks.into_par_iter().try_for_each_init(
         || Scratch::new(chunk, frames),
-        |scr, mut ch| process_chunk(inp, p, &ks, basis.as_ref(), scr, &mut ch),
+        |scr, mut ch| process_chunk(&ctx, scr, &mut ch),
     )
+}
+
+/// What every chunk of one separation shares.
+struct ChunkContext<'a> {
+    inp: &'a SeparationInputs<'a>,
+    p: &'a SeparationParams,
+    /// Unit K_S per frame (in the reference frame for `tint`: all `basis.s`).
+    ks: &'a [[f32; 3]],
+    /// The constant K_S and its complement (constant K_S or `tint`).
+    basis: Option<&'a KsBasis>,
+    /// The per-frame colour of the tinted model.
+    tint: Option<&'a Tint>,
 }
 
 /// Portable 8-lane vectors for the per-pixel estimate: every operation is
@@ -2140,14 +2259,7 @@ fn estimate_lane(
 /// Gather, estimate and split one chunk; AVX-512 or AVX2 code where the CPU
 /// has it (the same source, compiled three times: `-C target-cpu` is not
 /// needed and the library runs on any x86-64).
-fn process_chunk(
-    inp: &SeparationInputs,
-    p: &SeparationParams,
-    ks: &[[f32; 3]],
-    basis: Option<&KsBasis>,
-    scr: &mut Scratch,
-    ch: &mut Chunk,
-) -> KernelResult<()> {
+fn process_chunk(ctx: &ChunkContext, scr: &mut Scratch, ch: &mut Chunk) -> KernelResult<()> {
     #[cfg(target_arch = "x86_64")]
     {
         // Tests cap the instruction set to compare the builds (0: the best).
@@ -2157,14 +2269,14 @@ fn process_chunk(
         let cap = 0u8;
         if cap == 0 && has_avx512() {
             // SAFETY: the CPU supports AVX-512 F/VL/BW/DQ (checked just above).
-            return unsafe { process_chunk_avx512(inp, p, ks, basis, scr, ch) };
+            return unsafe { process_chunk_avx512(ctx, scr, ch) };
         }
         if cap <= 1 && std::arch::is_x86_feature_detected!("avx2") {
             // SAFETY: the CPU supports AVX2 (checked just above).
-            return unsafe { process_chunk_avx2(inp, p, ks, basis, scr, ch) };
+            return unsafe { process_chunk_avx2(ctx, scr, ch) };
         }
     }
-    process_chunk_impl::<false>(inp, p, ks, basis, scr, ch)
+    process_chunk_impl::<false>(ctx, scr, ch)
 }
 
 /// AVX-512 F, VL, BW and DQ: the chunk kernel's third build.
@@ -2184,27 +2296,21 @@ fn has_avx512() -> bool {
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,avx512f,avx512vl,avx512bw,avx512dq")]
 unsafe fn process_chunk_avx512(
-    inp: &SeparationInputs,
-    p: &SeparationParams,
-    ks: &[[f32; 3]],
-    basis: Option<&KsBasis>,
+    ctx: &ChunkContext,
     scr: &mut Scratch,
     ch: &mut Chunk,
 ) -> KernelResult<()> {
-    process_chunk_impl::<true>(inp, p, ks, basis, scr, ch)
+    process_chunk_impl::<true>(ctx, scr, ch)
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
 unsafe fn process_chunk_avx2(
-    inp: &SeparationInputs,
-    p: &SeparationParams,
-    ks: &[[f32; 3]],
-    basis: Option<&KsBasis>,
+    ctx: &ChunkContext,
     scr: &mut Scratch,
     ch: &mut Chunk,
 ) -> KernelResult<()> {
-    process_chunk_impl::<true>(inp, p, ks, basis, scr, ch)
+    process_chunk_impl::<true>(ctx, scr, ch)
 }
 
 /// Three vectors (r, g, b of 8 pixels) interleaved into 24 floats (r g b r g b ...).
@@ -2282,13 +2388,17 @@ fn put_block<const AVX2: bool>(dst: &mut [f32], v: [F8; 3]) {
 #[allow(clippy::needless_range_loop, clippy::eq_op)]
 #[inline(always)]
 fn process_chunk_impl<const AVX2: bool>(
-    inp: &SeparationInputs,
-    p: &SeparationParams,
-    ks: &[[f32; 3]],
-    basis: Option<&KsBasis>,
+    ctx: &ChunkContext,
     scr: &mut Scratch,
     ch: &mut Chunk,
 ) -> KernelResult<()> {
+    let ChunkContext {
+        inp,
+        p,
+        ks,
+        basis,
+        tint,
+    } = *ctx;
     let s = inp.stack;
     let (frames, npix) = (s.frames, s.pixels());
     let (p0, np) = (ch.first_pixel, ch.pixels);
@@ -2300,6 +2410,9 @@ fn process_chunk_impl<const AVX2: bool>(
     // without a test of its own. Finiteness of the input: x - x is 0 for a
     // finite x and NaN otherwise, summed over the frame (the offending
     // sample is located only on failure).
+    // The tinted per-frame model divides each sample by its frame's E_f
+    // after the saturation test (on the camera's values) and before
+    // anything else, so that every later step sees a constant K_S.
     let level = F8::splat(p.saturation_level);
     let nan = F8::splat(f32::NAN);
     let blocks = np / LANES;
@@ -2309,6 +2422,8 @@ fn process_chunk_impl<const AVX2: bool>(
             .saturated
             .map(|fl| &fl[f * npix + p0..f * npix + p0 + np]);
         let row = f * w;
+        let inv_e = tint.map(|t| t.inv_scale[f]);
+        let inv_e8 = inv_e.map(|e| e.map(F8::splat));
         let mut finite = F8::splat(0.0);
         for bi in 0..blocks {
             let blk: &[f32; 3 * LANES] = src[3 * LANES * bi..3 * LANES * (bi + 1)]
@@ -2326,6 +2441,10 @@ fn process_chunk_impl<const AVX2: bool>(
                 sat = sat | M8::from_bools(fl, LANES * bi);
             }
             let at = row + LANES * bi;
+            let [r, g, b] = match inv_e8 {
+                Some([er, eg, eb]) => [r * er, g * eg, b * eb],
+                None => [r, g, b],
+            };
             sat.select(nan, r).store(&mut scr.red, at);
             sat.select(nan, g).store(&mut scr.green, at);
             sat.select(nan, b).store(&mut scr.blue, at);
@@ -2341,7 +2460,11 @@ fn process_chunk_impl<const AVX2: bool>(
             let sat = j < np
                 && (v[0].max(v[1]).max(v[2]) >= p.saturation_level
                     || flags_in.is_some_and(|fl| fl[j]));
-            let v = if sat { [f32::NAN; 3] } else { v };
+            let v = match (sat, inv_e) {
+                (true, _) => [f32::NAN; 3],
+                (false, Some(e)) => [v[0] * e[0], v[1] * e[1], v[2] * e[2]],
+                (false, None) => v,
+            };
             scr.red[row + j] = v[0];
             scr.green[row + j] = v[1];
             scr.blue[row + j] = v[2];
@@ -2440,11 +2563,11 @@ fn process_chunk_impl<const AVX2: bool>(
             F8::splat(ks[f][1]),
             F8::splat(ks[f][2]),
         ];
-        // K_S interleaved (r g b r g b ...) for the specular output.
-        let ks_il = {
+        // A colour repeated over 8 pixels, interleaved (r g b r g b ...).
+        let pattern = |colour: [f32; 3]| {
             let mut pat = [0f32; 3 * LANES];
             for (i, v) in pat.iter_mut().enumerate() {
-                *v = ks[f][i % 3];
+                *v = colour[i % 3];
             }
             [
                 F8::load(&pat, 0),
@@ -2452,6 +2575,18 @@ fn process_chunk_impl<const AVX2: bool>(
                 F8::load(&pat, 2 * LANES),
             ]
         };
+        // The tinted model's E_f maps the components back to the camera's
+        // colours: diffuse (g_D K_D) (x) E_f, specular g_S (K_S (x) E_f).
+        let e_f = tint.map(|t| t.scale[f]);
+        let e_il = e_f.map(pattern);
+        let e_planar = e_f.map(|e| e.map(F8::splat));
+        // K_S interleaved for the specular output (in the camera's colours).
+        let ks_camera = match e_f {
+            Some(e) => [ks[f][0] * e[0], ks[f][1] * e[1], ks[f][2] * e[2]],
+            None => ks[f],
+        };
+        let ks_il = pattern(ks_camera);
+        let ks_e = ks_camera.map(F8::splat);
         let row = f * w;
         // Hoisted views (the loop then reloads no pointer from the scratch).
         let (red, green, blue) = (
@@ -2490,15 +2625,39 @@ fn process_chunk_impl<const AVX2: bool>(
                 // Some pixels pass through: diffuse = observation, specular 0
                 // (NaN where the observation is unknown).
                 let pass = M8::load(pass_through, j0);
+                let (obs, d_split, s_split) = match e_planar {
+                    None => (
+                        m,
+                        [gd * kd[0], gd * kd[1], gd * kd[2]],
+                        [gs * kv[0], gs * kv[1], gs * kv[2]],
+                    ),
+                    Some(e) => {
+                        // The camera's own values (m (x) E_f would round), NaN where unknown.
+                        let at = (f * npix + p0 + j0) * 3;
+                        let src = &s.data[at..at + n];
+                        let mut raw = [0f32; 3 * LANES];
+                        raw[..n].copy_from_slice(src);
+                        let r = F8::deinterleave3(&raw);
+                        (
+                            [
+                                r[0] + (m[0] - m[0]),
+                                r[1] + (m[1] - m[1]),
+                                r[2] + (m[2] - m[2]),
+                            ],
+                            [gd * kd[0] * e[0], gd * kd[1] * e[1], gd * kd[2] * e[2]],
+                            [gs * ks_e[0], gs * ks_e[1], gs * ks_e[2]],
+                        )
+                    }
+                };
                 let d = [
-                    pass.select(m[0], gd * kd[0]),
-                    pass.select(m[1], gd * kd[1]),
-                    pass.select(m[2], gd * kd[2]),
+                    pass.select(obs[0], d_split[0]),
+                    pass.select(obs[1], d_split[1]),
+                    pass.select(obs[2], d_split[2]),
                 ];
                 let sp = [
-                    pass.select(m[0] - m[0], gs * kv[0]),
-                    pass.select(m[1] - m[1], gs * kv[1]),
-                    pass.select(m[2] - m[2], gs * kv[2]),
+                    pass.select(m[0] - m[0], s_split[0]),
+                    pass.select(m[1] - m[1], s_split[1]),
+                    pass.select(m[2] - m[2], s_split[2]),
                 ];
                 if let Some(out) = out_d.as_deref_mut() {
                     put_block::<AVX2>(&mut out[3 * j0..3 * j0 + n], interleave::<AVX2>(d));
@@ -2516,10 +2675,12 @@ fn process_chunk_impl<const AVX2: bool>(
                         F8::load(kd_il, 3 * j0 + LANES),
                         F8::load(kd_il, 3 * j0 + 2 * LANES),
                     ];
-                    put_block::<AVX2>(
-                        &mut out[3 * j0..3 * j0 + n],
-                        [g3[0] * k3[0], g3[1] * k3[1], g3[2] * k3[2]],
-                    );
+                    let d = [g3[0] * k3[0], g3[1] * k3[1], g3[2] * k3[2]];
+                    let d = match e_il {
+                        Some(e) => [d[0] * e[0], d[1] * e[1], d[2] * e[2]],
+                        None => d,
+                    };
+                    put_block::<AVX2>(&mut out[3 * j0..3 * j0 + n], d);
                 }
                 if let Some(out) = out_s.as_deref_mut() {
                     let g3 = broadcast3::<AVX2>(gs);
@@ -2686,9 +2847,29 @@ mod tests {
             ISA_CAP.store(0, std::sync::atomic::Ordering::Relaxed);
             r
         };
+        // And the tinted per-frame path (its own gather and split).
+        let ks_frames = reddening_sun(frames);
+        let with_cap_tinted = |cap: u8| {
+            ISA_CAP.store(cap, std::sync::atomic::Ordering::Relaxed);
+            let r = run(&stack, frames, w, &ks_frames, Some(&mask), None, &p);
+            ISA_CAP.store(0, std::sync::atomic::Ordering::Relaxed);
+            r
+        };
         let best = with_cap(0);
+        let best_tinted = with_cap_tinted(0);
         let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
         for cap in [1, 2] {
+            let other = with_cap_tinted(cap);
+            assert_eq!(
+                bits(best_tinted.diffuse.as_ref().unwrap()),
+                bits(other.diffuse.as_ref().unwrap())
+            );
+            assert_eq!(
+                bits(best_tinted.specular.as_ref().unwrap()),
+                bits(other.specular.as_ref().unwrap())
+            );
+            assert_eq!(bits(&best_tinted.kd), bits(&other.kd));
+            assert_eq!(best_tinted.flags, other.flags);
             let other = with_cap(cap);
             assert_eq!(
                 bits(best.diffuse.as_ref().unwrap()),
@@ -3223,15 +3404,12 @@ mod tests {
         let (m, d, s) = pixel_sequence(frames, kd, &ks, 0.9, 0.0, &mut rng);
         let stack = to_stack(&[m], frames);
         let flat: Vec<f32> = ks.iter().flatten().copied().collect();
-        let r = run(
-            &stack,
-            frames,
-            1,
-            &flat,
-            None,
-            None,
-            &SeparationParams::default(),
-        );
+        // Data of the fixed-body model (K_D the same in every frame).
+        let p = SeparationParams {
+            per_frame: PerFrameModel::FixedBody,
+            ..Default::default()
+        };
+        let r = run(&stack, frames, 1, &flat, None, None, &p);
         let diff = r.diffuse.unwrap();
         let spec = r.specular.unwrap();
         for i in 0..frames * 3 {
@@ -3313,6 +3491,282 @@ mod tests {
         for c in 0..3 {
             assert!((diff[c] - one[c]).abs() < 1e-6);
         }
+    }
+
+    /// A sun reddening over the sequence (F x 3, unit-sum rows flattened):
+    /// blue and red chromaticities drift by about 0.1, as in the synthetic
+    /// sun path from noon to 10 degrees of elevation.
+    fn reddening_sun(frames: usize) -> Vec<f32> {
+        (0..frames)
+            .flat_map(|f| {
+                let t = f as f32 / (frames - 1).max(1) as f32;
+                let k = [0.30 + 0.10 * t, 0.33, 0.37 - 0.10 * t];
+                let sum: f32 = k.iter().sum();
+                k.map(|v| v / sum)
+            })
+            .collect()
+    }
+
+    /// One pixel under a light whose colour changes per frame (`ks` flattened,
+    /// F x 3), of the tinted model: diffuse shade K_D (x) E_f, specular along
+    /// K_S,f; returns (M, D, S).
+    fn tinted_sequence(
+        frames: usize,
+        kd: [f32; 3],
+        ks: &[f32],
+        spec_peak: f32,
+        noise: f64,
+        rng: &mut Rng,
+    ) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+        let tint = Tint::new(ks, frames);
+        let (mut m, mut d, mut s) = pixel_sequence(frames, kd, &[[1.0; 3]], spec_peak, 0.0, rng);
+        for f in 0..frames {
+            let k = &ks[3 * f..3 * f + 3];
+            let norm = dot([k[0], k[1], k[2]], [k[0], k[1], k[2]]).sqrt();
+            for c in 0..3 {
+                d[3 * f + c] *= tint.scale[f][c];
+                // pixel_sequence's specular is spec x (1, 1, 1): rescale to K_S,f of unit length.
+                s[3 * f + c] *= k[c] / norm;
+                m[3 * f + c] = d[3 * f + c] + s[3 * f + c] + (noise * rng.normal()) as f32;
+            }
+        }
+        (m, d, s)
+    }
+
+    #[test]
+    fn tinted_per_frame_pixel_is_separated_exactly() {
+        // Noise-free data of the tinted model: diffuse along K_D (x) E_f, specular
+        // along K_S,f; the split must recover both per frame, and K_D under the
+        // mean light colour.
+        let frames = 30;
+        let ks = reddening_sun(frames);
+        let mut rng = Rng(15);
+        let kds = [[0.2f32, 0.5, 0.7], [0.7, 0.25, 0.1], [0.3, 0.6, 0.2]];
+        let mut seqs = Vec::new();
+        let mut truth = Vec::new();
+        for kd in kds {
+            let (m, d, s) = tinted_sequence(frames, kd, &ks, 0.9, 0.0, &mut rng);
+            seqs.push(m);
+            truth.push((d, s));
+        }
+        let w = seqs.len();
+        let stack = to_stack(&seqs, frames);
+        let r = run(
+            &stack,
+            frames,
+            w,
+            &ks,
+            None,
+            None,
+            &SeparationParams::default(),
+        );
+        let diff = r.diffuse.unwrap();
+        let spec = r.specular.unwrap();
+        for (x, (d, s)) in truth.iter().enumerate() {
+            for f in 0..frames {
+                for c in 0..3 {
+                    let i = (f * w + x) * 3 + c;
+                    // As the fixed-body test: on noise-free data the window's floor
+                    // (1e-4 of |m|) admits samples with a specular part below it.
+                    assert!((diff[i] - d[3 * f + c]).abs() < 1e-4, "diffuse {x} {f} {c}");
+                    assert!(
+                        (spec[i] - s[3 * f + c]).abs() < 1e-4,
+                        "specular {x} {f} {c}"
+                    );
+                }
+            }
+            // K_D: the body colour under the mean light colour (unit sum).
+            let kd = kds[x];
+            let sum: f32 = kd.iter().sum();
+            for c in 0..3 {
+                assert!((r.kd[3 * x + c] - kd[c] / sum).abs() < 1e-4, "kd {x} {c}");
+            }
+            assert_eq!(r.flags[x], 0);
+        }
+
+        // A body of the light's own colour (K_D parallel to K_S in every frame)
+        // is left unseparated: diffuse = the camera's observation to the bit
+        // (not m / E_f x E_f), specular 0, NaN where saturated.
+        let tint = Tint::new(&ks, frames);
+        let grey = tint.reference.map(|v| 0.9 * v);
+        let (m, _, _) = tinted_sequence(frames, grey, &ks, 0.9, 0.001, &mut rng);
+        let mut sat = vec![false; frames];
+        sat[3] = true;
+        let stack = to_stack(std::slice::from_ref(&m), frames);
+        let r = run(
+            &stack,
+            frames,
+            1,
+            &ks,
+            None,
+            Some(&sat),
+            &SeparationParams::default(),
+        );
+        assert!(r.flags[0] & flags::UNSEPARATED != 0, "flags {}", r.flags[0]);
+        let diff = r.diffuse.unwrap();
+        let spec = r.specular.unwrap();
+        for i in 0..frames * 3 {
+            if i / 3 == 3 {
+                assert!(diff[i].is_nan() && spec[i].is_nan());
+            } else {
+                assert_eq!(diff[i].to_bits(), m[i].to_bits(), "diffuse {i}");
+                assert_eq!(spec[i], 0.0);
+            }
+        }
+    }
+
+    #[test]
+    fn tinted_vector_estimate_matches_scalar_reference() {
+        // The tinted per-frame path runs the 8-lane estimator on samples
+        // divided by E_f: it must agree to the bit with the scalar reference
+        // estimate_pixel_constant on the same f32 products (K_S = the
+        // reference colour), on noisy, dark, saturated and grey pixels.
+        let frames = 24;
+        let ks = reddening_sun(frames);
+        let tint = Tint::new(&ks, frames);
+        let mut rng = Rng(37);
+        let mut seqs = Vec::new();
+        for i in 0..203 {
+            let kd = [
+                0.05 + 0.9 * rng.uniform() as f32,
+                0.05 + 0.9 * rng.uniform() as f32,
+                0.05 + 0.9 * rng.uniform() as f32,
+            ];
+            let kd = if i % 17 == 0 { tint.reference } else { kd };
+            let noise = [0.0, 0.002, 0.005, 0.02][i % 4];
+            let (mut m, _, _) = tinted_sequence(frames, kd, &ks, 0.8, noise, &mut rng);
+            if i % 13 == 0 {
+                m.iter_mut().for_each(|v| *v *= 1e-3);
+            }
+            seqs.push(m);
+        }
+        let w = seqs.len();
+        let stack = to_stack(&seqs, frames);
+        let p = SeparationParams {
+            noise_floor: 0.01,
+            saturation_level: 0.9,
+            ..Default::default()
+        };
+        let r = run(&stack, frames, w, &ks, None, None, &p);
+        let mut work = vec![];
+        for (x, seq) in seqs.iter().enumerate() {
+            // Saturated (on the camera's values) -> NaN, then divided by E_f.
+            let mut seq = seq.clone();
+            for f in 0..frames {
+                let px = &mut seq[3 * f..3 * f + 3];
+                if px.iter().any(|&v| v >= 0.9) {
+                    px.fill(f32::NAN);
+                }
+                for c in 0..3 {
+                    px[c] *= tint.inv_scale[f][c];
+                }
+            }
+            let e = estimate_pixel_constant(&seq, tint.reference, &p, &mut work);
+            let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+            assert_eq!(
+                bits(&e.kd_unit_sum),
+                bits(&r.kd[3 * x..3 * x + 3]),
+                "pixel {x}"
+            );
+            assert_eq!(e.flags, r.flags[x], "pixel {x}");
+            assert_eq!(e.valid, r.valid_count[x], "pixel {x}");
+            assert_eq!(e.angle.to_bits(), r.angle[x].to_bits(), "pixel {x}");
+            assert_eq!(
+                e.confidence.to_bits(),
+                r.confidence[x].to_bits(),
+                "pixel {x}"
+            );
+            assert_eq!(e.residual.to_bits(), r.residual[x].to_bits(), "pixel {x}");
+        }
+    }
+
+    #[test]
+    fn per_frame_rows_alike_give_the_constant_result() {
+        // An (F, 3) illuminant with the same colour in every frame: E_f = 1
+        // exactly, so the tinted path reproduces the constant-K_S one to the bit.
+        let frames = 20;
+        let ks = [0.4f32, 0.35, 0.25];
+        let mut rng = Rng(43);
+        let seqs: Vec<Vec<f32>> = (0..77)
+            .map(|i| {
+                let kd = [0.2 + 0.6 * rng.uniform() as f32, 0.4, 0.1 + 0.02 * i as f32];
+                pixel_sequence(frames, kd, &[ks], 0.7, 0.004, &mut rng).0
+            })
+            .collect();
+        let stack = to_stack(&seqs, frames);
+        let w = seqs.len();
+        let rows: Vec<f32> = (0..frames).flat_map(|_| ks).collect();
+        let p = SeparationParams::default();
+        let a = run(&stack, frames, w, &ks, None, None, &p);
+        let b = run(&stack, frames, w, &rows, None, None, &p);
+        let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        assert_eq!(
+            bits(a.diffuse.as_ref().unwrap()),
+            bits(b.diffuse.as_ref().unwrap())
+        );
+        assert_eq!(
+            bits(a.specular.as_ref().unwrap()),
+            bits(b.specular.as_ref().unwrap())
+        );
+        assert_eq!(bits(&a.kd), bits(&b.kd));
+        assert_eq!(bits(&a.confidence), bits(&b.confidence));
+        assert_eq!(a.flags, b.flags);
+    }
+
+    #[test]
+    fn tinted_model_beats_fixed_body_on_tinted_data() {
+        // Noisy pixels lit by a reddening light (diffuse tinted like the
+        // highlights): the tinted model recovers the diffuse images to the
+        // noise; the fixed-body model, whose samples then leave every
+        // dichromatic plane, does worse. Both must stay usable.
+        let frames = 24;
+        let ks = reddening_sun(frames);
+        let mut rng = Rng(53);
+        let mut seqs = Vec::new();
+        let mut truth = Vec::new();
+        // Body colours well away from the light's (greyish ones are left
+        // unseparated by either model, their highlights kept in the diffuse).
+        let colours = [
+            [0.7f32, 0.25, 0.1],
+            [0.1, 0.6, 0.3],
+            [0.2, 0.3, 0.8],
+            [0.6, 0.55, 0.2],
+        ];
+        for i in 0..160 {
+            let kd = colours[i % 4];
+            let spec = [0.3, 0.9][(i / 4) % 2];
+            let (m, d, _) = tinted_sequence(frames, kd, &ks, spec, 0.003, &mut rng);
+            seqs.push(m);
+            truth.push(d);
+        }
+        let w = seqs.len();
+        let stack = to_stack(&seqs, frames);
+        let rmse = |model: PerFrameModel| {
+            let p = SeparationParams {
+                per_frame: model,
+                ..Default::default()
+            };
+            let r = run(&stack, frames, w, &ks, None, None, &p);
+            let diff = r.diffuse.unwrap();
+            let mut se = 0f64;
+            for (x, d) in truth.iter().enumerate() {
+                for f in 0..frames {
+                    for c in 0..3 {
+                        se += ((diff[(f * w + x) * 3 + c] - d[3 * f + c]) as f64).powi(2);
+                    }
+                }
+            }
+            (se / (w * frames * 3) as f64).sqrt()
+        };
+        let tinted = rmse(PerFrameModel::Tinted);
+        let fixed = rmse(PerFrameModel::FixedBody);
+        // Measured: tinted 0.0033 (the per-sample noise is 0.003: the split adds
+        // little), fixed body 0.017.
+        assert!(tinted < 0.004, "tinted diffuse RMSE {tinted}");
+        assert!(
+            3.0 * tinted < fixed,
+            "tinted {tinted} vs fixed body {fixed}"
+        );
     }
 
     #[test]

@@ -3,7 +3,9 @@
 use crate::bindings::common::{
     check_shape, contiguous, optional_shaped, stack_dims, to_numpy, to_py_err,
 };
-use crate::separation::{self, Output, SeparationInputs, SeparationParams, StackView};
+use crate::separation::{
+    self, Output, PerFrameModel, SeparationInputs, SeparationParams, StackView,
+};
 use numpy::{
     PyArrayDyn, PyArrayMethods, PyReadonlyArrayDyn, PyReadwriteArrayDyn, PyUntypedArrayMethods,
 };
@@ -53,12 +55,14 @@ fn output_target<'a>(buf: &'a mut Option<PyReadwriteArrayDyn<'_, f32>>, want: bo
 /// confidence, angle_rad, residual (H, W) float32, flags (H, W) uint8 and
 /// valid_count (H, W) uint32. `diffuse_out` / `specular_out`: float32
 /// (F, H, W, 3) C-contiguous arrays to write into (returned as the results).
+/// `per_frame_kd` ("tinted" or "fixed"): the model of an (F, 3) illuminant
+/// (`separation::PerFrameModel`).
 #[pyfunction]
 #[pyo3(signature = (
     stack, illuminant, mask=None, saturated=None, *, noise_floor=0.0, min_angle_deg=3.0,
     min_valid=3, max_residual=0.02, seed_fraction=0.2, window_sigmas=2.0,
     saturation_level=f32::INFINITY, want_diffuse=true, want_specular=true,
-    diffuse_out=None, specular_out=None
+    diffuse_out=None, specular_out=None, per_frame_kd="tinted"
 ))]
 #[allow(clippy::too_many_arguments)]
 fn separate_stack<'py>(
@@ -78,7 +82,17 @@ fn separate_stack<'py>(
     want_specular: bool,
     diffuse_out: Option<Bound<'py, PyArrayDyn<f32>>>,
     specular_out: Option<Bound<'py, PyArrayDyn<f32>>>,
+    per_frame_kd: &str,
 ) -> PyResult<Bound<'py, PyDict>> {
+    let per_frame = match per_frame_kd {
+        "tinted" => PerFrameModel::Tinted,
+        "fixed" => PerFrameModel::FixedBody,
+        other => {
+            return Err(PyValueError::new_err(format!(
+                "per_frame_kd: expected \"tinted\" or \"fixed\", got {other:?}"
+            )))
+        }
+    };
     let (frames, height, width) = stack_dims(stack.shape())?;
     let data = contiguous("stack", &stack)?;
     let ks = contiguous("illuminant", &illuminant)?;
@@ -98,6 +112,7 @@ fn separate_stack<'py>(
         seed_fraction,
         window_sigmas,
         saturation_level,
+        per_frame,
     };
     let inputs = SeparationInputs {
         stack: StackView {
