@@ -78,6 +78,19 @@ def test_demo_accuracy_within_bounds(demo):
         assert 0.3 <= result["specular_energy_ratio"] <= 4.0
 
 
+def test_demo_outdoor_diffuse_against_the_sun_diffuse_truth(demo):
+    _, report = demo
+    truth = report["stages"]["outdoor"]["ground_truth"]
+    # run's diffuse/ frames: sky estimate removed, then separated. Measured at 64 px: 29.0 dB
+    # against the true sun-diffuse light (30.0 for the sky-free frames unseparated); the sky
+    # stage leaves 0.032 rms, which bounds both. The split on its own input: 36.7 dB against
+    # 37.8 unseparated (it gains on highlight samples, loses a little where the sky estimate's
+    # error tints the colours).
+    assert truth["diffuse_psnr_db"] >= 27.0
+    assert truth["separation_psnr_db"] >= 34.0
+    assert truth["sky_residual_rms"] <= 0.05
+
+
 def test_demo_numbers_match_an_independent_recomputation(demo):
     out, report = demo
     scene = demo_scene(SIZE, FRAMES, seed=report["seed"])  # deterministic: the same scene

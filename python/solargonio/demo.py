@@ -199,7 +199,10 @@ def _separation_truth(ctx: DemoContext, run) -> dict:
     Diffuse reference: everything but the direct sun's specular term, i.e. exposure x
     (diffuse + ambient): GSA with K_S = the sun's colour leaves the sky light in the diffuse
     part (thesis Sec 6.3-6.4). Scored over object pixels the separation split, on samples
-    that are not saturated.
+    that are not saturated. On raw outdoor frames the sky's colour (body x sky in shadow,
+    mixed with body x sun in sunlight) is a third colour the dichromatic model lacks, so the
+    split reads part of it as specular (the ``observed_as_diffuse`` score can be higher): the
+    outdoor stage removes the sky first (see `_outdoor_diffuse_truth`).
     """
     scene = ctx.scene
     sep = run.separation
@@ -403,7 +406,45 @@ def _stage_outdoor(ctx: DemoContext, out: Path) -> dict:
             "normal_error_mean_deg": float(ang.mean()) if ang.size else math.nan,
             "normal_error_median_deg": float(np.median(ang)) if ang.size else math.nan,
             "coverage_of_object": float(sel.sum() / max(1, scene.mask.sum())),
+            **_outdoor_diffuse_truth(scene, res),
         },
+    }
+
+
+def _outdoor_diffuse_truth(scene, res) -> dict:
+    """The pipeline's diffuse/ frames against the sun-diffuse truth, and what each step adds.
+
+    Outdoors the frames hold sky light, which the dichromatic model (the ``separate_*``
+    stages) has no term for; ``run`` removes its sky estimate first and separates what is
+    left. Scored on unsaturated object samples where the diffuse output is known:
+    ``diffuse_psnr_db`` against the true sun-diffuse light (sky and highlights removed);
+    ``sky_free_as_diffuse_psnr_db``: the sky-free frames as they are (no separation);
+    ``separation_psnr_db`` / ``sky_free_unseparated_psnr_db``: the separation alone, against
+    its own input minus the true highlights, and that input unseparated (the separation's
+    gain, free of the sky estimate's error); ``sky_residual_rms``: what the sky stage left
+    [frame units].
+    """
+    exposure = (
+        np.ones(scene.n_frames, np.float32)
+        if scene.exposure is None
+        else np.asarray(scene.exposure, np.float32)
+    )[:, None, None, None]
+    diffuse = np.asarray(res.diffuse)
+    no_sky = np.asarray(res.frames_no_sky)
+    specular_truth = scene.specular * exposure
+    truth = scene.diffuse * exposure
+    valid = scene.mask[None] & ~scene.saturated & np.all(np.isfinite(diffuse), -1)
+    peak = float(scene.saturation)
+    own_input = no_sky - specular_truth
+    left = (no_sky - truth - specular_truth)[valid]
+    return {
+        "diffuse_psnr_db": diffuse_psnr(diffuse, truth, valid, peak),
+        "sky_free_as_diffuse_psnr_db": diffuse_psnr(no_sky, truth, valid, peak),
+        "separation_psnr_db": diffuse_psnr(diffuse, own_input, valid, peak),
+        "sky_free_unseparated_psnr_db": diffuse_psnr(no_sky, own_input, valid, peak),
+        "sky_residual_rms": float(np.sqrt(np.mean(np.square(left, dtype=np.float64))))
+        if left.size
+        else math.nan,
     }
 
 
