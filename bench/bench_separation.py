@@ -49,6 +49,19 @@ def timed(fn, repeats):
     return statistics.median(walls), statistics.median(cpus), result
 
 
+def alternating(fn_a, fn_b, repeats):
+    """Median wall and CPU times of two functions run in turn (a, b, a, b, ...): under a
+    load that changes (other jobs on the machine) their ratio stays fair."""
+    times = {"a": ([], []), "b": ([], [])}
+    for _ in range(repeats):
+        for key, fn in (("a", fn_a), ("b", fn_b)):
+            c0, t0 = time.process_time(), time.perf_counter()
+            fn()
+            times[key][0].append(time.perf_counter() - t0)
+            times[key][1].append(time.process_time() - c0)
+    return {k: (statistics.median(w), statistics.median(c)) for k, (w, c) in times.items()}
+
+
 def make_scene(size: int, frames: int):
     tile = 250
     sc = synth.moving_light_scene(
@@ -324,6 +337,7 @@ def main() -> None:
     rust_per_frame("tinted")  # warm up
     t_pf, c_pf, r_pf = timed(lambda: rust_per_frame("tinted"), args.repeats)
     psnr_pf = psnr(r_pf["diffuse"], truth_t, select)
+    turns = alternating(rust_reused, lambda: rust_per_frame("tinted"), args.repeats)
     t_fix, c_fix, r_fix = timed(lambda: rust_per_frame("fixed"), pf_repeats)
     psnr_fix = psnr(r_fix["diffuse"], truth_t, select)
     del r_pf, r_fix
@@ -362,8 +376,12 @@ def main() -> None:
     )
     print(
         f"per-frame speed-up    {t_fix / t_pf:8.1f} x wall, {c_fix / c_pf:.1f} x CPU "
-        f"(tinted vs the fixed-body scalar path); tinted / constant K_S time "
-        f"{t_pf / t_reuse:.2f}"
+        f"(tinted vs the fixed-body scalar path)"
+    )
+    (ta, ca), (tb, cb) = turns["a"], turns["b"]
+    print(
+        f"tinted / constant K_S {tb / ta:8.2f} x wall, {cb / ca:.2f} x CPU "
+        f"(reused outputs, runs in turn: {tb * 1e3:.1f} vs {ta * 1e3:.1f} ms)"
     )
     print(
         f"numpy (same math)     {t_np * 1e3:8.1f} ms [{c_np * 1e3:7.1f}]   "

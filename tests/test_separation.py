@@ -156,6 +156,37 @@ def test_per_frame_accuracy_on_a_reddening_sun():
     assert strong.sum() > 100 and np.all(cos > 1 - 1e-6)
 
 
+def test_per_frame_models_on_the_pbr_fixture():
+    # The same choice on an independent physically based render (Mitsuba 3, fixtures/
+    # pbr_outdoor: Hosek-Wilkie sun whose chromaticity drifts 0.14 in red and blue over the
+    # day, GGX roughplastic, path traced, sensor noise), with the true diffuse sky light
+    # removed as the pipeline removes its sky first, against the specular-free, sky-free
+    # pass. Measured: fixed body (the old code) 31.5 dB, true mean colour 32.0, tinted 33.9
+    # (unseparated 27.2). Both models must meet the old code's level; the tinted one, which
+    # matches how the renderer lights the body, 1.5 dB above it.
+    from pathlib import Path
+
+    from solargonio.timelapse import load_timelapse
+
+    fixture = Path(__file__).resolve().parents[1] / "fixtures" / "pbr_outdoor"
+    gt = np.load(fixture / "ground_truth.npz")
+    tl = load_timelapse(fixture)
+    mask = gt["mask"]
+    ref = gt["pass_sun_diffuse"].astype(np.float64)
+    frames = (tl.frames - np.nan_to_num(gt["pass_diffuse"] - ref)).astype(np.float32)
+    sun = (gt["sun_rgb"] / gt["sun_rgb"].sum(1, keepdims=True)).astype(np.float32)
+
+    def db(model):
+        d = separate(frames, sun, mask, saturated=tl.saturated, per_frame_kd=model).diffuse
+        x = d[:, mask].astype(np.float64)
+        ok = np.isfinite(x)
+        return 10 * np.log10(1.0 / np.mean((x[ok] - ref[:, mask][ok]) ** 2))  # peak: clip 1.0
+
+    tinted, fixed = db("tinted"), db("fixed")
+    assert fixed >= 31.0 and tinted >= 31.0, (tinted, fixed)
+    assert tinted >= fixed + 1.5, (tinted, fixed)
+
+
 def test_per_frame_illuminant_is_used_exactly():
     # K_S swings from warm to cool over the sequence: a pixel with one pure-diffuse frame
     # is split exactly only with the per-frame colours. The body colour stays the same in
