@@ -300,6 +300,38 @@ def test_random_stacks_nonnegative_optimal_and_nan_free(frames, h, w, seed, dark
 
 
 @given(
+    frames=st.integers(1, 9),
+    w=st.integers(1, 11),
+    seed=st.integers(0, 2**31 - 1),
+    drift=st.floats(0.0, 0.3),
+)
+def test_random_stacks_per_frame_tinted(frames, w, seed, drift):
+    # The tinted per-frame path on random stacks and random per-frame light colours: the
+    # same properties, with the optimality (KKT) of the split holding in the frame of the
+    # mean light colour (each sample divided by E_f = k_f / mean(k)).
+    rng = np.random.default_rng(seed)
+    stack = rng.uniform(0, 1, (frames, 1, w, 3)).astype(np.float32)
+    ks = rng.uniform(0.2, 1.0, 3) * (1 + drift * rng.uniform(-1, 1, (frames, 3)))
+    sep = separate(stack, ks, noise_floor=0.05, saturation=None)
+    assert np.isfinite(sep.diffuse).all() and np.isfinite(sep.specular).all()
+    assert ((sep.confidence >= 0) & (sep.confidence <= 1)).all()
+    assert (sep.diffuse >= 0).all() and (sep.specular >= 0).all()
+    un = (sep.flags & FLAG_UNSEPARATED) != 0
+    np.testing.assert_array_equal(sep.diffuse[:, un], stack[:, un])  # the camera's values
+    assert (sep.specular[:, un] == 0).all()
+    sp = ~un
+    if sp.any():
+        k = ks / ks.sum(1, keepdims=True)
+        e = (k / k.mean(0))[:, None, :]
+        ref = k.mean(0) / np.linalg.norm(k.mean(0))
+        kd = sep.kd / np.linalg.norm(sep.kd, axis=-1, keepdims=True)
+        kkt = _nnls_kkt_violation(
+            stack[:, sp] / e, sep.diffuse[:, sp] / e, sep.specular[:, sp] / e, kd[None, sp], ref
+        )
+        assert kkt < 1e-4
+
+
+@given(
     frames=st.integers(4, 12),
     seed=st.integers(0, 2**31 - 1),
 )
