@@ -247,3 +247,41 @@ def test_several_days_make_the_path_unique():
     fin = scene.mask & np.all(np.isfinite(res.normals), -1)
     err = _angles(res.normals, scene.normals, fin)
     assert err.mean() <= 4.0 and fin.sum() >= 0.9 * scene.mask.sum(), (err.mean(), fin.mean())
+
+
+def test_flat_envelope_of_a_cone_about_the_pole_is_no_albedo():
+    """The front of a vertical cylinder seen from the pole's side at 40 N (azimuths +-20 deg
+    about the view: ``|n_perp|`` 0.64-0.69, one angle to the path plane nearly everywhere) has
+    no fold: its envelope is ``rho |n_perp|``, and taken as the albedo it put every normal
+    into the path plane, 38.7 deg off (measured before `FOLD_MIN_DROP`; Mitsuba's cylinder
+    front at the equinox: 55 deg). Now it is no albedo: unknown, not garbage."""
+    sc = synth.sun_path_scene(
+        latitude_deg=40.0, longitude_deg=0.0, date="2026-03-20", n_frames=24, size=(8, 8), seed=1
+    )
+    inp = input_from_scene(sc)
+    sun, up = np.asarray(inp.sun_cam, float), inp.up_cam()
+    el = np.degrees(np.arcsin(np.clip(sc.sun_enu[:, 2], -1.0, 1.0)))
+    e = clear_sky_irradiance(el)[0]
+    e, k = e / e.mean(), clear_sky_ratio(el)
+    pole = sun_path_geometry(sun).pole
+    north = pole - (pole @ up) * up
+    north /= np.linalg.norm(north)
+    facing = north if north[2] < 0 else -north  # toward the camera (n . ray < 0)
+    side = np.cross(up, facing)
+    h, w = 40, 48
+    yy, xx = np.mgrid[0:h, 0:w]
+    a = np.radians((xx - (w - 1) / 2) / ((w - 1) / 2) * 20.0)
+    n = np.cos(a)[..., None] * facing + np.sin(a)[..., None] * side
+    rho = 0.45 * (1.0 + 0.08 * np.sin(xx / 2.0) * np.cos(yy / 3.0))
+    shade = np.clip(np.einsum("fk,hwk->fhw", sun, n), 0.0, None)
+    y = e[:, None, None] * rho * shade + (k * e)[:, None, None] * rho * sky_view(n, up, 0.2)
+    y = y + np.random.default_rng(0).normal(0.0, 0.003, y.shape)
+    r = equinox_normals(y.astype(np.float32), sun, up_cam=up, irradiance=e, sky_profile=k * e)
+    assert [row["source"] for row in r.segments] == [
+        "none (no fold, no folded segment of its material)"
+    ]
+    assert r.segments[0]["flat"] and r.segments[0]["ridge_inside"]
+    fin = np.isfinite(r.normals[..., 0])
+    err = np.degrees(np.arccos(np.clip(np.sum(r.normals[fin] * n[fin], -1), -1.0, 1.0)))
+    assert not (err > 20.0).any()
+    assert (r.flags[~fin] & EquinoxFlag.NO_ALBEDO).all()

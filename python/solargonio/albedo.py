@@ -588,7 +588,12 @@ def _segment_albedo(
             fold = True
             if fold_test:
                 box = boxes[int(lab) - 1]
-                fold = _has_fold(mag[box], seg_ok[box] == lab, env)
+                # The ridge inside (the depth test) alone: where |m| stays flat the envelope
+                # pixels are still at one angle to the path plane near it (the sky scale's
+                # reading, `_fold_sky_scale`, takes them), but no albedo.
+                row["ridge_inside"] = _has_fold(mag[box], seg_ok[box] == lab, env, min_drop=None)
+                row["flat"] = bool(np.percentile(mg, 10) > FOLD_MIN_DROP * env)
+                fold = row["ridge_inside"] and not row["flat"]  # = _has_fold(min_drop=0.9)
             row["fold"] = bool(fold)
             albedo[idx] = env
             row.update(source="envelope" if fold else "envelope (no fold: a lower bound)")
@@ -628,19 +633,40 @@ def _segment_albedo(
     )
 
 
-def _has_fold(mag, sel, env, near: float = 0.97, min_depth: float = 2.0) -> bool:
+#: `_has_fold`: a fold's ridge has ``|m|`` falling away from it: at least a tenth of the
+#: segment's pixels lie below this fraction of the envelope (``|n_p| > 0.44``, 26 deg off the
+#: path plane).
+FOLD_MIN_DROP = 0.9
+
+
+def _has_fold(
+    mag,
+    sel,
+    env,
+    near: float = 0.97,
+    min_depth: float = 2.0,
+    min_drop: float | None = FOLD_MIN_DROP,
+) -> bool:
     """Whether a segment's normals cross the path plane inside it (a fold of ``|m|``).
 
     Where the normals cross the plane ``|m| = rho`` is a ridge with ``|m|`` falling to both
     sides, so the pixels near the envelope lie inside the segment. When the segment never
     reaches the plane its largest ``|m|`` sit on its rim (the part closest to the plane) and
     the envelope is only a lower bound of the albedo. Test: the median distance to the
-    segment's rim of the pixels within ``near`` of the envelope is at least ``min_depth`` px.
+    segment's rim of the pixels within ``near`` of the envelope is at least ``min_depth`` px,
+    and ``|m|`` falls below `FOLD_MIN_DROP` of the envelope on at least a tenth of the
+    segment (``min_drop``; None: the depth test alone). A curved segment whose ``|m|`` stays
+    flat keeps its normals at one angle to the path plane (a cone about the pole: the front of
+    a vertical cylinder seen from the pole's side, Mitsuba lat40 equinox: ``|n_perp|``
+    0.64-0.74, 51 % of its pixels within 3 % of the envelope, whose "ridge" is texture): the
+    envelope there is ``rho |n_perp|``, no albedo.
     """
     from scipy import ndimage
 
     top = sel & (mag >= near * env)
     if top.sum() < 5:
+        return False
+    if min_drop is not None and np.percentile(mag[sel], 10) > min_drop * env:
         return False
     # Padded: a segment cut out of a bigger image by its bounding box still has its rim there.
     depth = ndimage.distance_transform_edt(np.pad(sel, 1))[1:-1, 1:-1]
@@ -685,13 +711,18 @@ def _fold_sky_scale(mag, mhat, c, ok, segment, seg_table, up, ground_albedo):
     0.18 against pvlib's 0.12), and the joint estimation of ``g_f``'s shape moves it too. On a
     segment whose normals cross the path plane (`_has_fold`, source "envelope") the pixels at
     the envelope have ``|m| = rho`` and ``n = m/|m|``: there ``c = S rho V(n)`` gives the scale
-    ``S = c / (|m| V(m/|m|))`` with nothing unknown. Returns ``(S, pixels)``; ``(1.0, n)`` when
+    ``S = c / (|m| V(m/|m|))`` with nothing unknown. Segments whose ``|m|`` stays flat
+    (`_has_fold`'s ``min_drop``; no albedo) count when their ridge is inside them: their
+    envelope pixels keep one angle to the path plane near it (Mitsuba lat65 equinox: the
+    only such segment, ``|n_perp|`` up to 0.93). Returns ``(S, pixels)``; ``(1.0, n)`` when
     fewer than `SKY_SCALE_MIN_PIXELS` fold pixels exist (the clear-sky model's scale stands).
     """
     lo, hi = SKY_SCALE_FOLD_BAND
     vals = []
     for row in seg_table:
-        if row.get("source") != "envelope" or not np.isfinite(row.get("envelope", np.nan)):
+        if not (row.get("source") == "envelope" or row.get("ridge_inside")) or not np.isfinite(
+            row.get("envelope", np.nan)
+        ):
             continue
         env = row["envelope"]
         sel = ok & (segment == row["segment"]) & np.isfinite(c) & (c > 0)
