@@ -204,3 +204,26 @@ def test_tilted_plane_refused_against_the_folds_scale(lat, tilt):
     r, g, _, _ = _plane_and_sphere(lat, 1.8, tilt=tilt)
     assert r.report["ground_prior"]["sky_scale"] == pytest.approx(1.8, rel=0.08)
     assert g.sum() == 0, r.report["ground_prior"]
+
+
+@pytest.mark.parametrize("lat", [40.0, 65.0])
+def test_sky_evidence_read_against_the_folds_scale(lat):
+    """The per-pixel sky evidence compares ``c / |m|`` with each candidate's ``V(n) / r``: under a
+    1.8x sky read at the model's scale it favoured the wrong side on 82 % (40 N) / 53 % (65 N)
+    of the sphere's decisive pixels (measured before the scale was applied); against the folds'
+    scale every one is right (measured 1.000). 0.95: margin for noise."""
+    r, _, _, disk = _plane_and_sphere(lat, 1.8)
+    assert r.report["sky_scale"]["applied"]
+    h, w = disk.shape
+    yy, xx = np.mgrid[0:h, 0:w]
+    d2 = ((xx - 32.0) ** 2 + (yy - 15.0) ** 2) / 14.0**2
+    n = np.stack([(xx - 32.0) / 14.0, (yy - 15.0) / 14.0, -np.sqrt(np.clip(1 - d2, 0, 1))], -1)
+    pole = r.fit.pole
+    ev = r.evidence
+    sel = disk & np.isfinite(ev) & (np.abs(ev) > 1.0) & (np.abs(n @ pole) > 0.2)
+    assert sel.sum() >= 200
+    assert ((ev[sel] > 0) == ((n @ pole)[sel] > 0)).mean() >= 0.95
+    # Within the model's own factor (1.3) the scale is not applied (the folds read a little
+    # high next to a ground: measured 1.1-1.5x, see _ground_prior).
+    r1, _, _, _ = _plane_and_sphere(lat, 1.0)
+    assert not r1.report["sky_scale"]["applied"]

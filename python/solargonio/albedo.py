@@ -22,7 +22,9 @@ breaks that. This module collects the evidence a scene offers instead:
    sky plus ground bounce, ``u`` the zenith): it depends on ``n_p`` and so breaks the mirror
    symmetry, weakly. Per pixel it is a log-likelihood ratio between the two candidates
    (``evidence``); per segment it also gives the albedo the envelope cannot, where no normal
-   of the segment reaches the path plane (a ground plane, a face turned away from it).
+   of the segment reaches the path plane (a ground plane, a face turned away from it). The
+   sky's strength in the units of ``g_f`` is the clear-sky model's guess; the folds measure it
+   (`_fold_sky_scale`), and where they refute the model it is read against theirs.
 4. Visibility: a surface the camera sees faces it (``n . ray < 0``); a candidate that does not
    is impossible, which often settles a pixel outright.
 5. Integrability (EQ51-53, `solargonio.ambiguity.resolve_ambiguity`) decides the rest per
@@ -1320,6 +1322,23 @@ def _solve(fit, m_, material, segment, p, up, ray, o) -> EquinoxNormals:
         sky_model_error,
         o["planar_deg"],
     )
+    # The sky's strength in the units of the sky profile, read at the folds (`_fold_sky_scale`).
+    # Where it refutes the clear-sky model's scale (outside ground_sky_ratio either way) the sky
+    # coefficient is read against it: the planar segments' sky albedo, the sky evidence.
+    sky_scale, scale_px = (
+        _fold_sky_scale(mag, mhat, c, ok, segment, seg_table, up, ground_albedo)
+        if up is not None
+        else (1.0, 0)
+    )
+    lim = o["ground_sky_ratio"]
+    scale_applied = not 1.0 / lim <= sky_scale <= lim
+    c_model = c
+    if scale_applied:
+        c_model = c / sky_scale
+        albedo, r_plus, r_minus, seg_table = _segment_albedo(
+            mag, mhat, c_model, var_c / sky_scale**2, ok, material, segment, p, up,
+            ground_albedo, o["envelope_quantile"], sky_model_error, o["planar_deg"],
+        )  # fmt: skip
     for row in seg_table:
         if row["source"].startswith("sky"):
             flags[ok & (segment == row["segment"])] |= np.uint16(EquinoxFlag.ALBEDO_FROM_SKY)
@@ -1328,11 +1347,6 @@ def _solve(fit, m_, material, segment, p, up, ray, o) -> EquinoxNormals:
     ground_info = {"enabled": False}
     if o["ground_prior"]:
         var_m = np.maximum(fit.cov[..., 0] + fit.cov[..., 3], 0.0).astype(np.float64) / 2.0
-        sky_scale, scale_px = (
-            _fold_sky_scale(mag, mhat, c, ok, segment, seg_table, up, ground_albedo)
-            if up is not None
-            else (1.0, 0)
-        )
         ground, ground_info = _ground_prior(
             mag, mhat, c, var_m, ok, p, up, ray, o, sky_scale=sky_scale
         )
@@ -1388,7 +1402,7 @@ def _solve(fit, m_, material, segment, p, up, ray, o) -> EquinoxNormals:
     evidence = np.full((H, W), np.nan, np.float32)
     if up is not None:
         with np.errstate(divide="ignore", invalid="ignore"):
-            q = np.log(np.maximum(c, 1e-12) / np.maximum(mag, 1e-12))
+            q = np.log(np.maximum(c_model, 1e-12) / np.maximum(mag, 1e-12))
             q1 = np.log(sky_view(np.nan_to_num(n1), up, ground_albedo) / np.maximum(r1, 1e-3))
             q2 = np.log(sky_view(np.nan_to_num(n2), up, ground_albedo) / np.maximum(r2, 1e-3))
             rel_var = var_c / np.maximum(c, 1e-12) ** 2 + sky_model_error**2
@@ -1499,6 +1513,7 @@ def _solve(fit, m_, material, segment, p, up, ray, o) -> EquinoxNormals:
         if res is not None and res.n_regions
         else None,
         "ground_prior": ground_info,
+        "sky_scale": {"value": sky_scale, "fold_pixels": scale_px, "applied": scale_applied},
     }
     return EquinoxNormals(
         normals=normals.astype(np.float32),
