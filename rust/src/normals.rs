@@ -1096,6 +1096,8 @@ struct PixelWork {
     order: Vec<usize>,
     init: Vec<usize>,
     ms: Vec<f64>,
+    /// The sample states at the start of a fit iteration (`fit_pixel_from`).
+    entry_state: Vec<u8>,
 }
 
 impl PixelWork {
@@ -1110,6 +1112,7 @@ impl PixelWork {
             order: Vec::with_capacity(frames),
             init: Vec::with_capacity(frames),
             ms: vec![0.0; frames],
+            entry_state: vec![S_INVALID; frames],
         }
     }
 }
@@ -1338,6 +1341,9 @@ fn fit_pixel_from(
         // Classify, then accumulate the Gauss-Newton system of the new inliers.
         let mut changed = false;
         let mut any_cast = false;
+        if reject_bright {
+            work.entry_state.copy_from_slice(&work.state);
+        }
         for &f in valid {
             let t = &terms[f];
             let direct = t.e * work.ms[f].max(0.0);
@@ -1361,8 +1367,15 @@ fn fit_pixel_from(
         // Not in the joint irradiance rounds (`reject_bright` false there): runs grown from
         // their provisional fits took frames unevenly off the ends of the day and biased E
         // (bench, 40 deg N solstice: pixels without a cast shadow 4.10 -> 4.67 deg).
-        if any_cast && reject_bright {
-            changed |= grow_cast_runs(work, valid, terms, mn, mu, sigma, params);
+        if any_cast && reject_bright && grow_cast_runs(work, valid, terms, mn, mu, sigma, params) {
+            // What changed is the states' net change over the iteration: the
+            // classification can free a frame that the run growth then takes back
+            // each time (`m` settled, the states unchanged), and counting that as a
+            // change ran 13 % of the pixels of a 1 MP scene to `max_iter` (bench_outdoor
+            // part 2: 127 638 of the 132 908 fits that did). Stopping them moved the
+            // normals by < 0.1 deg at all but 22 of the 1 M pixels (at most 0.84 deg)
+            // and cut the fit's CPU time by 10 %; the bench table is unchanged.
+            changed = valid.iter().any(|&f| work.state[f] != work.entry_state[f]);
         }
         let mut a = [[0.0; 3]; 3];
         let mut b = [0.0; 3];
