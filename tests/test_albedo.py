@@ -285,3 +285,39 @@ def test_flat_envelope_of_a_cone_about_the_pole_is_no_albedo():
     err = np.degrees(np.arccos(np.clip(np.sum(r.normals[fin] * n[fin], -1), -1.0, 1.0)))
     assert not (err > 20.0).any()
     assert (r.flags[~fin] & EquinoxFlag.NO_ALBEDO).all()
+
+
+def test_equinox_outputs_remove_the_sky_the_normals_saw():
+    """At the equinox the normals see the frames less the equinox stage's own sky ``c g_f``; the
+    outputs must agree: frames_no_sky has that luminance, sky.exr is its day mean, and the
+    specular component (frames_no_sky - diffuse) is the separation's. Before, frames_no_sky and
+    diffuse/ kept the sky stage's sky while sky.exr held the equinox stage's (on this scene
+    their day means differed by up to 0.07, 30 % of the sky)."""
+    import solargonio.albedo as albedo_mod
+
+    scene = _scene(material="shiny", size=(48, 48))
+    inp = input_from_scene(scene)
+    frames_in = np.array(inp.frames, dtype=np.float64)
+    seen = {}
+    stage = albedo_mod.equinox_stage
+
+    def spy(*a, **k):
+        seen["eq"] = out = stage(*a, **k)
+        return out
+
+    albedo_mod.equinox_stage = spy
+    try:
+        res = run_outdoor(inp, mesh="none")
+    finally:
+        albedo_mod.equinox_stage = stage
+    eq = seen["eq"]
+    sel = np.isfinite(eq.sky_luminance) & res.mask
+    assert sel.sum() > 0.8 * res.mask.sum()
+    no_sky = np.asarray(res.frames_no_sky, np.float64)
+    removed = (frames_in - no_sky) @ _LUMA.astype(np.float64)  # (F, H, W)
+    c, g = eq.result.fit.sky, eq.result.fit.sky_profile
+    want = c[None] * g[:, None, None]
+    # float32 frames: the luminance agrees to rounding (1e-5 of a unit signal).
+    assert np.abs(removed[:, sel] - want[:, sel]).max() < 1e-4
+    sky_l = np.asarray(res.sky, np.float64) @ _LUMA.astype(np.float64)
+    assert np.abs(removed.mean(0)[sel] - sky_l[sel]).max() < 1e-4

@@ -1933,6 +1933,10 @@ def _run(
         )
         new = np.isfinite(equinox.sky_luminance) & mask
         sky_term[new] = (tint * np.nan_to_num(equinox.sky_luminance)[..., None])[new]
+        # The outputs' sky is the one the normals saw: frames_no_sky and diffuse/ lose the
+        # equinox stage's per-pixel sky c g_f instead of the sky stage's (whose day mean sky.exr
+        # no longer holds), in the sky term's colour.
+        _equinox_sky_in_frames(frames, diffuse, lum_with_sky, equinox.result.fit, tint, new)
         st.done(
             reason="sun path near a great circle: albedo evidence decides |n_p|", **equinox.stats
         )
@@ -2639,6 +2643,30 @@ def _refine_sky_colour(frames, diffuse, shadow, saturated, mask, sky_est, est2) 
     est2.term = term
     stats.update(applied=True, median_scale=np.round(np.median(c_p, axis=0), 4).tolist())
     return stats
+
+
+def _equinox_sky_in_frames(frames, diffuse, lum_with_sky, in_plane_fit, tint, sel) -> None:
+    """Replace, in place, the sky the sky stage took out of ``frames`` (and ``diffuse``) by the
+    equinox stage's ``c g_f`` on the pixels ``sel`` (H, W): per frame the removed luminance is
+    ``lum_with_sky - lum(frames)``; the difference to ``c g_f`` goes back in ``tint``'s colour
+    (the sky term's, unit luminance), so the sky-free luminance is the equinox stage's
+    ``sun_luminance`` and the specular component (frames - diffuse) does not change. Not
+    bounded at zero: the normals saw these values. ``diffuse`` may be the frames themselves, a
+    separate array or a `SpilledStack`."""
+    if not sel.any():
+        return
+    # Frame by frame, float32 (H, W) temporaries only: the stage sits near the memory peak.
+    c = np.where(sel, np.nan_to_num(np.asarray(in_plane_fit.sky, np.float32)), 0.0)
+    g = np.asarray(in_plane_fit.sky_profile, np.float64)
+    t = np.where(sel[..., None], np.asarray(tint, np.float32), 0.0).astype(np.float32)
+    for f in range(frames.shape[0]):
+        removed = lum_with_sky[f] - frames[f] @ _LUMA
+        delta = t * np.where(sel, removed - c * np.float32(g[f]), 0.0).astype(np.float32)[..., None]
+        frames[f] += delta
+        if isinstance(diffuse, SpilledStack):
+            diffuse.write_frame(f, diffuse.read_frame(f) + delta)
+        elif diffuse is not None and diffuse is not frames:
+            diffuse[f] += delta
 
 
 #: Never-sunlit test, second reading (see `_no_direct_sun_evidence`): the ground's irradiance
