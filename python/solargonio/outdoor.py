@@ -1690,8 +1690,12 @@ def _run(
             diffuse = separation.diffuse
             unsep = _unseparated_mask(separation)
             if unsep.any():
-                # K_D parallel to K_S: the split is noise; keep the sky-free frames there.
-                diffuse[:, unsep] = frames[:, unsep]
+                # K_D parallel to K_S: the split is noise; keep the sky-free frames there. The
+                # kernel already passes such a pixel's observation through except at its
+                # saturated samples (NaN): only those are copied (the whole-pixel copy took as
+                # long as the separation at 1 MP, 0.73 s).
+                clipped = saturated & unsep[None]
+                diffuse[clipped] = frames[clipped]
         st.done(
             reason="highlights found" if highlights_mode == "auto" else "separation requested",
             **hl,
