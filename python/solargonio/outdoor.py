@@ -894,6 +894,194 @@ def _first_fit(lum, sun_cam, E_prior, mask, valid, view, min_lit, max_unc, kwarg
     )
 
 
+#: Level-ground sky (`_level_ground`): a pixel's sequence is that of a level Lambertian surface
+#: when ``I_f = a E_f max(0, u.s_f) + b E_f k_f`` (sun on a level plane plus the clear-sky
+#: profile) explains its lit frames within this fraction of their mean sun level ...
+LEVEL_MAX_REL_RESIDUAL = 0.05
+#: ... in at least this share of the frames (cast-shadow frames are dropped robustly) ...
+LEVEL_MIN_LIT_SHARE = 1.0 / 3.0
+#: ... with a sky-to-sun ratio ``b k / a`` (mean k) in this range: physical skies give
+#: 0.05-0.5 on a level surface (Mitsuba's Hosek-Wilkie renders: 0.24-0.36 open ground).
+LEVEL_SKY_RATIO = (-0.02, 0.6)
+#: A level area is the ground when it is large (this share of the mask, at least
+#: `LEVEL_MIN_PIXELS`) and low in the image (this share of the mask's lowest tenth along the
+#: image's "down", the zenith's projection reversed): level tops of objects are small and high.
+LEVEL_MIN_FRACTION = 0.1
+LEVEL_MIN_PIXELS = 200
+LEVEL_MIN_LOW_SHARE = 0.25
+#: Pixels per chunk of the level test (bounds its (F, chunk) float64 temporaries).
+LEVEL_CHUNK = 16384
+
+
+def _level_fit(lum, valid, g, d, noise, iters: int = 4):
+    """Per-pixel robust fit of ``I_f = a g_f + b d_f`` on (F, P) samples.
+
+    Frames darker than the fit by more than max(3 sigma, a quarter of the pixel's sun term)
+    (cast shadow) or brighter by as much are dropped, four rounds. Returns ``(a, b, n_used,
+    relative residual RMS, used)``: (P,) each and the (F, P) frames used; the residual is
+    relative to the mean sun term ``a g_f`` over the frames used (inf where undefined).
+    """
+    obs = np.asarray(lum, np.float64)
+    sun_frames = valid & (g[:, None] > 0.05 * float(g.max()))
+    w = sun_frames.copy()
+    gg, dd = g[:, None], d[:, None]
+    a = b = None
+    for it in range(iters):
+        wf = w.astype(np.float64)
+        a11 = (wf * gg * gg).sum(0)
+        a12 = (wf * gg * dd).sum(0)
+        a22 = (wf * dd * dd).sum(0)
+        r1 = (wf * gg * obs).sum(0)
+        r2 = (wf * dd * obs).sum(0)
+        det = a11 * a22 - a12 * a12
+        ok = det > 1e-12 * np.maximum(a11 * a22, 1e-300)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            a_new = np.where(ok, (a22 * r1 - a12 * r2) / det, np.nan)
+            b_new = np.where(ok, (a11 * r2 - a12 * r1) / det, np.nan)
+        if a is not None:  # a round that lost its frames keeps the previous estimate
+            keep = ~np.isfinite(a_new)
+            a_new[keep], b_new[keep] = a[keep], b[keep]
+        a, b = a_new, b_new
+        pred = a[None] * gg + b[None] * dd
+        tol = np.maximum(3.0 * noise, 0.25 * np.abs(a)[None] * gg)
+        # The first two rounds drop only frames below the fit: a start dragged down by
+        # cast-shadow frames (sun term near 0, sky term large) has every lit frame above it.
+        above_ok = (obs - pred <= tol) if it >= 2 else True
+        w = sun_frames & (pred - obs <= tol) & above_ok
+    n = w.sum(0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        rms = np.sqrt(np.where(w, (obs - pred) ** 2, 0.0).sum(0) / np.maximum(n, 1))
+        level = np.where(w, a[None] * gg, 0.0).sum(0) / np.maximum(n, 1)
+        rel = np.where((n > 0) & (level > 0), rms / level, np.inf)
+    return a, b, n, np.nan_to_num(rel, nan=np.inf), w
+
+
+def _level_ground(lum, valid, sun_cam, irradiance, sky_ratio, up_cam, mask, noise, view=None):
+    """The level ground the objects stand on, (H, W) bool; its sun albedo ``a`` and sky
+    coefficient ``b`` (H, W, NaN elsewhere) and a report.
+
+    With the ground in the mask (the automatic mask takes it in) the shared sky model of the
+    objects is fitted mostly on the ground's shadow samples, whose first-fit normals are poor
+    (the sky on an upward surface is the offset the pole component absorbs); the ground's own
+    sky is then wrong too. A level Lambertian surface is recognised from its own sequence with
+    the camera's known up ``u`` (no normal to fit): ``I_f = a E_f max(0, u.s_f) + b E_f k_f``
+    must explain the lit frames (`LEVEL_MAX_REL_RESIDUAL`, `LEVEL_MIN_LIT_SHARE`,
+    `LEVEL_SKY_RATIO`; a plane tilted east-west changes the curve's shape, one tilted in the
+    meridian mostly its offset, which the sky ratio bounds), the camera must look down at it,
+    and the connected area must be large and low in the image (`LEVEL_MIN_FRACTION`,
+    `LEVEL_MIN_PIXELS`, `LEVEL_MIN_LOW_SHARE`). Without such an area nothing is returned as
+    ground (a user's object mask normally has none).
+    """
+    from scipy import ndimage
+
+    F, H, W = lum.shape
+    info: dict = {"pixels": 0}
+    ground = np.zeros((H, W), bool)
+    albedo = np.full((H, W), np.nan, np.float32)
+    if up_cam is None or sky_ratio is None:
+        info["reason"] = "camera orientation or site unknown"
+        return ground, albedo, albedo.copy(), info
+    up = np.asarray(up_cam, np.float64)
+    us = np.clip(np.asarray(sun_cam, np.float64) @ up, 0, None)
+    k = np.asarray(sky_ratio, np.float64)
+    cand = mask.copy()
+    if view is not None:
+        cand &= np.asarray(view, np.float64) @ up < 0.0  # the ray goes down: a level plane's top
+    idx = np.flatnonzero(cand)
+    k_mean = float(np.mean(sky_ratio))
+    lum2 = lum.reshape(F, -1)
+    val2 = None if valid is None else valid.reshape(F, -1)
+    lo, hi = LEVEL_SKY_RATIO
+    E = np.asarray(irradiance, np.float64)
+    E = E / max(float(E.mean()), 1e-12)
+    for round_ in range(2):
+        # Round 2 with the day's irradiance read off the level pixels of round 1 (the median
+        # of I_f / (a u.s_f + b k_f) over their fitted frames): the test holds on a day whose
+        # sun differs from the clear-sky curve it starts from.
+        g, d = E * us, E * k
+        level = np.zeros(H * W, bool)
+        alb = np.full(H * W, np.nan)
+        sky_coef = np.full(H * W, np.nan)
+        ratios: list[list[np.ndarray]] = [[] for _ in range(F)]
+        for c0 in range(0, idx.size, LEVEL_CHUNK):
+            ii = idx[c0 : c0 + LEVEL_CHUNK]
+            v = np.ones((F, ii.size), bool) if val2 is None else val2[:, ii]
+            obs = lum2[:, ii]
+            a, b, n, rel, used = _level_fit(obs, v, g, d, noise)
+            with np.errstate(invalid="ignore", divide="ignore"):
+                ratio = b * k_mean / a
+            ok = (
+                (a > 0)
+                & (n >= max(4, int(math.ceil(LEVEL_MIN_LIT_SHARE * F))))
+                & (rel <= LEVEL_MAX_REL_RESIDUAL)
+                & (ratio >= lo)
+                & (ratio <= hi)
+            )
+            level[ii] = ok
+            alb[ii] = np.where(ok, a, np.nan)
+            sky_coef[ii] = np.where(ok, b, np.nan)
+            if round_ == 0 and ok.any():
+                unit = a[ok][None] * us[:, None] + b[ok][None] * k[:, None]  # (F, n) at E = 1
+                with np.errstate(invalid="ignore", divide="ignore"):
+                    r = np.asarray(obs[:, ok], np.float64) / unit
+                for f in range(F):
+                    rf = r[f][used[f, ok] & (unit[f] > 0)]
+                    ratios[f].append(rf[np.isfinite(rf)])
+        if round_ == 1 or level.sum() < LEVEL_MIN_PIXELS:
+            break
+        E_new = np.array(
+            [
+                np.median(np.concatenate(rf)) if sum(x.size for x in rf) >= 10 else np.nan
+                for rf in ratios
+            ]
+        )
+        if not np.all(np.isfinite(E_new) & (E_new > 0)):
+            break
+        E = E_new / E_new.mean()
+    level = level.reshape(H, W)
+    info["level_pixels"] = int(level.sum())
+    yy, xx = np.mgrid[0:H, 0:W]
+    down = -up[:2]
+    if (
+        np.linalg.norm(down) > 0.2 and mask.any()
+    ):  # "low" has a sense when not looking straight down
+        t = (xx * down[0] + yy * down[1]) / np.linalg.norm(down)
+        lowest = mask & (t >= np.percentile(t[mask], 90))
+    else:
+        lowest = mask.copy()
+    lab, n_lab = ndimage.label(level, structure=np.ones((3, 3), bool))
+    sizes = np.bincount(lab.ravel(), minlength=n_lab + 1)
+    min_px = max(LEVEL_MIN_PIXELS, int(LEVEL_MIN_FRACTION * mask.sum()))
+    n_low = max(int(lowest.sum()), 1)
+    areas = []
+    large = []
+    for k in np.flatnonzero(sizes[1:] >= min_px) + 1:
+        sel = lab == k
+        low_share = float((lowest & sel).sum() / n_low)
+        accepted = low_share >= LEVEL_MIN_LOW_SHARE
+        areas.append(
+            {"pixels": int(sizes[k]), "low_share": round(low_share, 3), "accepted": accepted}
+        )
+        large.append(sel)
+        if accepted:
+            ground |= sel
+    if ground.any():
+        # Once the ground is found, the other large level areas are ground too (the ground
+        # beyond the objects that cut it). Measured on synth (lat 40 solstice, 96 px): left in
+        # the objects' model, that far ground's normals went 3.29 -> 5.37 deg.
+        for row, sel in zip(areas, large, strict=True):
+            if not row["accepted"]:
+                row.update(accepted=True, joined="level area besides the ground")
+                ground |= sel
+    if ground.any() and (mask & ~ground).sum() < LEVEL_MIN_PIXELS:
+        info["reason"] = "the mask is nearly all level ground: one sky model for all"
+        ground[:] = False
+    albedo = np.where(ground, alb.reshape(H, W), np.nan).astype(np.float32)
+    sky_coef = np.where(ground, sky_coef.reshape(H, W), np.nan).astype(np.float32)
+    info.update(pixels=int(ground.sum()), areas=areas, irradiance=np.round(E, 4).tolist())
+    return ground, albedo, sky_coef, info
+
+
 #: A first-fit pixel gives no shadow frames when its residual RMS is more than this many times
 #: the mask's median both as it is and relative to its albedo (see `_reliable_first_fit`).
 FIRST_PASS_RELIABLE_RATIO = 3.0
@@ -1191,6 +1379,7 @@ def run_outdoor(
     ambiguity_tau_deg: float | None = None,
     ground_bounce: bool = True,
     ground_prior: bool = True,
+    separate_ground_sky: bool = True,
     mesh: str = "grid",
     html: bool = True,
     spill="auto",
@@ -1244,6 +1433,12 @@ def run_outdoor(
         Near a great-circle sun path (the equinox), give the large flat surface at the bottom
         of the image the zenith as its normal where its data agree with a level plane (flag
         GROUND_PRIOR; `solargonio.albedo.equinox_normals`). Needs the camera's orientation.
+    separate_ground_sky : bool
+        Away from a great-circle path, find the level ground in the mask from its own
+        sequences (`_level_ground`: the camera's up is its normal; an automatic mask takes the
+        ground in) and give it its own sky from its lit frames where that explains its held-out
+        frames better than the shared model (`_ground_sky_choice`; report.json
+        ``stages.shadows.level_ground``). Needs the camera's orientation and the site.
     mesh : {"grid", "adaptive", "none"}
     html : bool
         Write report.html with ``out``.
@@ -1319,6 +1514,7 @@ def run_outdoor(
                 normals_input,
                 (spill_mode, spill_dir),
                 ground_prior,
+                separate_ground_sky,
             )
         finally:
             st.close()
@@ -1347,6 +1543,7 @@ def _run(
     normals_input="frames",
     spill_arg=(False, None),
     ground_prior=True,
+    separate_ground_sky=True,
 ) -> OutdoorResult:
     # ---------------------------------------------------------------- 1. inputs
     st.start("inputs")
@@ -1470,6 +1667,10 @@ def _run(
     st.start("shadows")
     shadow = None
     fit0 = n0 = None
+    ground = None  # the level ground whose sky is estimated apart (`_level_ground`)
+    ground_info: dict = {"pixels": 0, "reason": "no first fit"}
+    level_inputs = None  # the sky stage's inputs with the level ground as level (normal up)
+    separate_ground = separate_ground_sky and not sun_path_geometry(sun_cam).ambiguous
     albedo0_rgb = None
     need_joint_sky = sky_model in ("auto", "per-pixel", "normal-model")
     if need_joint_sky:
@@ -1496,41 +1697,70 @@ def _run(
         fit0, n0, a0, unc0, rr0 = _first_fit(
             lum, sun_cam, E_prior, mask, valid, view, min_lit, max_unc, kwargs
         )
-        if not sun_path_geometry(sun_cam).ambiguous:
-            lum = None  # only the equinox stage reads the luminance with its sky again
         first_fit_s = time.perf_counter() - t_sub
         E0 = _fit_irradiance(fit0)
         E0 = E_prior if E0 is None else E0
-        sky_lum0 = sky_factors0 = None
-        if k_sky is not None:
-            # The kernel's isotropic sky + ground bounce, E_f a (k_f (1 + n.u) / 2 +
-            # rho (u.s_f + k_f) (1 - n.u) / 2), as a rank-2 product: no (F, H, W) array.
-            nu = np.nan_to_num(n0) @ up_cam.astype(np.float32)
-            us = np.clip(sun_cam @ up_cam, 0, None)
-            u = np.stack([E0 * k_sky / 2, E0 * rho * (us + k_sky) / 2], axis=1)
-            v = np.stack([a0 * (1 + nu), a0 * (1 - nu)], axis=-1)
-            sky_factors0 = (u.astype(np.float32), v.astype(np.float32))
-        elif "ambient" in kwargs:
-            sky_lum0 = kwargs["ambient"]
-        # Pixels whose first fit is poor (residual far above the typical) give no shadow frames.
-        reliable = _reliable_first_fit(rr0, a0, mask)
-        shadow = sky.shadow_frames(
-            n0,
-            sun_cam,
-            frames=frames,
-            albedo=a0,
-            irradiance=E0,
-            mask=reliable,
-            saturated=saturated,
-            sky_luminance=sky_lum0,
-            sky_luminance_factors=sky_factors0,
-            uncertainty_deg=unc0,
-        )
-        # RGB albedo for the normal-dependent sky: the pixel's mean colour over clearly lit frames.
-        albedo0_rgb = _rgb_albedo(a0, n0, sun_cam, frames, valid & mask[None])
+        if k_sky is not None and separate_ground:
+            # The level ground, from its own sequence (the normal is the known up); whether it
+            # takes its own sky is decided in the sky stage (`_ground_sky_choice`).
+            ground, ground_alb, ground_sky_coef, ground_info = _level_ground(
+                lum, valid, sun_cam, E_prior, k_sky, up_cam, mask, noise, view
+            )
+            ground = ground if ground.any() else None
+        if not sun_path_geometry(sun_cam).ambiguous:
+            lum = None  # only the equinox stage reads the luminance with its sky again
+
+        def first_round_shadows(n, a, level, valid=valid):
+            """Shadow frames and RGB albedo from the first fit; with ``level`` the level ground
+            enters with its normal (up), its level-fit albedo and sky, and as reliable."""
+            if level:
+                n = np.array(n, np.float32, copy=True)
+                a = np.array(a, np.float32, copy=True)
+                n[ground] = up_cam.astype(np.float32)
+                a[ground] = ground_alb[ground]
+            sky_lum, sky_factors = None, None
+            if k_sky is not None:
+                # The kernel's isotropic sky + ground bounce, E_f a (k_f (1 + n.u) / 2 +
+                # rho (u.s_f + k_f) (1 - n.u) / 2), as a rank-2 product: no (F, H, W) array.
+                nu = np.nan_to_num(n) @ up_cam.astype(np.float32)
+                us = np.clip(sun_cam @ up_cam, 0, None)
+                u = np.stack([E0 * k_sky / 2, E0 * rho * (us + k_sky) / 2], axis=1)
+                v = np.stack([a * (1 + nu), a * (1 - nu)], axis=-1)
+                if level:  # the level ground's own sky coefficient b (E_f k_f b), no bounce
+                    v[ground, 0] = 2.0 * ground_sky_coef[ground]
+                    v[ground, 1] = 0.0
+                sky_factors = (u.astype(np.float32), v.astype(np.float32))
+            elif "ambient" in kwargs:
+                sky_lum = kwargs["ambient"]
+            # Pixels whose first fit is poor (residual far above the typical) give no shadow
+            # frames; the level ground's model explained its pixels (`_level_ground`).
+            reliable = _reliable_first_fit(rr0, a, mask)
+            if level:
+                reliable |= ground
+            shadow = sky.shadow_frames(
+                n,
+                sun_cam,
+                frames=frames,
+                albedo=a,
+                irradiance=E0,
+                mask=reliable,
+                saturated=saturated,
+                sky_luminance=sky_lum,
+                sky_luminance_factors=sky_factors,
+                uncertainty_deg=unc0,
+            )
+            # RGB albedo for the normal-dependent sky: the mean colour over clearly lit frames.
+            return n, shadow, _rgb_albedo(a, n, sun_cam, frames, valid & mask[None])
+
+        n0_first = n0
+        n0, shadow, albedo0_rgb = first_round_shadows(n0_first, a0, False)
+        if ground is not None:
+            level_inputs = first_round_shadows(n0_first, a0, True)
+        n0_first = None
         st.done(
             shadow_samples=int(shadow.sum()),
             pixels_with_shadow=int(shadow.any(axis=0).sum()),
+            level_ground=ground_info,
             first_fit_s=round(first_fit_s, 4),
             first_fit_pixels=int(
                 np.asarray(fit0.normals).shape[0] * np.asarray(fit0.normals).shape[1]
@@ -1549,45 +1779,101 @@ def _run(
     # The first fit's maps needed later: its irradiance (the normal fit's start) and normals
     # (lit frames of the illuminant stage); the rest goes after the sky stage.
     fit0_irradiance = _fit_irradiance(fit0) if fit0 is not None else None
-    fit0 = a0 = unc0 = rr0 = sky_factors0 = sky_lum0 = reliable = v = nu = None
+    fit0 = a0 = unc0 = rr0 = None
     valid = None  # ~saturated, made again where needed
     # ---------------------------------------------------------------- 4. sky
     st.start("sky")
     sky_est = None
+    ground_sky = None  # the level ground's own sky estimate (`_ground_sky_estimate`)
     if sky_model == "none":
         sky_term = np.where(mask[..., None], np.zeros((H, W, 3), np.float32), np.nan).astype(
             np.float32
         )
         st.done("skipped", "sky model 'none' requested")
     else:
+        sky_kwargs = dict(
+            method=sky_model,
+            region=sky_region,
+            mask=mask,
+            saturated=saturated,
+            shadow=shadow,
+            normals=n0,
+            albedo=albedo0_rgb,
+            prior_profile=sky_prior,
+        )
         try:
-            sky_est = sky.estimate_sky(
-                frames,
-                method=sky_model,
-                region=sky_region,
-                mask=mask,
-                saturated=saturated,
-                shadow=shadow,
-                normals=n0,
-                albedo=albedo0_rgb,
-                prior_profile=sky_prior,
-            )
+            sky_est = sky.estimate_sky(frames, **sky_kwargs)
         except DegenerateSceneError:
             raise
+        if ground is not None:
+            # The level ground's sky from its own lit frames (`_ground_sky_estimate`) against
+            # the shared model's: the one under which the ground's held-out lit frames are
+            # best explained by a level Lambertian surface is used (`_ground_sky_choice`).
+            level_sky = _ground_sky_estimate(
+                frames,
+                ground,
+                saturated,
+                sun_cam,
+                ground_info["irradiance"],
+                k_sky,
+                up_cam,
+                noise,
+            )
+            choice = _ground_sky_choice(
+                frames,
+                ground,
+                saturated,
+                sun_cam,
+                ground_info["irradiance"],
+                k_sky,
+                up_cam,
+                noise,
+                sky_est,
+            )
+            ground_info["sky_choice"] = choice
+            if choice["chosen"] == "level":
+                # The shared model failed the ground, the largest surface: pixels that are
+                # neither the level ground nor coherent with their neighbours poisoned it
+                # (mixed silhouette pixels, the shadowed ground next to the objects the level
+                # test misses: `FIRST_PASS_COHERENCE_DEG`). It is fitted again without them,
+                # the level ground with its normal (up) and its shadow frames from its level fit.
+                coherent = _coherent_first_fit(n0, mask & ~ground) <= FIRST_PASS_COHERENCE_DEG
+                n0, shadow_l, albedo_l = level_inputs
+                sky_kwargs.update(shadow=shadow_l, normals=n0, albedo=albedo_l)
+                shadow_l = albedo_l = None
+                sky_est = sky.estimate_sky(frames, **sky_kwargs, model_pixels=coherent | ground)
+                ground_info["model_fit_pixels"] = int(((coherent | ground) & mask).sum())
+                ground_sky = level_sky
+                # the shared estimate leaves the ground to its own term
+                sky_est.term[ground] = np.nan
+                sky_est.source[ground] = sky.SOURCE_NONE
+                ground_sky.subtract(frames, out=frames)
+            else:
+                ground = None  # the ground stays in the shared estimate (and its second round)
+            level_sky = None
         if sky_est.model == "none":
             sky_term = np.where(mask[..., None], np.zeros((H, W, 3), np.float32), np.nan).astype(
                 np.float32
             )
+            if ground_sky is not None:
+                sky_term[ground] = np.nan_to_num(ground_sky.term[ground])
             st.done(
                 "skipped",
                 f"no sky term to remove: {sky_est.reason}",
                 **_without(sky_est.summary(), "reason"),
+                level_ground_sky=ground_info.get("sky_choice"),
             )
         else:
             sky_est.subtract(frames, out=frames)  # in place: frames is ours
             sky_term = np.where(mask[..., None], sky_est.term, np.nan).astype(np.float32)
-            st.done(reason=sky_est.reason, **_without(sky_est.summary(), "reason"))
-    shadow = albedo0_rgb = None  # only the sky needed them
+            if ground_sky is not None:
+                sky_term[ground] = np.nan_to_num(ground_sky.term[ground])
+            st.done(
+                reason=sky_est.reason,
+                **_without(sky_est.summary(), "reason"),
+                level_ground_sky=ground_info.get("sky_choice"),
+            )
+    shadow = albedo0_rgb = level_inputs = sky_kwargs = None  # only the sky needed them
 
     # ---------------------------------------------------------------- 5. illuminant
     st.start("illuminant")
@@ -1814,6 +2100,7 @@ def _run(
             saturated,
             sky_est,
             refine_valid,
+            ground=ground,
         )
         refine_valid = None
         if fit_parked is not None:
@@ -1839,10 +2126,12 @@ def _run(
             maps_parked = maps = None
         if refine is not None:
             est2, refine_stats = refine
-            sky_term = sky_term + np.where(mask[..., None], est2.term, np.nan).astype(np.float32)
+            # (0 on a level ground that took no second round)
+            resid_term = np.nan_to_num(est2.term)
+            sky_term = sky_term + np.where(mask[..., None], resid_term, np.nan).astype(np.float32)
             # Refit only where the residual sky matters (above 1 % of the pixel's sun-diffuse
             # peak or 2 noise sigma), with the irradiance of the first fit: the rest keep it.
-            resid = np.abs(np.nan_to_num(est2.term) @ _LUMA)
+            resid = np.abs(resid_term @ _LUMA)
             changed = mask & (resid > np.maximum(0.01 * dlum.max(axis=0), 2.0 * noise))
             t_sub = time.perf_counter()
             if changed.any():
@@ -1863,7 +2152,7 @@ def _run(
             refine_stats["refit_pixels"] = int(changed.sum())
             irr_info_refine = refine_stats
             # Only the residual term (added to sky_term above) is kept of the second round.
-            refine = est2 = fit2 = resid = changed = None
+            refine = est2 = fit2 = resid = resid_term = changed = None
         else:
             irr_info_refine = None
         irradiance_raw = np.asarray(fit.irradiance, np.float64)  # the albedo's units
@@ -2462,7 +2751,149 @@ def _rgb_albedo(albedo_lum, normals, sun_cam, stack, valid) -> np.ndarray:
     return (chroma * a[..., None]).astype(np.float32)
 
 
-def _refine_sky(fit, frames, diffuse, separated, sun_cam, mask, saturated, sky_est, dvalid):
+#: When the level ground takes its own sky (`_ground_sky_choice`: the shared model failed it),
+#: the shared model is fitted again on the ground and the pixels whose first-fit normal is
+#: within this mean angle of its 4-neighbours' [degrees] (`_coherent_first_fit`). Measured on
+#: the Mitsuba solstice renders (automatic mask; medians): objects 6-10, the shadowed ground
+#: next to them that the level test misses 20-38 (its first fits 18-64 deg off), mixed
+#: silhouette pixels 29-32. Objects' normals (lat40 / lat65 / lat0 / fixture) without the
+#: refit 14.89 / 10.49 / 14.45 / 14.63 deg, with it (20) 14.53 / 11.04 / 12.21 / 15.87, the
+#: ground 6.35 / 6.64 / 3.90 / 7.21 -> 5.68 / 6.46 / 4.48 / 4.33. Always (not only then) it
+#: cost synth (lat 40 solstice, all pixels) 3.67 -> 4.56 deg, and with a user's object mask
+#: 10.55 -> 12.18 (lat40) and 11.48 -> 13.73 (lat0): there the limb pixels carry sky evidence.
+FIRST_PASS_COHERENCE_DEG = 20.0
+
+
+def _coherent_first_fit(normals, mask) -> np.ndarray:
+    """Mean angle [degrees] between each pixel's normal and its 4-neighbours' inside ``mask``,
+    (H, W); 90 where the pixel has no such neighbour or no normal."""
+    n = np.nan_to_num(np.asarray(normals, np.float64))
+    ok = mask & np.all(np.isfinite(normals), -1)
+    H, W = ok.shape
+    n_pad = np.pad(n, ((1, 1), (1, 1), (0, 0)))
+    ok_pad = np.pad(ok, 1)
+    total = np.zeros((H, W))
+    count = np.zeros((H, W))
+    for dy, dx in ((0, 1), (0, -1), (1, 0), (-1, 0)):
+        nb = n_pad[1 + dy : 1 + dy + H, 1 + dx : 1 + dx + W]
+        nb_ok = ok_pad[1 + dy : 1 + dy + H, 1 + dx : 1 + dx + W] & ok
+        ang = np.degrees(np.arccos(np.clip(np.sum(n * nb, -1), -1.0, 1.0)))
+        total += np.where(nb_ok, ang, 0.0)
+        count += nb_ok
+    return np.where(count > 0, total / np.maximum(count, 1), 90.0)
+
+
+def _ground_sky_estimate(frames, ground, saturated, sun_cam, irradiance, sky_ratio, up_cam, noise):
+    """The level ground's sky (`_level_ground`), apart from the objects', from each pixel's
+    own lit frames: per channel ``I_f = a E_f max(0, u.s_f) + b E_f k_f`` (`_level_fit`; the
+    normal is the camera's up, so the sky coefficient ``b`` is not confounded with a normal's
+    pole component) gives the term ``b E_f k_f``, a rank-1 per-pixel sky (`sky.SkyEstimate`,
+    model "per-pixel", profile ``E_f k_f``). Not from the ground's shadow samples: those lie in
+    the objects' cast shadows, where the objects hide part of the sky and all of the
+    circumsolar sky (measured on synth, lat 40 solstice: a model fitted on them gave the open
+    ground 0.55-0.7 of its true sky, its normals 2.69 -> 4.04 deg)."""
+    F, H, W, _ = frames.shape
+    up = np.asarray(up_cam, np.float64)
+    E = np.asarray(irradiance, np.float64)
+    k = np.asarray(sky_ratio, np.float64)
+    g = E * np.clip(np.asarray(sun_cam, np.float64) @ up, 0, None)
+    d = E * k
+    idx = np.flatnonzero(ground)
+    term = np.full((H * W, 3), np.nan, np.float32)
+    valid = None if saturated is None else ~np.asarray(saturated, bool).reshape(F, -1)
+    for c0 in range(0, idx.size, LEVEL_CHUNK):
+        ii = idx[c0 : c0 + LEVEL_CHUNK]
+        v = np.ones((F, ii.size), bool) if valid is None else valid[:, ii]
+        rows = np.asarray(frames).reshape(F, -1, 3)[:, ii]  # (F, chunk, 3)
+        for c in range(3):
+            _, b, _, _, _ = _level_fit(rows[..., c], v, g, d, noise)
+            term[ii, c] = np.clip(np.nan_to_num(b), 0.0, None) * float(d.mean())
+    term = term.reshape(H, W, 3)
+    profile = np.repeat((d / max(float(d.mean()), 1e-12))[:, None], 3, axis=1)
+    return sky.SkyEstimate(
+        model="per-pixel",
+        profile=profile.astype(np.float32),
+        term=term,
+        source=np.where(ground, sky.SOURCE_OWN_SHADOW, sky.SOURCE_NONE).astype(np.uint8),
+        reason="level ground: sky from each pixel's own sequence with the known up",
+        noise_sigma=float(noise),
+    )
+
+
+#: The level ground's own sky term replaces the shared model's there only when it explains
+#: the ground's held-out lit frames better by this factor (RMS ratio; `_ground_sky_choice`).
+GROUND_SKY_GATE = 0.9
+
+
+def _ground_sky_choice(
+    frames, ground, saturated, sun_cam, irradiance, sky_ratio, up_cam, noise, shared
+):
+    """Which sky the level ground takes: its own (`_ground_sky_estimate`) or the shared model's.
+
+    A level Lambertian surface under the sky ``S`` shows ``I_f - S_f = a E_f max(0, u.s_f)``
+    in its sunlit frames, whatever its albedo: the better sky leaves the smaller residual. Per
+    ground pixel, on alternate sunlit frames (luminance): the level fit's ``(a, b)`` on one half
+    (its sky ``b E_f k_f``) or ``a`` alone on the frames minus the shared term, each scored on
+    the other half (cast-shadow frames dropped as in `_level_fit`). Returns the held-out RMS of
+    both and ``chosen`` ("level" when below `GROUND_SKY_GATE` times the shared one's).
+    """
+    F = frames.shape[0]
+    up = np.asarray(up_cam, np.float64)
+    E = np.asarray(irradiance, np.float64)
+    g = E * np.clip(np.asarray(sun_cam, np.float64) @ up, 0, None)
+    d = E * np.asarray(sky_ratio, np.float64)
+    idx = np.flatnonzero(ground)
+    at = shared.frame_term_at(idx)
+    obs = np.asarray(frames, np.float32).reshape(F, -1, 3)[:, idx] @ _LUMA  # (F, P)
+    S = np.stack([at(f) @ _LUMA for f in range(F)]).astype(np.float64)
+    valid = (
+        np.ones(obs.shape, bool)
+        if saturated is None
+        else ~np.asarray(saturated, bool).reshape(F, -1)[:, idx]
+    )
+    sun = valid & (g[:, None] > 0.05 * float(g.max()))
+    order = np.cumsum(sun, axis=0)
+    halves = (sun & (order % 2 == 0), sun & (order % 2 == 1))
+    sums = {"level": [0.0, 0], "shared": [0.0, 0]}
+    for h in (0, 1):
+        fit_w, test_w = halves[h], halves[1 - h]
+        a, b, _, _, _ = _level_fit(obs, fit_w, g, d, noise)
+        pred_level = a[None] * g[:, None] + b[None] * d[:, None]
+        # a alone on the frames minus the shared sky (robust as `_level_fit`)
+        R = obs - S
+        w = fit_w.copy()
+        for _ in range(4):
+            wf = w.astype(np.float64)
+            with np.errstate(invalid="ignore", divide="ignore"):
+                a_s = (wf * g[:, None] * R).sum(0) / (wf * g[:, None] ** 2).sum(0)
+            tol = np.maximum(3.0 * noise, 0.25 * np.abs(a_s)[None] * g[:, None])
+            w = fit_w & (np.abs(R - a_s[None] * g[:, None]) <= tol)
+        pred_shared = a_s[None] * g[:, None] + S
+        ok = np.isfinite(pred_level) & np.isfinite(pred_shared) & test_w
+        # Cast-shadow frames are far below either prediction: each squared residual is capped
+        # at the level of a quarter of the pixel's sun term (the same cap for both).
+        cap = (0.25 * np.nan_to_num(np.abs(a))[None] * g[:, None] + 3.0 * noise) ** 2
+        for name, pred in (("level", pred_level), ("shared", pred_shared)):
+            r2 = np.minimum(np.nan_to_num(obs - pred) ** 2, cap)
+            sums[name][0] += float(np.sum(np.where(ok, r2, 0.0)))
+            sums[name][1] += int(ok.sum())
+    rms = {k: math.sqrt(v[0] / v[1]) if v[1] else math.inf for k, v in sums.items()}
+    chosen = "level" if rms["level"] < GROUND_SKY_GATE * rms["shared"] else "shared"
+    return {"heldout_rms": {k: round(v, 6) for k, v in rms.items()}, "chosen": chosen}
+
+
+def _refine_sky(
+    fit,
+    frames,
+    diffuse,
+    separated,
+    sun_cam,
+    mask,
+    saturated,
+    sky_est,
+    dvalid,
+    ground=None,
+):
     """Second sky round with the (much better) normals of the fit on sky-free frames.
 
     The first round's shadow frames come from a fit that still had the sky in its data; pixels
@@ -2471,6 +2902,9 @@ def _refine_sky(fit, frames, diffuse, separated, sun_cam, mask, saturated, sky_e
     the same model family and removed from the frames and the diffuse component (in place);
     last, each pixel's own shadow frames give its sky term a per-channel scale where that
     pays on held-out frames (`_refine_sky_colour`: the sky's colour a glossy coat changes).
+    A level ``ground`` whose sky came from its own sequence (`_ground_sky_estimate`) takes no
+    second round (one from shadow samples would bring back the bias that estimate avoids): the
+    round runs on the rest of the mask.
     Returns ``(estimate, stats)`` or None when the first round found no pixel-dependent sky.
     """
     if sky_est is None or sky_est.model not in ("normal-model", "per-pixel"):
@@ -2495,11 +2929,12 @@ def _refine_sky(fit, frames, diffuse, separated, sun_cam, mask, saturated, sky_e
     alb_rgb = _rgb_albedo(a1, n1, sun_cam, diffuse, dvalid & mask[None])
     dvalid = None
     _release_freed_memory()  # the estimate's gathers are the stage's memory peak
+    objects = mask if ground is None else mask & ~ground
     order = sky_est.normal_model.order if sky_est.normal_model is not None else 1
     est2 = sky.estimate_sky(
         frames,
         method=sky_est.model,
-        mask=mask,
+        mask=objects,
         saturated=saturated,
         shadow=shadow2,
         normals=n1,
@@ -2515,12 +2950,12 @@ def _refine_sky(fit, frames, diffuse, separated, sun_cam, mask, saturated, sky_e
     else:
         est2.subtract_residual(frames, sky_est, extra=diffuse if separated else None)
     colour_stats = _refine_sky_colour(
-        frames, diffuse if separated else None, shadow2, saturated, mask, sky_est, est2
+        frames, diffuse if separated else None, shadow2, saturated, objects, sky_est, est2
     )
     return est2, {
         "shadow_samples": int(shadow2.sum()),
         "pixels_with_shadow": int(shadow2.any(axis=0).sum()),
-        "residual_sky_mean": float(np.nanmean(est2.term[mask] @ _LUMA)),
+        "residual_sky_mean": float(np.nanmean(est2.term[objects] @ _LUMA)),
         "model": est2.model,
         "own_colour": colour_stats,
     }

@@ -1162,6 +1162,7 @@ def estimate_sky(
     min_frames: int = 3,
     tie_tolerance: float = 0.01,
     order: int | None = None,
+    model_pixels=None,
 ) -> SkyEstimate:
     """Estimate the sky term of a timelapse and choose its model.
 
@@ -1217,6 +1218,7 @@ def estimate_sky(
     frames = _as_stack(frames)
     F, H, W, _ = frames.shape
     where = _mask_or_all(mask, (H, W))
+    model_where = where if model_pixels is None else where & np.asarray(model_pixels, bool)
     zeros_term = np.where(where[..., None], np.zeros((H, W, 3), np.float32), np.nan)
     zeros_term = zeros_term.astype(np.float32)
     if prior_profile is not None:
@@ -1382,7 +1384,7 @@ def estimate_sky(
                     albedo,
                     order=order,
                     profile=start_profile,
-                    mask=where,
+                    mask=model_where,
                     pixel_subset=halves[k],
                 )
                 if m is None:
@@ -1486,9 +1488,9 @@ def estimate_sky(
             obs,
             normals,
             albedo,
-            order=best_order or 1,
+            order=1 if best_order is None else best_order,
             profile=start_profile,
-            mask=where,
+            mask=model_where,
         )
     if nm_full is not None:
         scale = np.ones((H, W), np.float32)
