@@ -248,7 +248,9 @@ def test_level_ground_takes_its_own_sky_on_pbr_fixture(monkeypatch):
     ground is ~40 % lower under its own sky. Tolerances: the ground's mean within 9 deg, >= 90 %
     returned (both fail with the shared model); >= 80 % of the ground found, at most 2 % of
     the found pixels on the objects off level by more than 10 deg (their level tops are level);
-    with the true object mask no ground is found and nothing changes."""
+    with the true object mask no ground is found and nothing changes. The ground's normals rest
+    on the level hypothesis its data passed (its sky is the one that makes it level): flagged
+    LEVEL_GROUND_SKY."""
     from solargonio.timelapse import load_timelapse
 
     truth = dict(np.load(FIXTURE / "ground_truth.npz"))
@@ -273,6 +275,10 @@ def test_level_ground_takes_its_own_sky_on_pbr_fixture(monkeypatch):
     ang, cover = _angles_deg(res.normals, up, true_ground)
     assert ang.mean() <= 9.0 and cover >= 0.9, (ang.mean(), cover)
     assert info["pixels"] >= 0.8 * true_ground.sum(), info["pixels"]
+    # Honesty: those normals rest on the level hypothesis: flagged, counted in report.json.
+    flagged = (res.flags & outdoor.FLAG_LEVEL_GROUND_SKY) != 0
+    assert np.array_equal(flagged, found & np.isfinite(res.normals[..., 0]))
+    assert res.report["statistics"]["level_ground_sky_pixels"] == int(flagged.sum())
 
     res_obj = outdoor.run_outdoor(FIXTURE, mask=truth["mask"], mesh="none", html=False)
     assert res_obj.stage("shadows").stats["level_ground"]["pixels"] == 0

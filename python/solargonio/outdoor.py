@@ -55,6 +55,7 @@ __all__ = [
     "FLAG_FIT_FAILED",
     "FLAG_GRAZING_ONLY",
     "FLAG_GROUND_PRIOR",
+    "FLAG_LEVEL_GROUND_SKY",
     "FLAG_ILL_CONDITIONED",
     "FLAG_LOW_MARGIN",
     "FLAG_NEVER_LIT",
@@ -99,6 +100,12 @@ FLAG_GRAZING_ONLY = 2048
 #: flat surface at the bottom of the image whose data agree with a level plane; see
 #: `solargonio.albedo._ground_prior`). ``run_outdoor(ground_prior=False)`` turns it off.
 FLAG_GROUND_PRIOR = 4096
+#: The pixel is on the level ground that took its own sky (`_level_ground`,
+#: `_ground_sky_choice`): that sky is the one under which its sequence is a level Lambertian
+#: surface's, so its normal comes out near the zenith by that hypothesis (which its data
+#: passed at 5 % residual), not by an independent measurement; a plane tilted within about
+#: +-15 deg toward or away from the pole passes the test too (the offset the sky absorbs).
+FLAG_LEVEL_GROUND_SKY = 8192
 
 FLAG_BITS = {
     "OUTSIDE": FLAG_OUTSIDE,
@@ -114,6 +121,7 @@ FLAG_BITS = {
     "SKY_FALLBACK": FLAG_SKY_FALLBACK,
     "GRAZING_ONLY": FLAG_GRAZING_ONLY,
     "GROUND_PRIOR": FLAG_GROUND_PRIOR,
+    "LEVEL_GROUND_SKY": FLAG_LEVEL_GROUND_SKY,
 }
 
 _LUMA = np.array([0.2126, 0.7152, 0.0722], dtype=np.float32)
@@ -1785,6 +1793,7 @@ def _run(
     st.start("sky")
     sky_est = None
     ground_sky = None  # the level ground's own sky estimate (`_ground_sky_estimate`)
+    level_sky_px = None  # the pixels that took it (flag LEVEL_GROUND_SKY)
     if sky_model == "none":
         sky_term = np.where(mask[..., None], np.zeros((H, W, 3), np.float32), np.nan).astype(
             np.float32
@@ -1848,6 +1857,7 @@ def _run(
                 sky_est.term[ground] = np.nan
                 sky_est.source[ground] = sky.SOURCE_NONE
                 ground_sky.subtract(frames, out=frames)
+                level_sky_px = ground & mask
             else:
                 ground = None  # the ground stays in the shared estimate (and its second round)
             level_sky = None
@@ -2391,6 +2401,8 @@ def _run(
     normals[unknown] = np.nan
     if ground_prior_px is not None:  # where the normal survived the checks above
         flags[ground_prior_px & ~unknown] |= FLAG_GROUND_PRIOR
+    if level_sky_px is not None:
+        flags[level_sky_px & ~unknown] |= FLAG_LEVEL_GROUND_SKY
     conf = 1.0 / (1.0 + (np.nan_to_num(unc_deg, nan=90.0) / 5.0) ** 2)
     conf *= np.minimum(1.0, lit_count / (2.0 * min_lit))
     conf *= _model_fit_confidence(fit)
@@ -2503,6 +2515,8 @@ def _run(
         "ambiguous_pixels": int(amb_mask.sum()),
         # Normals from the level-ground prior (equinox stage; flag GROUND_PRIOR).
         "ground_prior_pixels": int(((flags & FLAG_GROUND_PRIOR) != 0).sum()),
+        # Level ground whose sky is its own (flag LEVEL_GROUND_SKY).
+        "level_ground_sky_pixels": int(((flags & FLAG_LEVEL_GROUND_SKY) != 0).sum()),
         "conditioning": geo_stats,
         "sky_model": sky_est.model if sky_est is not None else "none",
         "sky_reason": sky_est.reason if sky_est is not None else "sky model 'none' requested",
