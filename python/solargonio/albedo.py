@@ -703,7 +703,7 @@ SKY_SCALE_MIN_PIXELS = 30
 SKY_SCALE_FOLD_BAND = (0.97, 1.05)
 
 
-def _fold_sky_scale(mag, mhat, c, ok, segment, seg_table, up, ground_albedo):
+def _fold_sky_scale(mag, mhat, c, ok, segment, up, ground_albedo, q, planar_deg, fold_test=True):
     """The scene's sky scale: the sky coefficient per unit of the sky model where the normal is
     known, at the folds of the curved segments.
 
@@ -711,28 +711,45 @@ def _fold_sky_scale(mag, mhat, c, ok, segment, seg_table, up, ground_albedo):
     DHI/DNI (`fit_in_plane`: a gauge the data cannot fix); a real sky's differs by the
     aerosols and the sky's anisotropy (Mitsuba's Hosek-Wilkie sky at turbidity 3: DHI/DNI
     0.18 against pvlib's 0.12), and the joint estimation of ``g_f``'s shape moves it too. On a
-    segment whose normals cross the path plane (`_has_fold`, source "envelope") the pixels at
-    the envelope have ``|m| = rho`` and ``n = m/|m|``: there ``c = S rho V(n)`` gives the scale
-    ``S = c / (|m| V(m/|m|))`` with nothing unknown. Segments whose ``|m|`` stays flat
-    (`_has_fold`'s ``min_drop``; no albedo) count when their ridge is inside them: their
-    envelope pixels keep one angle to the path plane near it (Mitsuba lat65 equinox: the
-    only such segment, ``|n_perp|`` up to 0.93). Returns ``(S, pixels)``; ``(1.0, n)`` when
-    fewer than `SKY_SCALE_MIN_PIXELS` fold pixels exist (the clear-sky model's scale stands).
+    segment whose normals cross the path plane the pixels at the envelope have ``|m| = rho``
+    and ``n = m/|m|``: there ``c = S rho V(n)`` gives the scale ``S = c / (|m| V(m/|m|))``
+    with nothing unknown. The segments are `_segment_albedo`'s curved ones (in-plane spread
+    at least ``planar_deg``; envelope at quantile ``q``) whose ridge lies inside them
+    (`_has_fold`'s depth test): those whose ``|m|`` stays flat count too (no albedo, but
+    their envelope pixels keep one angle to the path plane near it; Mitsuba lat65 equinox:
+    the only such segment, ``|n_perp|`` up to 0.93). Returns ``(S, pixels)``; ``(1.0, n)``
+    when fewer than `SKY_SCALE_MIN_PIXELS` fold pixels exist (the clear-sky model's scale
+    stands).
     """
+    from scipy import ndimage
+
     lo, hi = SKY_SCALE_FOLD_BAND
+    seg_ok = np.where(ok, segment, 0)
+    seg_f = seg_ok.ravel()
+    mag_f, mhat_f, c_f = mag.ravel(), mhat.reshape(-1, 3), c.ravel()
+    # Pixel indices per segment from one sort, as in `_segment_albedo`.
+    idx_all = np.flatnonzero(seg_f > 0)
+    order = idx_all[np.argsort(seg_f[idx_all], kind="stable")]
+    labs, starts = np.unique(seg_f[order], return_index=True)
+    ends = np.r_[starts[1:], len(order)]
+    boxes = ndimage.find_objects(seg_ok)
     vals = []
-    for row in seg_table:
-        if not (row.get("source") == "envelope" or row.get("ridge_inside")) or not np.isfinite(
-            row.get("envelope", np.nan)
-        ):
+    for lab, i0, i1 in zip(labs, starts, ends, strict=True):
+        idx = order[i0:i1]
+        mg = mag_f[idx]
+        env = _robust_upper(mg, q)
+        if not np.isfinite(env) or env <= 0 or _spread_deg(mhat_f[idx]) < planar_deg:
             continue
-        env = row["envelope"]
-        sel = ok & (segment == row["segment"]) & np.isfinite(c) & (c > 0)
-        sel &= (mag >= lo * env) & (mag <= hi * env)
-        if not sel.any():
+        if fold_test:
+            box = boxes[int(lab) - 1]
+            if not _has_fold(mag[box], seg_ok[box] == lab, env, min_drop=None):
+                continue
+        cc = c_f[idx]
+        use = np.isfinite(cc) & (cc > 0) & (mg >= lo * env) & (mg <= hi * env)
+        if not use.any():
             continue
-        v = sky_view(mhat[sel], up, ground_albedo)
-        vals.append(c[sel] / np.maximum(mag[sel] * v, 1e-12))
+        v = sky_view(mhat_f[idx[use]], up, ground_albedo)
+        vals.append(cc[use] / np.maximum(mg[use] * v, 1e-12))
     n = int(sum(v.size for v in vals))
     if n < SKY_SCALE_MIN_PIXELS:
         return 1.0, n
@@ -1306,12 +1323,34 @@ def _solve(fit, m_, material, segment, p, up, ray, o) -> EquinoxNormals:
     sky_model_error = o["sky_model_error"]
     facing_tolerance = o["facing_tolerance"]
 
+    # The sky's strength in the units of the sky profile, read at the folds (`_fold_sky_scale`).
+    # Where it refutes the clear-sky model's scale (outside ground_sky_ratio either way) the sky
+    # coefficient is read against it: the planar segments' sky albedo, the sky evidence.
+    sky_scale, scale_px = (
+        _fold_sky_scale(
+            mag,
+            mhat,
+            c,
+            ok,
+            segment,
+            up,
+            ground_albedo,
+            o["envelope_quantile"],
+            o["planar_deg"],
+            o["fold_test"],
+        )  # fmt: skip
+        if up is not None
+        else (1.0, 0)
+    )
+    lim = o["ground_sky_ratio"]
+    scale_applied = not 1.0 / lim <= sky_scale <= lim
+    c_model = c / sky_scale if scale_applied else c
     # Per segment: the albedo (or, on a plane, the in-plane fraction r) from the evidence.
     albedo, r_plus, r_minus, seg_table = _segment_albedo(
         mag,
         mhat,
-        c,
-        var_c,
+        c_model,
+        var_c / sky_scale**2 if scale_applied else var_c,
         ok,
         material,
         segment,
@@ -1321,24 +1360,8 @@ def _solve(fit, m_, material, segment, p, up, ray, o) -> EquinoxNormals:
         o["envelope_quantile"],
         sky_model_error,
         o["planar_deg"],
+        fold_test=o["fold_test"],
     )
-    # The sky's strength in the units of the sky profile, read at the folds (`_fold_sky_scale`).
-    # Where it refutes the clear-sky model's scale (outside ground_sky_ratio either way) the sky
-    # coefficient is read against it: the planar segments' sky albedo, the sky evidence.
-    sky_scale, scale_px = (
-        _fold_sky_scale(mag, mhat, c, ok, segment, seg_table, up, ground_albedo)
-        if up is not None
-        else (1.0, 0)
-    )
-    lim = o["ground_sky_ratio"]
-    scale_applied = not 1.0 / lim <= sky_scale <= lim
-    c_model = c
-    if scale_applied:
-        c_model = c / sky_scale
-        albedo, r_plus, r_minus, seg_table = _segment_albedo(
-            mag, mhat, c_model, var_c / sky_scale**2, ok, material, segment, p, up,
-            ground_albedo, o["envelope_quantile"], sky_model_error, o["planar_deg"],
-        )  # fmt: skip
     for row in seg_table:
         if row["source"].startswith("sky"):
             flags[ok & (segment == row["segment"])] |= np.uint16(EquinoxFlag.ALBEDO_FROM_SKY)
