@@ -31,6 +31,7 @@ camera frame (x right, y down, z forward), pointing out of the surface; unknown 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import math
 import os
@@ -929,18 +930,22 @@ def _level_fit(lum, valid, g, d, noise, iters: int = 4):
     relative residual RMS, used)``: (P,) each and the (F, P) frames used; the residual is
     relative to the mean sun term ``a g_f`` over the frames used (inf where undefined).
     """
-    obs = np.asarray(lum, np.float64)
+    # float32 samples, the normal equations' sums as (F,) @ (F, P) products in float64:
+    # `_level_ground` on a 256 x 256 x 24 synth scene 0.52 -> 0.33 s against float64 sums.
+    obs = np.asarray(lum, np.float32)
     sun_frames = valid & (g[:, None] > 0.05 * float(g.max()))
     w = sun_frames.copy()
-    gg, dd = g[:, None], d[:, None]
+    g64, d64 = np.asarray(g, np.float64), np.asarray(d, np.float64)
+    gg, dd = g64.astype(np.float32)[:, None], d64.astype(np.float32)[:, None]
+    gsq, gd, dsq = g64 * g64, g64 * d64, d64 * d64
+    noise3 = np.float32(3.0 * noise)
     a = b = None
     for it in range(iters):
-        wf = w.astype(np.float64)
-        a11 = (wf * gg * gg).sum(0)
-        a12 = (wf * gg * dd).sum(0)
-        a22 = (wf * dd * dd).sum(0)
-        r1 = (wf * gg * obs).sum(0)
-        r2 = (wf * dd * obs).sum(0)
+        wf = w.astype(np.float32)
+        wobs = (wf * obs).astype(np.float64)
+        wf = wf.astype(np.float64)
+        a11, a12, a22 = gsq @ wf, gd @ wf, dsq @ wf
+        r1, r2 = g64 @ wobs, d64 @ wobs
         det = a11 * a22 - a12 * a12
         ok = det > 1e-12 * np.maximum(a11 * a22, 1e-300)
         with np.errstate(invalid="ignore", divide="ignore"):
@@ -950,16 +955,19 @@ def _level_fit(lum, valid, g, d, noise, iters: int = 4):
             keep = ~np.isfinite(a_new)
             a_new[keep], b_new[keep] = a[keep], b[keep]
         a, b = a_new, b_new
-        pred = a[None] * gg + b[None] * dd
-        tol = np.maximum(3.0 * noise, 0.25 * np.abs(a)[None] * gg)
+        a32, b32 = a.astype(np.float32), b.astype(np.float32)
+        resid = obs - (a32[None] * gg + b32[None] * dd)
+        tol = np.maximum(noise3, np.float32(0.25) * np.abs(a32)[None] * gg)
         # The first two rounds drop only frames below the fit: a start dragged down by
         # cast-shadow frames (sun term near 0, sky term large) has every lit frame above it.
-        above_ok = (obs - pred <= tol) if it >= 2 else True
-        w = sun_frames & (pred - obs <= tol) & above_ok
+        w = sun_frames & (resid >= -tol)
+        if it >= 2:
+            w &= resid <= tol
     n = w.sum(0)
     with np.errstate(invalid="ignore", divide="ignore"):
-        rms = np.sqrt(np.where(w, (obs - pred) ** 2, 0.0).sum(0) / np.maximum(n, 1))
-        level = np.where(w, a[None] * gg, 0.0).sum(0) / np.maximum(n, 1)
+        wf = w.astype(np.float64)
+        rms = np.sqrt(((resid.astype(np.float64) ** 2) * wf).sum(0) / np.maximum(n, 1))
+        level = a * (g64 @ wf) / np.maximum(n, 1)
         rel = np.where((n > 0) & (level > 0), rms / level, np.inf)
     return a, b, n, np.nan_to_num(rel, nan=np.inf), w
 
@@ -1718,7 +1726,7 @@ def _run(
         if not sun_path_geometry(sun_cam).ambiguous:
             lum = None  # only the equinox stage reads the luminance with its sky again
 
-        def first_round_shadows(n, a, level, valid=valid):
+        def first_round_shadows(n, a, level, valid=valid, rr0=rr0, unc0=unc0, E0=E0):
             """Shadow frames and RGB albedo from the first fit; with ``level`` the level ground
             enters with its normal (up), its level-fit albedo and sky, and as reliable."""
             if level:
@@ -1762,8 +1770,8 @@ def _run(
 
         n0_first = n0
         n0, shadow, albedo0_rgb = first_round_shadows(n0_first, a0, False)
-        if ground is not None:
-            level_inputs = first_round_shadows(n0_first, a0, True)
+        if ground is not None:  # made only if the sky stage gives the ground its own sky
+            level_inputs = functools.partial(first_round_shadows, n0_first, a0, True)
         n0_first = None
         st.done(
             shadow_samples=int(shadow.sum()),
@@ -1847,7 +1855,7 @@ def _run(
                 # test misses: `FIRST_PASS_COHERENCE_DEG`). It is fitted again without them,
                 # the level ground with its normal (up) and its shadow frames from its level fit.
                 coherent = _coherent_first_fit(n0, mask & ~ground) <= FIRST_PASS_COHERENCE_DEG
-                n0, shadow_l, albedo_l = level_inputs
+                n0, shadow_l, albedo_l = level_inputs()
                 sky_kwargs.update(shadow=shadow_l, normals=n0, albedo=albedo_l)
                 shadow_l = albedo_l = None
                 sky_est = sky.estimate_sky(frames, **sky_kwargs, model_pixels=coherent | ground)
