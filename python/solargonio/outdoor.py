@@ -2971,12 +2971,17 @@ def _refine_sky(
         _subtract_residual_spilled(est2, sky_est, frames, diffuse)
     else:
         est2.subtract_residual(frames, sky_est, extra=diffuse if separated else None)
-    colour_stats = _refine_sky_colour(
-        frames, diffuse if separated else None, shadow2, saturated, objects, sky_est, est2
-    )
-    return est2, {
+    shadow_stats = {
         "shadow_samples": int(shadow2.sum()),
         "pixels_with_shadow": int(shadow2.any(axis=0).sum()),
+    }
+    # The colour step reads the shadow frames once and frees them (a list: no reference here).
+    shadow_box, shadow2 = [shadow2], None
+    colour_stats = _refine_sky_colour(
+        frames, diffuse if separated else None, shadow_box, saturated, objects, sky_est, est2
+    )
+    return est2, {
+        **shadow_stats,
         "residual_sky_mean": float(np.nanmean(est2.term[objects] @ _LUMA)),
         "model": est2.model,
         "own_colour": colour_stats,
@@ -3017,18 +3022,30 @@ def _refine_sky_colour(frames, diffuse, shadow, saturated, mask, sky_est, est2) 
         ``applied`` (bool) and ``median_scale`` (per channel, over those pixels).
     """
     F, H, W, _ = frames.shape
-    obs = np.asarray(shadow, bool) & mask[None]
-    if saturated is not None:
-        obs &= ~np.asarray(saturated, bool)
+    if isinstance(shadow, list):  # the caller's only reference: freed once read
+        shadow = shadow.pop()
+
+    def observed(f):  # the pixels' own shadow samples of frame f, (H * W,) bool
+        o = np.asarray(shadow[f], bool) & mask
+        if saturated is not None:
+            o &= ~np.asarray(saturated[f], bool)
+        return o.reshape(-1)
+
     # Only pixels with enough own shadow frames take part (the others keep scale 0), so every
     # pass below runs on them alone: at 1 MP the full-image version spent 26 s in frame terms
-    # and ~350 MB in (H, W)-sized temporaries.
-    cand = mask & (obs.sum(axis=0) >= SKY_COLOUR_MIN_FRAMES)
+    # and ~350 MB in (H, W)-sized temporaries. Frame by frame: no (F, H, W) temporaries (this
+    # step's passes were the normal stage's memory peak).
+    count = np.zeros(H * W, np.int32)
+    for f in range(F):
+        count += observed(f)
+    cand = mask & (count.reshape(H, W) >= SKY_COLOUR_MIN_FRAMES)
+    del count
     stats = {"pixels": int(cand.sum()), "heldout_ratio": None, "applied": False}
     if not cand.any():
         return stats
     idx = np.flatnonzero(cand)
-    obs_c = obs.reshape(F, -1)[:, idx]  # (F, P)
+    obs_c = np.stack([observed(f)[idx] for f in range(F)])  # (F, P)
+    shadow = None
     term_a, term_b = sky_est.frame_term_at(idx), est2.frame_term_at(idx)
 
     def total_term(f, rows=None):
