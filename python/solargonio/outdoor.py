@@ -1037,11 +1037,13 @@ def _level_ground(lum, valid, sun_cam, irradiance, sky_ratio, up_cam, mask, nois
             alb[ii] = np.where(ok, a, np.nan)
             sky_coef[ii] = np.where(ok, b, np.nan)
             if round_ == 0 and ok.any():
-                unit = a[ok][None] * us[:, None] + b[ok][None] * k[:, None]  # (F, n) at E = 1
+                # the irradiance's medians from at most ~50 000 level pixels (a regular subset)
+                sel = np.flatnonzero(ok)[:: max(1, idx.size // 50_000)]
+                unit = a[sel][None] * us[:, None] + b[sel][None] * k[:, None]  # (F, n), E = 1
                 with np.errstate(invalid="ignore", divide="ignore"):
-                    r = np.asarray(obs[:, ok], np.float64) / unit
+                    r = np.asarray(obs[:, sel], np.float64) / unit
                 for f in range(F):
-                    rf = r[f][used[f, ok] & (unit[f] > 0)]
+                    rf = r[f][used[f, sel] & (unit[f] > 0)]
                     ratios[f].append(rf[np.isfinite(rf)])
         if round_ == 1 or level.sum() < LEVEL_MIN_PIXELS:
             break
@@ -2864,41 +2866,42 @@ def _ground_sky_choice(
     E = np.asarray(irradiance, np.float64)
     g = E * np.clip(np.asarray(sun_cam, np.float64) @ up, 0, None)
     d = E * np.asarray(sky_ratio, np.float64)
-    idx = np.flatnonzero(ground)
-    at = shared.frame_term_at(idx)
-    obs = np.asarray(frames, np.float32).reshape(F, -1, 3)[:, idx] @ _LUMA  # (F, P)
-    S = np.stack([at(f) @ _LUMA for f in range(F)]).astype(np.float64)
-    valid = (
-        np.ones(obs.shape, bool)
-        if saturated is None
-        else ~np.asarray(saturated, bool).reshape(F, -1)[:, idx]
-    )
-    sun = valid & (g[:, None] > 0.05 * float(g.max()))
-    order = np.cumsum(sun, axis=0)
-    halves = (sun & (order % 2 == 0), sun & (order % 2 == 1))
     sums = {"level": [0.0, 0], "shared": [0.0, 0]}
-    for h in (0, 1):
-        fit_w, test_w = halves[h], halves[1 - h]
-        a, b, _, _, _ = _level_fit(obs, fit_w, g, d, noise)
-        pred_level = a[None] * g[:, None] + b[None] * d[:, None]
-        # a alone on the frames minus the shared sky (robust as `_level_fit`)
-        R = obs - S
-        w = fit_w.copy()
-        for _ in range(4):
-            wf = w.astype(np.float64)
-            with np.errstate(invalid="ignore", divide="ignore"):
-                a_s = (wf * g[:, None] * R).sum(0) / (wf * g[:, None] ** 2).sum(0)
-            tol = np.maximum(3.0 * noise, 0.25 * np.abs(a_s)[None] * g[:, None])
-            w = fit_w & (np.abs(R - a_s[None] * g[:, None]) <= tol)
-        pred_shared = a_s[None] * g[:, None] + S
-        ok = np.isfinite(pred_level) & np.isfinite(pred_shared) & test_w
-        # Cast-shadow frames are far below either prediction: each squared residual is capped
-        # at the level of a quarter of the pixel's sun term (the same cap for both).
-        cap = (0.25 * np.nan_to_num(np.abs(a))[None] * g[:, None] + 3.0 * noise) ** 2
-        for name, pred in (("level", pred_level), ("shared", pred_shared)):
-            r2 = np.minimum(np.nan_to_num(obs - pred) ** 2, cap)
-            sums[name][0] += float(np.sum(np.where(ok, r2, 0.0)))
-            sums[name][1] += int(ok.sum())
+    flat = np.asarray(frames).reshape(F, -1, 3)
+    sat = None if saturated is None else np.asarray(saturated, bool).reshape(F, -1)
+    all_idx = np.flatnonzero(ground)
+    # Chunks of ground pixels: (F, chunk) temporaries, never (F, ground pixels) at 1 MP.
+    for c0 in range(0, all_idx.size, LEVEL_CHUNK):
+        idx = all_idx[c0 : c0 + LEVEL_CHUNK]
+        at = shared.frame_term_at(idx)
+        obs = (flat[:, idx].astype(np.float32) @ _LUMA.astype(np.float32)).astype(np.float64)
+        S = np.stack([at(f) @ _LUMA for f in range(F)]).astype(np.float64)
+        valid = np.ones(obs.shape, bool) if sat is None else ~sat[:, idx]
+        sun = valid & (g[:, None] > 0.05 * float(g.max()))
+        order = np.cumsum(sun, axis=0)
+        halves = (sun & (order % 2 == 0), sun & (order % 2 == 1))
+        for h in (0, 1):
+            fit_w, test_w = halves[h], halves[1 - h]
+            a, b, _, _, _ = _level_fit(obs, fit_w, g, d, noise)
+            pred_level = a[None] * g[:, None] + b[None] * d[:, None]
+            # a alone on the frames minus the shared sky (robust as `_level_fit`)
+            R = obs - S
+            w = fit_w.copy()
+            for _ in range(4):
+                wf = w.astype(np.float64)
+                with np.errstate(invalid="ignore", divide="ignore"):
+                    a_s = (wf * g[:, None] * R).sum(0) / (wf * g[:, None] ** 2).sum(0)
+                tol = np.maximum(3.0 * noise, 0.25 * np.abs(a_s)[None] * g[:, None])
+                w = fit_w & (np.abs(R - a_s[None] * g[:, None]) <= tol)
+            pred_shared = a_s[None] * g[:, None] + S
+            ok = np.isfinite(pred_level) & np.isfinite(pred_shared) & test_w
+            # Cast-shadow frames are far below either prediction: each squared residual is
+            # capped at the level of a quarter of the pixel's sun term (the same cap for both).
+            cap = (0.25 * np.nan_to_num(np.abs(a))[None] * g[:, None] + 3.0 * noise) ** 2
+            for name, pred in (("level", pred_level), ("shared", pred_shared)):
+                r2 = np.minimum(np.nan_to_num(obs - pred) ** 2, cap)
+                sums[name][0] += float(np.sum(np.where(ok, r2, 0.0)))
+                sums[name][1] += int(ok.sum())
     rms = {k: math.sqrt(v[0] / v[1]) if v[1] else math.inf for k, v in sums.items()}
     chosen = "level" if rms["level"] < GROUND_SKY_GATE * rms["shared"] else "shared"
     return {"heldout_rms": {k: round(v, 6) for k, v in rms.items()}, "chosen": chosen}
