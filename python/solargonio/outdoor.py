@@ -1100,6 +1100,44 @@ def _level_ground(lum, valid, sun_cam, irradiance, sky_ratio, up_cam, mask, nois
     return ground, albedo, sky_coef, info
 
 
+def _level_ground_blocks(lum, valid, sun_cam, irradiance, sky_ratio, up_cam, mask, noise, view):
+    """`_level_ground` on b x b block means of a large image (as `_first_fit`: at most
+    `FIRST_PASS_MAX_PIXELS` blocks), the maps repeated back to full size (a block is level
+    when all its pixels are valid and in the mask and its mean sequence passes the test; the
+    noise of a mean of b^2 pixels is sigma / b). Small images: per pixel."""
+    F, H, W = lum.shape
+    b = max(1, int(math.ceil(math.sqrt(H * W / FIRST_PASS_MAX_PIXELS))))
+    if b == 1:
+        return _level_ground(lum, valid, sun_cam, irradiance, sky_ratio, up_cam, mask, noise, view)
+    h, w = H // b, W // b
+
+    def blocks(a, how):
+        r = a[..., : h * b, : w * b].reshape(a.shape[:-2] + (h, b, w, b))
+        return r.mean(axis=(-3, -1)) if how == "mean" else r.all(axis=(-3, -1))
+
+    lum_b = np.stack([blocks(lum[f], "mean") for f in range(F)]).astype(np.float32)
+    valid_b = None if valid is None else np.stack([blocks(valid[f], "all") for f in range(F)])
+    view_b = None if view is None else np.ascontiguousarray(view[b // 2 :: b, b // 2 :: b][:h, :w])
+    ground, alb, coef, info = _level_ground(
+        lum_b, valid_b, sun_cam, irradiance, sky_ratio, up_cam, blocks(mask, "all"), noise / b,
+        view_b,
+    )  # fmt: skip
+
+    def up(a, fill):
+        a = np.repeat(np.repeat(a, b, axis=0), b, axis=1)
+        return np.pad(a, [(0, H - a.shape[0]), (0, W - a.shape[1])], constant_values=fill)
+
+    ground = up(ground, False) & mask
+    info["block_px"] = b
+    info["pixels"] = int(ground.sum())
+    if ground.any() and (mask & ~ground).sum() < LEVEL_MIN_PIXELS:
+        ground[:] = False
+        info["pixels"] = 0
+    alb = np.where(ground, up(alb, np.nan), np.nan).astype(np.float32)
+    coef = np.where(ground, up(coef, np.nan), np.nan).astype(np.float32)
+    return ground, alb, coef, info
+
+
 #: A first-fit pixel gives no shadow frames when its residual RMS is more than this many times
 #: the mask's median both as it is and relative to its albedo (see `_reliable_first_fit`).
 FIRST_PASS_RELIABLE_RATIO = 3.0
@@ -1721,7 +1759,7 @@ def _run(
         if k_sky is not None and separate_ground:
             # The level ground, from its own sequence (the normal is the known up); whether it
             # takes its own sky is decided in the sky stage (`_ground_sky_choice`).
-            ground, ground_alb, ground_sky_coef, ground_info = _level_ground(
+            ground, ground_alb, ground_sky_coef, ground_info = _level_ground_blocks(
                 lum, valid, sun_cam, E_prior, k_sky, up_cam, mask, noise, view
             )
             ground = ground if ground.any() else None
@@ -1828,16 +1866,6 @@ def _run(
             # The level ground's sky from its own lit frames (`_ground_sky_estimate`) against
             # the shared model's: the one under which the ground's held-out lit frames are
             # best explained by a level Lambertian surface is used (`_ground_sky_choice`).
-            level_sky = _ground_sky_estimate(
-                frames,
-                ground,
-                saturated,
-                sun_cam,
-                ground_info["irradiance"],
-                k_sky,
-                up_cam,
-                noise,
-            )
             choice = _ground_sky_choice(
                 frames,
                 ground,
@@ -1862,7 +1890,16 @@ def _run(
                 shadow_l = albedo_l = None
                 sky_est = sky.estimate_sky(frames, **sky_kwargs, model_pixels=coherent | ground)
                 ground_info["model_fit_pixels"] = int(((coherent | ground) & mask).sum())
-                ground_sky = level_sky
+                ground_sky = _ground_sky_estimate(
+                    frames,
+                    ground,
+                    saturated,
+                    sun_cam,
+                    ground_info["irradiance"],
+                    k_sky,
+                    up_cam,
+                    noise,
+                )
                 # the shared estimate leaves the ground to its own term
                 sky_est.term[ground] = np.nan
                 sky_est.source[ground] = sky.SOURCE_NONE
@@ -1870,7 +1907,6 @@ def _run(
                 level_sky_px = ground & mask
             else:
                 ground = None  # the ground stays in the shared estimate (and its second round)
-            level_sky = None
         if sky_est.model == "none":
             sky_term = np.where(mask[..., None], np.zeros((H, W, 3), np.float32), np.nan).astype(
                 np.float32
@@ -2847,6 +2883,8 @@ def _ground_sky_estimate(frames, ground, saturated, sun_cam, irradiance, sky_rat
 #: The level ground's own sky term replaces the shared model's there only when it explains
 #: the ground's held-out lit frames better by this factor (RMS ratio; `_ground_sky_choice`).
 GROUND_SKY_GATE = 0.9
+#: ... scored on a regular subset of at most this many ground pixels.
+GROUND_SKY_CHOICE_PIXELS = 20_000
 
 
 def _ground_sky_choice(
@@ -2870,7 +2908,9 @@ def _ground_sky_choice(
     flat = np.asarray(frames).reshape(F, -1, 3)
     sat = None if saturated is None else np.asarray(saturated, bool).reshape(F, -1)
     all_idx = np.flatnonzero(ground)
-    # Chunks of ground pixels: (F, chunk) temporaries, never (F, ground pixels) at 1 MP.
+    # A global answer: a regular subset of at most `GROUND_SKY_CHOICE_PIXELS` ground pixels, in
+    # chunks ((F, chunk) temporaries, never (F, ground pixels) at 1 MP).
+    all_idx = all_idx[:: max(1, all_idx.size // GROUND_SKY_CHOICE_PIXELS)]
     for c0 in range(0, all_idx.size, LEVEL_CHUNK):
         idx = all_idx[c0 : c0 + LEVEL_CHUNK]
         at = shared.frame_term_at(idx)
