@@ -282,3 +282,27 @@ def test_level_ground_takes_its_own_sky_on_pbr_fixture(monkeypatch):
 
     res_obj = outdoor.run_outdoor(FIXTURE, mask=truth["mask"], mesh="none", html=False)
     assert res_obj.stage("shadows").stats["level_ground"]["pixels"] == 0
+
+
+def test_cli_no_ground_sky_switch_reaches_the_pipeline(monkeypatch, tmp_path):
+    """`solargonio run --no-ground-sky` turns the level ground's own sky off (default on)."""
+    from solargonio.cli import build_parser
+    from solargonio.cli import run as run_cli
+
+    p = build_parser()
+    assert p.parse_args(["run", "x", "--out", "y"]).separate_ground_sky is True
+    args = p.parse_args(["run", str(tmp_path), "--out", str(tmp_path / "o"), "--no-ground-sky"])
+    assert args.separate_ground_sky is False
+    seen = {}
+
+    class Stop(Exception):
+        pass
+
+    def fake(*a, **kw):
+        seen.update(kw)
+        raise Stop
+
+    monkeypatch.setattr(outdoor, "run_outdoor", fake)
+    with pytest.raises(Stop):
+        run_cli.run(args)
+    assert seen["separate_ground_sky"] is False

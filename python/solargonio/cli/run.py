@@ -119,6 +119,14 @@ def add_parser(subparsers) -> None:
         "zenith as its normal (the level-ground prior, flag GROUND_PRIOR, is on by default "
         "and applied only where the data agree with a level plane)",
     )
+    p.add_argument(
+        "--no-ground-sky",
+        dest="separate_ground_sky",
+        action="store_false",
+        help="do not give the level ground found in the mask its own sky (on by default: where "
+        "its held-out lit frames prefer it; flag LEVEL_GROUND_SKY, report.json "
+        "stages.shadows.level_ground)",
+    )
     p.add_argument("--min-lit-frames", type=int, default=4, help="fewest lit frames per normal")
     p.add_argument("--mesh", default="grid", choices=["grid", "adaptive", "none"])
     p.add_argument("--no-html", action="store_true", help="skip report.html")
@@ -147,6 +155,7 @@ def run(args) -> int:
         normals_method=args.normals,
         min_lit_frames=args.min_lit_frames,
         ground_prior=args.ground_prior,
+        separate_ground_sky=args.separate_ground_sky,
         mesh=args.mesh,
         html=not args.no_html,
     )
