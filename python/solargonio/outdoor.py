@@ -607,6 +607,10 @@ class OutdoorResult:
                 rep["peak_rss_mb"] = dict(rep.get("peak_rss_mb", {}), save=round(peak, 1))
             (stage / "report.json").write_text(json.dumps(_jsonable(rep), indent=2))
             if html:
+                # The frame writers' buffers go back to the system first: the report (plots,
+                # matplotlib) then starts from the run's live arrays, not from their high
+                # water mark (at 1 MP it had ended 7 MB above the pipeline's peak).
+                _release_freed_memory()
                 _html_report(self, spec_energy).save(stage / "report.html")
         return out
 
@@ -3394,13 +3398,15 @@ def _sample_pixels(res: OutdoorResult, n: int = 4, spec_energy=None) -> list[tup
         spec_energy = np.array(spec_energy, np.float32)
     spec_energy[~ok] = -np.inf
     picks.append(tuple(int(v) for v in np.unravel_index(np.argmax(spec_energy), ok.shape)))
-    conf = np.where(ok, np.nan_to_num(res.confidence), -1)
+    # float32 maps and no (N, 2) index array: the report runs at the pipeline's memory peak.
+    conf = np.where(ok, np.nan_to_num(res.confidence), np.float32(-1))
     picks.append(tuple(int(v) for v in np.unravel_index(np.argmax(conf), ok.shape)))
-    steep = np.where(ok, np.abs(np.nan_to_num(res.normals[..., 2])), 9)
+    steep = np.where(ok, np.abs(np.nan_to_num(res.normals[..., 2])), np.float32(9))
     picks.append(tuple(int(v) for v in np.unravel_index(np.argmin(steep), ok.shape)))
-    ys, xs = np.nonzero(ok)
-    mid = len(ys) // 2
-    picks.append((int(ys[mid]), int(xs[mid])))
+    del conf, steep
+    cumulative = np.cumsum(ok.ravel(), dtype=np.int32)
+    middle = int(np.searchsorted(cumulative, cumulative[-1] // 2 + 1))
+    picks.append(tuple(int(v) for v in np.unravel_index(middle, ok.shape)))
     uniq = []
     for p in picks:
         if p not in uniq:
