@@ -1862,10 +1862,7 @@ def _run(
             albedo=albedo0_rgb,
             prior_profile=sky_prior,
         )
-        try:
-            sky_est = sky.estimate_sky(frames, **sky_kwargs)
-        except DegenerateSceneError:
-            raise
+        sky_est = sky.estimate_sky(frames, **sky_kwargs)
         if ground is not None:
             # The level ground's sky from its own lit frames (`_ground_sky_estimate`) against
             # the shared model's: the one under which the ground's held-out lit frames are
