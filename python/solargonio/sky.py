@@ -1208,6 +1208,10 @@ def estimate_sky(
     order : {1, 2}, optional
         Spherical-harmonic order of the normal model; default chosen by held-out residual.
         With a given ``method`` and ``order`` nothing is scored (faster; ``scores`` empty).
+    model_pixels : (H, W) bool, optional
+        Pixels the shared normal-dependent model is fitted on (default: the whole mask). The
+        term is still given at every mask pixel; `run_outdoor` leaves out the pixels whose
+        first-fit normal disagrees with its neighbours when the level ground takes its own sky.
 
     Returns
     -------
