@@ -3082,6 +3082,41 @@ mod tests {
         }
     }
 
+    /// 203 pixel sequences for the vector-vs-reference tests: random body colours, every
+    /// 17th one `grey` (K_D parallel to K_S), noise 0 to 0.02, every 13th pixel dark
+    /// (x 1e-3); `sequence(kd, noise, rng)` renders one pixel.
+    fn mixed_pixels(
+        grey: [f32; 3],
+        rng: &mut Rng,
+        mut sequence: impl FnMut([f32; 3], f64, &mut Rng) -> Vec<f32>,
+    ) -> Vec<Vec<f32>> {
+        (0..203)
+            .map(|i| {
+                let kd = [
+                    0.05 + 0.9 * rng.uniform() as f32,
+                    0.05 + 0.9 * rng.uniform() as f32,
+                    0.05 + 0.9 * rng.uniform() as f32,
+                ];
+                let kd = if i % 17 == 0 { grey } else { kd };
+                let noise = [0.0, 0.002, 0.005, 0.02][i % 4];
+                let mut m = sequence(kd, noise, rng);
+                if i % 13 == 0 {
+                    m.iter_mut().for_each(|v| *v *= 1e-3);
+                }
+                m
+            })
+            .collect()
+    }
+
+    /// The vector-vs-reference tests' parameters: samples at 0.9 and above saturate.
+    fn reference_params() -> SeparationParams {
+        SeparationParams {
+            noise_floor: 0.01,
+            saturation_level: 0.9,
+            ..Default::default()
+        }
+    }
+
     #[test]
     fn vector_estimate_matches_scalar_reference() {
         // Noisy pixels of many colours, some dark, some saturated, some grey:
@@ -3090,28 +3125,10 @@ mod tests {
         let frames = 24;
         let ks = [0.4f32, 0.35, 0.25];
         let mut rng = Rng(31);
-        let mut seqs = Vec::new();
-        for i in 0..203 {
-            let kd = [
-                0.05 + 0.9 * rng.uniform() as f32,
-                0.05 + 0.9 * rng.uniform() as f32,
-                0.05 + 0.9 * rng.uniform() as f32,
-            ];
-            let kd = if i % 17 == 0 { ks } else { kd };
-            let noise = [0.0, 0.002, 0.005, 0.02][i % 4];
-            let (mut m, _, _) = pixel_sequence(frames, kd, &[ks], 0.8, noise, &mut rng);
-            if i % 13 == 0 {
-                m.iter_mut().for_each(|v| *v *= 1e-3);
-            }
-            seqs.push(m);
-        }
-        let w = seqs.len();
-        let stack = to_stack(&seqs, frames);
-        let p = SeparationParams {
-            noise_floor: 0.01,
-            saturation_level: 0.9,
-            ..Default::default()
-        };
+        let seqs = mixed_pixels(ks, &mut rng, |kd, noise, rng| {
+            pixel_sequence(frames, kd, &[ks], 0.8, noise, rng).0
+        });
+        let (w, stack, p) = (seqs.len(), to_stack(&seqs, frames), reference_params());
         let r = run(&stack, frames, w, &ks, None, None, &p);
         let ksu = unit_illuminant(&ks, frames).unwrap()[0];
         let mut work = vec![];
@@ -3625,28 +3642,10 @@ mod tests {
         let ks = reddening_sun(frames);
         let tint = Tint::new(&ks, frames);
         let mut rng = Rng(37);
-        let mut seqs = Vec::new();
-        for i in 0..203 {
-            let kd = [
-                0.05 + 0.9 * rng.uniform() as f32,
-                0.05 + 0.9 * rng.uniform() as f32,
-                0.05 + 0.9 * rng.uniform() as f32,
-            ];
-            let kd = if i % 17 == 0 { tint.reference } else { kd };
-            let noise = [0.0, 0.002, 0.005, 0.02][i % 4];
-            let (mut m, _, _) = tinted_sequence(frames, kd, &ks, 0.8, noise, &mut rng);
-            if i % 13 == 0 {
-                m.iter_mut().for_each(|v| *v *= 1e-3);
-            }
-            seqs.push(m);
-        }
-        let w = seqs.len();
-        let stack = to_stack(&seqs, frames);
-        let p = SeparationParams {
-            noise_floor: 0.01,
-            saturation_level: 0.9,
-            ..Default::default()
-        };
+        let seqs = mixed_pixels(tint.reference, &mut rng, |kd, noise, rng| {
+            tinted_sequence(frames, kd, &ks, 0.8, noise, rng).0
+        });
+        let (w, stack, p) = (seqs.len(), to_stack(&seqs, frames), reference_params());
         let r = run(&stack, frames, w, &ks, None, None, &p);
         let mut work = vec![];
         for (x, seq) in seqs.iter().enumerate() {
