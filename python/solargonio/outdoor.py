@@ -2844,6 +2844,15 @@ def _coherent_first_fit(normals, mask) -> np.ndarray:
     return np.where(count > 0, total / np.maximum(count, 1), 90.0)
 
 
+def _level_regressors(sun_cam, irradiance, sky_ratio, up_cam) -> tuple[np.ndarray, np.ndarray]:
+    """The level surface's two per-frame regressors (`_level_fit`): the sun term
+    ``g_f = E_f max(0, u.s_f)`` with u the camera's up, and the sky term ``d_f = E_f k_f``."""
+    E = np.asarray(irradiance, np.float64)
+    up = np.asarray(up_cam, np.float64)
+    g = E * np.clip(np.asarray(sun_cam, np.float64) @ up, 0, None)
+    return g, E * np.asarray(sky_ratio, np.float64)
+
+
 def _ground_sky_estimate(frames, ground, saturated, sun_cam, irradiance, sky_ratio, up_cam, noise):
     """The level ground's sky (`_level_ground`), apart from the objects', from each pixel's
     own lit frames: per channel ``I_f = a E_f max(0, u.s_f) + b E_f k_f`` (`_level_fit`; the
@@ -2854,11 +2863,7 @@ def _ground_sky_estimate(frames, ground, saturated, sun_cam, irradiance, sky_rat
     circumsolar sky (measured on synth, lat 40 solstice: a model fitted on them gave the open
     ground 0.55-0.7 of its true sky, its normals 2.69 -> 4.04 deg)."""
     F, H, W, _ = frames.shape
-    up = np.asarray(up_cam, np.float64)
-    E = np.asarray(irradiance, np.float64)
-    k = np.asarray(sky_ratio, np.float64)
-    g = E * np.clip(np.asarray(sun_cam, np.float64) @ up, 0, None)
-    d = E * k
+    g, d = _level_regressors(sun_cam, irradiance, sky_ratio, up_cam)
     idx = np.flatnonzero(ground)
     term = np.full((H * W, 3), np.nan, np.float32)
     valid = None if saturated is None else ~np.asarray(saturated, bool).reshape(F, -1)
@@ -2901,10 +2906,7 @@ def _ground_sky_choice(
     both and ``chosen`` ("level" when below `GROUND_SKY_GATE` times the shared one's).
     """
     F = frames.shape[0]
-    up = np.asarray(up_cam, np.float64)
-    E = np.asarray(irradiance, np.float64)
-    g = E * np.clip(np.asarray(sun_cam, np.float64) @ up, 0, None)
-    d = E * np.asarray(sky_ratio, np.float64)
+    g, d = _level_regressors(sun_cam, irradiance, sky_ratio, up_cam)
     sums = {"level": [0.0, 0], "shared": [0.0, 0]}
     flat = np.asarray(frames).reshape(F, -1, 3)
     sat = None if saturated is None else np.asarray(saturated, bool).reshape(F, -1)
