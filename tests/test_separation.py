@@ -43,6 +43,22 @@ def textured_cylinder():
     )
 
 
+@pytest.fixture(scope="module")
+def sun_path_sphere():
+    """A textured multicolour sphere under a day's sun (its colour drifts with air mass), sky
+    and ground bounce off, 0.5 % noise: the per-frame illuminant tests' scene."""
+    return synth.sun_path_scene(
+        shape="sphere",
+        size=(64, 64),
+        multicolor=True,
+        texture=True,
+        sky=False,
+        ground_bounce=False,
+        n_frames=20,
+        seed=3,
+    )
+
+
 # ------------------------------------------------------------------------------ accuracy
 
 
@@ -79,18 +95,9 @@ def test_kd_chromaticity_matches_ground_truth(textured_sphere):
     assert np.isnan(sep.kd[~sc.mask]).all()
 
 
-def test_per_frame_illuminant_from_sun_path():
+def test_per_frame_illuminant_from_sun_path(sun_path_sphere):
     # Outdoor: the sun's colour changes with air mass; K_S is given per frame.
-    sc = synth.sun_path_scene(
-        shape="sphere",
-        size=(64, 64),
-        multicolor=True,
-        texture=True,
-        sky=False,
-        ground_bounce=False,
-        n_frames=20,
-        seed=3,
-    )
+    sc = sun_path_sphere
     frames = np.ascontiguousarray(sc.frames - sc.ambient, dtype=np.float32)
     assert np.ptp(sc.illuminant, axis=0).max() > 0.01  # the colour does drift
     per_frame = separate(frames, sc.illuminant, sc.mask, saturated=sc.saturated)
@@ -103,22 +110,13 @@ def test_per_frame_illuminant_from_sun_path():
     np.testing.assert_allclose(per_frame.illuminant.sum(-1), 1.0, atol=1e-6)
 
 
-def test_per_frame_accuracy_on_a_reddening_sun():
+def test_per_frame_accuracy_on_a_reddening_sun(sun_path_sphere):
     # The sun path's sun reddens (air mass) and lights body and highlight alike, as it does
     # outdoors. Against the renderer's truth (0.5 % noise, 12 bits, sky and bounce off), both
     # per-frame models must meet the accuracy the old (fixed-body) code measured: diffuse
     # PSNR 42.2 dB, K_D chromaticity error 0.026 at the 95th percentile of the confident
     # pixels; the tinted model (default) measured 45.2 dB and 0.007.
-    sc = synth.sun_path_scene(
-        shape="sphere",
-        size=(64, 64),
-        multicolor=True,
-        texture=True,
-        sky=False,
-        ground_bounce=False,
-        n_frames=20,
-        seed=3,
-    )
+    sc = sun_path_sphere
     frames = np.ascontiguousarray(sc.frames - sc.ambient, dtype=np.float32)
     k = sc.illuminant / sc.illuminant.sum(1, keepdims=True)
     assert np.ptp(k, axis=0).max() > 0.05  # a strong drift: ~0.1 in red and blue
