@@ -3458,7 +3458,7 @@ def _html_report(res: OutdoorResult, spec_energy=None):
     for c, col in enumerate("rgb"):
         axes[1].plot(res.illuminant[:, c] * 3, color=col, label=f"K_S {col} x3")
     axes[1].set_xlabel("frame")
-    axes[1].legend(fontsize=8)
+    axes[1].legend(fontsize=8, loc="upper right")
     axes[1].set_title("per-frame sun irradiance and colour")
     rep.figure(fig, "Sun path and per-frame irradiance/colour used")
 
@@ -3484,7 +3484,7 @@ def _html_report(res: OutdoorResult, spec_energy=None):
                 f"pixel (row {y}, col {x}): observed (solid), diffuse (dashed)", fontsize=9
             )
             ax.set_xlabel("frame")
-            ax.legend(fontsize=7)
+            ax.legend(fontsize=7, loc="upper left")  # "best" searches every line
             ax = axes[i, 1]
             # Goniochromatic space: observed colours and the two basis colours K_D, K_S.
             ax.scatter(dif @ _LUMA, spec @ _LUMA, s=8, c=np.arange(len(obs)), cmap="viridis")

@@ -42,11 +42,17 @@ pre{background:#f7f7f7;padding:.6em;overflow:auto;font-size:.85em}
 
 
 def figure_to_png(fig, dpi: int = 96) -> bytes:
-    """Render a matplotlib figure to PNG bytes and close it."""
+    """Render a matplotlib figure to PNG bytes and close it.
+
+    A figure with a layout engine (``layout="constrained"``) is saved as laid out; only one
+    without gets ``bbox_inches="tight"``, which draws the figure once more to measure it
+    (a quarter of the outdoor report's time).
+    """
     import matplotlib.pyplot as plt
 
     buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=dpi, bbox_inches="tight")
+    tight = "tight" if fig.get_layout_engine() is None else None
+    fig.savefig(buf, format="png", dpi=dpi, bbox_inches=tight)
     plt.close(fig)
     return buf.getvalue()
 
@@ -181,7 +187,7 @@ def needle_figure(normals, step: int | None = None, title: str = "needle map", b
     ys, xs = np.mgrid[step // 2 : H : step, step // 2 : W : step]
     sub = n[ys, xs]
     ok = np.all(np.isfinite(sub), axis=-1)
-    fig, ax = plt.subplots(figsize=(6, 6 * H / max(W, 1)))
+    fig, ax = plt.subplots(figsize=(6, 6 * H / max(W, 1)), layout="constrained")
     if background is not None:
         ax.imshow(background, cmap="gray", interpolation="nearest")
     else:
