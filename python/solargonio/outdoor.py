@@ -57,6 +57,7 @@ __all__ = [
     "FLAG_GRAZING_ONLY",
     "FLAG_GROUND_PRIOR",
     "FLAG_LEVEL_GROUND_SKY",
+    "FLAG_PRIOR_ONLY",
     "FLAG_ILL_CONDITIONED",
     "FLAG_LOW_MARGIN",
     "FLAG_NEVER_LIT",
@@ -107,6 +108,15 @@ FLAG_GROUND_PRIOR = 4096
 #: passed at 5 % residual), not by an independent measurement; a plane tilted within about
 #: +-15 deg toward or away from the pole passes the test too (the offset the sky absorbs).
 FLAG_LEVEL_GROUND_SKY = 8192
+#: A well-conditioned sun path (not near a great circle), yet the pixel's own samples could not
+#: tell its normal from the mirror image about the path plane (`normals.FitFlag.AMBIGUOUS`): its
+#: component along the pole would come only from the normals kernel's albedo prior (the median
+#: albedo of the unique pixels around it; `FitFlag.ALBEDO_FROM_PRIOR`), its sign from
+#: visibility or integrability. Measured (bench/pbr/RESULTS.md): such pixels were 24-31 deg off
+#: on the synthetic solstice scenes (the rest 3.1-5.5) and 2-7x worse than the rest on the
+#: Mitsuba renders; the data do not determine them, so the normal is unknown (NaN). Near a
+#: great circle the equinox stage decides them instead and this flag is not used.
+FLAG_PRIOR_ONLY = 16384
 
 FLAG_BITS = {
     "OUTSIDE": FLAG_OUTSIDE,
@@ -123,6 +133,7 @@ FLAG_BITS = {
     "GRAZING_ONLY": FLAG_GRAZING_ONLY,
     "GROUND_PRIOR": FLAG_GROUND_PRIOR,
     "LEVEL_GROUND_SKY": FLAG_LEVEL_GROUND_SKY,
+    "PRIOR_ONLY": FLAG_PRIOR_ONLY,
 }
 
 _LUMA = np.array([0.2126, 0.7152, 0.0722], dtype=np.float32)
@@ -2393,6 +2404,8 @@ def _run(
         few |= mask & ((fflags & int(FitFlag.TOO_FEW_LIT)) != 0)
         flags[mask & ((fflags & int(FitFlag.ILL_CONDITIONED)) != 0)] |= FLAG_ILL_CONDITIONED
         flags[mask & ((fflags & int(FitFlag.LOW_SIGNAL)) != 0)] |= FLAG_NEVER_LIT
+        if equinox is None and not geometry.ambiguous:
+            flags[mask & ((fflags & int(FitFlag.ALBEDO_FROM_PRIOR)) != 0)] |= FLAG_PRIOR_ONLY
     flags[few] |= FLAG_FEW_LIT
     # Sun signal: the brightest sun-diffuse sample above noise and the sky's own level.
     sun_peak = dlum.max(axis=0)
@@ -2443,6 +2456,7 @@ def _run(
             | FLAG_NEVER_LIT
             | FLAG_DARK
             | FLAG_GRAZING_ONLY
+            | FLAG_PRIOR_ONLY
         )
     ) != 0
     normals[unknown] = np.nan
@@ -2564,6 +2578,8 @@ def _run(
         "ground_prior_pixels": int(((flags & FLAG_GROUND_PRIOR) != 0).sum()),
         # Level ground whose sky is its own (flag LEVEL_GROUND_SKY).
         "level_ground_sky_pixels": int(((flags & FLAG_LEVEL_GROUND_SKY) != 0).sum()),
+        # Two-fold pixels on a well-conditioned path: unknown (flag PRIOR_ONLY).
+        "prior_only_pixels": int(((flags & FLAG_PRIOR_ONLY) != 0).sum()),
         "conditioning": geo_stats,
         "sky_model": sky_est.model if sky_est is not None else "none",
         "sky_reason": sky_est.reason if sky_est is not None else "sky model 'none' requested",
