@@ -100,6 +100,9 @@ class EquinoxFlag(enum.IntFlag):
     #: Level-ground prior (`_ground_prior`): the pixel's in-plane part agrees with ``n = up``
     #: on the large flat segment at the bottom of the image; its normal is the zenith.
     GROUND_PRIOR = 8192
+    #: The pixel's own window of cells (`_local_integrability`) prefers the other candidate
+    #: to its region's choice, with significance: its normal is kept, its confidence lowered.
+    LOCALLY_CONTRADICTED = 16384
 
 
 @dataclass(frozen=True)
@@ -986,6 +989,124 @@ def _pieces(ambiguous, regions, segment, outside_kernel=None):
     return out
 
 
+def _gradients(n):
+    """Orthographic gradients ``(p, q)`` of unit normals (..., 3) in the OpenCV camera frame,
+    ``p = -n_x/n_z``, ``q = -n_y/n_z``, slopes clipped at 80 deg as in the ambiguity kernel."""
+    ms = math.tan(math.radians(80.0))
+    nz = np.minimum(n[..., 2], -1e-6)
+    return np.clip(-n[..., 0] / nz, -ms, ms), np.clip(-n[..., 1] / nz, -ms, ms)
+
+
+def _cell_curl(p, q):
+    """Curl ``dp/dy - dq/dx`` of the 2x2 cells of (H, W) gradient maps, (H-1, W-1) (EQ52/53),
+    with the ambiguity kernel's stencil."""
+    dp_dy = 0.5 * ((p[1:, :-1] + p[1:, 1:]) - (p[:-1, :-1] + p[:-1, 1:]))
+    dq_dx = 0.5 * ((q[:-1, 1:] + q[1:, 1:]) - (q[:-1, :-1] + q[1:, :-1]))
+    return dp_dy - dq_dx
+
+
+def _curl_chi2(n):
+    """Squared cell curl (EQ52/53) of a normal field (H, W, 3) over its variance under
+    isotropic noise of the normals, (H-1, W-1): a gradient's noise grows as ``1/n_z^2`` toward
+    grazing, so an unweighted integral prefers whichever candidate faces the camera more
+    (noise curl, not shape). With the variance each candidate's cells are chi-square under
+    noise and the two integrals compare as likelihoods. Normals facing away count as at the
+    80 deg slope clip."""
+    nz = np.maximum(np.abs(np.nan_to_num(n[..., 2], nan=1.0)), math.cos(math.radians(80.0)))
+    v = 1.0 / nz**4 + 1.0 / nz**2
+    var = 0.25 * (v[:-1, :-1] + v[:-1, 1:] + v[1:, :-1] + v[1:, 1:])
+    return _cell_curl(*_gradients(np.nan_to_num(n))) ** 2 / var
+
+
+#: `_local_integrability`: the window [cells] over which a pixel's own integrability evidence
+#: is summed, and the paired significance and margin at which it counts.
+LOCAL_CHECK_BOX = 11
+LOCAL_CHECK_Z = 3.0
+LOCAL_CHECK_MARGIN = 0.1
+#: The confidence of a pixel the check contradicts is multiplied by this.
+LOCAL_CHECK_CONFIDENCE = 0.5
+
+
+def _local_integrability(
+    n1f, n2f, two_fold, segment, cut=None, box=LOCAL_CHECK_BOX, weighting="chi2"
+):
+    """Per pixel the integrability evidence (EQ52/53) of the ``box`` x ``box`` cells around it.
+
+    Only cells whose four corners are two-fold, in one segment and in the pixel's own part
+    (connected component of the two-fold pixels off ``cut``, e.g. the boundary band where the
+    candidates come close: the path plane's crossing, across which the right candidate
+    changes) count. So no neighbour's current choice enters (a region's choice does not vote
+    for itself), no cell straddles a material boundary (often an occlusion) and no window
+    reaches across the boundary band. ``weighting``: "chi2" divides each cell's squared curl
+    by the candidate's own curl variance under noise (`_curl_chi2`: unbiased on noise, but a
+    candidate pair whose ``|n_p|`` is off reads as the other candidate more often), "kernel"
+    weights both by the smaller ``n_z^2`` as the integrability kernel does (biased toward the
+    more frontal candidate under noise: 12 % of the decisive windows wrong on a 64 px sphere
+    with 1 deg of noise). Returns ``(choice (H, W) int8: 1 or 2, the candidate whose window is
+    more integrable; z (H, W): |E1 - E2| over the paired standard deviation of the cell
+    differences; margin (H, W): |E1 - E2| / (E1 + E2))``, 0 where no cell counts.
+    """
+    from scipy import ndimage
+
+    H, W = two_fold.shape
+    if weighting == "kernel":
+        # The kernel's weight, the same for both candidates: the smaller n_z^2.
+        zz = np.fmax(n1f[..., 2], n2f[..., 2])
+        zw = np.nan_to_num(np.where(zz < 0, zz * zz, 0.0))
+        cw = np.minimum.reduce([zw[:-1, :-1], zw[:-1, 1:], zw[1:, :-1], zw[1:, 1:]])
+        e1 = cw * _cell_curl(*_gradients(np.nan_to_num(n1f))) ** 2
+        e2 = cw * _cell_curl(*_gradients(np.nan_to_num(n2f))) ** 2
+    elif weighting == "chi2":
+        e1 = _curl_chi2(n1f)
+        e2 = _curl_chi2(n2f)
+    else:
+        raise ValueError(f"weighting: expected 'chi2' or 'kernel', got {weighting!r}")
+    part_sel = two_fold & (segment > 0)
+    if cut is not None:
+        part_sel &= ~cut
+    # Parts: connected two-fold pixels of one segment off the cut.
+    part = np.zeros((H, W), np.int64)
+    nxt = 0
+    for lab, sl in enumerate(ndimage.find_objects(np.where(part_sel, segment, 0)), start=1):
+        if sl is None:
+            continue
+        comp, n = ndimage.label(part_sel[sl] & (segment[sl] == lab))
+        box_p = part[sl]
+        box_p[comp > 0] = comp[comp > 0] + nxt
+        nxt += n
+    c = part[:-1, :-1]
+    same = (c == part[:-1, 1:]) & (c == part[1:, :-1]) & (c == part[1:, 1:]) & (c > 0)
+    same &= np.isfinite(e1) & np.isfinite(e2)
+    cell_part = np.where(same, c, 0)
+    diff = np.where(same, e1 - e2, 0.0)
+    tot = np.where(same, e1 + e2, 0.0)
+    choice = np.zeros((H, W), np.int8)
+    z = np.zeros((H, W))
+    margin = np.zeros((H, W))
+    h = box // 2
+    for lab, sl in enumerate(ndimage.find_objects(cell_part), start=1):
+        if sl is None:
+            continue
+        y0, y1 = max(sl[0].start - h, 0), min(sl[0].stop + h, H - 1)
+        x0, x1 = max(sl[1].start - h, 0), min(sl[1].stop + h, W - 1)
+        own = cell_part[y0:y1, x0:x1] == lab
+        d = np.where(own, diff[y0:y1, x0:x1], 0.0)
+        sums = [
+            ndimage.uniform_filter(v, box, mode="constant")
+            for v in (d, d * d, np.where(own, tot[y0:y1, x0:x1], 0.0))
+        ]
+        # A pixel reads the cells around its own top-left corner; only its own part's.
+        px = part[y0:y1, x0:x1] == lab
+        # The window sums are means x box^2; the paired z needs that factor once.
+        zb = box * np.abs(sums[0]) / np.sqrt(np.maximum(sums[1], 1e-300))
+        mb = np.abs(sums[0]) / np.maximum(sums[2], 1e-300)
+        has = px & (sums[1] > 0)
+        choice[y0:y1, x0:x1][has] = np.where(sums[0][has] < 0, 1, 2)
+        z[y0:y1, x0:x1][has] = zb[has]
+        margin[y0:y1, x0:x1][has] = mb[has]
+    return choice, z, margin
+
+
 def _decide(
     res,
     n1f,
@@ -1127,6 +1248,7 @@ def equinox_normals(
     ground_prior: bool = True,
     ground_dir_deg: float = 3.0,
     ground_sky_ratio: float = 1.3,
+    local_check: bool = True,
 ) -> EquinoxNormals:
     """Normals on a near-great-circle sun path from albedo evidence, visibility and integrability.
 
@@ -1202,6 +1324,13 @@ def equinox_normals(
     ground_sky_ratio : float
         Largest factor between the sky coefficient and a level surface's, ``c |u_perp| / |m|``
         against 1 (the meridian-tilt test).
+    local_check : bool
+        Check each integrability decision against the pixel's own window of cells
+        (`_local_integrability`, `LOCAL_CHECK_BOX` cells, significance `LOCAL_CHECK_Z`, margin
+        `LOCAL_CHECK_MARGIN`): where it prefers the other candidate the pixel is flagged
+        LOCALLY_CONTRADICTED (its normal kept; `equinox_stage` multiplies its confidence by
+        `LOCAL_CHECK_CONFIDENCE`, the pipeline flags it LOW_MARGIN). Planar segments are not
+        checked (both of their candidate planes are integrable).
 
     Returns
     -------
@@ -1260,6 +1389,7 @@ def equinox_normals(
         ground_prior=bool(ground_prior),
         ground_dir_deg=float(ground_dir_deg),
         ground_sky_ratio=float(ground_sky_ratio),
+        local_check=bool(local_check),
     )
     fit_kw = dict(
         irradiance=irradiance,
@@ -1506,6 +1636,22 @@ def _solve(fit, m_, material, segment, p, up, ray, o) -> EquinoxNormals:
             o["min_piece_pixels"],
             mhat,
         )
+        # A second, local reading of integrability: a pixel whose own window of cells (no
+        # neighbour's choice in it, noise-weighted) prefers the other candidate with
+        # significance contradicts its region's choice (a region merged across the path
+        # plane's crossing through a gap in the boundary takes one choice for both sides, or
+        # the pixel's |n_p| is off): flagged, its confidence lowered (`equinox_stage`).
+        if o["local_check"]:
+            curved = ambiguous & ~planar
+            band = ambiguous & (sep < float(res.tau_used_deg))  # the kernel's boundary band
+            lc, lz, lm = _local_integrability(n1f, n2f, curved, segment, cut=band)
+            fin = np.all(np.isfinite(normals), -1)
+            d1 = np.sum(np.nan_to_num(normals) * np.nan_to_num(n1f), -1)
+            d2 = np.sum(np.nan_to_num(normals) * np.nan_to_num(n2f), -1)
+            current = np.where(d1 >= d2, 1, 2)
+            contradicted = curved & fin & ~undecided & (lc != current)
+            contradicted &= (lz >= LOCAL_CHECK_Z) & (lm >= LOCAL_CHECK_MARGIN)
+            flags[contradicted] |= np.uint16(EquinoxFlag.LOCALLY_CONTRADICTED)
         flags[undecided] |= np.uint16(EquinoxFlag.UNDECIDED)
         if o["undecided_unknown"]:
             normals[undecided] = np.nan
@@ -1530,6 +1676,7 @@ def _solve(fit, m_, material, segment, p, up, ray, o) -> EquinoxNormals:
         "regions": int(res.n_regions) if res is not None else 0,
         "region_decisions": region_rows,
         "undecided_pixels": int(((flags & EquinoxFlag.UNDECIDED) != 0).sum()),
+        "locally_contradicted_pixels": int(((flags & EquinoxFlag.LOCALLY_CONTRADICTED) != 0).sum()),
         "sky_check": sky_check,
         "boundary": tau_info,
         "median_margin": float(np.median(res.margins))
@@ -1574,12 +1721,16 @@ class PipelineEquinox:
     undecided: np.ndarray
     #: Pixels decided by the level-ground prior (H, W) bool.
     ground: np.ndarray
+    #: Decided two-fold pixels whose own integrability window prefers the other candidate
+    #: (`_local_integrability`; flag LOCALLY_CONTRADICTED), (H, W) bool.
+    contradicted: np.ndarray
     #: Stage statistics for report.json.
     stats: dict
 
     def region_resolution(self):
-        """The integrability resolution with this stage's undecided pixels marked UNDECIDED
-        (None when no pixel was two-fold)."""
+        """The integrability resolution with this stage's undecided pixels, and those the
+        local check contradicts (a low-margin decision: the pipeline flags LOW_MARGIN and halves
+        their confidence), marked UNDECIDED (None when no pixel was two-fold)."""
         import dataclasses
 
         from solargonio.ambiguity import AmbiguityFlag
@@ -1588,7 +1739,7 @@ class PipelineEquinox:
         if res is None:
             return None
         fl = np.asarray(res.flags).copy()
-        fl[self.undecided] |= np.uint8(AmbiguityFlag.UNDECIDED)
+        fl[self.undecided | self.contradicted] |= np.uint8(AmbiguityFlag.UNDECIDED)
         return dataclasses.replace(res, flags=fl)
 
 
@@ -1695,7 +1846,10 @@ def equinox_stage(
     flags[ground] |= np.uint16(FitFlag.AMBIGUOUS | FitFlag.ALBEDO_FROM_PRIOR)
     unc = eq.uncertainty_deg
     conf = np.where(known, 1.0 / (1.0 + (np.nan_to_num(unc, nan=90.0) / 5.0) ** 2), 0.0)
-    conf = np.where(two_fold | ground, 0.5 * conf, conf).astype(np.float32)
+    conf = np.where(two_fold | ground, 0.5 * conf, conf)
+    # Where the pixel's own integrability window prefers the mirror image (`_solve`).
+    contradicted = mask & ((eq.flags & EquinoxFlag.LOCALLY_CONTRADICTED) != 0)
+    conf = np.where(contradicted, LOCAL_CHECK_CONFIDENCE * conf, conf).astype(np.float32)
     new_fit = dataclasses.replace(
         fit,
         normals=eq.normals,
@@ -1735,6 +1889,7 @@ def equinox_stage(
         two_fold=two_fold,
         undecided=undecided & mask,
         ground=ground,
+        contradicted=contradicted,
         stats=stats,
     )
 
