@@ -9,12 +9,17 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from solargonio import synth
+from solargonio import sky, synth
 from solargonio.normals import FitFlag
-from solargonio.outdoor import FLAG_PRIOR_ONLY, input_from_scene, run_outdoor
+from solargonio.outdoor import (
+    FLAG_PRIOR_ONLY,
+    FLAG_SKY_FALLBACK,
+    input_from_scene,
+    run_outdoor,
+)
 
 
-def _scene(lat, date="2026-06-21", size=(48, 64)):
+def _scene(lat, date="2026-06-21", size=(48, 64), seed=11):
     return synth.sun_path_scene(
         latitude_deg=lat,
         longitude_deg=0.0,
@@ -25,7 +30,7 @@ def _scene(lat, date="2026-06-21", size=(48, 64)):
         multicolor=True,
         material="shiny",
         noise=0.005,
-        seed=11,
+        seed=seed,
     )
 
 
@@ -69,3 +74,27 @@ def test_equinox_path_keeps_its_two_fold_pixels_for_the_equinox_stage():
     assert res.geometry.ambiguous is True
     assert not ((res.flags & FLAG_PRIOR_ONLY) != 0).any()
     assert res.report["statistics"]["prior_only_pixels"] == 0
+    assert res.report["statistics"]["borrowed_sky_pixels"] == 0
+
+
+def test_pixels_with_a_borrowed_sky_are_unknown():
+    # Pixels the first fit gave no normal take the nearest pixel's sky term (SOURCE_NEAREST);
+    # their normal is unknown (NaN, flag SKY_FALLBACK) on a well-conditioned path.
+    scene = _scene(0.0, seed=7)
+    res = run_outdoor(input_from_scene(scene), mesh="none")
+    borrowed = scene.mask & (res.sky_estimate.source == sky.SOURCE_NEAREST)
+    assert borrowed.sum() >= 20
+    assert np.all(np.isnan(res.normals[borrowed]))
+    assert np.all((res.flags[borrowed] & FLAG_SKY_FALLBACK) != 0)
+    assert np.all(res.confidence[borrowed] == 0)
+    assert res.report["statistics"]["borrowed_sky_pixels"] == int(borrowed.sum())
+    # Measured on this scene: the fit's normals there 16.0 deg off against 4.8 for the
+    # returned ones; the test fails if they were within 2x of the rest.
+    fit_n = np.asarray(res.fit.normals)
+    had = borrowed & np.all(np.isfinite(fit_n), -1)
+    returned = scene.mask & np.all(np.isfinite(res.normals), -1)
+    assert had.sum() >= 20
+    assert (
+        _err(fit_n, scene.normals, had).mean()
+        > 2.0 * _err(res.normals, scene.normals, returned).mean()
+    )

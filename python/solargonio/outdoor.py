@@ -94,6 +94,11 @@ FLAG_UNSEPARATED = 256
 #: The normal fit returned no answer inside the mask.
 FLAG_FIT_FAILED = 512
 #: The pixel's sky term is a fallback (constant or nearest pixel's), not its own or its normal's.
+#: Where it is the nearest pixel's (the first fit gave the pixel no normal, so neither its own
+#: shadow frames nor its normal gave it a sky) the normal is unknown (NaN): measured
+#: (bench/pbr/RESULTS.md), such pixels were 2-3x worse than the rest on every synthetic and
+#: Mitsuba solstice scene (e.g. 14.4 vs 5.0 deg at 0 deg N, 28.0 vs 10.8 on Mitsuba's lat0).
+#: Near a great circle the equinox stage's own per-pixel sky replaces it: the normal is kept.
 FLAG_SKY_FALLBACK = 1024
 #: The fitted normal sees the sun only at grazing incidence (n.s < 0.35 in every valid frame)
 #: and needs an albedo far above the scene's: a reading the data do not support (normal NaN).
@@ -2431,6 +2436,15 @@ def _run(
             & np.isin(sky_est.source, (sky.SOURCE_CONSTANT, sky.SOURCE_NEAREST))
             & (sky_est.model in ("per-pixel", "normal-model"))
         ] |= FLAG_SKY_FALLBACK
+        # (near a great circle the equinox stage refits the frames with their sky: not used)
+        borrowed_sky = (
+            mask
+            & (sky_est.source == sky.SOURCE_NEAREST)
+            & (sky_est.model in ("per-pixel", "normal-model"))
+            & (equinox is None and not geometry.ambiguous)
+        )
+    else:
+        borrowed_sky = np.zeros((H, W), bool)
     low_margin = np.zeros((H, W), bool)
     if amb is None and amb_mask.any():
         # Unresolved two-fold pixels: the candidate is a coin toss, say so.
@@ -2459,6 +2473,7 @@ def _run(
             | FLAG_PRIOR_ONLY
         )
     ) != 0
+    unknown |= borrowed_sky
     normals[unknown] = np.nan
     if ground_prior_px is not None:  # where the normal survived the checks above
         flags[ground_prior_px & ~unknown] |= FLAG_GROUND_PRIOR
@@ -2580,6 +2595,8 @@ def _run(
         "level_ground_sky_pixels": int(((flags & FLAG_LEVEL_GROUND_SKY) != 0).sum()),
         # Two-fold pixels on a well-conditioned path: unknown (flag PRIOR_ONLY).
         "prior_only_pixels": int(((flags & FLAG_PRIOR_ONLY) != 0).sum()),
+        # Sky borrowed from the nearest pixel (no first-fit normal): unknown (flag SKY_FALLBACK).
+        "borrowed_sky_pixels": int(borrowed_sky.sum()),
         "conditioning": geo_stats,
         "sky_model": sky_est.model if sky_est is not None else "none",
         "sky_reason": sky_est.reason if sky_est is not None else "sky model 'none' requested",
