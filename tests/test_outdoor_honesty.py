@@ -80,11 +80,13 @@ def test_never_sunlit_pixels_are_unknown_not_garbage():
     assert (few & known & (conf >= 0.1)).sum() <= 0.02 * few.sum()
     assert np.all(conf[few & ~known] == 0)
     # The rest keeps its accuracy and coverage: median 1.74 deg measured (1.75 before the
-    # test); 2.0 deg leaves room for noise draws. Coverage of the well-lit pixels: 96.8 %.
+    # test); 2.0 deg leaves room for noise draws. Coverage of the well-lit pixels: 96.8 %, then
+    # 94.6 % since the pixels with a borrowed sky (100, fit 24.9 deg mean) and the two-fold ones
+    # (flag PRIOR_ONLY, 78, 25.6 deg) are unknown too (returned: 3.00 deg mean).
     rest = sc.mask & ~few
     err, ok = _angles(res.normals, sc.normals, rest)
     assert np.median(err) < 2.0
-    assert ok.mean() > 0.95
+    assert ok.mean() > 0.93
 
 
 def test_given_illuminant_with_auto_sky_and_no_shadow_region_falls_back_and_says_why():
