@@ -73,7 +73,13 @@
 //! three channels times the interleaved K_D or K_S: no transpose). The
 //! 8-lane vectors (`lanes8`) are plain arrays that LLVM vectorises; the
 //! chunk kernel is compiled three times, for baseline x86-64, AVX2 and
-//! AVX-512 (chosen at run time), so no `-C target-cpu` is needed. A tinted
+//! AVX-512 (chosen at run time), so no `-C target-cpu` is needed. In the
+//! AVX2 and AVX-512 builds the gather and the split, where LLVM's
+//! vectoriser produced shuffles, lane reversals and stack spills, are
+//! written with intrinsics (`gather_row_avx2`, `split_block_avx2`: the same
+//! IEEE operations in the same order, so the bits match the portable build),
+//! and the gather prefetches 3 KiB ahead of itself, across the 4 KiB page
+//! boundaries where the hardware prefetchers stop. A tinted
 //! per-frame K_S runs the same code (plus a multiply per sample at the gather
 //! and per output value); a fixed-body one is estimated by the scalar
 //! `estimate_pixel`.
@@ -2383,6 +2389,298 @@ fn put_block<const AVX2: bool>(dst: &mut [f32], v: [F8; 3]) {
     }
 }
 
+/// Floats ahead of the gather to prefetch (3 KiB): the hardware prefetchers
+/// stop at each 4 KiB page and restart on the next chunk's row.
+const PREFETCH_AHEAD: usize = 768;
+
+/// Prefetch the stack `PREFETCH_AHEAD` floats beyond offset `at` of the
+/// chunk's row starting at `row_start` (`row_len` floats); past the row's
+/// end, the same offset into the next frame's row (`frame_len` floats on).
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+fn prefetch_ahead(data: &[f32], row_start: usize, row_len: usize, frame_len: usize, at: usize) {
+    let ahead = at + PREFETCH_AHEAD;
+    let target = if ahead < row_len {
+        row_start + ahead
+    } else {
+        row_start + frame_len + (ahead - row_len)
+    };
+    if target < data.len() {
+        // SAFETY: SSE is part of x86-64; the address lies inside `data`
+        // (a prefetch never faults in any case).
+        unsafe {
+            use std::arch::x86_64::*;
+            _mm_prefetch::<_MM_HINT_T0>(data.as_ptr().add(target) as *const i8);
+        }
+    }
+}
+
+/// One frame row of a chunk's samples, as the AVX2 gather reads it.
+#[cfg(target_arch = "x86_64")]
+struct GatherRow<'a> {
+    /// The row's interleaved samples (pixels x 3).
+    src: &'a [f32],
+    /// Per pixel: flagged saturated by the caller.
+    saturated: Option<&'a [bool]>,
+    /// Samples with any channel at or above this are saturated.
+    level: f32,
+    /// The tint's 1 / E_f of the frame.
+    inv_e: Option<[f32; 3]>,
+    /// The whole stack, where the row starts in it and the length of a
+    /// frame (floats): the gather prefetches ahead, into the next frame's row.
+    stack: &'a [f32],
+    row_start: usize,
+    frame_len: usize,
+}
+
+/// The gather of the first `blocks` blocks of 8 pixels of one frame row
+/// into the R, G, B planes (NaN where saturated, times 1 / E_f in the
+/// tinted model), with AVX2 intrinsics: the same values as the portable
+/// loop, which LLVM compiled into about 110 instructions per block (the
+/// deinterleave rebuilt from scalar inserts). Returns the finiteness
+/// accumulator: 0 in every lane if every value was finite.
+///
+/// # Safety
+/// The CPU must support AVX2 (call only from AVX2-enabled code).
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+unsafe fn gather_row_avx2(row: &GatherRow, blocks: usize, planes: [&mut [f32]; 3]) -> F8 {
+    use std::arch::x86_64::*;
+    let src = &row.src[..3 * LANES * blocks];
+    let [red, green, blue] = planes;
+    let (red, green, blue) = (
+        &mut red[..LANES * blocks],
+        &mut green[..LANES * blocks],
+        &mut blue[..LANES * blocks],
+    );
+    let level = _mm256_set1_ps(row.level);
+    let nan = _mm256_set1_ps(f32::NAN);
+    let inv_e = row.inv_e.map(|e| {
+        [
+            _mm256_set1_ps(e[0]),
+            _mm256_set1_ps(e[1]),
+            _mm256_set1_ps(e[2]),
+        ]
+    });
+    let mut finite = _mm256_setzero_ps();
+    // Lane k of channel c is element 3k + c: blends put every wanted element
+    // of a channel in a distinct lane, one permute orders them.
+    let order = [
+        _mm256_setr_epi32(0, 3, 6, 1, 4, 7, 2, 5),
+        _mm256_setr_epi32(1, 4, 7, 2, 5, 0, 3, 6),
+        _mm256_setr_epi32(2, 5, 0, 3, 6, 1, 4, 7),
+    ];
+    for bi in 0..blocks {
+        prefetch_ahead(
+            row.stack,
+            row.row_start,
+            row.src.len(),
+            row.frame_len,
+            3 * LANES * bi,
+        );
+        let blk: &[f32; 3 * LANES] = src[3 * LANES * bi..3 * LANES * (bi + 1)]
+            .try_into()
+            .expect("one block");
+        let a = _mm256_loadu_ps(blk.as_ptr());
+        let b = _mm256_loadu_ps(blk.as_ptr().add(LANES));
+        let c = _mm256_loadu_ps(blk.as_ptr().add(2 * LANES));
+        // x - x is 0 for a finite x and NaN otherwise (the sum's order is immaterial).
+        finite = _mm256_add_ps(
+            finite,
+            _mm256_add_ps(
+                _mm256_add_ps(_mm256_sub_ps(a, a), _mm256_sub_ps(b, b)),
+                _mm256_sub_ps(c, c),
+            ),
+        );
+        let r = _mm256_blend_ps::<0x24>(_mm256_blend_ps::<0x92>(a, b), c);
+        let g = _mm256_blend_ps::<0x49>(_mm256_blend_ps::<0x24>(a, b), c);
+        let bl = _mm256_blend_ps::<0x92>(_mm256_blend_ps::<0x49>(a, b), c);
+        let r = _mm256_permutevar8x32_ps(r, order[0]);
+        let g = _mm256_permutevar8x32_ps(g, order[1]);
+        let bl = _mm256_permutevar8x32_ps(bl, order[2]);
+        // maxps as F8::max (the values are finite here or the chunk fails).
+        let mut sat = _mm256_cmp_ps::<_CMP_GE_OQ>(_mm256_max_ps(_mm256_max_ps(r, g), bl), level);
+        if let Some(fl) = row.saturated {
+            let fl: &[bool; LANES] = fl[LANES * bi..LANES * (bi + 1)]
+                .try_into()
+                .expect("8 lanes");
+            // bool is one byte, 0 or 1.
+            let bytes = _mm_loadl_epi64(fl.as_ptr() as *const __m128i);
+            let flagged = _mm256_cmpgt_epi32(_mm256_cvtepu8_epi32(bytes), _mm256_setzero_si256());
+            sat = _mm256_or_ps(sat, _mm256_castsi256_ps(flagged));
+        }
+        let [r, g, bl] = match inv_e {
+            Some(e) => [
+                _mm256_mul_ps(r, e[0]),
+                _mm256_mul_ps(g, e[1]),
+                _mm256_mul_ps(bl, e[2]),
+            ],
+            None => [r, g, bl],
+        };
+        let at = LANES * bi;
+        for (plane, v) in [(&mut *red, r), (&mut *green, g), (&mut *blue, bl)] {
+            let p: &mut [f32; LANES] = (&mut plane[at..at + LANES]).try_into().expect("8 lanes");
+            _mm256_storeu_ps(p.as_mut_ptr(), _mm256_blendv_ps(v, nan, sat));
+        }
+    }
+    let mut acc = F8::splat(0.0);
+    _mm256_storeu_ps(acc.0.as_mut_ptr(), finite);
+    acc
+}
+
+/// One frame row of a chunk, as the AVX2 split reads it.
+#[cfg(target_arch = "x86_64")]
+struct SplitRow<'a> {
+    /// The samples (R, G, B planes; NaN where saturated, in the tinted
+    /// model divided by E_f).
+    m: [&'a [f32]; 3],
+    /// Unit K_D per pixel (R, G, B planes) and interleaved.
+    kd: [&'a [f32]; 3],
+    kd_il: &'a [f32],
+    /// Constant K_S: K_D.K_S and 1 / (1 - (K_D.K_S)^2) per pixel (else
+    /// computed from `kv`).
+    c_inv: Option<(&'a [f32], &'a [f32])>,
+    /// Unit K_S of the frame (in the reference frame of a tint).
+    kv: [f32; 3],
+    /// K_S in the camera's colours, interleaved over 8 pixels.
+    ks_il: [F8; 3],
+    /// The tint E_f interleaved over 8 pixels.
+    e_il: Option<[F8; 3]>,
+}
+
+/// The split of one block of 8 pixels none of which passes through, with
+/// AVX2 intrinsics: the same IEEE operations in the same order as the
+/// portable lanes (`nnls2_pre`), so the bits are identical; the outputs go
+/// out interleaved (g broadcast to its three channels times the interleaved
+/// K_D or K_S) with streaming stores. Written out because LLVM's vectoriser
+/// turned the portable version into lane reversals and stack spills (about
+/// 740 instructions per block instead of about 80).
+///
+/// # Safety
+/// The CPU must support AVX2 (call only from AVX2-enabled code).
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+unsafe fn split_block_avx2(
+    row: &SplitRow,
+    j0: usize,
+    out_d: Option<&mut [f32; 3 * LANES]>,
+    out_s: Option<&mut [f32; 3 * LANES]>,
+) {
+    use std::arch::x86_64::*;
+    // Macros, not closures: a closure is not inlined into the AVX2 code
+    // (its intrinsics would become calls).
+    macro_rules! load {
+        ($s:expr, $at:expr) => {{
+            let v: &[f32; LANES] = $s[$at..$at + LANES].try_into().expect("8 lanes");
+            _mm256_loadu_ps(v.as_ptr())
+        }};
+    }
+    macro_rules! dot {
+        ($a:expr, $b:expr) => {
+            _mm256_add_ps(
+                _mm256_add_ps(_mm256_mul_ps($a[0], $b[0]), _mm256_mul_ps($a[1], $b[1])),
+                _mm256_mul_ps($a[2], $b[2]),
+            )
+        };
+    }
+    let m = [
+        load!(row.m[0], j0),
+        load!(row.m[1], j0),
+        load!(row.m[2], j0),
+    ];
+    let kd = [
+        load!(row.kd[0], j0),
+        load!(row.kd[1], j0),
+        load!(row.kd[2], j0),
+    ];
+    let kv = [
+        _mm256_set1_ps(row.kv[0]),
+        _mm256_set1_ps(row.kv[1]),
+        _mm256_set1_ps(row.kv[2]),
+    ];
+    let one = _mm256_set1_ps(1.0);
+    let (c, inv_det) = match row.c_inv {
+        Some((c, inv)) => (load!(c, j0), load!(inv, j0)),
+        None => {
+            let c = dot!(kd, kv);
+            (
+                c,
+                _mm256_div_ps(one, _mm256_sub_ps(one, _mm256_mul_ps(c, c))),
+            )
+        }
+    };
+    let b0 = dot!(kd, m);
+    let b1 = dot!(kv, m);
+    let gd = _mm256_mul_ps(_mm256_sub_ps(b0, _mm256_mul_ps(c, b1)), inv_det);
+    let gs = _mm256_mul_ps(_mm256_sub_ps(b1, _mm256_mul_ps(c, b0)), inv_det);
+    // NaN (unknown samples, masked pixels) is "feasible": it stays NaN.
+    let zero = _mm256_setzero_ps();
+    let infeasible = _mm256_or_ps(
+        _mm256_cmp_ps::<_CMP_LT_OQ>(gd, zero),
+        _mm256_cmp_ps::<_CMP_LT_OQ>(gs, zero),
+    );
+    // maxps returns the second operand unless the first is greater (F8::max).
+    let bd = _mm256_max_ps(b0, zero);
+    let bs = _mm256_max_ps(b1, zero);
+    let pick_d = _mm256_cmp_ps::<_CMP_GE_OQ>(bd, bs);
+    let gd = _mm256_blendv_ps(gd, _mm256_and_ps(bd, pick_d), infeasible);
+    let gs = _mm256_blendv_ps(gs, _mm256_andnot_ps(pick_d, bs), infeasible);
+    let spread = [
+        _mm256_setr_epi32(0, 0, 0, 1, 1, 1, 2, 2),
+        _mm256_setr_epi32(2, 3, 3, 3, 4, 4, 4, 5),
+        _mm256_setr_epi32(5, 5, 6, 6, 6, 7, 7, 7),
+    ];
+    if let Some(out) = out_d {
+        let mut d = [zero; 3];
+        for q in 0..3 {
+            let g3 = _mm256_permutevar8x32_ps(gd, spread[q]);
+            d[q] = _mm256_mul_ps(g3, load!(row.kd_il, 3 * j0 + LANES * q));
+            if let Some(e) = &row.e_il {
+                d[q] = _mm256_mul_ps(d[q], _mm256_loadu_ps(e[q].0.as_ptr()));
+            }
+        }
+        stream_block_avx2(out, d);
+    }
+    if let Some(out) = out_s {
+        let mut sp = [zero; 3];
+        for q in 0..3 {
+            let g3 = _mm256_permutevar8x32_ps(gs, spread[q]);
+            sp[q] = _mm256_mul_ps(g3, _mm256_loadu_ps(row.ks_il[q].0.as_ptr()));
+        }
+        stream_block_avx2(out, sp);
+    }
+}
+
+/// 24 floats to `dst`: streaming stores where it is 16-byte aligned (the
+/// outputs are not read again here, and bypassing the cache saves reading
+/// each line before writing it), plain stores otherwise (as `put_block`).
+///
+/// # Safety
+/// The CPU must support AVX2 (call only from AVX2-enabled code).
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+#[allow(clippy::needless_range_loop)]
+unsafe fn stream_block_avx2(dst: &mut [f32; 3 * LANES], v: [std::arch::x86_64::__m256; 3]) {
+    use std::arch::x86_64::*;
+    let d = dst.as_mut_ptr();
+    // SAFETY (of the stores): dst holds 24 floats; the streaming forms get
+    // the alignment they need.
+    if (d as usize).is_multiple_of(32) {
+        for q in 0..3 {
+            _mm256_stream_ps(d.add(LANES * q), v[q]);
+        }
+    } else if (d as usize).is_multiple_of(16) {
+        for q in 0..3 {
+            _mm_stream_ps(d.add(LANES * q), _mm256_castps256_ps128(v[q]));
+            _mm_stream_ps(d.add(LANES * q + 4), _mm256_extractf128_ps::<1>(v[q]));
+        }
+    } else {
+        for q in 0..3 {
+            _mm256_storeu_ps(d.add(LANES * q), v[q]);
+        }
+    }
+}
+
 // Index loops over frames and pixels read clearer than zipped iterators
 // here; x - x is deliberate (0 if x is finite, NaN otherwise).
 #[allow(clippy::needless_range_loop, clippy::eq_op)]
@@ -2425,7 +2723,28 @@ fn process_chunk_impl<const AVX2: bool>(
         let inv_e = tint.map(|t| t.inv_scale[f]);
         let inv_e8 = inv_e.map(|e| e.map(F8::splat));
         let mut finite = F8::splat(0.0);
-        for bi in 0..blocks {
+        // The AVX2 and AVX-512 builds gather with intrinsics (same values).
+        let vector_gather = AVX2 && cfg!(target_arch = "x86_64");
+        #[cfg(target_arch = "x86_64")]
+        if vector_gather {
+            let rows = GatherRow {
+                src,
+                saturated: flags_in,
+                level: p.saturation_level,
+                inv_e,
+                stack: s.data,
+                row_start: (f * npix + p0) * 3,
+                frame_len: npix * 3,
+            };
+            let planes = [
+                &mut scr.red[row..row + w],
+                &mut scr.green[row..row + w],
+                &mut scr.blue[row..row + w],
+            ];
+            // SAFETY: AVX2 is true only in the AVX2 and AVX-512 builds (CPU checked).
+            finite = unsafe { gather_row_avx2(&rows, blocks, planes) };
+        }
+        for bi in 0..if vector_gather { 0 } else { blocks } {
             let blk: &[f32; 3 * LANES] = src[3 * LANES * bi..3 * LANES * (bi + 1)]
                 .try_into()
                 .expect("one block");
@@ -2600,7 +2919,30 @@ fn process_chunk_impl<const AVX2: bool>(
         let (pass_through, block_pass) = (&scr.pass_through[..w], &scr.block_pass[..]);
         let mut out_d = ch.diffuse.get_mut(f).map(|d| &mut **d);
         let mut out_s = ch.specular.get_mut(f).map(|d| &mut **d);
+        #[cfg(target_arch = "x86_64")]
+        let split_row = SplitRow {
+            m: [red, green, blue],
+            kd: [kd_r, kd_g, kd_b],
+            c_inv: ks_constant.then_some((split_c, split_inv_det)),
+            kd_il,
+            kv: ks[f],
+            ks_il,
+            e_il,
+        };
         for j0 in (0..np).step_by(LANES) {
+            #[cfg(target_arch = "x86_64")]
+            if AVX2 && np - j0 >= LANES && !block_pass[j0 / LANES] {
+                let span = 3 * j0..3 * j0 + 3 * LANES;
+                let d = out_d.as_deref_mut().map(|o| {
+                    <&mut [f32; 3 * LANES]>::try_from(&mut o[span.clone()]).expect("one block")
+                });
+                let sp = out_s.as_deref_mut().map(|o| {
+                    <&mut [f32; 3 * LANES]>::try_from(&mut o[span.clone()]).expect("one block")
+                });
+                // SAFETY: AVX2 is true only in the AVX2 and AVX-512 builds (CPU checked).
+                unsafe { split_block_avx2(&split_row, j0, d, sp) };
+                continue;
+            }
             let m = [F8::load(red, j0), F8::load(green, j0), F8::load(blue, j0)];
             let kd = [F8::load(kd_r, j0), F8::load(kd_g, j0), F8::load(kd_b, j0)];
             let (c, inv_det) = if ks_constant {
@@ -2841,9 +3183,11 @@ mod tests {
             noise_floor: 0.01,
             ..Default::default()
         };
+        // Samples flagged saturated by the caller (the gathers read the flags).
+        let flagged: Vec<bool> = (0..frames * w).map(|i| i % 23 == 7).collect();
         let with_cap = |cap: u8| {
             ISA_CAP.store(cap, std::sync::atomic::Ordering::Relaxed);
-            let r = run(&stack, frames, w, &ks, Some(&mask), None, &p);
+            let r = run(&stack, frames, w, &ks, Some(&mask), Some(&flagged), &p);
             ISA_CAP.store(0, std::sync::atomic::Ordering::Relaxed);
             r
         };
