@@ -12,6 +12,7 @@ import pytest
 from solargonio import sky, synth
 from solargonio.normals import FitFlag
 from solargonio.outdoor import (
+    FLAG_NEVER_LIT,
     FLAG_PRIOR_ONLY,
     FLAG_SKY_FALLBACK,
     input_from_scene,
@@ -97,4 +98,61 @@ def test_pixels_with_a_borrowed_sky_are_unknown():
     assert (
         _err(fit_n, scene.normals, had).mean()
         > 2.0 * _err(res.normals, scene.normals, returned).mean()
+    )
+
+
+def test_up_reading_beside_a_ground_facing_neighbour_is_bounce_lit():
+    # The same sequence read two ways (bench/pbr/RESULTS.md): a level, dark surface in the sun,
+    # or a bright ground-facing one lit by the ground's bounce alone. Built directly: a level
+    # striped ground (albedo 0.10 / 0.16: texture, no ground-facing neighbour: kept) and, in
+    # its other half, a ground-facing object side (n.u = -0.6, albedo 0.5, sunlit: known) whose
+    # lowest row the fit read as level with albedo 0.5 * 0.2 * (1 + 0.6) / 2 = 0.08.
+    from solargonio.outdoor import _bounce_lit_by_neighbours
+
+    up = np.array([0.0, -1.0, 0.0])  # camera looking horizontally: the zenith is -y
+    el = np.radians(np.linspace(15, 75, 12))
+    az = np.linspace(-1.2, 1.2, 12)
+    # the sun behind the camera (s_z < 0), climbing from 15 to 75 deg
+    sun = np.stack([np.cos(el) * np.sin(az), -np.sin(el), -np.cos(el) * np.cos(az)], 1)
+    E = np.ones(12)
+    H, W = 12, 16
+    normals = np.zeros((H, W, 3))
+    normals[:] = up
+    albedo = np.where(np.arange(W)[None] % 4 < 2, 0.10, 0.16) * np.ones((H, 1))
+    down = np.array([0.0, 0.6, -0.8])  # n.u = -0.6, facing the camera
+    normals[:5, 8:] = down
+    albedo[:5, 8:] = 0.5
+    albedo[5, 8:] = 0.5 * 0.2 * (1 + 0.6) / 2  # the misread row, directly below the object
+    ground_curve = np.clip(sun @ up, 0, None)  # what a level reading and the bounce both show
+    lum = np.einsum("hw,f->fhw", albedo, E * ground_curve)
+    lum[:, :5, 8:] = 0.5 * np.clip(sun @ down, 0, None)[:, None, None]
+    assert np.clip(sun @ down, 0, None).max() > 0.2  # the side is sunlit (its normal known)
+    lum += np.random.default_rng(3).normal(0.0, 0.002, lum.shape)  # sensor noise
+    valid = np.ones((12, H, W), bool)
+    known = np.ones((H, W), bool)
+    out = _bounce_lit_by_neighbours(lum, valid, sun, E, up, albedo, known, normals)
+    assert out[5, 8:].all()  # continued by the ground-facing side above
+    # the striped level ground beyond the window stays; beside the object (columns 5-7) its
+    # albedo 0.10 / 0.16 reads as 0.63 / 1.0 bounce-lit against the side's 0.5: flagged too
+    # (the same curve: documented in `_bounce_lit_by_neighbours`)
+    assert not out[:, :4].any()
+    assert not out[:5, 8:].any()  # the object's sunlit side is not an up reading
+    assert not out[8:, 8:].any()  # beyond the neighbour window (3 px) nothing changes
+
+
+def test_bounce_lit_undersides_are_unknown_end_to_end():
+    scene = _scene(0.0)
+    res = run_outdoor(input_from_scene(scene), mesh="none")
+    n_flagged = res.report["statistics"]["bounce_lit_pixels"]
+    assert n_flagged >= 20
+    fit_n = np.asarray(res.fit.normals)
+    returned = scene.mask & np.all(np.isfinite(res.normals), -1)
+    # Which pixels: NEVER_LIT, NaN, and up-facing readings of the fit
+    never = scene.mask & ((res.flags & FLAG_NEVER_LIT) != 0) & np.all(np.isfinite(fit_n), -1)
+    assert np.all(np.isnan(res.normals[never]))
+    # Measured on this scene: the flagged pixels' fit normals 45.5 deg off against 4.5 for
+    # the returned ones (the bound 4x fails if the test took good pixels)
+    assert (
+        _err(fit_n, scene.normals, never).mean()
+        > 4.0 * _err(res.normals, scene.normals, returned).mean()
     )

@@ -2419,6 +2419,12 @@ def _run(
     never |= _no_direct_sun_evidence(
         dlum, dvalid, sun_cam, irradiance_raw, inp.up_cam(), alb_l, mask & known, noise, normals
     )
+    bounce_lit = np.zeros((H, W), bool)
+    if equinox is None and not geometry.ambiguous:  # (the equinox stage decides its own)
+        bounce_lit = _bounce_lit_by_neighbours(
+            dlum, dvalid, sun_cam, irradiance_raw, inp.up_cam(), alb_l, mask & known, normals
+        )
+    never |= bounce_lit
     flags[never] |= FLAG_NEVER_LIT
     flags[_grazing_only_evidence(normals, sun_cam, dvalid, alb_l, mask & known)] |= (
         FLAG_GRAZING_ONLY
@@ -2597,6 +2603,8 @@ def _run(
         "prior_only_pixels": int(((flags & FLAG_PRIOR_ONLY) != 0).sum()),
         # Sky borrowed from the nearest pixel (no first-fit normal): unknown (flag SKY_FALLBACK).
         "borrowed_sky_pixels": int(borrowed_sky.sum()),
+        # Up-facing readings a ground-facing neighbour explains as bounce-lit (flag NEVER_LIT).
+        "bounce_lit_pixels": int(bounce_lit.sum()),
         "conditioning": geo_stats,
         "sky_model": sky_est.model if sky_est is not None else "none",
         "sky_reason": sky_est.reason if sky_est is not None else "sky model 'none' requested",
@@ -3295,11 +3303,7 @@ def _no_direct_sun_evidence(
         idx = low_idx[start : start + NEVER_LIT_CHUNK]
         y = flat_lum[:, idx].astype(np.float64)  # (F, N)
         w = flat_valid[:, idx].astype(np.float64)
-        a = np.einsum("fn,fi,fj->nij", w, x, x) + 1e-12 * np.eye(2)
-        b = np.einsum("fn,fi,fn->ni", w, x, y)
-        coef = np.linalg.solve(a, b[..., None])[..., 0]  # (N, 2)
-        n_used = np.maximum(w.sum(axis=0) - 2.0, 1.0)
-        rms_bounce = np.sqrt((((y - x @ coef.T) * w) ** 2).sum(axis=0) / n_used)
+        coef, rms_bounce, n_used = _bounce_curve_fit(y, w, x)
         spread = (y - np.median(y, axis=0, keepdims=True)) * w
         rms_flat = np.sqrt((spread**2).sum(axis=0) / n_used)
         explained = (rms_bounce <= 3.0 * noise) | (rms_bounce <= 0.2 * rms_flat)
@@ -3314,6 +3318,101 @@ def _no_direct_sun_evidence(
             )
         verdict[start : start + idx.size] = explained & (coef[:, 0] > 0)
     out.ravel()[low_idx] = verdict
+    return out
+
+
+def _bounce_curve_fit(y, w, x):
+    """Least squares of (F, N) samples ``y`` (weights ``w``) on the (F, 2) regressors ``x``
+    (the ground's irradiance curve and a constant): ``(coef (N, 2), residual RMS (N,), degrees
+    of freedom (N,))``."""
+    a = np.einsum("fn,fi,fj->nij", w, x, x) + 1e-12 * np.eye(2)
+    b = np.einsum("fn,fi,fn->ni", w, x, y)
+    coef = np.linalg.solve(a, b[..., None])[..., 0]  # (N, 2)
+    n_used = np.maximum(w.sum(axis=0) - 2.0, 1.0)
+    rms = np.sqrt((((y - x @ coef.T) * w) ** 2).sum(axis=0) / n_used)
+    return coef, rms, n_used
+
+
+#: Bounce-lit reading continued by a neighbour (`_bounce_lit_by_neighbours`): neighbours within
+#: this many pixels (a (2r+1)^2 window) ...
+BOUNCE_NEIGHBOUR_RADIUS = 3
+#: ... facing the ground (n.u below this; the sun determines their normal) ...
+BOUNCE_NEIGHBOUR_MAX_UP = -0.1
+#: ... whose albedo is within this factor of the one the pixel would need if it had the
+#: neighbour's normal and were lit by the ground's bounce alone.
+BOUNCE_NEIGHBOUR_ALBEDO_FACTOR = 2.0
+
+
+def _bounce_lit_by_neighbours(dlum, valid, sun_cam, irradiance, up_cam, albedo, known, normals):
+    """Up-facing sun readings that a ground-facing neighbour explains as bounce-lit: (H, W) bool.
+
+    A surface the sun never reaches but the ground lights (an object's underside) shows
+    ``A rho E_f (max(0, u.s_f) + k_f) (1 - n.u) / 2``: the curve of an up-facing surface of
+    albedo ~``A rho (1 - n.u) / 2`` in the sun, so its fit comes back near the zenith with a
+    few-times-darker albedo and 100-150 deg off. Per pixel both readings explain the sequence
+    (the ground's curve + a constant within ``NEVER_LIT_RESIDUAL_RATIO`` x the sun fit's
+    residual, as in `_no_direct_sun_evidence`); the surface around it decides, as the first
+    fit's `_decide_bounce_readings` does: a known neighbour facing the ground (n.u below
+    ``BOUNCE_NEIGHBOUR_MAX_UP``) whose albedo is within ``BOUNCE_NEIGHBOUR_ALBEDO_FACTOR`` of
+    ``a / (rho (1 - n_q.u) / 2)`` (rho = ``FIRST_PASS_GROUND_ALBEDO``) continues the
+    bounce-lit reading, and the sun reading is not supported: the normal is unknown (NaN, flag
+    NEVER_LIT). The global albedo test of `_no_direct_sun_evidence` misses these where the
+    scene's median albedo is low (a dark ground): measured (bench/pbr/RESULTS.md) the
+    undersides of 0 deg N came back 110-150 deg off at 0.46-0.66x the median albedo. A dark
+    ground pixel at the foot of a bright object meets the test too: its sequence is the same
+    curve, so unknown is the honest answer there as well.
+    """
+    H, W = dlum.shape[1:]
+    out = np.zeros((H, W), bool)
+    alb = np.asarray(albedo, np.float64)
+    n = np.nan_to_num(np.asarray(normals, np.float64))
+    ok = known & np.isfinite(alb) & (alb > 0)
+    if up_cam is None or ok.sum() < 16:
+        return out
+    up = np.asarray(up_cam, np.float64)
+    nu = n @ up
+    cand = ok & (nu > NEVER_LIT_MIN_UP)
+    neighbour = ok & (nu < BOUNCE_NEIGHBOUR_MAX_UP)
+    if not cand.any() or not neighbour.any():
+        return out
+    # Candidates that a ground-facing neighbour's albedo continues (cheap, per offset) ...
+    rho = FIRST_PASS_GROUND_ALBEDO
+    tol = math.log(BOUNCE_NEIGHBOUR_ALBEDO_FACTOR)
+    log_a = np.log(np.where(ok, alb, 1.0))
+    # the albedo the pixel would need lit by the bounce alone with the neighbour's normal, in
+    # log: log a - log(rho (1 - n_q.u) / 2); the neighbour's own, log a_q
+    log_need = np.where(neighbour, np.log(rho * np.maximum(1.0 - nu, 1e-6) / 2.0), np.nan)
+    log_q = np.where(neighbour, log_a, np.nan)
+    continued = np.zeros((H, W), bool)
+    r = BOUNCE_NEIGHBOUR_RADIUS
+    for dy in range(-r, r + 1):
+        for dx in range(-r, r + 1):
+            if dy == 0 and dx == 0:
+                continue
+            need = _shifted(log_need, dy, dx, np.nan)
+            own = _shifted(log_q, dy, dx, np.nan)
+            with np.errstate(invalid="ignore"):
+                continued |= np.abs(own - (log_a - need)) < tol
+    cand &= continued
+    if not cand.any():
+        return out
+    # ... and whose sequence the ground's curve explains as well as the sun does.
+    e = np.asarray(irradiance, np.float64)
+    sun = np.asarray(sun_cam, np.float64)
+    x = np.stack([e * np.clip(sun @ up, 0.0, None), np.ones(sun.shape[0])], axis=1)
+    idx_all = np.flatnonzero(cand.ravel())
+    flat_lum = dlum.reshape(dlum.shape[0], -1)
+    flat_valid = np.asarray(valid).reshape(dlum.shape[0], -1)
+    flat_n = n.reshape(-1, 3)
+    alb_flat = alb.ravel()
+    for start in range(0, idx_all.size, NEVER_LIT_CHUNK):
+        idx = idx_all[start : start + NEVER_LIT_CHUNK]
+        y = flat_lum[:, idx].astype(np.float64)
+        w = flat_valid[:, idx].astype(np.float64)
+        coef, rms_bounce, n_used = _bounce_curve_fit(y, w, x)
+        direct = alb_flat[idx][None] * e[:, None] * np.clip(sun @ flat_n[idx].T, 0.0, None)
+        rms_sun = np.sqrt((((y - direct) * w) ** 2).sum(axis=0) / np.maximum(n_used - 1.0, 1.0))
+        out.ravel()[idx] = (rms_bounce <= NEVER_LIT_RESIDUAL_RATIO * rms_sun) & (coef[:, 0] > 0)
     return out
 
 
