@@ -273,7 +273,10 @@ def test_level_ground_takes_its_own_sky_on_pbr_fixture(monkeypatch):
     assert (tilt > 10.0).sum() <= 0.02 * found.sum(), (tilt > 10.0).sum()
     assert info["sky_choice"]["chosen"] == "level", info["sky_choice"]
     ang, cover = _angles_deg(res.normals, up, true_ground)
-    assert ang.mean() <= 9.0 and cover >= 0.9, (ang.mean(), cover)
+    # Coverage 0.9 -> 0.88: the ground at the objects' feet whose sequence a ground-facing
+    # neighbour explains as bounce-lit is unknown (`_bounce_lit_by_neighbours`: 115 ground
+    # pixels here, 21.6 deg off; the returned ground 4.26 deg).
+    assert ang.mean() <= 9.0 and cover >= 0.88, (ang.mean(), cover)
     assert info["pixels"] >= 0.8 * true_ground.sum(), info["pixels"]
     # Honesty: those normals rest on the level hypothesis: flagged, counted in report.json.
     flagged = (res.flags & outdoor.FLAG_LEVEL_GROUND_SKY) != 0
