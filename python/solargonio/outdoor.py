@@ -150,6 +150,9 @@ _LUMA = np.array([0.2126, 0.7152, 0.0722], dtype=np.float32)
 #: files; RLE still packs the zero and NaN runs (specular, background). Lossless either way.
 FRAME_COMPRESSION = "rle"
 
+#: Relative residual at which the height stage's PCG solve stops (see the height stage).
+HEIGHT_TOLERANCE = 1e-4
+
 #: Threads writing the per-frame EXRs in `OutdoorResult.save`. OpenEXR's Python binding
 #: releases the GIL for part of a write and ``fsync`` for all of it: 24 x 2 frames of 1 MP
 #: (RLE) took 10.75 s on one thread and 9.71 s on two (median of 3, load average 8 on the
@@ -2541,13 +2544,18 @@ def _run(
         try:
             # One weighted solve: the confidence already down-weights doubtful normals, and
             # the robust reweighting cost 4 solves (259 s of 443 s at 1 MP in the bench).
-            # Robust rounds only on small images, where they are cheap.
+            # Robust rounds only on small images, where they are cheap. Relative residual
+            # 1e-4, not the solver's default 1e-6: the solver's error is then far below the
+            # normals' (256 px synth, lat 40 solstice: rms height error against the truth
+            # 127.1606 at 1e-6, 127.1605 at 1e-4), in half the PCG iterations (1 MP: 93 ->
+            # 46, 8.1 -> 4.1 s CPU; the gradient misfit equal to 4 digits).
             integration = integrate(
                 normals,
                 mask=lit_mask,
                 weights=np.nan_to_num(conf),
                 camera=inp.camera,
                 robust=bool(H * W <= 256 * 256),
+                tol=HEIGHT_TOLERANCE,
                 max_iterations=500,
             )
             height = integration.height
