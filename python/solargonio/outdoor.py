@@ -3386,21 +3386,22 @@ def _bounce_lit_by_neighbours(dlum, valid, sun_cam, irradiance, up_cam, albedo, 
     # Candidates that a ground-facing neighbour's albedo continues (cheap, per offset) ...
     rho = FIRST_PASS_GROUND_ALBEDO
     tol = math.log(BOUNCE_NEIGHBOUR_ALBEDO_FACTOR)
-    log_a = np.log(np.where(ok, alb, 1.0))
-    # the albedo the pixel would need lit by the bounce alone with the neighbour's normal, in
-    # log: log a - log(rho (1 - n_q.u) / 2); the neighbour's own, log a_q
-    log_need = np.where(neighbour, np.log(rho * np.maximum(1.0 - nu, 1e-6) / 2.0), np.nan)
-    log_q = np.where(neighbour, log_a, np.nan)
-    continued = np.zeros((H, W), bool)
+    log_a = np.log(np.where(ok, alb, 1.0)).astype(np.float32)
+    # Pixel p lit by the bounce alone with neighbour q's normal needs the albedo
+    # a_p / (rho (1 - n_q.u) / 2); it continues q when that is within the factor of a_q, i.e.
+    # |log a_p - (log a_q + log(rho (1 - n_q.u) / 2))| < tol. The bracket per neighbour, once:
+    ref = np.where(
+        neighbour, log_a + np.log(rho * np.maximum(1.0 - nu, 1e-6) / 2.0), np.nan
+    ).astype(np.float32)
     r = BOUNCE_NEIGHBOUR_RADIUS
-    for dy in range(-r, r + 1):
-        for dx in range(-r, r + 1):
-            if dy == 0 and dx == 0:
-                continue
-            need = _shifted(log_need, dy, dx, np.nan)
-            own = _shifted(log_q, dy, dx, np.nan)
-            with np.errstate(invalid="ignore"):
-                continued |= np.abs(own - (log_a - need)) < tol
+    ref = np.pad(ref, r, constant_values=np.nan)
+    continued = np.zeros((H, W), bool)
+    with np.errstate(invalid="ignore"):
+        for dy in range(-r, r + 1):
+            for dx in range(-r, r + 1):
+                if dy or dx:  # a view of the padded map: q = p + (dy, dx)
+                    q = ref[r + dy : r + dy + H, r + dx : r + dx + W]
+                    continued |= np.abs(q - log_a) < tol
     cand &= continued
     if not cand.any():
         return out
