@@ -1929,7 +1929,83 @@ struct GroupEstimate {
     /// Lanes the vector path could not decide (no projected axis, an empty
     /// window): they are estimated again by the scalar reference.
     fallback: [bool; LANES],
-    est: [Option<PixelEstimate>; LANES],
+    /// The maps of `PixelEstimate`, one lane per pixel.
+    kd_unit_sum: [F8; 3],
+    confidence: F8,
+    angle: F8,
+    residual: F8,
+    flags: [u8; LANES],
+    valid: [u32; LANES],
+    /// The split's unit K_D (0 where not split, NaN where masked).
+    split_kd: [F8; 3],
+    /// Not split: diffuse = observation, specular = 0.
+    pass: M8,
+}
+
+impl GroupEstimate {
+    /// Every lane left to the scalar path.
+    fn undecided() -> Self {
+        let zero = F8::splat(0.0);
+        GroupEstimate {
+            fallback: [true; LANES],
+            kd_unit_sum: [zero; 3],
+            confidence: zero,
+            angle: zero,
+            residual: zero,
+            flags: [0; LANES],
+            valid: [0; LANES],
+            split_kd: [zero; 3],
+            pass: M8([0; LANES]),
+        }
+    }
+
+    /// Lane `l` from a scalar estimate.
+    fn set_lane(&mut self, l: usize, e: &PixelEstimate) {
+        for c in 0..3 {
+            self.kd_unit_sum[c].0[l] = e.kd_unit_sum[c];
+        }
+        self.confidence.0[l] = e.confidence;
+        self.angle.0[l] = e.angle;
+        self.residual.0[l] = e.residual;
+        self.flags[l] = e.flags;
+        self.valid[l] = e.valid;
+        // Masked pixels get NaN (every output NaN), pixels left unseparated
+        // pass through (diffuse = observation).
+        let (kd, pass) = match e.mode {
+            PixelMode::Split(kd) => (kd, false),
+            PixelMode::Unseparated => ([0.0; 3], true),
+            PixelMode::Masked => ([f32::NAN; 3], false),
+        };
+        for (plane, v) in self.split_kd.iter_mut().zip(kd) {
+            plane.0[l] = v;
+        }
+        self.pass.0[l] = (pass as u32).wrapping_neg();
+    }
+}
+
+/// `acos_poly` on 8 lanes (the same operations).
+#[inline(always)]
+fn acos_poly8(x: F8) -> F8 {
+    let a = x.abs();
+    let c = F8::splat;
+    let p = c(std::f32::consts::FRAC_PI_2)
+        + a * (c(-0.214_598_8)
+            + a * (c(0.088_978_99)
+                + a * (c(-0.050_174_3)
+                    + a * (c(0.030_891_88)
+                        + a * (c(-0.017_088_126)
+                            + a * (c(0.006_670_09) + a * c(-0.001_262_491)))))));
+    let zero = F8::splat(0.0);
+    let r = (F8::splat(1.0) - a).max(zero).sqrt() * p;
+    x.lt(zero).select(c(std::f32::consts::PI) - r, r)
+}
+
+/// f32::clamp on 8 lanes (NaN stays NaN).
+#[inline(always)]
+fn clamp8(x: F8, lo: f32, hi: f32) -> F8 {
+    let (lo, hi) = (F8::splat(lo), F8::splat(hi));
+    let x = x.lt(lo).select(lo, x);
+    x.gt(hi).select(hi, x)
 }
 
 #[inline(always)]
@@ -2165,45 +2241,73 @@ fn estimate_group(
     let (kd, ok_kd) = normalized8(kd3);
     lost = lost | (some & !ok_kd);
 
+    // The quality maps and mode of each lane: `finish_pixel` on 8 lanes
+    // (the same f32 operations), the lanes without a valid sample apart.
+    let nan = F8::splat(f32::NAN);
+    let cos = clamp8(dot8(kd, sv), -1.0, 1.0);
+    let angle = acos_poly8(cos);
+    let residual = e_all.gt(zero).select(e_out / e_all, nan);
+    let high_residual = residual.gt(F8::splat(p.max_residual));
+    let sum = kd[0] + kd[1] + kd[2];
+    let good = sum.gt(zero);
+    let split = good & !angle.lt(F8::splat(p.min_angle_rad));
+    let sigma_kd = w2.gt(zero).select(sigma / w2.sqrt(), inf);
+    let split_error = sigma_kd / (one - cos * cos).max(zero).sqrt().max(F8::splat(1e-6));
+    let rel = split_error / F8::splat(0.01);
+    let c_err = one / (one + rel * rel);
+    let c_angle = if p.min_angle_rad > 0.0 {
+        let min_angle = F8::splat(p.min_angle_rad);
+        clamp8((angle - min_angle) / min_angle, 0.0, 1.0)
+    } else {
+        one
+    };
+    let max_residual = F8::splat(p.max_residual);
+    let c_res = max_residual / (max_residual + residual.max(zero));
+    let mut c_n = [0f32; L];
+    for l in 0..L {
+        let nl = n.0[l] as usize;
+        c_n[l] = if nl < p.min_valid {
+            0.0
+        } else {
+            ((nl - p.min_valid + 1) as f32 / p.min_valid as f32).min(1.0)
+        };
+    }
+    let confidence = clamp8(c_err * c_angle * c_res * F8(c_n), 0.0, 1.0);
+    let none = n.0.map(|v| (v == 0) as u32 * u32::MAX);
+    let none = M8(none);
     let mut out = GroupEstimate {
         fallback,
-        est: std::array::from_fn(|_| None),
+        kd_unit_sum: [0, 1, 2].map(|c| (good & !none).select(kd[c] / sum, nan)),
+        confidence: (split & !none).select(confidence, zero),
+        angle: (good & !none).select(angle, nan),
+        residual: (good & !none).select(residual, nan),
+        flags: [0; L],
+        valid: n.0,
+        split_kd: [0, 1, 2].map(|c| kd[c].keep(split & !none)),
+        pass: !(split & !none),
     };
     for l in 0..L {
         if lost.lane(l) {
             out.fallback[l] = true;
         }
-        if out.fallback[l] {
-            continue;
-        }
         let mut fl = if sat_any.lane(l) { flags::SATURATED } else { 0 };
-        if n.0[l] == 0 {
+        if none.lane(l) {
             fl |= flags::FEW_SAMPLES | flags::UNSEPARATED;
             if unsat_any.lane(l) {
                 fl |= flags::DARK;
             }
-            out.est[l] = Some(PixelEstimate {
-                mode: PixelMode::Unseparated,
-                kd_unit_sum: [f32::NAN; 3],
-                confidence: 0.0,
-                angle: f32::NAN,
-                residual: f32::NAN,
-                flags: fl,
-                valid: 0,
-            });
-            continue;
+        } else {
+            if (n.0[l] as usize) < p.min_valid {
+                fl |= flags::FEW_SAMPLES;
+            }
+            if high_residual.lane(l) {
+                fl |= flags::HIGH_RESIDUAL;
+            }
+            if !split.lane(l) {
+                fl |= flags::UNSEPARATED;
+            }
         }
-        out.est[l] = Some(finish_pixel(
-            [kd[0].0[l], kd[1].0[l], kd[2].0[l]],
-            ks,
-            sigma.0[l],
-            w2.0[l],
-            e_out.0[l],
-            e_all.0[l],
-            n.0[l],
-            fl,
-            p,
-        ));
+        out.flags[l] = fl;
     }
     out
 }
@@ -2811,41 +2915,43 @@ fn process_chunk_impl<const AVX2: bool>(
             *g = m != 0;
         }
         let mut est = match basis {
-            Some(b) if !group_masked.iter().all(|&m| m) => {
-                Some(estimate_group(scr, l0, frames, b, p))
-            }
-            _ => None,
+            Some(b) if !group_masked.iter().all(|&m| m) => estimate_group(scr, l0, frames, b, p),
+            _ => GroupEstimate::undecided(),
         };
-        let mut kd_lanes = [[0f32; LANES]; 3];
-        let mut pass_lanes = M8([0; LANES]);
         for l in 0..LANES {
-            let j = l0 + l;
-            let e = match est.as_mut().and_then(|e| e.est[l].take()) {
-                Some(e) if !group_masked[l] => e,
-                _ => estimate_lane(scr, j, group_masked[l] || j >= np, frames, ks, basis, p),
-            };
-            if j < np {
-                ch.kd[3 * j..3 * j + 3].copy_from_slice(&e.kd_unit_sum);
-                ch.confidence[j] = e.confidence;
-                ch.angle[j] = e.angle;
-                ch.residual[j] = e.residual;
-                ch.flags[j] = e.flags;
-                ch.valid_count[j] = e.valid;
+            if est.fallback[l] || group_masked[l] {
+                let j = l0 + l;
+                let e = estimate_lane(scr, j, group_masked[l] || j >= np, frames, ks, basis, p);
+                est.set_lane(l, &e);
             }
-            // Split coefficients: masked pixels get NaN (every output NaN),
-            // pixels left unseparated pass through (diffuse = observation).
-            let (kd, pass) = match e.mode {
-                PixelMode::Split(kd) => (kd, false),
-                PixelMode::Unseparated => ([0.0; 3], true),
-                PixelMode::Masked => ([f32::NAN; 3], false),
-            };
-            for c in 0..3 {
-                kd_lanes[c][l] = kd[c];
-            }
-            pass_lanes.0[l] = (pass as u32).wrapping_neg();
         }
+        // The maps, a block at a time where the block is whole.
+        if l0 + LANES <= np {
+            let kd_il = interleave::<AVX2>(est.kd_unit_sum);
+            for q in 0..3 {
+                kd_il[q].store(ch.kd, 3 * l0 + LANES * q);
+            }
+            est.confidence.store(ch.confidence, l0);
+            est.angle.store(ch.angle, l0);
+            est.residual.store(ch.residual, l0);
+            ch.flags[l0..l0 + LANES].copy_from_slice(&est.flags);
+            ch.valid_count[l0..l0 + LANES].copy_from_slice(&est.valid);
+        } else {
+            for j in l0..np {
+                let l = j - l0;
+                for c in 0..3 {
+                    ch.kd[3 * j + c] = est.kd_unit_sum[c].0[l];
+                }
+                ch.confidence[j] = est.confidence.0[l];
+                ch.angle[j] = est.angle.0[l];
+                ch.residual[j] = est.residual.0[l];
+                ch.flags[j] = est.flags[l];
+                ch.valid_count[j] = est.valid[l];
+            }
+        }
+        let kd = est.split_kd;
+        let pass_lanes = est.pass;
         // The group's split coefficients, 8 lanes at once.
-        let kd = [F8(kd_lanes[0]), F8(kd_lanes[1]), F8(kd_lanes[2])];
         let ks0 = [
             F8::splat(ks[0][0]),
             F8::splat(ks[0][1]),
