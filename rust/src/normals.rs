@@ -1134,18 +1134,43 @@ struct PixelFit {
     ymax: f64,
 }
 
-fn predict(m: V3, t: &FrameTerm, up: V3) -> f64 {
-    t.e * (dot(m, t.s).max(0.0) + norm(m) * t.c + t.d * dot(m, up))
+/// `m` with its frame-independent parts (`|m|`, `m/|m|`, `m . u`) computed once: `predict`
+/// and `jacobian` at one `m` over many frames, with the same arithmetic (bit for bit) and
+/// no square root and division per frame.
+#[derive(Clone, Copy)]
+struct ModelPoint {
+    m: V3,
+    norm: f64,
+    m_hat: V3,
+    mu: f64,
 }
 
-fn jacobian(m: V3, t: &FrameTerm, up: V3) -> V3 {
-    let m_hat = scale(m, 1.0 / norm(m).max(1e-300));
-    let lit = if dot(m, t.s) > 0.0 { 1.0 } else { 0.0 };
-    let mut j = [0.0; 3];
-    for k in 0..3 {
-        j[k] = t.e * (lit * t.s[k] + t.c * m_hat[k] + t.d * up[k]);
+impl ModelPoint {
+    #[inline]
+    fn new(m: V3, up: V3) -> Self {
+        let mn = norm(m);
+        Self {
+            m,
+            norm: mn,
+            m_hat: scale(m, 1.0 / mn.max(1e-300)),
+            mu: dot(m, up),
+        }
     }
-    j
+
+    #[inline]
+    fn predict(&self, t: &FrameTerm) -> f64 {
+        t.e * (dot(self.m, t.s).max(0.0) + self.norm * t.c + t.d * self.mu)
+    }
+
+    #[inline]
+    fn jacobian(&self, t: &FrameTerm, up: V3) -> V3 {
+        let lit = if dot(self.m, t.s) > 0.0 { 1.0 } else { 0.0 };
+        let mut j = [0.0; 3];
+        for k in 0..3 {
+            j[k] = t.e * (lit * t.s[k] + t.c * self.m_hat[k] + t.d * up[k]);
+        }
+        j
+    }
 }
 
 fn median_abs(values: &mut [f64]) -> f64 {
@@ -1456,18 +1481,19 @@ fn fit_pixel_from(
     // Final statistics at m.
     let mut a = [[0.0; 3]; 3];
     let (mut rss, mut n_in, mut lit, mut cast, mut bright) = (0.0, 0usize, 0usize, 0usize, 0usize);
+    let at = ModelPoint::new(m, up);
     for &f in valid {
         let t = &terms[f];
         match work.state[f] {
             S_INLIER => {
-                let r = work.y[f] - predict(m, t, up);
+                let r = work.y[f] - at.predict(t);
                 work.r[f] = r;
                 rss += r * r;
                 n_in += 1;
                 if dot(m, t.s) > 0.0 {
                     lit += 1;
                 }
-                let j = jacobian(m, t, up);
+                let j = at.jacobian(t, up);
                 for i in 0..3 {
                     for k in 0..3 {
                         a[i][k] += j[i] * j[k];
@@ -1558,12 +1584,11 @@ fn mirror_rss(work: &PixelWork, terms: &[FrameTerm], up: V3, m: V3, pole: V3) ->
     };
     let side = dot(n, pole);
     let nm = sub(n, scale(pole, 2.0 * side));
-    let inl: Vec<usize> = (0..terms.len())
-        .filter(|&f| work.state[f] == S_INLIER)
-        .collect();
+    // The inlier frames, as an iterator (a vector per pixel was an allocation per pixel).
+    let inl = || (0..terms.len()).filter(|&f| work.state[f] == S_INLIER);
     // Albedo for the fixed mirrored direction.
     let (mut num, mut den) = (0.0, 0.0);
-    for &f in &inl {
+    for f in inl() {
         let g = terms[f].e * shading(nm, &terms[f], up);
         num += g * work.y[f];
         den += g * g;
@@ -1573,9 +1598,10 @@ fn mirror_rss(work: &PixelWork, terms: &[FrameTerm], up: V3, m: V3, pole: V3) ->
     }
     let mut mm = scale(nm, num / den);
     let rss_of = |mm: V3| -> f64 {
-        inl.iter()
-            .map(|&f| {
-                let r = work.y[f] - predict(mm, &terms[f], up);
+        let at = ModelPoint::new(mm, up);
+        inl()
+            .map(|f| {
+                let r = work.y[f] - at.predict(&terms[f]);
                 r * r
             })
             .sum()
@@ -1585,9 +1611,10 @@ fn mirror_rss(work: &PixelWork, terms: &[FrameTerm], up: V3, m: V3, pole: V3) ->
         let mut a = [[0.0; 3]; 3];
         let mut b = [0.0; 3];
         let mut tr = 0.0;
-        for &f in &inl {
-            let j = jacobian(mm, &terms[f], up);
-            let r = work.y[f] - predict(mm, &terms[f], up);
+        let at = ModelPoint::new(mm, up);
+        for f in inl() {
+            let j = at.jacobian(&terms[f], up);
+            let r = work.y[f] - at.predict(&terms[f]);
             for i in 0..3 {
                 for k in 0..3 {
                     a[i][k] += j[i] * j[k];
@@ -2068,11 +2095,12 @@ pub fn fit_normals(input: &FitInput<'_>, params: &FitParams) -> KernelResult<Fit
             let mut inl = vec![0usize; frames];
             for x in &ok {
                 let (fit, state, y) = (&x.0, &x.1, &x.3);
+                let at = ModelPoint::new(fit.m, up);
                 for f in 0..frames {
                     if state[f] == S_INVALID {
                         continue;
                     }
-                    let pred = predict(fit.m, &terms[f], up);
+                    let pred = at.predict(&terms[f]);
                     if terms[f].e * dot(fit.m, terms[f].s) > 0.1 * fit.ymax && pred > 0.0 {
                         ratios[f].push(y[f] / pred);
                         if state[f] == S_INLIER {
@@ -2172,9 +2200,10 @@ pub fn fit_normals(input: &FitInput<'_>, params: &FitParams) -> KernelResult<Fit
                     let mut a = [[0.0; 3]; 3];
                     let mut tr = 0.0;
                     let mut js = Vec::with_capacity(inl.len());
+                    let at = ModelPoint::new(fit.m, up);
                     for &f in &inl {
                         let t = &terms[f];
-                        let j = jacobian(fit.m, t, up);
+                        let j = at.jacobian(t, up);
                         let wf = hw[f] * inv_var;
                         for i in 0..3 {
                             for k in 0..3 {
@@ -2182,8 +2211,8 @@ pub fn fit_normals(input: &FitInput<'_>, params: &FitParams) -> KernelResult<Fit
                             }
                         }
                         tr += wf * dot(j, j);
-                        let g = predict(fit.m, t, up) / t.e;
-                        let r = y[f] - predict(fit.m, t, up);
+                        let g = at.predict(t) / t.e;
+                        let r = y[f] - at.predict(t);
                         h[f * frames + f] += wf * g * g;
                         b[f] += wf * g * r;
                         js.push(scale(j, wf * g));
@@ -2235,8 +2264,6 @@ pub fn fit_normals(input: &FitInput<'_>, params: &FitParams) -> KernelResult<Fit
         rms: f64,
         lit: u16,
         ok: bool,
-        /// Per-frame sample states of the fit (inlier / cast / bright / invalid).
-        states: Vec<u8>,
         /// Ambiguous pixels: `a n_perp` refitted in the path plane (the free
         /// fit's component along a weak direction leaks into its projection).
         m_perp: V3,
@@ -2251,11 +2278,16 @@ pub fn fit_normals(input: &FitInput<'_>, params: &FitParams) -> KernelResult<Fit
         normalize(sub(a, scale(pole, dot(a, pole)))).unwrap()
     };
     let e2 = cross(pole, e1);
-    let pxs: Vec<Px> = (0..pixels)
-        .into_par_iter()
+    // Per-frame sample states of each pixel's fit (inlier / cast / bright / invalid), pixel
+    // by pixel in one buffer: a vector per pixel was a million allocations at 1 MP (and
+    // ~56 bytes a pixel, against `frames` here).
+    let mut states = vec![S_INVALID; pixels * frames];
+    let pxs: Vec<Px> = states
+        .par_chunks_mut(frames)
+        .enumerate()
         .map_init(
             || PixelWork::new(frames),
-            |w, p| {
+            |w, (p, px_states)| {
                 let mut px = Px {
                     m: [f64::NAN; 3],
                     ambiguous: false,
@@ -2265,7 +2297,6 @@ pub fn fit_normals(input: &FitInput<'_>, params: &FitParams) -> KernelResult<Fit
                     rms: f64::NAN,
                     lit: 0,
                     ok: false,
-                    states: Vec::new(),
                     m_perp: [f64::NAN; 3],
                 };
                 if !in_mask(p) {
@@ -2280,7 +2311,7 @@ pub fn fit_normals(input: &FitInput<'_>, params: &FitParams) -> KernelResult<Fit
                     return px;
                 };
                 px.ok = true;
-                px.states = w.state.clone();
+                px_states.copy_from_slice(&w.state);
                 px.m = fit.m;
                 px.lit = fit.lit.min(u16::MAX as usize) as u16;
                 px.rms = (fit.rss / fit.n_inliers.max(1) as f64).sqrt();
@@ -2536,6 +2567,7 @@ pub fn fit_normals(input: &FitInput<'_>, params: &FitParams) -> KernelResult<Fit
         .for_each(
             |(p, ((((((((((nrm, o1), o2), alb), unc), lc), amb), fl), rms), conf), evid))| {
                 let px = &pxs[p];
+                let px_states = &states[p * frames..(p + 1) * frames];
                 *fl = px.flags;
                 if !px.ok {
                     return;
@@ -2569,7 +2601,7 @@ pub fn fit_normals(input: &FitInput<'_>, params: &FitParams) -> KernelResult<Fit
                     // on its own side of the path plane; the better one is `normals`.
                     let mut wk = PixelWork::new(frames);
                     gather(input, p, &mut wk);
-                    wk.state.copy_from_slice(&px.states);
+                    wk.state.copy_from_slice(px_states);
                     let plus = candidate_fit(&wk, &terms, up, prior, 1.0, px.m_perp, pole, e1, e2);
                     let minus =
                         candidate_fit(&wk, &terms, up, prior, -1.0, px.m_perp, pole, e1, e2);
@@ -2652,7 +2684,7 @@ pub fn fit_normals(input: &FitInput<'_>, params: &FitParams) -> KernelResult<Fit
                 // the fit's inlier frames (cast shadows and outliers excluded).
                 let (mut den, mut num) = (0.0, [0.0f64; 3]);
                 for f in 0..frames {
-                    if px.states[f] != S_INLIER {
+                    if px_states[f] != S_INLIER {
                         continue;
                     }
                     let t = &terms[f];
