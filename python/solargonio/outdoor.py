@@ -3072,6 +3072,9 @@ def _refine_sky(
     }
     # The colour step reads the shadow frames once and frees them (a list: no reference here).
     shadow_box, shadow2 = [shadow2], None
+    # The estimate's freed temporaries back to the system first: the colour step's gathers
+    # are the stage's memory peak (1 MP: resident 831 MB when it started, 867 MB peak).
+    _release_freed_memory()
     colour_stats = _refine_sky_colour(
         frames, diffuse if separated else None, shadow_box, saturated, objects, sky_est, est2
     )
@@ -3161,14 +3164,14 @@ def _refine_sky_colour(frames, diffuse, shadow, saturated, mask, sky_est, est2) 
         if pos.size == 0:
             continue
         t = total_term(f, pos)
-        r = frame_flat(f)[idx[pos]]
+        r = sky.take_rows(frame_flat(f), idx[pos])
         in_fold1 = fold[pos]
         for k, part in ((0, ~in_fold1), (1, in_fold1)):
-            at = pos[part]  # distinct pixels: the indexed += adds each once
+            at = pos[part]  # distinct pixels: each row is added to once
             tk, rk = t[part], r[part]
-            sums[k, 0][at] += rk * tk
-            sums[k, 1][at] += tk * tk
-            sums[k, 2][at] += rk * rk
+            for i, prod in enumerate((rk * tk, tk * tk, rk * rk)):
+                acc = sums[k, i]
+                sky.put_rows(acc, at, sky.take_rows(acc, at) + prod)
         fold ^= o
     lo, hi = SKY_COLOUR_BOUNDS
     rt, tt, rr = (sums[:, i].astype(np.float64) for i in range(3))  # (2, P, 3)
@@ -3195,19 +3198,21 @@ def _refine_sky_colour(frames, diffuse, shadow, saturated, mask, sky_est, est2) 
         # as the sky's own bound (`SkyEstimate.bounded_frame_term`): no pixel is left with
         # less than minus 3 noise sigma (where it was above), no more light than it showed
         fr = frame_flat(f)
-        corr = np.minimum(corr, np.maximum(fr[idx] - floor, 0.0))
+        fr_rows = sky.take_rows(fr, idx)
+        corr = np.minimum(corr, np.maximum(fr_rows - floor, 0.0))
         if np.may_share_memory(fr, frames):  # a view: the flat rows are the frame's
-            fr[idx] -= corr
+            sky.put_rows(fr, idx, fr_rows - corr)
         else:
             frames[f][rows, cols] -= corr
+        fr_rows = None
         if isinstance(diffuse, SpilledStack):
-            d = diffuse.read_frame(f)
-            d[rows, cols] -= corr
-            diffuse.write_frame(f, d)
+            d = diffuse.read_frame(f).reshape(-1, 3)
+            sky.put_rows(d, idx, sky.take_rows(d, idx) - corr)
+            diffuse.write_frame(f, d.reshape(H, W, 3))
         elif diffuse is not None and diffuse is not frames:
             dflat = diffuse[f].reshape(-1, 3)
             if np.may_share_memory(dflat, diffuse):
-                dflat[idx] -= corr
+                sky.put_rows(dflat, idx, sky.take_rows(dflat, idx) - corr)
             else:
                 diffuse[f][rows, cols] -= corr
         mean_corr += corr

@@ -82,6 +82,31 @@ SOURCE_NEAREST = 4  #: fallback: the term of the nearest pixel with a source 2 o
 _LUMA = np.array([0.2126, 0.7152, 0.0722], dtype=np.float32)  # Rec. 709 luminance weights
 
 
+def take_rows(a: np.ndarray, idx) -> np.ndarray:
+    """``a[idx]`` for an (N, C) array and an integer index array: the same rows by
+    `numpy.take` (numpy's 2-D fancy indexing is ~4x slower at 1 MP: 17 vs 4.4 ms for
+    360 000 rows of 3)."""
+    return np.take(a, idx, axis=0)
+
+
+def put_rows(a: np.ndarray, idx, values) -> None:
+    """``a[idx] = values`` for a C-contiguous (N, C) array and distinct integer ``idx``: each
+    row moved as one C-element item (numpy's 2-D fancy assignment is ~3x slower at 1 MP).
+    Values of another dtype or layout take numpy's assignment (it casts without a copy)."""
+    values = np.asarray(values)
+    if (
+        a.ndim != 2
+        or not a.flags.c_contiguous
+        or not values.flags.c_contiguous
+        or values.dtype != a.dtype
+        or values.shape != (len(idx), a.shape[1])
+    ):
+        a[idx] = values
+        return
+    row = np.dtype((np.void, a.dtype.itemsize * a.shape[1]))
+    np.put(a.view(row).reshape(-1), idx, values.view(row).reshape(-1))
+
+
 def _as_stack(frames) -> np.ndarray:
     frames = np.asarray(frames)
     if frames.ndim != 4 or frames.shape[-1] != 3:
@@ -1021,18 +1046,25 @@ class SkyEstimate:
         def model_term(f: int, g) -> np.ndarray:
             # NormalSkyModel.frame_term's arithmetic on the gathered rows ``g`` (it cannot be
             # called on them: an (N, 3) albedo would read as a grey (H, W) one)
-            out = alb[g] * (basis[g] @ model.coeffs[f].astype(basis.dtype))
-            if scale is not None:
-                out = out * scale[g][:, None]
+            if isinstance(g, slice):
+                out = alb[g] * (basis[g] @ model.coeffs[f].astype(basis.dtype))
+                if scale is not None:
+                    out = out * scale[g][:, None]
+            else:
+                out = take_rows(alb, g) * (
+                    take_rows(basis, g) @ model.coeffs[f].astype(basis.dtype)
+                )
+                if scale is not None:
+                    out = out * np.take(scale, g)[:, None]
             return np.nan_to_num(out, copy=False)
 
         def at(f: int, rows=None) -> np.ndarray:
             if rows is None:
                 t = term * profile[f][None]
                 if nm_pos is not None:
-                    t[nm_pos] = model_term(f, slice(None))
+                    put_rows(t, nm_pos, model_term(f, slice(None)))
             else:
-                t = term[rows] * profile[f][None]
+                t = take_rows(term, rows) * profile[f][None]
                 if nm_pos is not None:
                     g = nm_row[rows]
                     use = g >= 0
