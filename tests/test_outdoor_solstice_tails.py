@@ -156,3 +156,36 @@ def test_bounce_lit_undersides_are_unknown_end_to_end():
         _err(fit_n, scene.normals, never).mean()
         > 4.0 * _err(res.normals, scene.normals, returned).mean()
     )
+
+
+def test_grazing_reading_far_brighter_than_its_surface_is_unknown():
+    # A Lambertian fit can trade albedo for angle: a pixel read as seeing the sun only near
+    # grazing (max n.s 0.35-0.5) with 3x the albedo of the surface around it. The scene-wide test
+    # (max n.s < 0.35, albedo > 1.5x the 95th percentile) does not take it; the local reading
+    # does, and leaves a grazing pixel of its surface's albedo and the bright sunlit ones alone.
+    from solargonio.outdoor import _grazing_only_evidence
+
+    sun = np.array([[0.0, -0.6, -0.8], [0.3, -0.5, -0.81], [-0.3, -0.5, -0.81]])
+    sun /= np.linalg.norm(sun, axis=1, keepdims=True)
+    H, W = 20, 20
+    normals = np.zeros((H, W, 3))
+    normals[:] = [0.0, -0.6, -0.8]  # facing the sun: n.s up to 1
+    albedo = np.full((H, W), 0.3)
+    albedo[:, 15:] = 0.9  # another, brighter material (sets the scene's 95th percentile)
+    # a normal whose best n.s is 0.35-0.5: tilted away from the sun about the x axis
+    t = np.arccos(0.40)
+    grazing = np.array(
+        [0.0, -0.6 * np.cos(t) + 0.8 * np.sin(t), -0.8 * np.cos(t) - 0.6 * np.sin(t)]
+    )
+    assert 0.35 < np.max(sun @ grazing) < 0.5
+    normals[5, 5] = grazing
+    albedo[5, 5] = 0.9  # 3x its surface
+    normals[12, 5] = grazing
+    albedo[12, 5] = 0.35  # its surface's albedo: a real grazing pixel
+    valid = np.ones((3, H, W), bool)
+    known = np.ones((H, W), bool)
+    scene_wide = _grazing_only_evidence(normals, sun, valid, albedo, known)
+    local = _grazing_only_evidence(normals, sun, valid, albedo, known, local=True)
+    assert not scene_wide.any()
+    assert local[5, 5]
+    assert local.sum() == 1

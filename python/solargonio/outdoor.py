@@ -2429,9 +2429,15 @@ def _run(
         )
     never |= bounce_lit
     flags[never] |= FLAG_NEVER_LIT
-    flags[_grazing_only_evidence(normals, sun_cam, dvalid, alb_l, mask & known)] |= (
-        FLAG_GRAZING_ONLY
+    grazing = _grazing_only_evidence(
+        normals,
+        sun_cam,
+        dvalid,
+        alb_l,
+        mask & known,
+        local=equinox is None and not geometry.ambiguous,
     )
+    flags[grazing] |= FLAG_GRAZING_ONLY
     # Near-black: even the brightest sun of the day would leave it within 5 noise sigma.
     alb_peak = np.asarray(alb_l, np.float64) * float(np.max(irradiance_raw))
     dark = mask & np.isfinite(alb_peak) & (alb_peak < 5.0 * noise)
@@ -3262,6 +3268,13 @@ NEVER_LIT_CHUNK = 65536
 GRAZING_MAX_COS = 0.35
 #: ... and an albedo above this many times the scene's 95th percentile.
 GRAZING_ALBEDO_RATIO = 1.5
+#: Its local reading (well-conditioned paths): n.s below this at best ...
+GRAZING_LOCAL_MAX_COS = 0.5
+#: ... and an albedo above this many times the mean of the known pixels in a window of this
+#: size around it (its own surface: a multicolour scene's 95th percentile is another
+#: material's).
+GRAZING_LOCAL_ALBEDO_RATIO = 2.0
+GRAZING_LOCAL_WINDOW = 9
 
 
 def _no_direct_sun_evidence(
@@ -3430,7 +3443,7 @@ def _bounce_lit_by_neighbours(dlum, valid, sun_cam, irradiance, up_cam, albedo, 
     return out
 
 
-def _grazing_only_evidence(normals, sun_cam, valid, albedo, known):
+def _grazing_only_evidence(normals, sun_cam, valid, albedo, known, local=False):
     """Pixels whose fitted normal sees the sun only at grazing incidence with an implausible
     albedo: (H, W) bool (flagged GRAZING_ONLY, normal NaN).
 
@@ -3442,6 +3455,12 @@ def _grazing_only_evidence(normals, sun_cam, valid, albedo, known):
     has least support. On the Mitsuba renders 14 of the 16 pixels this flags have errors of
     45-65 deg (true n.s up to 0.9-0.99), none below 15 deg; on the synthetic scenes it flags
     none. Frame by frame: no (F, H, W) temporary.
+
+    With ``local`` a second reading, against the pixel's own surface: ``max_f n.s_f`` below
+    ``GRAZING_LOCAL_MAX_COS`` and an albedo above ``GRAZING_LOCAL_ALBEDO_RATIO`` x the mean of
+    the known pixels in a ``GRAZING_LOCAL_WINDOW`` square window (measured, bench/pbr/RESULTS.md:
+    on the synthetic and Mitsuba solstice scenes the 0-13 pixels it adds per scene were 20-61 deg
+    off, 37 of 41 of them above 20 deg).
     """
     n = np.nan_to_num(np.asarray(normals, np.float32))
     sun = np.asarray(sun_cam, np.float32)
@@ -3453,7 +3472,18 @@ def _grazing_only_evidence(normals, sun_cam, valid, albedo, known):
     if ok.sum() < 16:
         return np.zeros(n.shape[:2], bool)
     bright = alb > GRAZING_ALBEDO_RATIO * float(np.percentile(alb[ok], 95))
-    return ok & (max_cos < GRAZING_MAX_COS) & bright
+    out = ok & (max_cos < GRAZING_MAX_COS) & bright
+    if local:
+        from scipy import ndimage
+
+        size = GRAZING_LOCAL_WINDOW
+        total = ndimage.uniform_filter(np.where(ok, alb, 0.0), size, mode="constant")
+        count = ndimage.uniform_filter(ok.astype(np.float64), size, mode="constant")
+        local_mean = total / np.maximum(count, 1e-9)
+        out |= (
+            ok & (max_cos < GRAZING_LOCAL_MAX_COS) & (alb > GRAZING_LOCAL_ALBEDO_RATIO * local_mean)
+        )
+    return out
 
 
 #: Residual RMS, in units of the fit's typical residual, at which the model-fit term of the
