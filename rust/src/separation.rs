@@ -337,6 +337,13 @@ struct Scratch {
     kd: [Vec<f32>; 3],
     /// The same, interleaved (r g b per pixel).
     kd_interleaved: Vec<f32>,
+    /// The chunk's per-pixel maps, streamed out once the chunk is estimated.
+    map_kd: Vec<f32>,
+    map_confidence: Vec<f32>,
+    map_angle: Vec<f32>,
+    map_residual: Vec<f32>,
+    map_flags: Vec<u8>,
+    map_valid: Vec<u32>,
     /// Per pixel (constant K_S): K_D.K_S and 1 / (1 - (K_D.K_S)^2).
     split_c: Vec<f32>,
     split_inv_det: Vec<f32>,
@@ -375,6 +382,12 @@ impl Scratch {
             blue: chunk(),
             kd: [vec![0.0; width], vec![0.0; width], vec![0.0; width]],
             kd_interleaved: vec![0.0; 3 * width],
+            map_kd: vec![0.0; 3 * width],
+            map_confidence: vec![0.0; width],
+            map_angle: vec![0.0; width],
+            map_residual: vec![0.0; width],
+            map_flags: vec![0; width],
+            map_valid: vec![0; width],
             split_c: vec![0.0; width],
             split_inv_det: vec![0.0; width],
             pass_through: vec![0; width],
@@ -2925,30 +2938,16 @@ fn process_chunk_impl<const AVX2: bool>(
                 est.set_lane(l, &e);
             }
         }
-        // The maps, a block at a time where the block is whole.
-        if l0 + LANES <= np {
-            let kd_il = interleave::<AVX2>(est.kd_unit_sum);
-            for q in 0..3 {
-                kd_il[q].store(ch.kd, 3 * l0 + LANES * q);
-            }
-            est.confidence.store(ch.confidence, l0);
-            est.angle.store(ch.angle, l0);
-            est.residual.store(ch.residual, l0);
-            ch.flags[l0..l0 + LANES].copy_from_slice(&est.flags);
-            ch.valid_count[l0..l0 + LANES].copy_from_slice(&est.valid);
-        } else {
-            for j in l0..np {
-                let l = j - l0;
-                for c in 0..3 {
-                    ch.kd[3 * j + c] = est.kd_unit_sum[c].0[l];
-                }
-                ch.confidence[j] = est.confidence.0[l];
-                ch.angle[j] = est.angle.0[l];
-                ch.residual[j] = est.residual.0[l];
-                ch.flags[j] = est.flags[l];
-                ch.valid_count[j] = est.valid[l];
-            }
+        // The maps, into the chunk's scratch (whole blocks: padding lanes too).
+        let kd_il = interleave::<AVX2>(est.kd_unit_sum);
+        for q in 0..3 {
+            kd_il[q].store(&mut scr.map_kd, 3 * l0 + LANES * q);
         }
+        est.confidence.store(&mut scr.map_confidence, l0);
+        est.angle.store(&mut scr.map_angle, l0);
+        est.residual.store(&mut scr.map_residual, l0);
+        scr.map_flags[l0..l0 + LANES].copy_from_slice(&est.flags);
+        scr.map_valid[l0..l0 + LANES].copy_from_slice(&est.valid);
         let kd = est.split_kd;
         let pass_lanes = est.pass;
         // The group's split coefficients, 8 lanes at once.
@@ -2971,6 +2970,21 @@ fn process_chunk_impl<const AVX2: bool>(
         pass_lanes.store(&mut scr.pass_through, l0);
         scr.block_pass[l0 / LANES] = pass_lanes.any();
     }
+
+    // The maps out in one pass each: fresh pages (the maps are new arrays),
+    // written with streaming stores that do not read each line first.
+    stream_copy(ch.kd, &scr.map_kd[..3 * np]);
+    stream_copy(ch.confidence, &scr.map_confidence[..np]);
+    stream_copy(ch.angle, &scr.map_angle[..np]);
+    stream_copy(ch.residual, &scr.map_residual[..np]);
+    stream_copy(ch.valid_count, &scr.map_valid[..np]);
+    ch.flags.copy_from_slice(&scr.map_flags[..np]);
+    #[cfg(target_arch = "x86_64")]
+    // SAFETY: SSE is part of x86-64; orders the streaming stores before the
+    // chunk is reported done to other threads.
+    unsafe {
+        std::arch::x86_64::_mm_sfence()
+    };
 
     // Per frame: G = M K^+ with g >= 0 (EQ33, the exact non-negative
     // solution of nnls2), then EQ35 and EQ36; LANES pixels at a time.
@@ -3147,6 +3161,41 @@ fn process_chunk_impl<const AVX2: bool>(
         unsafe { std::arch::x86_64::_mm_sfence() };
     }
     Ok(())
+}
+
+/// Plain 4-byte values (f32, u32): any bit pattern is valid for them.
+trait Plain4: Copy {}
+impl Plain4 for f32 {}
+impl Plain4 for u32 {}
+
+/// `dst.copy_from_slice(src)` with streaming stores for the 16-byte aligned
+/// body of `dst` (plain copies for its ends) on x86-64.
+#[inline(always)]
+fn stream_copy<T: Plain4>(dst: &mut [T], src: &[T]) {
+    assert_eq!(dst.len(), src.len(), "stream_copy: lengths");
+    #[cfg(target_arch = "x86_64")]
+    {
+        use std::arch::x86_64::*;
+        let n = dst.len();
+        let head = ((16 - dst.as_ptr() as usize % 16) % 16 / 4).min(n);
+        let body = (n - head) / 4 * 4;
+        dst[..head].copy_from_slice(&src[..head]);
+        for k in (head..head + body).step_by(4) {
+            let s: &[T; 4] = src[k..k + 4].try_into().expect("4 values");
+            let d: &mut [T; 4] = (&mut dst[k..k + 4]).try_into().expect("4 values");
+            // SAFETY: SSE2 is part of x86-64; d is 16-byte aligned (head
+            // skipped to it) and holds 16 bytes, s 16 bytes (unaligned load).
+            unsafe {
+                _mm_stream_si128(
+                    d.as_mut_ptr() as *mut __m128i,
+                    _mm_loadu_si128(s.as_ptr() as *const __m128i),
+                );
+            }
+        }
+        dst[head + body..].copy_from_slice(&src[head + body..]);
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    dst.copy_from_slice(src);
 }
 
 /// A zeroed buffer for a large output. On Linux the kernel is asked to back it
@@ -3489,6 +3538,23 @@ mod tests {
         }
         // Every sample along K_S: no axis.
         assert!(projected_axis(0.0, 0.0, 0.0, 0.0, 0.0).is_none());
+    }
+
+    #[test]
+    fn stream_copy_copies_every_alignment_and_length() {
+        // Unaligned heads, streamed bodies and tails: every offset and length.
+        let src: Vec<u32> = (0..64).map(|i| 1000 + i).collect();
+        for offset in 0..4 {
+            for len in 0..40 {
+                let mut dst = vec![7u32; 64];
+                stream_copy(&mut dst[offset..offset + len], &src[..len]);
+                assert_eq!(&dst[offset..offset + len], &src[..len]);
+                assert!(dst[..offset]
+                    .iter()
+                    .chain(&dst[offset + len..])
+                    .all(|&v| v == 7));
+            }
+        }
     }
 
     #[test]
