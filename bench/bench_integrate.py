@@ -23,11 +23,22 @@ One run, same data for every solver:
   rectangle and against ``method="auto"``, which takes its own DCT path there;
   the DCT diagonalises exactly our discrete operator on a rectangle.
 
+* the shape of the outdoor pipeline's height stage: a seeded 1 MP fragmented
+  domain (thousands of small holes, one-pixel cracks, hundreds of tiny islands,
+  weights over four decades) and, with ``--pipeline-npz`` (``normals`` NaN
+  unknown and ``confidence``, as the outdoor pipeline saves them;
+  ``--pipeline-camera`` a pickled camera), the real thing; W-cycle (default)
+  against V-cycle PCG at the pipeline's tolerance 1e-4 and at 1e-6: iterations,
+  CPU and wall time, per-component rms height error (synthetic) or the
+  difference to a 1e-10 reference solve (real).
+
 Timings are medians of several runs (``--repeat``). RMSE is against the known
 height after removing each component's mean. Meshing: grid vs adaptive mesh
 (triangles, max vertical error checked independently with matplotlib, time).
 
-Run: ``PYTHONPATH=python python bench/bench_integrate.py``
+Run: ``PYTHONPATH=python python bench/bench_integrate.py`` (add
+``--pipeline-npz height_inputs.npz --pipeline-camera camera.pkl --only-cycles`` for
+the real pipeline case alone).
 """
 
 from __future__ import annotations
@@ -186,14 +197,127 @@ def relaxation_extrapolated(normals, mask, target, sweeps):
     return rb, tb, per_sweep, rate, total_sweeps, tb + max(more, 0.0) * per_sweep
 
 
+def fragmented_scene(size: int, seed: int = 7):
+    """A fragmented, strongly weighted 1 MP height problem like the pipeline's."""
+    rng = np.random.default_rng(seed)
+    v, u = np.mgrid[0:size, 0:size].astype(np.float64)
+    s = size / 1024.0
+    truth = 40 * np.sin(u / (90 * s)) * np.cos(v / (120 * s)) + 0.15 * u - 0.1 * v
+    hu = 40 / (90 * s) * np.cos(u / (90 * s)) * np.cos(v / (120 * s)) + 0.15
+    hv = -40 / (120 * s) * np.sin(u / (90 * s)) * np.sin(v / (120 * s)) - 0.1
+    mask = (u - size / 2) ** 2 + (v - size / 2) ** 2 < (0.46 * size) ** 2
+    n_holes = int(6000 * s * s)
+    for ci, cj, r in zip(*rng.uniform(0, size, (2, n_holes)), rng.uniform(0.5, 3, n_holes)):
+        i0, j0 = int(max(ci - 3, 0)), int(max(cj - 3, 0))
+        sl = (slice(i0, i0 + 7), slice(j0, j0 + 7))
+        mask[sl] &= (u[sl] - cj) ** 2 + (v[sl] - ci) ** 2 >= r * r
+    for _ in range(int(40 * s)):  # one-pixel cracks
+        i, j, a = *rng.uniform(0, size, 2), rng.uniform(0, np.pi)
+        t = np.arange(size // 5)
+        ii, jj = (i + t * np.sin(a)).astype(int), (j + t * np.cos(a)).astype(int)
+        ok = (ii < size) & (jj < size)
+        mask[ii[ok], jj[ok]] = False
+    for i, j in rng.integers(1, size - 6, (int(300 * s * s), 2)):  # islands 1x1 .. 4x5 px
+        li, lj = rng.integers(1, 5), rng.integers(1, 6)
+        mask[i - 1 : i + li + 1, j - 1 : j + lj + 1] = False
+        mask[i : i + li, j : j + lj] = True
+    log_w = -2.0 * (1 + np.sin(9 * u / size + 2) * np.cos(7 * v / size)) - rng.uniform(
+        0, 1, u.shape
+    )
+    w = 10.0**log_w
+    w[rng.uniform(size=u.shape) < 0.02] = 2e-5
+    normals = normals_from(hu, hv, 0.5, seed)
+    normals[~mask] = np.nan
+    return truth, normals, mask, w.astype(np.float32)
+
+
+def timed_cpu(fn, repeat):
+    """Median wall and CPU (process) time of `fn`, and its last output."""
+    walls, cpus, out = [], [], None
+    for _ in range(repeat):
+        t, c = time.perf_counter(), time.process_time()
+        out = fn()
+        walls.append(time.perf_counter() - t)
+        cpus.append(time.process_time() - c)
+    return statistics.median(walls), statistics.median(cpus), out
+
+
+def bench_cycles(label, normals, mask, weights, camera, repeat, truth=None, ref=None):
+    """W-cycle against V-cycle PCG, as the outdoor pipeline calls it."""
+
+    def run(cycle, tol):
+        return integrate(
+            normals, mask, weights=weights, camera=camera, robust=False, tol=tol,
+            max_iterations=500, cycle=cycle,
+        )  # fmt: skip
+
+    big = None
+    for tol in (1e-4, 1e-6):
+        rows = {}
+        for cycle in ("V", "W"):
+            wall, cpu, res = timed_cpu(lambda c=cycle, t=tol: run(c, t), repeat)
+            if big is None:
+                sizes = res.component_sizes
+                big = [lab + 1 for lab in range(len(sizes)) if sizes[lab] >= 1000][:3]
+            if truth is not None:
+                acc = "rms vs truth per component " + " / ".join(
+                    f"{rmse(res.height, truth, np.where(res.components == lab, lab, 0)):.6f}"
+                    for lab in big
+                )
+            else:
+                d = res.height - ref
+                acc = (
+                    f"|h - ref(1e-10)| max {np.nanmax(np.abs(d)):.3g} "
+                    f"rms {np.sqrt(np.nanmean(d**2)):.3g}"
+                )
+            rows[cycle] = (wall, cpu, res)
+            print(
+                f"  {label} tol {tol:.0e} {cycle}-cycle: {res.iterations} it, CPU {cpu:.2f} s, "
+                f"wall {wall:.2f} s, {res.n_components} components; {acc}"
+            )
+        (wv, cv, rv), (ww, cw, rw) = rows["V"], rows["W"]
+        print(
+            f"  {label} tol {tol:.0e}: V / W iterations {rv.iterations / rw.iterations:.2f}x, "
+            f"CPU {cv / cw:.2f}x, wall {wv / ww:.2f}x"
+        )
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--relax-sweeps", type=int, default=2000)
     ap.add_argument("--noise-deg", type=float, default=0.5)
     ap.add_argument("--size", type=int, default=SIZE, help="side [px] (1024 = 1 MP)")
+    ap.add_argument(
+        "--pipeline-npz", default=None, help="real height-stage inputs (normals, confidence)"
+    )
+    ap.add_argument("--pipeline-camera", default=None, help="pickled camera for --pipeline-npz")
+    ap.add_argument("--only-cycles", action="store_true", help="run only the W/V-cycle part")
     args = ap.parse_args()
     size = args.size
+
+    print("height stage shape: W-cycle vs V-cycle PCG (as outdoor.py calls it)")
+    f_truth, f_normals, f_mask, f_w = fragmented_scene(size)
+    bench_cycles("synthetic fragmented", f_normals, f_mask, f_w, None, args.repeat, truth=f_truth)
+    if args.pipeline_npz:
+        import os
+        import pickle
+
+        if os.path.exists(args.pipeline_npz):
+            d = np.load(args.pipeline_npz)
+            pn = np.ascontiguousarray(d["normals"], dtype=np.float32)
+            pm = np.all(np.isfinite(pn), axis=-1)
+            pw = np.nan_to_num(d["confidence"]).astype(np.float32)
+            cam = None
+            if args.pipeline_camera:
+                with open(args.pipeline_camera, "rb") as fh:
+                    cam = pickle.load(fh)
+            ref = integrate(pn, pm, weights=pw, camera=cam, tol=1e-10, max_iterations=2000)
+            bench_cycles("pipeline 1 MP", pn, pm, pw, cam, args.repeat, ref=ref.height)
+        else:
+            print(f"  --pipeline-npz {args.pipeline_npz}: not found, skipped")
+    if args.only_cycles:
+        return
 
     truth, hu, hv, mask = surface(size)
     normals = normals_from(hu, hv, args.noise_deg)

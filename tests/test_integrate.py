@@ -403,3 +403,107 @@ def test_dct_path_reaches_the_pcg_minimum(camera):
     assert integrate(n, weights=np.where(U > 10, 1.0, 0.5)).method == "pcg"
     with pytest.raises(InputError, match="dct"):
         integrate(n, m, method="dct")
+
+
+# --- fragmented, strongly weighted domain (like the pipeline's height stage) ----------
+
+
+def _fragmented_scene(size=192, seed=7):
+    """A disc with many small holes, thin cracks and tiny islands, weights over four
+    decades: the shape of the outdoor pipeline's height problem (hundreds of
+    components, confidence from ~1e-5 to 1)."""
+    rng = np.random.default_rng(seed)
+    v, u = np.mgrid[0:size, 0:size].astype(np.float64)
+    truth = 8 * np.sin(u / 23.0) * np.cos(v / 31.0) + 0.15 * u - 0.1 * v
+    hu = 8 / 23.0 * np.cos(u / 23.0) * np.cos(v / 31.0) + 0.15
+    hv = -8 / 31.0 * np.sin(u / 23.0) * np.sin(v / 31.0) - 0.1
+    c = size / 2
+    mask = (u - c) ** 2 + (v - c) ** 2 < (0.45 * size) ** 2
+    for ci, cj, r in zip(*rng.uniform(0, size, (2, 250)), rng.uniform(0.5, 2.5, 250)):
+        mask &= (u - cj) ** 2 + (v - ci) ** 2 >= r * r
+    for _ in range(6):  # one-pixel cracks
+        i, j, a = *rng.uniform(0, size, 2), rng.uniform(0, np.pi)
+        t = np.arange(size // 4)
+        ii, jj = (i + t * np.sin(a)).astype(int), (j + t * np.cos(a)).astype(int)
+        ok = (ii < size) & (jj < size)
+        mask[ii[ok], jj[ok]] = False
+    for i, j in rng.integers(1, size - 4, (60, 2)):  # islands of 1x1 .. 2x3 px
+        li, lj = rng.integers(1, 3), rng.integers(1, 4)
+        mask[i - 1 : i + li + 1, j - 1 : j + lj + 1] = False
+        mask[i : i + li, j : j + lj] = True
+    log_w = -2.0 * (1 + np.sin(9 * u / size + 2) * np.cos(7 * v / size)) - rng.uniform(
+        0, 1, u.shape
+    )
+    w = 10.0**log_w
+    w[rng.uniform(size=u.shape) < 0.02] = 1e-4
+    n = normals_of(hu, hv)
+    noise = rng.normal(0, np.deg2rad(0.5), n.shape)
+    n = n + noise.astype(np.float32)
+    n /= np.linalg.norm(n, axis=-1, keepdims=True)
+    n[~mask] = np.nan
+    return n, mask, w.astype(np.float32), truth
+
+
+def _weighted_direct_solve(n, mask, w):
+    """Independent minimiser of the same edge energy: scipy's sparse direct solve of the
+    weighted normal equations, every component pinned at one pixel."""
+    import scipy.sparse as sp
+    import scipy.sparse.csgraph as csg
+    from scipy.sparse.linalg import spsolve
+
+    p = n[..., 0].astype(np.float64) / n[..., 2]
+    q = n[..., 1].astype(np.float64) / n[..., 2]
+    h, wd = mask.shape
+    idx = -np.ones(mask.shape, np.int64)
+    idx[mask] = np.arange(mask.sum())
+    i0s, i1s, gs, ws = [], [], [], []
+    for di, dj, g in ((0, 1, p), (1, 0, q)):
+        a = mask[: h - di, : wd - dj] & mask[di:, dj:]
+        i0s.append(idx[: h - di, : wd - dj][a])
+        i1s.append(idx[di:, dj:][a])
+        gs.append(0.5 * (g[: h - di, : wd - dj][a] + g[di:, dj:][a]))
+        ws.append(np.minimum(w[: h - di, : wd - dj][a], w[di:, dj:][a]).astype(np.float64))
+    i0, i1, g, we = (np.concatenate(x) for x in (i0s, i1s, gs, ws))
+    m, ne = int(mask.sum()), len(i0)
+    d = sp.csr_matrix(
+        (np.r_[-np.ones(ne), np.ones(ne)], (np.r_[np.arange(ne), np.arange(ne)], np.r_[i0, i1])),
+        shape=(ne, m),
+    )
+    lap = (d.T @ sp.diags(we) @ d).tocsr()
+    b = d.T @ (we * g)
+    _, lab = csg.connected_components(abs(d.T) @ abs(d), directed=False)
+    _, pins = np.unique(lab, return_index=True)
+    keep = np.ones(m, bool)
+    keep[pins] = False
+    z = np.zeros(m)
+    z[keep] = spsolve(lap[keep][:, keep].tocsc(), b[keep])
+    out = np.full(mask.shape, np.nan)
+    out[mask] = z[idx[mask]]
+    return out
+
+
+def test_fragmented_weighted_domain_matches_direct_solve():
+    """A fragmented weighted domain: iterations bounded, and at 1e-6 the per-component
+    rms height error against the truth equal to the direct solve's to the 4th
+    significant digit; at the pipeline's 1e-4 the heights within 0.05 px of it."""
+    n, mask, w, truth = _fragmented_scene()
+    ref = _weighted_direct_solve(n, mask, w)
+    tight = integrate(n, mask, weights=w, tol=1e-6)
+    assert tight.n_components > 40  # the fixture really is fragmented
+    # Measured 32 iterations (W-cycle preconditioner): a regression of the
+    # preconditioner on fragmented weighted domains fails this.
+    assert tight.converged and tight.iterations <= 36, tight.iterations
+    loose = integrate(n, mask, weights=w, tol=1e-4)
+    assert loose.iterations <= 22, loose.iterations  # measured 19
+    for lab in range(1, tight.n_components + 1):
+        c = tight.components == lab
+        e_ref = rmse(ref, truth, c)
+        e_pcg = rmse(tight.height, truth, c)
+        # 4th significant digit of the rms error (measured agreement ~1e-6 relative),
+        # plus the float32 resolution of the returned heights for 2-px islands
+        assert abs(e_pcg - e_ref) <= 1e-4 * e_ref + 1e-6, (lab, e_pcg, e_ref)
+        d = tight.height[c] - ref[c]
+        assert np.abs(d - d.mean()).max() < 1e-4  # measured 1.1e-5 px
+        d = loose.height[c] - ref[c]
+        # the relief is ~20 px; measured 0.027 px at 1e-4 (the residual's tolerance)
+        assert np.abs(d - d.mean()).max() < 0.05

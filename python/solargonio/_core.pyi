@@ -173,6 +173,7 @@ def integrate_normals(
     max_slope_deg: float = 85.0,
     robust_rounds: int = 0,
     reference_depth: float = 1.0,
+    cycle: str = "W",
 ) -> dict[str, Any]:
     """Integrate (H, W, 3) float32 normals (OpenCV frame, n_z < 0 facing the camera).
 

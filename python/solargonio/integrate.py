@@ -7,7 +7,7 @@
 discretised on the edges between 4-neighbouring valid pixels, with the
 gradients ``p, q`` from the normals. The solve runs in Rust
 (`solargonio._core.integrate_normals`): conjugate gradients preconditioned by
-an aggregation-multigrid V-cycle (``"pcg"``, the default), or the thesis's
+an aggregation-multigrid W-cycle (``"pcg"``, the default), or the thesis's
 Horn-Brooks relaxation (``"relaxation"``) as the reference; both reach the
 same minimum.
 
@@ -207,7 +207,7 @@ class Integration:
     method : str
         Solver used (``"pcg"``, ``"dct"``, ``"multigrid"`` or ``"relaxation"``).
     iterations : int
-        Iterations of the solver (CG iterations, V-cycles or relaxation sweeps;
+        Iterations of the solver (CG iterations, W-cycles or relaxation sweeps;
         summed over robust rounds).
     residual_rms : float
         Weighted RMS of the gradient misfit ``z_j - z_i - g_ij`` over the edges
@@ -268,6 +268,7 @@ def integrate(
     robust: bool = False,
     robust_rounds: int = 4,
     reference_depth: float = 1.0,
+    cycle: str = "W",
 ) -> Integration:
     """Integrate a normal map into a height map.
 
@@ -288,7 +289,7 @@ def integrate(
     method : {"auto", "pcg", "multigrid", "relaxation", "dct"}
         ``"auto"``: ``"dct"`` when the domain is the full rectangle (every pixel
         masked and usable) with uniform weights and no robust reweighting, else
-        ``"pcg"``. ``"pcg"``: conjugate gradients with a multigrid V-cycle
+        ``"pcg"``. ``"pcg"``: conjugate gradients with a multigrid W-cycle
         preconditioner, any mask (see bench/bench_integrate.py). ``"dct"``: the
         exact Neumann Poisson solve by discrete cosine transforms (scipy.fft), the
         same minimum in one step, rectangles only. ``"multigrid"``:
@@ -314,6 +315,11 @@ def integrate(
         Reweighting rounds when ``robust`` is True.
     reference_depth : float
         Pinhole only: mean depth each component is scaled to [depth units].
+    cycle : {"W", "V"}
+        Multigrid cycle of ``"pcg"`` and ``"multigrid"``. ``"W"`` (default) solves
+        each coarse level by two cycles of the next: on fragmented domains with
+        strongly varying weights (the outdoor pipeline's height stage) about 2x less
+        CPU than ``"V"`` (bench/bench_integrate.py); ``"V"`` is kept as the baseline.
 
     Returns
     -------
@@ -389,7 +395,7 @@ def integrate(
     if out is None:
         out = _pcg_or_relaxation(
             n, m, wts, cam, solver, tol, max_iterations, max_slope_deg, robust, robust_rounds,
-            reference_depth,
+            reference_depth, cycle,
         )  # fmt: skip
     return Integration(
         height=out["height"],
@@ -410,7 +416,7 @@ def integrate(
 
 def _pcg_or_relaxation(
     n, m, wts, cam, solver, tol, max_iterations, max_slope_deg, robust, robust_rounds,
-    reference_depth,
+    reference_depth, cycle="W",
 ) -> dict:  # fmt: skip
     try:
         return _core.integrate_normals(
@@ -424,6 +430,7 @@ def _pcg_or_relaxation(
             float(max_slope_deg),
             int(robust_rounds) if robust else 0,
             float(reference_depth),
+            str(cycle),
         )
     except RuntimeError as err:  # kernel: the data allow no answer
         raise DegenerateSceneError(str(err)) from None

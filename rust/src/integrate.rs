@@ -27,7 +27,7 @@
 //! Solvers: [`Method::Relaxation`] is the Horn-Brooks scheme (each height
 //! replaced by the weighted mean of its neighbours corrected by the gradients,
 //! in place in red-black order: Gauss-Seidel on `L z = b`), the reference. [`Method::Pcg`] is
-//! conjugate gradients preconditioned by one V-cycle of an aggregation
+//! conjugate gradients preconditioned by one W-cycle of an aggregation
 //! multigrid: 2x2 aggregates keep every coarse level a weighted 4-neighbour
 //! grid Laplacian (the exact Galerkin product of piecewise-constant
 //! prolongation), smoothed by red-black Gauss-Seidel in parallel (rayon).
@@ -63,9 +63,9 @@ pub enum Projection {
 pub enum Method {
     /// Horn-Brooks relaxation (red-black Gauss-Seidel on the normal equations).
     Relaxation,
-    /// Conjugate gradients with an aggregation-multigrid V-cycle preconditioner.
+    /// Conjugate gradients with an aggregation-multigrid W-cycle preconditioner.
     Pcg,
-    /// Stand-alone multigrid V-cycles (same hierarchy as `Pcg`, no Krylov).
+    /// Stand-alone multigrid W-cycles (same hierarchy as `Pcg`, no Krylov).
     Multigrid,
 }
 
@@ -75,7 +75,7 @@ pub struct IntegrateOptions {
     pub method: Method,
     /// Stop when `||b - L z|| <= tol ||b||` (Euclidean norms over valid pixels).
     pub tol: f64,
-    /// Iteration cap (relaxation sweeps, CG iterations or V-cycles).
+    /// Iteration cap (relaxation sweeps, CG iterations or W-cycles).
     pub max_iterations: usize,
     /// Normals tilted more than this from the viewing ray are treated as holes [rad].
     pub max_slope: f64,
@@ -83,6 +83,9 @@ pub struct IntegrateOptions {
     pub robust_rounds: usize,
     /// Pinhole only: arithmetic mean depth each component is scaled to.
     pub reference_depth: f64,
+    /// Multigrid cycles on each coarser level per visit: 2 = W-cycle (default,
+    /// see `COARSE_VISITS`), 1 = V-cycle.
+    pub coarse_visits: usize,
 }
 
 impl Default for IntegrateOptions {
@@ -94,6 +97,7 @@ impl Default for IntegrateOptions {
             max_slope: 85f64.to_radians(),
             robust_rounds: 0,
             reference_depth: 1.0,
+            coarse_visits: COARSE_VISITS,
         }
     }
 }
@@ -329,6 +333,8 @@ struct Multigrid<'a> {
     coarse: Vec<GridLaplacian>,
     /// Factor on the coarse-grid correction.
     scale: f64,
+    /// Cycles on each coarser level per visit (`COARSE_VISITS`).
+    visits: usize,
     /// Scratch per level: right-hand side, solution, residual.
     rhs: Vec<Vec<f64>>,
     sol: Vec<Vec<f64>>,
@@ -345,8 +351,20 @@ const COARSEST_STEPS: usize = 8;
 /// order"). Measured PCG iterations to 1e-6 on a 1 MP disc
 /// (`coarse_scale_sweep`): 1.0: 79, 1.6: 19, 1.8: 12, 1.9: 10, 2.0: 8, 2.2: 12.
 /// 1.9 keeps the coarse correction's error factor (1 - scale) inside (-1, 1)
-/// with margin, so the V-cycle stays a contraction and the preconditioner SPD.
+/// with margin, so the cycle stays a contraction and the preconditioner SPD.
 const COARSE_SCALE: f64 = 1.9;
+
+/// Cycles on level `l + 1` per visit of level `l` (1 = V-cycle, 2 = W-cycle).
+/// Plain 2x2 aggregation loses accuracy level after level (each coarse
+/// problem solved by one cycle of the next is a poor solve), and much more
+/// on a fragmented domain with strongly varying weights than on a disc: on
+/// the pipeline's real 1 MP height problem (253 components, weights from
+/// 2e-5 to 1) PCG needs 93 iterations to 1e-6 with V-cycles and 38 with
+/// W-cycles, for about 2x less CPU in all (a W-cycle costs ~1.1-1.3 V-cycles:
+/// level `l` is visited `2^l` times but has `4^-l` of the cells). Three
+/// visits: 35 iterations but more CPU. Measured with `COARSE_SCALE` 1.5 / 1.8
+/// / 1.9 / 2.0: 46 / 40 / 38 / 37 iterations.
+const COARSE_VISITS: usize = 2;
 
 /// Level `l` of a hierarchy (0 = the fine operator).
 fn lvl<'b>(fine: &'b GridLaplacian, coarse: &'b [GridLaplacian], l: usize) -> &'b GridLaplacian {
@@ -358,7 +376,7 @@ fn lvl<'b>(fine: &'b GridLaplacian, coarse: &'b [GridLaplacian], l: usize) -> &'
 }
 
 impl<'a> Multigrid<'a> {
-    fn new(fine: &'a GridLaplacian, scale: f64) -> Self {
+    fn new(fine: &'a GridLaplacian, scale: f64, visits: usize) -> Self {
         let mut coarse: Vec<GridLaplacian> = Vec::new();
         loop {
             let last = coarse.last().unwrap_or(fine);
@@ -379,13 +397,14 @@ impl<'a> Multigrid<'a> {
             fine,
             coarse,
             scale,
+            visits,
             rhs,
             sol,
             res,
         }
     }
 
-    /// z = M^{-1} r: one symmetric V-cycle from a zero initial guess.
+    /// z = M^{-1} r: one symmetric W-cycle from a zero initial guess.
     fn precondition(&mut self, r: &[f64], z: &mut [f64]) {
         self.rhs[0].copy_from_slice(r);
         self.sol[0].iter_mut().for_each(|v| *v = 0.0);
@@ -444,7 +463,16 @@ impl<'a> Multigrid<'a> {
                 });
             self.sol[l + 1].iter_mut().for_each(|v| *v = 0.0);
         }
-        self.vcycle(l + 1);
+        // W-cycle: the next level is solved by `COARSE_VISITS` cycles of its own
+        // (the coarsest level by its own sweeps, once).
+        let visits = if l + 1 == self.coarse.len() {
+            1
+        } else {
+            self.visits
+        };
+        for _ in 0..visits {
+            self.vcycle(l + 1);
+        }
         // Prolong: add the (scaled) coarse correction to every fine cell.
         {
             let nx = lvl(self.fine, &self.coarse, l).nx;
@@ -494,7 +522,7 @@ pub struct SolveStats {
     pub converged: bool,
 }
 
-/// Solve `L x = b` by conjugate gradients with a multigrid V-cycle
+/// Solve `L x = b` by conjugate gradients with a multigrid W-cycle
 /// preconditioner; `x` is the initial guess and the result.
 pub fn solve_pcg(
     lap: &GridLaplacian,
@@ -503,7 +531,7 @@ pub fn solve_pcg(
     tol: f64,
     max_iter: usize,
 ) -> SolveStats {
-    solve_pcg_scaled(lap, b, x, tol, max_iter, COARSE_SCALE)
+    solve_pcg_scaled(lap, b, x, tol, max_iter, COARSE_SCALE, COARSE_VISITS)
 }
 
 fn solve_pcg_scaled(
@@ -513,6 +541,7 @@ fn solve_pcg_scaled(
     tol: f64,
     max_iter: usize,
     scale: f64,
+    visits: usize,
 ) -> SolveStats {
     let bnorm = dot(b, b).sqrt();
     let n = b.len();
@@ -533,7 +562,7 @@ fn solve_pcg_scaled(
             converged: true,
         };
     }
-    let mut mg = Multigrid::new(lap, scale);
+    let mut mg = Multigrid::new(lap, scale, visits);
     let mut z = vec![0.0; n];
     mg.precondition(&r, &mut z);
     let mut p = z.clone();
@@ -576,13 +605,24 @@ fn solve_pcg_scaled(
     }
 }
 
-/// Solve `L x = b` by stand-alone V-cycles.
+/// Solve `L x = b` by stand-alone W-cycles.
 pub fn solve_multigrid(
     lap: &GridLaplacian,
     b: &[f64],
     x: &mut [f64],
     tol: f64,
     max_iter: usize,
+) -> SolveStats {
+    solve_multigrid_cycles(lap, b, x, tol, max_iter, COARSE_VISITS)
+}
+
+fn solve_multigrid_cycles(
+    lap: &GridLaplacian,
+    b: &[f64],
+    x: &mut [f64],
+    tol: f64,
+    max_iter: usize,
+    visits: usize,
 ) -> SolveStats {
     let bnorm = dot(b, b).sqrt();
     let n = b.len();
@@ -597,7 +637,7 @@ pub fn solve_multigrid(
         };
     }
     let mut rel = dot(&r, &r).sqrt() / bnorm;
-    let mut mg = Multigrid::new(lap, COARSE_SCALE);
+    let mut mg = Multigrid::new(lap, COARSE_SCALE, visits);
     let mut it = 0;
     while rel > tol && it < max_iter {
         mg.precondition(&r, &mut e);
@@ -865,8 +905,23 @@ pub fn label_components(
 fn solve(lap: &GridLaplacian, b: &[f64], x: &mut [f64], opts: &IntegrateOptions) -> SolveStats {
     match opts.method {
         Method::Relaxation => solve_relaxation(lap, b, x, opts.tol, opts.max_iterations),
-        Method::Pcg => solve_pcg(lap, b, x, opts.tol, opts.max_iterations),
-        Method::Multigrid => solve_multigrid(lap, b, x, opts.tol, opts.max_iterations),
+        Method::Pcg => solve_pcg_scaled(
+            lap,
+            b,
+            x,
+            opts.tol,
+            opts.max_iterations,
+            COARSE_SCALE,
+            opts.coarse_visits.max(1),
+        ),
+        Method::Multigrid => solve_multigrid_cycles(
+            lap,
+            b,
+            x,
+            opts.tol,
+            opts.max_iterations,
+            opts.coarse_visits.max(1),
+        ),
     }
 }
 
@@ -1222,13 +1277,128 @@ mod tests {
         for scale in [1.0, 1.6, 1.8, 1.9, 2.0, 2.2] {
             let mut x = vec![0.0; w * h];
             let t = std::time::Instant::now();
-            let s = solve_pcg_scaled(&lap, &b, &mut x, 1e-6, 500, scale);
+            let s = solve_pcg_scaled(&lap, &b, &mut x, 1e-6, 500, scale, COARSE_VISITS);
             println!(
                 "scale {scale}: {} iterations, {:?}",
                 s.iterations,
                 t.elapsed()
             );
         }
+    }
+
+    /// A fragmented, strongly weighted domain like the pipeline's height
+    /// problem: a disc with 1200 seeded holes (1-5 px), 300 islands of 1-6 px
+    /// and thin cracks, weights spanning four decades (smooth log field times
+    /// per-pixel noise, some pixels at 1e-4).
+    fn fragmented(w: usize, h: usize) -> (Vec<f32>, Vec<bool>, Vec<f32>) {
+        let mut state: u64 = 0x9e37_79b9_7f4a_7c15;
+        let mut rnd = move || {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            (state >> 11) as f64 / (1u64 << 53) as f64
+        };
+        let (cu, cv) = (w as f64 / 2.0, h as f64 / 2.0);
+        let rad = 0.45 * w.min(h) as f64;
+        let mut mask = vec![false; w * h];
+        for i in 0..h {
+            for j in 0..w {
+                let (du, dv) = (j as f64 - cu, i as f64 - cv);
+                mask[i * w + j] = du * du + dv * dv < rad * rad;
+            }
+        }
+        for _ in 0..1200 {
+            let (ci, cj, r) = (rnd() * h as f64, rnd() * w as f64, 0.5 + 2.0 * rnd());
+            let (i0, j0) = ((ci - 3.0).max(0.0) as usize, (cj - 3.0).max(0.0) as usize);
+            for i in i0..(i0 + 7).min(h) {
+                for j in j0..(j0 + 7).min(w) {
+                    let (du, dv) = (j as f64 - cj, i as f64 - ci);
+                    if du * du + dv * dv < r * r {
+                        mask[i * w + j] = false;
+                    }
+                }
+            }
+        }
+        for _ in 0..12 {
+            // a crack: a one-pixel line across a sixth of the image
+            let (mut fi, mut fj) = (rnd() * h as f64, rnd() * w as f64);
+            let a = rnd() * std::f64::consts::PI;
+            for _ in 0..w / 6 {
+                let (i, j) = (fi as usize, fj as usize);
+                if i < h && j < w {
+                    mask[i * w + j] = false;
+                }
+                fi += a.sin();
+                fj += a.cos();
+            }
+        }
+        for _ in 0..300 {
+            let (i, j) = ((rnd() * h as f64) as usize, (rnd() * w as f64) as usize);
+            let (li, lj) = (1 + (rnd() * 2.0) as usize, 1 + (rnd() * 3.0) as usize);
+            for a in i.saturating_sub(1)..(i + li + 1).min(h) {
+                for b in j.saturating_sub(1)..(j + lj + 1).min(w) {
+                    mask[a * w + b] = a >= i && a < i + li && b >= j && b < j + lj;
+                }
+            }
+        }
+        let mut hu = vec![0.0; w * h];
+        let mut hv = vec![0.0; w * h];
+        let mut wt = vec![0f32; w * h];
+        for i in 0..h {
+            for j in 0..w {
+                let (u, v) = (j as f64 / w as f64, i as f64 / h as f64);
+                let k = i * w + j;
+                hu[k] = 0.8 * (6.0 * u).cos() * (4.0 * v).sin();
+                hv[k] = 0.5 * (6.0 * u).sin() * (4.0 * v).cos() - 0.2;
+                let log_w = -2.0 * (1.0 + (9.0 * u + 2.0).sin() * (7.0 * v).cos()) - rnd();
+                wt[k] = if rnd() < 0.02 {
+                    1e-4
+                } else {
+                    10f64.powf(log_w) as f32
+                };
+            }
+        }
+        (normals_from_gradients(&hu, &hv), mask, wt)
+    }
+
+    #[test]
+    fn fragmented_weighted_domain_converges_in_few_w_cycles() {
+        let (w, h) = (512, 512);
+        let (n, m, wt) = fragmented(w, h);
+        let g = gradients(&n, w, h, Some(&m), Some(&wt), Projection::Orthographic, 1.5);
+        let e = edges(&g, w, h);
+        let (_, sizes) = label_components(&e.wh, &e.wv, w, h);
+        assert!(
+            sizes.len() > 50,
+            "fixture should be fragmented: {}",
+            sizes.len()
+        );
+        let lap = GridLaplacian::from_edges(w, h, e.wh.clone(), e.wv.clone());
+        let b = rhs(&e, &e.wh, &e.wv, w, h);
+        let tol = 1e-6;
+        let mut xv = vec![0.0; w * h];
+        let v = solve_pcg_scaled(&lap, &b, &mut xv, tol, 500, COARSE_SCALE, 1);
+        let mut xw = vec![0.0; w * h];
+        let s = solve_pcg_scaled(&lap, &b, &mut xw, tol, 500, COARSE_SCALE, COARSE_VISITS);
+        println!(
+            "V-cycle {} iterations, W-cycle {}",
+            v.iterations, s.iterations
+        );
+        assert!(v.converged && s.converged);
+        // The true residual, recomputed here, meets the tolerance.
+        let mut r = vec![0.0; w * h];
+        lap.residual(&b, &xw, &mut r);
+        let rel = dot(&r, &r).sqrt() / dot(&b, &b).sqrt();
+        assert!(rel <= 1.5 * tol, "relative residual {rel}");
+        // Measured 32 W / 45 V iterations; the bounds leave room for rounding,
+        // not for losing the W-cycle's gain.
+        assert!(s.iterations <= 36, "W-cycle iterations {}", s.iterations);
+        assert!(
+            (s.iterations as f64) < 0.8 * v.iterations as f64,
+            "W {} vs V {}",
+            s.iterations,
+            v.iterations
+        );
     }
 
     #[test]

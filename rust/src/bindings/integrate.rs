@@ -10,7 +10,8 @@ use pyo3::types::PyDict;
 /// Integrate a normal map; returns a dict of arrays (see `solargonio.integrate`).
 #[pyfunction]
 #[pyo3(signature = (normals, mask=None, weights=None, pinhole=None, method="pcg", tol=1e-6,
-                    max_iterations=1000, max_slope_deg=85.0, robust_rounds=0, reference_depth=1.0))]
+                    max_iterations=1000, max_slope_deg=85.0, robust_rounds=0, reference_depth=1.0,
+                    cycle="W"))]
 #[allow(clippy::too_many_arguments)]
 fn integrate_normals<'py>(
     py: Python<'py>,
@@ -24,6 +25,7 @@ fn integrate_normals<'py>(
     max_slope_deg: f64,
     robust_rounds: usize,
     reference_depth: f64,
+    cycle: &str,
 ) -> PyResult<Bound<'py, PyDict>> {
     let shape = normals.shape();
     if shape[2] != 3 {
@@ -39,6 +41,15 @@ fn integrate_normals<'py>(
         other => {
             return Err(PyValueError::new_err(format!(
                 "method: unknown {other:?}; use 'pcg', 'multigrid' or 'relaxation'"
+            )))
+        }
+    };
+    let coarse_visits = match cycle {
+        "W" | "w" => 2,
+        "V" | "v" => 1,
+        other => {
+            return Err(PyValueError::new_err(format!(
+                "cycle: unknown {other:?}; use 'W' or 'V'"
             )))
         }
     };
@@ -62,6 +73,7 @@ fn integrate_normals<'py>(
         max_slope: max_slope_deg.to_radians(),
         robust_rounds,
         reference_depth,
+        coarse_visits,
     };
     let res = py
         .allow_threads(|| integrate(n_slice, w, h, m_slice, w_slice, proj, &opts))
