@@ -1972,6 +1972,22 @@ impl GroupEstimate {
         }
     }
 
+    /// Every lane outside the pixel mask (as `estimate_lane` gives it).
+    fn masked() -> Self {
+        let nan = F8::splat(f32::NAN);
+        GroupEstimate {
+            fallback: [false; LANES],
+            kd_unit_sum: [nan; 3],
+            confidence: nan,
+            angle: nan,
+            residual: nan,
+            flags: [flags::MASKED; LANES],
+            valid: [0; LANES],
+            split_kd: [nan; 3],
+            pass: M8([0; LANES]),
+        }
+    }
+
     /// Lane `l` from a scalar estimate.
     fn set_lane(&mut self, l: usize, e: &PixelEstimate) {
         for c in 0..3 {
@@ -2927,12 +2943,14 @@ fn process_chunk_impl<const AVX2: bool>(
         for (g, &m) in group_masked.iter_mut().zip(lanes(&scr.masked, l0)) {
             *g = m != 0;
         }
+        let all_masked = group_masked.iter().all(|&m| m);
         let mut est = match basis {
-            Some(b) if !group_masked.iter().all(|&m| m) => estimate_group(scr, l0, frames, b, p),
-            _ => GroupEstimate::undecided(),
+            _ if all_masked => GroupEstimate::masked(),
+            Some(b) => estimate_group(scr, l0, frames, b, p),
+            None => GroupEstimate::undecided(),
         };
         for l in 0..LANES {
-            if est.fallback[l] || group_masked[l] {
+            if est.fallback[l] || (group_masked[l] && !all_masked) {
                 let j = l0 + l;
                 let e = estimate_lane(scr, j, group_masked[l] || j >= np, frames, ks, basis, p);
                 est.set_lane(l, &e);
