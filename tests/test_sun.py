@@ -12,6 +12,7 @@ import pvlib
 import pytest
 from solargonio.errors import InputError
 from solargonio.sun import (
+    AMBIGUITY_THRESHOLD,
     sun_path_geometry,
     sun_position,
     sun_vectors_enu,
@@ -288,7 +289,7 @@ def test_path_geometry_exact_cone(delta):
     assert abs(g.condition - min(abs(np.sin(d)), np.cos(d) / np.sqrt(2))) < 1e-12
     assert g.offset_condition < 1e-12  # [S, 1] has the null vector (p, -sin d)
     assert g.offset_confounded
-    assert g.ambiguous == (abs(np.sin(d)) < np.sin(np.radians(5.0)))
+    assert g.ambiguous == (abs(np.sin(d)) < AMBIGUITY_THRESHOLD)
     assert g.rms_plane_residual_deg < 1e-9
     assert abs(g.arc_deg - 355.0) < 1e-9
 

@@ -65,9 +65,10 @@ __all__ = [
     "AMBIGUITY_THRESHOLD",
 ]
 
-#: Default ``threshold`` of `sun_path_geometry` (dimensionless): sin(5 deg).
+#: Default ``threshold`` of `sun_path_geometry` (dimensionless): 0.05 (a full day's
+#: ``|sin delta|`` of about sin(2.9 deg); 24 daytime frames reach it at |delta| ~ 7 deg).
 #: See `sun_path_geometry`, Notes, for the reason.
-AMBIGUITY_THRESHOLD = float(np.sin(np.radians(5.0)))
+AMBIGUITY_THRESHOLD = 0.05
 
 # SPA's apparent refraction at sunrise [deg] (pvlib's default) and the sun's
 # angular radius [deg]: refraction is applied only while the geometric elevation
@@ -677,7 +678,7 @@ def sun_path_geometry(dirs, threshold: float = AMBIGUITY_THRESHOLD) -> SunPathGe
     dirs : array_like, shape (N, 3)
         Unit vectors toward the sun in time order, any right-handed frame (ENU
         or camera); N >= 3. Rows are normalised.
-    threshold : float, default sin(5 deg) ~ 0.087
+    threshold : float, default `AMBIGUITY_THRESHOLD` (0.05)
         Below this ``condition`` the normals are called ambiguous.
 
     Returns
@@ -702,14 +703,21 @@ def sun_path_geometry(dirs, threshold: float = AMBIGUITY_THRESHOLD) -> SunPathGe
     (relative to rho) becomes a normal error of about epsilon / condition [rad]
     along that axis.
 
-    Why sin(5 deg): the two mirror candidates n1, n2 (thesis Sec 6.5) predict
-    intensities that differ by ``2 rho sin(delta) (n . p)``. With
-    condition < 0.087 that is below ~9% of rho for a typical ``|n . p| = 0.5``,
-    the size of the residual errors left by sky subtraction and air-mass
-    irradiance normalisation outdoors; the least-squares answer then picks a
-    candidate by noise, so the pipeline must treat normals as two-fold and
-    resolve them by integrability. Around the equinoxes |delta| < 5 deg lasts
-    about 12 days either side.
+    Why 0.05: the two mirror candidates n1, n2 (thesis Sec 6.5) predict
+    intensities that differ by ``2 rho sin(delta) (n . p)``. Below condition 0.05
+    that is below ~5% of rho for a typical ``|n . p| = 0.5``, within the residual
+    errors left by sky subtraction and air-mass irradiance normalisation outdoors;
+    the least-squares answer then picks a candidate by noise, so the pipeline
+    treats normals as two-fold (its equinox stage). Above it the data decide, and
+    the equinox stage, whose per-pixel sky offset then also takes up
+    ``rho sin(delta) (n . p)``, is the worse choice: measured on the synthetic
+    bench scenes at 40 N (`bench/bench_outdoor.py`'s scene, 96 px), MAE of the
+    equinox stage / of least squares at condition 0.056, 0.071, 0.085 (10, 15,
+    20 April): 15.3 / 10.5, 28.5 / 9.3, 70.2 / 7.3 deg (the level ground read
+    as its mirror image); 65 N at 0.075: 32.3 / 9.8; below 0.05 the equinox stage
+    wins (40 N at 0.042: 10.1 / 12.9). At 0 N it stays better up to 0.08 (5.2 /
+    6.5 deg: the level ground has no pole component there). The old sin(5 deg)
+    (0.087) sent those April days to the equinox stage.
 
     A free per-pixel offset c adds the column of ones: [S, 1] has the exact
     null vector (p, -sin delta) for any day, which is what ``offset_condition``
