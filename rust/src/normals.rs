@@ -1343,6 +1343,11 @@ fn fit_pixel_from(
     }
     let mut converged = false;
     let mut sigma = sigma_floor;
+    // Without a sky / bounce model an attached-shadow frame's Jacobian is zero (skipped in
+    // the Gauss-Newton sums below: the same sums, bit for bit, without the frames that add 0).
+    let sky_free = valid
+        .iter()
+        .all(|&f| terms[f].c == 0.0 && terms[f].d == 0.0);
     for _iter in 0..params.max_iter {
         // Residuals and robust scale from the current inliers. `m` is fixed in the
         // iteration: |m|, m.u and m.s_f are computed once (as `predict` and
@@ -1427,6 +1432,9 @@ fn fit_pixel_from(
             } else {
                 0.0
             };
+            if sky_free && litf == 0.0 {
+                continue; // j = 0: the frame adds nothing to the system
+            }
             let mut j = [0.0; 3];
             for k in 0..3 {
                 j[k] = t.e * (litf * t.s[k] + t.c * m_hat[k] + t.d * up[k]);
