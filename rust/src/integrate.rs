@@ -363,7 +363,13 @@ const COARSE_SCALE: f64 = 1.9;
 /// W-cycles, for about 2x less CPU in all (a W-cycle costs ~1.1-1.3 V-cycles:
 /// level `l` is visited `2^l` times but has `4^-l` of the cells). Three
 /// visits: 35 iterations but more CPU. Measured with `COARSE_SCALE` 1.5 / 1.8
-/// / 1.9 / 2.0: 46 / 40 / 38 / 37 iterations.
+/// / 1.9 / 2.0: 46 / 40 / 38 / 37 iterations. On the bench's seeded 1 MP
+/// fragmented scene (295 components, 2 % of the pixels at weight 2e-5) the
+/// gain is smaller: 130 -> 85 iterations to 1e-6, 1.16x less CPU
+/// (bench/bench_integrate.py). Tried and not kept: an energy-minimising step
+/// length on each coarse correction instead of the fixed scale (with flexible
+/// CG): 114 iterations (V) / 48 (W); f32 edge weights with the diagonal
+/// recomputed per pass: 20 % more CPU (the passes are not bandwidth bound here).
 const COARSE_VISITS: usize = 2;
 
 /// Level `l` of a hierarchy (0 = the fine operator).
