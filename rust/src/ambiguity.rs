@@ -40,6 +40,9 @@
 use crate::error::{KernelError, KernelResult};
 use rayon::prelude::*;
 
+/// Row bands of the per-region integrability sums (fixed, so the sums' order is too).
+const INTEGRAL_BANDS: usize = 32;
+
 /// Per-pixel flag bits of [`resolve`] (uint8).
 pub mod flags {
     /// Outside the mask or a candidate is not finite: normal NaN.
@@ -493,59 +496,68 @@ pub fn resolve(
         )
     };
     let (e1, e2, cells, dd) = if h >= 2 && w >= 2 {
-        (0..h - 1)
+        // Fixed bands of cell rows, their sums added in band order: the same bits on every
+        // run (a rayon fold/reduce groups the rows as work stealing happens to split them).
+        let band_rows = (h - 1).div_ceil(INTEGRAL_BANDS);
+        let bands: Vec<_> = (0..h - 1)
+            .step_by(band_rows)
+            .collect::<Vec<_>>()
             .into_par_iter()
-            .fold(zero, |(mut e1, mut e2, mut cells, mut dd), y| {
-                for x in 0..w - 1 {
-                    let c = corners(x, y);
-                    if c.iter().any(|&i| cand[i].is_none()) {
-                        continue;
-                    }
-                    let mut seen = [0i32; 4];
-                    let mut ns = 0;
-                    for &i in &c {
-                        let r = regions[i];
-                        if r > 0 && !seen[..ns].contains(&r) {
-                            seen[ns] = r;
-                            ns += 1;
+            .map(|y0| {
+                let (mut e1, mut e2, mut cells, mut dd) = zero();
+                for y in y0..(y0 + band_rows).min(h - 1) {
+                    for x in 0..w - 1 {
+                        let c = corners(x, y);
+                        if c.iter().any(|&i| cand[i].is_none()) {
+                            continue;
                         }
-                    }
-                    for &r in &seen[..ns] {
-                        let pick = |set: &[(f64, f64)]| -> [(f64, f64); 4] {
-                            let mut g = [(0.0, 0.0); 4];
-                            for k in 0..4 {
-                                g[k] = if regions[c[k]] == r {
-                                    set[c[k]]
-                                } else {
-                                    g0[c[k]]
-                                };
+                        let mut seen = [0i32; 4];
+                        let mut ns = 0;
+                        for &i in &c {
+                            let r = regions[i];
+                            if r > 0 && !seen[..ns].contains(&r) {
+                                seen[ns] = r;
+                                ns += 1;
                             }
-                            g
-                        };
-                        let cw = cell_weight(&c);
-                        let a = curl(&pick(&g1));
-                        let b = curl(&pick(&g2));
-                        let (ea, eb) = (cw * a * a, cw * b * b);
-                        e1[r as usize] += ea;
-                        e2[r as usize] += eb;
-                        dd[r as usize] += (ea - eb) * (ea - eb);
-                        cells[r as usize] += 1;
+                        }
+                        for &r in &seen[..ns] {
+                            let pick = |set: &[(f64, f64)]| -> [(f64, f64); 4] {
+                                let mut g = [(0.0, 0.0); 4];
+                                for k in 0..4 {
+                                    g[k] = if regions[c[k]] == r {
+                                        set[c[k]]
+                                    } else {
+                                        g0[c[k]]
+                                    };
+                                }
+                                g
+                            };
+                            let cw = cell_weight(&c);
+                            let a = curl(&pick(&g1));
+                            let b = curl(&pick(&g2));
+                            let (ea, eb) = (cw * a * a, cw * b * b);
+                            e1[r as usize] += ea;
+                            e2[r as usize] += eb;
+                            dd[r as usize] += (ea - eb) * (ea - eb);
+                            cells[r as usize] += 1;
+                        }
                     }
                 }
                 (e1, e2, cells, dd)
             })
-            .reduce(
-                zero,
-                |(mut a1, mut a2, mut a3, mut a4), (b1, b2, b3, b4)| {
-                    for r in 0..=n_regions {
-                        a1[r] += b1[r];
-                        a2[r] += b2[r];
-                        a3[r] += b3[r];
-                        a4[r] += b4[r];
-                    }
-                    (a1, a2, a3, a4)
-                },
-            )
+            .collect();
+        bands.into_iter().fold(
+            zero(),
+            |(mut a1, mut a2, mut a3, mut a4), (b1, b2, b3, b4)| {
+                for r in 0..=n_regions {
+                    a1[r] += b1[r];
+                    a2[r] += b2[r];
+                    a3[r] += b3[r];
+                    a4[r] += b4[r];
+                }
+                (a1, a2, a3, a4)
+            },
+        )
     } else {
         zero()
     };

@@ -507,11 +507,17 @@ impl<'a> Multigrid<'a> {
     }
 }
 
+/// Dot product, the same bits on every run: rayon's `sum` adds the chunks'
+/// partial sums in whatever tree work stealing made (the 1 MP height map
+/// differed by up to 0.009 between identical runs), so the partials are
+/// collected in chunk order and added sequentially (256 of them at 1 MP).
 fn dot(a: &[f64], b: &[f64]) -> f64 {
-    a.par_chunks(4096)
+    let partial: Vec<f64> = a
+        .par_chunks(4096)
         .zip(b.par_chunks(4096))
         .map(|(x, y)| x.iter().zip(y).map(|(p, q)| p * q).sum::<f64>())
-        .sum()
+        .collect();
+    partial.iter().sum()
 }
 
 fn axpy(alpha: f64, x: &[f64], y: &mut [f64]) {
