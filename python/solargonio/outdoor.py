@@ -1886,7 +1886,8 @@ def _run(
             # The level ground's sky from its own lit frames (`_ground_sky_estimate`) against
             # the shared model's: the one under which the ground's held-out lit frames are
             # best explained by a level Lambertian surface is used (`_ground_sky_choice`).
-            choice = _ground_sky_choice(
+            # the level ground's data, the same for its held-out choice and its own sky
+            level_args = (
                 frames,
                 ground,
                 saturated,
@@ -1895,8 +1896,8 @@ def _run(
                 k_sky,
                 up_cam,
                 noise,
-                sky_est,
             )
+            choice = _ground_sky_choice(*level_args, sky_est)
             ground_info["sky_choice"] = choice
             if choice["chosen"] == "level":
                 # The shared model failed the ground, the largest surface: pixels that are
@@ -1910,16 +1911,7 @@ def _run(
                 shadow_l = albedo_l = None
                 sky_est = sky.estimate_sky(frames, **sky_kwargs, model_pixels=coherent | ground)
                 ground_info["model_fit_pixels"] = int(((coherent | ground) & mask).sum())
-                ground_sky = _ground_sky_estimate(
-                    frames,
-                    ground,
-                    saturated,
-                    sun_cam,
-                    ground_info["irradiance"],
-                    k_sky,
-                    up_cam,
-                    noise,
-                )
+                ground_sky = _ground_sky_estimate(*level_args)
                 # the shared estimate leaves the ground to its own term
                 sky_est.term[ground] = np.nan
                 sky_est.source[ground] = sky.SOURCE_NONE
