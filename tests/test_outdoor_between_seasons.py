@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 from solargonio import synth
 from solargonio.outdoor import input_from_scene, run_outdoor
-from solargonio.sun import sun_path_geometry
+from solargonio.sun import AMBIGUITY_THRESHOLD, sun_path_geometry
 
 MAE_40N = 7.0  # deg, measured 5.34
 MAE_65N = 12.5  # deg, measured 9.47
@@ -52,7 +52,8 @@ def test_april_day_is_not_read_as_an_equinox(date, latitude, max_mae):
     scene = _scene(date, latitude)
     inp = input_from_scene(scene)
     geometry = sun_path_geometry(inp.sun_cam)
-    assert 0.05 < geometry.condition < 0.087  # the days the old threshold sent to the equinox stage
+    # the days the old threshold, sin 5 deg = 0.087, sent to the equinox stage
+    assert AMBIGUITY_THRESHOLD < geometry.condition < np.sin(np.radians(5.0))
     res = run_outdoor(inp, mesh="none")
     err, coverage = _errors(res, scene)
     assert not res.report["statistics"]["conditioning"]["ambiguous_path"]
