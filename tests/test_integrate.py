@@ -170,6 +170,9 @@ def test_bad_arguments_are_input_errors():
         integrate(n, method="fft")
     with pytest.raises(InputError, match="camera"):
         integrate(n, camera=(100.0, -1.0, 10.0, 10.0))
+    # a full, uniform domain takes the DCT path, which has no multigrid: still refused
+    with pytest.raises(InputError, match="cycle"):
+        integrate(n, cycle="X")
 
 
 def test_noisy_normals():

@@ -348,6 +348,8 @@ def integrate(
     """
     if method not in _METHODS:
         raise InputError(f"method: unknown {method!r}; use one of {', '.join(_METHODS)}")
+    if cycle not in ("W", "V"):  # here, not in the kernel: the DCT path never reaches it
+        raise InputError(f"cycle: unknown {cycle!r}; use 'W' or 'V'")
     solver = method
     n = _as_normals(normals)
     h, w = n.shape[:2]
