@@ -35,8 +35,12 @@ Part 3 — skip logic: a Lambertian scene (no highlights) vs the same with highl
 truth (unique / two-fold, right / wrong candidate, sunlit frames, cast shadows, uncertainty,
 highlights, sky left over, object): where the mean's tail comes from.
 
+Part 1b (``--seeds 7,8,9``) — the full pipeline (c) on every part-1 scene once per scene seed
+(the seed draws the texture, the body colours and the noise; part 1 uses seed 7): the spread
+that one seed's row hides.
+
 Usage: ``python bench/bench_outdoor.py [--size 96] [--repeat 3] [--no-1mp | --only-1mp]
-[--breakdown]``.
+[--breakdown] [--seeds 7,8,9 [--only-seeds]]``.
 """
 
 from __future__ import annotations
@@ -160,8 +164,10 @@ def _lsq(dlum, sun, mask, valid):
     return fit_normals(dlum, sun, irradiance=None, mask=mask, valid=valid)
 
 
-def _one_scene(lat, label, date, size, repeat, objects_alone=False, **scene_options):
-    scene = synth.sun_path_scene(
+def _bench_scene(lat, date, size, seed=7, **scene_options):
+    """The part-1 scene at ``lat`` on ``date``: every realism option on; ``seed`` draws the
+    texture, the body colours and the noise (the geometry is the same for every seed)."""
+    return synth.sun_path_scene(
         latitude_deg=lat,
         longitude_deg=0.0,
         date=date,
@@ -175,9 +181,13 @@ def _one_scene(lat, label, date, size, repeat, objects_alone=False, **scene_opti
         cast_shadows=True,
         airmass=True,
         noise=0.005,
-        seed=7,
+        seed=seed,
         **scene_options,
     )
+
+
+def _one_scene(lat, label, date, size, repeat, objects_alone=False, **scene_options):
+    scene = _bench_scene(lat, date, size, **scene_options)
     inp = input_from_scene(scene)
     mask = scene.mask
     t_d, n_d = median_time(partial(baseline_lambertian, inp.frames, inp.sun_cam, mask), repeat)
@@ -382,6 +392,43 @@ def part1(size, repeat):
     return rows
 
 
+def seed_spread(size, seeds):
+    """The full pipeline (c) on every part-1 scene once per scene seed: how much of a row of
+    part 1 (seed 7) is that seed's texture, colours and noise. Returns rows of (scene, per-seed
+    scores, mean MAE, worst MAE)."""
+    scenes = [(lat, label, date, {}) for lat, label, date in SCENES]
+    scenes.append((*COATED_SCENE, COATED_OPTIONS))
+    rows = []
+    for lat, label, date, options in scenes:
+        per_seed = []
+        for seed in seeds:
+            scene = _bench_scene(lat, date, size, seed=seed, **options)
+            res = run_outdoor(input_from_scene(scene), mesh="none")
+            amb = res.fit.ambiguous if res.fit is not None else None
+            per_seed.append(score(res.normals, scene, res.geometry.pole, amb))
+        maes = [r["mae_deg"] for r in per_seed]
+        rows.append((f"lat {lat:g} {label}", per_seed, float(np.mean(maes)), float(np.max(maes))))
+        print(f"  done seeds, lat {lat:g} {label}", file=sys.stderr)
+    return rows
+
+
+def _print_seed_spread(size, seeds):
+    print(f"\n# Part 1b: the full pipeline (c) over scene seeds {seeds} (texture, colours, noise)")
+    print(
+        f"{'scene':28s} "
+        + " ".join(f"{'seed ' + str(s):>24s}" for s in seeds)
+        + "  mean MAE  worst"
+    )
+    for name, per_seed, mean, worst in seed_spread(size, seeds):
+        cells = []
+        for r in per_seed:
+            right = r.get("right_candidate")
+            rt = "" if right is None else f" r{right:.3f}"
+            cells.append(f"{r['mae_deg']:5.2f}/{r['coverage']:.3f}{rt}".rjust(24))
+        print(f"{name:28s} " + " ".join(cells) + f"  {mean:8.2f}  {worst:5.2f}")
+    print("(cells: MAE deg / coverage, r = fraction of two-fold pixels on the right candidate)")
+
+
 def _child(mode: str, *args: str) -> None:
     """Run in a fresh process: print seconds, peak RSS [bytes] and one more number."""
     if mode == "decode":
@@ -538,6 +585,13 @@ def main():
     ap.add_argument(
         "--breakdown", action="store_true", help="error of (c) by pixel category (part 1)"
     )
+    ap.add_argument(
+        "--seeds",
+        default="",
+        help="comma-separated scene seeds: adds part 1b, the full pipeline once per seed "
+        "(e.g. 7,8,9; part 1 uses seed 7)",
+    )
+    ap.add_argument("--only-seeds", action="store_true", help="run part 1b alone (needs --seeds)")
     ap.add_argument("--child", nargs="+", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.child:
@@ -546,8 +600,14 @@ def main():
 
     import importlib.util
 
+    seeds = [int(x) for x in args.seeds.split(",") if x.strip()]
     if args.only_1mp:
         _print_part2(args.repeat)
+        return
+    if args.only_seeds:
+        if not seeds:
+            ap.error("--only-seeds needs --seeds, e.g. --seeds 7,8,9")
+        _print_seed_spread(args.size, seeds)
         return
     print(f"# Part 1: accuracy vs time, {args.size}x{args.size}, 24 frames, all realism on")
     if importlib.util.find_spec("solargonio.ambiguity") is None:
@@ -572,6 +632,8 @@ def main():
             print(f"{'category':44s} {'pixels':>7s} {'share':>6s} {'MAE':>7s} {'of error':>8s}")
             for name, k, share, mae, contrib in r["breakdown"]:
                 print(f"{name:44s} {k:7d} {share:6.3f} {mae:7.2f} {contrib:8.3f}")
+    if seeds:
+        _print_seed_spread(args.size, seeds)
     print("\n# Part 3: skip logic (time saved when a scene needs less)")
     p3 = part3(args.size, args.repeat)
     for k, v in p3.items():
