@@ -406,6 +406,88 @@ def material_segments(
     return material, segment
 
 
+#: `_direction_jumps`: neighbours whose in-plane directions ``m/|m|`` differ by more than this
+#: [degrees] (and by `DIRECTION_JUMP_Z` of their own noise) are on an occlusion boundary or a
+#: crease. Measured with the defaults on the bench's synthetic equinox scenes (96 px): 52 / 75 /
+#: 55 % of the pixels on a boundary between two objects are found at 0 / 40 / 65 N, 1.3 / 0.4 /
+#: 1.0 % of the others are (limbs, the ground's contact shadows); Mitsuba equinox renders (true
+#: mask): 0.8-3.9 % of the pixels off object boundaries (the box's creases among them).
+DIRECTION_JUMP_DEG = 30.0
+DIRECTION_JUMP_Z = 4.0
+#: ... and the two in-plane vectors ``m`` this fraction of the largest ``|m|`` nearby apart
+#: (next to n = +-pole the direction turns fast, ``m`` does not).
+DIRECTION_JUMP_REL = 0.45
+
+
+def _direction_jumps(
+    m, dir_sd, ok, min_deg=DIRECTION_JUMP_DEG, min_z=DIRECTION_JUMP_Z, min_rel=DIRECTION_JUMP_REL
+):
+    """Pixels (both of each 4-neighbour pair) where the in-plane direction ``m/|m|`` jumps.
+
+    The in-plane direction is what the equinox sun path measures free of the albedo (a
+    texture scales ``|m|``, not its direction) and of the undecided sign, so its jumps mark
+    occlusion boundaries and creases without depending on either; across a smooth surface it
+    turns gradually, except next to ``n = +-pole`` where ``m`` passes through 0 and its
+    direction through every angle (``m`` itself stays smooth there): a jump also needs the
+    vectors to differ by ``min_rel`` of the largest ``|m|`` within 4 px. ``m`` (H, W, 3) is
+    the in-plane fit, ``dir_sd`` (H, W) the direction's 1-sigma noise [radians], ``ok`` the
+    pixels with an in-plane fit.
+    """
+    from scipy import ndimage
+
+    H, W = ok.shape
+    mv = np.where(ok[..., None], np.nan_to_num(m), 0.0)
+    mag = np.linalg.norm(mv, axis=-1)
+    mhat = mv / np.maximum(mag, 1e-300)[..., None]
+    scale = ndimage.maximum_filter(mag, size=9)
+    jumps = np.zeros((H, W), bool)
+    sd = np.where(np.isfinite(dir_sd), dir_sd, np.inf)
+    for a, b in (
+        ((slice(None, -1), slice(None)), (slice(1, None), slice(None))),
+        ((slice(None), slice(None, -1)), (slice(None), slice(1, None))),
+    ):
+        pair = ok[a] & ok[b]
+        pair &= np.linalg.norm(mv[a] - mv[b], axis=-1) > min_rel * np.maximum(scale[a], scale[b])
+        ang = np.arccos(np.clip(np.sum(mhat[a] * mhat[b], -1), -1.0, 1.0))
+        jump = pair & (ang > math.radians(min_deg)) & (ang > min_z * np.hypot(sd[a], sd[b]))
+        jumps[a] |= jump
+        jumps[b] |= jump
+    return jumps
+
+
+def _split_at_direction_jumps(material, segment, jumps, min_pixels: int = 20):
+    """Segments (`material_segments`) re-cut so that none connects across ``jumps``.
+
+    A material's connected part can span two objects that touch in the image (one occluding
+    the other) or two faces of a crease: its albedo envelope then mixes both and the
+    integrability pieces built on it cross the occlusion. The parts are taken off the jump
+    pixels; each jump pixel then joins the nearest part of its material. Parts smaller than
+    ``min_pixels`` get label 0 (as in `material_segments`).
+    """
+    from scipy import ndimage
+
+    inside = segment >= 0
+    out = np.where(inside, 0, -1).astype(np.int32)
+    nxt = 1
+    for k in np.unique(material[inside]):
+        here = (material == k) & inside
+        lab, n = ndimage.label(here & ~jumps, structure=np.ones((3, 3), bool))
+        if n == 0:
+            continue
+        if (here & jumps).any():
+            near = ndimage.distance_transform_edt(
+                lab == 0, return_distances=False, return_indices=True
+            )
+            lab = np.where(here, lab[near[0], near[1]], 0)
+        sizes = np.bincount(lab.ravel(), minlength=n + 1)
+        big = np.flatnonzero(sizes[1:] >= min_pixels) + 1
+        relabel = np.zeros(n + 1, np.int32)
+        relabel[big] = np.arange(nxt, nxt + big.size, dtype=np.int32)
+        out[here] = relabel[lab[here]]
+        nxt += big.size
+    return out
+
+
 @dataclass
 class EquinoxNormals:
     """Result of `equinox_normals`. Maps are (H, W[, 3]), camera frame; NaN = unknown."""
@@ -1249,6 +1331,7 @@ def equinox_normals(
     ground_dir_deg: float = 3.0,
     ground_sky_ratio: float = 1.3,
     local_check: bool = True,
+    occlusion_split_deg: float | None = DIRECTION_JUMP_DEG,
 ) -> EquinoxNormals:
     """Normals on a near-great-circle sun path from albedo evidence, visibility and integrability.
 
@@ -1331,6 +1414,11 @@ def equinox_normals(
         LOCALLY_CONTRADICTED (its normal kept; `equinox_stage` multiplies its confidence by
         `LOCAL_CHECK_CONFIDENCE`, the pipeline flags it LOW_MARGIN). Planar segments are not
         checked (both of their candidate planes are integrable).
+    occlusion_split_deg : float or None
+        Segments are cut where the in-plane direction ``m/|m|`` of neighbours jumps by more
+        than this [degrees] (`_direction_jumps`: occlusion boundaries and creases, found
+        without the albedo or the sign), so that no segment's albedo envelope and no
+        integrability piece spans two surfaces. None: materials' connected parts only.
 
     Returns
     -------
@@ -1413,6 +1501,26 @@ def equinox_normals(
                 "fhw,fhwc->hwc", w.astype(np.float32), np.nan_to_num(stack).astype(np.float32)
             )
     material, segment = material_segments(chroma, m_ & fit.valid)
+    split_info = {"enabled": occlusion_split_deg is not None}
+    if occlusion_split_deg is not None:
+        mvec = fit.m.astype(np.float64)
+        mag = np.linalg.norm(mvec, axis=-1)
+        cov = fit.cov.astype(np.float64)
+        dir_sd = np.sqrt(np.maximum(cov[..., 0] + cov[..., 3], 0.0) / 2.0) / np.maximum(mag, 1e-12)
+        jumps = _direction_jumps(
+            mvec,
+            dir_sd,
+            m_ & fit.valid & (mag > 0),
+            min_deg=float(occlusion_split_deg),
+        )
+        before = int(segment.max(initial=0))
+        segment = _split_at_direction_jumps(material, segment, jumps)
+        split_info.update(
+            deg=float(occlusion_split_deg),
+            jump_pixels=int(jumps.sum()),
+            segments_before=before,
+            segments_after=int(segment.max(initial=0)),
+        )
     out = _solve(fit, m_, material, segment, p, up, ray, opts)
     bounce_rounds = 0
     if up is not None and ground_albedo > 0 and bounce_rounds_max > 0:
@@ -1431,6 +1539,7 @@ def equinox_normals(
             out = _solve(fit, m_, material, segment, p, up, ray, opts)
             bounce_rounds += 1
     out.report["bounce_rounds"] = bounce_rounds
+    out.report["occlusion_split"] = split_info
     out.report["ground_albedo"] = ground_albedo if up is not None else None
     return out
 
