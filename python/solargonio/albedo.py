@@ -1501,6 +1501,11 @@ def equinox_normals(
                 "fhw,fhwc->hwc", w.astype(np.float32), np.nan_to_num(stack).astype(np.float32)
             )
     material, segment = material_segments(chroma, m_ & fit.valid)
+    # The sky scale is read on the unsplit segments: a cut segment's new rim fails more folds'
+    # depth test, and the level-ground prior's sky test reads the scale at a knife edge
+    # (bench scene seed 9 at 40 N: 1.526 -> 1.548 from 234 -> 189 fold pixels refused the
+    # whole ground, 4312 px).
+    unsplit = segment
     split_info = {"enabled": occlusion_split_deg is not None}
     if occlusion_split_deg is not None:
         mvec = fit.m.astype(np.float64)
@@ -1521,7 +1526,7 @@ def equinox_normals(
             segments_before=before,
             segments_after=int(segment.max(initial=0)),
         )
-    out = _solve(fit, m_, material, segment, p, up, ray, opts)
+    out = _solve(fit, m_, material, segment, p, up, ray, opts, scale_segment=unsplit)
     bounce_rounds = 0
     if up is not None and ground_albedo > 0 and bounce_rounds_max > 0:
         # Light from the sunlit ground (E_f max(0, u.s_f) x ground albedo x (1 - n.u)/2):
@@ -1536,7 +1541,7 @@ def equinox_normals(
             b = np.nan_to_num(out.albedo) * ground_albedo * (1.0 - nu) / 2.0
             b = np.where(np.isfinite(out.albedo), b, 0.0).astype(np.float32)
             fit = fit_in_plane(lum, sun, p, bounce=(h, b), **fit_kw)
-            out = _solve(fit, m_, material, segment, p, up, ray, opts)
+            out = _solve(fit, m_, material, segment, p, up, ray, opts, scale_segment=unsplit)
             bounce_rounds += 1
     out.report["bounce_rounds"] = bounce_rounds
     out.report["occlusion_split"] = split_info
@@ -1544,8 +1549,11 @@ def equinox_normals(
     return out
 
 
-def _solve(fit, m_, material, segment, p, up, ray, o) -> EquinoxNormals:
-    """Albedo evidence, candidates, visibility, sky evidence and the choice, for one fit."""
+def _solve(fit, m_, material, segment, p, up, ray, o, scale_segment=None) -> EquinoxNormals:
+    """Albedo evidence, candidates, visibility, sky evidence and the choice, for one fit.
+
+    ``scale_segment``: the segments whose folds read the sky scale (`_fold_sky_scale`),
+    default ``segment``."""
     H, W = m_.shape
     flags = np.zeros((H, W), np.uint16)
     flags[~m_] |= np.uint16(EquinoxFlag.OUTSIDE)
@@ -1571,7 +1579,7 @@ def _solve(fit, m_, material, segment, p, up, ray, o) -> EquinoxNormals:
             mhat,
             c,
             ok,
-            segment,
+            segment if scale_segment is None else scale_segment,
             up,
             ground_albedo,
             o["envelope_quantile"],
