@@ -1281,10 +1281,11 @@ def _decide(
             by = "integrability"
         elif sky_ok and abs(row["sky_evidence"]) >= evidence_min:
             choice, by = (1 if row["sky_evidence"] > 0 else 2), "sky (validated by visibility)"
-        elif sel.size >= min_pixels:
-            choice, by = -1, "undecided"
         else:
-            by = "integrability (small piece, the kernel's refined choice)"
+            # Undecided by the kernel and by the sky. A piece below ``min_pixels`` once kept
+            # the kernel's refined (per-pixel ICM) guess: on the bench's 96 px equinox scenes at
+            # 0 N those guesses were mostly wrong (seeds 8-9: 9 of 10 pieces >= 10 px, z 0.1-2.3).
+            choice, by = -1, "undecided" if sel.size >= min_pixels else "undecided (small piece)"
         if choice == 1:
             nf[sel] = n1_f[sel]
         elif choice == 2:

@@ -1,0 +1,59 @@
+"""Pieces of a region neither integrability nor the sky decides stay unknown (`albedo._decide`).
+
+A piece (integrability region x segment) smaller than ``min_piece_pixels`` in a region the
+kernel calls undecided used to keep the kernel's refined per-pixel guess, returned as an answer
+with nothing significant behind it; on the bench's 0 N equinox scenes those guesses were mostly
+the wrong candidate. Now they are unknown (NaN) and flagged UNDECIDED like the bigger pieces.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from solargonio import synth
+from solargonio.albedo import EquinoxFlag, equinox_normals
+from solargonio.outdoor import clear_sky_irradiance, clear_sky_ratio, input_from_scene
+
+
+def test_no_answer_without_a_decision_at_the_equator():
+    sc = synth.sun_path_scene(
+        latitude_deg=0.0,
+        longitude_deg=0.0,
+        date="2026-03-20",
+        n_frames=24,
+        size=(64, 64),
+        texture=True,
+        multicolor=True,
+        material="shiny",
+        noise=0.005,
+        seed=8,
+    )
+    inp = input_from_scene(sc)
+    dni, _ = clear_sky_irradiance(inp.sun_elevation_deg)
+    eq = equinox_normals(
+        inp.frames,
+        inp.sun_cam,
+        mask=sc.mask,
+        valid=~inp.saturated,
+        irradiance=dni,
+        sky_profile=clear_sky_ratio(inp.sun_elevation_deg) * dni / dni.mean(),
+        up_cam=inp.up_cam(),
+    )
+    regions = {int(r["label"]): r for r in eq.resolution.region_table}
+    rows = eq.report["region_decisions"]
+    # No piece keeps the kernel's choice (choice 0) in a region the kernel left undecided.
+    kept = [r for r in rows if r["choice"] == 0 and r["region"] > 0]
+    assert all(not regions[r["region"]]["undecided"] for r in kept)
+    small = [r for r in rows if r["decided_by"] == "undecided (small piece)"]
+    assert sum(r["pixels"] for r in small) > 50  # this scene has such pieces (measured 314 px)
+    undecided = (eq.flags & EquinoxFlag.UNDECIDED) != 0
+    assert not np.any(np.isfinite(eq.normals[undecided]))
+    # The returned two-fold pixels: the wrong candidate (the mirror about the path plane closer
+    # to the truth by 2 deg) on 5 of 117 pixels (0.957 right); with the small pieces' guesses
+    # kept, 51 of 431 (0.882). Bound: 0.92.
+    pole = eq.fit.pole
+    fin = sc.mask & np.all(np.isfinite(eq.normals), -1) & eq.ambiguous
+    n, t = eq.normals[fin].astype(np.float64), sc.normals[fin]
+    e = np.degrees(np.arccos(np.clip(np.sum(n * t, -1), -1, 1)))
+    m = n - 2.0 * (n @ pole)[:, None] * pole
+    em = np.degrees(np.arccos(np.clip(np.sum(m * t, -1), -1, 1)))
+    assert np.mean(~(em + 2.0 < e)) >= 0.92, np.mean(~(em + 2.0 < e))
