@@ -140,6 +140,58 @@ def test_up_reading_beside_a_ground_facing_neighbour_is_bounce_lit():
     assert not out[8:, 8:].any()  # beyond the neighbour window (3 px) nothing changes
 
 
+def test_bounce_lit_verdict_carries_over_the_rest_of_the_underside():
+    # An underside six rows deep read as level (the bounce alone lights it: the ground's
+    # curve), below a ground-facing sunlit side. The neighbour test reaches 3 rows from the
+    # side; the rest of the underside is found only by carrying the verdict to neighbours that
+    # read as level with a continuing albedo, never into the level ground found from its own
+    # sequences (`level`), never to a reading that is not level, and not at all without `level`.
+    from solargonio.outdoor import BOUNCE_GROW_STEPS, _bounce_lit_by_neighbours
+
+    up = np.array([0.0, -1.0, 0.0])  # camera looking horizontally: the zenith is -y
+    el = np.radians(np.linspace(15, 75, 12))
+    az = np.linspace(-1.2, 1.2, 12)
+    sun = np.stack([np.cos(el) * np.sin(az), -np.sin(el), -np.cos(el) * np.cos(az)], 1)
+    E = np.ones(12)
+    H, W = 16, 16
+    rng = np.random.default_rng(5)
+    normals = np.zeros((H, W, 3))
+    normals[:] = up
+    albedo = np.where(np.arange(W)[None] % 4 < 2, 0.10, 0.16) * np.ones((H, 1))  # level ground
+    down = np.array([0.0, 0.6, -0.8])  # n.u = -0.6, facing the camera
+    side, under = (slice(0, 5), slice(4, 12)), (slice(5, 11), slice(4, 12))
+    normals[side] = down
+    albedo[side] = 0.5
+    # the underside's reading: 0.5 * 0.2 * (1 + 0.6) / 2 = 0.08, with +-8 % texture
+    albedo[under] = 0.08 * rng.uniform(0.92, 1.08, (6, 8))
+    tilted = np.array([0.0, -0.6, -0.8])  # n.u = 0.6: not a level reading
+    normals[9, 7] = tilted
+    ground_curve = np.clip(sun @ up, 0, None)
+    lum = np.einsum("hw,f->fhw", albedo, E * ground_curve)
+    lum[:, side[0], side[1]] = 0.5 * np.clip(sun @ down, 0, None)[:, None, None]
+    lum += rng.normal(0.0, 0.002, lum.shape)
+    valid = np.ones((12, H, W), bool)
+    known = np.ones((H, W), bool)
+    level = np.ones((H, W), bool)
+    level[side] = level[under] = False  # the level test finds the ground, not the underside
+    args = (lum, valid, sun, E, up, albedo, known, normals)
+    alone = _bounce_lit_by_neighbours(*args)
+    grown = _bounce_lit_by_neighbours(*args, level=level)
+    assert alone[5:8, 4:12].all()  # within the neighbour window (3 px) of the side
+    assert not alone[8:11, 4:12].any()  # beyond it: returned as level, 100-150 deg off
+    deep = np.zeros((H, W), bool)
+    deep[8:11, 4:12] = True
+    deep[9, 7] = False
+    assert BOUNCE_GROW_STEPS >= 3
+    assert grown[deep].all()  # the rest of the underside
+    assert not grown[9, 7]  # a reading that is not level is not carried to
+    assert not grown[11:, :].any()  # the level ground below is not (albedo 0.10: within 1.3x)
+    np.testing.assert_array_equal(grown & ~deep, alone)  # nothing else changes
+    # Without the level map the ground below would be taken: that is what `level` prevents.
+    no_level = _bounce_lit_by_neighbours(*args, level=np.zeros((H, W), bool))
+    assert no_level[11, 4:12].any()
+
+
 def test_bounce_lit_undersides_are_unknown_end_to_end():
     scene = _scene(0.0)
     res = run_outdoor(input_from_scene(scene), mesh="none")

@@ -1747,6 +1747,7 @@ def _run(
     shadow = None
     fit0 = n0 = None
     ground = None  # the level ground whose sky is estimated apart (`_level_ground`)
+    level_ground_px = None  # the level ground found (`_level_ground`), whichever sky it takes
     ground_info: dict = {"pixels": 0, "reason": "no first fit"}
     level_inputs = None  # the sky stage's inputs with the level ground as level (normal up)
     separate_ground = separate_ground_sky and not sun_path_geometry(sun_cam).ambiguous
@@ -1785,6 +1786,8 @@ def _run(
             ground, ground_alb, ground_sky_coef, ground_info = _level_ground_blocks(
                 lum, valid, sun_cam, E_prior, k_sky, up_cam, mask, noise, view
             )
+            # (kept whatever sky it takes: the bounce-lit test does not grow into it)
+            level_ground_px = ground & mask
             ground = ground if ground.any() else None
         if not sun_path_geometry(sun_cam).ambiguous:
             lum = None  # only the equinox stage reads the luminance with its sky again
@@ -2417,7 +2420,15 @@ def _run(
     bounce_lit = np.zeros((H, W), bool)
     if equinox is None and not geometry.ambiguous:  # (the equinox stage decides its own)
         bounce_lit = _bounce_lit_by_neighbours(
-            dlum, dvalid, sun_cam, irradiance_raw, inp.up_cam(), alb_l, mask & known, normals
+            dlum,
+            dvalid,
+            sun_cam,
+            irradiance_raw,
+            inp.up_cam(),
+            alb_l,
+            mask & known,
+            normals,
+            level=level_ground_px,
         )
     never |= bounce_lit
     flags[never] |= FLAG_NEVER_LIT
@@ -3359,9 +3370,27 @@ BOUNCE_NEIGHBOUR_MAX_UP = -0.1
 #: ... whose albedo is within this factor of the one the pixel would need if it had the
 #: neighbour's normal and were lit by the ground's bounce alone.
 BOUNCE_NEIGHBOUR_ALBEDO_FACTOR = 2.0
+#: A bounce-lit verdict carries to an 8-neighbour that reads as level (n.u above this: lit by
+#: the bounce alone a surface shows the ground's curve exactly, so its sun reading is the level
+#: plane's; measured: the undersides missed read 0.91-1.0, the sunlit pixels such growth took
+#: on the Mitsuba renders 0.3-0.8) ...
+BOUNCE_GROW_MIN_UP = 0.9
+#: ... whose sequence the ground's curve explains as well, whose albedo is within this factor
+#: of the verdict's pixel ...
+BOUNCE_GROW_ALBEDO_FACTOR = 1.3
+#: ... and which is not the level ground found from its own sequences (`_level_ground`; it holds
+#: no underside: 0-1 pixel with a true n.u < 0 on the bench's solstice scenes), for at most this
+#: many steps (pixels) from the pixels the neighbour test found. Measured (bench/pbr/RESULTS.md,
+#: solstice3): an underside's own neighbours are mostly unknown already (the rest of the
+#: underside, NEVER_LIT), so the ground-facing pixel the test needs is often beyond its window
+#: (coated synth lat 40: 23 undersides returned 143 deg off); growth without these bounds ran
+#: along the textured ground (lat 0: coverage 0.89 -> 0.75).
+BOUNCE_GROW_STEPS = 4
 
 
-def _bounce_lit_by_neighbours(dlum, valid, sun_cam, irradiance, up_cam, albedo, known, normals):
+def _bounce_lit_by_neighbours(
+    dlum, valid, sun_cam, irradiance, up_cam, albedo, known, normals, level=None
+):
     """Up-facing sun readings that a ground-facing neighbour explains as bounce-lit: (H, W) bool.
 
     A surface the sun never reaches but the ground lights (an object's underside) shows
@@ -3379,6 +3408,13 @@ def _bounce_lit_by_neighbours(dlum, valid, sun_cam, irradiance, up_cam, albedo, 
     undersides of 0 deg N came back 110-150 deg off at 0.46-0.66x the median albedo. A dark
     ground pixel at the foot of a bright object meets the test too: its sequence is the same
     curve, so unknown is the honest answer there as well.
+
+    With ``level`` (the level ground found from its own sequences, `_level_ground`; (H, W)
+    bool) the verdict then carries, for ``BOUNCE_GROW_STEPS`` pixels, to neighbours that read
+    as level (``BOUNCE_GROW_MIN_UP``), whose albedo continues it (``BOUNCE_GROW_ALBEDO_FACTOR``),
+    whose sequence is the ground's curve as well and which are not in ``level``: the rest of an
+    underside whose own neighbours are unknown already. Without ``level`` (the level test did
+    not run) nothing tells the ground at the objects' feet from an underside: no growth.
     """
     H, W = dlum.shape[1:]
     out = np.zeros((H, W), bool)
@@ -3416,10 +3452,43 @@ def _bounce_lit_by_neighbours(dlum, valid, sun_cam, irradiance, up_cam, albedo, 
     if not cand.any():
         return out
     # ... and whose sequence the ground's curve explains as well as the sun does.
+    out = _ground_curve_explains(cand, dlum, valid, sun_cam, irradiance, up, alb, n)
+    if level is None or not out.any() or BOUNCE_GROW_STEPS <= 0:
+        return out
+    # The verdict carries to the rest of the same underside: up-facing neighbours of a verdict
+    # whose reading continues it (albedo within BOUNCE_GROW_ALBEDO_FACTOR) and whose own
+    # sequence is the ground's curve too, a few steps at most (the ground at an object's foot
+    # is the same curve and its texture a smooth albedo field: growth must not run along it).
+    from scipy import ndimage
+
+    rest = ok & (nu > BOUNCE_GROW_MIN_UP) & ~out & ~np.asarray(level, bool)
+    ring = rest & ndimage.binary_dilation(out, np.ones((3, 3), bool), BOUNCE_GROW_STEPS)
+    curve = _ground_curve_explains(ring, dlum, valid, sun_cam, irradiance, up, alb, n)
+    grow_tol = math.log(BOUNCE_GROW_ALBEDO_FACTOR)
+    offsets = [(dy, dx) for dy in (-1, 0, 1) for dx in (-1, 0, 1) if dy or dx]
+    with np.errstate(invalid="ignore"):
+        for _ in range(BOUNCE_GROW_STEPS):
+            lq_out = np.where(out, log_a, np.nan)
+            new = np.zeros((H, W), bool)
+            for dy, dx in offsets:
+                new |= np.abs(_shifted(lq_out, dy, dx, np.nan) - log_a) < grow_tol
+            new &= curve & ~out
+            if not new.any():
+                break
+            out |= new
+    return out
+
+
+def _ground_curve_explains(sel, dlum, valid, sun_cam, irradiance, up, alb, n) -> np.ndarray:
+    """Pixels of ``sel`` whose sequence the ground's irradiance curve ``E_f max(0, u.s_f)``
+    plus a constant explains within ``NEVER_LIT_RESIDUAL_RATIO`` x the residual of their own
+    sun reading (normal ``n``, albedo ``alb``) on the same frames: (H, W) bool."""
+    H, W = sel.shape
+    out = np.zeros((H, W), bool)
     e = np.asarray(irradiance, np.float64)
     sun = np.asarray(sun_cam, np.float64)
     x = np.stack([e * np.clip(sun @ up, 0.0, None), np.ones(sun.shape[0])], axis=1)
-    idx_all = np.flatnonzero(cand.ravel())
+    idx_all = np.flatnonzero(sel.ravel())
     flat_lum = dlum.reshape(dlum.shape[0], -1)
     flat_valid = np.asarray(valid).reshape(dlum.shape[0], -1)
     flat_n = n.reshape(-1, 3)
