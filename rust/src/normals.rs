@@ -38,6 +38,8 @@
 use crate::error::{KernelError, KernelResult};
 use rayon::prelude::*;
 
+mod fit_lanes;
+
 /// A 3-vector of doubles.
 pub type V3 = [f64; 3];
 /// A symmetric 3x3 matrix stored row-major.
@@ -1213,6 +1215,7 @@ fn insertion_sort_by<T: Copy>(v: &mut [T], less: impl Fn(&T, &T) -> bool) {
 
 /// Robust per-pixel fit of `y_f = E_f (max(0, m.s_f) + |m| c_f + (m.u) d_f)`.
 /// `work.state` on entry: S_INVALID for excluded samples, S_INLIER for the others.
+/// The scalar reference of the eight-lane fit (`fit_lanes`), which gives the same bits.
 fn fit_pixel(
     work: &mut PixelWork,
     terms: &[FrameTerm],
@@ -1222,16 +1225,14 @@ fn fit_pixel(
     reject_bright: bool,
     pole_ridge: Option<(V3, f64)>,
 ) -> Option<PixelFit> {
-    let frames = terms.len();
-    let mut valid = std::mem::take(&mut work.valid);
-    valid.clear();
-    valid.extend((0..frames).filter(|&f| work.state[f] != S_INVALID));
-    let out = fit_pixel_on(
+    let start = fit_prepare(work, terms, noise, params)?;
+    let valid = std::mem::take(&mut work.valid);
+    let out = fit_pixel_from(
         work,
         &valid,
+        &start,
         terms,
         up,
-        noise,
         params,
         reject_bright,
         pole_ridge,
@@ -1240,17 +1241,43 @@ fn fit_pixel(
     out
 }
 
-#[allow(clippy::too_many_arguments)]
-fn fit_pixel_on(
+/// Where a pixel's robust fit starts (`fit_prepare`).
+#[derive(Debug, Clone, Copy)]
+struct FitStart {
+    /// The linear fit on the bright frames.
+    m: V3,
+    ymax: f64,
+    /// Floor of the robust scale: the noise and the relative model error.
+    sigma_floor: f64,
+    /// No sky / bounce term in any valid frame.
+    sky_free: bool,
+}
+
+/// The robust fit's start: the valid frames (into `work.valid`), the linear fit on the
+/// bright frames and the sample states of the first iteration (that set inliers, the other
+/// valid frames not yet). `None`: too few valid frames, nothing positive, a singular start.
+fn fit_prepare(
+    work: &mut PixelWork,
+    terms: &[FrameTerm],
+    noise: f64,
+    params: &FitParams,
+) -> Option<FitStart> {
+    let frames = terms.len();
+    let mut valid = std::mem::take(&mut work.valid);
+    valid.clear();
+    valid.extend((0..frames).filter(|&f| work.state[f] != S_INVALID));
+    let out = fit_prepare_on(work, &valid, terms, noise, params);
+    work.valid = valid;
+    out
+}
+
+fn fit_prepare_on(
     work: &mut PixelWork,
     valid: &[usize],
     terms: &[FrameTerm],
-    up: V3,
     noise: f64,
     params: &FitParams,
-    reject_bright: bool,
-    pole_ridge: Option<(V3, f64)>,
-) -> Option<PixelFit> {
+) -> Option<FitStart> {
     if valid.len() < params.min_lit {
         return None;
     }
@@ -1273,45 +1300,25 @@ fn fit_pixel_on(
         init.clear();
         init.extend(order.iter().copied().take(3));
     }
-    let out = fit_pixel_from(
-        work,
-        valid,
-        &init,
-        ymax,
-        terms,
-        up,
-        noise,
-        params,
-        reject_bright,
-        pole_ridge,
-    );
+    let out = fit_start(work, valid, &init, ymax, terms, noise, params);
     work.order = order;
     work.init = init;
     out
 }
 
-#[allow(clippy::too_many_arguments)]
-fn fit_pixel_from(
+fn fit_start(
     work: &mut PixelWork,
     valid: &[usize],
     init: &[usize],
     ymax: f64,
     terms: &[FrameTerm],
-    up: V3,
     noise: f64,
     params: &FitParams,
-    reject_bright: bool,
-    pole_ridge: Option<(V3, f64)>,
-) -> Option<PixelFit> {
+) -> Option<FitStart> {
     // Scale floor: the noise and a relative model error (irradiance colour,
     // sky residue), so that a 1% misfit is not mistaken for an outlier.
     let sigma_floor = noise.hypot(params.model_error * ymax);
-    let bright_sigmas = if reject_bright {
-        params.bright_sigmas
-    } else {
-        f64::INFINITY
-    };
-    let mut m = {
+    let m = {
         let mut a = [[0.0; 3]; 3];
         let mut b = [0.0; 3];
         let mut tr = 0.0;
@@ -1341,13 +1348,45 @@ fn fit_pixel_from(
     for &f in init {
         work.state[f] = S_INLIER;
     }
-    let mut converged = false;
-    let mut sigma = sigma_floor;
     // Without a sky / bounce model an attached-shadow frame's Jacobian is zero (skipped in
-    // the Gauss-Newton sums below: the same sums, bit for bit, without the frames that add 0).
+    // the Gauss-Newton sums: the same sums, bit for bit, without the frames that add 0).
     let sky_free = valid
         .iter()
         .all(|&f| terms[f].c == 0.0 && terms[f].d == 0.0);
+    Some(FitStart {
+        m,
+        ymax,
+        sigma_floor,
+        sky_free,
+    })
+}
+
+/// The robust fit's iterations from `start` (Gauss-Newton with Huber weights, the sample
+/// states re-decided each iteration), then `fit_statistics`.
+#[allow(clippy::too_many_arguments)]
+fn fit_pixel_from(
+    work: &mut PixelWork,
+    valid: &[usize],
+    start: &FitStart,
+    terms: &[FrameTerm],
+    up: V3,
+    params: &FitParams,
+    reject_bright: bool,
+    pole_ridge: Option<(V3, f64)>,
+) -> Option<PixelFit> {
+    let FitStart {
+        mut m,
+        ymax,
+        sigma_floor,
+        sky_free,
+    } = *start;
+    let bright_sigmas = if reject_bright {
+        params.bright_sigmas
+    } else {
+        f64::INFINITY
+    };
+    let mut converged = false;
+    let mut sigma = sigma_floor;
     for _iter in 0..params.max_iter {
         // Residuals and robust scale from the current inliers. `m` is fixed in the
         // iteration: |m|, m.u and m.s_f are computed once (as `predict` and
@@ -1486,7 +1525,23 @@ fn fit_pixel_from(
             break;
         }
     }
-    // Final statistics at m.
+    fit_statistics(work, valid, terms, up, m, sigma, converged, ymax, params)
+}
+
+/// A robust fit's result at `m`: residuals of the inliers (into `work.r`), their RSS and
+/// scale, the sample counts and `J^T J`. `sigma`: the robust scale of the last iteration.
+#[allow(clippy::too_many_arguments)]
+fn fit_statistics(
+    work: &mut PixelWork,
+    valid: &[usize],
+    terms: &[FrameTerm],
+    up: V3,
+    m: V3,
+    sigma: f64,
+    converged: bool,
+    ymax: f64,
+    params: &FitParams,
+) -> Option<PixelFit> {
     let mut a = [[0.0; 3]; 3];
     let (mut rss, mut n_in, mut lit, mut cast, mut bright) = (0.0, 0usize, 0usize, 0usize, 0usize);
     let at = ModelPoint::new(m, up);
@@ -1894,6 +1949,9 @@ fn solve_gauge_fixed(h: &[f64], b: &[f64], e: &[f64], n: usize) -> Option<Vec<f6
     x.iter().all(|v| v.is_finite()).then_some(x)
 }
 
+/// Pixels per parallel task of the per-pixel fits (lane groups of `fit_lanes`).
+const LANE_CHUNK: usize = 256;
+
 /// Below this path condition (`sqrt(lambda_min/lambda_max)` of the sun directions) a
 /// given irradiance prior is kept rather than estimated (see [`fit_normals`]).
 pub const IRRADIANCE_MIN_CONDITION: f64 = 0.1;
@@ -2066,19 +2124,31 @@ pub fn fit_normals(input: &FitInput<'_>, params: &FitParams) -> KernelResult<Fit
     for round in 0..iters {
         let terms = frame_terms(input.sun, &e, input.sky);
         type Sample = (PixelFit, Vec<u8>, Vec<f64>, Vec<f64>);
-        let fits: Vec<Option<Sample>> = sample_pixels
-            .par_iter()
-            .map_init(
-                || PixelWork::new(frames),
-                |w, &p| {
-                    gather(input, p, w);
+        let mut fits: Vec<Option<Sample>> = vec![None; sample_pixels.len()];
+        fits.par_chunks_mut(LANE_CHUNK)
+            .zip(sample_pixels.par_chunks(LANE_CHUNK))
+            .for_each(|(out, chunk)| {
+                fit_lanes::fit_pixels(
+                    chunk.len(),
+                    &terms,
+                    up,
+                    noise,
+                    params,
                     // No bright-outlier rejection while E is being estimated: a
                     // frame whose E is too low would otherwise reject its own evidence.
-                    fit_pixel(w, &terms, up, noise, params, !do_estimate, ridge)
-                        .map(|fit| (fit, w.state.clone(), w.w.clone(), w.y.clone()))
-                },
-            )
-            .collect();
+                    !do_estimate,
+                    ridge,
+                    |j, w| {
+                        gather(input, chunk[j], w);
+                        true
+                    },
+                    |job, fit| {
+                        let w = job.work;
+                        out[job.index] =
+                            fit.map(|fit| (fit, w.state.clone(), w.w.clone(), w.y.clone()));
+                    },
+                );
+            });
         let ok: Vec<&Sample> = fits.iter().flatten().collect();
         if params.noise_sigma.is_none() && !ok.is_empty() {
             let mut s: Vec<f64> = ok
@@ -2290,148 +2360,173 @@ pub fn fit_normals(input: &FitInput<'_>, params: &FitParams) -> KernelResult<Fit
     // by pixel in one buffer: a vector per pixel was a million allocations at 1 MP (and
     // ~56 bytes a pixel, against `frames` here).
     let mut states = vec![S_INVALID; pixels * frames];
-    let pxs: Vec<Px> = states
-        .par_chunks_mut(frames)
+    let px_empty = |p: usize| Px {
+        m: [f64::NAN; 3],
+        ambiguous: false,
+        flags: if in_mask(p) {
+            0
+        } else {
+            fit_flags::OUTSIDE_MASK
+        },
+        unc: f64::NAN,
+        cov_perp: [[f64::NAN; 2]; 2],
+        rms: f64::NAN,
+        lit: 0,
+        ok: false,
+        m_perp: [f64::NAN; 3],
+    };
+    // One pixel's verdicts from its fit; `w` holds its samples and the fit's sample states.
+    let finish_pixel =
+        |p: usize, w: &mut PixelWork, fit: Option<PixelFit>, px_states: &mut [u8]| -> Px {
+            let mut px = px_empty(p);
+            // (the samples `gather` excluded keep S_INVALID through the fit)
+            if w.state.contains(&S_INVALID) {
+                px.flags |= fit_flags::INVALID_SAMPLES;
+            }
+            let Some(fit) = fit else {
+                px.flags |= fit_flags::TOO_FEW_LIT;
+                return px;
+            };
+            px.ok = true;
+            px_states.copy_from_slice(&w.state);
+            px.m = fit.m;
+            px.lit = fit.lit.min(u16::MAX as usize) as u16;
+            px.rms = (fit.rss / fit.n_inliers.max(1) as f64).sqrt();
+            if fit.cast > 0 {
+                px.flags |= fit_flags::CAST_SHADOW;
+            }
+            if fit.bright > 0 {
+                px.flags |= fit_flags::BRIGHT_OUTLIER;
+            }
+            if !fit.converged {
+                px.flags |= fit_flags::NOT_CONVERGED;
+            }
+            let sig0 = fit.sigma.max(noise);
+            if fit.ymax < params.low_signal * sig0 {
+                px.flags |= fit_flags::LOW_SIGNAL;
+            }
+            let sig = sig0.hypot(params.model_error * fit.ymax);
+            // Conditioning of the lit sun directions.
+            let mut sdir = [[0.0; 3]; 3];
+            for f in 0..frames {
+                let t = &terms[f];
+                if w.state[f] == S_INLIER && dot(fit.m, t.s) > 0.0 {
+                    for i in 0..3 {
+                        for k in 0..3 {
+                            sdir[i][k] += t.e * t.e * t.s[i] * t.s[k];
+                        }
+                    }
+                }
+            }
+            let sv = sym3_eigenvalues(&sdir);
+            let kappa = (sv[0].max(0.0) / sv[2].max(1e-300)).sqrt();
+            // Mirror test (likelihood ratio with the same inlier frames).
+            let (rss_m, m_mirror) = mirror_rss(w, &terms, up, fit.m, pole);
+            let mirror_direct = (0..frames)
+                .filter(|&f| w.state[f] == S_INLIER && dot(m_mirror, terms[f].s) > 0.0)
+                .count();
+            let mirror_rss_close = rss_m - fit.rss < params.ambiguity_chi2 * sig * sig;
+            // A bounce-only mirror of a level reading (the ground and its texture; an
+            // object's underside reads up-ish but not level, and keeps the usual
+            // candidates) that the camera could see (one facing away is no reading).
+            let bounce_only = mirror_direct < params.mirror_min_direct
+                && dot(fit.m, up) >= MIRROR_LEVEL_COS * norm(fit.m)
+                && dot(m_mirror, view_ray(input.view, p)) < 0.0;
+            let mirror_fits = mirror_rss_close && !bounce_only;
+            let a = norm(fit.m);
+            let n = scale(fit.m, 1.0 / a);
+            let mut reg = fit.normal_matrix;
+            let tr = reg[0][0] + reg[1][1] + reg[2][2];
+            for (i, row) in reg.iter_mut().enumerate() {
+                row[i] += 1e-12 * tr;
+            }
+            if let Some(ai) = inv3(&reg) {
+                // Cov of n = P Cov_m P / a^2, P = I - n n^T.
+                let mut proj = [[0.0; 3]; 3];
+                for i in 0..3 {
+                    for k in 0..3 {
+                        proj[i][k] = if i == k { 1.0 } else { 0.0 } - n[i] * n[k];
+                    }
+                }
+                let mut cov = [[0.0; 3]; 3];
+                for i in 0..3 {
+                    for k in 0..3 {
+                        let mut s = 0.0;
+                        for u in 0..3 {
+                            for v in 0..3 {
+                                s += proj[i][u] * ai[u][v] * proj[v][k];
+                            }
+                        }
+                        cov[i][k] = s * sig * sig / (a * a);
+                    }
+                }
+                let vals = sym3_eigenvalues(&cov);
+                px.unc = vals[2]
+                    .max(0.0)
+                    .sqrt()
+                    .min(std::f64::consts::PI)
+                    .to_degrees();
+            } else {
+                px.unc = 180.0;
+            }
+            // Ambiguous: the path's directions are too close to a plane, or the
+            // mirror image fits as well -- unless it is within the uncertainty
+            // of the fit itself (normal near the path plane: both are right).
+            let mirror_angle = (2.0 * dot(n, pole).abs().min(1.0).asin()).to_degrees();
+            let close = mirror_angle <= (3.0 * px.unc).max(2.0);
+            px.ambiguous = kappa < params.min_condition || (mirror_fits && !close);
+            if mirror_rss_close && !mirror_fits && !close && !px.ambiguous {
+                px.flags |= fit_flags::BOUNCE_MIRROR;
+            }
+            if px.ambiguous {
+                px.m_perp = in_plane_fit(w, &terms, up, fit.m, pole, e1, e2);
+            }
+            // Conditional covariance of the in-plane part (p-component fixed).
+            let b = [e1, e2];
+            let mut a2 = [[0.0; 2]; 2];
+            for i in 0..2 {
+                for k in 0..2 {
+                    a2[i][k] = dot(b[i], matvec(&fit.normal_matrix, b[k]));
+                }
+            }
+            let det = a2[0][0] * a2[1][1] - a2[0][1] * a2[1][0];
+            if det > 0.0 {
+                let s2 = sig * sig / det;
+                px.cov_perp = [
+                    [a2[1][1] * s2, -a2[0][1] * s2],
+                    [-a2[1][0] * s2, a2[0][0] * s2],
+                ];
+            }
+            px
+        };
+    let mut pxs: Vec<Px> = (0..pixels).map(px_empty).collect();
+    pxs.par_chunks_mut(LANE_CHUNK)
+        .zip(states.par_chunks_mut(LANE_CHUNK * frames))
         .enumerate()
-        .map_init(
-            || PixelWork::new(frames),
-            |w, (p, px_states)| {
-                let mut px = Px {
-                    m: [f64::NAN; 3],
-                    ambiguous: false,
-                    flags: 0,
-                    unc: f64::NAN,
-                    cov_perp: [[f64::NAN; 2]; 2],
-                    rms: f64::NAN,
-                    lit: 0,
-                    ok: false,
-                    m_perp: [f64::NAN; 3],
-                };
-                if !in_mask(p) {
-                    px.flags = fit_flags::OUTSIDE_MASK;
-                    return px;
-                }
-                if gather(input, p, w) {
-                    px.flags |= fit_flags::INVALID_SAMPLES;
-                }
-                let Some(fit) = fit_pixel(w, &terms, up, noise, params, true, None) else {
-                    px.flags |= fit_flags::TOO_FEW_LIT;
-                    return px;
-                };
-                px.ok = true;
-                px_states.copy_from_slice(&w.state);
-                px.m = fit.m;
-                px.lit = fit.lit.min(u16::MAX as usize) as u16;
-                px.rms = (fit.rss / fit.n_inliers.max(1) as f64).sqrt();
-                if fit.cast > 0 {
-                    px.flags |= fit_flags::CAST_SHADOW;
-                }
-                if fit.bright > 0 {
-                    px.flags |= fit_flags::BRIGHT_OUTLIER;
-                }
-                if !fit.converged {
-                    px.flags |= fit_flags::NOT_CONVERGED;
-                }
-                let sig0 = fit.sigma.max(noise);
-                if fit.ymax < params.low_signal * sig0 {
-                    px.flags |= fit_flags::LOW_SIGNAL;
-                }
-                let sig = sig0.hypot(params.model_error * fit.ymax);
-                // Conditioning of the lit sun directions.
-                let mut sdir = [[0.0; 3]; 3];
-                for f in 0..frames {
-                    let t = &terms[f];
-                    if w.state[f] == S_INLIER && dot(fit.m, t.s) > 0.0 {
-                        for i in 0..3 {
-                            for k in 0..3 {
-                                sdir[i][k] += t.e * t.e * t.s[i] * t.s[k];
-                            }
-                        }
+        .for_each(|(c, (px_out, st_out))| {
+            let p0 = c * LANE_CHUNK;
+            fit_lanes::fit_pixels(
+                px_out.len(),
+                &terms,
+                up,
+                noise,
+                params,
+                true,
+                None,
+                |j, w| {
+                    let inside = in_mask(p0 + j);
+                    if inside {
+                        gather(input, p0 + j, w);
                     }
-                }
-                let sv = sym3_eigenvalues(&sdir);
-                let kappa = (sv[0].max(0.0) / sv[2].max(1e-300)).sqrt();
-                // Mirror test (likelihood ratio with the same inlier frames).
-                let (rss_m, m_mirror) = mirror_rss(w, &terms, up, fit.m, pole);
-                let mirror_direct = (0..frames)
-                    .filter(|&f| w.state[f] == S_INLIER && dot(m_mirror, terms[f].s) > 0.0)
-                    .count();
-                let mirror_rss_close = rss_m - fit.rss < params.ambiguity_chi2 * sig * sig;
-                // A bounce-only mirror of a level reading (the ground and its texture; an
-                // object's underside reads up-ish but not level, and keeps the usual
-                // candidates) that the camera could see (one facing away is no reading).
-                let bounce_only = mirror_direct < params.mirror_min_direct
-                    && dot(fit.m, up) >= MIRROR_LEVEL_COS * norm(fit.m)
-                    && dot(m_mirror, view_ray(input.view, p)) < 0.0;
-                let mirror_fits = mirror_rss_close && !bounce_only;
-                let a = norm(fit.m);
-                let n = scale(fit.m, 1.0 / a);
-                let mut reg = fit.normal_matrix;
-                let tr = reg[0][0] + reg[1][1] + reg[2][2];
-                for (i, row) in reg.iter_mut().enumerate() {
-                    row[i] += 1e-12 * tr;
-                }
-                if let Some(ai) = inv3(&reg) {
-                    // Cov of n = P Cov_m P / a^2, P = I - n n^T.
-                    let mut proj = [[0.0; 3]; 3];
-                    for i in 0..3 {
-                        for k in 0..3 {
-                            proj[i][k] = if i == k { 1.0 } else { 0.0 } - n[i] * n[k];
-                        }
-                    }
-                    let mut cov = [[0.0; 3]; 3];
-                    for i in 0..3 {
-                        for k in 0..3 {
-                            let mut s = 0.0;
-                            for u in 0..3 {
-                                for v in 0..3 {
-                                    s += proj[i][u] * ai[u][v] * proj[v][k];
-                                }
-                            }
-                            cov[i][k] = s * sig * sig / (a * a);
-                        }
-                    }
-                    let vals = sym3_eigenvalues(&cov);
-                    px.unc = vals[2]
-                        .max(0.0)
-                        .sqrt()
-                        .min(std::f64::consts::PI)
-                        .to_degrees();
-                } else {
-                    px.unc = 180.0;
-                }
-                // Ambiguous: the path's directions are too close to a plane, or the
-                // mirror image fits as well -- unless it is within the uncertainty
-                // of the fit itself (normal near the path plane: both are right).
-                let mirror_angle = (2.0 * dot(n, pole).abs().min(1.0).asin()).to_degrees();
-                let close = mirror_angle <= (3.0 * px.unc).max(2.0);
-                px.ambiguous = kappa < params.min_condition || (mirror_fits && !close);
-                if mirror_rss_close && !mirror_fits && !close && !px.ambiguous {
-                    px.flags |= fit_flags::BOUNCE_MIRROR;
-                }
-                if px.ambiguous {
-                    px.m_perp = in_plane_fit(w, &terms, up, fit.m, pole, e1, e2);
-                }
-                // Conditional covariance of the in-plane part (p-component fixed).
-                let b = [e1, e2];
-                let mut a2 = [[0.0; 2]; 2];
-                for i in 0..2 {
-                    for k in 0..2 {
-                        a2[i][k] = dot(b[i], matvec(&fit.normal_matrix, b[k]));
-                    }
-                }
-                let det = a2[0][0] * a2[1][1] - a2[0][1] * a2[1][0];
-                if det > 0.0 {
-                    let s2 = sig * sig / det;
-                    px.cov_perp = [
-                        [a2[1][1] * s2, -a2[0][1] * s2],
-                        [-a2[1][0] * s2, a2[0][0] * s2],
-                    ];
-                }
-                px
-            },
-        )
-        .collect();
+                    inside
+                },
+                |job, fit| {
+                    let j = job.index;
+                    let px_states = &mut st_out[j * frames..(j + 1) * frames];
+                    px_out[j] = finish_pixel(p0 + j, job.work, fit, px_states);
+                },
+            );
+        });
 
     // Albedo prior for ambiguous pixels: with enough unique pixels, the median
     // albedo of the unique, well-determined pixels in the surrounding blocks
@@ -2739,6 +2834,9 @@ pub fn fit_normals(input: &FitInput<'_>, params: &FitParams) -> KernelResult<Fit
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Tests that set `fit_lanes::ISA_CAP` run one at a time.
+    static ISA_LOCK: std::sync::Mutex<()> = std::sync::Mutex::new(());
 
     /// A clear day's relative sun irradiance over `frames` frames: 1 at noon, 0.5 at
     /// the ends (air mass), as a parabola in time.
@@ -3216,5 +3314,123 @@ mod tests {
         );
         let mae = best.iter().sum::<f64>() / best.len() as f64;
         assert!(mae < 1.0, "best-candidate MAE {mae}");
+    }
+
+    /// Every output of `fit_normals`, bit for bit (NaN payloads included).
+    fn fit_bits(out: &FitOutput) -> Vec<u64> {
+        let mut v: Vec<u64> = Vec::new();
+        for a in [
+            &out.normals,
+            &out.albedo,
+            &out.uncertainty_deg,
+            &out.n1,
+            &out.n2,
+            &out.residual_rms,
+            &out.confidence,
+            &out.evidence,
+        ] {
+            v.extend(a.iter().map(|x| x.to_bits() as u64));
+        }
+        v.extend(out.irradiance.iter().map(|x| x.to_bits()));
+        v.extend(out.flags.iter().map(|&x| x as u64));
+        v.extend(out.lit_count.iter().map(|&x| x as u64));
+        v.extend(out.ambiguous.iter().map(|&x| x as u64));
+        v.extend([
+            out.noise_sigma.to_bits(),
+            out.albedo_prior.to_bits(),
+            out.irradiance_rounds as u64,
+        ]);
+        v
+    }
+
+    #[test]
+    fn lanes_match_the_scalar_fit_bitwise() {
+        // The eight-lane fit (`fit_lanes`, each instruction-set build) against the scalar
+        // reference `fit_pixel` on scenes that take every branch of the fit: noise, a 2x
+        // irradiance change (joint estimate: no bright rejection in the rounds), cast-shadow
+        // runs with penumbra frames (run growth), highlight spikes (bright outliers), invalid
+        // samples, the sky + ground-bounce model (no skipped attached frames), and a
+        // great-circle path (the pole ridge, ambiguous pixels). Same arithmetic in the same
+        // order: the outputs must be identical bits, not merely close.
+        let _guard = ISA_LOCK.lock().unwrap_or_else(|e| e.into_inner());
+        let (normals, mask) = sphere_normals(40);
+        let pixels = normals.len();
+        for (scene, delta) in [("solstice", 23.4f64), ("equinox", 0.0)] {
+            let sun = daily_path(delta.to_radians(), 80f64.to_radians(), 24);
+            let f = sun.len();
+            let e_true = air_mass_day(f);
+            let mut img = render(&normals, &mask, &sun, &e_true, 0.7);
+            let mut seed = 99u64;
+            let mut uniform = || {
+                seed = seed
+                    .wrapping_mul(6364136223846793005)
+                    .wrapping_add(1442695040888963407);
+                (seed >> 11) as f64 / (1u64 << 53) as f64
+            };
+            let mut valid = vec![true; f * pixels];
+            for p in 0..pixels {
+                // A cast shadow over frames 9-13 of every 5th pixel, half-lit at its ends.
+                if p % 5 == 0 {
+                    for k in 9..=13 {
+                        let keep = if k == 9 || k == 13 { 0.5 } else { 0.02 };
+                        img[k * pixels + p] *= keep;
+                    }
+                }
+                // A highlight spike in every 7th pixel.
+                if p % 7 == 3 {
+                    img[16 * pixels + p] += 0.5;
+                }
+                for k in 0..f {
+                    img[k * pixels + p] += (0.004 * (uniform() - 0.5)) as f32;
+                    if uniform() < 0.03 {
+                        valid[k * pixels + p] = false;
+                    }
+                }
+            }
+            let up = normalize([0.0, -0.8, -0.3]).unwrap();
+            let sky = SkyModel {
+                ratio: (0..f).map(|i| 0.1 + 0.002 * i as f64).collect(),
+                up,
+                ground_albedo: 0.2,
+            };
+            for with_sky in [false, true] {
+                let mut input = sphere_input(&img, &sun, &mask, 40, None, AlbedoPrior::Estimate);
+                input.valid = Some(&valid);
+                if with_sky {
+                    input.sky = Some(&sky);
+                }
+                let params = FitParams::default();
+                let run = |cap: u8| {
+                    fit_lanes::ISA_CAP.store(cap, std::sync::atomic::Ordering::Relaxed);
+                    let out = fit_normals(&input, &params).unwrap();
+                    fit_lanes::ISA_CAP.store(0, std::sync::atomic::Ordering::Relaxed);
+                    out
+                };
+                let scalar = run(3);
+                let reference = fit_bits(&scalar);
+                // The scenes do reach the branches (else the comparison proves little).
+                let count = |bit: u16| scalar.flags.iter().filter(|&&x| x & bit != 0).count();
+                // (measured: solstice 272 / 74 cast, 201 / 104 bright without / with the sky
+                // model; equinox 589 / 102 ambiguous; 568 with invalid samples)
+                assert!(count(fit_flags::INVALID_SAMPLES) > 500, "{scene}: invalid");
+                if delta == 0.0 {
+                    assert!(
+                        scalar.ambiguous.iter().filter(|&&a| a).count() > 50,
+                        "{scene}"
+                    );
+                } else {
+                    assert!(count(fit_flags::CAST_SHADOW) > 50, "{scene}: cast");
+                    assert!(count(fit_flags::BRIGHT_OUTLIER) > 50, "{scene}: bright");
+                }
+                for cap in [0u8, 1, 2] {
+                    let lanes = fit_bits(&run(cap));
+                    let first = reference.iter().zip(&lanes).position(|(a, b)| a != b);
+                    assert!(
+                        first.is_none() && lanes.len() == reference.len(),
+                        "{scene} sky {with_sky} build {cap}: first difference at {first:?}"
+                    );
+                }
+            }
+        }
     }
 }
