@@ -215,7 +215,7 @@ def test_skip_logic_recorded_for_a_scene_without_highlights():
 @pytest.mark.xfail(
     reason="issue 5's equinox target on the objects is not met: on a one-day equinox path the "
     "albedo of a textured, multi-material object is not identifiable per pixel (segment albedo "
-    "off by 0.83-1.44x), measured seed 8: objects 24.9 deg mean, 20.4 median, 14 % returned; "
+    "off by 0.83-1.44x), measured seed 8: objects 24.7 deg mean, 20.1 median, 14 % returned; "
     "the level ground is decided by the ground prior (test_ground_prior.py)",
     strict=False,
 )
