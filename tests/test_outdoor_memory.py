@@ -216,3 +216,40 @@ def test_full_spill_disk_is_a_clear_error_before_any_work(tmp_path, monkeypatch)
     with pytest.raises(InputError, match="spill folder"):
         run_outdoor(_scene(seed=13), out=out, spill=True, mesh="none", html=False)
     assert not out.exists()
+
+
+def test_parked_frames_are_not_kept_in_memory(tmp_path, monkeypatch):
+    """Frames parked on disk leave memory: while the normal stage's fit runs, no array the
+    pipeline parked may still be alive (a reference held past its stage, e.g. in the level
+    ground's argument tuple or a closure's defaults, kept a second stack-sized array resident
+    when the frames came back: 1 MP peak 4.0x the stack instead of 2.8x, bench_outdoor)."""
+    import gc
+    import weakref
+
+    from solargonio import outdoor
+
+    scene = _scene(seed=12)
+    parked = []
+    from_array = outdoor.SpilledStack.from_array
+
+    def recording(array, directory=None):
+        if isinstance(array, np.ndarray) and array.ndim == 4:
+            parked.append(weakref.ref(array))
+        return from_array(array, directory)
+
+    alive_during_fit = []
+    call_fit = outdoor._call_fit
+
+    def checking(*args, **kw):
+        if parked:  # the normal stage's fit (the first fit runs before anything is parked)
+            gc.collect()
+            alive_during_fit.append(sum(ref() is not None for ref in parked))
+        return call_fit(*args, **kw)
+
+    monkeypatch.setattr(outdoor.SpilledStack, "from_array", staticmethod(recording))
+    monkeypatch.setattr(outdoor, "_call_fit", checking)
+    res = run_outdoor(scene, mesh="none", spill=tmp_path)
+    # the case with the level ground's own sky choice (its argument tuple held the frames)
+    assert res.stage("shadows").stats["level_ground"]["pixels"] > 0
+    assert parked and alive_during_fit, "the frames were never parked before a fit"
+    assert alive_during_fit[0] == 0, f"{alive_during_fit[0]} parked stack(s) still in memory"

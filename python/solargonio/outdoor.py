@@ -595,23 +595,26 @@ class OutdoorResult:
 
                 frames = range(self.diffuse.shape[0])
                 workers = FRAME_WRITE_THREADS if frame_threads is None else int(frame_threads)
+                pool = None
                 if workers > 1:
                     from concurrent.futures import ThreadPoolExecutor
 
-                    # The bar counts finished frames (its text may be held back while the
-                    # writers silence OpenEXR's output on the process's stderr).
-                    with ThreadPoolExecutor(workers) as pool:
-                        done = pool.map(write_frame, frames)
-                        bar = progress.progress(done, "writing frames", len(frames), "frame")
-                        energies = list(bar)
-                else:
-                    bar = progress.progress(frames, "writing frames", unit="frame")
-                    energies = [write_frame(f) for f in bar]
-                if html:
-                    spec_energy = np.zeros(self.mask.shape, np.float32)
-                    for e in energies:  # in frame order, as `_sample_pixels` sums
+                    pool = ThreadPoolExecutor(workers)
+                # The bar counts finished frames (its text may be held back while the writers
+                # silence OpenEXR's output on the process's stderr).
+                done = (map if pool is None else pool.map)(write_frame, frames)
+                bar = progress.progress(done, "writing frames", len(frames), "frame")
+                # Summed as the frames come (in frame order, as `_sample_pixels` sums): the
+                # list of all frames' energies was 96 MB at 1 MP and the save's memory peak.
+                spec_energy = np.zeros(self.mask.shape, np.float32)
+                try:
+                    for e in bar:
                         spec_energy += e
-                del energies
+                finally:
+                    if pool is not None:
+                        pool.shutdown()
+                if not html:
+                    spec_energy = None
             rep = dict(self.report)
             rep["files"] = (
                 sorted(str(p.relative_to(stage)) for p in stage.rglob("*") if p.is_file())
@@ -1944,7 +1947,10 @@ def _run(
                 **_without(sky_est.summary(), "reason"),
                 level_ground_sky=ground_info.get("sky_choice"),
             )
-    shadow = albedo0_rgb = level_inputs = sky_kwargs = None  # only the sky needed them
+    # only the sky needed them (``level_args`` holds the frames: kept, it pinned a second
+    # stack-sized array once the normal stage parks the frames on disk and reads them back)
+    # (as does ``first_round_shadows``: its defaults hold the first fit's valid samples)
+    shadow = albedo0_rgb = level_inputs = sky_kwargs = level_args = first_round_shadows = None
 
     # ---------------------------------------------------------------- 5. illuminant
     st.start("illuminant")
@@ -2144,11 +2150,13 @@ def _run(
         normals_parts_s = {"fit": time.perf_counter() - t_sub, "fit_pixels": int(mask.sum())}
         t_sub = time.perf_counter()
         if parked is not None:
+            # dlum is made again from the frames below, as the sky refinement may change them;
+            # freed first, it is not resident next to the frames read back (the stage's peak)
+            dlum = None
             frames = fit_stack = parked.read_all()
             if sep_free:
                 diffuse = frames
             parked = None
-            dlum = None  # made again from the frames below, as the sky refinement may change them
         fit_parked = None
         refine_valid = dvalid
         if spilling:
@@ -2804,6 +2812,10 @@ def _sky_field_rows(fld: dict, r0: int, r1: int, hw: tuple[int, int]) -> dict:
     return out
 
 
+#: Row block of `_subtract_residual_spilled` [bytes of stack]; each block is held twice.
+RESIDUAL_BLOCK_BYTES = 8 * 2**20
+
+
 def _subtract_residual_spilled(est2, previous, frames, disk: SpilledStack) -> None:
     """`SkyEstimate.subtract_residual(frames, previous, extra=diffuse)` with the diffuse stack
     on disk: the same per-pixel kernel, row block by row block (frames in place)."""
@@ -2813,7 +2825,9 @@ def _subtract_residual_spilled(est2, previous, frames, disk: SpilledStack) -> No
         return
     hw = frames.shape[1:3]
     fld, prev = est2.kernel_field(), previous.kernel_field()
-    for r0, r1 in disk.row_blocks():
+    # Blocks of a third of the default: the copy of the frames' rows and the diffuse rows read
+    # back sit on the normal stage's memory plateau (at 1 MP this loop was the run's peak).
+    for r0, r1 in disk.row_blocks(RESIDUAL_BLOCK_BYTES):
         block = np.ascontiguousarray(frames[:, r0:r1])
         d = disk.read_rows(r0, r1)
         _core.sky_subtract(
@@ -3103,6 +3117,8 @@ SKY_COLOUR_GATE = 0.98
 #: factor toward 0 with a Gaussian prior of width 0.25 gave less: fixture 10.54 -> 10.64,
 #: lat40 10.47 -> 10.54, lat0 11.53 -> 11.66 deg; measured, RESULTS.md.)
 SKY_COLOUR_BOUNDS = (-0.5, 1.0)
+#: Pixels per block of the step's float64 arithmetic on its sums (bounds its temporaries).
+SKY_COLOUR_BLOCK = 65536
 
 
 def _refine_sky_colour(frames, diffuse, shadow, saturated, mask, sky_est, est2) -> dict:
@@ -3182,23 +3198,31 @@ def _refine_sky_colour(frames, diffuse, shadow, saturated, mask, sky_est, est2) 
                 acc = sums[k, i]
                 sky.put_rows(acc, at, sky.take_rows(acc, at) + prod)
         fold ^= o
+    del obs_c
+    # The held-out test and the per-pixel scale, a block of pixels at a time: whole-array
+    # float64 copies of the sums were the run's memory peak (~200 MB above the step's start at
+    # 1 MP). Per pixel the arithmetic is as before; only e0 and e1 are summed block by block.
     lo, hi = SKY_COLOUR_BOUNDS
-    rt, tt, rr = (sums[:, i].astype(np.float64) for i in range(3))  # (2, P, 3)
-    del sums
-    with np.errstate(divide="ignore", invalid="ignore"):
-        c_fold = np.clip(np.where(tt > 0, rt / tt, 0.0), lo, hi)
-    e0 = float(rr.sum())
-    e1 = float(sum((rr[1 - k] - 2 * c_fold[k] * rt[1 - k] + c_fold[k] ** 2 * tt[1 - k]).sum()
-                   for k in (0, 1)))  # fmt: skip
+    e0 = e1 = 0.0
+    c_p = np.empty((P, 3), np.float64)  # the scale fitted on all the pixel's shadow frames
+    for b0 in range(0, P, SKY_COLOUR_BLOCK):
+        blk = slice(b0, b0 + SKY_COLOUR_BLOCK)
+        rt, tt, rr = (sums[:, i, blk].astype(np.float64) for i in range(3))  # (2, block, 3)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            c_fold = np.clip(np.where(tt > 0, rt / tt, 0.0), lo, hi)
+            tot = tt.sum(axis=0)
+            c_p[blk] = np.clip(np.where(tot > 0, rt.sum(axis=0) / tot, 0.0), lo, hi)
+        e0 += float(rr.sum())
+        e1 += float(sum((rr[1 - k] - 2 * c_fold[k] * rt[1 - k] + c_fold[k] ** 2 * tt[1 - k]).sum()
+                        for k in (0, 1)))  # fmt: skip
+    del sums, rt, tt, rr, c_fold, tot
     ratio = math.sqrt(max(e1, 0.0) / e0) if e0 > 0 else None
     stats["heldout_ratio"] = None if ratio is None else round(ratio, 4)
     if ratio is None or ratio >= SKY_COLOUR_GATE:
         return stats
-    with np.errstate(divide="ignore", invalid="ignore"):
-        tot = tt.sum(axis=0)
-        c_p = np.clip(np.where(tot > 0, rt.sum(axis=0) / tot, 0.0), lo, hi)  # (P, 3)
-    del rt, tt, rr, c_fold
     scale = c_p.astype(np.float32)
+    median_scale = np.round(np.median(c_p, axis=0), 4).tolist()
+    del c_p
     mean_corr = np.zeros((P, 3), np.float64)
     floor = -3.0 * float(getattr(est2, "noise_sigma", 0.0) or 0.0)
     rows, cols = np.divmod(idx, W)
@@ -3228,7 +3252,7 @@ def _refine_sky_colour(frames, diffuse, shadow, saturated, mask, sky_est, est2) 
     term = np.where(mask[..., None], np.nan_to_num(est2.term), np.nan).astype(np.float32)
     term[rows, cols] = (term[rows, cols].astype(np.float64) + mean_corr / F).astype(np.float32)
     est2.term = term
-    stats.update(applied=True, median_scale=np.round(np.median(c_p, axis=0), 4).tolist())
+    stats.update(applied=True, median_scale=median_scale)
     return stats
 
 
