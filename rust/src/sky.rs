@@ -25,6 +25,9 @@ pub const LUMA: [f32; 3] = [0.2126, 0.7152, 0.0722];
 
 /// Pixels per rayon task.
 const CHUNK: usize = 4096;
+/// Pixels per cache tile of [`subtract_sky`] (their prepared terms, ~110 bytes each, and the
+/// first round's stay in L1/L2 while the tile is swept frame by frame).
+const SUBTRACT_TILE: usize = 256;
 
 fn invalid(msg: String) -> KernelError {
     KernelError::InvalidInput(msg)
@@ -238,6 +241,70 @@ impl SkyField<'_> {
     pub fn value(&self, f: usize, p: usize) -> [f32; 3] {
         self.value_prepared(f, &self.prepare(p))
     }
+
+    /// What [`SkyField::value_prepared`] reads of frame `f`, once per frame: the profile and
+    /// the model's coefficients as f64 (exact conversions).
+    #[inline]
+    fn frame_terms(&self, f: usize) -> FrameTerms {
+        let mut co = [0.0f64; 27];
+        let mut k = 0;
+        if let Some((m, _)) = &self.model {
+            k = sh_len(m.order).unwrap_or(1);
+            for (dst, &src) in co.iter_mut().zip(&m.coeffs[f * k * 3..(f + 1) * k * 3]) {
+                *dst = src as f64;
+            }
+        }
+        let pr = &self.profile[3 * f..3 * f + 3];
+        FrameTerms {
+            co,
+            k,
+            profile: [pr[0], pr[1], pr[2]],
+        }
+    }
+
+    /// [`SkyField::value_prepared`] with the frame's terms at hand (the same arithmetic in the
+    /// same order, so the same bits; the sums unrolled for the model's K).
+    #[inline]
+    fn value_fast(&self, ft: &FrameTerms, px: &PixelSky) -> [f32; 3] {
+        match px {
+            PixelSky::Model(b) => {
+                let v = match ft.k {
+                    1 => model_sum::<1>(b, &ft.co),
+                    4 => model_sum::<4>(b, &ft.co),
+                    _ => model_sum::<9>(b, &ft.co),
+                };
+                [
+                    finite_or_zero(v[0]) as f32,
+                    finite_or_zero(v[1]) as f32,
+                    finite_or_zero(v[2]) as f32,
+                ]
+            }
+            PixelSky::Term(t) => {
+                let pr = &ft.profile;
+                [t[0] * pr[0], t[1] * pr[1], t[2] * pr[2]]
+            }
+        }
+    }
+}
+
+/// One frame's profile and model coefficients (f64) for [`SkyField::value_fast`].
+struct FrameTerms {
+    co: [f64; 27],
+    k: usize,
+    profile: [f32; 3],
+}
+
+/// `NormalSky::eval` with K fixed at compile time: `gain * sum_j y_j co_j`, j ascending.
+#[inline(always)]
+fn model_sum<const K: usize>(b: &PixelBasis, co: &[f64; 27]) -> [f64; 3] {
+    let mut irr = [0.0f64; 3];
+    for j in 0..K {
+        let yj = b.y[j];
+        irr[0] += yj * co[3 * j];
+        irr[1] += yj * co[3 * j + 1];
+        irr[2] += yj * co[3 * j + 2];
+    }
+    [b.gain[0] * irr[0], b.gain[1] * irr[1], b.gain[2] * irr[2]]
 }
 
 /// How [`subtract_sky`] bounds the term it removes.
@@ -302,30 +369,40 @@ pub fn subtract_sky(
         .for_each(|(k, (mut frs, mut exs))| {
             let p0 = k * CHUNK;
             let len = frs.first().map_or(0, |c| c.len() / 3);
-            // Each pixel's basis once, then frame by frame over the chunk (streaming access).
-            let px: Vec<PixelSky> = (p0..p0 + len).map(|p| sky.prepare(p)).collect();
-            let prev: Option<(&SkyField, Vec<PixelSky>)> = match bound {
-                SkyBound::Residual(s1) => {
-                    Some((s1, (p0..p0 + len).map(|p| s1.prepare(p)).collect()))
-                }
-                SkyBound::Light => None,
-            };
-            for (f, fr) in frs.iter_mut().enumerate() {
-                let mut ex = exs.get_mut(f);
-                for i in 0..len {
-                    let t = sky.value_prepared(f, &px[i]);
-                    let s1 = prev.as_ref().map(|(s1, pp)| s1.value_prepared(f, &pp[i]));
-                    let v = &mut fr[3 * i..3 * i + 3];
-                    for c in 0..3 {
-                        let tc = match s1 {
-                            None => t[c].max(0.0).min((v[c] + three_sigma).max(0.0)),
-                            Some(s1) => t[c]
-                                .max(-s1[c] - three_sigma)
-                                .min(v[c].max(0.0) + three_sigma),
-                        };
-                        v[c] -= tc;
-                        if let Some(e) = ex.as_deref_mut() {
-                            e[3 * i + c] -= tc;
+            // Tiles of the chunk: each pixel's basis once, then frame by frame over the tile
+            // (streaming access), the prepared tile small enough to stay in cache across the
+            // frames (a whole chunk's, ~0.9 MB with the first round's, did not).
+            for t0 in (0..len).step_by(SUBTRACT_TILE) {
+                let t1 = (t0 + SUBTRACT_TILE).min(len);
+                let px: Vec<PixelSky> = (p0 + t0..p0 + t1).map(|p| sky.prepare(p)).collect();
+                let prev: Option<(&SkyField, Vec<PixelSky>)> = match bound {
+                    SkyBound::Residual(s1) => {
+                        Some((s1, (p0 + t0..p0 + t1).map(|p| s1.prepare(p)).collect()))
+                    }
+                    SkyBound::Light => None,
+                };
+                for (f, fr) in frs.iter_mut().enumerate() {
+                    let mut ex = exs.get_mut(f);
+                    let ft = sky.frame_terms(f);
+                    let ft1 = prev.as_ref().map(|(s1, _)| s1.frame_terms(f));
+                    for i in t0..t1 {
+                        let t = sky.value_fast(&ft, &px[i - t0]);
+                        let s1 = prev
+                            .as_ref()
+                            .zip(ft1.as_ref())
+                            .map(|((s1, pp), ft1)| s1.value_fast(ft1, &pp[i - t0]));
+                        let v = &mut fr[3 * i..3 * i + 3];
+                        for c in 0..3 {
+                            let tc = match s1 {
+                                None => t[c].max(0.0).min((v[c] + three_sigma).max(0.0)),
+                                Some(s1) => t[c]
+                                    .max(-s1[c] - three_sigma)
+                                    .min(v[c].max(0.0) + three_sigma),
+                            };
+                            v[c] -= tc;
+                            if let Some(e) = ex.as_deref_mut() {
+                                e[3 * i + c] -= tc;
+                            }
                         }
                     }
                 }
