@@ -162,6 +162,31 @@ impl NormalSky<'_> {
     }
 }
 
+impl NormalSky<'_> {
+    /// Frame `f`'s coefficients as f64 (exact conversions), once per frame for
+    /// [`NormalSky::eval_fast`].
+    #[inline]
+    fn frame_co(&self, f: usize) -> [f64; 27] {
+        let k = sh_len(self.order).unwrap_or(1);
+        let mut co = [0.0f64; 27];
+        for (dst, &src) in co.iter_mut().zip(&self.coeffs[f * k * 3..(f + 1) * k * 3]) {
+            *dst = src as f64;
+        }
+        co
+    }
+
+    /// [`NormalSky::eval`] with the frame's coefficients at hand: the same arithmetic in the
+    /// same order (the same bits), the sum unrolled for the pixel's K.
+    #[inline]
+    fn eval_fast(co: &[f64; 27], px: &PixelBasis) -> [f64; 3] {
+        match px.k {
+            1 => model_sum::<1>(px, co),
+            4 => model_sum::<4>(px, co),
+            _ => model_sum::<9>(px, co),
+        }
+    }
+}
+
 /// One pixel's spherical-harmonic basis and albedo x scale (see `NormalSky::prepare`).
 #[derive(Clone, Copy)]
 struct PixelBasis {
@@ -246,18 +271,13 @@ impl SkyField<'_> {
     /// the model's coefficients as f64 (exact conversions).
     #[inline]
     fn frame_terms(&self, f: usize) -> FrameTerms {
-        let mut co = [0.0f64; 27];
-        let mut k = 0;
-        if let Some((m, _)) = &self.model {
-            k = sh_len(m.order).unwrap_or(1);
-            for (dst, &src) in co.iter_mut().zip(&m.coeffs[f * k * 3..(f + 1) * k * 3]) {
-                *dst = src as f64;
-            }
-        }
+        let co = match &self.model {
+            Some((m, _)) => m.frame_co(f),
+            None => [0.0; 27],
+        };
         let pr = &self.profile[3 * f..3 * f + 3];
         FrameTerms {
             co,
-            k,
             profile: [pr[0], pr[1], pr[2]],
         }
     }
@@ -268,11 +288,7 @@ impl SkyField<'_> {
     fn value_fast(&self, ft: &FrameTerms, px: &PixelSky) -> [f32; 3] {
         match px {
             PixelSky::Model(b) => {
-                let v = match ft.k {
-                    1 => model_sum::<1>(b, &ft.co),
-                    4 => model_sum::<4>(b, &ft.co),
-                    _ => model_sum::<9>(b, &ft.co),
-                };
+                let v = NormalSky::eval_fast(&ft.co, b);
                 [
                     finite_or_zero(v[0]) as f32,
                     finite_or_zero(v[1]) as f32,
@@ -290,7 +306,6 @@ impl SkyField<'_> {
 /// One frame's profile and model coefficients (f64) for [`SkyField::value_fast`].
 struct FrameTerms {
     co: [f64; 27],
-    k: usize,
     profile: [f32; 3],
 }
 
@@ -692,8 +707,9 @@ pub fn own_scale(
         let mut cnt = vec![0usize; len];
         for f in 0..nframes {
             let ob = &obs[f * npixels + p0..f * npixels + p0 + len];
+            let co = model.frame_co(f);
             for i in (0..len).filter(|&i| ob[i]) {
-                let pred = model.eval(f, &basis[i]);
+                let pred = NormalSky::eval_fast(&co, &basis[i]);
                 let q = (f * npixels + p0 + i) * 3;
                 let px = &frames[q..q + 3];
                 if let Some((first, limit)) = keep {
@@ -731,10 +747,12 @@ pub fn own_scale(
         .par_iter()
         .flat_map_iter(|&(p0, len)| {
             let mut out = Vec::new();
+            let basis: Vec<PixelBasis> = (p0..p0 + len).map(|p| model.prepare(p)).collect();
             for f in 0..nframes {
                 let ob = &obs[f * npixels + p0..f * npixels + p0 + len];
+                let co = model.frame_co(f);
                 for i in (0..len).filter(|&i| ob[i]) {
-                    let pred = model.eval(f, &model.prepare(p0 + i));
+                    let pred = NormalSky::eval_fast(&co, &basis[i]);
                     let q = (f * npixels + p0 + i) * 3;
                     let px = &frames[q..q + 3];
                     out.push(
