@@ -1285,18 +1285,21 @@ fn fit_prepare_on(
     if !(ymax > 0.0) {
         return None;
     }
-    // Initial linear fit on the bright frames (surely lit, not cast-shadowed).
+    // Initial linear fit on the bright frames (surely lit, not cast-shadowed), by
+    // decreasing y (the sums' order). The bright frames are picked, then sorted: a stable
+    // sort of them is the same sequence as picking them from the sorted frames.
     let mut order = std::mem::take(&mut work.order);
     let mut init = std::mem::take(&mut work.init);
-    order.clear();
-    order.extend_from_slice(valid);
-    {
-        let y = &work.y;
-        insertion_sort_by(&mut order, |&a, &b| y[a].total_cmp(&y[b]).is_gt());
-    }
+    let by_y_desc = |y: &[f64], v: &mut [usize]| {
+        insertion_sort_by(v, |&a, &b| y[a].total_cmp(&y[b]).is_gt());
+    };
     init.clear();
-    init.extend(order.iter().copied().filter(|&f| work.y[f] >= 0.5 * ymax));
+    init.extend(valid.iter().copied().filter(|&f| work.y[f] >= 0.5 * ymax));
+    by_y_desc(&work.y, &mut init);
     if init.len() < 3 {
+        order.clear();
+        order.extend_from_slice(valid);
+        by_y_desc(&work.y, &mut order);
         init.clear();
         init.extend(order.iter().copied().take(3));
     }
@@ -1589,6 +1592,18 @@ fn fit_statistics(
         normal_matrix: a,
         ymax,
     })
+}
+
+/// Whether `sqrt(lambda_min / lambda_max) >= min_condition` for the positive semi-definite
+/// `a`, settled without its eigenvalues: `lambda_min / lambda_max >= 4 det / tr^3` (as
+/// `lambda_2 lambda_3 <= (tr/2)^2` and `lambda_3 <= tr`). The bound is asked to clear
+/// `min_condition^2` twice over, far beyond the rounding of `det` and of the eigenvalues,
+/// so a `true` here is the eigenvalues' verdict; `false` (a weak or near-degenerate
+/// path) leaves it to them. Saves most pixels' eigen-decomposition.
+fn surely_conditioned(a: &M3, min_condition: f64) -> bool {
+    let tr = a[0][0] + a[1][1] + a[2][2];
+    let det = det3(a);
+    det > 0.0 && tr > 0.0 && 4.0 * det >= 2.0 * min_condition * min_condition * tr.powi(3)
 }
 
 /// Extends each run of cast-shadow frames (`S_CAST`) into the neighbouring
@@ -2418,8 +2433,11 @@ pub fn fit_normals(input: &FitInput<'_>, params: &FitParams) -> KernelResult<Fit
                     }
                 }
             }
-            let sv = sym3_eigenvalues(&sdir);
-            let kappa = (sv[0].max(0.0) / sv[2].max(1e-300)).sqrt();
+            let ill_conditioned = !surely_conditioned(&sdir, params.min_condition) && {
+                let sv = sym3_eigenvalues(&sdir);
+                let kappa = (sv[0].max(0.0) / sv[2].max(1e-300)).sqrt();
+                kappa < params.min_condition
+            };
             // Mirror test (likelihood ratio with the same inlier frames).
             let (rss_m, m_mirror) = mirror_rss(w, &terms, up, fit.m, pole);
             let mirror_direct = (0..frames)
@@ -2474,7 +2492,7 @@ pub fn fit_normals(input: &FitInput<'_>, params: &FitParams) -> KernelResult<Fit
             // of the fit itself (normal near the path plane: both are right).
             let mirror_angle = (2.0 * dot(n, pole).abs().min(1.0).asin()).to_degrees();
             let close = mirror_angle <= (3.0 * px.unc).max(2.0);
-            px.ambiguous = kappa < params.min_condition || (mirror_fits && !close);
+            px.ambiguous = ill_conditioned || (mirror_fits && !close);
             if mirror_rss_close && !mirror_fits && !close && !px.ambiguous {
                 px.flags |= fit_flags::BOUNCE_MIRROR;
             }
@@ -2961,6 +2979,46 @@ mod tests {
                 assert!((av[i] - vals[k] * v[i]).abs() < 1e-10);
             }
         }
+    }
+
+    #[test]
+    fn conditioning_bound_agrees_with_the_eigenvalues() {
+        // Sums of e^2 s s^T (the fit's matrix) over random directions, from a near plane
+        // to 3D: where the bound says "conditioned", the eigenvalues must say so too, and
+        // it must say so for most well-spread sets (else it saves nothing).
+        let mut seed = 3u64;
+        let mut uniform = || {
+            seed = seed
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            (seed >> 11) as f64 / (1u64 << 53) as f64 - 0.5
+        };
+        let (mut claimed, mut conditioned) = (0, 0);
+        for trial in 0..20000 {
+            let flat = [1.0, 0.3, 0.1, 0.03, 0.01, 0.001][trial % 6];
+            let mut a = [[0.0; 3]; 3];
+            for _ in 0..(3 + trial % 20) {
+                let s = normalize([uniform(), uniform(), flat * uniform()]).unwrap();
+                let e = 0.5 + uniform();
+                for i in 0..3 {
+                    for k in 0..3 {
+                        a[i][k] += e * e * s[i] * s[k];
+                    }
+                }
+            }
+            let v = sym3_eigenvalues(&a);
+            let kappa = (v[0].max(0.0) / v[2].max(1e-300)).sqrt();
+            let ok = kappa >= 0.02;
+            if surely_conditioned(&a, 0.02) {
+                assert!(ok, "bound claimed kappa >= 0.02, eigenvalues {v:?}");
+                claimed += 1;
+            }
+            conditioned += ok as usize;
+        }
+        assert!(
+            claimed * 10 >= conditioned * 8,
+            "{claimed} of {conditioned}"
+        );
     }
 
     #[test]
