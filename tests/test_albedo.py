@@ -149,16 +149,18 @@ def test_uniform_sphere_at_65_deg_reaches_the_equinox_mae_target():
 
 def test_multi_material_sphere():
     # Five body colours: five materials, an envelope each (a segment whose normals do not
-    # cross the path plane borrows its material's). Measured: MAE 14.8, median 9.8,
-    # coverage 0.83 (126 px undecided), right 0.954 (at 5e73434: 14.79 / 9.75 / 0.831 /
-    # 0.951). Tolerances: about 1.2 deg and 0.03 coverage above/below the measured numbers
-    # (the bounds were 17 / 11 / 0.85 before the fold test made no-fold pixels unknown).
+    # cross the path plane borrows its material's). Measured: MAE 15.2, median 10.2,
+    # coverage 0.79, right 0.960 (at 5e73434: 14.79 / 9.75 / 0.831 / 0.951; small kernel
+    # regions whose own integrals are insignificant are undecided since eqboth's
+    # `_small_and_insignificant`). Tolerances: about 1.2 deg and 0.025 coverage above/below
+    # the measured numbers (the bounds were 17 / 11 / 0.85 before the fold test made no-fold
+    # pixels unknown).
     scene = _scene(multicolor=True)
     eq = _equinox(scene)
     mae, med, cov, right = _summary(eq, scene)
     assert eq.report["materials"] >= 4
-    assert mae <= 16.0 and med <= 11.0, (mae, med)
-    assert cov >= 0.80 and right >= 0.9, (cov, right)
+    assert mae <= 16.4 and med <= 11.4, (mae, med)
+    assert cov >= 0.77 and right >= 0.93, (cov, right)
 
 
 def test_textured_sphere_is_worse_but_not_garbage():

@@ -57,3 +57,45 @@ def test_no_answer_without_a_decision_at_the_equator():
     m = n - 2.0 * (n @ pole)[:, None] * pole
     em = np.degrees(np.arccos(np.clip(np.sum(m * t, -1), -1, 1)))
     assert np.mean(~(em + 2.0 < e)) >= 0.92, np.mean(~(em + 2.0 < e))
+
+
+def test_small_kernel_regions_need_their_own_margin():
+    # The kernel flags a region below its min_region_pixels SMALL_REGION (not UNDECIDED) and
+    # leaves it to its per-pixel refinement; where the region's own integrals are not
+    # significant that choice must not stand as "integrability". This 64 px scene at 40 N has
+    # two such pieces (18 and 16 px, measured) that used to.
+    sc = synth.sun_path_scene(
+        latitude_deg=40.0,
+        longitude_deg=0.0,
+        date="2026-03-20",
+        n_frames=24,
+        size=(64, 64),
+        texture=True,
+        multicolor=True,
+        material="shiny",
+        noise=0.005,
+        seed=7,
+    )
+    inp = input_from_scene(sc)
+    dni, _ = clear_sky_irradiance(inp.sun_elevation_deg)
+    eq = equinox_normals(
+        inp.frames,
+        inp.sun_cam,
+        mask=sc.mask,
+        valid=~inp.saturated,
+        irradiance=dni,
+        sky_profile=clear_sky_ratio(inp.sun_elevation_deg) * dni / dni.mean(),
+        up_cam=inp.up_cam(),
+    )
+    regions = {int(r["label"]): r for r in eq.resolution.region_table}
+    weak = [
+        r
+        for r in eq.report["region_decisions"]
+        if r["region"] > 0
+        and regions[r["region"]]["small"]
+        and (regions[r["region"]]["margin"] < 0.1 or regions[r["region"]]["significance"] < 3.0)
+    ]
+    assert sum(r["pixels"] for r in weak) >= 30  # the scene has them
+    assert not [r for r in weak if r["decided_by"] == "integrability"]
+    undecided = (eq.flags & EquinoxFlag.UNDECIDED) != 0
+    assert not np.any(np.isfinite(eq.normals[undecided]))

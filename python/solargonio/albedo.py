@@ -1189,6 +1189,19 @@ def _local_integrability(
     return choice, z, margin
 
 
+def _small_and_insignificant(region_row, margin_tol=0.1, min_significance=3.0) -> bool:
+    """A kernel region below its ``min_region_pixels`` is flagged SMALL_REGION, not UNDECIDED,
+    and handed to the kernel's per-pixel refinement; when its own integrals do not decide it
+    either (margin below ``margin_tol`` or significance below ``min_significance``, the
+    kernel's defaults) its choice is a guess, not a decision."""
+    if region_row is None or not bool(region_row["small"]):
+        return False
+    return bool(
+        float(region_row["margin"]) < margin_tol
+        or float(region_row["significance"]) < min_significance
+    )
+
+
 def _decide(
     res,
     n1f,
@@ -1210,7 +1223,8 @@ def _decide(
     """The final choice per piece (integrability region x segment); updates ``normals``.
 
     * Curved pieces: the integrability kernel's choice (EQ52/53 with its refinement) stands
-      unless the kernel calls the region undecided; then the summed sky evidence decides if it
+      unless the kernel calls the region undecided (or small with insignificant integrals,
+      `_small_and_insignificant`); then the summed sky evidence decides if it
       reaches ``evidence_min`` *and* the sky evidence agrees with visibility on at least 80 % of
       the pixels visibility settled (`_sky_validation`); else the piece is undecided.
     * Planar pieces: both candidate fields are planes, equally integrable (the kernel's
@@ -1277,7 +1291,7 @@ def _decide(
             # Fragments too small to be a segment borrow their material's albedo: their
             # candidates are guesses, not evidence.
             choice, by = -1, "undecided (fragment without its own albedo evidence)"
-        elif kund_f[sel].mean() <= 0.5:
+        elif kund_f[sel].mean() <= 0.5 and not _small_and_insignificant(kr):
             by = "integrability"
         elif sky_ok and abs(row["sky_evidence"]) >= evidence_min:
             choice, by = (1 if row["sky_evidence"] > 0 else 2), "sky (validated by visibility)"
