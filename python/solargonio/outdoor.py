@@ -531,11 +531,14 @@ class OutdoorResult:
         return self._specular(self.frame_of("frames_no_sky", f), self.frame_of("diffuse", f))
 
     def _specular(self, no_sky: np.ndarray, diffuse: np.ndarray) -> np.ndarray:
-        spec = no_sky - np.nan_to_num(diffuse, nan=0.0)
+        return self._specular_of_difference(no_sky - np.nan_to_num(diffuse, nan=0.0))
+
+    def _specular_of_difference(self, spec: np.ndarray) -> np.ndarray:
+        """`_specular` from ``no_sky - nan_to_num(diffuse)`` (modified in place)."""
         spec[~self.mask] = np.nan
         if self.separation is None:
             spec[self.mask] = 0.0
-        return spec.astype(np.float32)
+        return spec.astype(np.float32, copy=False)
 
     def save(
         self,
@@ -555,66 +558,30 @@ class OutdoorResult:
         `FRAME_COMPRESSION`, lossless). ``frame_threads`` writes the per-frame files on that
         many threads (default `FRAME_WRITE_THREADS`).
         """
-        from solargonio.io import write_exr
-
         out = Path(out)
         t0 = time.perf_counter()
         _release_freed_memory()
+        workers = FRAME_WRITE_THREADS if frame_threads is None else int(frame_threads)
+        pool = None
+        if workers > 1:
+            from concurrent.futures import ThreadPoolExecutor
+
+            pool = ThreadPoolExecutor(workers)
         with single_threaded_blas(), OutputDir(out) as stage:
-            write_exr(stage / "normals.exr", self.normals, header={"frame": "opencv-camera"})
-            write_exr(stage / "albedo.exr", self.albedo)
-            write_exr(stage / "confidence.exr", self.confidence)
-            write_exr(
-                stage / "flags.exr", self.flags.astype(np.uint32), header={"flag_bits": FLAG_BITS}
-            )
-            write_exr(stage / "sky.exr", self.sky)
-            H, W = self.mask.shape
-            height = self.height if self.height is not None else np.full((H, W), np.nan, np.float32)
-            write_exr(stage / "height.exr", height.astype(np.float32))
-            if self.mesh is not None:
-                self.mesh.save(stage / "mesh.ply")
-            spec_energy = None
-            if per_frame:
-                (stage / "diffuse").mkdir()
-                (stage / "specular").mkdir()
-
-                def write_frame(f: int) -> np.ndarray:
-                    diffuse = self.frame_of("diffuse", f)
-                    write_exr(
-                        stage / "diffuse" / f"{f:04d}.exr", diffuse, compression=frame_compression
-                    )
-                    no_sky = self.frame_of("frames_no_sky", f)
-                    write_exr(
-                        stage / "specular" / f"{f:04d}.exr",
-                        self._specular(no_sky, diffuse),
-                        compression=frame_compression,
-                    )
-                    # The report's specular energy per pixel (`_sample_pixels`), while the
-                    # frame is at hand: no second pass over the stacks.
-                    return np.nansum(no_sky - np.nan_to_num(diffuse), axis=-1)
-
-                frames = range(self.diffuse.shape[0])
-                workers = FRAME_WRITE_THREADS if frame_threads is None else int(frame_threads)
-                pool = None
-                if workers > 1:
-                    from concurrent.futures import ThreadPoolExecutor
-
-                    pool = ThreadPoolExecutor(workers)
-                # The bar counts finished frames (its text may be held back while the writers
-                # silence OpenEXR's output on the process's stderr).
-                done = (map if pool is None else pool.map)(write_frame, frames)
-                bar = progress.progress(done, "writing frames", len(frames), "frame")
-                # Summed as the frames come (in frame order, as `_sample_pixels` sums): the
-                # list of all frames' energies was 96 MB at 1 MP and the save's memory peak.
-                spec_energy = np.zeros(self.mask.shape, np.float32)
-                try:
-                    for e in bar:
-                        spec_energy += e
-                finally:
-                    if pool is not None:
-                        pool.shutdown()
+            try:
+                # The files go to the writer threads (OpenEXR's encoding and the disk release
+                # the GIL) while this thread draws the report's figures: at 1 MP the writes
+                # and the figures were each ~3 s one after the other.
+                jobs = self._write_files(stage, pool, per_frame, frame_compression)
+                spec_energy = jobs.pop("spec_energy")
+                report_html = _html_report(self, spec_energy) if html else None
                 if not html:
-                    spec_energy = None
+                    spec_energy()  # the frames' writes, waited for
+                for job in jobs.values():
+                    job.result()
+            finally:
+                if pool is not None:
+                    pool.shutdown()
             rep = dict(self.report)
             rep["files"] = (
                 sorted(str(p.relative_to(stage)) for p in stage.rglob("*") if p.is_file())
@@ -628,13 +595,82 @@ class OutdoorResult:
             if peak is not None:
                 rep["peak_rss_mb"] = dict(rep.get("peak_rss_mb", {}), save=round(peak, 1))
             (stage / "report.json").write_text(json.dumps(_jsonable(rep), indent=2))
-            if html:
-                # The frame writers' buffers go back to the system first: the report (plots,
-                # matplotlib) then starts from the run's live arrays, not from their high
-                # water mark (at 1 MP it had ended 7 MB above the pipeline's peak).
-                _release_freed_memory()
-                _html_report(self, spec_energy).save(stage / "report.html")
+            if report_html is not None:
+                report_html.save(stage / "report.html")
         return out
+
+    def _write_files(self, stage: Path, pool, per_frame: bool, frame_compression: str) -> dict:
+        """Start writing the maps, the mesh and the per-frame files into ``stage`` on ``pool``
+        (a thread pool, or None to write here and now). Returns the jobs (futures with a
+        ``result()``) by name and, under ``"spec_energy"``, a function that waits for the
+        frames and returns the specular energy per pixel the report picks pixels by (summed
+        in frame order as the frames come; None without ``per_frame``)."""
+        from solargonio.io import write_exr
+
+        class _Done:  # a job run at once (no pool)
+            def result(self):
+                return None
+
+        def submit(fn, *args, **kwargs):
+            if pool is None:
+                fn(*args, **kwargs)
+                return _Done()
+            return pool.submit(fn, *args, **kwargs)
+
+        H, W = self.mask.shape
+        height = self.height if self.height is not None else np.full((H, W), np.nan, np.float32)
+        maps = {
+            "normals.exr": (self.normals, {"frame": "opencv-camera"}),
+            "albedo.exr": (self.albedo, None),
+            "confidence.exr": (self.confidence, None),
+            "flags.exr": (self.flags.astype(np.uint32), {"flag_bits": FLAG_BITS}),
+            "sky.exr": (self.sky, None),
+            "height.exr": (height.astype(np.float32), None),
+        }
+        jobs = {
+            name: submit(write_exr, stage / name, array, header=header)
+            for name, (array, header) in maps.items()
+        }
+        if self.mesh is not None:
+            jobs["mesh.ply"] = submit(self.mesh.save, stage / "mesh.ply")
+        if not per_frame:
+            jobs["spec_energy"] = lambda: None
+            return jobs
+        (stage / "diffuse").mkdir()
+        (stage / "specular").mkdir()
+
+        def write_frame(f: int) -> np.ndarray:
+            diffuse = self.frame_of("diffuse", f)
+            write_exr(stage / "diffuse" / f"{f:04d}.exr", diffuse, compression=frame_compression)
+            difference = self.frame_of("frames_no_sky", f) - np.nan_to_num(diffuse, nan=0.0)
+            diffuse = None
+            # The report's specular energy per pixel (`_sample_pixels`), while the frame is at
+            # hand: no second pass over the stacks. The same difference is the specular file
+            # (`_specular`): made once, fewer frame-sized temporaries on each writer thread.
+            energy = np.nansum(difference, axis=-1)
+            write_exr(
+                stage / "specular" / f"{f:04d}.exr",
+                self._specular_of_difference(difference),
+                compression=frame_compression,
+            )
+            return energy
+
+        frames = range(self.diffuse.shape[0])
+        # The bar counts finished frames (its text may be held back while the writers silence
+        # OpenEXR's output on the process's stderr).
+        done = (map if pool is None else pool.map)(write_frame, frames)
+        bar = progress.progress(done, "writing frames", len(frames), "frame")
+
+        def spec_energy() -> np.ndarray:
+            # Summed as the frames come (in frame order, as `_sample_pixels` sums): a list of
+            # all frames' energies was 96 MB at 1 MP.
+            total = np.zeros(self.mask.shape, np.float32)
+            for e in bar:
+                total += e
+            return total
+
+        jobs["spec_energy"] = spec_energy
+        return jobs
 
     def summary(self) -> dict:
         """The ``--json`` summary: statistics and stages."""
@@ -2183,6 +2219,7 @@ def _run(
         )
         refine_valid = None
         if fit_parked is not None:
+            _release_freed_memory()  # the refinement's temporaries, before the maps come back
             fit = dataclasses.replace(fit, **fit_parked.restore())
             fit_parked = None
         normals_parts_s["sky_refinement"] = time.perf_counter() - t_sub
@@ -3249,6 +3286,8 @@ def _refine_sky_colour(frames, diffuse, shadow, saturated, mask, sky_est, est2) 
             else:
                 diffuse[f][rows, cols] -= corr
         mean_corr += corr
+    # the sky terms' gathers (~100 MB at 1 MP) go before the full-size term is made
+    term_a = term_b = corr = scale = None
     term = np.where(mask[..., None], np.nan_to_num(est2.term), np.nan).astype(np.float32)
     term[rows, cols] = (term[rows, cols].astype(np.float64) + mean_corr / F).astype(np.float32)
     est2.term = term
@@ -3680,7 +3719,47 @@ def _html_report(res: OutdoorResult, spec_energy=None):
     matplotlib.use("Agg", force=False)
     import matplotlib.pyplot as plt
 
-    from solargonio.report import HtmlReport, needle_figure, normal_map_rgb
+    from solargonio.report import HtmlReport, figure_to_png, needle_figure, normal_map_rgb
+
+    # The maps first: they need nothing of the frame writers, which `OutdoorResult.save` runs
+    # meanwhile; the sample pixels wait for the frames' specular energy (``spec_energy`` may be
+    # a function that returns it). Placed in the page in the usual order.
+    # Maps, drawn from every k-th pixel: a figure panel shows ~400 pixels across, and
+    # matplotlib's resampling of full 1 MP maps cost 6 s of the save (bench_outdoor part 2).
+    k = max(1, int(math.ceil(max(res.mask.shape) / 512)))
+
+    def shown(a):
+        return np.asarray(a)[::k, ::k]
+
+    fig, axes = plt.subplots(2, 3, figsize=(13, 8), layout="constrained")
+    axes[0, 0].imshow(normal_map_rgb(shown(res.normals)))
+    axes[0, 0].set_title("normals ((n+1)/2)")
+    alb = shown(res.albedo) / max(np.nanpercentile(shown(res.albedo), 99), 1e-12)
+    axes[0, 1].imshow(np.clip(np.nan_to_num(alb, nan=0.5), 0, 1))
+    axes[0, 1].set_title("albedo")
+    im = axes[0, 2].imshow(shown(res.confidence), vmin=0, vmax=1, cmap="magma")
+    axes[0, 2].set_title("confidence")
+    fig.colorbar(im, ax=axes[0, 2], fraction=0.046)
+    if res.height is not None:
+        im = axes[1, 0].imshow(shown(res.height), cmap="viridis")
+        fig.colorbar(im, ax=axes[1, 0], fraction=0.046)
+    axes[1, 0].set_title("height (toward the camera)")
+    skyl = shown(res.sky) @ _LUMA
+    im = axes[1, 1].imshow(skyl, cmap="Blues")
+    fig.colorbar(im, ax=axes[1, 1], fraction=0.046)
+    axes[1, 1].set_title(f"sky term ({res.report['statistics']['sky_model']})")
+    if res.ambiguity is not None:
+        axes[1, 2].imshow(shown(res.ambiguity.regions), cmap="tab20", interpolation="nearest")
+        axes[1, 2].set_title("ambiguity regions")
+    else:
+        axes[1, 2].imshow(shown((res.flags & FLAG_AMBIGUOUS) != 0), cmap="gray")
+        axes[1, 2].set_title("ambiguity regions (none: unique normals)")
+    for ax in axes.ravel():
+        ax.set_axis_off()
+    maps_png = figure_to_png(fig)
+    needle_png = figure_to_png(
+        needle_figure(shown(res.normals), title="needle map (image-plane part of the normals)")
+    )
 
     rep = HtmlReport("solargonio outdoor run")
     r = res.report
@@ -3724,6 +3803,8 @@ def _html_report(res: OutdoorResult, spec_energy=None):
     rep.figure(fig, "Sun path and per-frame irradiance/colour used")
 
     # Goniochromatic plots and fitted curves for sample pixels.
+    if callable(spec_energy):
+        spec_energy = spec_energy()
     picks = _sample_pixels(res, spec_energy=spec_energy)
     if picks:
         fig, axes = plt.subplots(
@@ -3754,43 +3835,8 @@ def _html_report(res: OutdoorResult, spec_energy=None):
             ax.set_title("goniochromatic coefficients (EQ33) per frame", fontsize=9)
         rep.figure(fig, "Sample pixels: sequences, separation and the fitted Lambertian curve")
 
-    # Maps, drawn from every k-th pixel: a figure panel shows ~400 pixels across, and
-    # matplotlib's resampling of full 1 MP maps cost 6 s of the save (bench_outdoor part 2).
-    k = max(1, int(math.ceil(max(res.mask.shape) / 512)))
-
-    def shown(a):
-        return np.asarray(a)[::k, ::k]
-
-    fig, axes = plt.subplots(2, 3, figsize=(13, 8), layout="constrained")
-    axes[0, 0].imshow(normal_map_rgb(shown(res.normals)))
-    axes[0, 0].set_title("normals ((n+1)/2)")
-    alb = shown(res.albedo) / max(np.nanpercentile(shown(res.albedo), 99), 1e-12)
-    axes[0, 1].imshow(np.clip(np.nan_to_num(alb, nan=0.5), 0, 1))
-    axes[0, 1].set_title("albedo")
-    im = axes[0, 2].imshow(shown(res.confidence), vmin=0, vmax=1, cmap="magma")
-    axes[0, 2].set_title("confidence")
-    fig.colorbar(im, ax=axes[0, 2], fraction=0.046)
-    if res.height is not None:
-        im = axes[1, 0].imshow(shown(res.height), cmap="viridis")
-        fig.colorbar(im, ax=axes[1, 0], fraction=0.046)
-    axes[1, 0].set_title("height (toward the camera)")
-    skyl = shown(res.sky) @ _LUMA
-    im = axes[1, 1].imshow(skyl, cmap="Blues")
-    fig.colorbar(im, ax=axes[1, 1], fraction=0.046)
-    axes[1, 1].set_title(f"sky term ({r['statistics']['sky_model']})")
-    if res.ambiguity is not None:
-        axes[1, 2].imshow(shown(res.ambiguity.regions), cmap="tab20", interpolation="nearest")
-        axes[1, 2].set_title("ambiguity regions")
-    else:
-        axes[1, 2].imshow(shown((res.flags & FLAG_AMBIGUOUS) != 0), cmap="gray")
-        axes[1, 2].set_title("ambiguity regions (none: unique normals)")
-    for ax in axes.ravel():
-        ax.set_axis_off()
-    rep.figure(fig, "Normal, albedo, confidence, height, sky and ambiguity maps")
-    rep.figure(
-        needle_figure(shown(res.normals), title="needle map (image-plane part of the normals)"),
-        "Needle map",
-    )
+    rep.image_png(maps_png, "Normal, albedo, confidence, height, sky and ambiguity maps")
+    rep.image_png(needle_png, "Needle map")
     rep.heading("Flag bits")
     rep.table({k: v for k, v in FLAG_BITS.items()})
     rep.heading("report.json")
