@@ -103,6 +103,10 @@ class EquinoxFlag(enum.IntFlag):
     #: The pixel's own window of cells (`_local_integrability`) prefers the other candidate
     #: to its region's choice, with significance: its normal is kept, its confidence lowered.
     LOCALLY_CONTRADICTED = 16384
+    #: The pixel's integrability region spans an occlusion (`_regions_spanning_jumps`: pieces
+    #: of two or more segments and jumps of the in-plane direction inside): one choice made for
+    #: several surfaces; its normal is kept, its confidence lowered.
+    REGION_SPANS_OCCLUSION = 32768
 
 
 @dataclass(frozen=True)
@@ -436,7 +440,9 @@ def _direction_jumps(
     from scipy import ndimage
 
     H, W = ok.shape
-    mv = np.where(ok[..., None], np.nan_to_num(m), 0.0)
+    m = np.asarray(m, np.float64)  # float32 would turn the 1e-300 floor into 0
+    ok = ok & np.all(np.isfinite(m), -1)
+    mv = np.where(ok[..., None], m, 0.0)
     mag = np.linalg.norm(mv, axis=-1)
     mhat = mv / np.maximum(mag, 1e-300)[..., None]
     scale = ndimage.maximum_filter(mag, size=9)
@@ -1202,6 +1208,43 @@ def _small_and_insignificant(region_row, margin_tol=0.1, min_significance=3.0) -
     )
 
 
+#: `_regions_spanning_jumps`: a region spans an occlusion when it holds pieces of at least
+#: this many pixels of two or more segments and at least `SPAN_MIN_JUMPS` jump pixels.
+SPAN_MIN_PIECE = 20
+SPAN_MIN_JUMPS = 3
+#: The confidence of a pixel in such a region is multiplied by this (`equinox_stage`).
+SPAN_CONFIDENCE = 0.5
+
+
+def _regions_spanning_jumps(regions, segment, decided, jumps):
+    """Pixels (H, W) of the integrability regions that span an occlusion.
+
+    The kernel's regions are connected through the two-fold pixels, so one region can run
+    across an occlusion boundary or a crease (where the in-plane direction jumps,
+    `_direction_jumps`) onto another surface, and its one choice is made for both. Measured
+    on the bench's 96 px synthetic equinox scenes (seeds 7-11): 20-59 % of such regions'
+    decided two-fold pixels on the wrong candidate at 65 N, 9-26 % at 40 N, against 0-12 %
+    elsewhere on 7 of 9 scenes with both kinds (the pipeline's confidence-error rank
+    correlation +0.36 -> -0.41 at 65 N seed 7, more negative on all ten 40 / 65 N scenes; none
+    flagged on the Mitsuba renders). On 64 px scenes it is weaker: the flagged pixels were the
+    worse ones on 3 of 6 (40 / 65 N, seeds 7-9). A confidence signal, not a reason to drop
+    the choice.
+    """
+    out = np.zeros(regions.shape, bool)
+    labs = np.unique(regions[decided & (regions > 0)])
+    for lab in labs:
+        sel = regions == lab
+        if int((sel & jumps).sum()) < SPAN_MIN_JUMPS:
+            continue
+        segs = segment[sel & decided & (segment > 0)]
+        if segs.size == 0:
+            continue
+        counts = np.bincount(segs)
+        if int((counts >= SPAN_MIN_PIECE).sum()) >= 2:
+            out |= sel
+    return out
+
+
 def _decide(
     res,
     n1f,
@@ -1785,6 +1828,12 @@ def _solve(fit, m_, material, segment, p, up, ray, o, scale_segment=None) -> Equ
             contradicted &= (lz >= LOCAL_CHECK_Z) & (lm >= LOCAL_CHECK_MARGIN)
             flags[contradicted] |= np.uint16(EquinoxFlag.LOCALLY_CONTRADICTED)
         flags[undecided] |= np.uint16(EquinoxFlag.UNDECIDED)
+        decided = ambiguous & ~undecided & np.all(np.isfinite(normals), -1)
+        jumps = _direction_jumps(fit.m, ddir, ok & (mag > 0))
+        spanning = decided & _regions_spanning_jumps(
+            np.asarray(res.regions), segment, decided, jumps
+        )
+        flags[spanning] |= np.uint16(EquinoxFlag.REGION_SPANS_OCCLUSION)
         if o["undecided_unknown"]:
             normals[undecided] = np.nan
     else:
@@ -1809,6 +1858,9 @@ def _solve(fit, m_, material, segment, p, up, ray, o, scale_segment=None) -> Equ
         "region_decisions": region_rows,
         "undecided_pixels": int(((flags & EquinoxFlag.UNDECIDED) != 0).sum()),
         "locally_contradicted_pixels": int(((flags & EquinoxFlag.LOCALLY_CONTRADICTED) != 0).sum()),
+        "region_spans_occlusion_pixels": int(
+            ((flags & EquinoxFlag.REGION_SPANS_OCCLUSION) != 0).sum()
+        ),
         "sky_check": sky_check,
         "boundary": tau_info,
         "median_margin": float(np.median(res.margins))
@@ -1861,8 +1913,9 @@ class PipelineEquinox:
 
     def region_resolution(self):
         """The integrability resolution with this stage's undecided pixels, and those the
-        local check contradicts (a low-margin decision: the pipeline flags LOW_MARGIN and halves
-        their confidence), marked UNDECIDED (None when no pixel was two-fold)."""
+        local check contradicts or whose region spans an occlusion (low-margin decisions: the
+        pipeline flags LOW_MARGIN and halves their confidence), marked UNDECIDED (None when no
+        pixel was two-fold)."""
         import dataclasses
 
         from solargonio.ambiguity import AmbiguityFlag
@@ -1871,7 +1924,8 @@ class PipelineEquinox:
         if res is None:
             return None
         fl = np.asarray(res.flags).copy()
-        fl[self.undecided | self.contradicted] |= np.uint8(AmbiguityFlag.UNDECIDED)
+        spans = (self.result.flags & EquinoxFlag.REGION_SPANS_OCCLUSION) != 0
+        fl[self.undecided | self.contradicted | spans] |= np.uint8(AmbiguityFlag.UNDECIDED)
         return dataclasses.replace(res, flags=fl)
 
 
@@ -1981,7 +2035,10 @@ def equinox_stage(
     conf = np.where(two_fold | ground, 0.5 * conf, conf)
     # Where the pixel's own integrability window prefers the mirror image (`_solve`).
     contradicted = mask & ((eq.flags & EquinoxFlag.LOCALLY_CONTRADICTED) != 0)
-    conf = np.where(contradicted, LOCAL_CHECK_CONFIDENCE * conf, conf).astype(np.float32)
+    conf = np.where(contradicted, LOCAL_CHECK_CONFIDENCE * conf, conf)
+    # Where the pixel's region spans an occlusion (one choice for several surfaces).
+    spans = mask & ((eq.flags & EquinoxFlag.REGION_SPANS_OCCLUSION) != 0)
+    conf = np.where(spans, SPAN_CONFIDENCE * conf, conf).astype(np.float32)
     new_fit = dataclasses.replace(
         fit,
         normals=eq.normals,
