@@ -241,3 +241,46 @@ def test_grazing_reading_far_brighter_than_its_surface_is_unknown():
     assert not scene_wide.any()
     assert local[5, 5]
     assert local.sum() == 1
+
+
+def test_broad_highlight_refit_recovers_normals_a_lambertian_fit_tilts():
+    # A broad, weak lobe (EQ27, sigma 0.3 rad: the bench's matte sphere) is in most lit
+    # frames: no bright outlier for the Lambertian fit to reject, so its normal tilts toward
+    # the half vectors. The refit with the lobe in the model (widths BROAD_LOBE_SIGMAS, the
+    # true 0.3 among them) takes most of that tilt out, from the fit's start.
+    from solargonio.normals import fit_normals
+    from solargonio.outdoor import _broad_highlight_refit
+
+    rng = np.random.default_rng(4)
+    el = np.radians(np.linspace(12, 70, 16))
+    az = np.linspace(-1.4, 1.4, 16)
+    sun = np.stack([np.cos(el) * np.sin(az), -np.sin(el), -np.cos(el) * np.cos(az)], 1)
+    H, W = 6, 8
+    # normals facing the camera (n_z < 0) and the sky, within 35 deg of (0, -0.5, -0.87)
+    base = np.array([0.0, -0.5, -0.866])
+    n = base + rng.normal(0.0, 0.25, (H, W, 3))
+    n /= np.linalg.norm(n, axis=-1, keepdims=True)
+    v = np.array([0.0, 0.0, -1.0])  # toward the (orthographic) camera
+    h = sun + v
+    h /= np.linalg.norm(h, axis=1, keepdims=True)
+    alpha = np.arccos(np.clip(np.einsum("fk,hwk->fhw", h, n), -1, 1))
+    cos_r = np.einsum("k,hwk->hw", v, n)
+    a, b, sigma = 0.4, 0.06, 0.3
+    diffuse = a * np.clip(np.einsum("fk,hwk->fhw", sun, n), 0, None)
+    lum = diffuse + b * np.exp(-(alpha**2) / (2 * sigma**2)) / cos_r[None]
+    lum = (lum + rng.normal(0.0, 0.002, lum.shape)).astype(np.float32)
+    spec_share = (lum - diffuse) / np.maximum(lum, 1e-6)
+    assert np.median(spec_share[diffuse > 0.1]) > 0.1  # broad: most lit samples carry it
+    fit = fit_normals(lum, sun.astype(np.float32), irradiance=np.ones(16))
+    valid = np.ones(lum.shape, bool)
+    sel = np.all(np.isfinite(fit.normals), -1)
+
+    def err(m):
+        return np.degrees(np.arccos(np.clip(np.sum(m * n[sel], -1), -1, 1)))
+
+    before = err(np.asarray(fit.normals)[sel])
+    after = err(_broad_highlight_refit(fit, lum, valid, sun, None, sel, 0.002))
+    # Measured: the Lambertian fit 4.9 deg off, the refit 2.0 (6 iterations per width); the
+    # bounds leave room for noise and fail if the refit does not take the lobe out.
+    assert before.mean() > 3.0
+    assert after.mean() < 0.55 * before.mean()

@@ -2271,6 +2271,41 @@ def _run(
             refine = est2 = fit2 = resid = resid_term = changed = None
         else:
             irr_info_refine = None
+        broad_px = 0
+        if (
+            separation is not None
+            and normals_input == "frames"
+            and BROAD_SPECULAR_SHARE < 1.0
+            and not sun_path_geometry(sun_cam).ambiguous
+        ):
+            # Broad highlights: the separation's specular in most bright frames of a pixel.
+            t_sub = time.perf_counter()
+            peak = dlum.max(axis=0)
+            n_bright = np.zeros((H, W), np.int32)
+            n_spec = np.zeros((H, W), np.int32)
+            for f in range(F):
+                bright = dvalid[f] & (dlum[f] > 0.2 * peak)
+                spec = dlum[f] - np.nan_to_num(np.asarray(diffuse[f]) @ _LUMA)
+                n_bright += bright
+                n_spec += bright & (spec > BROAD_SPECULAR_LEVEL * np.abs(dlum[f]))
+            share = n_spec / np.maximum(n_bright, 1)
+            broad = mask & np.all(np.isfinite(np.asarray(fit.normals)), -1)
+            broad &= (share > BROAD_SPECULAR_SHARE) & (n_bright >= min_lit)
+            if level_ground_px is not None:
+                broad &= ~level_ground_px
+            refit = _broad_highlight_refit(
+                fit, dlum, dvalid, sun_cam, view, broad, float(fit.noise_sigma)
+            )
+            if refit is not None:
+                # The normals only: the albedo stays the Lambertian reading, the scale every
+                # later test reads it on (with the lobe's share taken out, the diffuse albedo of
+                # 192-207 good pixels at 65 N fell under the never-lit test's dark reading).
+                n_new = np.array(fit.normals, np.float32, copy=True)
+                n_new[broad] = refit
+                fit = dataclasses.replace(fit, normals=n_new)
+                broad_px = int(broad.sum())
+            normals_parts_s["broad_highlights"] = time.perf_counter() - t_sub
+            normals_parts_s["broad_highlight_pixels"] = broad_px
         irradiance_raw = np.asarray(fit.irradiance, np.float64)  # the albedo's units
         irradiance = irradiance_raw / max(float(np.mean(irradiance_raw)), 1e-12)
         irr_info = {
@@ -3144,6 +3179,139 @@ def _refine_sky(
         "model": est2.model,
         "own_colour": colour_stats,
     }
+
+
+#: Broad highlights (`_broad_highlight_refit`): a pixel whose separated specular is above this
+#: share of the sample ...
+BROAD_SPECULAR_LEVEL = 0.1
+#: ... in more than this share of its bright frames (above 0.2 of its peak) carries a highlight
+#: in most of its sequence: the fit's bright-outlier rejection cannot take it, and the
+#: separation's K_D (its most diffuse sample) is not diffuse there.
+BROAD_SPECULAR_SHARE = 0.3
+#: Lobe widths sigma_alpha tried [rad] (EQ27), the best by the robust residual, and the
+#: Levenberg-Marquardt iterations per width. Measured on the bench scenes (96 px, seed 7):
+#: (0.1, 0.2, 0.3, 0.45) x 8 iterations 4.39 / 2.81 / 2.95 / 4.13 deg (lat 0 / 40 / 65 /
+#: coated) at 3.7x the cost of these, which give 4.40 / 2.86 / 2.82 / 4.20 (256 px synth:
+#: 0.47 s for 4417 pixels against the main fit's 7.8 s).
+BROAD_LOBE_SIGMAS = (0.12, 0.3)
+BROAD_LOBE_ITERATIONS = 6
+
+
+def _broad_highlight_refit(fit, dlum, dvalid, sun_cam, view, sel, noise):
+    """Normals of pixels with a broad highlight, refitted with the thesis's reflection model.
+
+    Per pixel (``sel``), the simplified Torrance-Sparrow model (EQ27) on the luminance the fit
+    saw: ``I_f = a E_f max(0, n.s_f) + b E_f exp(-alpha_f^2 / (2 sigma^2)) / cos(theta_r)``,
+    alpha_f the angle between n and the half vector of s_f and the view, by robust
+    Levenberg-Marquardt (Huber at 3 noise sigma, analytic Jacobian; the fit's cast-shadow
+    frames, far below its diffuse prediction, stay out) from the fit's normal and albedo, over
+    the widths `BROAD_LOBE_SIGMAS` (the smallest robust residual wins). Returns the (N, 3)
+    normals of the pixels of ``sel`` (the fit's where the refit fails) or None.
+    """
+    idx = np.flatnonzero(sel.ravel())
+    if idx.size == 0:
+        return None
+    F = dlum.shape[0]
+    y = dlum.reshape(F, -1)[:, idx].astype(np.float64)
+    w0 = np.asarray(dvalid).reshape(F, -1)[:, idx].astype(np.float64)
+    n0 = np.asarray(fit.normals, np.float64).reshape(-1, 3)[idx]
+    a0 = np.asarray(_albedo_of(fit), np.float64).ravel()[idx]
+    E = np.asarray(fit.irradiance, np.float64)[:, None]
+    S = np.asarray(sun_cam, np.float64)
+    S = S / np.linalg.norm(S, axis=1, keepdims=True)
+    if view is None:
+        v = np.broadcast_to(np.array([0.0, 0.0, -1.0]), (idx.size, 3))
+    else:  # the camera's rays point into the scene: the view vector is their opposite
+        v = -np.asarray(view, np.float64).reshape(-1, 3)[idx]
+        v = v / np.linalg.norm(v, axis=1, keepdims=True)
+    h = S[:, None, :] + v[None]  # (F, N, 3) half vectors
+    h /= np.maximum(np.linalg.norm(h, axis=-1, keepdims=True), 1e-12)
+    pred0 = a0[None] * E * np.clip(S @ n0.T, 0.0, None)
+    w0 = w0 * ~((pred0 > 0) & (y < 0.5 * pred0))  # the fit's cast shadows stay out
+    huber = 3.0 * float(noise)
+
+    def frame(theta, phi):
+        st, ct, sp, cp = np.sin(theta), np.cos(theta), np.sin(phi), np.cos(phi)
+        n = np.stack([st * cp, st * sp, ct], -1)
+        n_t = np.stack([ct * cp, ct * sp, -st], -1)
+        n_p = np.stack([-st * sp, st * cp, np.zeros_like(st)], -1)
+        return n, n_t, n_p
+
+    def model(p, sigma, jac=False):
+        n, n_t, n_p = frame(p[0], p[1])
+        ns = S @ n.T  # (F, N)
+        lit = ns > 0
+        vn = np.sum(v * n, -1)
+        cos_r = np.maximum(vn, 0.05)
+        c = np.clip(np.einsum("fnk,nk->fn", h, n), -1.0, 1.0)
+        alpha = np.arccos(c)
+        lobe = np.exp(-(alpha**2) / (2.0 * sigma * sigma)) / cos_r[None]
+        pred = p[2][None] * E * np.where(lit, ns, 0.0) + p[3][None] * E * lobe
+        if not jac:
+            return pred
+        sin_a = np.sqrt(np.maximum(1.0 - c * c, 0.0))
+        a_over_sin = np.where(sin_a > 1e-6, alpha / np.maximum(sin_a, 1e-300), 1.0)
+        J = np.empty((4,) + pred.shape)
+        for k, dn in enumerate((n_t, n_p)):
+            d_ns = S @ dn.T
+            d_alpha2 = -2.0 * a_over_sin * np.einsum("fnk,nk->fn", h, dn)
+            d_cos_r = np.where(vn > 0.05, np.sum(v * dn, -1), 0.0)
+            d_lobe = lobe * (-d_alpha2 / (2.0 * sigma * sigma) - (d_cos_r / cos_r)[None])
+            J[k] = p[2][None] * E * np.where(lit, d_ns, 0.0) + p[3][None] * E * d_lobe
+        J[2] = E * np.where(lit, ns, 0.0)
+        J[3] = E * lobe
+        return pred, J
+
+    def cost(r):
+        a = np.abs(r)
+        return np.sum(w0 * np.where(a <= huber, 0.5 * r * r, huber * (a - 0.5 * huber)), 0)
+
+    start = np.stack(
+        [
+            np.arccos(np.clip(n0[:, 2], -1.0, 1.0)),
+            np.arctan2(n0[:, 1], n0[:, 0]),
+            a0,
+            np.zeros(idx.size),
+        ]
+    )
+    best_cost = np.full(idx.size, np.inf)
+    best = start.copy()
+    eye = np.eye(4)
+    for sigma in BROAD_LOBE_SIGMAS:
+        p = start.copy()
+        lam = np.full(idx.size, 1e-3)
+        pred, J = model(p, sigma, jac=True)
+        r = y - pred
+        c = cost(r)
+        for _ in range(BROAD_LOBE_ITERATIONS):
+            a = np.abs(r)
+            wr = w0 * np.where(a <= huber, 1.0, huber / np.maximum(a, 1e-300))
+            Jw = J * wr[None]
+            A = np.empty((idx.size, 4, 4))
+            for i in range(4):
+                for j in range(i, 4):
+                    A[:, i, j] = A[:, j, i] = np.sum(Jw[i] * J[j], axis=0)
+            g = np.sum(Jw * r[None], axis=1).T  # (N, 4)
+            diag = np.einsum("nii->ni", A)
+            A = A + (lam[:, None] * diag + 1e-12)[:, :, None] * eye
+            dp = np.linalg.solve(A, g[..., None])[..., 0].T  # (4, N)
+            q = p + dp
+            q[2:] = np.maximum(q[2:], 0.0)
+            pred_q, J_q = model(q, sigma, jac=True)
+            r_q = y - pred_q
+            c_q = cost(r_q)
+            better = c_q < c
+            p = np.where(better[None], q, p)
+            r = np.where(better[None], r_q, r)
+            J = np.where(better[None, None], J_q, J)
+            c = np.where(better, c_q, c)
+            lam = np.where(better, lam * 0.3, lam * 10.0)
+        take = c < best_cost
+        best = np.where(take[None], p, best)
+        best_cost = np.where(take, c, best_cost)
+    n = frame(best[0], best[1])[0]
+    ok = np.all(np.isfinite(n), -1) & np.isfinite(best[2]) & (best[2] > 0)
+    return np.where(ok[:, None], n, n0).astype(np.float32)
 
 
 #: Per-pixel sky colour (`_refine_sky_colour`): pixels need this many own shadow frames ...
