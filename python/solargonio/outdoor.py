@@ -3195,6 +3195,8 @@ BROAD_SPECULAR_SHARE = 0.3
 #: 0.47 s for 4417 pixels against the main fit's 7.8 s).
 BROAD_LOBE_SIGMAS = (0.12, 0.3)
 BROAD_LOBE_ITERATIONS = 6
+#: Pixels per chunk of the refit.
+BROAD_LOBE_CHUNK = 8192
 
 
 def _broad_highlight_refit(fit, dlum, dvalid, sun_cam, view, sel, noise):
@@ -3206,11 +3208,22 @@ def _broad_highlight_refit(fit, dlum, dvalid, sun_cam, view, sel, noise):
     Levenberg-Marquardt (Huber at 3 noise sigma, analytic Jacobian; the fit's cast-shadow
     frames, far below its diffuse prediction, stay out) from the fit's normal and albedo, over
     the widths `BROAD_LOBE_SIGMAS` (the smallest robust residual wins). Returns the (N, 3)
-    normals of the pixels of ``sel`` (the fit's where the refit fails) or None.
+    normals of the pixels of ``sel`` (the fit's where the refit fails) or None. In chunks of
+    `BROAD_LOBE_CHUNK` pixels: the temporaries are (F, chunk) float64 (at 1 MP the whole set
+    at once raised the run's peak from 3.0x to 3.5x the stack).
     """
     idx = np.flatnonzero(sel.ravel())
     if idx.size == 0:
         return None
+    out = np.empty((idx.size, 3), np.float32)
+    for c0 in range(0, idx.size, BROAD_LOBE_CHUNK):
+        ii = idx[c0 : c0 + BROAD_LOBE_CHUNK]
+        out[c0 : c0 + ii.size] = _broad_lobe_fit(fit, dlum, dvalid, sun_cam, view, ii, noise)
+    return out
+
+
+def _broad_lobe_fit(fit, dlum, dvalid, sun_cam, view, idx, noise) -> np.ndarray:
+    """`_broad_highlight_refit` on the flat pixel indices ``idx``: (N, 3) float32."""
     F = dlum.shape[0]
     y = dlum.reshape(F, -1)[:, idx].astype(np.float64)
     w0 = np.asarray(dvalid).reshape(F, -1)[:, idx].astype(np.float64)
