@@ -34,36 +34,19 @@ import numpy as np
 os.environ.setdefault("SOLARGONIO_NO_PROGRESS", "1")
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "python"))
 
-from solargonio import synth  # noqa: E402
 from solargonio.outdoor import input_from_scene, run_outdoor  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_outdoor import _bench_scene, mirror  # noqa: E402
 
 
 def _ang(a, b):
     return np.degrees(np.arccos(np.clip(np.sum(a * b, -1), -1.0, 1.0)))
 
 
-def _mirror(n, pole):
-    return n - 2.0 * (n @ pole)[..., None] * pole
-
-
 def scene(lat: float, seed: int, size: int = 96):
     """The equinox scene of ``bench_outdoor.py`` at latitude ``lat`` with scene seed ``seed``."""
-    return synth.sun_path_scene(
-        latitude_deg=lat,
-        longitude_deg=0.0,
-        date="2026-03-20",
-        n_frames=24,
-        size=(size, size),
-        texture=True,
-        multicolor=True,
-        material="shiny",
-        sky=True,
-        ground_bounce=True,
-        cast_shadows=True,
-        airmass=True,
-        noise=0.005,
-        seed=seed,
-    )
+    return _bench_scene(lat, "2026-03-20", size, seed=seed)
 
 
 def score(normals, truth, mask, confidence=None, pole=None, two_fold=None) -> dict:
@@ -76,8 +59,8 @@ def score(normals, truth, mask, confidence=None, pole=None, two_fold=None) -> di
     if fin.any():
         out.update(mae=float(e[fin].mean()), median=float(np.median(e[fin])))
     if pole is not None and two_fold is not None:
-        em = _ang(_mirror(normals, pole), truth)
-        apart = _ang(normals, _mirror(normals, pole)) > 5.0
+        em = _ang(mirror(normals, pole), truth)
+        apart = _ang(normals, mirror(normals, pole)) > 5.0
         sel = two_fold & fin
         out["right"] = float(((e <= em) | ~apart)[sel].mean()) if sel.any() else float("nan")
     if confidence is not None and fin.sum() > 10:

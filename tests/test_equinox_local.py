@@ -13,9 +13,9 @@ candidate with an |n_p| error; bench/pbr/RESULTS.md).
 from __future__ import annotations
 
 import numpy as np
-from solargonio import synth
-from solargonio.albedo import EquinoxFlag, _local_integrability, equinox_normals
-from solargonio.outdoor import clear_sky_irradiance, clear_sky_ratio, input_from_scene
+from scenes import composite_scene, equinox_stage
+from solargonio.albedo import EquinoxFlag, _local_integrability
+from solargonio.outdoor import input_from_scene
 
 
 def _sphere_pair(size, pole):
@@ -72,31 +72,8 @@ def test_local_evidence_is_silent_on_a_separable_surface():
 
 
 def _equinox_65(local_check):
-    sc = synth.sun_path_scene(
-        latitude_deg=65.0,
-        longitude_deg=0.0,
-        date="2026-03-20",
-        n_frames=24,
-        size=(64, 64),
-        texture=True,
-        multicolor=True,
-        material="shiny",
-        noise=0.005,
-        seed=7,
-    )
-    inp = input_from_scene(sc)
-    dni, _ = clear_sky_irradiance(inp.sun_elevation_deg)
-    eq = equinox_normals(
-        inp.frames,
-        inp.sun_cam,
-        mask=sc.mask,
-        valid=~inp.saturated,
-        irradiance=dni,
-        sky_profile=clear_sky_ratio(inp.sun_elevation_deg) * dni / dni.mean(),
-        up_cam=inp.up_cam(),
-        local_check=local_check,
-    )
-    return sc, eq
+    sc = composite_scene(65.0, "2026-03-20", 64, realism=False)
+    return sc, equinox_stage(sc, local_check=local_check)
 
 
 def test_contradicted_pixels_are_flagged_and_less_confident():
@@ -129,18 +106,7 @@ def test_contradicted_pixels_are_flagged_and_less_confident():
 def test_pipeline_lowers_the_confidence_of_contradicted_pixels():
     from solargonio.outdoor import FLAG_LOW_MARGIN, run_outdoor
 
-    sc = synth.sun_path_scene(
-        latitude_deg=65.0,
-        longitude_deg=0.0,
-        date="2026-03-20",
-        n_frames=24,
-        size=(64, 64),
-        texture=True,
-        multicolor=True,
-        material="shiny",
-        noise=0.005,
-        seed=7,
-    )
+    sc = composite_scene(65.0, "2026-03-20", 64, realism=False)
     res = run_outdoor(input_from_scene(sc), mesh="none", html=False)
     assert res.stage("albedo").stats["locally_contradicted_pixels"] > 0
     eq_flags = res.ambiguity.flags  # the equinox stage's resolution

@@ -9,29 +9,14 @@ halves their confidence. Their normals do not change.
 from __future__ import annotations
 
 import numpy as np
+from scenes import composite_scene
 from scipy.stats import spearmanr
-from solargonio import synth
 from solargonio.outdoor import FLAG_LOW_MARGIN, input_from_scene, run_outdoor
 
 
 def test_confidence_ranks_the_error_at_65_north():
     # The bench's 96 px equinox scene at 65 N (bench_outdoor.py, seed 7).
-    sc = synth.sun_path_scene(
-        latitude_deg=65.0,
-        longitude_deg=0.0,
-        date="2026-03-20",
-        n_frames=24,
-        size=(96, 96),
-        texture=True,
-        multicolor=True,
-        material="shiny",
-        sky=True,
-        ground_bounce=True,
-        cast_shadows=True,
-        airmass=True,
-        noise=0.005,
-        seed=7,
-    )
+    sc = composite_scene(65.0, "2026-03-20", 96)
     res = run_outdoor(input_from_scene(sc), mesh="none", html=False)
     fin = sc.mask & np.all(np.isfinite(res.normals), -1)
     err = np.degrees(np.arccos(np.clip(np.sum(res.normals[fin] * sc.normals[fin], -1), -1.0, 1.0)))

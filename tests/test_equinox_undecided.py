@@ -9,35 +9,13 @@ the wrong candidate. Now they are unknown (NaN) and flagged UNDECIDED like the b
 from __future__ import annotations
 
 import numpy as np
-from solargonio import synth
-from solargonio.albedo import EquinoxFlag, equinox_normals
-from solargonio.outdoor import clear_sky_irradiance, clear_sky_ratio, input_from_scene
+from scenes import composite_scene, equinox_stage
+from solargonio.albedo import EquinoxFlag
 
 
 def test_no_answer_without_a_decision_at_the_equator():
-    sc = synth.sun_path_scene(
-        latitude_deg=0.0,
-        longitude_deg=0.0,
-        date="2026-03-20",
-        n_frames=24,
-        size=(64, 64),
-        texture=True,
-        multicolor=True,
-        material="shiny",
-        noise=0.005,
-        seed=8,
-    )
-    inp = input_from_scene(sc)
-    dni, _ = clear_sky_irradiance(inp.sun_elevation_deg)
-    eq = equinox_normals(
-        inp.frames,
-        inp.sun_cam,
-        mask=sc.mask,
-        valid=~inp.saturated,
-        irradiance=dni,
-        sky_profile=clear_sky_ratio(inp.sun_elevation_deg) * dni / dni.mean(),
-        up_cam=inp.up_cam(),
-    )
+    sc = composite_scene(0.0, "2026-03-20", 64, seed=8, realism=False)
+    eq = equinox_stage(sc)
     regions = {int(r["label"]): r for r in eq.resolution.region_table}
     rows = eq.report["region_decisions"]
     # No piece keeps the kernel's choice (choice 0) in a region the kernel left undecided.
@@ -64,29 +42,8 @@ def test_small_kernel_regions_need_their_own_margin():
     # leaves it to its per-pixel refinement; where the region's own integrals are not
     # significant that choice must not stand as "integrability". This 64 px scene at 40 N has
     # two such pieces (18 and 16 px, measured) that used to.
-    sc = synth.sun_path_scene(
-        latitude_deg=40.0,
-        longitude_deg=0.0,
-        date="2026-03-20",
-        n_frames=24,
-        size=(64, 64),
-        texture=True,
-        multicolor=True,
-        material="shiny",
-        noise=0.005,
-        seed=7,
-    )
-    inp = input_from_scene(sc)
-    dni, _ = clear_sky_irradiance(inp.sun_elevation_deg)
-    eq = equinox_normals(
-        inp.frames,
-        inp.sun_cam,
-        mask=sc.mask,
-        valid=~inp.saturated,
-        irradiance=dni,
-        sky_profile=clear_sky_ratio(inp.sun_elevation_deg) * dni / dni.mean(),
-        up_cam=inp.up_cam(),
-    )
+    sc = composite_scene(40.0, "2026-03-20", 64, seed=7, realism=False)
+    eq = equinox_stage(sc)
     regions = {int(r["label"]): r for r in eq.resolution.region_table}
     weak = [
         r

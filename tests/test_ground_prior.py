@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from scenes import composite_scene
 from solargonio import synth
 from solargonio.albedo import EquinoxFlag, equinox_normals, sky_view
 from solargonio.outdoor import (
@@ -102,18 +103,7 @@ def test_low_latitude_does_not_run():
 
 def test_pipeline_composite_ground():
     """The composite scene at 65 N on the equinox: its ground (object 3) is level."""
-    sc = synth.sun_path_scene(
-        latitude_deg=65.0,
-        longitude_deg=0.0,
-        date="2026-03-20",
-        n_frames=24,
-        size=(64, 64),
-        texture=True,
-        multicolor=True,
-        material="shiny",
-        noise=0.005,
-        seed=7,
-    )
+    sc = composite_scene(65.0, "2026-03-20", 64, realism=False)
     inp = input_from_scene(sc)
     on = run_outdoor(inp, mesh="none", html=False)
     off = run_outdoor(inp, mesh="none", html=False, ground_prior=False)

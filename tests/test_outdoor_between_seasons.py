@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from solargonio import synth
+from scenes import composite_scene
 from solargonio.outdoor import input_from_scene, run_outdoor
 from solargonio.sun import AMBIGUITY_THRESHOLD, sun_path_geometry
 
@@ -21,22 +21,7 @@ MAE_65N = 12.5  # deg, measured 9.47
 
 
 def _scene(date: str, latitude: float):
-    return synth.sun_path_scene(
-        latitude_deg=latitude,
-        longitude_deg=0.0,
-        date=date,
-        n_frames=24,
-        size=(72, 72),
-        texture=True,
-        multicolor=True,
-        material="shiny",
-        sky=True,
-        ground_bounce=True,
-        cast_shadows=True,
-        airmass=True,
-        noise=0.005,
-        seed=7,
-    )
+    return composite_scene(latitude, date, 72)
 
 
 def _errors(res, scene):

@@ -1,0 +1,47 @@
+"""Scenes and stage calls that several test files share (imported as ``scenes``: pytest puts
+this folder on ``sys.path``)."""
+
+from __future__ import annotations
+
+import numpy as np
+from solargonio import synth
+from solargonio.albedo import equinox_normals
+from solargonio.outdoor import clear_sky_irradiance, clear_sky_ratio, input_from_scene
+
+
+def composite_scene(lat: float, date: str, size: int, *, seed: int = 7, realism: bool = True):
+    """`synth.sun_path_scene`'s composite scene (textured, multicolour, shiny, 0.5 % noise, 24
+    frames) at latitude ``lat`` [deg N] on ``date``, ``size`` x ``size`` pixels; ``realism``
+    adds the sky, ground bounce, cast shadows and air mass (bench/bench_outdoor.py's scene)."""
+    extra = dict(sky=True, ground_bounce=True, cast_shadows=True, airmass=True) if realism else {}
+    return synth.sun_path_scene(
+        latitude_deg=lat,
+        longitude_deg=0.0,
+        date=date,
+        n_frames=24,
+        size=(size, size),
+        texture=True,
+        multicolor=True,
+        material="shiny",
+        noise=0.005,
+        seed=seed,
+        **extra,
+    )
+
+
+def equinox_stage(scene, **options):
+    """`albedo.equinox_normals` on ``scene``'s frames as the pipeline calls it without a sky
+    stage: the clear-sky irradiance and sky profile (pvlib), the camera's up, the unclipped
+    samples valid; ``options`` go to `equinox_normals`."""
+    inp = input_from_scene(scene)
+    dni, _ = clear_sky_irradiance(inp.sun_elevation_deg)
+    return equinox_normals(
+        inp.frames,
+        inp.sun_cam,
+        mask=scene.mask,
+        valid=~inp.saturated,
+        irradiance=dni,
+        sky_profile=clear_sky_ratio(inp.sun_elevation_deg) * dni / np.mean(dni),
+        up_cam=inp.up_cam(),
+        **options,
+    )
