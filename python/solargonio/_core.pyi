@@ -133,6 +133,24 @@ def fit_normals_core(
     "irradiance_estimated", "irradiance_rounds", "noise_sigma", "albedo_prior", "pole",
     "path_offset_deg", "path_spread_deg", "path_condition"."""
 
+def broad_lobe_normals_core(
+    luminance: np.ndarray,
+    valid: np.ndarray,
+    normals: np.ndarray,
+    albedo: np.ndarray,
+    irradiance: np.ndarray,
+    sun_cam: np.ndarray,
+    view: np.ndarray | None,
+    noise_sigma: float,
+    sigmas: list[float],
+    iterations: int,
+) -> np.ndarray:
+    """Broad-highlight normal refit with EQ27's lobe (robust LM per lobe width [rad], the
+    lowest Huber cost wins). luminance (N, F) float32, valid (N, F) bool, normals (N, 3),
+    albedo (N,), irradiance (F,), sun_cam (F, 3), view (N, 3) unit vectors toward the camera
+    or None for (0, 0, -1), all float64. Returns (N, 3) float32 unit normals (the input's
+    where the refit fails)."""
+
 # --- ambiguity ---
 def resolve_ambiguity_core(
     n1: np.ndarray,

@@ -3223,7 +3223,40 @@ def _broad_highlight_refit(fit, dlum, dvalid, sun_cam, view, sel, noise):
 
 
 def _broad_lobe_fit(fit, dlum, dvalid, sun_cam, view, idx, noise) -> np.ndarray:
-    """`_broad_highlight_refit` on the flat pixel indices ``idx``: (N, 3) float32."""
+    """`_broad_highlight_refit` on the flat pixel indices ``idx``: (N, 3) float32.
+
+    The Rust kernel `solargonio._core.broad_lobe_normals_core` (per pixel, in parallel; at
+    1 MP 5.2 s in this NumPy code before); `_broad_lobe_fit_numpy` is the same math, kept as
+    the reference its test compares against.
+    """
+    from solargonio import _core
+
+    F = dlum.shape[0]
+    y = np.ascontiguousarray(dlum.reshape(F, -1)[:, idx].T, dtype=np.float32)
+    w = np.ascontiguousarray(np.asarray(dvalid).reshape(F, -1)[:, idx].T, dtype=bool)
+    # gathered before the float64 conversion (not the whole image per chunk)
+    n0 = np.asarray(fit.normals).reshape(-1, 3)[idx].astype(np.float64)
+    a0 = np.asarray(_albedo_of(fit)).ravel()[idx].astype(np.float64)
+    v = None
+    if view is not None:  # the camera's rays point into the scene: the view is their opposite
+        v = -np.asarray(view).reshape(-1, 3)[idx].astype(np.float64)
+        v = np.ascontiguousarray(v / np.linalg.norm(v, axis=1, keepdims=True))
+    return _core.broad_lobe_normals_core(
+        y,
+        w,
+        n0,
+        a0,
+        np.ascontiguousarray(fit.irradiance, np.float64),
+        np.ascontiguousarray(sun_cam, np.float64),
+        v,
+        float(noise),
+        [float(s) for s in BROAD_LOBE_SIGMAS],
+        int(BROAD_LOBE_ITERATIONS),
+    )
+
+
+def _broad_lobe_fit_numpy(fit, dlum, dvalid, sun_cam, view, idx, noise) -> np.ndarray:
+    """`_broad_lobe_fit` in NumPy (the reference of the Rust kernel's test): (N, 3) float32."""
     F = dlum.shape[0]
     y = dlum.reshape(F, -1)[:, idx].astype(np.float64)
     w0 = np.asarray(dvalid).reshape(F, -1)[:, idx].astype(np.float64)

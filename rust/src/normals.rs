@@ -38,6 +38,7 @@
 use crate::error::{KernelError, KernelResult};
 use rayon::prelude::*;
 
+pub mod broad_lobe;
 mod fit_lanes;
 
 /// A 3-vector of doubles.

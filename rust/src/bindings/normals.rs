@@ -4,6 +4,7 @@
 //! arrays C-contiguous; these functions still check and say which argument is wrong.
 
 use crate::bindings::common::{check_shape, contiguous, optional_shaped, to_numpy, to_py_err};
+use crate::normals::broad_lobe::{broad_lobe_normals, BroadLobeInput, BroadLobeParams};
 use crate::normals::{
     fit_normals, thesis_normals, AlbedoPrior, FitInput, FitParams, KdSource, SkyModel,
     ThesisParams, V3,
@@ -292,7 +293,60 @@ fn fit_normals_core<'py>(
     Ok(d)
 }
 
+/// Broad-highlight normal refit (EQ27); see `solargonio.outdoor._broad_highlight_refit`.
+#[pyfunction]
+#[pyo3(signature = (luminance, valid, normals, albedo, irradiance, sun_cam, view, noise_sigma,
+                    sigmas, iterations))]
+#[allow(clippy::too_many_arguments)]
+fn broad_lobe_normals_core<'py>(
+    py: Python<'py>,
+    luminance: PyReadonlyArrayDyn<'py, f32>,
+    valid: PyReadonlyArrayDyn<'py, bool>,
+    normals: PyReadonlyArrayDyn<'py, f64>,
+    albedo: PyReadonlyArrayDyn<'py, f64>,
+    irradiance: PyReadonlyArrayDyn<'py, f64>,
+    sun_cam: PyReadonlyArrayDyn<'py, f64>,
+    view: Option<PyReadonlyArrayDyn<'py, f64>>,
+    noise_sigma: f64,
+    sigmas: Vec<f64>,
+    iterations: usize,
+) -> PyResult<Bound<'py, numpy::PyArrayDyn<f32>>> {
+    let shape = luminance.shape().to_vec();
+    if shape.len() != 2 {
+        return Err(PyValueError::new_err(format!(
+            "luminance: expected shape (N, F), got {shape:?}"
+        )));
+    }
+    let (n, f) = (shape[0], shape[1]);
+    check_shape("valid", valid.shape(), &[n, f])?;
+    check_shape("normals", normals.shape(), &[n, 3])?;
+    check_shape("albedo", albedo.shape(), &[n])?;
+    check_shape("irradiance", irradiance.shape(), &[f])?;
+    let sun = sun_vectors(&sun_cam, f)?;
+    let view_s = optional_shaped("view", &view, &[n, 3])?;
+    let input = BroadLobeInput {
+        frames: f,
+        luminance: contiguous("luminance", &luminance)?,
+        valid: contiguous("valid", &valid)?,
+        normals: contiguous("normals", &normals)?,
+        albedo: contiguous("albedo", &albedo)?,
+        irradiance: contiguous("irradiance", &irradiance)?,
+        sun: &sun,
+        view: view_s,
+    };
+    let params = BroadLobeParams {
+        sigmas: &sigmas,
+        iterations,
+        noise_sigma,
+    };
+    let out = py
+        .allow_threads(|| broad_lobe_normals(&input, &params))
+        .map_err(to_py_err)?;
+    to_numpy(py, out, &[n, 3])
+}
+
 pub(crate) fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add_function(wrap_pyfunction!(broad_lobe_normals_core, m)?)?;
     m.add_function(wrap_pyfunction!(thesis_normals_core, m)?)?;
     m.add_function(wrap_pyfunction!(fit_normals_core, m)?)?;
     Ok(())
