@@ -3225,9 +3225,11 @@ def _broad_highlight_refit(fit, dlum, dvalid, sun_cam, view, sel, noise):
 def _broad_lobe_fit(fit, dlum, dvalid, sun_cam, view, idx, noise) -> np.ndarray:
     """`_broad_highlight_refit` on the flat pixel indices ``idx``: (N, 3) float32.
 
-    The Rust kernel `solargonio._core.broad_lobe_normals_core` (per pixel, in parallel; at
-    1 MP 5.2 s in this NumPy code before); `_broad_lobe_fit_numpy` is the same math, kept as
-    the reference its test compares against.
+    The Rust kernel `solargonio._core.broad_lobe_normals_core` (per pixel, in parallel);
+    `_broad_lobe_fit_numpy` is the same math, kept as the reference its test compares
+    against. Measured at 1 MP (56 170 pixels, 24 frames, 2 cores at load 1.4, the same run):
+    the broad_highlights part (with the detection) 4.86 s in NumPy -> 1.09 s, the normals
+    within 5.3e-8 rad of NumPy's.
     """
     from solargonio import _core
 
