@@ -401,12 +401,7 @@ def material_segments(
         lab, n = ndimage.label(here, structure=np.ones((3, 3), bool))
         if n == 0:
             continue
-        sizes = np.bincount(lab.ravel(), minlength=n + 1)
-        big = np.flatnonzero(sizes[1:] >= min_pixels) + 1
-        relabel = np.zeros(n + 1, np.int32)
-        relabel[big] = np.arange(nxt, nxt + big.size, dtype=np.int32)
-        segment[here] = relabel[lab[here]]
-        nxt += big.size
+        segment[here], nxt = _large_parts(lab, n, here, min_pixels, nxt)
     return material, segment
 
 
@@ -461,6 +456,16 @@ def _direction_jumps(
     return jumps
 
 
+def _large_parts(lab, n: int, here, min_pixels: int, first: int):
+    """Labels ``first..`` for the parts of ``lab`` (``n`` parts) with at least ``min_pixels``
+    pixels, 0 for the smaller ones, at the pixels ``here``; and the next free label."""
+    sizes = np.bincount(lab.ravel(), minlength=n + 1)
+    big = np.flatnonzero(sizes[1:] >= min_pixels) + 1
+    relabel = np.zeros(n + 1, np.int32)
+    relabel[big] = np.arange(first, first + big.size, dtype=np.int32)
+    return relabel[lab[here]], first + int(big.size)
+
+
 def _split_at_direction_jumps(material, segment, jumps, min_pixels: int = 20):
     """Segments (`material_segments`) re-cut so that none connects across ``jumps``.
 
@@ -485,12 +490,7 @@ def _split_at_direction_jumps(material, segment, jumps, min_pixels: int = 20):
                 lab == 0, return_distances=False, return_indices=True
             )
             lab = np.where(here, lab[near[0], near[1]], 0)
-        sizes = np.bincount(lab.ravel(), minlength=n + 1)
-        big = np.flatnonzero(sizes[1:] >= min_pixels) + 1
-        relabel = np.zeros(n + 1, np.int32)
-        relabel[big] = np.arange(nxt, nxt + big.size, dtype=np.int32)
-        out[here] = relabel[lab[here]]
-        nxt += big.size
+        out[here], nxt = _large_parts(lab, n, here, min_pixels, nxt)
     return out
 
 
