@@ -2631,9 +2631,14 @@ def _run(
         from solargonio.integrate import integrate
 
         try:
-            # One weighted solve: the confidence already down-weights doubtful normals, and
-            # the robust reweighting cost 4 solves (259 s of 443 s at 1 MP in the bench).
-            # Robust rounds only on small images, where they are cheap. Relative residual
+            # One weighted solve: the confidence already down-weights doubtful normals. No
+            # robust (Cauchy) reweighting: it cuts the ground's narrow strips beside the
+            # objects rather than the objects' outlines and bends the ground (96 px bench,
+            # rms height error against the truth [px], robust / plain: lat 40 solstice seeds
+            # 7-11 54.5-75.4 / 36.8-41.3, lat 0 50.8-59.1 / 44.7-52.4, lat 65 55.0-64.1 /
+            # 36.7-39.3, equinox 48.7-51.6 / 48.9-54.0; Mitsuba solstice lat 40 / 65 / 0 depth
+            # rms 17.5 / 24.1 / 22.9 % vs 17.5 / 24.9 / 18.9 %),
+            # and it cost 4 solves (259 s of 443 s at 1 MP). Relative residual
             # 1e-4, not the solver's default 1e-6: the solver's error is then far below the
             # normals' (256 px synth, lat 40 solstice: rms height error against the truth
             # 127.1606 at 1e-6, 127.1605 at 1e-4), in half the PCG iterations (1 MP: 93 ->
@@ -2643,7 +2648,6 @@ def _run(
                 mask=lit_mask,
                 weights=np.nan_to_num(conf),
                 camera=inp.camera,
-                robust=bool(H * W <= 256 * 256),
                 tol=HEIGHT_TOLERANCE,
                 max_iterations=500,
             )
@@ -2654,7 +2658,7 @@ def _run(
                 method=integration.method,
                 iterations=integration.iterations,
                 converged=bool(integration.converged),
-                robust=bool(H * W <= 256 * 256),
+                robust=False,
             )
         except DegenerateSceneError as err:
             st.done("skipped", f"cannot integrate: {err}")
