@@ -72,8 +72,11 @@ def test_local_evidence_is_silent_on_a_separable_surface():
 
 
 def _equinox_65(local_check):
+    # Without the span cut (`albedo._span_cut`): it re-decides this scene's region that spans
+    # an occlusion (MAE 11.31 -> 5.68 deg) and leaves no pixel for the check to contradict;
+    # the check is tested where a region's choice is wrong.
     sc = composite_scene(65.0, "2026-03-20", 64, realism=False)
-    return sc, equinox_stage(sc, local_check=local_check)
+    return sc, equinox_stage(sc, local_check=local_check, span_cut=False)
 
 
 def test_contradicted_pixels_are_flagged_and_less_confident():

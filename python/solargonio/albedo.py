@@ -92,8 +92,9 @@ class EquinoxFlag(enum.IntFlag):
     LOW_SIGNAL = 512
     #: Uncertainty above ``max_uncertainty_deg``.
     ILL_CONDITIONED = 1024
-    #: The pixel's region has neither a clear integrability margin nor enough sky evidence:
-    #: unknown (NaN) unless ``undecided_unknown=False``.
+    #: The pixel's region has neither a clear integrability margin nor enough sky evidence,
+    #: or the pixel is a direction jump cut out of a region that spanned an occlusion
+    #: (`_span_cut`): unknown (NaN) unless ``undecided_unknown=False``.
     UNDECIDED = 2048
     #: The segment is planar (its in-plane directions agree): one normal for the segment.
     PLANAR = 4096
@@ -1390,6 +1391,7 @@ def equinox_normals(
     ground_sky_ratio: float = 1.3,
     local_check: bool = True,
     occlusion_split_deg: float | None = DIRECTION_JUMP_DEG,
+    span_cut: bool = True,
 ) -> EquinoxNormals:
     """Normals on a near-great-circle sun path from albedo evidence, visibility and integrability.
 
@@ -1477,6 +1479,10 @@ def equinox_normals(
         than this [degrees] (`_direction_jumps`: occlusion boundaries and creases, found
         without the albedo or the sign), so that no segment's albedo envelope and no
         integrability piece spans two surfaces. None: materials' connected parts only.
+    span_cut : bool
+        Where an integrability region spans an occlusion (`_regions_spanning_jumps`), run the
+        kernel again with that region's direction-jump pixels cut out of its mask
+        (`_span_cut`; the cut pixels are UNDECIDED, unknown); report.json ``span_cut``.
 
     Returns
     -------
@@ -1536,6 +1542,7 @@ def equinox_normals(
         ground_dir_deg=float(ground_dir_deg),
         ground_sky_ratio=float(ground_sky_ratio),
         local_check=bool(local_check),
+        span_cut=bool(span_cut),
     )
     fit_kw = dict(
         irradiance=irradiance,
@@ -1605,6 +1612,119 @@ def equinox_normals(
     out.report["occlusion_split"] = split_info
     out.report["ground_albedo"] = ground_albedo if up is not None else None
     return out
+
+
+def _span_cut(regions, spanning, jumps):
+    """The direction-jump pixels (H, W) inside the regions that hold ``spanning`` pixels, and
+    how many such regions there are: what `_solve` cuts out of the kernel's mask so that a
+    region spanning an occlusion falls apart into its surfaces. Regions that span nothing
+    keep their pixels (on the Mitsuba equinox renders none spans: the cut of every jump pixel
+    there made lat65's automatic mask 11.62 -> 13.30 deg and halved lat0's coverage)."""
+    labs = np.unique(regions[spanning & (regions > 0)])
+    inside = np.isin(regions, labs) & (regions > 0)
+    return jumps & inside, int(labs.size)
+
+
+def _choose(
+    kernel_mask,
+    cut,
+    n1f,
+    n2f,
+    normals0,
+    ambiguous0,
+    known,
+    evidence,
+    segment,
+    planar,
+    seg_table,
+    one,
+    n1,
+    mhat,
+    sep,
+    o,
+):
+    """One pass of the choice on the two-fold pixels: the integrability kernel
+    (`resolve_ambiguity`) on ``kernel_mask`` at two boundary thresholds, `_decide` per piece
+    and the local check (`_local_integrability`). ``cut`` (H, W) bool or None: two-fold pixels
+    left out of the kernel's mask on purpose; they are undecided. Nothing is modified in place;
+    returns a dict (res, tau_info, normals, undecided, rows, sky_check, contradicted,
+    decided)."""
+    from solargonio.ambiguity import resolve_ambiguity
+
+    normals = normals0.copy()
+    ambiguous = ambiguous0 if cut is None else ambiguous0 & ~cut
+    # Two boundary thresholds: a gap in the boundary band (noisy candidates near the path
+    # plane, a limb) merges both sides of a surface into one region, which then gets one
+    # choice and is half wrong; a wider band closes such gaps but may swallow small regions.
+    # The resolution whose whole field is more integrable (total EQ52/53 curl over the
+    # two-fold cells, 10 % lower) is kept.
+    tried = []
+    for tau in (o["tau_deg"], 2.0 * o["tau_deg"]):
+        r_k = resolve_ambiguity(
+            n1f.astype(np.float32),
+            n2f.astype(np.float32),
+            kernel_mask,
+            min(tau, 60.0),
+            ambiguous=ambiguous,
+            normals=np.nan_to_num(known).astype(np.float32),
+            evidence=np.where(ambiguous, np.nan_to_num(evidence), 0.0).astype(np.float32),
+        )
+        field = normals.copy()
+        field[ambiguous] = np.asarray(r_k.normals)[ambiguous]
+        tried.append((_total_curl(field, ambiguous), r_k, float(min(tau, 60.0))))
+    pick = 1 if tried[1][0] < 0.9 * tried[0][0] else 0
+    res = tried[pick][1]
+    tau_info = {
+        "tau_deg": tried[pick][2],
+        "curl_per_cell": {f"{t[2]:g}": t[0] for t in tried},
+    }
+    normals[ambiguous] = np.asarray(res.normals)[ambiguous]
+    undecided, region_rows, sky_check = _decide(
+        res,
+        n1f,
+        n2f,
+        normals,
+        ambiguous,
+        evidence,
+        segment,
+        planar,
+        seg_table,
+        one,
+        known,
+        n1,
+        o["evidence_min"],
+        o["min_piece_pixels"],
+        mhat,
+    )
+    if cut is not None:
+        undecided = undecided | cut
+    # A second, local reading of integrability: a pixel whose own window of cells (no
+    # neighbour's choice in it, noise-weighted) prefers the other candidate with significance
+    # contradicts its region's choice (a region merged across the path plane's crossing
+    # through a gap in the boundary takes one choice for both sides, or the pixel's |n_p| is
+    # off): flagged, its confidence lowered (`equinox_stage`).
+    contradicted = np.zeros(ambiguous.shape, bool)
+    if o["local_check"]:
+        curved = ambiguous & ~planar
+        band = ambiguous & (sep < float(res.tau_used_deg))  # the kernel's boundary band
+        lc, lz, lm = _local_integrability(n1f, n2f, curved, segment, cut=band)
+        fin = np.all(np.isfinite(normals), -1)
+        d1 = np.sum(np.nan_to_num(normals) * np.nan_to_num(n1f), -1)
+        d2 = np.sum(np.nan_to_num(normals) * np.nan_to_num(n2f), -1)
+        current = np.where(d1 >= d2, 1, 2)
+        contradicted = curved & fin & ~undecided & (lc != current)
+        contradicted &= (lz >= LOCAL_CHECK_Z) & (lm >= LOCAL_CHECK_MARGIN)
+    decided = ambiguous0 & ~undecided & np.all(np.isfinite(normals), -1)
+    return {
+        "res": res,
+        "tau_info": tau_info,
+        "normals": normals,
+        "undecided": undecided,
+        "rows": region_rows,
+        "sky_check": sky_check,
+        "contradicted": contradicted,
+        "decided": decided,
+    }
 
 
 def _solve(fit, m_, material, segment, p, up, ray, o, scale_segment=None) -> EquinoxNormals:
@@ -1760,85 +1880,56 @@ def _solve(fit, m_, material, segment, p, up, ray, o, scale_segment=None) -> Equ
     res = None
     region_rows = []
     if o["resolve"] and ambiguous.any():
-        from solargonio.ambiguity import resolve_ambiguity
-
         n1f = np.where(good[..., None], np.where(ambiguous[..., None], n1, known), np.nan)
         n2f = np.where(good[..., None], np.where(ambiguous[..., None], n2, known), np.nan)
-        # Two boundary thresholds: a gap in the boundary band (noisy candidates near the
-        # path plane, a limb) merges both sides of a surface into one region, which then gets
-        # one choice and is half wrong; a wider band closes such gaps but may swallow small
-        # regions. The resolution whose whole field is more integrable (total EQ52/53 curl
-        # over the two-fold cells, 10 % lower) is kept.
-        tried = []
-        for tau in (o["tau_deg"], 2.0 * o["tau_deg"]):
-            r_k = resolve_ambiguity(
-                n1f.astype(np.float32),
-                n2f.astype(np.float32),
-                # Planar segments are decided by their own sky costs (both of their
-                # candidate planes are integrable), the level ground by its prior: neither
-                # goes into the objects' regions, whose choice it would sway (across a
-                # contact the surface is not continuous).
-                good & ~both & ~ground & ~planar,
-                min(tau, 60.0),
-                ambiguous=ambiguous,
-                normals=np.nan_to_num(known).astype(np.float32),
-                evidence=np.where(ambiguous, np.nan_to_num(evidence), 0.0).astype(np.float32),
-            )
-            field = normals.copy()
-            field[ambiguous] = np.asarray(r_k.normals)[ambiguous]
-            tried.append((_total_curl(field, ambiguous), r_k, float(min(tau, 60.0))))
-        pick = 1 if tried[1][0] < 0.9 * tried[0][0] else 0
-        res = tried[pick][1]
-        tau_info = {
-            "tau_deg": tried[pick][2],
-            "curl_per_cell": {f"{t[2]:g}": t[0] for t in tried},
-        }
-        normals[ambiguous] = np.asarray(res.normals)[ambiguous]
-        undecided, region_rows, sky_check = _decide(
-            res,
-            n1f,
-            n2f,
-            normals,
-            ambiguous,
-            evidence,
-            segment,
-            planar,
-            seg_table,
-            one,
-            known,
-            n1,
-            o["evidence_min"],
-            o["min_piece_pixels"],
-            mhat,
-        )
-        # A second, local reading of integrability: a pixel whose own window of cells (no
-        # neighbour's choice in it, noise-weighted) prefers the other candidate with
-        # significance contradicts its region's choice (a region merged across the path
-        # plane's crossing through a gap in the boundary takes one choice for both sides, or
-        # the pixel's |n_p| is off): flagged, its confidence lowered (`equinox_stage`).
-        if o["local_check"]:
-            curved = ambiguous & ~planar
-            band = ambiguous & (sep < float(res.tau_used_deg))  # the kernel's boundary band
-            lc, lz, lm = _local_integrability(n1f, n2f, curved, segment, cut=band)
-            fin = np.all(np.isfinite(normals), -1)
-            d1 = np.sum(np.nan_to_num(normals) * np.nan_to_num(n1f), -1)
-            d2 = np.sum(np.nan_to_num(normals) * np.nan_to_num(n2f), -1)
-            current = np.where(d1 >= d2, 1, 2)
-            contradicted = curved & fin & ~undecided & (lc != current)
-            contradicted &= (lz >= LOCAL_CHECK_Z) & (lm >= LOCAL_CHECK_MARGIN)
-            flags[contradicted] |= np.uint16(EquinoxFlag.LOCALLY_CONTRADICTED)
-        flags[undecided] |= np.uint16(EquinoxFlag.UNDECIDED)
-        decided = ambiguous & ~undecided & np.all(np.isfinite(normals), -1)
+        # Planar segments are decided by their own sky costs (both of their candidate planes
+        # are integrable), the level ground by its prior: neither goes into the objects'
+        # regions, whose choice it would sway (across a contact the surface is not continuous).
+        kernel_mask = good & ~both & ~ground & ~planar
         jumps = _direction_jumps(fit.m, ddir, ok & (mag > 0))
-        spanning = decided & _regions_spanning_jumps(
-            np.asarray(res.regions), segment, decided, jumps
+        choice_args = (n1f, n2f, normals, ambiguous, known, evidence, segment, planar)
+        choice_args += (seg_table, one, n1, mhat, sep, o)
+        first = _choose(kernel_mask, None, *choice_args)
+        spanning = first["decided"] & _regions_spanning_jumps(
+            np.asarray(first["res"].regions), segment, first["decided"], jumps
         )
+        span_cut = {"enabled": bool(o["span_cut"]), "regions": 0, "cut_pixels": 0}
+        chosen = first
+        if o["span_cut"] and spanning.any():
+            # A region spanning an occlusion makes one choice for several surfaces (20-59 %
+            # of its decided pixels wrong at 65 N): the kernel runs again with that region's
+            # direction-jump pixels cut out of its mask, so the surfaces become regions of
+            # their own. Only such regions are cut (`_span_cut`).
+            cut, n_cut_regions = _span_cut(np.asarray(first["res"].regions), spanning, jumps)
+            cut &= ambiguous
+            if cut.any():
+                chosen = _choose(kernel_mask & ~cut, cut, *choice_args)
+                span_cut.update(regions=n_cut_regions, cut_pixels=int(cut.sum()))
+                # The surfaces of a cut region are still decided on less evidence than
+                # their own interior would give (their rims are gone, their regions small):
+                # they keep the flag of the region they came from (its confidence halved; at
+                # 65 N without it the confidence-error rank correlation went -0.65 -> +0.11).
+                was_spanning = _span_cut(
+                    np.asarray(first["res"].regions), spanning, np.ones_like(cut)
+                )[0]
+                spanning = chosen["decided"] & (
+                    was_spanning
+                    | _regions_spanning_jumps(
+                        np.asarray(chosen["res"].regions), segment, chosen["decided"], jumps
+                    )
+                )
+        res, tau_info, sky_check = chosen["res"], chosen["tau_info"], chosen["sky_check"]
+        region_rows, undecided = chosen["rows"], chosen["undecided"]
+        normals[...] = chosen["normals"]
+        flags[chosen["contradicted"]] |= np.uint16(EquinoxFlag.LOCALLY_CONTRADICTED)
+        flags[undecided] |= np.uint16(EquinoxFlag.UNDECIDED)
         flags[spanning] |= np.uint16(EquinoxFlag.REGION_SPANS_OCCLUSION)
         if o["undecided_unknown"]:
             normals[undecided] = np.nan
     else:
         sky_check = {}
         tau_info = {}
+        span_cut = {"enabled": bool(o["span_cut"]), "regions": 0, "cut_pixels": 0}
     # The albedo of the chosen side (planar segments: each side has its own).
     on1 = np.sum(np.nan_to_num(normals) * p, -1) >= 0
     alb_out = np.where(planar, mag / np.maximum(np.where(on1, r1, r2), 1e-3), albedo)
@@ -1863,6 +1954,7 @@ def _solve(fit, m_, material, segment, p, up, ray, o, scale_segment=None) -> Equ
         ),
         "sky_check": sky_check,
         "boundary": tau_info,
+        "span_cut": span_cut,
         "median_margin": float(np.median(res.margins))
         if res is not None and res.n_regions
         else None,
