@@ -19,7 +19,8 @@ several body colours, shiny, sky, bounce, cast shadows, air mass, noise) goes th
 right albedo). ``--maps DIR`` writes a PNG per scene (right / wrong / unknown / ground prior,
 the kernel's regions, the candidates' separation).
 
-Usage: ``python bench/equinox_diagnosis.py [--lat 0 40 65] [--oracle-albedo] [--maps DIR]``.
+Usage: ``python bench/equinox_diagnosis.py [--lat 0 40 65] [--seeds 7 8] [--oracle-albedo]
+[--maps DIR]``.
 """
 
 from __future__ import annotations
@@ -47,8 +48,8 @@ def _mirror(n, pole):
     return n - 2.0 * (n @ pole)[..., None] * pole
 
 
-def bench_scene(lat: float, size: int = 96):
-    """The equinox scene of ``bench_outdoor.py`` at latitude ``lat``."""
+def bench_scene(lat: float, size: int = 96, seed: int = 7):
+    """The equinox scene of ``bench_outdoor.py`` at latitude ``lat`` (scene seed ``seed``)."""
     return synth.sun_path_scene(
         latitude_deg=lat,
         longitude_deg=0.0,
@@ -63,12 +64,12 @@ def bench_scene(lat: float, size: int = 96):
         cast_shadows=True,
         airmass=True,
         noise=0.005,
-        seed=7,
+        seed=seed,
     )
 
 
-def run(lat: float, oracle_albedo: bool, maps: Path | None) -> None:
-    sc = bench_scene(lat)
+def run(lat: float, oracle_albedo: bool, maps: Path | None, seed: int = 7) -> None:
+    sc = bench_scene(lat, seed=seed)
     captured = {}
     stage, seg_albedo = albedo.equinox_stage, albedo._segment_albedo
 
@@ -100,7 +101,7 @@ def run(lat: float, oracle_albedo: bool, maps: Path | None) -> None:
     right = ((e <= em) | ~far)[amb].mean() if amb.any() else float("nan")
     tag = " (oracle albedo)" if oracle_albedo else ""
     print(
-        f"\n=== lat {lat:g} equinox{tag}: MAE {e[fin].mean():.2f}, coverage "
+        f"\n=== lat {lat:g} equinox seed {seed}{tag}: MAE {e[fin].mean():.2f}, coverage "
         f"{fin.sum() / mask.sum():.3f}, right {right:.3f}; wrong candidate {wrong.sum()} px "
         f"({e[wrong].mean() if wrong.any() else 0:.1f} deg); best of mirror "
         f"{np.minimum(e, em)[fin].mean():.2f}"
@@ -169,7 +170,7 @@ def run(lat: float, oracle_albedo: bool, maps: Path | None) -> None:
         ax[2].set_title("angle(n1, n2) [deg]")
         plt.colorbar(im, ax=ax[2])
         maps.mkdir(parents=True, exist_ok=True)
-        out = maps / f"equinox_lat{lat:g}{'_oracle' if oracle_albedo else ''}.png"
+        out = maps / f"equinox_lat{lat:g}_seed{seed}{'_oracle' if oracle_albedo else ''}.png"
         fig.savefig(out, dpi=80)
         print(f"  map: {out}")
 
@@ -179,9 +180,13 @@ def main() -> int:
     ap.add_argument("--lat", type=float, nargs="+", default=[0.0, 40.0, 65.0])
     ap.add_argument("--oracle-albedo", action="store_true")
     ap.add_argument("--maps", type=Path, default=None)
+    ap.add_argument(
+        "--seeds", type=int, nargs="+", default=[7], help="scene seeds (texture, noise)"
+    )
     args = ap.parse_args()
     for lat in args.lat:
-        run(lat, args.oracle_albedo, args.maps)
+        for seed in args.seeds:
+            run(lat, args.oracle_albedo, args.maps, seed)
     return 0
 
 

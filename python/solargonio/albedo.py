@@ -1831,10 +1831,14 @@ def _solve(fit, m_, material, segment, p, up, ray, o, scale_segment=None) -> Equ
     away1 = (np.sum(n1 * ray, -1) > facing_tolerance) & (np.sum(n1h * ray, -1) > facing_tolerance)
     away2 = (np.sum(n2 * ray, -1) > facing_tolerance) & (np.sum(n2h * ray, -1) > facing_tolerance)
     # On a planar segment each side's r comes from the sky model alone, too uncertain for a
-    # hard visibility verdict: both hypotheses stay (the planar sky costs decide, or nothing).
+    # hard visibility verdict between them: both hypotheses stay (the planar sky costs decide,
+    # or nothing). But where both face away (or their one answer does, r = 1) no side is
+    # possible: unknown. Measured on the bench's 96 px equinox scene at 0 N seed 8: a 59 px
+    # segment of the upright cylinder returned at 133 deg, its one normal facing away.
+    planar_away = planar & away1 & away2
     away1 &= ~planar
     away2 &= ~planar
-    both = good & away1 & away2
+    both = good & ((away1 & away2) | planar_away)
     one = good & (away1 ^ away2)
     flags[both] |= np.uint16(EquinoxFlag.FACING_AWAY)
     flags[one] |= np.uint16(EquinoxFlag.BY_VISIBILITY)
@@ -1842,7 +1846,7 @@ def _solve(fit, m_, material, segment, p, up, ray, o, scale_segment=None) -> Equ
     np_ = np.sqrt(np.clip(1.0 - r**2, 0.0, 1.0))
     # Candidates within 2 degrees of each other are one answer.
     sep = np.degrees(np.arccos(np.clip(np.sum(np.nan_to_num(n1) * np.nan_to_num(n2), -1), -1, 1)))
-    ambiguous = good & ~away1 & ~away2 & (sep > 2.0)
+    ambiguous = good & ~away1 & ~away2 & ~both & (sep > 2.0)
     flags[ambiguous] |= np.uint16(EquinoxFlag.AMBIGUOUS)
 
     # Sky evidence per pixel on the albedo-free ratio c / |m| = V(n) / r (a texture cancels),
