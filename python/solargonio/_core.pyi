@@ -375,3 +375,34 @@ def sky_lit_colour_sums(
 ) -> dict[str, np.ndarray]:
     """lit_sum (H, W, 3) over valid frames with n.s > min_cos, all_sum (H, W, 3) over valid
     frames (float32), lit_count (H, W) int32."""
+
+def sky_own_colour_sums(
+    frames: np.ndarray,  # (F, H, W, 3) float32, C-contiguous
+    shadow: np.ndarray,  # (F, H, W) bool: each pixel's own shadow frames
+    mask: np.ndarray,  # (H, W) bool: pixels that take part
+    first: dict,  # the first sky round (as for sky_subtract)
+    second: dict,  # the residual sky round
+    *,
+    saturated: np.ndarray | None = None,  # (F, H, W) bool: never used
+    residual_sigma: float | None = None,  # apply the residual round on the fly (its sigma)
+    min_frames: int = 3,
+    bounds: tuple[float, float] = (-0.5, 1.0),
+) -> tuple[np.ndarray, int, float, float]:
+    """Per-pixel sky colour scale (H, W, 3) float64 (NaN where fewer than ``min_frames``
+    shadow samples), the number of such pixels and the held-out sums of squares without
+    (e0) and with (e1) the correction. ValueError on bad shapes."""
+
+def sky_apply_rounds(
+    frames: np.ndarray,  # (F, H, W, 3) float32, C-contiguous, modified in place
+    first: dict,
+    second: dict,
+    *,
+    rows: tuple[int, int] | None = None,  # image rows to apply to (default all)
+    extra: np.ndarray | None = None,  # (F, rows, W, 3) float32, gets the same subtracted
+    residual_sigma: float | None = None,  # apply the residual round (second bounded by first)
+    scale: np.ndarray | None = None,  # (H, W, 3) float32 colour scale ...
+    apply: np.ndarray | None = None,  # ... (H, W) bool at these pixels
+    floor: float = 0.0,  # lowest value a corrected sample may reach (where it was above)
+) -> np.ndarray:
+    """Residual round and colour correction ``scale (first + second)`` in place; returns the
+    correction summed over frames, (rows, W, 3) float64."""

@@ -2871,50 +2871,9 @@ def _lit_colour_sums(stack, valid, normals, sun_cam, min_cos: float) -> dict:
     return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
 
 
-#: Entries of `solargonio.sky.SkyEstimate.kernel_field` that are per pixel (H, W, ...); the
-#: others (profile, coefficients, order) are per frame or global.
-_PER_PIXEL_SKY_FIELDS = ("term", "normals", "albedo", "scale", "use_model")
-
-
-def _sky_field_rows(fld: dict, r0: int, r1: int, hw: tuple[int, int]) -> dict:
-    out = {}
-    for k, v in fld.items():
-        if k in _PER_PIXEL_SKY_FIELDS and v is not None:
-            out[k] = np.ascontiguousarray(v[r0:r1])
-        elif isinstance(v, np.ndarray) and v.ndim >= 2 and v.shape[:2] == hw:
-            raise RuntimeError(f"sky field {k!r} looks per pixel: add it to _PER_PIXEL_SKY_FIELDS")
-        else:
-            out[k] = v
-    return out
-
-
-#: Row block of `_subtract_residual_spilled` [bytes of stack]; each block is held twice.
+#: Row block of the sky refinement's pass over a spilled diffuse component (`_refine_sky_colour`)
+#: [bytes of stack]: the block read back sits on the normal stage's memory plateau.
 RESIDUAL_BLOCK_BYTES = 8 * 2**20
-
-
-def _subtract_residual_spilled(est2, previous, frames, disk: SpilledStack) -> None:
-    """`SkyEstimate.subtract_residual(frames, previous, extra=diffuse)` with the diffuse stack
-    on disk: the same per-pixel kernel, row block by row block (frames in place)."""
-    from solargonio import _core
-
-    if est2.model == "none":
-        return
-    hw = frames.shape[1:3]
-    fld, prev = est2.kernel_field(), previous.kernel_field()
-    # Blocks of a third of the default: the copy of the frames' rows and the diffuse rows read
-    # back sit on the normal stage's memory plateau (at 1 MP this loop was the run's peak).
-    for r0, r1 in disk.row_blocks(RESIDUAL_BLOCK_BYTES):
-        block = np.ascontiguousarray(frames[:, r0:r1])
-        d = disk.read_rows(r0, r1)
-        _core.sky_subtract(
-            block,
-            _sky_field_rows(fld, r0, r1, hw),
-            previous=_sky_field_rows(prev, r0, r1, hw),
-            extra=d,
-            noise_sigma=float(est2.noise_sigma),
-        )
-        frames[:, r0:r1] = block
-        disk.write_rows(r0, d)
 
 
 def _spilled_outputs(frames_disk, diffuse, separation, mask, directory):
@@ -3159,23 +3118,26 @@ def _refine_sky(
     )
     if est2.model == "none":
         return None
-    # A residual: may be negative (round 1 removed too much), never below minus what round 1
-    # removed, never more than the pixel shows (per pixel in Rust, in place).
-    if separated and isinstance(diffuse, SpilledStack):
-        _subtract_residual_spilled(est2, sky_est, frames, diffuse)
-    else:
-        est2.subtract_residual(frames, sky_est, extra=diffuse if separated else None)
     shadow_stats = {
         "shadow_samples": int(shadow2.sum()),
         "pixels_with_shadow": int(shadow2.any(axis=0).sum()),
     }
     # The colour step reads the shadow frames once and frees them (a list: no reference here).
     shadow_box, shadow2 = [shadow2], None
-    # The estimate's freed temporaries back to the system first: the colour step's gathers
-    # are the stage's memory peak (1 MP: resident 831 MB when it started, 867 MB peak).
+    # The estimate's freed temporaries back to the system first.
     _release_freed_memory()
+    # The residual round (may be negative: round 1 removed too much; never below minus what
+    # round 1 removed, never more than the pixel shows) and the per-pixel sky colour, in one
+    # pass over the frames and the diffuse component (per pixel in Rust, in place).
     colour_stats = _refine_sky_colour(
-        frames, diffuse if separated else None, shadow_box, saturated, objects, sky_est, est2
+        frames,
+        diffuse if separated else None,
+        shadow_box,
+        saturated,
+        objects,
+        sky_est,
+        est2,
+        residual=True,
     )
     return est2, {
         **shadow_stats,
@@ -3378,7 +3340,9 @@ SKY_COLOUR_BOUNDS = (-0.5, 1.0)
 SKY_COLOUR_BLOCK = 65536
 
 
-def _refine_sky_colour(frames, diffuse, shadow, saturated, mask, sky_est, est2) -> dict:
+def _refine_sky_colour(
+    frames, diffuse, shadow, saturated, mask, sky_est, est2, residual: bool = False
+) -> dict:
     """Per-pixel, per-channel scale of the sky term from the pixel's own shadow frames.
 
     The sky models' per-pixel terms are albedo-coloured (body reflection of the sky, scaled
@@ -3395,12 +3359,79 @@ def _refine_sky_colour(frames, diffuse, shadow, saturated, mask, sky_est, est2) 
     decide). Frames, diffuse (in memory or spilled) and ``est2.term`` (the residual sky term
     the refit and report.json see) are updated in place.
 
+    With ``residual`` the second round itself (``est2`` as a residual of ``sky_est``,
+    `solargonio.sky.SkyEstimate.subtract_residual`) is still to be removed: it is, in the same
+    pass. Per pixel in Rust (`solargonio._core.sky_own_colour_sums`, then
+    `solargonio._core.sky_apply_rounds`): two passes over the stack instead of the residual
+    subtraction's and this step's frame loops over gathered rows (`_refine_sky_colour_numpy`,
+    the reference of tests/test_sky_colour.py). The sky terms are evaluated in float64 and the
+    sums accumulated in float64 (NumPy: a float32 basis and float32 sums), so the results
+    differ from the reference in the last bits; measured at 1 MP below.
+
     Returns
     -------
     dict
         ``pixels`` (with enough shadow frames), ``heldout_ratio`` (residual RMS with / without),
         ``applied`` (bool) and ``median_scale`` (per channel, over those pixels).
     """
+    from solargonio import _core
+
+    F, H, W, _ = frames.shape
+    if isinstance(shadow, list):  # the caller's only reference: freed once read
+        shadow = shadow.pop()
+    first, second = sky_est.kernel_field(), est2.kernel_field()
+    residual_sigma = float(est2.noise_sigma) if residual and est2.model != "none" else None
+    scale, pixels, e0, e1 = _core.sky_own_colour_sums(
+        frames,
+        np.ascontiguousarray(shadow, dtype=bool),
+        np.ascontiguousarray(mask, dtype=bool),
+        first,
+        second,
+        saturated=None if saturated is None else np.ascontiguousarray(saturated, dtype=bool),
+        residual_sigma=residual_sigma,
+        min_frames=int(SKY_COLOUR_MIN_FRAMES),
+        bounds=tuple(float(b) for b in SKY_COLOUR_BOUNDS),
+    )
+    shadow = None
+    stats = {"pixels": int(pixels), "heldout_ratio": None, "applied": False}
+    ratio = math.sqrt(max(e1, 0.0) / e0) if e0 > 0 else None
+    stats["heldout_ratio"] = None if ratio is None else round(ratio, 4)
+    applied = ratio is not None and ratio < SKY_COLOUR_GATE
+    cand = np.isfinite(scale[..., 0])
+    colour: dict = {}
+    if applied:
+        stats["median_scale"] = np.round(np.median(scale[cand], axis=0), 4).tolist()
+        colour = {
+            "scale": np.where(cand[..., None], scale, 0.0).astype(np.float32),
+            "apply": cand,
+            "floor": -3.0 * float(getattr(est2, "noise_sigma", 0.0) or 0.0),
+        }
+    scale = None
+    if residual_sigma is None and not applied:
+        return stats
+    kw = dict(residual_sigma=residual_sigma, **colour)
+    if isinstance(diffuse, SpilledStack):
+        total = np.empty((H, W, 3), np.float64)
+        for r0, r1 in diffuse.row_blocks(RESIDUAL_BLOCK_BYTES):
+            d = diffuse.read_rows(r0, r1)
+            total[r0:r1] = _core.sky_apply_rounds(
+                frames, first, second, rows=(r0, r1), extra=d, **kw
+            )
+            diffuse.write_rows(r0, d)
+    else:
+        extra = diffuse if diffuse is not None and diffuse is not frames else None
+        total = _core.sky_apply_rounds(frames, first, second, extra=extra, **kw)
+    if applied:
+        colour = None
+        term = np.where(mask[..., None], np.nan_to_num(est2.term), np.nan).astype(np.float32)
+        term[cand] = (term[cand].astype(np.float64) + total[cand] / F).astype(np.float32)
+        est2.term = term
+        stats["applied"] = True
+    return stats
+
+
+def _refine_sky_colour_numpy(frames, diffuse, shadow, saturated, mask, sky_est, est2) -> dict:
+    """`_refine_sky_colour` (without the residual round) in NumPy: the reference of its test."""
     F, H, W, _ = frames.shape
     if isinstance(shadow, list):  # the caller's only reference: freed once read
         shadow = shadow.pop()

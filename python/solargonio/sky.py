@@ -1340,9 +1340,15 @@ def estimate_sky(
         obs &= np.all(np.isfinite(normals), -1)[None]
         alb_ok = np.isfinite(albedo) if albedo.ndim == 2 else np.all(np.isfinite(albedo), -1)
         obs &= alb_ok[None]
-    fold1 = _heldout_split(obs)
-    fold0 = obs & ~fold1
-    folds = (fold0, fold1)
+    # With a given method and order nothing is scored: no folds, no clip level (the sky
+    # refinement's call; at 1 MP they were ~0.5 s of it).
+    skip_scoring = method != "auto" and order is not None
+    if skip_scoring:
+        fold0 = fold1 = folds = None
+    else:
+        fold1 = _heldout_split(obs)
+        fold0 = obs & ~fold1
+        folds = (fold0, fold1)
     if const is not None:
         start_profile = const.profile
     elif prior_profile is not None:
@@ -1350,23 +1356,25 @@ def estimate_sky(
     else:
         start_profile = None
     half_min = max(1, min_frames // 2)
-    scorable = (fold0.sum(0) >= half_min) & (fold1.sum(0) >= half_min)
-    if const is not None and const.region.source == "auto":
-        scorable &= ~const.region.mask
     scores: dict[str, float] = {}
+    if skip_scoring:
+        sel_all = None
+    else:
+        scorable = (fold0.sum(0) >= half_min) & (fold1.sum(0) >= half_min)
+        if const is not None and const.region.source == "auto":
+            scorable &= ~const.region.mask
+        sel_all = obs & scorable[None]
 
     # Bounded loss with one clip level for every candidate: shadow samples that were lit after
     # all (a wrong first-pass normal) would otherwise dominate every score alike and blur the
     # choice. The level is three times the typical shadow sample's brightness.
-    sel_all = obs & scorable[None]
-    if sel_all.any():
+    if sel_all is not None and sel_all.any():
         # Frame by frame: the shadow samples of a 1 MP stack gathered at once are ~100 MB.
         vals = np.concatenate([np.linalg.norm(frames[f][sel_all[f]], axis=-1) for f in range(F)])
         clip = 3.0 * float(np.median(vals)) + 3.0 * noise
         del vals
     else:
         clip = np.inf
-    skip_scoring = method != "auto" and order is not None
     # Score on at most 300 000 of the scorable shadow samples (a fixed subset): enough for a 1 %
     # comparison. Held as indices (frame-major, the order of np.nonzero): each score selects
     # from them with a boolean vector, not with an (F, H, W) mask and its np.nonzero.

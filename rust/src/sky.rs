@@ -12,6 +12,7 @@
 //! * [`luminance_time_stats`]: per-pixel peak, mean and quantiles of the luminance over time.
 //! * [`lit_colour_sums`]: per-pixel colour sums over clearly lit frames (the RGB albedo the
 //!   normal-dependent sky needs).
+//! * [`own_colour`]: the sky refinement's residual round and per-pixel sky colour.
 //!
 //! Layout: stacks are (F, P, 3) float32 with P = H W pixels, frame-major (the (F, H, W, 3)
 //! C-contiguous convention); per-sample masks are (F, P); per-pixel maps (P) or (P, 3).
@@ -19,6 +20,8 @@
 
 use crate::error::{KernelError, KernelResult};
 use rayon::prelude::*;
+
+pub mod own_colour;
 
 /// Rec. 709 luminance weights (the Python side's `_LUMA`).
 pub const LUMA: [f32; 3] = [0.2126, 0.7152, 0.0722];

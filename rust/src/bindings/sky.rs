@@ -1,6 +1,11 @@
 //! Bindings of the `sky` kernels (outdoor sky stage, Sec 6.3 and beyond).
 
-use crate::bindings::common::{check_shape, contiguous, stack_dims, to_numpy, to_py_err};
+use crate::bindings::common::{
+    check_shape, contiguous, optional_shaped, stack_dims, to_numpy, to_py_err,
+};
+use crate::sky::own_colour::{
+    apply_sky_rounds, own_colour_sums, ColourCorrection, ColourParams, ShadowSamples, SkyRounds,
+};
 use crate::sky::{self, NormalSky, ShadowInputs, SkyBound, SkyField, SkyLuminance};
 use numpy::{PyReadonlyArrayDyn, PyReadwriteArrayDyn, PyUntypedArrayMethods};
 use pyo3::exceptions::PyValueError;
@@ -390,6 +395,137 @@ fn sky_fit_normal_model<'py>(
     Ok((to_numpy(py, out.coeffs, &[nf, k, 3])?, out.residual_rms))
 }
 
+/// The sky refinement's per-pixel sky colour sums (see `solargonio.outdoor._refine_sky_colour`):
+/// over each pixel's own shadow samples (`shadow` & `mask` & ~`saturated`), the frames after
+/// both rounds against the total term `first + second`. With `residual_sigma` the residual
+/// round (`second` bounded by `first`) is applied on the fly. Returns the scale (H, W, 3)
+/// float64 (NaN where fewer than `min_frames`), the pixel count and the held-out sums e0, e1.
+#[pyfunction]
+#[pyo3(signature = (
+    frames, shadow, mask, first, second, *, saturated=None, residual_sigma=None, min_frames=3,
+    bounds=(-0.5, 1.0)
+))]
+#[allow(clippy::too_many_arguments)]
+fn sky_own_colour_sums<'py>(
+    py: Python<'py>,
+    frames: PyReadonlyArrayDyn<'py, f32>,
+    shadow: PyReadonlyArrayDyn<'py, bool>,
+    mask: PyReadonlyArrayDyn<'py, bool>,
+    first: &Bound<'py, PyDict>,
+    second: &Bound<'py, PyDict>,
+    saturated: Option<PyReadonlyArrayDyn<'py, bool>>,
+    residual_sigma: Option<f32>,
+    min_frames: usize,
+    bounds: (f64, f64),
+) -> PyResult<(Bound<'py, numpy::PyArrayDyn<f64>>, usize, f64, f64)> {
+    let (nf, h, w) = stack_dims(frames.shape())?;
+    check_shape("shadow", shadow.shape(), &[nf, h, w])?;
+    check_shape("mask", mask.shape(), &[h, w])?;
+    let sat = optional_shaped("saturated", &saturated, &[nf, h, w])?;
+    let (a1, a2) = (
+        FieldArrays::from_dict(first, nf, h, w)?,
+        FieldArrays::from_dict(second, nf, h, w)?,
+    );
+    let (f1, f2) = (a1.field(nf, h * w)?, a2.field(nf, h * w)?);
+    let samples = ShadowSamples {
+        shadow: contiguous("shadow", &shadow)?,
+        saturated: sat,
+        mask: contiguous("mask", &mask)?,
+    };
+    let rounds = SkyRounds {
+        first: &f1,
+        second: &f2,
+        residual_sigma,
+    };
+    let params = ColourParams { min_frames, bounds };
+    let fr = contiguous("frames", &frames)?;
+    let out = py
+        .allow_threads(|| own_colour_sums(fr, &samples, &rounds, &params))
+        .map_err(to_py_err)?;
+    Ok((
+        to_numpy(py, out.scale, &[h, w, 3])?,
+        out.pixels,
+        out.e0,
+        out.e1,
+    ))
+}
+
+/// Apply the sky refinement's rounds to rows `rows` (default all) of `frames` (F, H, W, 3)
+/// float32 in place: the residual round (`second` bounded by `first`, with `residual_sigma`)
+/// and the colour correction `scale * (first + second)` (H, W, 3) float32 at the pixels
+/// `apply` (H, W), floored at `floor`; `extra` (F, rows, W, 3) gets the same subtracted.
+/// Returns (rows, W, 3) float64: the correction summed over the frames.
+#[pyfunction]
+#[pyo3(signature = (
+    frames, first, second, *, rows=None, extra=None, residual_sigma=None, scale=None,
+    apply=None, floor=0.0
+))]
+#[allow(clippy::too_many_arguments)]
+fn sky_apply_rounds<'py>(
+    py: Python<'py>,
+    mut frames: PyReadwriteArrayDyn<'py, f32>,
+    first: &Bound<'py, PyDict>,
+    second: &Bound<'py, PyDict>,
+    rows: Option<(usize, usize)>,
+    extra: Option<PyReadwriteArrayDyn<'py, f32>>,
+    residual_sigma: Option<f32>,
+    scale: Option<PyReadonlyArrayDyn<'py, f32>>,
+    apply: Option<PyReadonlyArrayDyn<'py, bool>>,
+    floor: f32,
+) -> PyResult<Bound<'py, numpy::PyArrayDyn<f64>>> {
+    let (nf, h, w) = stack_dims(frames.shape())?;
+    let (r0, r1) = rows.unwrap_or((0, h));
+    if r0 > r1 || r1 > h {
+        return Err(PyValueError::new_err(format!(
+            "rows: expected 0 <= r0 <= r1 <= {h}, got ({r0}, {r1})"
+        )));
+    }
+    let (a1, a2) = (
+        FieldArrays::from_dict(first, nf, h, w)?,
+        FieldArrays::from_dict(second, nf, h, w)?,
+    );
+    let (f1, f2) = (a1.field(nf, h * w)?, a2.field(nf, h * w)?);
+    let rounds = SkyRounds {
+        first: &f1,
+        second: &f2,
+        residual_sigma,
+    };
+    let sc = optional_shaped("scale", &scale, &[h, w, 3])?;
+    let ap = optional_shaped("apply", &apply, &[h, w])?;
+    let colour = match (sc, ap) {
+        (Some(scale), Some(apply)) => Some(ColourCorrection {
+            scale,
+            apply,
+            floor,
+        }),
+        (None, None) => None,
+        _ => {
+            return Err(PyValueError::new_err(
+                "give both scale and apply, or neither",
+            ))
+        }
+    };
+    let mut extra = extra;
+    if let Some(e) = &extra {
+        check_shape("extra", e.shape(), &[nf, r1 - r0, w, 3])?;
+    }
+    let data = frames
+        .as_slice_mut()
+        .map_err(|_| PyValueError::new_err("frames: array must be C-contiguous and writeable"))?;
+    let extra_slice = match extra.as_mut() {
+        Some(e) => Some(e.as_slice_mut().map_err(|_| {
+            PyValueError::new_err("extra: array must be C-contiguous and writeable")
+        })?),
+        None => None,
+    };
+    let out = py
+        .allow_threads(|| {
+            apply_sky_rounds(data, extra_slice, r0 * w..r1 * w, &rounds, colour.as_ref())
+        })
+        .map_err(to_py_err)?;
+    to_numpy(py, out, &[r1 - r0, w, 3])
+}
+
 pub(crate) fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(sky_subtract, m)?)?;
     m.add_function(wrap_pyfunction!(sky_own_scale, m)?)?;
@@ -397,5 +533,7 @@ pub(crate) fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(sky_shadow_frames, m)?)?;
     m.add_function(wrap_pyfunction!(sky_time_stats, m)?)?;
     m.add_function(wrap_pyfunction!(sky_lit_colour_sums, m)?)?;
+    m.add_function(wrap_pyfunction!(sky_own_colour_sums, m)?)?;
+    m.add_function(wrap_pyfunction!(sky_apply_rounds, m)?)?;
     Ok(())
 }
