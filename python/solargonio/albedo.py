@@ -1614,6 +1614,47 @@ def equinox_normals(
     return out
 
 
+#: `_unsupported_planar_answers`: a planar segment's one answer in the path plane is the level
+#: ground's when its median in-plane direction is within this of the zenith's [degrees].
+#: Measured on the bench's 96 px equinox scenes at 0 N (seeds 7-9): the ground's segments
+#: 0.2-6.2 deg off (two small ones 15, returned at 14-15 deg), the upright cylinder's 89-91.
+PLANAR_LEVEL_DEG = 10.0
+
+
+def _unsupported_planar_answers(
+    single, segment, mhat, pole, up, evidence, one, known, n1, tol=PLANAR_LEVEL_DEG
+):
+    """Pixels (H, W) of planar segments whose one answer (both one-normal hypotheses at
+    ``r = 1``: the normal in the path plane, not two-fold) rests on nothing but an untrusted
+    sky: they become undecided.
+
+    A planar segment's ``r = |n_perp|`` comes from the sky ratio alone; when it reaches 1 the
+    two hypotheses meet and the pixels are not two-fold, so the check that makes planar
+    pieces undecided where the sky failed its visibility check (`_decide`) never saw them. At
+    0 N the upright cylinder is "planar" (all its in-plane directions point east-west) and was
+    returned so at 17-59 deg per segment (bench scene seeds 8 and 9, 1279 and 577 px). Kept:
+    segments whose median in-plane direction is the zenith's within ``tol`` [degrees] (level
+    ground, the known-normal anchor; returned at 4-7 deg there), and all of them where the sky
+    is trusted."""
+    out = np.zeros(single.shape, bool)
+    if up is None or not single.any():
+        return out
+    agreement, _ = _sky_validation(evidence, one, known, n1)
+    if np.isfinite(agreement) and agreement >= 0.8:
+        return out
+    u_perp = up - float(up @ pole) * pole
+    if np.linalg.norm(u_perp) < 1e-6:
+        return single.copy()
+    u_hat = u_perp / np.linalg.norm(u_perp)
+    for lab in np.unique(segment[single]):
+        sel = single & (segment == lab)
+        med = np.median(mhat[sel], axis=0)
+        cos = float(med @ u_hat) / max(float(np.linalg.norm(med)), 1e-12)
+        if np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))) > tol:
+            out |= sel
+    return out
+
+
 def _span_cut(regions, spanning, jumps):
     """The direction-jump pixels (H, W) inside the regions that hold ``spanning`` pixels, and
     how many such regions there are: what `_solve` cuts out of the kernel's mask so that a
@@ -1881,6 +1922,12 @@ def _solve(fit, m_, material, segment, p, up, ray, o, scale_segment=None) -> Equ
 
     normals = np.where(ambiguous[..., None], n1, known)
     normals[~good | both] = np.nan
+    planar_single = _unsupported_planar_answers(
+        planar & good & ~both & ~ambiguous & ~ground, segment, mhat, p, up, evidence, one,
+        known, n1,
+    )  # fmt: skip
+    normals[planar_single] = np.nan
+    flags[planar_single] |= np.uint16(EquinoxFlag.UNDECIDED)
     res = None
     region_rows = []
     if o["resolve"] and ambiguous.any():
@@ -1959,6 +2006,7 @@ def _solve(fit, m_, material, segment, p, up, ray, o, scale_segment=None) -> Equ
         "sky_check": sky_check,
         "boundary": tau_info,
         "span_cut": span_cut,
+        "planar_unsupported_pixels": int(planar_single.sum()),
         "median_margin": float(np.median(res.margins))
         if res is not None and res.n_regions
         else None,
