@@ -305,3 +305,24 @@ def test_frame_follows_the_camera_given_to_integrate():
     assert grid_mesh(res).frame == "image"  # no camera anywhere: viewer frame
     cam = integrate(n.astype(np.float32), mask, camera={"model": "orthographic"})
     assert grid_mesh(cam).frame == "camera"
+
+
+def test_grid_mesh_leaves_steps_between_components_open():
+    """Two surfaces side by side, 40 px apart in height (an object set on the ground behind
+    it): with their labels no triangle joins them; without, the step is bridged."""
+    from solargonio.mesh import grid_mesh
+
+    h = np.zeros((20, 30), np.float32)
+    h[:, 15:] = 40.0
+    labels = np.where(np.arange(30)[None, :] < 15, 1, 2) * np.ones((20, 1), int)
+    joined = grid_mesh(h)
+    apart = grid_mesh(h, components=labels)
+
+    def spans(mesh):
+        cols = mesh.pixels[:, 1][mesh.faces]
+        return int(((cols < 15).any(axis=1) & (cols >= 15).any(axis=1)).sum())
+
+    assert spans(joined) > 0
+    assert spans(apart) == 0
+    # every triangle inside one label is kept: 2 x 19 x 14 cells, 2 triangles each
+    assert apart.n_triangles == 2 * (19 * 14) * 2

@@ -14,15 +14,22 @@ def _height_rms_px(height, truth) -> float:
     return float(np.sqrt(np.mean((d - np.median(d)) ** 2)))
 
 
-def test_height_is_not_bent_by_robust_reweighting():
-    """Three objects on the level ground, lat 40 solstice (the bench's scene, 96 px): the one
-    plain weighted solve is 36.8 px rms off the truth; the Cauchy reweighting it replaced cut
-    the ground's strips beside the objects and was 54.5 px off (with the true normals the
-    plain solve is 38.1, the reweighted 43.9). Tolerance 45 px: between the two."""
+def test_objects_are_set_on_the_level_ground():
+    """Three objects on the level ground, lat 40 solstice (the bench's scene, 96 px). One
+    plain weighted solve is 36.8 px rms off the truth (it runs the objects' outlines into the
+    ground behind them and bends the ground; the Cauchy reweighting before it, 54.5). The
+    level ground on its plane and each object set on the ground in front of it: 14.0 px; the
+    cylinder's cap, level and touching the far ground at its ends, goes with the cylinder by
+    its colour (its own spread 0.8 px; with the ground, 54.9). Tolerances 25 / 5 px."""
     scene = composite_scene(40.0, "2026-06-21", 96)
     res = run_outdoor(input_from_scene(scene), mesh="none")
-    rms = _height_rms_px(res.height, scene.height)
     assert np.isfinite(res.height).sum() > 0.8 * scene.mask.sum()
-    assert rms < 45.0, rms
-    heights = {s["name"]: s for s in res.report["stages"]}["height"]["stats"]
-    assert heights["robust"] is False
+    assert _height_rms_px(res.height, scene.height) < 25.0
+    cylinder = scene.object_id == 1
+    h = np.where(cylinder, res.height, np.nan)
+    ok = np.isfinite(h)
+    assert np.std(h[ok] - scene.height[ok]) < 5.0
+    stats = {s["name"]: s for s in res.report["stages"]}["height"]["stats"]
+    assert stats["robust"] is False
+    assert stats["on_ground"]["applied"] is True
+    assert stats["on_ground"]["placed"] >= 1

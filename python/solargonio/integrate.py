@@ -37,9 +37,11 @@ __all__ = [
     "FLAG_ISOLATED",
     "FLAG_OUTSIDE",
     "CameraModel",
+    "GroundPlacement",
     "Integration",
     "camera_model",
     "integrate",
+    "integrate_on_ground",
 ]
 
 #: Flag bit: the pixel is outside the given mask.
@@ -519,3 +521,382 @@ def _dct_integrate(n, cam: CameraModel, max_slope_deg, reference_depth, tol) -> 
         "relative_residual": rel,
         "converged": rel <= max(tol, 1e-9),
     }
+
+
+#: `integrate_on_ground`: an object's offset (orthographic) or scale (pinhole) is the
+#: ``CONTACT_PERCENTILE``-th percentile of what each of its boundary pixels allows (the object
+#: in front of, or touching, the ground it borders) rather than the extreme, which a single
+#: noisy silhouette pixel sets. Measured (bench scene, lat 40 solstice, 96 px, true normals):
+#: rms height error 4.7 px at the 90th, 9.9 at the 98th, 12.5 at the maximum; with the
+#: pipeline's normals 16.4 / 13.6 / 13.2.
+CONTACT_PERCENTILE = 95.0
+#: ... and needs at least this many ground-object pixel pairs; fewer: the component keeps its
+#: own mean-zero height (listed as not placed).
+MIN_CONTACT_PAIRS = 3
+#: ... counting only pairs whose ground pixel lies within acos(FRONT_COSINE) = 60 deg of the
+#: direction in which the ground plane comes nearer the camera (given a ground normal).
+FRONT_COSINE = 0.5
+
+
+@dataclass
+class GroundPlacement:
+    """How `integrate_on_ground` set one non-ground component on the ground.
+
+    Attributes
+    ----------
+    component : int
+        Label in the returned `Integration.components`.
+    pixels : int
+        Its size.
+    ground_component : int or None
+        Label of the ground component it borders most (None: no contact, not placed).
+    contact_pairs : int
+        Ground-object 4-neighbour pixel pairs on that border.
+    shift : float or None
+        Orthographic: height added to the component [pixels]. Pinhole: factor its depth
+        was scaled by. None when not placed.
+    spread : float or None
+        How far the border is from touching everywhere: orthographic, the median of what
+        the pairs allow minus the shift [pixels] (0 for an object resting on the ground
+        along its whole border, large for one seen in front of far ground); pinhole, the
+        same as a ratio minus 1.
+    """
+
+    component: int
+    pixels: int
+    ground_component: int | None
+    contact_pairs: int
+    shift: float | None
+    spread: float | None
+
+    def as_dict(self) -> dict:
+        """JSON-ready fields."""
+        return {
+            "component": self.component,
+            "pixels": self.pixels,
+            "ground_component": self.ground_component,
+            "contact_pairs": self.contact_pairs,
+            "shift": None if self.shift is None else round(float(self.shift), 6),
+            "spread": None if self.spread is None else round(float(self.spread), 6),
+        }
+
+
+def _border_pairs(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Flat indices ``(ia, ib)`` of the 4-neighbour pixel pairs with ``a[ia]`` and ``b[ib]``."""
+    h, w = a.shape
+    idx = np.arange(h * w).reshape(h, w)
+    ia, ib = [], []
+    for sa, sb in (
+        ((slice(None), slice(0, -1)), (slice(None), slice(1, None))),
+        ((slice(0, -1), slice(None)), (slice(1, None), slice(None))),
+    ):
+        for s1, s2 in ((sa, sb), (sb, sa)):
+            sel = a[s1] & b[s2]
+            ia.append(idx[s1][sel])
+            ib.append(idx[s2][sel])
+    return np.concatenate(ia), np.concatenate(ib)
+
+
+def _plane_ground(
+    normals: np.ndarray, ground: np.ndarray, up: np.ndarray, camera: Any, reference_depth: float
+) -> tuple[Integration, float]:
+    """The ground part of `integrate_on_ground` without a solve: the heights of the plane with
+    normal ``up`` (camera frame) on every ``ground`` pixel, its connected pieces as components.
+    Orthographic: mean height zero; pinhole: mean depth ``reference_depth``. Also returns the
+    median angle between the ground's own normals and ``up`` [deg] (how level it reads).
+
+    The plane rather than the ground's integrated normals: the level test found these pixels
+    level, so their heights follow from the up direction alone, while integrating adds each
+    normal's error up over the ground's depth (a 1 deg tilt is 4 px over 222 px) and leaves
+    the pieces the objects cut it into at unknown offsets. 96 px bench, lat 40 solstice,
+    seeds 7-9, the ground's rms height error: integrated with its pieces coplanar 5.9-7.8 px,
+    the plane 4.5-10.8; Mitsuba lat 40 / 65 / 0 solstice depth rms 17.2 / 18.8 / 25.3 ->
+    15.9 / 14.9 / 15.3 %."""
+    from scipy import ndimage
+
+    cam = camera_model(camera)
+    h, w = ground.shape
+    up = up / np.linalg.norm(up)
+    vv, uu = np.mgrid[0:h, 0:w].astype(np.float64)
+    pinhole = cam is not None and cam.kind == "pinhole"
+    height = np.full((h, w), np.nan, np.float32)
+    depth = None
+    keep = ground.copy()
+    if pinhole:
+        # A plane up.X = d with X = Z r(u, v): Z (up.r) is the same everywhere on it.
+        r_up = up[0] * (uu - cam.cx) / cam.fx + up[1] * (vv - cam.cy) / cam.fy + up[2]
+        inv = np.where(keep, r_up, np.nan)
+        side = np.sign(np.nanmedian(inv)) if keep.any() else 1.0
+        keep &= np.sign(r_up) == side  # rays that meet the plane in front of the camera
+        z = np.where(keep, side / np.where(r_up == 0, np.nan, r_up), np.nan)
+        if keep.any():
+            z *= reference_depth / np.mean(z[keep])
+        depth = z.astype(np.float32)
+        height = np.where(keep, reference_depth - z, np.nan).astype(np.float32)
+    elif abs(up[2]) < 1e-6:  # the plane seen edge-on: its heights are not a function of (u, v)
+        keep[:] = False
+    else:
+        slope = (up[0] * uu + up[1] * vv) / up[2]
+        if keep.any():
+            slope -= np.mean(slope[keep])
+        height = np.where(keep, slope, np.nan).astype(np.float32)
+    labels, n_lab = ndimage.label(keep)
+    sizes = np.bincount(labels.ravel())[1:]
+    order = np.argsort(-sizes, kind="stable")
+    relabel = np.zeros(n_lab + 1, np.int32)
+    relabel[order + 1] = np.arange(1, n_lab + 1, dtype=np.int32)
+    components = relabel[labels]
+    flags = np.where(keep, 0, FLAG_OUTSIDE).astype(np.uint8)
+    nz = normals[keep].astype(np.float64)
+    tilt = (
+        float(np.degrees(np.median(np.arccos(np.clip(nz @ up, -1.0, 1.0)))))
+        if len(nz)
+        else float("nan")
+    )
+    part = Integration(
+        height=height,
+        components=components,
+        n_components=int(n_lab),
+        component_sizes=sizes[order].astype(np.int64),
+        flags=flags,
+        method="plane",
+        iterations=0,
+        residual_rms=0.0,
+        relative_residual=0.0,
+        converged=True,
+        depth=depth,
+        camera=cam,
+        reference_depth=float(reference_depth),
+    )
+    return part, tilt
+
+
+def _plane_nearness(shape, up: np.ndarray, cam: CameraModel | None, pinhole: bool) -> np.ndarray:
+    """Per pixel, how near the camera the plane with normal ``up`` (camera frame) is there, up
+    to a positive factor and an offset: larger is nearer. Orthographic: its height
+    ``(up_x u + up_y v) / up_z``; pinhole: ``-up.r(u, v)`` (the depth on it is ``-d / up.r``)."""
+    h, w = shape
+    vv, uu = np.mgrid[0:h, 0:w].astype(np.float64)
+    up = up / np.linalg.norm(up)
+    if pinhole:
+        return -(up[0] * (uu - cam.cx) / cam.fx + up[1] * (vv - cam.cy) / cam.fy + up[2])
+    if abs(up[2]) < 1e-6:
+        return np.zeros((h, w))
+    return (up[0] * uu + up[1] * vv) / up[2]
+
+
+def integrate_on_ground(
+    normals: Any,
+    ground: Any,
+    mask: Any = None,
+    weights: Any = None,
+    camera: Any = None,
+    *,
+    ground_normal: Any = None,
+    contact_percentile: float = CONTACT_PERCENTILE,
+    **options: Any,
+) -> tuple[Integration, list[GroundPlacement]]:
+    """Integrate a scene of objects on a ground: the ground and the rest apart, then each
+    object set on the ground it borders.
+
+    Normals cannot see a depth step: where an object's top edge meets the ground behind it
+    (a cylinder's cap against the far ground, both facing up) one `integrate` solve runs the
+    surfaces into each other and bends the ground by tens of pixels (bench scene, lat 40
+    solstice, 96 px: rms 44 px against the truth even with the true normals). Here the
+    ``ground`` pixels and the others are integrated as separate problems, and each other
+    component is shifted (orthographic) or scaled (pinhole) so that it lies in front of, or
+    on, the ground along its border with it (an object seen against the ground occludes it
+    or rests on it): the `contact_percentile`-th percentile of what the border pixels allow
+    (``CONTACT_PERCENTILE``). An object resting on the ground then touches it; one standing
+    in front of far ground is put as close to it as its border allows, which is a lower bound
+    on its height.
+
+    Parameters
+    ----------
+    normals, mask, weights, camera
+        As `integrate`.
+    ground : array_like (H, W) bool
+        The ground's pixels (e.g. the outdoor pipeline's level ground).
+    ground_normal : array_like (3,), optional
+        The ground plane's unit normal, camera frame (e.g. the up direction for level
+        ground). Given, the ground is not integrated: its heights are those of the plane
+        with that normal (objects in front cut it into pieces whose relative offsets would
+        otherwise be unknown), and an object is set only on the ground in front of it (nearer
+        the camera on the plane, within 60 deg of that direction: ``FRONT_COSINE``); an object
+        with fewer than ``MIN_CONTACT_PAIRS`` such pairs (its contact unknown) keeps where the
+        one solve of the whole mask puts it relative to the ground.
+    contact_percentile : float
+        In [50, 100].
+    **options
+        Passed to both `integrate` calls (``robust``, ``tol``, ``max_iterations``, ...).
+
+    Returns
+    -------
+    (Integration, list of GroundPlacement, float or None)
+        The combined result: components relabelled 1..n by decreasing size (ground and
+        others alike; placed components stay separate components, so a mesh built with
+        them does not join an object to the ground across a step); ``iterations`` summed,
+        ``residual_rms`` pixel-weighted, ``relative_residual`` the larger, ``converged``
+        both. One `GroundPlacement` per non-ground component. With ``ground_normal``, the
+        median angle between the ground's normals and it [deg] (how level the ground reads),
+        else None.
+
+    Raises
+    ------
+    InputError, DegenerateSceneError
+        As `integrate` (bad arguments; nothing to integrate at all).
+    """
+    if not (50.0 <= contact_percentile <= 100.0):
+        raise InputError(f"contact_percentile: must be in [50, 100], got {contact_percentile}")
+    n = _as_normals(normals)
+    h, w = n.shape[:2]
+    m = np.isfinite(n).all(axis=2) if mask is None else np.asarray(mask).astype(bool)
+    g = np.asarray(ground)
+    if g.shape != (h, w) or m.shape != (h, w):
+        raise InputError(f"ground, mask: expected shape {(h, w)} like the normals")
+    g = g.astype(bool) & m
+    parts = []
+    ground_tilt = None
+    for part in (g, m & ~g):
+        if part is g and ground_normal is not None:
+            rg, ground_tilt = _plane_ground(
+                n, g, np.asarray(ground_normal, np.float64), camera,
+                float(options.get("reference_depth", 1.0)),
+            )  # fmt: skip
+            parts.append(rg if rg.n_components else None)
+            continue
+        try:
+            parts.append(integrate(n, mask=part, weights=weights, camera=camera, **options))
+        except DegenerateSceneError:  # nothing solvable in this part: the other one alone
+            parts.append(None)
+    rg, ro = parts
+    if rg is None and ro is None:
+        raise DegenerateSceneError("no two neighbouring pixels with a usable normal")
+    if rg is None or ro is None:
+        return (rg if ro is None else ro), [], ground_tilt
+    pinhole = rg.depth is not None
+    ref = rg.reference_depth
+    placements: list[GroundPlacement] = []
+    comp_g = rg.components.ravel()
+    comp_o = ro.components.ravel()
+    if pinhole:
+        value_g, value_o = rg.depth.astype(np.float64).ravel(), ro.depth.astype(np.float64).ravel()
+    else:
+        value_g, value_o = (
+            rg.height.astype(np.float64).ravel(),
+            ro.height.astype(np.float64).ravel(),
+        )
+    value_o = value_o.copy()
+    ia, ib = _border_pairs(ro.components > 0, rg.components > 0)
+    if ground_normal is not None:
+        # Only the ground in front of an object (nearer the camera on the plane: below it in
+        # the image for a camera looking down) can be where it rests: the ground beside and
+        # behind it is seen past its outline, where any step is allowed. An object whose
+        # front border is unknown (its contact never lit) is then not placed.
+        near = _plane_nearness((h, w), np.asarray(ground_normal, np.float64), rg.camera, pinhole)
+        gv, gu = np.gradient(near)
+        norm = np.hypot(gu, gv).ravel() + 1e-300
+        step = ib - ia  # 4-neighbour pairs: +-1 along a row, +-w along a column
+        du = np.where(np.abs(step) == 1, step, 0)
+        dv = np.where(np.abs(step) == 1, 0, np.sign(step))
+        front = (du * gu.ravel()[ia] + dv * gv.ravel()[ia]) / norm[ia] > FRONT_COSINE
+        ia, ib = ia[front], ib[front]
+    for k in range(1, ro.n_components + 1):
+        on_k = comp_o[ia] == k
+        pixels = int(ro.component_sizes[k - 1])
+        gk = comp_g[ib[on_k]]
+        if gk.size < MIN_CONTACT_PAIRS:
+            placements.append(GroundPlacement(k, pixels, None, int(gk.size), None, None))
+            continue
+        best = int(np.bincount(gk).argmax())
+        sel = on_k.copy()
+        sel[on_k] = gk == best
+        if int(sel.sum()) < MIN_CONTACT_PAIRS:
+            placements.append(GroundPlacement(k, pixels, None, int(sel.sum()), None, None))
+            continue
+        vg, vo = value_g[ib[sel]], value_o[ia[sel]]
+        in_k = comp_o == k
+        if pinhole:
+            # in front: s Z_o <= Z_g, so s <= Z_g / Z_o at every pair: a low percentile
+            allowed = vg / vo
+            shift = float(np.percentile(allowed, 100.0 - contact_percentile))
+            spread = float(np.median(allowed) / shift - 1.0)
+            value_o[in_k] *= shift
+        else:
+            # in front: h_o + shift >= h_g, so shift >= h_g - h_o at every pair: a high one
+            allowed = vg - vo
+            shift = float(np.percentile(allowed, contact_percentile))
+            spread = float(shift - np.median(allowed))
+            value_o[in_k] += shift
+        placements.append(GroundPlacement(k, pixels, best, int(sel.sum()), shift, spread))
+    unplaced = [p.component for p in placements if p.shift is None]
+    if unplaced:
+        # Not placed on the ground: where the one solve of the whole mask puts them relative
+        # to the ground (the median over each), rather than at an arbitrary mean zero.
+        try:
+            whole = integrate(n, mask=m, weights=weights, camera=camera, **options)
+        except DegenerateSceneError:
+            whole = None
+        if whole is not None:
+            if pinhole:
+                v_all = np.log(whole.depth.astype(np.float64).ravel())
+                v_g, v_o = np.log(value_g), np.log(value_o)
+            else:
+                v_all, v_g, v_o = whole.height.astype(np.float64).ravel(), value_g, value_o
+            on_g = (comp_g > 0) & np.isfinite(v_all)
+            if on_g.any():
+                v_all = v_all + np.median(v_g[on_g] - v_all[on_g])
+                for k in unplaced:
+                    in_k = (comp_o == k) & np.isfinite(v_all)
+                    if in_k.any():
+                        off = float(np.median(v_all[in_k] - v_o[in_k]))
+                        sel = comp_o == k
+                        if pinhole:
+                            value_o[sel] *= np.exp(off)
+                        else:
+                            value_o[sel] += off
+    # One label map, by decreasing size; placements follow their components' new labels.
+    sizes = np.concatenate([rg.component_sizes, ro.component_sizes])
+    order = np.argsort(-sizes, kind="stable")
+    new_label = np.empty(sizes.size, np.int32)
+    new_label[order] = np.arange(1, sizes.size + 1, dtype=np.int32)
+    components = np.zeros(h * w, np.int32)
+    components[comp_g > 0] = new_label[comp_g[comp_g > 0] - 1]
+    components[comp_o > 0] = new_label[rg.n_components + comp_o[comp_o > 0] - 1]
+    for p in placements:
+        p.component = int(new_label[rg.n_components + p.component - 1])
+        if p.ground_component is not None:
+            p.ground_component = int(new_label[p.ground_component - 1])
+    depth = None
+    if pinhole:
+        z = np.where(comp_g > 0, value_g, np.where(comp_o > 0, value_o, np.nan))
+        depth = z.reshape(h, w).astype(np.float32)
+        height = (ref - depth).astype(np.float32)
+    else:
+        height = np.where(comp_g > 0, value_g, np.where(comp_o > 0, value_o, np.nan))
+        height = height.reshape(h, w).astype(np.float32)
+    n_g, n_o = int(rg.component_sizes.sum()), int(ro.component_sizes.sum())
+    if rg.method == "plane":  # the plane fits its own gradients exactly: the objects' misfit
+        rms = float(ro.residual_rms)
+    else:
+        rms = float(
+            np.sqrt((n_g * rg.residual_rms**2 + n_o * ro.residual_rms**2) / max(n_g + n_o, 1))
+        )
+    # The ground's OUTSIDE flag where the other part has pixels is not "outside the mask".
+    flags = np.where(g, rg.flags, ro.flags).astype(np.uint8)
+    combined = Integration(
+        height=height,
+        components=components.reshape(h, w),
+        n_components=int(sizes.size),
+        component_sizes=sizes[order].astype(np.int64),
+        flags=flags,
+        method=ro.method if ro.method == rg.method else f"{rg.method}+{ro.method}",
+        iterations=int(rg.iterations + ro.iterations),
+        residual_rms=rms,
+        relative_residual=max(rg.relative_residual, ro.relative_residual),
+        converged=bool(rg.converged and ro.converged),
+        depth=depth,
+        camera=rg.camera,
+        reference_depth=ref,
+    )
+    return combined, placements, ground_tilt

@@ -349,6 +349,7 @@ def grid_mesh(
     frame: str | None = None,
     depth: Any = None,
     reference_depth: float | None = None,
+    components: Any = None,
 ) -> Mesh:
     """Full-resolution grid mesh of a height map.
 
@@ -373,6 +374,10 @@ def grid_mesh(
         Pinhole depth ``Z`` [depth units]; default ``reference_depth - height``.
     reference_depth : float, optional
         Mean depth the heights are relative to (default that of the Integration, or 1).
+    components : ndarray (H, W) int, optional
+        Surface labels (e.g. `Integration.components`): no triangle joins pixels of two
+        labels, so a depth step between separately integrated surfaces (an object set on the
+        ground behind it) stays open instead of a wall of stretched triangles.
 
     Returns
     -------
@@ -380,6 +385,14 @@ def grid_mesh(
     """
     h, m, cam, depth, ref = _inputs(height, mask, camera, depth, reference_depth)
     out = _call(_core.grid_mesh_pixels, h, m)
+    if components is not None:
+        labels = np.asarray(components)
+        if labels.shape != h.shape:
+            raise InputError(f"components: expected shape {h.shape} like the height map")
+        lab = labels.ravel()[out["vertex_pixels"].astype(np.int64)]
+        f = out["faces"]
+        same = (lab[f[:, 0]] == lab[f[:, 1]]) & (lab[f[:, 1]] == lab[f[:, 2]])
+        out = dict(out, faces=np.ascontiguousarray(f[same]))
     return _assemble(out, h, cam, depth, ref, normals, colors, frame)
 
 

@@ -2628,8 +2628,32 @@ def _run(
     integration = None
     height = None
     if lit_mask.sum() >= 2:
-        from solargonio.integrate import integrate
+        from solargonio.integrate import integrate, integrate_on_ground
 
+        # The level ground (found in the shadows stage, or set level by the equinox stage's
+        # prior) and the objects on it are integrated apart, the ground on its plane, the
+        # objects then set on it (`integrate_on_ground`): one solve bends the ground into the
+        # objects across the depth steps that normals cannot see. 96 px bench, rms height
+        # error [px], one solve -> apart: lat 40 solstice seeds 7-11 36.8 / 41.3 / 39.1 /
+        # 37.4 / 37.0 -> 14.0 / 11.3 / 8.6 / 24.3 / 22.9, lat 0 seeds 7 / 9 44.7 / 52.4 ->
+        # 7.1 / 25.9, lat 40 / 65 equinox 54.0 / 48.9 -> 39.4 / 30.6; Mitsuba depth rms
+        # relative to the mean, solstice lat 40 / 65 / 0 17.5 / 24.9 / 18.9 -> 15.9 / 14.9 /
+        # 15.3 %, equinox lat 40 / 65 59.5 / 58.6 -> 17.2 / 25.6 %.
+        on_ground = (flags & FLAG_GROUND_PRIOR) != 0
+        if level_ground_px is not None:
+            on_ground |= level_ground_px
+        on_ground = _open_ground(on_ground & lit_mask, mask)
+        on_ground &= _ground_materials(albedo, on_ground, lit_mask)
+        split = on_ground.sum() >= LEVEL_MIN_PIXELS and (lit_mask & ~on_ground).sum() >= 2
+        if split:
+            # The ground must outweigh what is set on it: where little of it was found level
+            # (lat 65 solstice: 1928 px against one 4243 px piece of objects and undetected
+            # ground), the rest is not an object on it, and one solve is better.
+            from scipy import ndimage
+
+            pieces, n_pieces = ndimage.label(lit_mask & ~on_ground)
+            largest = np.bincount(pieces.ravel())[1:].max() if n_pieces else 0
+            split = bool(on_ground.sum() > largest)
         try:
             # One weighted solve: the confidence already down-weights doubtful normals. No
             # robust (Cauchy) reweighting: it cuts the ground's narrow strips beside the
@@ -2643,16 +2667,36 @@ def _run(
             # normals' (256 px synth, lat 40 solstice: rms height error against the truth
             # 127.1606 at 1e-6, 127.1605 at 1e-4), in half the PCG iterations (1 MP: 93 ->
             # 46, 8.1 -> 4.1 s CPU; the gradient misfit equal to 4 digits).
-            integration = integrate(
-                normals,
+            solve = dict(
                 mask=lit_mask,
                 weights=np.nan_to_num(conf),
                 camera=inp.camera,
                 tol=HEIGHT_TOLERANCE,
                 max_iterations=500,
             )
+            placements = None
+            if split:
+                integration, placements, ground_tilt = integrate_on_ground(
+                    normals, on_ground, ground_normal=inp.up_cam(), **solve
+                )
+            else:
+                integration = integrate(normals, **solve)
             height = integration.height
+            on_ground_info = (
+                {"applied": False, "reason": "no level ground found"}
+                if not split
+                else {
+                    "applied": True,
+                    "ground_pixels": int(on_ground.sum()),
+                    # the ground's heights are the level plane's; how level its normals read
+                    "ground_tilt_deg_median": None if ground_tilt is None else float(ground_tilt),
+                    "placed": sum(p.shift is not None for p in placements),
+                    "not_placed": sum(p.shift is None for p in placements),
+                    "components": [p.as_dict() for p in placements[:50]],
+                }
+            )
             st.done(
+                on_ground=on_ground_info,
                 components=integration.n_components,
                 residual_rms=integration.residual_rms,
                 method=integration.method,
@@ -2683,7 +2727,12 @@ def _run(
             )
         else:
             mesh_obj = mesh_mod.grid_mesh(
-                height, mask=valid_h, normals=normals, colors=colours, camera=inp.camera
+                height,
+                mask=valid_h,
+                normals=normals,
+                colors=colours,
+                camera=inp.camera,
+                components=integration.components,
             )
         st.done(
             vertices=int(len(mesh_obj.vertices)), faces=int(len(mesh_obj.faces)), kind=mesh_kind
@@ -2991,6 +3040,68 @@ def _ground_sky_estimate(frames, ground, saturated, sun_cam, irradiance, sky_rat
         reason="level ground: sky from each pixel's own sequence with the known up",
         noise_sigma=float(noise),
     )
+
+
+def _open_ground(level: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """The pieces of the level area ``level`` that are ground for the height stage: those
+    that reach the image's edge or the mask's outside (the ground runs on behind and beside
+    the objects). A level piece the mask encloses, such as a cylinder's cap, is the top of
+    an object: set on the ground plane, it would pull the object down to it."""
+    from scipy import ndimage
+
+    lab, n_lab = ndimage.label(level)
+    if n_lab == 0:
+        return level
+    outside = ~mask
+    outside[0, :] = outside[-1, :] = outside[:, 0] = outside[:, -1] = True
+    touching = ndimage.binary_dilation(outside) & level
+    keep = np.zeros(n_lab + 1, bool)
+    keep[np.unique(lab[touching])] = True
+    keep[0] = False
+    return keep[lab]
+
+
+#: `_ground_materials`: a colour (material) belongs to the ground when at least this share of
+#: its pixels is in the level area.
+GROUND_MATERIAL_SHARE = 0.5
+#: ... colours clustered to this RMS spread (rg chromaticity; `albedo.material_segments`'s) on
+#: at most this many pixels.
+_GROUND_COLOUR_TOL = 0.035
+_GROUND_COLOUR_SAMPLES = 20000
+
+
+def _ground_materials(albedo: np.ndarray, level: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """Pixels whose colour is the ground's: a level piece in an object's colour (a cylinder's
+    cap, level like the ground and touching it at its ends) is the object's top.
+
+    Colours are `albedo.material_segments`' clusters of the rg chromaticity (its tolerance),
+    found on at most ``_GROUND_COLOUR_SAMPLES`` pixels and then given to every pixel by the
+    nearest cluster mean: labelling all pixels for every trial cluster count took 7.9 s and
+    277 MB at 1 MP."""
+    from solargonio.albedo import _cluster_chroma
+
+    ok = mask & np.all(np.isfinite(albedo), -1)
+    total = albedo.sum(-1, dtype=np.float32)
+    ok &= total > 0
+    if not ok.any():
+        return np.ones_like(level)
+    rg = (albedo[ok][:, :2] / total[ok][:, None]).astype(np.float32)
+    step = max(1, rg.shape[0] // _GROUND_COLOUR_SAMPLES)
+    sub = rg[::step]
+    sub_labels = _cluster_chroma(sub.astype(np.float64), _GROUND_COLOUR_TOL, 10)
+    means = np.stack([sub[sub_labels == k].mean(0) for k in np.unique(sub_labels)])
+    best = np.full(rg.shape[0], np.inf, np.float32)
+    colour = np.zeros(rg.shape[0], np.int32)
+    for k, c in enumerate(means):
+        d = ((rg - c) ** 2).sum(1)
+        closer = d < best
+        best[closer], colour[closer] = d[closer], k
+    on_level = np.bincount(colour[level[ok]], minlength=len(means))
+    counts = np.bincount(colour, minlength=len(means))
+    ground_colours = on_level >= GROUND_MATERIAL_SHARE * np.maximum(counts, 1)
+    out = np.zeros_like(level)
+    out[ok] = ground_colours[colour]
+    return out
 
 
 #: The level ground's own sky term replaces the shared model's there only when it explains

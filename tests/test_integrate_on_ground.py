@@ -1,0 +1,122 @@
+"""`integrate.integrate_on_ground`: objects and the level ground integrated apart, the ground on
+its plane, each object set on the ground in front of it; against the synthetic scene's truth."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from solargonio import synth
+from solargonio.integrate import integrate, integrate_on_ground
+from solargonio.outdoor import input_from_scene
+
+GROUND = 3  # object id of the composite scene's level ground
+
+
+def _scene(fov_deg):
+    """The composite scene (two spheres and a cylinder on level ground), 48 px, true normals."""
+    sc = synth.sun_path_scene(
+        latitude_deg=40.0,
+        longitude_deg=0.0,
+        date="2026-06-21",
+        n_frames=6,
+        size=(48, 48),
+        texture=False,
+        seed=7,
+        fov_deg=fov_deg,
+    )
+    mask = np.all(np.isfinite(sc.normals), -1) & (sc.object_id >= 0)
+    return sc, input_from_scene(sc), mask
+
+
+def _height_rms_px(res, sc) -> float:
+    h, t = np.asarray(res.height, float), sc.height.astype(float)
+    ok = np.isfinite(h) & np.isfinite(t)
+    d = h[ok] - t[ok]
+    return float(np.sqrt(np.mean((d - np.median(d)) ** 2)))
+
+
+def _depth_rms_rel(res, sc) -> float:
+    z, t = np.asarray(res.depth, float), sc.depth.astype(float)
+    ok = np.isfinite(z) & np.isfinite(t)
+    k = np.median(t[ok] / z[ok])
+    return float(np.sqrt(np.mean(((z[ok] * k - t[ok]) / np.mean(t[ok])) ** 2)))
+
+
+def test_objects_on_level_ground_orthographic():
+    """One solve runs the cylinder's sides and the spheres' tops into the ground behind them:
+    18.9 px rms over a 110 px relief. Apart, the ground on its plane and the objects set on the
+    ground in front of them: 5.2 px (what is left is the steps between the touching objects,
+    which are one component). Tolerances 8 / 15 px."""
+    sc, inp, mask = _scene(None)
+    one = integrate(sc.normals, mask=mask, camera=inp.camera)
+    res, placements, ground_tilt = integrate_on_ground(
+        sc.normals, sc.object_id == GROUND, mask=mask, camera=inp.camera, ground_normal=inp.up_cam()
+    )
+    assert _height_rms_px(one, sc) > 15.0
+    assert _height_rms_px(res, sc) < 8.0
+    assert ground_tilt < 0.01  # the true ground reads level [deg]
+    assert any(p.shift is not None for p in placements)
+
+
+def test_objects_on_level_ground_pinhole():
+    """The same through a 40 deg pinhole: depth rms relative to the mean depth 20.9 % with one
+    solve, 5.9 % apart (tolerances 9 / 15 %)."""
+    sc, inp, mask = _scene(40.0)
+    one = integrate(sc.normals, mask=mask, camera=inp.camera)
+    res, _, _ = integrate_on_ground(
+        sc.normals, sc.object_id == GROUND, mask=mask, camera=inp.camera, ground_normal=inp.up_cam()
+    )
+    assert _depth_rms_rel(one, sc) > 0.15
+    assert _depth_rms_rel(res, sc) < 0.09
+
+
+def test_ground_pieces_are_put_on_one_plane():
+    """Noisy ground normals (3 deg) and the ground cut into pieces by the objects: every ground
+    pixel's height is on the plane with the given normal, whatever its own normals say."""
+    sc, inp, mask = _scene(None)
+    rng = np.random.default_rng(3)
+    n = sc.normals + rng.normal(0.0, 0.05, sc.normals.shape).astype(np.float32)
+    n /= np.linalg.norm(n, axis=-1, keepdims=True)
+    ground = sc.object_id == GROUND
+    res, _, ground_tilt = integrate_on_ground(
+        n, ground, mask=mask, camera=inp.camera, ground_normal=inp.up_cam()
+    )
+    up = inp.up_cam() / np.linalg.norm(inp.up_cam())
+    vv, uu = np.mgrid[0:48, 0:48]
+    level = res.height - (up[0] * uu + up[1] * vv) / up[2]
+    on = ground & np.isfinite(res.height)
+    assert on.sum() > 0.9 * ground.sum()
+    assert np.ptp(level[on]) < 1e-3
+    assert ground_tilt > 1.0  # the noisy ground does not read level: 3 deg noise
+
+
+def test_object_without_a_front_contact_keeps_the_one_solve_offset():
+    """The ground below the objects (in front: the camera looks down) removed from the mask, as
+    where a contact is never lit: no ground pixel lies
+    nearer the camera than an object's border, so nothing is placed (an object's contact must
+    be seen), and each object keeps where the one solve of the whole mask puts it relative to
+    the ground."""
+    sc, inp, mask = _scene(None)
+    objects = (sc.object_id != GROUND) & (sc.object_id >= 0)
+    below_an_object = np.maximum.accumulate(objects, axis=0) & ~objects
+    cut = mask & ~below_an_object
+    ground = (sc.object_id == GROUND) & cut
+    res, placements, _ = integrate_on_ground(
+        sc.normals, ground, mask=cut, camera=inp.camera, ground_normal=inp.up_cam()
+    )
+    assert placements and all(p.shift is None for p in placements)
+    one = integrate(sc.normals, mask=cut, camera=inp.camera)
+    # the one solve aligned to the returned ground by its median, then compared on the objects
+    offset = np.median((res.height - one.height)[ground & np.isfinite(one.height)])
+    objects = cut & ~ground & np.isfinite(res.height)
+    for p in placements:
+        sel = objects & (res.components == p.component)
+        if sel.sum() > 10:
+            d = (res.height - one.height - offset)[sel]
+            assert abs(np.median(d)) < 1e-3
+
+
+def test_bad_percentile_is_refused():
+    sc, inp, mask = _scene(None)
+    with pytest.raises(Exception, match="contact_percentile"):
+        integrate_on_ground(sc.normals, sc.object_id == GROUND, contact_percentile=20.0)
