@@ -392,6 +392,19 @@ def part1(size, repeat):
     return rows
 
 
+def height_rms_px(height, truth) -> float:
+    """RMS of the height map against the true height [px] over the pixels known in both,
+    after the one free offset (the median difference); NaN without a height map."""
+    if height is None:
+        return float("nan")
+    h, t = np.asarray(height, float), np.asarray(truth, float)
+    ok = np.isfinite(h) & np.isfinite(t)
+    if not ok.any():
+        return float("nan")
+    d = h[ok] - t[ok]
+    return float(np.sqrt(np.mean((d - np.median(d)) ** 2)))
+
+
 def seed_spread(size, seeds):
     """The full pipeline (c) on every part-1 scene once per scene seed: how much of a row of
     part 1 (seed 7) is that seed's texture, colours and noise. Returns rows of (scene, per-seed
@@ -406,6 +419,7 @@ def seed_spread(size, seeds):
             res = run_outdoor(input_from_scene(scene), mesh="none")
             amb = res.fit.ambiguous if res.fit is not None else None
             per_seed.append(score(res.normals, scene, res.geometry.pole, amb))
+            per_seed[-1]["height_rms_px"] = height_rms_px(res.height, scene.height)
         maes = [r["mae_deg"] for r in per_seed]
         rows.append((f"lat {lat:g} {label}", per_seed, float(np.mean(maes)), float(np.max(maes))))
         print(f"  done seeds, lat {lat:g} {label}", file=sys.stderr)
@@ -419,7 +433,8 @@ def _print_seed_spread(size, seeds):
         + " ".join(f"{'seed ' + str(s):>24s}" for s in seeds)
         + "  mean MAE  worst"
     )
-    for name, per_seed, mean, worst in seed_spread(size, seeds):
+    rows = seed_spread(size, seeds)
+    for name, per_seed, mean, worst in rows:
         cells = []
         for r in per_seed:
             right = r.get("right_candidate")
@@ -427,6 +442,15 @@ def _print_seed_spread(size, seeds):
             cells.append(f"{r['mae_deg']:5.2f}/{r['coverage']:.3f}{rt}".rjust(24))
         print(f"{name:28s} " + " ".join(cells) + f"  {mean:8.2f}  {worst:5.2f}")
     print("(cells: MAE deg / coverage, r = fraction of two-fold pixels on the right candidate)")
+    print(
+        f"\n{'height rms [px] vs truth':28s} "
+        + " ".join(f"{'seed ' + str(s):>8s}" for s in seeds)
+        + "      mean"
+    )
+    for name, per_seed, _, _ in rows:
+        hs = [r["height_rms_px"] for r in per_seed]
+        print(f"{name:28s} " + " ".join(f"{h:8.1f}" for h in hs) + f"  {np.nanmean(hs):8.1f}")
+    print("(the height map against the true height after its one free offset; relief ~150-220 px)")
 
 
 def _child(mode: str, *args: str) -> None:
