@@ -120,3 +120,16 @@ def test_bad_percentile_is_refused():
     sc, inp, mask = _scene(None)
     with pytest.raises(Exception, match="contact_percentile"):
         integrate_on_ground(sc.normals, sc.object_id == GROUND, contact_percentile=20.0)
+
+
+def test_ground_seen_edge_on_is_integrated_from_its_normals():
+    """An orthographic camera looking along the ground plane (the plane's normal has no z
+    component): its heights are no function of the pixel, so the ground's own normals are
+    integrated instead, and every ground pixel still gets a height."""
+    sc, inp, mask = _scene(None)
+    ground = sc.object_id == GROUND
+    res, _, _ = integrate_on_ground(
+        sc.normals, ground, mask=mask, camera=inp.camera, ground_normal=[0.0, -1.0, 0.0]
+    )
+    assert np.isfinite(res.height[ground & mask]).mean() > 0.95
+    assert _height_rms_px(res, sc) < 15.0

@@ -763,8 +763,10 @@ def integrate_on_ground(
                 n, g, np.asarray(ground_normal, np.float64), camera,
                 float(options.get("reference_depth", 1.0)),
             )  # fmt: skip
-            parts.append(rg if rg.n_components else None)
-            continue
+            if rg.n_components or not g.any():
+                parts.append(rg if rg.n_components else None)
+                continue
+            # the plane seen edge-on (orthographic): the ground's own normals, integrated
         try:
             parts.append(integrate(n, mask=part, weights=weights, camera=camera, **options))
         except DegenerateSceneError:  # nothing solvable in this part: the other one alone
