@@ -112,6 +112,9 @@ FLAG_GROUND_PRIOR = 4096
 #: surface's, so its normal comes out near the zenith by that hypothesis (which its data
 #: passed at 5 % residual), not by an independent measurement; a plane tilted within about
 #: +-15 deg toward or away from the pole passes the test too (the offset the sky absorbs).
+#: Also set on the level ground whose sky is the shared model's once the level ground's pole
+#: gauge (`_level_ground_gauge`) has set that sky's level: the ground's mean tilt along the
+#: pole is then zero by the same hypothesis (its scatter about it is measured).
 FLAG_LEVEL_GROUND_SKY = 8192
 #: A well-conditioned sun path (not near a great circle), yet the pixel's own samples could not
 #: tell its normal from the mirror image about the path plane (`normals.FitFlag.AMBIGUOUS`): its
@@ -2158,6 +2161,7 @@ def _run(
     fit = None
     thesis = None
     irr_info: dict = {}
+    irr_info_gauge = None
     normals_parts_s: dict = {}
     if normals_method in ("least-squares", "both"):
         E_start = E_prior if fit0_irradiance is None else fit0_irradiance
@@ -2306,6 +2310,36 @@ def _run(
                 broad_px = int(broad.sum())
             normals_parts_s["broad_highlights"] = time.perf_counter() - t_sub
             normals_parts_s["broad_highlight_pixels"] = broad_px
+        if (
+            GROUND_GAUGE != "off"
+            and level_ground_px is not None
+            and not sun_path_geometry(sun_cam).ambiguous
+        ):
+            # The level ground's tilt along the pole is the sky left in its lit frames: read
+            # it as one gauge and take that sky out (`_level_ground_gauge`).
+            t_sub = time.perf_counter()
+            shared_px = None
+            if level_sky_px is None and sky_est is not None and sky_est.source is not None:
+                # the ground's sky is the shared model's: its error is every such pixel's
+                shared_px = mask & (sky_est.source == sky.SOURCE_NORMAL_MODEL)
+            fit, gauge_px, gauge_stats = _apply_level_ground_gauge(
+                fit,
+                level_ground_px,
+                shared_px,
+                sky_term,
+                sun_cam,
+                inp.up_cam(),
+                [frames, None if diffuse is frames else diffuse]
+                if frames is not None
+                else [frames_disk, None if diffuse is frames_disk else diffuse],
+            )
+            if gauge_px is not None:
+                sky_term = gauge_px
+                # their mean pole component is now the level hypothesis's (flag it)
+                gauged = level_ground_px & np.all(np.isfinite(np.asarray(fit.normals)), -1)
+                level_sky_px = gauged if level_sky_px is None else level_sky_px | gauged
+            normals_parts_s["level_ground_gauge"] = time.perf_counter() - t_sub
+            irr_info_gauge = gauge_stats
         irradiance_raw = np.asarray(fit.irradiance, np.float64)  # the albedo's units
         irradiance = irradiance_raw / max(float(np.mean(irradiance_raw)), 1e-12)
         irr_info = {
@@ -2340,6 +2374,7 @@ def _run(
         irradiance_info=irr_info,
         method=normals_method,
         sky_refinement=irr_info_refine if normals_method != "thesis" else None,
+        level_ground_gauge=irr_info_gauge,
         # Where the stage's time goes [s] (and how many pixels each fit saw).
         parts_s={k: round(v, 4) if isinstance(v, float) else v for k, v in normals_parts_s.items()},
     )
@@ -3256,6 +3291,212 @@ def _refine_sky(
         "model": est2.model,
         "own_colour": colour_stats,
     }
+
+
+#: The level ground's pole gauge (`_level_ground_gauge`, `_apply_level_ground_gauge`): "off",
+#: "ground" (the level ground only) or "shared" (also every pixel whose sky is the shared
+#: model's, in proportion to it, when the ground's sky is that model's). Measured over seeds
+#: 7-11 (bench/pbr/RESULTS.md): synth solstice means lat 0 / 40 / 65 / coated 4.59 / 3.72 /
+#: 2.84 / 5.15 -> "ground" 4.30 / 3.23 / 2.56 / 3.88 -> "shared" 4.27 / 3.19 / 2.46 / 3.76 deg.
+GROUND_GAUGE = "shared"
+#: At least this many level-ground pixels with a normal, and the pole at least this far (sine)
+#: from the up direction (near it, a level surface has no pole tilt to read).
+GROUND_GAUGE_MIN_PIXELS = 200
+GROUND_GAUGE_WINDOW = 0
+GROUND_GAUGE_MIN_POLE_SINE = 0.2
+
+
+def _level_ground_gauge(normals, albedo, level, up, pole):
+    """The sky gauge read off the level ground: the tilt along the pole a sky error makes.
+
+    Over one day ``p . s_f = sin(delta)`` for every frame, so a sky term left in (or removed
+    too much from) a pixel's lit frames in proportion to the irradiance, ``c E_f``, fits as
+    ``E_f (m + c p / sin(delta)) . s_f``: the albedo-normal ``m`` gains a component along the
+    pole p and nothing else (DESIGN.md, the sun-path note). On the level ground (found from its
+    own sequence, `_level_ground`) the true ``m`` is ``a u``, so ``m = a u + beta p + e w``
+    (w = u x p: the part no sky error makes) gives each pixel's ``beta / a``, the sky left per
+    unit albedo and irradiance (over sin(delta)); the median over the ground is one number for
+    the scene (a sky term scales with the albedo). Returns ``(k, stats)``: subtracting
+    ``k a p`` from a level pixel's ``m`` is the refit with ``k a E_f sin(delta)`` more sky
+    removed from its lit frames (exactly, in the frames the fit keeps); None when not readable.
+    """
+    up = np.asarray(up, np.float64)
+    pole = np.asarray(pole, np.float64)
+    if np.linalg.norm(np.cross(up, pole)) < GROUND_GAUGE_MIN_POLE_SINE:
+        return None, {"reason": "pole within the up direction"}
+    n = np.asarray(normals)
+    a = np.asarray(albedo, np.float64)
+    sel = level & np.all(np.isfinite(n), -1) & np.isfinite(a) & (a > 0)
+    if sel.sum() < GROUND_GAUGE_MIN_PIXELS:
+        return None, {"reason": f"{int(sel.sum())} level pixels with a normal"}
+    m = n[sel].astype(np.float64) * a[sel][:, None]
+    basis = np.stack([up, pole], axis=1)  # (3, 2)
+    coef, *_ = np.linalg.lstsq(basis, m.T, rcond=None)  # (2, N): a_g, beta
+    a_g = coef[0]
+    ok = a_g > 0
+    ratio = coef[1][ok] / a_g[ok]
+    k = float(np.median(ratio))
+    w = np.cross(up, pole)
+    w /= np.linalg.norm(w)
+    tilt_pole = np.degrees(
+        np.arctan(k * np.linalg.norm(np.cross(up, pole)) / (1 + k * (up @ pole)))
+    )
+    side = np.degrees(np.arctan(np.median((m @ w)[ok] / a_g[ok])))
+    stats = {
+        "pixels": int(sel.sum()),
+        "k": k,
+        "pole_tilt_deg": round(float(tilt_pole), 3),
+        "side_tilt_deg": round(float(side), 3),
+    }
+    return k, stats
+
+
+#: The level ground's gauge is applied only when the sky it adds (or takes back) on the level
+#: ground is at most this share of the sky already removed there (a tilt that would need more
+#: is the surface's own: a plane tilted toward the pole passes the level test). Measured on the
+#: synthetic solstice scenes (seeds 7-11): -0.05 to +0.60 of it (the shared model left 0.6 of
+#: the lit ground's true ambient, and the jointly fitted E_f absorbs part of that error, which
+#: the gauge takes back with it); a 25 deg tilt at 40 N needs 1.6.
+GROUND_GAUGE_MAX_SKY_SHARE = 1.0
+
+
+def _subtract_lit_rank1(stack, irradiance, extra, normals, sun_cam) -> None:
+    """``stack[f] -= E_f extra`` where the pixel's normal faces the sun in frame f (in place;
+    ``stack`` an array or a `SpilledStack`; ``extra`` (H, W, 3), zero where nothing changes).
+    Row blocks that hold no change are not touched (read or written)."""
+    rows_changed = np.flatnonzero(np.any(extra != 0, axis=(1, 2)))
+    if rows_changed.size == 0:
+        return
+    sun = sun_cam.astype(np.float32)
+    n = np.nan_to_num(np.asarray(normals, np.float32))
+
+    def apply(block, r0, r1):
+        for f in range(block.shape[0]):
+            lit = (n[r0:r1] @ sun[f]) > 0
+            block[f] -= (np.float32(irradiance[f]) * lit)[..., None] * extra[r0:r1]
+
+    lo, hi = int(rows_changed[0]), int(rows_changed[-1]) + 1
+    if isinstance(stack, SpilledStack):
+        for r0, r1 in stack.row_blocks(RESIDUAL_BLOCK_BYTES):
+            r0, r1 = max(r0, lo), min(r1, hi)
+            if r0 >= r1:
+                continue
+            block = stack.read_rows(r0, r1)
+            apply(block, r0, r1)
+            stack.write_rows(r0, block)
+        return
+    apply(stack[:, lo:hi], lo, hi)
+
+
+def _apply_level_ground_gauge(fit, level, shared, sky_term, sun_cam, up, stacks):
+    """Take out the sky the level ground's tilt along the pole says is left (the gauge of
+    `_level_ground_gauge`), from the level ground and, when its sky is the shared model's, from
+    every pixel whose sky is that model's, in proportion to its sky per unit albedo against the
+    ground's (the shared model's error at the ground scales its prediction everywhere).
+
+    The normals change as the refit with that sky removed would give them (the albedo stays
+    the fit's reading); the sky term (day mean) gains that sky and the frames (and the diffuse
+    stack) lose it in the frames where the pixel faces the sun. Returns ``(fit, sky_term or
+    None, stats)``.
+    """
+    from solargonio.sun import sun_path_geometry
+
+    if up is None:
+        return fit, None, {"applied": False, "reason": "no camera orientation"}
+    pole = np.asarray(sun_path_geometry(sun_cam).pole, np.float64)
+    up = np.asarray(up, np.float64)
+    n = np.asarray(fit.normals)
+    a = np.asarray(_albedo_of(fit), np.float64)
+    k, stats = _level_ground_gauge(n, a, level, up, pole)
+    if k is None:
+        return fit, None, {"applied": False, **stats}
+    kmap = np.full(level.shape, k)
+    if GROUND_GAUGE_WINDOW > 0:
+        from scipy import ndimage
+
+        sel_l = level & np.all(np.isfinite(n), -1) & np.isfinite(a) & (a > 0)
+        m_l = n[sel_l].astype(np.float64) * a[sel_l][:, None]
+        coef, *_ = np.linalg.lstsq(np.stack([up, pole], axis=1), m_l.T, rcond=None)
+        r = np.where(coef[0] > 0, coef[1] / np.where(coef[0] > 0, coef[0], 1.0), k)
+        mad = 1.4826 * np.median(np.abs(r - k))
+        r = np.clip(r, k - 3 * mad, k + 3 * mad)
+        rm = np.zeros(level.shape)
+        wm = np.zeros(level.shape)
+        rm[sel_l] = r
+        wm[sel_l] = 1.0
+        num = ndimage.uniform_filter(rm, GROUND_GAUGE_WINDOW, mode="constant")
+        den = ndimage.uniform_filter(wm, GROUND_GAUGE_WINDOW, mode="constant")
+        enough = den * GROUND_GAUGE_WINDOW**2 >= 0.25 * GROUND_GAUGE_WINDOW**2
+        kmap = np.where(level & enough, num / np.maximum(den, 1e-12), k)
+    E = np.asarray(fit.irradiance, np.float64)
+    sin_d = float(np.mean(sun_cam @ pole))
+    sky_l = np.nan_to_num(np.asarray(sky_term, np.float64)) @ _LUMA.astype(np.float64)
+    good = np.all(np.isfinite(n), -1) & np.isfinite(a) & (a > 0)
+    lv = level & good & (sky_l > 0)
+    if not lv.any():
+        return (
+            fit,
+            None,
+            {"applied": False, "reason": "no sky removed on the level ground", **stats},
+        )
+    # the sky this adds on the level ground (luminance, day mean over lit frames ~ mean E)
+    share = float(np.median(k * sin_d * a[lv] * np.mean(E) / sky_l[lv]))
+    stats["sky_share"] = round(share, 4)
+    if abs(share) > GROUND_GAUGE_MAX_SKY_SHARE:
+        return (
+            fit,
+            None,
+            {
+                "applied": False,
+                "reason": f"the tilt would need {share:+.2f} of the ground's sky: the surface's own",
+                **stats,
+            },
+        )
+    m0 = n.astype(np.float64) * np.where(good, a, 0.0)[..., None]
+    a_true = np.where(good, a, 0.0)
+    for _ in range(3 if shared is not None else 1):
+        # the sky per unit albedo is read against the corrected albedo (the fit's own carries
+        # the tilt: 1.10x on a level pixel 6 deg off at 40 N), so the weights are iterated
+        weight = np.where(level & good, 1.0, 0.0)
+        if shared is not None:
+            per_alb = np.where(good, sky_l / np.where(a_true > 0, a_true, 1.0), 0.0)
+            ref = float(np.median(per_alb[lv]))
+            weight = np.where(shared & good & ~level, per_alb / max(ref, 1e-12), weight)
+        sel = (weight > 0) & (np.abs(kmap * weight) < 0.9)
+        m = m0[sel].copy()
+        # The fit's m is a (n + lam p), lam = k weight: its albedo a solves |m - lam a p| = a.
+        lam = kmap[sel] * weight[sel]
+        mp = m @ pole
+        a_new = (-lam * mp + np.sqrt((lam * mp) ** 2 + (1 - lam**2) * np.sum(m * m, 1))) / (
+            1 - lam**2
+        )
+        m -= (lam * a_new)[:, None] * pole[None]
+        a_true = np.where(good, a, 0.0)
+        a_true[sel] = a_new
+    normals = np.array(n, np.float32, copy=True)
+    normals[sel] = (m / np.maximum(a_new, 1e-12)[:, None]).astype(np.float32)
+    # The normals only: the albedo stays the fit's reading, the scale every later test reads
+    # (with the gauge's albedo, 1-10 % lower on the tilted ground, the never-lit test took 21
+    # ground pixels of a 64 px scene instead of 8).
+    fit = dataclasses.replace(fit, normals=normals)
+    # the sky removed in addition, per unit irradiance, in the sky term's colour
+    tint = np.where(
+        (sky_l > 0)[..., None], np.nan_to_num(sky_term) / np.maximum(sky_l, 1e-12)[..., None], 1.0
+    )
+    extra = np.zeros(sky_l.shape + (3,), np.float32)
+    extra[sel] = ((sin_d * lam * a_new)[:, None] * tint[sel]).astype(np.float32)
+    lit = (normals[sel] @ sun_cam.astype(np.float32).T) > 0  # (N, F)
+    sky_new = np.array(sky_term, np.float32, copy=True)
+    sky_new[sel] += (lit @ E / E.size)[:, None].astype(np.float32) * extra[sel]
+    for stack in stacks:
+        if stack is not None:
+            _subtract_lit_rank1(stack, E, extra, normals, sun_cam)
+    stats.update(
+        applied=True,
+        level_pixels=int((sel & level).sum()),
+        shared_model_pixels=int((sel & ~level).sum()),
+    )
+    return fit, sky_new, stats
 
 
 #: Broad highlights (`_broad_highlight_refit`): a pixel whose separated specular is above this
