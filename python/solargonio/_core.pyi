@@ -44,6 +44,17 @@ def separate_stack(
 def separation_flag_bits() -> dict[str, int]:
     """Flag bits of separate_stack: MASKED, FEW_SAMPLES, DARK, SATURATED, UNSEPARATED, HIGH_RESIDUAL."""
 
+def specular_frame(
+    no_sky: np.ndarray, diffuse: np.ndarray, mask: np.ndarray, separated: bool
+) -> tuple[np.ndarray, np.ndarray]:
+    """One frame's specular component (H, W, 3) float32 and specular energy (H, W) float32.
+
+    ``d = no_sky - nan_to_num(diffuse)``; energy ``(d0 + d1) + d2`` with NaN as 0 (as
+    ``numpy.nansum(d, axis=-1)`` in float32); the component is ``d`` in ``mask`` (0 when
+    ``separated`` is false) and NaN outside. ``no_sky``, ``diffuse`` (H, W, 3) float32,
+    ``mask`` (H, W) bool, C-contiguous.
+    """
+
 # --- illuminant ---
 def estimate_illuminant_lines(
     stack: np.ndarray,

@@ -995,7 +995,18 @@ def write_exr(
     }
     for key, value in (header or {}).items():
         exr_header[str(key)] = _header_value(str(key), value)
-    exr_channels = {name: _channel_plane(plane, half) for name, plane in planes.items()}
+    if (
+        not half
+        and not isinstance(array, Mapping)
+        and list(planes) == ["R", "G", "B"]
+        and data.dtype == np.float32
+        and data.flags.c_contiguous
+    ):
+        # The binding reads an interleaved (H, W, 3) array as R, G, B itself: the same file
+        # bytes without three plane copies (a 1 MP frame is 12 MB of temporaries).
+        exr_channels = {"RGB": data}
+    else:
+        exr_channels = {name: _channel_plane(plane, half) for name, plane in planes.items()}
     with atomic_write(path) as tmp:
         with _captured_c_output() as printed:
             try:

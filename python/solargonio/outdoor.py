@@ -543,6 +543,29 @@ class OutdoorResult:
             spec[self.mask] = 0.0
         return spec.astype(np.float32, copy=False)
 
+    def _specular_and_energy(self, no_sky: np.ndarray, diffuse: np.ndarray):
+        """One frame's `_specular` (H, W, 3) and its specular energy per pixel (H, W), the
+        channel sum of ``no_sky - nan_to_num(diffuse)`` with NaN as 0 (what `_sample_pixels`
+        ranks pixels by), in one pass of `_core.specular_frame` on float32 C-contiguous frames
+        (the five NumPy passes of `_specular_and_energy_numpy` cost the writer threads
+        ~70 ms CPU a 1 MP frame; the same bits)."""
+        if all(a.dtype == np.float32 and a.flags.c_contiguous for a in (no_sky, diffuse)):
+            from solargonio import _core
+
+            return _core.specular_frame(
+                no_sky,
+                diffuse,
+                np.ascontiguousarray(self.mask, dtype=bool),
+                self.separation is not None,
+            )
+        return self._specular_and_energy_numpy(no_sky, diffuse)
+
+    def _specular_and_energy_numpy(self, no_sky: np.ndarray, diffuse: np.ndarray):
+        """`_specular_and_energy` in NumPy (any dtype; the reference of its tests)."""
+        difference = no_sky - np.nan_to_num(diffuse, nan=0.0)
+        energy = np.nansum(difference, axis=-1)
+        return self._specular_of_difference(difference), energy
+
     def save(
         self,
         out,
@@ -645,17 +668,11 @@ class OutdoorResult:
         def write_frame(f: int) -> np.ndarray:
             diffuse = self.frame_of("diffuse", f)
             write_exr(stage / "diffuse" / f"{f:04d}.exr", diffuse, compression=frame_compression)
-            difference = self.frame_of("frames_no_sky", f) - np.nan_to_num(diffuse, nan=0.0)
+            # The report's specular energy per pixel (`_sample_pixels`) with the specular file,
+            # while the frame is at hand: no second pass over the stacks.
+            specular, energy = self._specular_and_energy(self.frame_of("frames_no_sky", f), diffuse)
             diffuse = None
-            # The report's specular energy per pixel (`_sample_pixels`), while the frame is at
-            # hand: no second pass over the stacks. The same difference is the specular file
-            # (`_specular`): made once, fewer frame-sized temporaries on each writer thread.
-            energy = np.nansum(difference, axis=-1)
-            write_exr(
-                stage / "specular" / f"{f:04d}.exr",
-                self._specular_of_difference(difference),
-                compression=frame_compression,
-            )
+            write_exr(stage / "specular" / f"{f:04d}.exr", specular, compression=frame_compression)
             return energy
 
         frames = range(self.diffuse.shape[0])
@@ -4322,7 +4339,13 @@ def _html_report(res: OutdoorResult, spec_energy=None):
     matplotlib.use("Agg", force=False)
     import matplotlib.pyplot as plt
 
-    from solargonio.report import HtmlReport, figure_to_png, needle_figure, normal_map_rgb
+    from solargonio.report import (
+        HtmlReport,
+        figure_to_png,
+        fixed_layout,
+        needle_figure,
+        normal_map_rgb,
+    )
 
     # The maps first: they need nothing of the frame writers, which `OutdoorResult.save` runs
     # meanwhile; the sample pixels wait for the frames' specular energy (``spec_energy`` may be
@@ -4334,7 +4357,10 @@ def _html_report(res: OutdoorResult, spec_energy=None):
     def shown(a):
         return np.asarray(a)[::k, ::k]
 
-    fig, axes = plt.subplots(2, 3, figsize=(13, 8), layout="constrained")
+    # Fixed margins, not the constrained layout (half the drawing time: `fixed_layout`), set
+    # before the colorbars take their share of the panels.
+    fig, axes = plt.subplots(2, 3, figsize=(13, 8))
+    fixed_layout(fig, left=0.05, right=0.45, bottom=0.05, top=0.35, wspace=0.1, hspace=0.1)
     axes[0, 0].imshow(normal_map_rgb(shown(res.normals)))
     axes[0, 0].set_title("normals ((n+1)/2)")
     alb = shown(res.albedo) / max(np.nanpercentile(shown(res.albedo), 99), 1e-12)
@@ -4387,7 +4413,8 @@ def _html_report(res: OutdoorResult, spec_energy=None):
     rep.table({k: v for k, v in r["statistics"].items() if k != "highlights"})
 
     # Sun path (camera frame, seen along the optical axis) and irradiance / colour.
-    fig, axes = plt.subplots(1, 2, figsize=(10, 4), layout="constrained")
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
+    fixed_layout(fig, left=0.55, right=0.15, bottom=0.55, top=0.35, wspace=0.2)
     s = res.sun_cam
     axes[0].plot(s[:, 0], -s[:, 1], "o-", color="orange")
     for f in (0, len(s) - 1):
@@ -4410,9 +4437,8 @@ def _html_report(res: OutdoorResult, spec_energy=None):
         spec_energy = spec_energy()
     picks = _sample_pixels(res, spec_energy=spec_energy)
     if picks:
-        fig, axes = plt.subplots(
-            len(picks), 2, figsize=(10, 2.8 * len(picks)), squeeze=False, layout="constrained"
-        )
+        fig, axes = plt.subplots(len(picks), 2, figsize=(10, 2.8 * len(picks)), squeeze=False)
+        fixed_layout(fig, left=0.65, right=0.3, bottom=0.5, top=0.3, wspace=0.25, hspace=0.45)
         for i, (y, x) in enumerate(picks):
             obs = res.pixel_of("frames_no_sky", y, x)
             dif = np.nan_to_num(res.pixel_of("diffuse", y, x))

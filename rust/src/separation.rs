@@ -3325,10 +3325,128 @@ pub fn separate_to(
     })
 }
 
+/// `numpy.nan_to_num` of one f32: NaN -> 0, +-inf -> +-f32::MAX.
+#[inline]
+fn nan_to_num(v: f32) -> f32 {
+    if v.is_nan() {
+        0.0
+    } else if v.is_infinite() {
+        f32::MAX.copysign(v)
+    } else {
+        v
+    }
+}
+
+/// One frame of the specular component as `solargonio.outdoor.OutdoorResult.save` writes it
+/// (specular/NNNN.exr), with the per-pixel specular energy the report ranks pixels by, in one
+/// pass (the NumPy version made five frame-sized passes and temporaries on each writer thread).
+///
+/// `d = no_sky - nan_to_num(diffuse)` per sample; `energy[p] = (d0 + d1) + d2` with NaN samples
+/// counted as 0, the order `numpy.nansum(d, axis=-1)` adds a pixel's three values in float32;
+/// `spec = d` inside `mask` (0 there when `separated` is false: no separation ran) and NaN
+/// outside. `no_sky` and `diffuse` (P, 3), `mask` (P,); returns (spec (P, 3), energy (P,)).
+pub fn specular_frame(
+    no_sky: &[f32],
+    diffuse: &[f32],
+    mask: &[bool],
+    separated: bool,
+) -> KernelResult<(Vec<f32>, Vec<f32>)> {
+    let npix = mask.len();
+    if no_sky.len() != npix * 3 || diffuse.len() != npix * 3 {
+        return Err(KernelError::InvalidInput(format!(
+            "specular_frame: no_sky and diffuse must hold 3 x {npix} values (the mask's \
+             pixels), got {} and {}",
+            no_sky.len(),
+            diffuse.len()
+        )));
+    }
+    const CHUNK: usize = 16_384;
+    let mut spec = vec![0.0f32; npix * 3];
+    let mut energy = vec![0.0f32; npix];
+    spec.par_chunks_mut(CHUNK * 3)
+        .zip(energy.par_chunks_mut(CHUNK))
+        .enumerate()
+        .for_each(|(c, (sp, en))| {
+            let p0 = c * CHUNK;
+            for (i, e) in en.iter_mut().enumerate() {
+                let q = 3 * (p0 + i);
+                let d: [f32; 3] =
+                    std::array::from_fn(|k| no_sky[q + k] - nan_to_num(diffuse[q + k]));
+                let z = |v: f32| if v.is_nan() { 0.0 } else { v };
+                *e = (z(d[0]) + z(d[1])) + z(d[2]);
+                let out = &mut sp[3 * i..3 * i + 3];
+                if !mask[p0 + i] {
+                    out.fill(f32::NAN);
+                } else if separated {
+                    out.copy_from_slice(&d);
+                }
+            }
+        });
+    Ok((spec, energy))
+}
+
 #[cfg(test)]
 #[allow(clippy::needless_range_loop)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn specular_frame_matches_the_numpy_definition() {
+        // no_sky - nan_to_num(diffuse), NaN outside the mask, 0 inside without a separation;
+        // energy = (d0 + d1) + d2 with NaN as 0 (numpy's order, tests/test_save_kernels.py).
+        // Values chosen so the two summation orders differ in float32: (1e8 - 1e8) + 1 = 1 but
+        // 1e8 + (-1e8 + 1) = 0.
+        let no_sky = [
+            1.0e8,
+            -1.0e8,
+            1.0, // pixel 0: order-sensitive sum
+            0.5,
+            f32::NAN,
+            0.25, // pixel 1: a NaN observation (energy skips it)
+            2.0,
+            3.0,
+            4.0, // pixel 2: outside the mask
+            1.0,
+            1.0,
+            1.0, // pixel 3: infinite diffuse samples
+        ];
+        let diffuse = [
+            0.0,
+            0.0,
+            0.0, //
+            f32::NAN,
+            0.125,
+            0.0, //
+            1.0,
+            1.0,
+            1.0, //
+            f32::INFINITY,
+            f32::NEG_INFINITY,
+            f32::NAN,
+        ];
+        let mask = [true, true, false, true];
+        let (spec, energy) = specular_frame(&no_sky, &diffuse, &mask, true).unwrap();
+        assert_eq!(&spec[0..3], &[1.0e8, -1.0e8, 1.0]);
+        assert_eq!(energy[0], 1.0, "(d0 + d1) + d2 in float32");
+        assert_eq!(spec[3], 0.5);
+        assert!(spec[4].is_nan());
+        assert_eq!(spec[5], 0.25);
+        assert_eq!(energy[1], 0.75);
+        assert!(
+            spec[6..9].iter().all(|v| v.is_nan()),
+            "outside the mask: NaN"
+        );
+        assert_eq!(energy[2], 6.0, "energy is taken before the mask");
+        assert_eq!(&spec[9..12], &[1.0 - f32::MAX, 1.0 + f32::MAX, 1.0]);
+        let (spec0, energy0) = specular_frame(&no_sky, &diffuse, &mask, false).unwrap();
+        assert_eq!(energy0, energy);
+        assert!(
+            spec0[0..6].iter().all(|&v| v == 0.0),
+            "no separation: 0 in the mask"
+        );
+        assert!(spec0[6..9].iter().all(|v| v.is_nan()));
+        assert!(specular_frame(&no_sky[..9], &diffuse, &mask, true).is_err());
+    }
 
     /// Caps the build of the chunk kernel: 0 the best the CPU has, 1 AVX2
     /// at most, 2 the portable one.

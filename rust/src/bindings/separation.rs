@@ -175,8 +175,47 @@ fn separation_flag_bits<'py>(py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
     Ok(d)
 }
 
+/// Two float32 arrays returned to Python.
+type FloatPair<'py> = (Bound<'py, PyArrayDyn<f32>>, Bound<'py, PyArrayDyn<f32>>);
+
+/// One frame's specular component and per-pixel specular energy for the writer of
+/// specular/NNNN.exr (`separation::specular_frame`): `no_sky` and `diffuse` (H, W, 3)
+/// float32, `mask` (H, W) bool. Returns (spec (H, W, 3), energy (H, W)).
+#[pyfunction]
+#[pyo3(signature = (no_sky, diffuse, mask, separated))]
+fn specular_frame<'py>(
+    py: Python<'py>,
+    no_sky: PyReadonlyArrayDyn<'py, f32>,
+    diffuse: PyReadonlyArrayDyn<'py, f32>,
+    mask: PyReadonlyArrayDyn<'py, bool>,
+    separated: bool,
+) -> PyResult<FloatPair<'py>> {
+    let (h, w) = match mask.shape() {
+        [h, w] => (*h, *w),
+        other => {
+            return Err(PyValueError::new_err(format!(
+                "mask: expected an (H, W) array, got {} dimensions",
+                other.len()
+            )))
+        }
+    };
+    check_shape("no_sky", no_sky.shape(), &[h, w, 3])?;
+    check_shape("diffuse", diffuse.shape(), &[h, w, 3])?;
+    let ns = contiguous("no_sky", &no_sky)?;
+    let df = contiguous("diffuse", &diffuse)?;
+    let mk = contiguous("mask", &mask)?;
+    let (spec, energy) = py
+        .allow_threads(|| separation::specular_frame(ns, df, mk, separated))
+        .map_err(to_py_err)?;
+    Ok((
+        to_numpy(py, spec, &[h, w, 3])?,
+        to_numpy(py, energy, &[h, w])?,
+    ))
+}
+
 pub(crate) fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(separate_stack, m)?)?;
     m.add_function(wrap_pyfunction!(separation_flag_bits, m)?)?;
+    m.add_function(wrap_pyfunction!(specular_frame, m)?)?;
     Ok(())
 }
