@@ -129,6 +129,25 @@ def _mask_or_all(mask, shape) -> np.ndarray:
     return mask
 
 
+def _all_finite(a) -> np.ndarray:
+    """``np.all(np.isfinite(a), -1)``, channel by channel for a last axis of 3: numpy's
+    reduction over so short an axis was 4x slower (25 vs 6 ms on (1024, 1024, 3), several
+    calls per sky estimate)."""
+    a = np.asarray(a)
+    if a.shape[-1] != 3:
+        return np.all(np.isfinite(a), -1)
+    return np.isfinite(a[..., 0]) & np.isfinite(a[..., 1]) & np.isfinite(a[..., 2])
+
+
+def _flat_rows(a: np.ndarray, last: int):
+    """``a`` as rows of its last ``last`` axes' size without a copy (None when it is not
+    C-contiguous), for gathers by flat index (``take`` on rows is 1.5-4x faster than indexing
+    with one index array per axis, the same values)."""
+    if not a.flags.c_contiguous:
+        return None
+    return a.reshape((-1,) + a.shape[a.ndim - last :]) if last else a.reshape(-1)
+
+
 def _robust_sigma(x: np.ndarray) -> float:
     x = x[np.isfinite(x)]
     if x.size == 0:
@@ -809,12 +828,18 @@ class NormalSkyModel:
         alb_all = np.asarray(albedo)
         alb_all = alb_all[..., None] if alb_all.ndim == 2 else alb_all
         out = np.empty((len(fi), 3))
+        # Gathers by flat pixel index where the maps allow (the same values, faster).
+        n_rows, a_rows = _flat_rows(normals, 1), _flat_rows(alb_all, 1)
+        W = normals.shape[1]
         step = 1 << 20  # bounded memory for large images
         for a in range(0, len(fi), step):
             sl = slice(a, a + step)
-            Y = sh_basis(np.nan_to_num(normals[yi[sl], xi[sl]]), self.order)  # (n, K)
+            pix = yi[sl] * W + xi[sl]
+            n_s = normals[yi[sl], xi[sl]] if n_rows is None else np.take(n_rows, pix, axis=0)
+            Y = sh_basis(np.nan_to_num(n_s), self.order)  # (n, K)
             irr = np.einsum("nk,nkc->nc", Y, self.coeffs[fi[sl]].astype(np.float64))
-            o = alb_all[yi[sl], xi[sl]].astype(np.float64) * irr
+            a_s = alb_all[yi[sl], xi[sl]] if a_rows is None else np.take(a_rows, pix, axis=0)
+            o = a_s.astype(np.float64) * irr
             if scale is not None:
                 o = o * np.asarray(scale, np.float64)[yi[sl], xi[sl], None]
             out[sl] = o
@@ -879,7 +904,7 @@ def fit_normal_sky_model(
     alb = np.asarray(albedo, dtype=np.float32)
     if alb.ndim == 2:
         alb = np.repeat(alb[..., None], 3, axis=-1)
-    where = _mask_or_all(mask, (H, W)) & np.all(np.isfinite(n), -1) & np.all(np.isfinite(alb), -1)
+    where = _mask_or_all(mask, (H, W)) & _all_finite(n) & _all_finite(alb)
     if pixel_subset is not None:
         where &= np.asarray(pixel_subset, bool)
     # The samples, frame-major (fi sorted), without (F, H, W) temporaries.
@@ -1337,8 +1362,8 @@ def estimate_sky(
     if have_normals:
         normals = np.asarray(normals, np.float32)
         albedo = np.asarray(albedo, np.float32)
-        obs &= np.all(np.isfinite(normals), -1)[None]
-        alb_ok = np.isfinite(albedo) if albedo.ndim == 2 else np.all(np.isfinite(albedo), -1)
+        obs &= _all_finite(normals)[None]
+        alb_ok = np.isfinite(albedo) if albedo.ndim == 2 else _all_finite(albedo)
         obs &= alb_ok[None]
     # With a given method and order nothing is scored: no folds, no clip level (the sky
     # refinement's call; at 1 MP they were ~0.5 s of it).
@@ -1379,30 +1404,38 @@ def estimate_sky(
     # comparison. Held as indices (frame-major, the order of np.nonzero): each score selects
     # from them with a boolean vector, not with an (F, H, W) mask and its np.nonzero.
     if skip_scoring:
-        ev_f = ev_y = ev_x = np.zeros(0, np.intp)
+        ev_f = ev_y = ev_x = ev_pix = np.zeros(0, np.intp)
     else:
         ev_f, ev_pix = _subsample_indices(sel_all, 300_000, seed=1)
         ev_y, ev_x = np.divmod(ev_pix, W)
-        del ev_pix
+    ev_sample = ev_f * (H * W) + ev_pix  # flat (frame, pixel) index of each sample
     del sel_all
+    frame_rows = _flat_rows(frames, 1)  # (F H W, 3) view for the gathers by flat index
 
     def sse(pred_fn, keep=None) -> tuple[float, int]:
         """Clipped squared residual sum and count over the evaluation samples ``keep``."""
         if keep is None:
-            fi, yi, xi = ev_f, ev_y, ev_x
+            fi, yi, xi, flat = ev_f, ev_y, ev_x, ev_sample
         else:
-            fi, yi, xi = ev_f[keep], ev_y[keep], ev_x[keep]
+            fi, yi, xi, flat = ev_f[keep], ev_y[keep], ev_x[keep], ev_sample[keep]
         if fi.size == 0:
             return 0.0, 0
         pred = pred_fn(fi, yi, xi)
-        ok = np.all(np.isfinite(pred), axis=1)
-        r = frames[fi[ok], yi[ok], xi[ok]].astype(np.float64) - pred[ok]
+        ok = _all_finite(pred)
+        if frame_rows is not None:
+            obs_ok = np.take(frame_rows, flat[ok], axis=0)
+        else:
+            obs_ok = frames[fi[ok], yi[ok], xi[ok]]
+        r = obs_ok.astype(np.float64) - pred[ok]
         r2 = np.minimum(np.sum(r**2, axis=1), clip**2)
         return float(np.sum(r2)), int(ok.sum())
 
     def at_samples(a) -> np.ndarray:
         """An (F, H, W) or (H, W) array's values at the evaluation samples."""
-        return a[ev_f, ev_y, ev_x] if a.ndim == 3 else a[ev_y, ev_x]
+        rows = _flat_rows(a, 0)
+        if rows is None:
+            return a[ev_f, ev_y, ev_x] if a.ndim == 3 else a[ev_y, ev_x]
+        return np.take(rows, ev_sample if a.ndim == 3 else ev_pix)
 
     def rms(parts) -> float:
         tot = sum(p[0] for p in parts)
@@ -1544,12 +1577,7 @@ def estimate_sky(
             own = np.isfinite(s_own) & where
             scale[own] = s_own[own]
         alb_c = albedo if albedo.ndim == 3 else albedo[..., None]
-        ok = (
-            where
-            & np.all(np.isfinite(normals), -1)
-            & np.all(np.isfinite(alb_c), -1)
-            & np.any(alb_c > 0, -1)
-        )
+        ok = where & _all_finite(normals) & _all_finite(alb_c) & np.any(alb_c > 0, -1)
         mean = nm_full.mean_term(normals, np.nan_to_num(albedo), scale)
         term[ok] = mean[ok]
         source[ok & own] = SOURCE_OWN_SHADOW

@@ -741,33 +741,57 @@ pub fn own_scale(
             })
             .collect()
     };
-    let first: Vec<f64> = ranges
+    // The first fit and the residuals of every sample at its pixel's first-pass scale (for one
+    // global sigma) in one traversal of each chunk, its samples' predictions kept for the
+    // residuals: the same values as a second pass over the stack (`own_scale_two_pass` in the
+    // tests), 1 MP: one read of the frames fewer per call.
+    let parts: Vec<(Vec<f64>, Vec<f64>)> = ranges
         .par_iter()
-        .flat_map_iter(|&(p0, len)| fit(p0, len, None))
-        .collect();
-    // Residuals of every sample at its pixel's first-pass scale, for one global sigma.
-    let residuals: Vec<f64> = ranges
-        .par_iter()
-        .flat_map_iter(|&(p0, len)| {
-            let mut out = Vec::new();
+        .map(|&(p0, len)| {
             let basis: Vec<PixelBasis> = (p0..p0 + len).map(|p| model.prepare(p)).collect();
+            let mut num = vec![0.0f64; len];
+            let mut den = vec![0.0f64; len];
+            let mut cnt = vec![0usize; len];
+            let mut seen: Vec<(u32, [f64; 3], [f32; 3])> = Vec::new();
             for f in 0..nframes {
                 let ob = &obs[f * npixels + p0..f * npixels + p0 + len];
                 let co = model.frame_co(f);
                 for i in (0..len).filter(|&i| ob[i]) {
                     let pred = NormalSky::eval_fast(&co, &basis[i]);
                     let q = (f * npixels + p0 + i) * 3;
-                    let px = &frames[q..q + 3];
-                    out.push(
-                        (0..3)
-                            .map(|c| px[c] as f64 - first[p0 + i] * pred[c])
-                            .sum::<f64>(),
-                    );
+                    let px = [frames[q], frames[q + 1], frames[q + 2]];
+                    num[i] += (0..3).map(|c| px[c] as f64 * pred[c]).sum::<f64>();
+                    den[i] += pred.iter().map(|v| v * v).sum::<f64>();
+                    cnt[i] += 1;
+                    seen.push((i as u32, pred, px));
                 }
             }
-            out
+            let first: Vec<f64> = (0..len)
+                .map(|i| {
+                    if den[i] > 0.0 && cnt[i] >= min_frames {
+                        num[i] / den[i]
+                    } else {
+                        f64::NAN
+                    }
+                })
+                .collect();
+            let residuals = seen
+                .iter()
+                .map(|&(i, pred, px)| {
+                    (0..3)
+                        .map(|c| px[c] as f64 - first[i as usize] * pred[c])
+                        .sum::<f64>()
+                })
+                .collect();
+            (first, residuals)
         })
         .collect();
+    let mut first = Vec::with_capacity(npixels);
+    let mut residuals = Vec::with_capacity(parts.iter().map(|(_, r)| r.len()).sum());
+    for (f, r) in parts {
+        first.extend_from_slice(&f);
+        residuals.extend_from_slice(&r);
+    }
     if residuals.is_empty() {
         return Ok(vec![f64::NAN; npixels]);
     }
@@ -1223,6 +1247,145 @@ mod tests {
         assert!((extra[0] - 0.53).abs() < 1e-6 && (frames[3] - 0.1).abs() < 1e-6);
         let mut short = vec![0.0f32; 3];
         assert!(subtract_sky(&mut short, None, &sky, SkyBound::Light, 0.0).is_err());
+    }
+
+    /// The two-pass `own_scale` this module had (the first fit, then a second traversal for the
+    /// residuals): the reference of `own_scale_matches_the_two_pass_version_bitwise`.
+    fn own_scale_two_pass(
+        frames: &[f32],
+        obs: &[bool],
+        nframes: usize,
+        npixels: usize,
+        model: &NormalSky,
+        min_frames: usize,
+    ) -> KernelResult<Vec<f64>> {
+        let model = NormalSky {
+            scale: None,
+            ..*model
+        };
+        model.check(nframes, npixels)?;
+        check_len("frames", frames.len(), nframes * npixels * 3)?;
+        check_len("obs", obs.len(), nframes * npixels)?;
+        let ranges = chunk_ranges(npixels);
+        // One chunk's fit over its pixels' samples, frame by frame (streaming access): all
+        // samples, or with `keep = (first-pass scales, limit)` those whose residual is within it.
+        let fit = |p0: usize, len: usize, keep: Option<(&[f64], f64)>| -> Vec<f64> {
+            let basis: Vec<PixelBasis> = (p0..p0 + len).map(|p| model.prepare(p)).collect();
+            let mut num = vec![0.0f64; len];
+            let mut den = vec![0.0f64; len];
+            let mut cnt = vec![0usize; len];
+            for f in 0..nframes {
+                let ob = &obs[f * npixels + p0..f * npixels + p0 + len];
+                let co = model.frame_co(f);
+                for i in (0..len).filter(|&i| ob[i]) {
+                    let pred = NormalSky::eval_fast(&co, &basis[i]);
+                    let q = (f * npixels + p0 + i) * 3;
+                    let px = &frames[q..q + 3];
+                    if let Some((first, limit)) = keep {
+                        let r: f64 = (0..3).map(|c| px[c] as f64 - first[p0 + i] * pred[c]).sum();
+                        // Kept when |r| <= limit; NaN (no first-pass scale) never is.
+                        let kept = matches!(
+                            r.abs().partial_cmp(&limit),
+                            Some(std::cmp::Ordering::Less | std::cmp::Ordering::Equal)
+                        );
+                        if !kept {
+                            continue;
+                        }
+                    }
+                    num[i] += (0..3).map(|c| px[c] as f64 * pred[c]).sum::<f64>();
+                    den[i] += pred.iter().map(|v| v * v).sum::<f64>();
+                    cnt[i] += 1;
+                }
+            }
+            (0..len)
+                .map(|i| {
+                    if den[i] > 0.0 && cnt[i] >= min_frames {
+                        num[i] / den[i]
+                    } else {
+                        f64::NAN
+                    }
+                })
+                .collect()
+        };
+        let first: Vec<f64> = ranges
+            .par_iter()
+            .flat_map_iter(|&(p0, len)| fit(p0, len, None))
+            .collect();
+        // Residuals of every sample at its pixel's first-pass scale, for one global sigma.
+        let residuals: Vec<f64> = ranges
+            .par_iter()
+            .flat_map_iter(|&(p0, len)| {
+                let mut out = Vec::new();
+                let basis: Vec<PixelBasis> = (p0..p0 + len).map(|p| model.prepare(p)).collect();
+                for f in 0..nframes {
+                    let ob = &obs[f * npixels + p0..f * npixels + p0 + len];
+                    let co = model.frame_co(f);
+                    for i in (0..len).filter(|&i| ob[i]) {
+                        let pred = NormalSky::eval_fast(&co, &basis[i]);
+                        let q = (f * npixels + p0 + i) * 3;
+                        let px = &frames[q..q + 3];
+                        out.push(
+                            (0..3)
+                                .map(|c| px[c] as f64 - first[p0 + i] * pred[c])
+                                .sum::<f64>(),
+                        );
+                    }
+                }
+                out
+            })
+            .collect();
+        if residuals.is_empty() {
+            return Ok(vec![f64::NAN; npixels]);
+        }
+        let limit = 3.0 * robust_sigma_owned(residuals).max(1e-12);
+        Ok(ranges
+            .par_iter()
+            .flat_map_iter(|&(p0, len)| fit(p0, len, Some((&first, limit))))
+            .map(|v| v.clamp(0.0, 3.0))
+            .collect())
+    }
+
+    #[test]
+    fn own_scale_matches_the_two_pass_version_bitwise() {
+        // Random stack, observation mask, normals (some NaN), albedo and an order-2 model
+        // over several chunks (CHUNK pixels each, the last one partial), and an outlier.
+        let (nf, np) = (7usize, 2 * CHUNK + 123);
+        let mut state = 0x1234_5678_9abc_def0u64;
+        let mut next = move || {
+            state = state
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            ((state >> 11) as f64 / (1u64 << 53) as f64) as f32
+        };
+        let mut normals = vec![0.0f32; np * 3];
+        for p in 0..np {
+            let v = [next() - 0.5, next() - 0.5, -next()];
+            let r = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt().max(1e-3);
+            normals[3 * p..3 * p + 3].copy_from_slice(&[v[0] / r, v[1] / r, v[2] / r]);
+        }
+        normals[3 * 5] = f32::NAN;
+        let albedo: Vec<f32> = (0..np * 3).map(|_| 0.1 + next()).collect();
+        let coeffs: Vec<f32> = (0..nf * 9 * 3).map(|_| next() - 0.3).collect();
+        let mut frames: Vec<f32> = (0..nf * np * 3).map(|_| next()).collect();
+        frames[3 * (2 * np + 17)] = 50.0;
+        let obs: Vec<bool> = (0..nf * np).map(|_| next() < 0.6).collect();
+        let model = NormalSky {
+            normals: &normals,
+            albedo: &albedo,
+            scale: None,
+            coeffs: &coeffs,
+            order: 2,
+        };
+        for min_frames in [1usize, 3, 6] {
+            let a = own_scale(&frames, &obs, nf, np, &model, min_frames).unwrap();
+            let b = own_scale_two_pass(&frames, &obs, nf, np, &model, min_frames).unwrap();
+            assert_eq!(a.len(), b.len());
+            assert!(
+                a.iter().zip(&b).all(|(x, y)| x.to_bits() == y.to_bits()),
+                "min_frames {min_frames}: scales differ"
+            );
+            assert!(a.iter().any(|v| v.is_finite()) && a.iter().any(|v| v.is_nan()));
+        }
     }
 
     #[test]
