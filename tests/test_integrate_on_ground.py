@@ -133,3 +133,35 @@ def test_ground_seen_edge_on_is_integrated_from_its_normals():
     )
     assert np.isfinite(res.height[ground & mask]).mean() > 0.95
     assert _height_rms_px(res, sc) < 15.0
+
+
+def test_a_few_contact_pixels_do_not_place_a_large_object():
+    """As above, but three ground pixels left right below the cylinder: three front pairs
+    pass ``MIN_CONTACT_PAIRS`` but not ``CONTACT_PER_ROOT`` sqrt(size) for objects of hundreds
+    of pixels, so nothing is set on so short a contact; with the size rule off, it is."""
+    import importlib
+
+    integ = importlib.import_module("solargonio.integrate")
+
+    sc, inp, mask = _scene(None)
+    objects = (sc.object_id != GROUND) & (sc.object_id >= 0)
+    below_an_object = np.maximum.accumulate(objects, axis=0) & ~objects
+    # three neighbouring ground pixels right below the cylinder's lowest row (one ground piece)
+    rows, cols = np.nonzero(sc.object_id == 1)
+    bottom = rows.max()
+    centre = int(np.median(cols[rows == bottom]))
+    keep = np.zeros_like(mask)
+    keep[bottom + 1, centre - 1 : centre + 2] = True
+    assert (sc.object_id[keep] == GROUND).all()
+    cut = mask & (~below_an_object | keep)
+    ground = (sc.object_id == GROUND) & cut
+    args = dict(mask=cut, camera=inp.camera, ground_normal=inp.up_cam())
+    _, placements, _ = integrate_on_ground(sc.normals, ground, **args)
+    assert placements and all(p.shift is None for p in placements)
+    old = integ.CONTACT_PER_ROOT
+    try:
+        integ.CONTACT_PER_ROOT = 0.0
+        _, placements, _ = integrate_on_ground(sc.normals, ground, **args)
+    finally:
+        integ.CONTACT_PER_ROOT = old
+    assert any(p.shift is not None for p in placements)

@@ -533,6 +533,12 @@ CONTACT_PERCENTILE = 95.0
 #: ... and needs at least this many ground-object pixel pairs; fewer: the component keeps its
 #: own mean-zero height (listed as not placed).
 MIN_CONTACT_PAIRS = 3
+#: ... and at least this times the square root of its size (a contact seen over a length
+#: that fits the object, not a few border pixels beside it). 96 px bench, rms height [px] at
+#: 0 / 0.3 / 0.5 / 0.8: lat 0 solstice seed 10 41.0 / 23.9 / 23.9 / 24.8, seed 7 7.1 / 7.1 /
+#: 11.2 / 11.2, lat 40 seed 11 22.8 / 22.4 / 22.4 / 32.8; the rest of seeds 7-11 and the
+#: Mitsuba renders equal at 0.3.
+CONTACT_PER_ROOT = 0.3
 #: ... counting only pairs whose ground pixel lies within acos(FRONT_COSINE) = 60 deg of the
 #: direction in which the ground plane comes nearer the camera (given a ground normal).
 FRONT_COSINE = 0.5
@@ -723,8 +729,9 @@ def integrate_on_ground(
         with that normal (objects in front cut it into pieces whose relative offsets would
         otherwise be unknown), and an object is set only on the ground in front of it (nearer
         the camera on the plane, within 60 deg of that direction: ``FRONT_COSINE``); an object
-        with fewer than ``MIN_CONTACT_PAIRS`` such pairs (its contact unknown) keeps where the
-        one solve of the whole mask puts it relative to the ground.
+        with fewer such pairs than ``MIN_CONTACT_PAIRS`` or ``CONTACT_PER_ROOT`` sqrt(its
+        size) (its contact unknown) keeps where the one solve of the whole mask puts it
+        relative to the ground.
     contact_percentile : float
         In [50, 100].
     **options
@@ -807,13 +814,14 @@ def integrate_on_ground(
         on_k = comp_o[ia] == k
         pixels = int(ro.component_sizes[k - 1])
         gk = comp_g[ib[on_k]]
-        if gk.size < MIN_CONTACT_PAIRS:
+        need = max(MIN_CONTACT_PAIRS, int(np.ceil(CONTACT_PER_ROOT * np.sqrt(pixels))))
+        if gk.size < need:
             placements.append(GroundPlacement(k, pixels, None, int(gk.size), None, None))
             continue
         best = int(np.bincount(gk).argmax())
         sel = on_k.copy()
         sel[on_k] = gk == best
-        if int(sel.sum()) < MIN_CONTACT_PAIRS:
+        if int(sel.sum()) < need:
             placements.append(GroundPlacement(k, pixels, None, int(sel.sum()), None, None))
             continue
         vg, vo = value_g[ib[sel]], value_o[ia[sel]]
