@@ -28,6 +28,7 @@ def test_upright_cylinder_at_the_equator_is_not_a_plane():
     # fewer than 20 px returned, or those within 10 deg.
     assert cyl.sum() < 20 or err[cyl].mean() < 10.0, (cyl.sum(), err[cyl].mean())
     assert res.stage("albedo").stats["planar_unsupported_pixels"] > 0  # measured 241
-    # The level ground keeps its answer: measured 1390 of 2261 px at 6.7 deg (1391 before).
-    assert ground.sum() >= 1300, ground.sum()
+    # The level ground keeps its answer: measured 1390 of 2261 px at 6.7 deg (1391 before);
+    # with the level prior on its planar segments (`_level_planar_segments`) 1290 at 2.9.
+    assert ground.sum() >= 1200, ground.sum()
     assert err[ground].mean() < 8.0, err[ground].mean()

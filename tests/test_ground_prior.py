@@ -93,12 +93,23 @@ def test_tilted_plane_is_not_taken(lat, tilt):
     assert g.sum() == 0, r.report["ground_prior"]
 
 
-def test_low_latitude_does_not_run():
+def test_low_latitude_is_assumed_not_tested():
     # At latitude 15 the zenith is 15 deg from the path plane: a meridian tilt of 60 deg would
-    # keep the sky ratio within 1.3, so the prior cannot be tested and stays off.
-    r, g, _ = _flagged(15.0, ("meridian", 0.0))
-    assert g.sum() == 0
-    assert "meridian tilts" in r.report["ground_prior"]["reason"]
+    # keep the sky ratio within 1.3, so the prior cannot be tested. The sky-tested prior stays
+    # off; the level answer is assumed on the planar segments along the zenith's in-plane
+    # direction (`_level_planar_segments`), and the report says so.
+    y, sun, up, e, k, n = _plane(15.0, ("meridian", 0.0))
+    off = equinox_normals(y, sun, up_cam=up, irradiance=e, sky_profile=k * e, level_planar=False)
+    assert not ((off.flags & EquinoxFlag.GROUND_PRIOR) != 0).any()
+    assert "meridian tilts" in off.report["ground_prior"]["reason"]
+    r, g, n = _flagged(15.0, ("meridian", 0.0))
+    info = r.report["ground_prior"]
+    assert "meridian tilts" in info["reason"]
+    assert info["level_assumed"]["accepted"]
+    # The plane fills the image: measured all of it; bound 90 %.
+    assert g.mean() >= 0.9, g.mean()
+    err = np.degrees(np.arccos(np.clip(r.normals[g] @ n, -1.0, 1.0)))
+    assert err.max() < 0.01  # the zenith itself
 
 
 def test_pipeline_composite_ground():

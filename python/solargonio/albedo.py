@@ -99,7 +99,9 @@ class EquinoxFlag(enum.IntFlag):
     #: The segment is planar (its in-plane directions agree): one normal for the segment.
     PLANAR = 4096
     #: Level-ground prior (`_ground_prior`): the pixel's in-plane part agrees with ``n = up``
-    #: on the large flat segment at the bottom of the image; its normal is the zenith.
+    #: on the large flat segment at the bottom of the image; its normal is the zenith. At low
+    #: latitudes, where the sky cannot test a meridian tilt, the level answer on planar
+    #: segments along the zenith's in-plane direction (`_level_planar_segments`: assumed).
     GROUND_PRIOR = 8192
     #: The pixel's own window of cells (`_local_integrability`) prefers the other candidate
     #: to its region's choice, with significance: its normal is kept, its confidence lowered.
@@ -872,6 +874,83 @@ def _meridian_tilts_passing(up, pole, ground_albedo, lim):
     return [out[1], out[0]]
 
 
+#: `_level_planar_segments`: the opening of its per-pixel area [pixels]. Measured on the
+#: bench's 96 px equinox scenes at 0 N, seeds 7-11: 5 (as `GROUND_OPENING_PX`) 3.49 deg /
+#: coverage 0.387, 3 3.02 / 0.420, none 2.84 / 0.443; on Mitsuba lat0 (automatic mask) 3 and 5
+#: put no pixel of the true object mask into it, none one.
+LEVEL_OPENING_PX = 3
+
+
+def _level_planar_segments(ok, segment, seg_table, mag, mhat, var_mag, pole, up, ray, o, info):
+    """The level-ground prior where the sky cannot test it (low latitudes), on planar segments.
+
+    Near the equator the zenith lies almost in the path plane: a plane tilted toward the pole
+    or away changes ``|n_perp|`` too little for the sky to see (`_meridian_tilts_passing`:
+    +-48 deg at 0 N), so `_ground_prior` does not run. The planar segments' own sky ratio then
+    decided the ground by a knife edge: where its ``r`` clipped at 1 the level answer came out
+    (bench scene, 0 N, seeds 7-9: the ground returned at 4-7 deg), where it did not the ground
+    was undecided (seeds 10 and 11: coverage 0.04 and 0.15). Here the level answer is taken on
+    the planar segments whose median in-plane direction is the zenith's within
+    `PLANAR_LEVEL_DEG`, that face the camera, when together they hold at least
+    `GROUND_MIN_LOW_SHARE` of the mask's lowest tenth (the ground under the objects), as
+    `_ground_prior` does at higher latitudes; report.json says the meridian tilt is assumed
+    (``level_assumed``). Returns ``(ground (H, W) bool, info)``.
+    """
+    from scipy import ndimage
+
+    H, W = ok.shape
+    ground = np.zeros((H, W), bool)
+    u_perp = up - float(up @ pole) * pole
+    s = float(np.linalg.norm(u_perp))
+    if s < 0.15:
+        return ground, info
+    u_hat = u_perp / s
+    visible = np.sum(ray * up, -1) < -o["facing_tolerance"]
+    down = -np.asarray(up[:2], np.float64)
+    if np.linalg.norm(down) <= 0.2 or not ok.any():
+        return ground, info
+    yy, xx = np.mgrid[0:H, 0:W]
+    t = (xx * down[0] + yy * down[1]) / np.linalg.norm(down)
+    lowest = ok & (t >= np.percentile(t[ok], 90))
+    rows = []
+    for row in seg_table:
+        if "sky_cost_plus" not in row:  # not planar
+            continue
+        sel = ok & (segment == row["segment"]) & visible
+        if sel.sum() < 0.5 * row["pixels"]:
+            continue
+        med = np.median(mhat[sel], axis=0)
+        cos = float(med @ u_hat) / max(float(np.linalg.norm(med)), 1e-12)
+        ang = float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
+        if ang <= PLANAR_LEVEL_DEG:
+            ground |= sel
+            rows.append({"segment": int(row["segment"]), "pixels": int(sel.sum()), "dir_deg": ang})
+    # Per pixel as in `_ground_prior`: the in-plane direction agrees (here within
+    # PLANAR_LEVEL_DEG or 3 sigma of its own noise) and the pixel lies inside an area of such
+    # pixels (an opening): a segment's rim pixels on an object's edge are left out.
+    with np.errstate(invalid="ignore"):
+        pix_ang = np.degrees(np.arccos(np.clip(mhat @ u_hat, -1.0, 1.0)))
+    sig = np.degrees(np.sqrt(np.maximum(var_mag, 0.0)) / np.maximum(mag, 1e-12))
+    tol = np.maximum(PLANAR_LEVEL_DEG, 3.0 * np.nan_to_num(sig, nan=90.0))
+    ground &= np.isfinite(pix_ang) & (pix_ang <= tol)
+    box = np.ones((LEVEL_OPENING_PX, LEVEL_OPENING_PX), bool)
+    ground = ndimage.binary_opening(ground, structure=box) & ground
+    low_share = float((lowest & ground).sum() / max(int(lowest.sum()), 1))
+    accepted = bool(ground.any() and low_share >= GROUND_MIN_LOW_SHARE)
+    info = dict(info)
+    info["level_assumed"] = {
+        "segments": rows,
+        "low_share": low_share,
+        "accepted": accepted,
+        "why": "planar segments along the zenith's in-plane direction; the meridian tilt "
+        "is not testable here and assumed level",
+    }
+    if not accepted:
+        return np.zeros((H, W), bool), info
+    info["pixels"] = int(ground.sum())
+    return ground, info
+
+
 def _ground_prior(mag, mhat, c, var_mag, ok, pole, up, ray, o, sky_scale=1.0):
     """Pixels a level-ground prior may decide: ``n = up`` where the data agree with it.
 
@@ -940,6 +1019,7 @@ def _ground_prior(mag, mhat, c, var_mag, ok, pole, up, ray, o, sky_scale=1.0):
             f"the sky cannot exclude meridian tilts beyond {GROUND_MAX_TILT_DEG:g} deg here "
             "(the zenith is too close to the path plane)"
         )
+        info["tilt_gate"] = True
         return ground, info
     u_hat = u_perp / s
     refs = {float(sky_scale)} if not 1.0 / lim <= sky_scale <= lim else {1.0, float(sky_scale)}
@@ -1392,6 +1472,7 @@ def equinox_normals(
     local_check: bool = True,
     occlusion_split_deg: float | None = DIRECTION_JUMP_DEG,
     span_cut: bool = True,
+    level_planar: bool = True,
 ) -> EquinoxNormals:
     """Normals on a near-great-circle sun path from albedo evidence, visibility and integrability.
 
@@ -1483,6 +1564,11 @@ def equinox_normals(
         Where an integrability region spans an occlusion (`_regions_spanning_jumps`), run the
         kernel again with that region's direction-jump pixels cut out of its mask
         (`_span_cut`; the cut pixels are UNDECIDED, unknown); report.json ``span_cut``.
+    level_planar : bool
+        Where the sky cannot test the level-ground prior (low latitudes, `_ground_prior`'s
+        tilt gate), take the level answer on the planar segments along the zenith's in-plane
+        direction (`_level_planar_segments`; flag GROUND_PRIOR; report.json
+        ``ground_prior.level_assumed``). Needs ``ground_prior`` and ``up_cam``.
 
     Returns
     -------
@@ -1543,6 +1629,7 @@ def equinox_normals(
         ground_sky_ratio=float(ground_sky_ratio),
         local_check=bool(local_check),
         span_cut=bool(span_cut),
+        level_planar=bool(level_planar),
     )
     fit_kw = dict(
         irradiance=irradiance,
@@ -1840,6 +1927,10 @@ def _solve(fit, m_, material, segment, p, up, ray, o, scale_segment=None) -> Equ
             mag, mhat, c, var_m, ok, p, up, ray, o, sky_scale=sky_scale
         )
         ground_info.update(sky_scale=sky_scale, sky_scale_fold_pixels=scale_px)
+        if ground_info.get("tilt_gate") and o["level_planar"]:
+            ground, ground_info = _level_planar_segments(
+                ok, segment, seg_table, mag, mhat, var_m, p, up, ray, o, ground_info
+            )
     if ground.any():
         u_perp_len = float(np.linalg.norm(up - float(up @ p) * p))
         albedo = np.where(ground, mag / u_perp_len, albedo)
