@@ -33,3 +33,15 @@ def test_objects_are_set_on_the_level_ground():
     assert stats["robust"] is False
     assert stats["on_ground"]["applied"] is True
     assert stats["on_ground"]["placed"] >= 1
+
+
+def test_ground_the_level_test_left_out_is_grown_back():
+    """Lat 65 solstice (the sun stays low): the level test finds about half of the ground, too
+    little to outweigh the objects it would be set against, so the height used one solve
+    (38.3 px rms). Grown through the connected pixels whose normals are within 6 deg of up:
+    9.4 px. Tolerance 20 px."""
+    scene = composite_scene(65.0, "2026-06-21", 96)
+    res = run_outdoor(input_from_scene(scene), mesh="none")
+    assert _height_rms_px(res.height, scene.height) < 20.0
+    stats = {s["name"]: s for s in res.report["stages"]}["height"]["stats"]
+    assert stats["on_ground"]["applied"] is True

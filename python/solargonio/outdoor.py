@@ -2694,6 +2694,17 @@ def _run(
         on_ground = (flags & FLAG_GROUND_PRIOR) != 0
         if level_ground_px is not None:
             on_ground |= level_ground_px
+        if on_ground.any():
+            # ... grown through the pixels whose fitted normals are within HEIGHT_GROUND_GROW_DEG
+            # of the up direction (the level test leaves much of the ground out where the sun
+            # stays low: at lat 65 it found 1928 of ~3750 ground pixels).
+            from scipy import ndimage
+
+            up_unit = inp.up_cam() / np.linalg.norm(inp.up_cam())
+            near_level = lit_mask & (
+                np.nan_to_num(normals @ up_unit) > np.cos(np.radians(HEIGHT_GROUND_GROW_DEG))
+            )
+            on_ground |= ndimage.binary_propagation(on_ground & near_level, mask=near_level)
         on_ground = _open_ground(on_ground & lit_mask, mask)
         on_ground &= _ground_materials(albedo, on_ground, lit_mask)
         split = on_ground.sum() >= LEVEL_MIN_PIXELS and (lit_mask & ~on_ground).sum() >= 2
@@ -3113,6 +3124,13 @@ def _open_ground(level: np.ndarray, mask: np.ndarray) -> np.ndarray:
     return keep[lab]
 
 
+#: The height stage's ground: the level ground grown through the connected pixels whose normals
+#: are within this angle of the up direction [deg]. 96 px bench, rms height [px], not grown /
+#: 6 / 12 deg: lat 65 solstice seeds 7 / 9 / 11 38.3 / 41.6 / 27.9 -> 9.4 / 22.6 / 12.0 (8.8 /
+#: 22.6 / 11.8), lat 40 seeds 7-11 13.7 / 11.1 / 10.1 / 24.1 / 20.0 -> 13.5 / 7.3 / 8.5 / 23.6
+#: / 18.3 (seed 8 23.8 at 12), lat 0 seeds 7 / 9 / 10 7.1 / 25.9 / 24.0 -> 9.0 / 25.4 / 22.6;
+#: equinox and the Mitsuba renders equal (Mitsuba lat 65 15.0 / 15.0 / 15.2 %).
+HEIGHT_GROUND_GROW_DEG = 6.0
 #: `_ground_materials`: a colour (material) belongs to the ground when at least this share of
 #: its pixels is in the level area.
 GROUND_MATERIAL_SHARE = 0.5
