@@ -45,3 +45,12 @@ def equinox_stage(scene, **options):
         up_cam=inp.up_cam(),
         **options,
     )
+
+
+def height_rms_px(height, truth) -> float:
+    """RMS of a height map against the true height [px] over the pixels known in both, after
+    the one free offset (the median difference)."""
+    h, t = np.asarray(height, float), np.asarray(truth, float)
+    ok = np.isfinite(h) & np.isfinite(t)
+    d = h[ok] - t[ok]
+    return float(np.sqrt(np.mean((d - np.median(d)) ** 2)))

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from scenes import height_rms_px
 from solargonio import synth
 from solargonio.integrate import integrate, integrate_on_ground
 from solargonio.outdoor import input_from_scene
@@ -28,13 +29,6 @@ def _scene(fov_deg):
     return sc, input_from_scene(sc), mask
 
 
-def _height_rms_px(res, sc) -> float:
-    h, t = np.asarray(res.height, float), sc.height.astype(float)
-    ok = np.isfinite(h) & np.isfinite(t)
-    d = h[ok] - t[ok]
-    return float(np.sqrt(np.mean((d - np.median(d)) ** 2)))
-
-
 def _depth_rms_rel(res, sc) -> float:
     z, t = np.asarray(res.depth, float), sc.depth.astype(float)
     ok = np.isfinite(z) & np.isfinite(t)
@@ -52,8 +46,8 @@ def test_objects_on_level_ground_orthographic():
     res, placements, ground_tilt = integrate_on_ground(
         sc.normals, sc.object_id == GROUND, mask=mask, camera=inp.camera, ground_normal=inp.up_cam()
     )
-    assert _height_rms_px(one, sc) > 15.0
-    assert _height_rms_px(res, sc) < 8.0
+    assert height_rms_px(one.height, sc.height) > 15.0
+    assert height_rms_px(res.height, sc.height) < 8.0
     assert ground_tilt < 0.01  # the true ground reads level [deg]
     assert any(p.shift is not None for p in placements)
 
@@ -132,7 +126,7 @@ def test_ground_seen_edge_on_is_integrated_from_its_normals():
         sc.normals, ground, mask=mask, camera=inp.camera, ground_normal=[0.0, -1.0, 0.0]
     )
     assert np.isfinite(res.height[ground & mask]).mean() > 0.95
-    assert _height_rms_px(res, sc) < 15.0
+    assert height_rms_px(res.height, sc.height) < 15.0
 
 
 def test_a_few_contact_pixels_do_not_place_a_large_object():

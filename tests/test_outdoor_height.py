@@ -3,15 +3,8 @@
 from __future__ import annotations
 
 import numpy as np
-from scenes import composite_scene
+from scenes import composite_scene, height_rms_px
 from solargonio.outdoor import input_from_scene, run_outdoor
-
-
-def _height_rms_px(height, truth) -> float:
-    """RMS height error [px] over pixels known in both, after the one free offset."""
-    ok = np.isfinite(height) & np.isfinite(truth)
-    d = np.asarray(height, float)[ok] - np.asarray(truth, float)[ok]
-    return float(np.sqrt(np.mean((d - np.median(d)) ** 2)))
 
 
 def test_objects_are_set_on_the_level_ground():
@@ -24,7 +17,7 @@ def test_objects_are_set_on_the_level_ground():
     scene = composite_scene(40.0, "2026-06-21", 96)
     res = run_outdoor(input_from_scene(scene), mesh="none")
     assert np.isfinite(res.height).sum() > 0.8 * scene.mask.sum()
-    assert _height_rms_px(res.height, scene.height) < 25.0
+    assert height_rms_px(res.height, scene.height) < 25.0
     cylinder = scene.object_id == 1
     h = np.where(cylinder, res.height, np.nan)
     ok = np.isfinite(h)
@@ -42,6 +35,6 @@ def test_ground_the_level_test_left_out_is_grown_back():
     9.4 px. Tolerance 20 px."""
     scene = composite_scene(65.0, "2026-06-21", 96)
     res = run_outdoor(input_from_scene(scene), mesh="none")
-    assert _height_rms_px(res.height, scene.height) < 20.0
+    assert height_rms_px(res.height, scene.height) < 20.0
     stats = {s["name"]: s for s in res.report["stages"]}["height"]["stats"]
     assert stats["on_ground"]["applied"] is True
