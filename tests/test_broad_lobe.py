@@ -73,3 +73,47 @@ def test_rust_kernel_matches_the_numpy_reference(with_view):
     # f64 throughout, the sums in another order: the same normals up to float32 rounding of
     # the output (~6e-8 rad); 1e-6 rad leaves room for the 4x4 solve's rounding.
     assert ang.max() < 1e-6, ang.max()
+
+
+@pytest.mark.parametrize("spilled", [False, True])
+def test_broad_highlight_counts_match_the_numpy_reference(spilled, tmp_path, monkeypatch):
+    # A highlight in some frames of a diffuse sequence: the counts (bright frames, and those
+    # with a separated specular above BROAD_SPECULAR_LEVEL of the luminance) from the Rust
+    # kernel must be the NumPy frame loop's. Both compute the same float32 values (the
+    # kernel's luminance is numpy's float32 matmul, one fused multiply-add per term), so
+    # equal counts are expected; a value at a threshold to the last bit could flip one
+    # count, so at most 0.1 % of the pixels may differ, by one.
+    from solargonio import outdoor
+    from solargonio._spill import SpilledStack
+
+    rng = np.random.default_rng(5)
+    F, H, W = 16, 40, 52
+    shade = np.clip(np.sin(np.linspace(0.1, np.pi - 0.1, F))[:, None, None]
+                    * rng.uniform(0.2, 1.0, (1, H, W)), 0, None)  # fmt: skip
+    colour = rng.uniform(0.2, 0.9, (H, W, 3))
+    diffuse = (shade[..., None] * colour).astype(np.float32)
+    spec = np.zeros((F, H, W), np.float32)
+    lobe = rng.random((H, W)) < 0.5
+    t0 = rng.integers(0, F, (H, W))
+    width = rng.integers(1, 9, (H, W))  # broad (most bright frames) or brief highlights
+    f = np.arange(F)[:, None, None]
+    spec[(np.abs(f - t0) < width) & lobe] = 0.3
+    frames = diffuse + spec[..., None] + rng.normal(0, 0.004, diffuse.shape).astype(np.float32)
+    diffuse[:, :3, :5] = np.nan  # outside the mask: NaN diffuse, read as 0
+    valid = rng.random((F, H, W)) > 0.05
+    dlum, dvalid = outdoor._masked_luminance(frames.astype(np.float32), valid)
+    want = outdoor._broad_highlight_counts_numpy(dlum, dvalid, diffuse)
+    if spilled:
+        monkeypatch.setattr("solargonio._spill.DEFAULT_BLOCK_BYTES", 7 * W * 3 * 4 * F)
+        got = outdoor._broad_highlight_counts(
+            dlum, dvalid, SpilledStack.from_array(diffuse, tmp_path)
+        )
+    else:
+        got = outdoor._broad_highlight_counts(dlum, dvalid, diffuse)
+    for g, w in zip(got, want, strict=True):
+        assert g.shape == (H, W) and g.dtype == np.int32
+        assert np.abs(g - w).max() <= 1 and np.mean(g != w) <= 1e-3
+    # and they find what was rendered: broad highlights (width >= 6) in most bright frames
+    share = got[1] / np.maximum(got[0], 1)
+    broad = lobe & (width >= 6)
+    assert np.mean(share[broad] > 0.3) > 0.9 and np.mean(share[~lobe] > 0.3) < 0.02

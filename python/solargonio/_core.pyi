@@ -144,6 +144,18 @@ def fit_normals_core(
     "irradiance_estimated", "irradiance_rounds", "noise_sigma", "albedo_prior", "pole",
     "path_offset_deg", "path_spread_deg", "path_condition"."""
 
+def broad_highlight_counts_core(
+    luminance: np.ndarray,  # (F, H, W) float32, 0 at invalid samples
+    valid: np.ndarray,  # (F, H, W) bool
+    diffuse: np.ndarray,  # (F, rows, W, 3) float32 for image rows `rows` (NaN read as 0)
+    *,
+    rows: tuple[int, int] | None = None,  # default all
+    bright_share: float = 0.2,  # bright: above this share of the pixel's peak luminance
+    specular_level: float = 0.1,  # specular: lum - lum(diffuse) above this times |lum|
+) -> tuple[np.ndarray, np.ndarray]:
+    """Per pixel (rows, W) int32: valid bright frames and those of them with a separated
+    specular above the level (the broad-highlight detection)."""
+
 def broad_lobe_normals_core(
     luminance: np.ndarray,
     valid: np.ndarray,

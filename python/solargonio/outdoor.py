@@ -2301,14 +2301,7 @@ def _run(
         ):
             # Broad highlights: the separation's specular in most bright frames of a pixel.
             t_sub = time.perf_counter()
-            peak = dlum.max(axis=0)
-            n_bright = np.zeros((H, W), np.int32)
-            n_spec = np.zeros((H, W), np.int32)
-            for f in range(F):
-                bright = dvalid[f] & (dlum[f] > 0.2 * peak)
-                spec = dlum[f] - np.nan_to_num(np.asarray(diffuse[f]) @ _LUMA)
-                n_bright += bright
-                n_spec += bright & (spec > BROAD_SPECULAR_LEVEL * np.abs(dlum[f]))
+            n_bright, n_spec = _broad_highlight_counts(dlum, dvalid, diffuse)
             share = n_spec / np.maximum(n_bright, 1)
             broad = mask & np.all(np.isfinite(np.asarray(fit.normals)), -1)
             broad &= (share > BROAD_SPECULAR_SHARE) & (n_bright >= min_lit)
@@ -3550,6 +3543,49 @@ BROAD_LOBE_SIGMAS = (0.12, 0.3)
 BROAD_LOBE_ITERATIONS = 6
 #: Pixels per chunk of the refit.
 BROAD_LOBE_CHUNK = 8192
+
+
+def _broad_highlight_counts(dlum, dvalid, diffuse) -> tuple[np.ndarray, np.ndarray]:
+    """Per pixel, its valid frames brighter than 0.2 of its peak luminance and those of them
+    whose separated specular (``dlum - lum(diffuse)``) is above `BROAD_SPECULAR_LEVEL` of
+    the luminance: ``(n_bright, n_spec)`` (H, W) int32, the broad-highlight detection.
+
+    One pass per pixel in Rust (`solargonio._core.broad_highlight_counts_core`; a spilled
+    diffuse block by block); `_broad_highlight_counts_numpy` is the frame loop it replaced,
+    the reference of its test (equal counts: the kernel's luminance is numpy's float32
+    ``matmul``, a fused multiply-add per term).
+    """
+    from solargonio import _core
+
+    lum = np.ascontiguousarray(dlum, dtype=np.float32)
+    ok = np.ascontiguousarray(dvalid, dtype=bool)
+    kw = dict(bright_share=0.2, specular_level=float(BROAD_SPECULAR_LEVEL))
+    if not isinstance(diffuse, SpilledStack):
+        d = np.ascontiguousarray(diffuse, dtype=np.float32)
+        return _core.broad_highlight_counts_core(lum, ok, d, **kw)
+    H, W = lum.shape[1:]
+    n_bright = np.empty((H, W), np.int32)
+    n_spec = np.empty((H, W), np.int32)
+    for r0, r1 in diffuse.row_blocks():
+        b, sp = _core.broad_highlight_counts_core(
+            lum, ok, diffuse.read_rows(r0, r1), rows=(r0, r1), **kw
+        )
+        n_bright[r0:r1], n_spec[r0:r1] = b, sp
+    return n_bright, n_spec
+
+
+def _broad_highlight_counts_numpy(dlum, dvalid, diffuse) -> tuple[np.ndarray, np.ndarray]:
+    """`_broad_highlight_counts` frame by frame in NumPy (the reference of its test)."""
+    F, H, W = dlum.shape
+    peak = dlum.max(axis=0)
+    n_bright = np.zeros((H, W), np.int32)
+    n_spec = np.zeros((H, W), np.int32)
+    for f in range(F):
+        bright = dvalid[f] & (dlum[f] > 0.2 * peak)
+        spec = dlum[f] - np.nan_to_num(np.asarray(diffuse[f]) @ _LUMA)
+        n_bright += bright
+        n_spec += bright & (spec > BROAD_SPECULAR_LEVEL * np.abs(dlum[f]))
+    return n_bright, n_spec
 
 
 def _broad_highlight_refit(fit, dlum, dvalid, sun_cam, view, sel, noise):

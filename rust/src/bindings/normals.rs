@@ -4,7 +4,9 @@
 //! arrays C-contiguous; these functions still check and say which argument is wrong.
 
 use crate::bindings::common::{check_shape, contiguous, optional_shaped, to_numpy, to_py_err};
-use crate::normals::broad_lobe::{broad_lobe_normals, BroadLobeInput, BroadLobeParams};
+use crate::normals::broad_lobe::{
+    broad_highlight_counts, broad_lobe_normals, BroadLobeInput, BroadLobeParams,
+};
 use crate::normals::{
     fit_normals, thesis_normals, AlbedoPrior, FitInput, FitParams, KdSource, SkyModel,
     ThesisParams, V3,
@@ -345,8 +347,59 @@ fn broad_lobe_normals_core<'py>(
     to_numpy(py, out, &[n, 3])
 }
 
+/// A per-pixel count map returned to Python.
+type Counts<'py> = Bound<'py, numpy::PyArrayDyn<i32>>;
+
+/// Broad-highlight detection counts (see `solargonio.outdoor._broad_highlight_counts`):
+/// `luminance` (F, H, W) float32, `valid` (F, H, W) bool, `diffuse` (F, rows, W, 3) float32
+/// for the image rows `rows` (default all). Returns `(n_bright, n_spec)`, (rows, W) int32.
+#[pyfunction]
+#[pyo3(signature = (luminance, valid, diffuse, *, rows=None, bright_share=0.2, specular_level=0.1))]
+fn broad_highlight_counts_core<'py>(
+    py: Python<'py>,
+    luminance: PyReadonlyArrayDyn<'py, f32>,
+    valid: PyReadonlyArrayDyn<'py, bool>,
+    diffuse: PyReadonlyArrayDyn<'py, f32>,
+    rows: Option<(usize, usize)>,
+    bright_share: f32,
+    specular_level: f32,
+) -> PyResult<(Counts<'py>, Counts<'py>)> {
+    let shape = luminance.shape().to_vec();
+    let (f, h, w) = match shape.as_slice() {
+        [f, h, w] => (*f, *h, *w),
+        _ => {
+            return Err(PyValueError::new_err(format!(
+                "luminance: expected shape (F, H, W), got {shape:?}"
+            )))
+        }
+    };
+    check_shape("valid", valid.shape(), &[f, h, w])?;
+    let (r0, r1) = rows.unwrap_or((0, h));
+    if r0 > r1 || r1 > h {
+        return Err(PyValueError::new_err(format!(
+            "rows: expected 0 <= r0 <= r1 <= {h}, got ({r0}, {r1})"
+        )));
+    }
+    check_shape("diffuse", diffuse.shape(), &[f, r1 - r0, w, 3])?;
+    let (lum, ok, d) = (
+        contiguous("luminance", &luminance)?,
+        contiguous("valid", &valid)?,
+        contiguous("diffuse", &diffuse)?,
+    );
+    let (nb, ns) = py
+        .allow_threads(|| {
+            broad_highlight_counts(lum, ok, d, f, r0 * w..r1 * w, bright_share, specular_level)
+        })
+        .map_err(to_py_err)?;
+    Ok((
+        to_numpy(py, nb, &[r1 - r0, w])?,
+        to_numpy(py, ns, &[r1 - r0, w])?,
+    ))
+}
+
 pub(crate) fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(broad_lobe_normals_core, m)?)?;
+    m.add_function(wrap_pyfunction!(broad_highlight_counts_core, m)?)?;
     m.add_function(wrap_pyfunction!(thesis_normals_core, m)?)?;
     m.add_function(wrap_pyfunction!(fit_normals_core, m)?)?;
     Ok(())

@@ -339,6 +339,112 @@ fn refit_pixel(
     [chosen[0] as f32, chosen[1] as f32, chosen[2] as f32]
 }
 
+/// Rec. 709 luminance weights (the Python side's `_LUMA`).
+const LUMA: [f32; 3] = [0.2126, 0.7152, 0.0722];
+
+/// numpy's `nan_to_num` of a float32: NaN -> 0, +-inf -> +-max.
+#[inline(always)]
+fn nan_to_num(v: f32) -> f32 {
+    if v.is_nan() {
+        0.0
+    } else if v.is_infinite() {
+        f32::MAX.copysign(v)
+    } else {
+        v
+    }
+}
+
+/// The luminance `rgb . LUMA` as numpy's float32 `matmul` gives it on this platform: a
+/// fused multiply-add per term, `fma(b, Lb, fma(g, Lg, r Lr))` (checked bit for bit against
+/// `stack @ _LUMA` on the 1 MP bench stack, 75 M samples).
+#[inline(always)]
+fn luminance_fma(rgb: &[f32]) -> f32 {
+    rgb[2].mul_add(LUMA[2], rgb[1].mul_add(LUMA[1], rgb[0] * LUMA[0]))
+}
+
+/// The detection of broad highlights (the Python `_broad_highlight_counts`), per pixel of
+/// `pixels` (a range of the P = H W pixels): over its valid frames (`valid`, (F, P)) brighter
+/// than `bright_share` of its peak luminance (`luminance`, (F, P), 0 where invalid), how many
+/// (`n_bright`) and how many of those with the separated specular `lum - lum(diffuse)` above
+/// `specular_level |lum|` (`n_spec`). `diffuse` is (F, pixels.len(), 3) (NaN read as 0).
+/// Returns `(n_bright, n_spec)`, each `pixels.len()` long.
+pub fn broad_highlight_counts(
+    luminance: &[f32],
+    valid: &[bool],
+    diffuse: &[f32],
+    frames: usize,
+    pixels: std::ops::Range<usize>,
+    bright_share: f32,
+    specular_level: f32,
+) -> KernelResult<(Vec<i32>, Vec<i32>)> {
+    let np = luminance.len().checked_div(frames).unwrap_or(0);
+    if luminance.len() != frames * np || valid.len() != frames * np {
+        return Err(KernelError::InvalidInput(format!(
+            "luminance / valid: expected {frames} frames of equal size, got {} and {} samples",
+            luminance.len(),
+            valid.len()
+        )));
+    }
+    if pixels.start > pixels.end || pixels.end > np {
+        return Err(KernelError::InvalidInput(format!(
+            "pixels: range {}..{} outside 0..{np}",
+            pixels.start, pixels.end
+        )));
+    }
+    let width = pixels.end - pixels.start;
+    if diffuse.len() != frames * width * 3 {
+        return Err(KernelError::InvalidInput(format!(
+            "diffuse: expected {} values ({frames} frames x {width} pixels x 3), got {}",
+            frames * width * 3,
+            diffuse.len()
+        )));
+    }
+    let mut n_bright = vec![0i32; width];
+    let mut n_spec = vec![0i32; width];
+    const CHUNK: usize = 4096;
+    n_bright
+        .par_chunks_mut(CHUNK)
+        .zip(n_spec.par_chunks_mut(CHUNK))
+        .enumerate()
+        .for_each(|(k, (nb, ns))| {
+            let i0 = k * CHUNK;
+            let len = nb.len();
+            let mut peak = vec![f32::NEG_INFINITY; len];
+            for f in 0..frames {
+                let row = &luminance[f * np + pixels.start + i0..][..len];
+                for (pk, &v) in peak.iter_mut().zip(row) {
+                    // numpy's max: NaN wins
+                    if v.is_nan() || v > *pk {
+                        *pk = if pk.is_nan() { *pk } else { v };
+                    }
+                }
+            }
+            for f in 0..frames {
+                let base = f * np + pixels.start + i0;
+                let lum = &luminance[base..base + len];
+                let ok = &valid[base..base + len];
+                let d = &diffuse[3 * (f * width + i0)..3 * (f * width + i0 + len)];
+                for i in 0..len {
+                    let bright = ok[i] && lum[i] > bright_share * peak[i];
+                    if !bright {
+                        continue;
+                    }
+                    nb[i] += 1;
+                    let rgb = [
+                        nan_to_num(d[3 * i]),
+                        nan_to_num(d[3 * i + 1]),
+                        nan_to_num(d[3 * i + 2]),
+                    ];
+                    let spec = lum[i] - luminance_fma(&rgb);
+                    if spec > specular_level * lum[i].abs() {
+                        ns[i] += 1;
+                    }
+                }
+            }
+        });
+    Ok((n_bright, n_spec))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -404,5 +510,55 @@ mod tests {
         for k in 0..3 {
             assert_eq!(out0[k], n_start[k] as f32);
         }
+    }
+
+    #[test]
+    fn broad_highlight_counts_count_bright_specular_frames() {
+        // 2 pixels x 4 frames: pixel 0 peaks at 1.0 (bright above 0.2: frames 1-3), its
+        // diffuse explains frame 1 only; pixel 1 has an invalid frame and a NaN diffuse.
+        let lum = [0.1f32, 0.5, 0.5, 0.5, 1.0, 0.5, 0.3, 0.0];
+        let valid = [true, true, true, true, true, false, true, true];
+        // frames-major (F, 2, 3): grey diffuse of luminance v is (v, v, v)
+        let grey = |v: f32| [v, v, v];
+        let mut diffuse = Vec::new();
+        for px in [
+            grey(0.1),
+            grey(0.5),
+            grey(0.5),
+            grey(0.1),
+            grey(0.2),
+            grey(f32::NAN),
+            grey(0.3),
+            grey(0.0),
+        ] {
+            diffuse.extend(px);
+        }
+        // frame-major layout: frame f holds pixels 0 and 1
+        let lum_fm: Vec<f32> = (0..4).flat_map(|f| [lum[f], lum[4 + f]]).collect();
+        let valid_fm: Vec<bool> = (0..4).flat_map(|f| [valid[f], valid[4 + f]]).collect();
+        let diffuse_fm: Vec<f32> = (0..4)
+            .flat_map(|f| {
+                diffuse[3 * f..3 * f + 3]
+                    .iter()
+                    .chain(&diffuse[12 + 3 * f..12 + 3 * f + 3])
+                    .copied()
+                    .collect::<Vec<_>>()
+            })
+            .collect();
+        let (nb, ns) =
+            broad_highlight_counts(&lum_fm, &valid_fm, &diffuse_fm, 4, 0..2, 0.2, 0.1).unwrap();
+        // pixel 0: peak 1.0 -> bright: frames 1, 2, 3 (0.5 > 0.2); specular above 0.1 |lum|:
+        // frame 3 (0.5 - 0.1); frame 1 and 2 are explained by the diffuse.
+        // pixel 1: peak 1.0 (frame 0) -> bright: frame 0 (1.0, diffuse 0.2: specular), frame
+        // 2 (0.3, explained); frame 1 invalid, frame 3 dark.
+        assert_eq!(nb, vec![3, 2]);
+        assert_eq!(ns, vec![1, 1]);
+        let (nb1, ns1) =
+            broad_highlight_counts(&lum_fm, &valid_fm, &diffuse_fm[..0], 4, 1..1, 0.2, 0.1)
+                .unwrap();
+        assert!(nb1.is_empty() && ns1.is_empty());
+        assert!(
+            broad_highlight_counts(&lum_fm, &valid_fm, &diffuse_fm, 4, 0..3, 0.2, 0.1).is_err()
+        );
     }
 }
