@@ -928,11 +928,35 @@ def _decide_bounce_readings(fit, lum, valid, sun_cam, kwargs, max_unc):
     return n, a, chose_bounce
 
 
-def _first_fit(lum, sun_cam, E_prior, mask, valid, view, min_lit, max_unc, kwargs):
+def _block_reduce(a: np.ndarray, b: int, how: str) -> np.ndarray:
+    """Means ("mean") or all-true ("all") of the b x b blocks of a 2-D array (the last partial
+    rows and columns dropped)."""
+    h, w = a.shape[0] // b, a.shape[1] // b
+    r = a[: h * b, : w * b].reshape(h, b, w, b)
+    return r.mean(axis=(1, 3)) if how == "mean" else r.all(axis=(1, 3))
+
+
+def _first_pass_blocks(lum, valid, mask):
+    """The first pass's b x b blocks (b as `_first_fit`'s; None when b is 1): the luminance's
+    block means (F, h, w) float32, the blocks whose samples are all valid (F, h, w) bool (None
+    without ``valid``) and whose pixels are all in the mask (h, w). Made once for `_first_fit`
+    and `_level_ground_blocks`, which had each made the same (0.2-0.4 s CPU at 1 MP)."""
+    F, H, W = lum.shape
+    b = max(1, int(math.ceil(math.sqrt(H * W / FIRST_PASS_MAX_PIXELS))))
+    if b == 1:
+        return None
+    # frame by frame: the cropped stack would be copied whole to reshape
+    lum_b = np.stack([_block_reduce(lum[f], b, "mean") for f in range(F)])
+    valid_b = None if valid is None else np.stack([_block_reduce(v, b, "all") for v in valid])
+    return np.ascontiguousarray(lum_b, dtype=np.float32), valid_b, _block_reduce(mask, b, "all")
+
+
+def _first_fit(lum, sun_cam, E_prior, mask, valid, view, min_lit, max_unc, kwargs, blocked=None):
     """First-pass fit for shadow frames, on b x b blocks of a large image (upsampled back).
 
     Returns ``(fit, normals, albedo, uncertainty_deg, residual_rms)`` at full resolution, the
     ``BOUNCE_MIRROR`` pixels decided by their neighbours (`_decide_bounce_readings`).
+    ``blocked`` is `_first_pass_blocks` of the same inputs if already made.
     """
     F, H, W = lum.shape
     b = max(1, int(math.ceil(math.sqrt(H * W / FIRST_PASS_MAX_PIXELS))))
@@ -955,9 +979,9 @@ def _first_fit(lum, sun_cam, E_prior, mask, valid, view, min_lit, max_unc, kwarg
         r = a[: h * b, : w * b].reshape(h, b, w, b)
         return r.mean(axis=(1, 3)) if how == "mean" else r.all(axis=(1, 3))
 
-    lum_b = np.ascontiguousarray(blocks(lum, "mean"), dtype=np.float32)
-    valid_b = blocks(valid, "all")
-    mask_b = blocks(mask, "all")
+    if blocked is None:
+        blocked = _first_pass_blocks(lum, valid, mask)
+    lum_b, valid_b, mask_b = blocked
     kw = dict(kwargs)
     if "ambient" in kw:
         kw["ambient"] = blocks(kw["ambient"][None], "mean")[0].astype(np.float32)
@@ -1182,28 +1206,26 @@ def _level_ground(lum, valid, sun_cam, irradiance, sky_ratio, up_cam, mask, nois
     return ground, albedo, sky_coef, info
 
 
-def _level_ground_blocks(lum, valid, sun_cam, irradiance, sky_ratio, up_cam, mask, noise, view):
+def _level_ground_blocks(
+    lum, valid, sun_cam, irradiance, sky_ratio, up_cam, mask, noise, view, blocked=None
+):
     """`_level_ground` on b x b block means of a large image (as `_first_fit`: at most
     `FIRST_PASS_MAX_PIXELS` blocks), the maps repeated back to full size (a block is level
     when all its pixels are valid and in the mask and its mean sequence passes the test; the
-    noise of a mean of b^2 pixels is sigma / b). Small images: per pixel."""
+    noise of a mean of b^2 pixels is sigma / b). Small images: per pixel. ``blocked`` is
+    `_first_pass_blocks` of the same inputs if already made."""
     F, H, W = lum.shape
     b = max(1, int(math.ceil(math.sqrt(H * W / FIRST_PASS_MAX_PIXELS))))
     if b == 1:
         return _level_ground(lum, valid, sun_cam, irradiance, sky_ratio, up_cam, mask, noise, view)
     h, w = H // b, W // b
-
-    def blocks(a, how):
-        r = a[..., : h * b, : w * b].reshape(a.shape[:-2] + (h, b, w, b))
-        return r.mean(axis=(-3, -1)) if how == "mean" else r.all(axis=(-3, -1))
-
-    lum_b = np.stack([blocks(lum[f], "mean") for f in range(F)]).astype(np.float32)
-    valid_b = None if valid is None else np.stack([blocks(valid[f], "all") for f in range(F)])
+    if blocked is None:
+        blocked = _first_pass_blocks(lum, valid, mask)
+    lum_b, valid_b, mask_b = blocked
     view_b = None if view is None else np.ascontiguousarray(view[b // 2 :: b, b // 2 :: b][:h, :w])
     ground, alb, coef, info = _level_ground(
-        lum_b, valid_b, sun_cam, irradiance, sky_ratio, up_cam, blocks(mask, "all"), noise / b,
-        view_b,
-    )  # fmt: skip
+        lum_b, valid_b, sun_cam, irradiance, sky_ratio, up_cam, mask_b, noise / b, view_b
+    )
 
     def up(a, fill):
         a = np.repeat(np.repeat(a, b, axis=0), b, axis=1)
@@ -1833,8 +1855,9 @@ def _run(
             kwargs = dict(ambient=0.5 * lum.min(axis=0))
         kwargs.update(FIRST_PASS_CAST_RUNS)
         t_sub = time.perf_counter()
+        blocked = _first_pass_blocks(lum, valid, mask)  # shared with the level-ground test
         fit0, n0, a0, unc0, rr0 = _first_fit(
-            lum, sun_cam, E_prior, mask, valid, view, min_lit, max_unc, kwargs
+            lum, sun_cam, E_prior, mask, valid, view, min_lit, max_unc, kwargs, blocked
         )
         first_fit_s = time.perf_counter() - t_sub
         E0 = _fit_irradiance(fit0)
@@ -1843,11 +1866,12 @@ def _run(
             # The level ground, from its own sequence (the normal is the known up); whether it
             # takes its own sky is decided in the sky stage (`_ground_sky_choice`).
             ground, ground_alb, ground_sky_coef, ground_info = _level_ground_blocks(
-                lum, valid, sun_cam, E_prior, k_sky, up_cam, mask, noise, view
+                lum, valid, sun_cam, E_prior, k_sky, up_cam, mask, noise, view, blocked
             )
             # (kept whatever sky it takes: the bounce-lit test does not grow into it)
             level_ground_px = ground & mask
             ground = ground if ground.any() else None
+        blocked = None
         if not sun_path_geometry(sun_cam).ambiguous:
             lum = None  # only the equinox stage reads the luminance with its sky again
 

@@ -502,11 +502,14 @@ pub fn estimate(inp: &IlluminantInputs, p: &IlluminantParams) -> KernelResult<Il
     };
     let valid_point = |x: [f64; 2]| x[0] > 0.0 && x[1] > 0.0 && x[0] + x[1] < 1.0;
 
+    // The hypotheses first (the sampler's sequence does not depend on their costs), then
+    // their costs in parallel, each summed over the lines in order, and the first of the
+    // lowest kept: the answer of scoring them one after the other (1 MP: 2000 hypotheses x
+    // 20 000 lines, a third of the kernel's time, was serial).
     let mut rng = SplitMix(p.seed);
-    let mut best: Option<([f64; 2], f64)> = None;
-    let mut tried = 0usize;
+    let mut hypotheses: Vec<[f64; 2]> = Vec::with_capacity(p.iterations);
     for _ in 0..p.iterations * 4 {
-        if tried >= p.iterations {
+        if hypotheses.len() >= p.iterations {
             break;
         }
         let i = rng.below(n);
@@ -523,8 +526,11 @@ pub fn estimate(inp: &IlluminantInputs, p: &IlluminantParams) -> KernelResult<Il
         {
             continue;
         }
-        tried += 1;
-        let c = cost_of(x);
+        hypotheses.push(x);
+    }
+    let costs: Vec<f64> = hypotheses.par_iter().map(|&x| cost_of(x)).collect();
+    let mut best: Option<([f64; 2], f64)> = None;
+    for (&x, &c) in hypotheses.iter().zip(&costs) {
         if best.is_none_or(|(_, bc)| c < bc) {
             best = Some((x, c));
         }
@@ -691,6 +697,32 @@ mod tests {
         // The stated uncertainty must cover the error (3 sigma).
         let sd = (r.covariance[0] + r.covariance[3]).sqrt();
         assert!(err < 3.0 * sd + 1e-4, "error {err} vs sigma {sd}");
+    }
+
+    #[test]
+    fn estimate_is_the_same_on_one_thread_and_on_several() {
+        // The hypotheses' costs are computed in parallel: the estimate must not depend on it.
+        let ks = [0.40, 0.34, 0.26];
+        let colours = [[0.7, 0.2, 0.1], [0.1, 0.6, 0.2], [0.15, 0.25, 0.7]];
+        let (frames, width) = (24, 600);
+        let data = scene(&colours, ks, width, frames, 0.004);
+        let run = |threads: usize| {
+            rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap()
+                .install(|| estimate(&inputs(&data, frames, width), &IlluminantParams::default()))
+                .unwrap()
+        };
+        let (a, b) = (run(1), run(3));
+        assert_eq!(a.chromaticity[0].to_bits(), b.chromaticity[0].to_bits());
+        assert_eq!(a.chromaticity[1].to_bits(), b.chromaticity[1].to_bits());
+        assert_eq!(a.lines.len(), b.lines.len());
+        assert!(a
+            .covariance
+            .iter()
+            .zip(&b.covariance)
+            .all(|(x, y)| x.to_bits() == y.to_bits()));
     }
 
     #[test]
