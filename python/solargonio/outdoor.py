@@ -3382,11 +3382,11 @@ def _level_ground_gauge(normals, albedo, level, up, pole):
     if sel.sum() < GROUND_GAUGE_MIN_PIXELS:
         return None, {"reason": f"{int(sel.sum())} level pixels with a normal"}
     m = n[sel].astype(np.float64) * a[sel][:, None]
-    basis = np.stack([up, pole], axis=1)  # (3, 2)
-    coef, *_ = np.linalg.lstsq(basis, m.T, rcond=None)  # (2, N): a_g, beta
-    a_g = coef[0]
+    # least squares m = a_g u + beta p for every pixel at once: (N, 3) @ pinv(basis).T
+    coef = m @ np.linalg.pinv(np.stack([up, pole], axis=1)).T  # (N, 2): a_g, beta
+    a_g = coef[:, 0]
     ok = a_g > 0
-    ratio = coef[1][ok] / a_g[ok]
+    ratio = coef[ok, 1] / a_g[ok]
     k = float(np.median(ratio))
     w = np.cross(up, pole)
     w /= np.linalg.norm(w)
@@ -3420,7 +3420,7 @@ def _subtract_lit_rank1(stack, irradiance, extra, normals, sun_cam) -> None:
     if rows_changed.size == 0:
         return
     sun = sun_cam.astype(np.float32)
-    n = np.nan_to_num(np.asarray(normals, np.float32))
+    n = np.asarray(normals, np.float32)  # NaN where unknown: never "lit", its extra is 0
 
     def apply(block, r0, r1):
         for f in range(block.shape[0]):
@@ -3458,31 +3458,13 @@ def _apply_level_ground_gauge(fit, level, shared, sky_term, sun_cam, up, stacks)
     pole = np.asarray(sun_path_geometry(sun_cam).pole, np.float64)
     up = np.asarray(up, np.float64)
     n = np.asarray(fit.normals)
-    a = np.asarray(_albedo_of(fit), np.float64)
+    a = np.asarray(_albedo_of(fit))
     k, stats = _level_ground_gauge(n, a, level, up, pole)
     if k is None:
         return fit, None, {"applied": False, **stats}
-    kmap = np.full(level.shape, k)
-    if GROUND_GAUGE_WINDOW > 0:
-        from scipy import ndimage
-
-        sel_l = level & np.all(np.isfinite(n), -1) & np.isfinite(a) & (a > 0)
-        m_l = n[sel_l].astype(np.float64) * a[sel_l][:, None]
-        coef, *_ = np.linalg.lstsq(np.stack([up, pole], axis=1), m_l.T, rcond=None)
-        r = np.where(coef[0] > 0, coef[1] / np.where(coef[0] > 0, coef[0], 1.0), k)
-        mad = 1.4826 * np.median(np.abs(r - k))
-        r = np.clip(r, k - 3 * mad, k + 3 * mad)
-        rm = np.zeros(level.shape)
-        wm = np.zeros(level.shape)
-        rm[sel_l] = r
-        wm[sel_l] = 1.0
-        num = ndimage.uniform_filter(rm, GROUND_GAUGE_WINDOW, mode="constant")
-        den = ndimage.uniform_filter(wm, GROUND_GAUGE_WINDOW, mode="constant")
-        enough = den * GROUND_GAUGE_WINDOW**2 >= 0.25 * GROUND_GAUGE_WINDOW**2
-        kmap = np.where(level & enough, num / np.maximum(den, 1e-12), k)
     E = np.asarray(fit.irradiance, np.float64)
     sin_d = float(np.mean(sun_cam @ pole))
-    sky_l = np.nan_to_num(np.asarray(sky_term, np.float64)) @ _LUMA.astype(np.float64)
+    sky_l = np.nan_to_num(np.asarray(sky_term, np.float32) @ _LUMA)  # (H, W) luminance
     good = np.all(np.isfinite(n), -1) & np.isfinite(a) & (a > 0)
     lv = level & good & (sky_l > 0)
     if not lv.any():
@@ -3504,49 +3486,62 @@ def _apply_level_ground_gauge(fit, level, shared, sky_term, sun_cam, up, stacks)
                 **stats,
             },
         )
-    m0 = n.astype(np.float64) * np.where(good, a, 0.0)[..., None]
-    a_true = np.where(good, a, 0.0)
+    # Everything below on the candidate pixels only (1-D), not on (H, W, 3) maps.
+    cand = good & (level if shared is None else level | shared)
+    idx = np.flatnonzero(cand)
+    is_level = level.reshape(-1)[idx]
+    # float32 throughout (the normals' own precision): at 1 MP these are the stage's temporaries
+    a_c = a.reshape(-1)[idx].astype(np.float32)
+    m0 = n.reshape(-1, 3)[idx].astype(np.float32) * a_c[:, None]
+    pole32 = pole.astype(np.float32)
+    sky_c_l = sky_l.reshape(-1)[idx]
+    ref_px = is_level & (sky_c_l > 0)
+    mp = m0 @ pole32
+    mm = np.einsum("ij,ij->i", m0, m0)
+    a_true = a_c
     for _ in range(3 if shared is not None else 1):
         # the sky per unit albedo is read against the corrected albedo (the fit's own carries
         # the tilt: 1.10x on a level pixel 6 deg off at 40 N), so the weights are iterated
-        weight = np.where(level & good, 1.0, 0.0)
-        if shared is not None:
-            per_alb = np.where(good, sky_l / np.where(a_true > 0, a_true, 1.0), 0.0)
-            ref = float(np.median(per_alb[lv]))
-            weight = np.where(shared & good & ~level, per_alb / max(ref, 1e-12), weight)
-        sel = (weight > 0) & (np.abs(kmap * weight) < 0.9)
-        m = m0[sel].copy()
+        per_alb = np.maximum(sky_c_l, 0.0) / a_true
+        ref = max(float(np.median(per_alb[ref_px])), 1e-12)
+        weight = np.where(is_level, 1.0, per_alb / ref)
         # The fit's m is a (n + lam p), lam = k weight: its albedo a solves |m - lam a p| = a.
-        lam = kmap[sel] * weight[sel]
-        mp = m @ pole
-        a_new = (-lam * mp + np.sqrt((lam * mp) ** 2 + (1 - lam**2) * np.sum(m * m, 1))) / (
-            1 - lam**2
-        )
-        m -= (lam * a_new)[:, None] * pole[None]
-        a_true = np.where(good, a, 0.0)
-        a_true[sel] = a_new
+        lam = (np.float32(k) * weight).astype(np.float32)
+        lam[np.abs(lam) >= 0.9] = 0.0
+        a_true = (-lam * mp + np.sqrt((lam * mp) ** 2 + (1 - lam**2) * mm)) / (1 - lam**2)
+    m0 -= (lam * a_true)[:, None] * pole32[None]
+    m0 /= np.maximum(a_true, 1e-12)[:, None]
     normals = np.array(n, np.float32, copy=True)
-    normals[sel] = (m / np.maximum(a_new, 1e-12)[:, None]).astype(np.float32)
+    normals.reshape(-1, 3)[idx] = m0
+    m0 = mp = mm = None
     # The normals only: the albedo stays the fit's reading, the scale every later test reads
     # (with the gauge's albedo, 1-10 % lower on the tilted ground, the never-lit test took 21
     # ground pixels of a 64 px scene instead of 8).
     fit = dataclasses.replace(fit, normals=normals)
     # the sky removed in addition, per unit irradiance, in the sky term's colour
-    tint = np.where(
-        (sky_l > 0)[..., None], np.nan_to_num(sky_term) / np.maximum(sky_l, 1e-12)[..., None], 1.0
-    )
-    extra = np.zeros(sky_l.shape + (3,), np.float32)
-    extra[sel] = ((sin_d * lam * a_new)[:, None] * tint[sel]).astype(np.float32)
-    lit = (normals[sel] @ sun_cam.astype(np.float32).T) > 0  # (N, F)
+    sky_c = np.nan_to_num(np.asarray(sky_term, np.float32).reshape(-1, 3)[idx])
+    lum_c = sky_l.reshape(-1)[idx]
+    tint = np.where((lum_c > 0)[:, None], sky_c / np.maximum(lum_c, 1e-12)[:, None], 1.0)
+    extra_c = (np.float32(sin_d) * lam * a_true)[:, None] * tint.astype(np.float32)  # (N, 3)
+    # day mean of E_f over the frames the pixel faces the sun (in chunks: no (N, F) floats)
+    lit_e = np.empty(idx.size, np.float32)
+    n_c = normals.reshape(-1, 3)
+    sun32 = sun_cam.astype(np.float32)
+    for c0 in range(0, idx.size, 65536):
+        c1 = min(idx.size, c0 + 65536)
+        lit_e[c0:c1] = ((n_c[idx[c0:c1]] @ sun32.T) > 0) @ E.astype(np.float32) / E.size
     sky_new = np.array(sky_term, np.float32, copy=True)
-    sky_new[sel] += (lit @ E / E.size)[:, None].astype(np.float32) * extra[sel]
-    for stack in stacks:
-        if stack is not None:
-            _subtract_lit_rank1(stack, E, extra, normals, sun_cam)
+    sky_new.reshape(-1, 3)[idx] += lit_e[:, None] * extra_c
+    if any(st is not None for st in stacks):
+        extra = np.zeros(sky_l.shape + (3,), np.float32)
+        extra.reshape(-1, 3)[idx] = extra_c
+        for stack in stacks:
+            if stack is not None:
+                _subtract_lit_rank1(stack, E, extra, normals, sun_cam)
     stats.update(
         applied=True,
-        level_pixels=int((sel & level).sum()),
-        shared_model_pixels=int((sel & ~level).sum()),
+        level_pixels=int(is_level.sum()),
+        shared_model_pixels=int((~is_level).sum()),
     )
     return fit, sky_new, stats
 
