@@ -362,6 +362,69 @@ fn luminance_fma(rgb: &[f32]) -> f32 {
     rgb[2].mul_add(LUMA[2], rgb[1].mul_add(LUMA[1], rgb[0] * LUMA[0]))
 }
 
+/// One chunk of pixels of [`broad_highlight_counts`].
+struct CountChunk<'a> {
+    luminance: &'a [f32],
+    valid: &'a [bool],
+    diffuse: &'a [f32],
+    frames: usize,
+    np: usize,
+    width: usize,
+    p0: usize,
+    i0: usize,
+    bright_share: f32,
+    specular_level: f32,
+}
+
+impl CountChunk<'_> {
+    /// The counts of pixels `p0 + i0 ..` into `nb`, `ns` (their length).
+    #[inline(always)]
+    fn count(&self, nb: &mut [i32], ns: &mut [i32]) {
+        let (frames, np, width, i0) = (self.frames, self.np, self.width, self.i0);
+        let len = nb.len();
+        let mut peak = vec![f32::NEG_INFINITY; len];
+        for f in 0..frames {
+            let row = &self.luminance[f * np + self.p0 + i0..][..len];
+            for (pk, &v) in peak.iter_mut().zip(row) {
+                // numpy's max: NaN wins
+                if v.is_nan() || v > *pk {
+                    *pk = if pk.is_nan() { *pk } else { v };
+                }
+            }
+        }
+        for f in 0..frames {
+            let base = f * np + self.p0 + i0;
+            let lum = &self.luminance[base..base + len];
+            let ok = &self.valid[base..base + len];
+            let d = &self.diffuse[3 * (f * width + i0)..3 * (f * width + i0 + len)];
+            for i in 0..len {
+                let bright = ok[i] && lum[i] > self.bright_share * peak[i];
+                if !bright {
+                    continue;
+                }
+                nb[i] += 1;
+                let rgb = [
+                    nan_to_num(d[3 * i]),
+                    nan_to_num(d[3 * i + 1]),
+                    nan_to_num(d[3 * i + 2]),
+                ];
+                let spec = lum[i] - luminance_fma(&rgb);
+                if spec > self.specular_level * lum[i].abs() {
+                    ns[i] += 1;
+                }
+            }
+        }
+    }
+
+    /// [`CountChunk::count`] with the CPU's fused multiply-add instruction (without it
+    /// `mul_add` is a library call; the same correctly rounded result either way).
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "fma")]
+    unsafe fn count_fma(&self, nb: &mut [i32], ns: &mut [i32]) {
+        self.count(nb, ns)
+    }
+}
+
 /// The detection of broad highlights (the Python `_broad_highlight_counts`), per pixel of
 /// `pixels` (a range of the P = H W pixels): over its valid frames (`valid`, (F, P)) brighter
 /// than `bright_share` of its peak luminance (`luminance`, (F, P), 0 where invalid), how many
@@ -402,45 +465,32 @@ pub fn broad_highlight_counts(
     let mut n_bright = vec![0i32; width];
     let mut n_spec = vec![0i32; width];
     const CHUNK: usize = 4096;
+    #[cfg(target_arch = "x86_64")]
+    let fma = std::arch::is_x86_feature_detected!("fma");
     n_bright
         .par_chunks_mut(CHUNK)
         .zip(n_spec.par_chunks_mut(CHUNK))
         .enumerate()
         .for_each(|(k, (nb, ns))| {
-            let i0 = k * CHUNK;
-            let len = nb.len();
-            let mut peak = vec![f32::NEG_INFINITY; len];
-            for f in 0..frames {
-                let row = &luminance[f * np + pixels.start + i0..][..len];
-                for (pk, &v) in peak.iter_mut().zip(row) {
-                    // numpy's max: NaN wins
-                    if v.is_nan() || v > *pk {
-                        *pk = if pk.is_nan() { *pk } else { v };
-                    }
-                }
+            let chunk = CountChunk {
+                luminance,
+                valid,
+                diffuse,
+                frames,
+                np,
+                width,
+                p0: pixels.start,
+                i0: k * CHUNK,
+                bright_share,
+                specular_level,
+            };
+            #[cfg(target_arch = "x86_64")]
+            if fma {
+                // SAFETY: `fma` is true only where the CPU reports FMA.
+                unsafe { chunk.count_fma(nb, ns) };
+                return;
             }
-            for f in 0..frames {
-                let base = f * np + pixels.start + i0;
-                let lum = &luminance[base..base + len];
-                let ok = &valid[base..base + len];
-                let d = &diffuse[3 * (f * width + i0)..3 * (f * width + i0 + len)];
-                for i in 0..len {
-                    let bright = ok[i] && lum[i] > bright_share * peak[i];
-                    if !bright {
-                        continue;
-                    }
-                    nb[i] += 1;
-                    let rgb = [
-                        nan_to_num(d[3 * i]),
-                        nan_to_num(d[3 * i + 1]),
-                        nan_to_num(d[3 * i + 2]),
-                    ];
-                    let spec = lum[i] - luminance_fma(&rgb);
-                    if spec > specular_level * lum[i].abs() {
-                        ns[i] += 1;
-                    }
-                }
-            }
+            chunk.count(nb, ns);
         });
     Ok((n_bright, n_spec))
 }
