@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from scenes import equinox_stage
 from solargonio import synth
 from solargonio.albedo import (
     EquinoxFlag,
@@ -55,22 +56,6 @@ def _angles(n, truth, sel):
 
 def _mirror(n, pole):
     return n - 2.0 * (n @ pole)[..., None] * pole
-
-
-def _equinox(scene, **kw):
-    inp = input_from_scene(scene)
-    dni, _ = clear_sky_irradiance(inp.sun_elevation_deg)
-    ratio = clear_sky_ratio(inp.sun_elevation_deg)
-    return equinox_normals(
-        inp.frames,
-        inp.sun_cam,
-        mask=scene.mask,
-        valid=~inp.saturated,
-        irradiance=dni,
-        sky_profile=ratio * dni / dni.mean(),
-        up_cam=inp.up_cam(),
-        **kw,
-    )
 
 
 def _summary(eq, scene):
@@ -125,7 +110,7 @@ def test_uniform_sphere_at_the_equinox():
     # 5 deg is not reached on one day (the in-plane error near the path plane becomes a
     # sqrt-amplified error of |n_p|); tolerances 1.3x the measured.
     scene = _scene(material="shiny")
-    eq = _equinox(scene)
+    eq = equinox_stage(scene)
     mae, med, cov, right = _summary(eq, scene)
     assert mae <= 11.5 and med <= 8.0, (mae, med)
     assert cov >= 0.95 and right >= 0.95, (cov, right)
@@ -140,7 +125,7 @@ def test_uniform_sphere_at_65_deg_reaches_the_equinox_mae_target():
     # gives MAE 3.1, median 2.1 deg, right 0.94 (the 98 % is not reached: the wrong
     # pixels are at the fold, where the two candidates nearly coincide).
     scene = _scene(latitude_deg=65.0)
-    eq = _equinox(scene)
+    eq = equinox_stage(scene)
     mae, med, cov, right = _summary(eq, scene)
     assert mae <= 5.0 and med <= 3.0, (mae, med)
     assert cov >= 0.95 and right >= 0.9, (cov, right)
@@ -156,7 +141,7 @@ def test_multi_material_sphere():
     # the measured numbers (the bounds were 17 / 11 / 0.85 before the fold test made no-fold
     # pixels unknown).
     scene = _scene(multicolor=True)
-    eq = _equinox(scene)
+    eq = equinox_stage(scene)
     mae, med, cov, right = _summary(eq, scene)
     assert eq.report["materials"] >= 4
     assert mae <= 16.4 and med <= 11.4, (mae, med)
@@ -169,7 +154,7 @@ def test_textured_sphere_is_worse_but_not_garbage():
     # of one day's data at the equinox (|n_p| needs the albedo); the test pins it so a change
     # that makes it worse shows.
     scene = _scene(texture=True)
-    eq = _equinox(scene)
+    eq = equinox_stage(scene)
     mae, med, cov, right = _summary(eq, scene)
     assert mae <= 32.0 and med <= 27.0, (mae, med)
     assert right >= 0.7, right
@@ -179,7 +164,7 @@ def test_plane_stays_two_fold_and_flagged():
     # A plane's mirror candidates are both planes: integrability, visibility (here) and the
     # unvalidated sky cannot choose. The answer is unknown and flagged, not a plausible plane.
     scene = _scene(shape="plane")
-    eq = _equinox(scene)
+    eq = equinox_stage(scene)
     und = (eq.flags & EquinoxFlag.UNDECIDED) != 0
     planar = (eq.flags & EquinoxFlag.PLANAR) != 0
     assert planar[scene.mask].mean() > 0.9

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 from scenes import height_rms_px
 from solargonio import synth
+from solargonio.errors import InputError
 from solargonio.integrate import integrate, integrate_on_ground
 from solargonio.outdoor import input_from_scene
 
@@ -112,7 +113,7 @@ def test_object_without_a_front_contact_keeps_the_one_solve_offset():
 
 def test_bad_percentile_is_refused():
     sc, inp, mask = _scene(None)
-    with pytest.raises(Exception, match="contact_percentile"):
+    with pytest.raises(InputError, match="contact_percentile"):
         integrate_on_ground(sc.normals, sc.object_id == GROUND, contact_percentile=20.0)
 
 

@@ -526,9 +526,10 @@ def _dct_integrate(n, cam: CameraModel, max_slope_deg, reference_depth, tol) -> 
 #: `integrate_on_ground`: an object's offset (orthographic) or scale (pinhole) is the
 #: ``CONTACT_PERCENTILE``-th percentile of what each of its boundary pixels allows (the object
 #: in front of, or touching, the ground it borders) rather than the extreme, which a single
-#: noisy silhouette pixel sets. Measured (bench scene, lat 40 solstice, 96 px, true normals):
-#: rms height error 4.7 px at the 90th, 9.9 at the 98th, 12.5 at the maximum; with the
-#: pipeline's normals 16.4 / 13.6 / 13.2.
+#: noisy silhouette pixel sets. Measured on a first version (ground pieces made coplanar, all
+#: border pairs; bench scene, lat 40 solstice, 96 px, true normals): rms height error 4.7 px at
+#: the 90th, 9.9 at the 98th, 12.5 at the maximum; with the pipeline's normals 16.4 / 13.6 /
+#: 13.2. With the true object outlines, 2.7 / 2.3 / 2.2 px at the 90th / 95th / 99th.
 CONTACT_PERCENTILE = 95.0
 #: ... and needs at least this many ground-object pixel pairs; fewer: the component keeps its
 #: own mean-zero height (listed as not placed).
@@ -708,8 +709,9 @@ def integrate_on_ground(
     Normals cannot see a depth step: where an object's top edge meets the ground behind it
     (a cylinder's cap against the far ground, both facing up) one `integrate` solve runs the
     surfaces into each other and bends the ground by tens of pixels (bench scene, lat 40
-    solstice, 96 px: rms 44 px against the truth even with the true normals). Here the
-    ``ground`` pixels and the others are integrated as separate problems, and each other
+    solstice, 96 px: rms 38 px against the truth even with the true normals, 44 with the
+    Cauchy reweighting). Here the ``ground`` pixels and the others are solved as separate
+    problems (the ground on its plane when ``ground_normal`` is given), and each other
     component is shifted (orthographic) or scaled (pinhole) so that it lies in front of, or
     on, the ground along its border with it (an object seen against the ground occludes it
     or rests on it): the `contact_percentile`-th percentile of what the border pixels allow

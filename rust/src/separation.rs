@@ -3325,9 +3325,9 @@ pub fn separate_to(
     })
 }
 
-/// `numpy.nan_to_num` of one f32: NaN -> 0, +-inf -> +-f32::MAX.
+/// `numpy.nan_to_num` of one f32: NaN -> 0, +-inf -> +-f32::MAX (also the broad-lobe counts').
 #[inline]
-fn nan_to_num(v: f32) -> f32 {
+pub(crate) fn nan_to_num(v: f32) -> f32 {
     if v.is_nan() {
         0.0
     } else if v.is_infinite() {

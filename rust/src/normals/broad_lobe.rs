@@ -339,20 +339,8 @@ fn refit_pixel(
     [chosen[0] as f32, chosen[1] as f32, chosen[2] as f32]
 }
 
-/// Rec. 709 luminance weights (the Python side's `_LUMA`).
-const LUMA: [f32; 3] = [0.2126, 0.7152, 0.0722];
-
-/// numpy's `nan_to_num` of a float32: NaN -> 0, +-inf -> +-max.
-#[inline(always)]
-fn nan_to_num(v: f32) -> f32 {
-    if v.is_nan() {
-        0.0
-    } else if v.is_infinite() {
-        f32::MAX.copysign(v)
-    } else {
-        v
-    }
-}
+use crate::separation::nan_to_num;
+use crate::sky::LUMA;
 
 /// The luminance `rgb . LUMA` as numpy's float32 `matmul` gives it on this platform: a
 /// fused multiply-add per term, `fma(b, Lb, fma(g, Lg, r Lr))` (checked bit for bit against
