@@ -85,12 +85,13 @@ def test_ground_pieces_are_put_on_one_plane():
     assert ground_tilt > 1.0  # the noisy ground does not read level: 3 deg noise
 
 
-def test_object_without_a_front_contact_keeps_the_one_solve_offset():
+def test_object_without_a_front_contact_is_kept_in_front_of_the_ground_plane():
     """The ground below the objects (in front: the camera looks down) removed from the mask, as
-    where a contact is never lit: no ground pixel lies
-    nearer the camera than an object's border, so nothing is placed (an object's contact must
-    be seen), and each object keeps where the one solve of the whole mask puts it relative to
-    the ground."""
+    where a contact is never lit: no ground pixel lies nearer the camera than an object's
+    border, so nothing is placed (an object's contact must be seen). The one solve of the whole
+    mask puts the objects about 40 px behind the ground plane; an object is in front of the
+    plane along every ray, so it is moved forward to it, which here is within 3 px of the
+    truth."""
     sc, inp, mask = _scene(None)
     objects = (sc.object_id != GROUND) & (sc.object_id >= 0)
     below_an_object = np.maximum.accumulate(objects, axis=0) & ~objects
@@ -101,14 +102,17 @@ def test_object_without_a_front_contact_keeps_the_one_solve_offset():
     )
     assert placements and all(p.shift is None for p in placements)
     one = integrate(sc.normals, mask=cut, camera=inp.camera)
-    # the one solve aligned to the returned ground by its median, then compared on the objects
-    offset = np.median((res.height - one.height)[ground & np.isfinite(one.height)])
+    truth = sc.height.astype(np.float64)
+    on_ground = ground & np.isfinite(res.height)
     objects = cut & ~ground & np.isfinite(res.height)
-    for p in placements:
-        sel = objects & (res.components == p.component)
-        if sel.sum() > 10:
-            d = (res.height - one.height - offset)[sel]
-            assert abs(np.median(d)) < 1e-3
+
+    def object_error(height):
+        aligned = height - np.median((height - truth)[on_ground])
+        return float(np.mean((aligned - truth)[objects]))
+
+    assert object_error(one.height) < -30.0  # the one solve: behind the plane
+    assert abs(object_error(res.height)) < 3.0
+    assert max(p.lifted for p in placements) > 30.0
 
 
 def test_bad_percentile_is_refused():

@@ -567,6 +567,10 @@ class GroundPlacement:
         the pairs allow minus the shift [pixels] (0 for an object resting on the ground
         along its whole border, large for one seen in front of far ground); pinhole, the
         same as a ratio minus 1.
+    lifted : float
+        How far the ground plane moved it forward after that (an object is in front of the
+        plane along every ray): orthographic, height added [pixels]; pinhole, the depth
+        ratio minus 1. 0 when it already was in front.
     """
 
     component: int
@@ -575,6 +579,7 @@ class GroundPlacement:
     contact_pairs: int
     shift: float | None
     spread: float | None
+    lifted: float = 0.0
 
     def as_dict(self) -> dict:
         """JSON-ready fields."""
@@ -585,7 +590,22 @@ class GroundPlacement:
             "contact_pairs": self.contact_pairs,
             "shift": None if self.shift is None else round(float(self.shift), 6),
             "spread": None if self.spread is None else round(float(self.spread), 6),
+            "lifted": round(float(self.lifted), 6),
         }
+
+
+def _contact_need(pixels: int) -> int:
+    """How many contact pairs a component of ``pixels`` needs to be placed (and how many of
+    its pixels may lie behind the ground plane)."""
+    return max(MIN_CONTACT_PAIRS, int(np.ceil(CONTACT_PER_ROOT * np.sqrt(pixels))))
+
+
+def _group_by_label(labels: np.ndarray, n: int) -> list[np.ndarray]:
+    """Flat indices of the pixels of each label 1..n (index 0: label 0), from one sort."""
+    flat = labels.ravel()
+    order = np.argsort(flat, kind="stable")
+    bounds = np.searchsorted(flat[order], np.arange(n + 2))
+    return [order[bounds[k] : bounds[k + 1]] for k in range(n + 1)]
 
 
 def _border_pairs(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -606,11 +626,13 @@ def _border_pairs(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]
 
 def _plane_ground(
     normals: np.ndarray, ground: np.ndarray, up: np.ndarray, camera: Any, reference_depth: float
-) -> tuple[Integration, float]:
+) -> tuple[Integration, float, np.ndarray | None]:
     """The ground part of `integrate_on_ground` without a solve: the heights of the plane with
     normal ``up`` (camera frame) on every ``ground`` pixel, its connected pieces as components.
     Orthographic: mean height zero; pinhole: mean depth ``reference_depth``. Also returns the
-    median angle between the ground's own normals and ``up`` [deg] (how level it reads).
+    median angle between the ground's own normals and ``up`` [deg] (how level it reads), and
+    the plane's height (orthographic) or depth (pinhole) on every pixel, float64, where a ray
+    meets it in front of the camera (NaN elsewhere; None when it is seen edge-on).
 
     The plane rather than the ground's integrated normals: the level test found these pixels
     level, so their heights follow from the up direction alone, while integrating adds each
@@ -629,24 +651,27 @@ def _plane_ground(
     height = np.full((h, w), np.nan, np.float32)
     depth = None
     keep = ground.copy()
+    plane = None
     if pinhole:
         # A plane up.X = d with X = Z r(u, v): Z (up.r) is the same everywhere on it.
         r_up = up[0] * (uu - cam.cx) / cam.fx + up[1] * (vv - cam.cy) / cam.fy + up[2]
         inv = np.where(keep, r_up, np.nan)
         side = np.sign(np.nanmedian(inv)) if keep.any() else 1.0
-        keep &= np.sign(r_up) == side  # rays that meet the plane in front of the camera
-        z = np.where(keep, side / np.where(r_up == 0, np.nan, r_up), np.nan)
+        in_front = np.sign(r_up) == side  # rays that meet the plane in front of the camera
+        keep &= in_front
+        plane = np.where(in_front, side / np.where(r_up == 0, np.nan, r_up), np.nan)
         if keep.any():
-            z *= reference_depth / np.mean(z[keep])
+            plane *= reference_depth / np.mean(plane[keep])
+        z = np.where(keep, plane, np.nan)
         depth = z.astype(np.float32)
         height = np.where(keep, reference_depth - z, np.nan).astype(np.float32)
     elif abs(up[2]) < 1e-6:  # the plane seen edge-on: its heights are not a function of (u, v)
         keep[:] = False
     else:
-        slope = (up[0] * uu + up[1] * vv) / up[2]
+        plane = (up[0] * uu + up[1] * vv) / up[2]
         if keep.any():
-            slope -= np.mean(slope[keep])
-        height = np.where(keep, slope, np.nan).astype(np.float32)
+            plane -= np.mean(plane[keep])
+        height = np.where(keep, plane, np.nan).astype(np.float32)
     labels, n_lab = ndimage.label(keep)
     sizes = np.bincount(labels.ravel())[1:]
     order = np.argsort(-sizes, kind="stable")
@@ -675,7 +700,7 @@ def _plane_ground(
         camera=cam,
         reference_depth=float(reference_depth),
     )
-    return part, tilt
+    return part, tilt, plane
 
 
 def _plane_nearness(shape, up: np.ndarray, cam: CameraModel | None, pinhole: bool) -> np.ndarray:
@@ -717,7 +742,13 @@ def integrate_on_ground(
     or rests on it): the `contact_percentile`-th percentile of what the border pixels allow
     (``CONTACT_PERCENTILE``). An object resting on the ground then touches it; one standing
     in front of far ground is put as close to it as its border allows, which is a lower bound
-    on its height.
+    on its height. With ``ground_normal``, every component ends in front of the ground plane
+    along every ray (an object stands on or above it), up to its contact count of pixels: one
+    that the contact or the one solve put behind the plane is moved forward to it. 96 px
+    bench, rms height [px], seeds 7-11, without / with that: lat 0 solstice 15.2 / 13.1, lat
+    40 equinox 19.4 / 15.2, coated 17.0 / 13.8, no seed worse by more than 0.1; Mitsuba depth
+    rms relative to the mean, solstice lat 40 / 65 / 0 16.2 / 15.0 / 16.5 -> 6.5 / 6.4 /
+    6.7 %, equinox lat 40 / 65 16.9 / 25.6 -> 7.0 / 6.1 %.
 
     Parameters
     ----------
@@ -766,9 +797,10 @@ def integrate_on_ground(
     g = g.astype(bool) & m
     parts = []
     ground_tilt = None
+    plane = None
     for part in (g, m & ~g):
         if part is g and ground_normal is not None:
-            rg, ground_tilt = _plane_ground(
+            rg, ground_tilt, plane = _plane_ground(
                 n, g, np.asarray(ground_normal, np.float64), camera,
                 float(options.get("reference_depth", 1.0)),
             )  # fmt: skip
@@ -812,22 +844,28 @@ def integrate_on_ground(
         dv = np.where(np.abs(step) == 1, 0, np.sign(step))
         front = (du * gu.ravel()[ia] + dv * gv.ravel()[ia]) / norm[ia] > FRONT_COSINE
         ia, ib = ia[front], ib[front]
-    for k in range(1, ro.n_components + 1):
-        on_k = comp_o[ia] == k
+    # Each component's pixels and border pairs as index slices (one sort), not a full-image
+    # comparison per component: 1 MP has hundreds of components (the loops took 1.7 s).
+    n_o = ro.n_components
+    pixels_of = _group_by_label(comp_o, n_o)
+    pair_order = np.argsort(comp_o[ia], kind="stable")
+    ia, ib = ia[pair_order], ib[pair_order]
+    pair_start = np.searchsorted(comp_o[ia], np.arange(1, n_o + 2))
+    for k in range(1, n_o + 1):
         pixels = int(ro.component_sizes[k - 1])
-        gk = comp_g[ib[on_k]]
-        need = max(MIN_CONTACT_PAIRS, int(np.ceil(CONTACT_PER_ROOT * np.sqrt(pixels))))
+        pk = slice(pair_start[k - 1], pair_start[k])
+        gk = comp_g[ib[pk]]
+        need = _contact_need(pixels)
         if gk.size < need:
             placements.append(GroundPlacement(k, pixels, None, int(gk.size), None, None))
             continue
         best = int(np.bincount(gk).argmax())
-        sel = on_k.copy()
-        sel[on_k] = gk == best
+        sel = gk == best
         if int(sel.sum()) < need:
             placements.append(GroundPlacement(k, pixels, None, int(sel.sum()), None, None))
             continue
-        vg, vo = value_g[ib[sel]], value_o[ia[sel]]
-        in_k = comp_o == k
+        vg, vo = value_g[ib[pk][sel]], value_o[ia[pk][sel]]
+        in_k = pixels_of[k]
         if pinhole:
             # in front: s Z_o <= Z_g, so s <= Z_g / Z_o at every pair: a low percentile
             allowed = vg / vo
@@ -859,14 +897,37 @@ def integrate_on_ground(
             if on_g.any():
                 v_all = v_all + np.median(v_g[on_g] - v_all[on_g])
                 for k in unplaced:
-                    in_k = (comp_o == k) & np.isfinite(v_all)
-                    if in_k.any():
-                        off = float(np.median(v_all[in_k] - v_o[in_k]))
-                        sel = comp_o == k
+                    in_k = pixels_of[k]
+                    known = in_k[np.isfinite(v_all[in_k])]
+                    if known.size:
+                        off = float(np.median(v_all[known] - v_o[known]))
                         if pinhole:
-                            value_o[sel] *= np.exp(off)
+                            value_o[in_k] *= np.exp(off)
                         else:
-                            value_o[sel] += off
+                            value_o[in_k] += off
+    if plane is not None:
+        # Every object stands on or above the ground plane, so along every ray it is in front
+        # of the plane: a component that the contact or the one solve put (partly) behind it
+        # is moved forward until no more than its contact count of pixels is.
+        plane_v = plane.ravel()
+        for p in placements:
+            in_k = pixels_of[p.component]
+            on_plane = in_k[np.isfinite(plane_v[in_k])]
+            need = _contact_need(p.pixels)
+            if on_plane.size <= need:
+                continue
+            if pinhole:
+                allowed = plane_v[on_plane] / value_o[on_plane]  # s Z_o <= Z_plane
+                limit = float(np.partition(allowed, need)[need])
+                if limit < 1.0:
+                    value_o[in_k] *= limit
+                    p.lifted = 1.0 / limit - 1.0
+            else:
+                allowed = plane_v[on_plane] - value_o[on_plane]  # h_o + shift >= h_plane
+                limit = float(np.partition(allowed, -1 - need)[-1 - need])
+                if limit > 0.0:
+                    value_o[in_k] += limit
+                    p.lifted = limit
     # One label map, by decreasing size; placements follow their components' new labels.
     sizes = np.concatenate([rg.component_sizes, ro.component_sizes])
     order = np.argsort(-sizes, kind="stable")
