@@ -115,6 +115,36 @@ def test_object_without_a_front_contact_is_kept_in_front_of_the_ground_plane():
     assert max(p.lifted for p in placements) > 30.0
 
 
+def test_object_cut_off_from_the_ground_is_set_to_touch_the_ground_plane():
+    """A 2 px unknown band around every object: no piece touches the ground in the mask, so
+    neither a contact nor the one solve of the whole mask relates it to the ground (that solve
+    leaves each piece at its own mean zero: 13-25 px behind the truth here). Each is set to
+    touch the ground plane below (the guess that it rests on the ground, reported as
+    ``on_plane``): within 1.1 / 3.1 / 8.9 px of the truth per object (tolerance 12)."""
+    from scipy import ndimage
+
+    sc, inp, mask = _scene(None)
+    objects = (sc.object_id != GROUND) & (sc.object_id >= 0) & mask
+    cut = mask & ~(ndimage.binary_dilation(objects, iterations=2) & ~objects)
+    ground = (sc.object_id == GROUND) & cut
+    res, placements, _ = integrate_on_ground(
+        sc.normals, ground, mask=cut, camera=inp.camera, ground_normal=inp.up_cam()
+    )
+    assert placements and all(p.shift is None and p.on_plane for p in placements)
+    one = integrate(sc.normals, mask=cut, camera=inp.camera)
+    truth = sc.height.astype(np.float64)
+
+    def worst_object_error(height):
+        ok = np.isfinite(height)
+        aligned = height - np.median((height - truth)[ground & ok])
+        ids = np.unique(sc.object_id[objects & ok])
+        return max(abs(float(np.mean((aligned - truth)[objects & ok & (sc.object_id == i)])))
+                   for i in ids)  # fmt: skip
+
+    assert worst_object_error(one.height) > 12.0
+    assert worst_object_error(res.height) < 12.0
+
+
 def test_bad_percentile_is_refused():
     sc, inp, mask = _scene(None)
     with pytest.raises(InputError, match="contact_percentile"):

@@ -571,6 +571,10 @@ class GroundPlacement:
         How far the ground plane moved it forward after that (an object is in front of the
         plane along every ray): orthographic, height added [pixels]; pinhole, the depth
         ratio minus 1. 0 when it already was in front.
+    on_plane : bool
+        Not placed and not joined to the ground by the one solve of the whole mask either:
+        its height relative to the ground is unknown, and it was set to touch the ground
+        plane (``lifted`` may then be negative): the guess that it rests on the ground.
     """
 
     component: int
@@ -580,6 +584,7 @@ class GroundPlacement:
     shift: float | None
     spread: float | None
     lifted: float = 0.0
+    on_plane: bool = False
 
     def as_dict(self) -> dict:
         """JSON-ready fields."""
@@ -591,6 +596,7 @@ class GroundPlacement:
             "shift": None if self.shift is None else round(float(self.shift), 6),
             "spread": None if self.spread is None else round(float(self.spread), 6),
             "lifted": round(float(self.lifted), 6),
+            "on_plane": bool(self.on_plane),
         }
 
 
@@ -764,7 +770,14 @@ def integrate_on_ground(
         the camera on the plane, within 60 deg of that direction: ``FRONT_COSINE``); an object
         with fewer such pairs than ``MIN_CONTACT_PAIRS`` or ``CONTACT_PER_ROOT`` sqrt(its
         size) (its contact unknown) keeps where the one solve of the whole mask puts it
-        relative to the ground.
+        relative to the ground, or, where that solve does not join it to the ground either,
+        is set to touch the ground plane (``GroundPlacement.on_plane``; 96 px bench, rms
+        height [px], seeds 7-11, its mean zero in that solve / touching: lat 0 equinox 38.8 /
+        21.7, lat 65 equinox 23.7 / 23.5, the rest within 0.1; Mitsuba equinox lat 40 / 65
+        depth rms 7.0 / 6.1 -> 6.3 / 5.6 %, solstice within 0.2). Touching for every
+        unplaced piece instead: equinox lat 0 / 40 / 65 17.1 / 10.9 / 17.7 px, but solstice
+        lat 0 / 40 / 65 16.4 / 17.0 / 15.7 (from 13.2 / 14.2 / 14.0): a sphere's lowest seen
+        pixels are far above its contact (lat 40 seed 8: -39 px).
     contact_percentile : float
         In [50, 100].
     **options
@@ -880,9 +893,12 @@ def integrate_on_ground(
             value_o[in_k] += shift
         placements.append(GroundPlacement(k, pixels, best, int(sel.sum()), shift, spread))
     unplaced = [p.component for p in placements if p.shift is None]
+    # Not placed on the ground: where the one solve of the whole mask puts them relative to
+    # the ground (the median over each), rather than at an arbitrary mean zero. A piece that
+    # the whole mask does not join to the ground (each component of a solve is mean zero on
+    # its own) has no relation to it at all: it is set to touch the ground plane below.
+    unrelated = set(unplaced)
     if unplaced:
-        # Not placed on the ground: where the one solve of the whole mask puts them relative
-        # to the ground (the median over each), rather than at an arbitrary mean zero.
         try:
             whole = integrate(n, mask=m, weights=weights, camera=camera, **options)
         except DegenerateSceneError:
@@ -893,18 +909,23 @@ def integrate_on_ground(
                 v_g, v_o = np.log(value_g), np.log(value_o)
             else:
                 v_all, v_g, v_o = whole.height.astype(np.float64).ravel(), value_g, value_o
+            whole_comp = whole.components.ravel()
             on_g = (comp_g > 0) & np.isfinite(v_all)
+            joined = np.zeros(whole.n_components + 1, bool)
+            joined[np.unique(whole_comp[on_g])] = True
+            joined[0] = False
             if on_g.any():
                 v_all = v_all + np.median(v_g[on_g] - v_all[on_g])
                 for k in unplaced:
                     in_k = pixels_of[k]
-                    known = in_k[np.isfinite(v_all[in_k])]
-                    if known.size:
+                    known = in_k[np.isfinite(v_all[in_k]) & joined[whole_comp[in_k]]]
+                    if known.size * 2 > in_k.size:
                         off = float(np.median(v_all[known] - v_o[known]))
                         if pinhole:
                             value_o[in_k] *= np.exp(off)
                         else:
                             value_o[in_k] += off
+                        unrelated.discard(k)
     if plane is not None:
         # Every object stands on or above the ground plane, so along every ray it is in front
         # of the plane: a component that the contact or the one solve put (partly) behind it
@@ -916,18 +937,20 @@ def integrate_on_ground(
             need = _contact_need(p.pixels)
             if on_plane.size <= need:
                 continue
+            touch = p.component in unrelated
             if pinhole:
                 allowed = plane_v[on_plane] / value_o[on_plane]  # s Z_o <= Z_plane
                 limit = float(np.partition(allowed, need)[need])
-                if limit < 1.0:
+                if limit < 1.0 or touch:
                     value_o[in_k] *= limit
                     p.lifted = 1.0 / limit - 1.0
             else:
                 allowed = plane_v[on_plane] - value_o[on_plane]  # h_o + shift >= h_plane
                 limit = float(np.partition(allowed, -1 - need)[-1 - need])
-                if limit > 0.0:
+                if limit > 0.0 or touch:
                     value_o[in_k] += limit
                     p.lifted = limit
+            p.on_plane = touch
     # One label map, by decreasing size; placements follow their components' new labels.
     sizes = np.concatenate([rg.component_sizes, ro.component_sizes])
     order = np.argsort(-sizes, kind="stable")
