@@ -14,8 +14,9 @@ pipeline (`run_outdoor`, (c) of the bench) on
 and prints per scene the normals' mean / median angular error [deg] and coverage of the mask,
 on synth the share of the returned two-fold pixels on the right candidate (the mirror about the
 path plane is not closer to the truth by more than 5 deg apart) and the Spearman rank
-correlation of the confidence with the error (negative: confidence ranks the error), then the
-mean over seeds per latitude.
+correlation of the confidence with the error (negative: confidence ranks the error) and the MAE
+of the more confident half of the returned pixels ("half"), then the mean over seeds per
+latitude.
 
 Usage: ``python bench/equinox_seeds.py [--lat 0 40 65] [--seeds 7 8 9 10 11] [--pbr /tmp/pbr]``
 (about 4 s per synthetic scene and 2 s per render on the 2-core machine).
@@ -64,14 +65,21 @@ def score(normals, truth, mask, confidence=None, pole=None, two_fold=None) -> di
         sel = two_fold & fin
         out["right"] = float(((e <= em) | ~apart)[sel].mean()) if sel.any() else float("nan")
     if confidence is not None and fin.sum() > 10:
-        out["spearman"] = float(spearmanr(np.asarray(confidence)[fin], e[fin]).statistic)
+        conf = np.asarray(confidence)[fin]
+        out["spearman"] = float(spearmanr(conf, e[fin]).statistic)
+        # The MAE of the more confident half of the returned pixels (what a user who trusts
+        # the confidence map keeps).
+        out["half"] = float(e[fin][conf >= np.median(conf)].mean())
     return out
 
 
 def _row(name, s) -> str:
     right = f" right {s['right']:.3f}" if "right" in s else ""
     rho = f" rho {s['spearman']:+.2f}" if "spearman" in s else ""
-    return f"{name:28s} {s['mae']:6.2f} / {s['median']:6.2f} / {s['coverage']:.3f}{right}{rho}"
+    half = f" half {s['half']:.2f}" if "half" in s else ""
+    return (
+        f"{name:28s} {s['mae']:6.2f} / {s['median']:6.2f} / {s['coverage']:.3f}{right}{rho}{half}"
+    )
 
 
 def main() -> int:

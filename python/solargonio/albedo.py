@@ -1875,6 +1875,46 @@ def _choose(
     }
 
 
+#: `_albedo_spread`: the relative spread of a segment's albedo is read as the quantile
+#: ``ALBEDO_SPREAD_QUANTILE`` of ``|m| / albedo`` minus 1, and taken at least
+#: ``ALBEDO_SPREAD_MIN`` and at most ``ALBEDO_SPREAD_MAX``. Measured on the bench's 96 px
+#: equinox scenes (40 N seed 7, 65 N seed 8, curved segments >= 60 px, against the truth's
+#: ``|m| / |n_perp|``): the quantile 0.17-0.46 on textured segments whose rms log error of
+#: the albedo is 0.17-0.43; 0.01-0.14 (with one 0.45) without the texture, rms 0.04-0.20;
+#: below the floor it misses segments whose albedo is off as a whole (a material's albedo
+#: borrowed from its folded segments: 0.02 against 0.63).
+ALBEDO_SPREAD_QUANTILE = 0.9
+ALBEDO_SPREAD_MIN = 0.1
+ALBEDO_SPREAD_MAX = 0.5
+
+
+def _albedo_spread(mag, albedo, curved, segment, material):
+    """Per pixel (H, W) the relative spread of its segment's albedo; 0 off ``curved``.
+
+    A curved segment takes one albedo, its envelope's (or its material's): what shows that
+    the albedo varies within it (a texture, highlight residue, bounce) is how far ``|m|``
+    rises above it, as ``|m| <= rho`` for every pixel of a uniform segment. That share
+    (`ALBEDO_SPREAD_QUANTILE`) is the segment's spread, at least `ALBEDO_SPREAD_MIN` (the
+    envelope's own error: an albedo too high leaves no pixel above it) and at most
+    `ALBEDO_SPREAD_MAX`. Small parts (segment 0) take their material's spread.
+    """
+    out = np.zeros(mag.shape)
+    ratio = np.where(curved, mag / np.where(curved, albedo, 1.0), np.nan)
+    big = curved & (segment > 0)
+    by_material = {}
+    for lab in np.unique(segment[big]):
+        sel = big & (segment == lab)
+        v = float(np.nanquantile(ratio[sel], ALBEDO_SPREAD_QUANTILE)) - 1.0
+        v = min(max(v, ALBEDO_SPREAD_MIN), ALBEDO_SPREAD_MAX)
+        out[sel] = v
+        by_material.setdefault(int(np.bincount(material[sel].clip(0)).argmax()), []).append(v)
+    small = curved & (segment <= 0)
+    for k in np.unique(material[small]):
+        vals = by_material.get(int(k))
+        out[small & (material == k)] = float(np.median(vals)) if vals else ALBEDO_SPREAD_MAX
+    return out
+
+
 def _solve(fit, m_, material, segment, p, up, ray, o, scale_segment=None) -> EquinoxNormals:
     """Albedo evidence, candidates, visibility, sky evidence and the choice, for one fit.
 
@@ -2034,10 +2074,14 @@ def _solve(fit, m_, material, segment, p, up, ray, o, scale_segment=None) -> Equ
         use = good & np.isfinite(ev) & (c > 0)
         evidence[use] = np.clip(ev[use], -o["evidence_clip"], o["evidence_clip"]).astype(np.float32)
 
-    # Uncertainty: propagate the in-plane covariance through r = |m|/rho.
+    # Uncertainty: propagate the in-plane covariance through r = |m|/rho, and the albedo's own
+    # spread within the pixel's segment (`_albedo_spread`: one albedo for a textured segment).
     cov = fit.cov.astype(np.float64)
     var_mag = np.maximum(cov[..., 0] + cov[..., 3], 0.0) / 2.0
-    dr = np.sqrt(var_mag) / np.where(good, albedo, 1.0)
+    spread = _albedo_spread(mag, albedo, good & ~planar & ~ground, segment, material)
+    # A planar segment's r rests on the sky model's ratio: its relative error.
+    spread = np.where(planar, sky_model_error, spread)
+    dr = np.hypot(np.sqrt(var_mag) / np.where(good, albedo, 1.0), spread * np.nan_to_num(r))
     # n_p = sqrt(1 - r^2): d(angle) = dr / sqrt(1 - r^2) (capped at the sqrt behaviour
     # at the plane, sqrt(2 dr)), plus the in-plane direction's error dm/|m|.
     dang = np.minimum(dr / np.maximum(np_, 1e-6), np.sqrt(2.0 * dr))
