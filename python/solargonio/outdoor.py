@@ -2723,7 +2723,7 @@ def _run(
             )
             on_ground |= ndimage.binary_propagation(on_ground & near_level, mask=near_level)
         on_ground = _open_ground(on_ground & lit_mask, mask)
-        on_ground &= _ground_materials(albedo, on_ground, lit_mask)
+        on_ground &= _ground_materials(albedo, on_ground, lit_mask, mask)
         split = on_ground.sum() >= LEVEL_MIN_PIXELS and (lit_mask & ~on_ground).sum() >= 2
         if split:
             # The ground must outweigh what is set on it: where little of it was found level
@@ -3151,15 +3151,30 @@ HEIGHT_GROUND_GROW_DEG = 6.0
 #: `_ground_materials`: a colour (material) belongs to the ground when at least this share of
 #: its pixels is in the level area.
 GROUND_MATERIAL_SHARE = 0.5
+#: ... and a mostly level colour none of whose pieces reaches the image's edge still is when this
+#: share of the pixels around it is the edge-reaching ground's. 96 px bench and Mitsuba: caps
+#: 0.08-0.14, patches of the ground 0.45-0.74.
+GROUND_COLOUR_SURROUNDED = 0.3
 #: ... colours clustered to this RMS spread (rg chromaticity; `albedo.material_segments`'s) on
 #: at most this many pixels.
 _GROUND_COLOUR_TOL = 0.035
 _GROUND_COLOUR_SAMPLES = 20000
 
 
-def _ground_materials(albedo: np.ndarray, level: np.ndarray, mask: np.ndarray) -> np.ndarray:
+def _ground_materials(
+    albedo: np.ndarray, level: np.ndarray, mask: np.ndarray, scene: np.ndarray | None = None
+) -> np.ndarray:
     """Pixels whose colour is the ground's: a level piece in an object's colour (a cylinder's
     cap, level like the ground and touching it at its ends) is the object's top.
+
+    A colour is the ground's when most of its pixels are level and, given the scene's mask
+    ``scene``, some piece of its level pixels (connected within the colour) reaches the
+    image's edge (or, when no colour does, the outside of ``scene``), or its pieces are
+    mostly surrounded by such ground (``GROUND_COLOUR_SURROUNDED``): a cap in a colour of its
+    own is level throughout but enclosed by its object, the ground behind it and the
+    background. 96 px bench, rms height [px] without / with the test: lat 40 solstice seed 10
+    23.6 / 9.2, lat 0 seeds 9 / 10 25.5 / 22.8 -> 6.4 / 6.9, lat 65 seed 10 21.7 / 5.2, lat 40
+    equinox seed 10 22.4 / 7.3, every other seed and the Mitsuba renders equal.
 
     Colours are `albedo.material_segments`' clusters of the rg chromaticity (its tolerance),
     found on at most ``_GROUND_COLOUR_SAMPLES`` pixels and then given to every pixel by the
@@ -3186,6 +3201,30 @@ def _ground_materials(albedo: np.ndarray, level: np.ndarray, mask: np.ndarray) -
     on_level = np.bincount(colour[level[ok]], minlength=len(means))
     counts = np.bincount(colour, minlength=len(means))
     ground_colours = on_level >= GROUND_MATERIAL_SHARE * np.maximum(counts, 1)
+    if scene is not None:
+        colour_map = np.full(level.shape, -1, np.int32)
+        colour_map[ok] = colour
+        candidates = np.flatnonzero(ground_colours)
+        everywhere = np.ones_like(scene)
+        pieces = [level & (colour_map == k) for k in candidates]
+        # The image's edge first: a tall object's cap may also meet the scene's outside
+        # where it is seen against the background above the ground.
+        at_edge = [_open_ground(piece, everywhere).any() for piece in pieces]
+        if not any(at_edge):  # the ground cropped by the scene's mask: its outside instead
+            at_edge = [_open_ground(piece, scene).any() for piece in pieces]
+        from scipy import ndimage
+
+        open_ground = np.zeros_like(level)
+        for piece, keep in zip(pieces, at_edge):
+            if keep:
+                open_ground |= piece
+        for i, piece in enumerate(pieces):
+            # ... or is mostly surrounded by that ground (a patch of the ground's texture)
+            if not at_edge[i] and piece.any():
+                around = ndimage.binary_dilation(piece) & ~piece & scene
+                share = (around & open_ground).sum() / max(around.sum(), 1)
+                at_edge[i] = bool(share >= GROUND_COLOUR_SURROUNDED)
+        ground_colours[candidates] = at_edge
     out = np.zeros_like(level)
     out[ok] = ground_colours[colour]
     return out
