@@ -337,3 +337,69 @@ def test_path_geometry_short_arc_and_several_days():
     assert g_many.offset_condition > 100 * g_full.offset_condition
     with pytest.raises(InputError, match="at least 3"):
         sun_path_geometry(np.array([[0, 0, 1.0], [0, 1.0, 0]]))
+
+
+# ------------------------------------------------------------- without importing pvlib
+
+_NO_PVLIB_CHILD = r"""
+import datetime as dt, json, sys
+import numpy as np
+from solargonio import sun
+from solargonio.outdoor import clear_sky_irradiance, clear_sky_ratio
+times = [dt.datetime(2026, 6, 21, 3, tzinfo=dt.timezone.utc) + dt.timedelta(minutes=37 * i)
+         for i in range(30)]
+pos = sun.sun_position(times, 40.0, 13.0, 250.0)
+el = np.concatenate([np.linspace(-5.0, 90.0, 191), [1e-3, 0.5, 89.99]])
+cs = sun.clear_sky_solis(el)
+dni, dhi = clear_sky_irradiance(el)
+print(json.dumps({
+    "pvlib_imported": "pvlib" in sys.modules or "pandas" in sys.modules,
+    "spa_file": sun._pvlib_spa().__file__,
+    "elevation": pos.elevation_deg.tolist(), "azimuth": pos.azimuth_deg.tolist(),
+    "declination": pos.declination_deg.tolist(),
+    "cs": {k: v.tolist() for k, v in cs.items()},
+    "prior": [dni.tolist(), dhi.tolist()], "ratio": clear_sky_ratio(el).tolist(),
+}))
+"""
+
+
+def test_pipeline_sun_and_clear_sky_without_pvlib_are_pvlib_bitwise():
+    # The pipeline's ephemeris and clear-sky prior run pvlib's own spa.py loaded alone and
+    # pvlib's simplified Solis arithmetic (no `import pvlib`: 0.8-1.6 s): the same bits as
+    # pvlib's package (json floats round-trip exactly), and neither pvlib nor pandas imported.
+    import json
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from solargonio.outdoor import clear_sky_irradiance, clear_sky_ratio
+
+    env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[1] / "python"))
+    env.pop("PVLIB_USE_NUMBA", None)
+    res = subprocess.run(
+        [sys.executable, "-c", _NO_PVLIB_CHILD], capture_output=True, text=True, env=env
+    )
+    assert res.returncode == 0, res.stderr[-2000:]
+    got = json.loads(res.stdout.strip().splitlines()[-1])
+    assert not got["pvlib_imported"]
+    assert Path(got["spa_file"]).resolve() == Path(pvlib.spa.__file__).resolve()
+    times = [
+        dt.datetime(2026, 6, 21, 3, tzinfo=UTC) + dt.timedelta(minutes=37 * i) for i in range(30)
+    ]
+    # in this process pvlib is imported: sun_position uses pvlib.spa itself
+    pos = sun_position(times, 40.0, 13.0, 250.0, pressure=pvlib.atmosphere.alt2pres(250.0))
+    assert got["elevation"] == pos.elevation_deg.tolist()
+    assert got["azimuth"] == pos.azimuth_deg.tolist()
+    assert got["declination"] == pos.declination_deg.tolist()
+    el = np.concatenate([np.linspace(-5.0, 90.0, 191), [1e-3, 0.5, 89.99]])
+    ref = pvlib.clearsky.simplified_solis(el)
+    for k in ("ghi", "dni", "dhi"):
+        assert got["cs"][k] == np.asarray(ref[k]).tolist(), k
+    ref_c = pvlib.clearsky.simplified_solis(np.clip(el, 0.5, 90.0))
+    dni = np.where(el > 0, ref_c["dni"], 0.0)
+    dhi = np.where(el > 0, ref_c["dhi"], 0.0)
+    assert got["prior"][0] == np.nan_to_num(dni / dni.mean()).tolist()
+    assert got["prior"][1] == np.nan_to_num(dhi / dhi.mean()).tolist()
+    assert got["ratio"] == clear_sky_ratio(el).tolist()
+    assert got["prior"] == [v.tolist() for v in clear_sky_irradiance(el)]

@@ -47,6 +47,7 @@ from solargonio._atomic import OutputDir
 from solargonio._blas import single_threaded_blas
 from solargonio._spill import SpilledArrays, SpilledStack
 from solargonio.errors import DegenerateSceneError, InputError
+from solargonio.sun import clear_sky_solis
 
 __all__ = [
     "FLAG_AMBIGUOUS",
@@ -749,12 +750,11 @@ def clear_sky_irradiance(elevation_deg) -> tuple[np.ndarray, np.ndarray]:
 
     Returns ``(dni, dhi)``, each normalised to mean 1 over the frames; NaN-free (elevations at
     or below 0 give 0). Used as priors: the data decide (the pipeline re-estimates the
-    per-frame irradiance from the pixels).
+    per-frame irradiance from the pixels). pvlib's model without importing pvlib
+    (`solargonio.sun.clear_sky_solis`: the same bits, a second less per run).
     """
-    import pvlib
-
     el = np.asarray(elevation_deg, dtype=float)
-    cs = pvlib.clearsky.simplified_solis(np.clip(el, 0.5, 90.0))
+    cs = clear_sky_solis(np.clip(el, 0.5, 90.0))
     dni = np.where(el > 0, np.asarray(cs["dni"], float), 0.0)
     dhi = np.where(el > 0, np.asarray(cs["dhi"], float), 0.0)
     dni = dni / max(dni.mean(), 1e-12)
@@ -777,11 +777,10 @@ FIRST_PASS_CAST_RUNS = {"cast_grow_sigmas": math.inf, "cast_dark_sigmas": math.i
 
 def clear_sky_ratio(elevation_deg) -> np.ndarray:
     """Clear-sky diffuse-horizontal over direct-normal irradiance, DHI/DNI (pvlib simplified
-    Solis), per frame [-]; the sky's strength relative to the sun for the first-pass fit."""
-    import pvlib
-
+    Solis, `solargonio.sun.clear_sky_solis`), per frame [-]; the sky's strength relative to the
+    sun for the first-pass fit."""
     el = np.clip(np.asarray(elevation_deg, dtype=float), 0.5, 90.0)
-    cs = pvlib.clearsky.simplified_solis(el)
+    cs = clear_sky_solis(el)
     dni = np.maximum(np.asarray(cs["dni"], float), 1e-6)
     return np.nan_to_num(np.asarray(cs["dhi"], float) / dni)
 

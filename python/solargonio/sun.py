@@ -20,8 +20,12 @@ no pandas objects are built and so that the intermediate quantities we need
 (declination, hour angle, Earth-sun distance) come out of the same computation.
 Measured with ``bench/sun.py`` on this (shared, 2-core) machine, Python 3.11,
 numpy 2.4, pvlib 0.16.1 without numba: ``import pvlib`` costs about 1.7 s (it
-imports pandas and scipy), so pvlib is imported lazily on the first call; the
-numpy SPA then costs 15-25 us per time, the same as ``spa_python`` (0.5-1x its
+imports pandas and scipy), so pvlib is imported lazily on the first call, and the
+pipeline's calls do not import the package at all: `sun_position` runs pvlib's
+``spa.py`` loaded on its own (`_pvlib_spa`; it needs only numpy), the standard
+pressure is pvlib's ``alt2pres`` formula and `clear_sky_solis` is pvlib's
+simplified Solis with its defaults, the same arithmetic (bitwise equal to pvlib's,
+tests/test_sun.py): 0.8-1.6 s less per ``solargonio run``. The numpy SPA then costs 15-25 us per time, the same as ``spa_python`` (0.5-1x its
 time: the work is the same SPA series; we skip building a DataFrame), and agrees
 with it to 1e-6 deg. pvlib's low-precision ``ephemeris`` is 7-12x faster but
 0.02 deg off in azimuth and up to 0.4 deg in elevation near the horizon,
@@ -43,7 +47,10 @@ References
 from __future__ import annotations
 
 import datetime as _dt
+import importlib.util
 import numbers
+import os
+import sys
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 from zoneinfo import ZoneInfo, ZoneInfoNotFoundError
@@ -62,6 +69,7 @@ __all__ = [
     "parse_utc_offset",
     "SunEvents",
     "sun_events",
+    "clear_sky_solis",
     "AMBIGUITY_THRESHOLD",
 ]
 
@@ -406,9 +414,7 @@ def sun_position(
     utc = to_utc(times, utc_offset)
     lat, lon, alt = _check_site(latitude, longitude, altitude)
     if pressure is None:
-        from pvlib.atmosphere import alt2pres
-
-        pressure = alt2pres(alt)
+        pressure = _standard_pressure_pa(alt)
     press = np.asarray(pressure, dtype=np.float64)
     temp = np.asarray(temperature, dtype=np.float64)
     if not np.all(np.isfinite(press)) or np.any(press <= 0):
@@ -433,8 +439,124 @@ def sun_position(
                        latitude_deg=lat, longitude_deg=lon, **result)  # fmt: skip
 
 
+def _standard_pressure_pa(altitude):
+    """Air pressure of the standard atmosphere at ``altitude`` [m] -> [Pa]:
+    ``pvlib.atmosphere.alt2pres``'s formula and constants (the same arithmetic), without
+    importing pvlib (see `_pvlib_spa`)."""
+    return 100 * ((44331.514 - altitude) / 11880.516) ** (1 / 0.1902632)
+
+
+_SPA_MODULE = None
+
+
+def _pvlib_spa():
+    """pvlib's SPA module (``pvlib/spa.py``), loaded on its own when pvlib is not imported yet.
+
+    ``from pvlib import spa`` runs pvlib's ``__init__``, which imports every pvlib module and
+    with them pandas and scipy.integrate (0.8-1.6 s on this machine, as long as decoding a
+    24-frame 1 MP timelapse); ``spa.py`` itself needs only numpy. The file is pvlib's own (the
+    same code and tables; found by ``importlib.util.find_spec`` without executing the package)
+    executed once under a private module name. When pvlib is imported already, or its file
+    cannot be loaded, pvlib's ``spa`` module is used as it is.
+    """
+    global _SPA_MODULE
+    if _SPA_MODULE is None:
+        module = sys.modules.get("pvlib.spa")
+        if module is None and "pvlib" not in sys.modules:
+            module = _load_pvlib_spa_alone()
+        if module is None:
+            from pvlib import spa as module
+        _SPA_MODULE = module
+    return _SPA_MODULE
+
+
+def _load_pvlib_spa_alone():
+    try:
+        spec = importlib.util.find_spec("pvlib")
+    except (ImportError, ValueError):
+        return None
+    for folder in (spec.submodule_search_locations or []) if spec is not None else []:
+        spa_spec = importlib.util.spec_from_file_location(
+            "solargonio._pvlib_spa", os.path.join(folder, "spa.py")
+        )
+        if spa_spec is None or spa_spec.loader is None:
+            continue
+        module = importlib.util.module_from_spec(spa_spec)
+        try:
+            spa_spec.loader.exec_module(module)
+        except (OSError, ImportError):
+            continue
+        return module
+    return None
+
+
+def clear_sky_solis(apparent_elevation_deg) -> dict[str, np.ndarray]:
+    """Clear-sky irradiance by the simplified Solis model (Ineichen 2008), pvlib's defaults.
+
+    ``pvlib.clearsky.simplified_solis(apparent_elevation_deg)`` (aerosol optical depth 0.1 at
+    700 nm, 1 cm precipitable water, 101325 Pa, 1364 W/m^2 extraterrestrial) with its
+    arithmetic in its order and on its types, so the same bits (tests/test_sun.py compares
+    them), without importing pvlib: the package's import is as long as decoding a 24-frame
+    1 MP timelapse (see `_pvlib_spa`).
+
+    Parameters
+    ----------
+    apparent_elevation_deg : array_like
+        The sun's apparent elevation [deg].
+
+    Returns
+    -------
+    dict
+        ``"ghi"``, ``"dni"``, ``"dhi"`` [W/m^2], float64 arrays of the input's shape; a sun at
+        or below the horizon gives (nearly) 0.
+
+    References
+    ----------
+    .. [1] P. Ineichen, "A broadband simplified version of the Solis clear sky model",
+       Solar Energy 82, 758-762, 2008.
+    """
+    aod700, p, p0, i0 = 0.1, 101325.0, 101325.0, 1364.0
+    w = np.maximum(1.0, 0.2)  # precipitable water [cm]; the model holds from 0.2 cm
+    log_w, log_p = np.log(w), np.log(p / p0)
+    i0p = i0 * (
+        0.12 * w**0.56 * aod700**2 + 0.97 * w**0.032 * aod700 + 1.08 * w**0.0051 + 0.071 * log_p
+    )
+    taub = (
+        (1.82 + 0.056 * log_w + 0.0071 * log_w**2) * aod700
+        + (0.33 + 0.045 * log_w + 0.0096 * log_w**2)
+        + (0.0089 * w + 0.13) * log_p
+    )
+    b = (0.00925 * aod700**2 + 0.0148 * aod700 - 0.0172) * log_w + (
+        -0.7565 * aod700**2 + 0.5057 * aod700 + 0.4557
+    )
+    taug = (
+        (1.24 + 0.047 * log_w + 0.0061 * log_w**2) * aod700
+        + (0.27 + 0.043 * log_w + 0.0090 * log_w**2)
+        + (0.0079 * w + 0.1) * log_p
+    )
+    g = -0.0147 * log_w - 0.3079 * aod700**2 + 0.2846 * aod700 + 0.3798
+    # pvlib evaluates taud on one-element arrays (numpy's array power may differ from the
+    # scalar's in the last bit): the coefficients of aod700 >= 0.05, on the same types.
+    wa, aa = np.array([w]), np.array([aod700])
+    taud = (
+        (-0.21 * wa + 11.6) * aa**4
+        + (0.27 * wa - 20.7) * aa**3
+        + (-0.134 * wa + 15.5) * aa**2
+        + (0.0554 * wa - 5.71) * aa
+        + (0.0057 * wa + 2.94)
+        + (-0.71 * (1 + aa) ** (-15.0)) * log_p
+    )[0]
+    d = -0.337 * aod700**2 + 0.63 * aod700 + 0.116 + 1 / (18 + 152 * aod700) * log_p
+    sin_elev = np.maximum(1.0e-30, np.sin(np.radians(np.asarray(apparent_elevation_deg))))
+    return {
+        "ghi": i0p * np.exp(-taug / sin_elev**g) * sin_elev,
+        "dni": i0p * np.exp(-taub / sin_elev**b),
+        "dhi": i0p * np.exp(-taud / sin_elev**d),
+    }
+
+
 def _delta_t(utc: np.ndarray) -> np.ndarray:
-    from pvlib import spa
+    spa = _pvlib_spa()
 
     years = utc.astype("datetime64[Y]").astype(np.int64) + 1970
     months = utc.astype("datetime64[M]").astype(np.int64) % 12 + 1
@@ -444,7 +566,7 @@ def _delta_t(utc: np.ndarray) -> np.ndarray:
 def _spa(unixtime, lat, lon, elev, pressure_mbar, temp, delta_t, refraction) -> dict:
     """NREL SPA, step by step with pvlib.spa's functions (the same sequence as
     ``pvlib.spa.solar_position_numpy``), keeping the intermediate values."""
-    from pvlib import spa
+    spa = _pvlib_spa()
 
     n = unixtime.shape[0]
     if n == 0:
