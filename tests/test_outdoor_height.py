@@ -38,3 +38,16 @@ def test_ground_the_level_test_left_out_is_grown_back():
     assert height_rms_px(res.height, scene.height) < 20.0
     stats = {s["name"]: s for s in res.report["stages"]}["height"]["stats"]
     assert stats["on_ground"]["applied"] is True
+
+
+def test_ground_between_the_objects_and_a_cap_in_its_own_colour():
+    """Two draws of the bench scene whose height went wrong on a level piece.
+    Lat 65 solstice seed 9: near-level ground between the objects, cut off from the rest of
+    the ground, joined the cylinder and the small sphere into one piece with a step inside
+    (22.6 px rms); taken as ground by its colour: 3.9. Lat 0 solstice seed 9: the cylinder's
+    cap, in a colour of its own that no piece at the image's edge has, was set on the ground
+    plane (25.5 px rms); with the cylinder: 6.4. Tolerance 12 px."""
+    for lat, seed in ((65.0, 9), (0.0, 9)):
+        scene = composite_scene(lat, "2026-06-21", 96, seed=seed)
+        res = run_outdoor(input_from_scene(scene), mesh="none")
+        assert height_rms_px(res.height, scene.height) < 12.0, (lat, seed)

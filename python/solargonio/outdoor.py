@@ -2722,7 +2722,33 @@ def _run(
             )
             on_ground |= ndimage.binary_propagation(on_ground & near_level, mask=near_level)
         on_ground = _open_ground(on_ground & lit_mask, mask)
-        on_ground &= _ground_materials(albedo, on_ground, lit_mask, mask)
+        ground_colour = _ground_materials(albedo, on_ground, lit_mask, mask)
+        on_ground &= ground_colour
+        if on_ground.any():
+            # ... and the ground the level area missed between the objects: pieces within
+            # HEIGHT_GROUND_GROW_DEG of up in the ground's colours, not connected to it through
+            # such pixels (so not grown into), of at least HEIGHT_GROUND_PIECE_PER_ROOT
+            # sqrt(mask size) pixels; left out, they join the objects around them into one
+            # piece with steps inside. This takes back the enclosed level pieces that
+            # `_open_ground` dropped when they are in the ground's colours: the colour, not
+            # the enclosure, now tells a cap from the ground (a level top in the ground's own
+            # colour is then taken as ground).
+            from scipy import ndimage
+
+            up_unit = inp.up_cam() / np.linalg.norm(inp.up_cam())
+            missed = (
+                lit_mask
+                & ground_colour
+                & ~on_ground
+                & (np.nan_to_num(normals @ up_unit) > np.cos(np.radians(HEIGHT_GROUND_GROW_DEG)))
+            )
+            pieces, n_pieces = ndimage.label(missed)
+            if n_pieces:
+                large = np.bincount(pieces.ravel()) >= HEIGHT_GROUND_PIECE_PER_ROOT * np.sqrt(
+                    lit_mask.sum()
+                )
+                large[0] = False
+                on_ground |= large[pieces]
         split = on_ground.sum() >= LEVEL_MIN_PIXELS and (lit_mask & ~on_ground).sum() >= 2
         if split:
             # The ground must outweigh what is set on it: where little of it was found level
@@ -3147,6 +3173,13 @@ def _open_ground(level: np.ndarray, mask: np.ndarray) -> np.ndarray:
 #: / 18.3 (seed 8 23.8 at 12), lat 0 seeds 7 / 9 / 10 7.1 / 25.9 / 24.0 -> 9.0 / 25.4 / 22.6;
 #: equinox and the Mitsuba renders equal (Mitsuba lat 65 15.0 / 15.0 / 15.2 %).
 HEIGHT_GROUND_GROW_DEG = 6.0
+#: ... and joined by the pieces within that angle in the ground's colours that are not connected
+#: to it, of at least this times sqrt(the mask's size) pixels (speckle stays out). 96 px bench,
+#: rms height [px], seeds 7-11, without / with: solstice lat 0 / 40 / 65 6.2 / 11.3 / 10.7 ->
+#: 6.2 / 9.6 / 6.5 (lat 65 seed 9 22.6 -> 3.9), coated 11.1 -> 9.5, equinox lat 0 / 40 / 65
+#: 21.7 / 13.1 / 24.6 -> 21.2 / 13.1 / 25.0; Mitsuba equal. Without the size floor single
+#: pixels cut thin bridges: lat 65 solstice seed 10 5.2 -> 9.8, lat 0 equinox seed 8 25 -> 40.
+HEIGHT_GROUND_PIECE_PER_ROOT = 0.3
 #: `_ground_materials`: a colour (material) belongs to the ground when at least this share of
 #: its pixels is in the level area.
 GROUND_MATERIAL_SHARE = 0.5
