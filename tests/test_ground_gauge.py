@@ -174,3 +174,39 @@ def test_gauge_refuses_a_tilt_larger_than_the_sky_removed():
     assert not stats["applied"] and stats["sky_share"] > outdoor.GROUND_GAUGE_MAX_SKY_SHARE
     assert sky2 is None and fit2 is fit
     assert dataclasses.is_dataclass(fit2)
+
+
+def test_lit_rank1_subtraction_of_several_stacks_is_the_per_stack_formula(tmp_path, monkeypatch):
+    # `_subtract_lit_rank1` shares each block's lit test between the stacks it is given (the
+    # frames and the diffuse component, spilled or in memory): every stack must come out as
+    # stack[f] -= E_f [n . s_f > 0] extra, the same bits as that formula alone, including
+    # unknown (NaN) normals (never lit) and rows without change.
+    from solargonio._spill import SpilledStack
+    from solargonio.outdoor import _subtract_lit_rank1
+
+    rng = np.random.default_rng(4)
+    F, H, W = 5, 37, 23
+    normals = rng.normal(size=(H, W, 3)).astype(np.float32)
+    normals /= np.linalg.norm(normals, axis=-1, keepdims=True)
+    normals[3, 4] = np.nan
+    sun = rng.normal(size=(F, 3))
+    sun /= np.linalg.norm(sun, axis=-1, keepdims=True)
+    E = rng.uniform(0.5, 1.5, F)
+    extra = rng.uniform(0.0, 0.1, (H, W, 3)).astype(np.float32)
+    extra[:5] = 0.0
+    extra[20:] = 0.0
+    stacks = [rng.uniform(0, 1, (F, H, W, 3)).astype(np.float32) for _ in range(4)]
+    before = stacks[0].copy()
+    want = [s.copy() for s in stacks]
+    for s in want:
+        for f in range(F):
+            lit = (normals @ sun[f].astype(np.float32)) > 0
+            s[f] -= (np.float32(E[f]) * lit)[..., None] * extra
+    spilled = [SpilledStack.from_array(s, tmp_path) for s in stacks[2:]]
+    # blocks of 2 rows: several blocks, some of them without change
+    monkeypatch.setattr(outdoor, "RESIDUAL_BLOCK_BYTES", 2 * W * 3 * 4 * F)
+    _subtract_lit_rank1([stacks[0], None, stacks[1], *spilled], E, extra, normals, sun)
+    got = [stacks[0], stacks[1], spilled[0].read_all(), spilled[1].read_all()]
+    for g, w in zip(got, want):
+        assert np.array_equal(g, w)
+    assert not np.array_equal(want[0], before)  # something was subtracted

@@ -3483,32 +3483,43 @@ def _level_ground_gauge(normals, albedo, level, up, pole):
 GROUND_GAUGE_MAX_SKY_SHARE = 1.0
 
 
-def _subtract_lit_rank1(stack, irradiance, extra, normals, sun_cam) -> None:
-    """``stack[f] -= E_f extra`` where the pixel's normal faces the sun in frame f (in place;
-    ``stack`` an array or a `SpilledStack`; ``extra`` (H, W, 3), zero where nothing changes).
-    Row blocks that hold no change are not touched (read or written)."""
+def _subtract_lit_rank1(stacks, irradiance, extra, normals, sun_cam) -> None:
+    """``stack[f] -= E_f extra`` where the pixel's normal faces the sun in frame f, for each of
+    ``stacks`` (in place; arrays or `SpilledStack`s, None skipped; ``extra`` (H, W, 3), zero where
+    nothing changes). Row blocks that hold no change are not touched (read or written). The
+    stacks of one kind share the lit test of each block and frame (the frames and the diffuse
+    component: half the matmuls of a test per stack), the same arithmetic per stack."""
+    stacks = [st for st in stacks if st is not None]
     rows_changed = np.flatnonzero(np.any(extra != 0, axis=(1, 2)))
-    if rows_changed.size == 0:
+    if rows_changed.size == 0 or not stacks:
         return
     sun = sun_cam.astype(np.float32)
     n = np.asarray(normals, np.float32)  # NaN where unknown: never "lit", its extra is 0
-
-    def apply(block, r0, r1):
-        for f in range(block.shape[0]):
-            lit = (n[r0:r1] @ sun[f]) > 0
-            block[f] -= (np.float32(irradiance[f]) * lit)[..., None] * extra[r0:r1]
-
     lo, hi = int(rows_changed[0]), int(rows_changed[-1]) + 1
-    if isinstance(stack, SpilledStack):
-        for r0, r1 in stack.row_blocks(RESIDUAL_BLOCK_BYTES):
-            r0, r1 = max(r0, lo), min(r1, hi)
-            if r0 >= r1:
-                continue
-            block = stack.read_rows(r0, r1)
-            apply(block, r0, r1)
-            stack.write_rows(r0, block)
-        return
-    apply(stack[:, lo:hi], lo, hi)
+    e32 = [np.float32(e) for e in irradiance]
+
+    def apply(blocks, r0, r1):  # blocks: (F, r1 - r0, W, 3) of each stack
+        for f in range(blocks[0].shape[0]):
+            lit = (n[r0:r1] @ sun[f]) > 0
+            for block in blocks:
+                block[f] -= (e32[f] * lit)[..., None] * extra[r0:r1]
+
+    spilled = [st for st in stacks if isinstance(st, SpilledStack)]
+    if spilled:
+        shapes = {st.shape for st in spilled}
+        groups = [spilled] if len(shapes) == 1 else [[st] for st in spilled]
+        for group in groups:
+            for r0, r1 in group[0].row_blocks(RESIDUAL_BLOCK_BYTES):
+                r0, r1 = max(r0, lo), min(r1, hi)
+                if r0 >= r1:
+                    continue
+                blocks = [st.read_rows(r0, r1) for st in group]
+                apply(blocks, r0, r1)
+                for st, block in zip(group, blocks):
+                    st.write_rows(r0, block)
+    in_memory = [st for st in stacks if not isinstance(st, SpilledStack)]
+    if in_memory:
+        apply([st[:, lo:hi] for st in in_memory], lo, hi)
 
 
 def _apply_level_ground_gauge(fit, level, shared, sky_term, sun_cam, up, stacks):
@@ -3606,9 +3617,7 @@ def _apply_level_ground_gauge(fit, level, shared, sky_term, sun_cam, up, stacks)
     if any(st is not None for st in stacks):
         extra = np.zeros(sky_l.shape + (3,), np.float32)
         extra.reshape(-1, 3)[idx] = extra_c
-        for stack in stacks:
-            if stack is not None:
-                _subtract_lit_rank1(stack, E, extra, normals, sun_cam)
+        _subtract_lit_rank1(stacks, E, extra, normals, sun_cam)
     stats.update(
         applied=True,
         level_pixels=int(is_level.sum()),

@@ -958,8 +958,57 @@ pub fn shadow_frames(inp: &ShadowInputs) -> KernelResult<Vec<bool>> {
     Ok(out)
 }
 
+/// Pixels per tile of `luminance_time_stats`: a tile's keys (F x 256 x 4 bytes, 24 KiB at 24
+/// frames) stay in the L1 cache through the sorting network.
+const TIME_STATS_TILE: usize = 256;
+
+/// `f32::total_cmp`'s order as an `i32` key (and back: the map is its own inverse): sorting
+/// the keys sorts the values by `total_cmp`, with branchless integer min / max.
+#[inline(always)]
+fn total_order_key(v: f32) -> i32 {
+    let b = v.to_bits() as i32;
+    b ^ (((b >> 31) as u32) >> 1) as i32
+}
+
+#[inline(always)]
+fn from_total_order_key(k: i32) -> f32 {
+    f32::from_bits((k ^ (((k >> 31) as u32) >> 1) as i32) as u32)
+}
+
+/// Compare-exchange pairs `(a, b)`, `a < b`, of Batcher's odd-even merge sort for `n`
+/// elements (any `n`): applied in order, each putting the smaller at `a`, they sort.
+pub(crate) fn sorting_network(n: usize) -> Vec<(usize, usize)> {
+    let mut pairs = Vec::new();
+    let mut p = 1;
+    while p < n {
+        let mut k = p;
+        while k >= 1 {
+            let mut j = k % p;
+            while j + k < n {
+                for i in 0..k.min(n - j - k) {
+                    if (i + j) / (2 * p) == (i + j + k) / (2 * p) {
+                        pairs.push((i + j, i + j + k));
+                    }
+                }
+                j += 2 * k;
+            }
+            k /= 2;
+        }
+        p *= 2;
+    }
+    pairs
+}
+
 /// Per-pixel luminance statistics over time of a stack (F, P, 3): `(peak, mean, quantiles)`
 /// with quantiles (P, Q) by numpy's default linear interpolation between order statistics.
+///
+/// Pixels go through in tiles of `TIME_STATS_TILE`, frame-major (the frames' rows are read
+/// in order), and each tile's sequences are sorted at once by a sorting network on
+/// `total_cmp` keys, one compare-exchange over the whole tile at a time (vector code):
+/// the same order statistics as sorting each pixel's sequence (1 MP x 24: a pdqsort per pixel
+/// was most of the kernel's time). The mean sums in frame order as before, so every output
+/// is the same bits (`time_stats_match_the_per_pixel_sort_bitwise`) but where a sample is NaN:
+/// it sorts last here (numpy's order), whatever sign the arithmetic gave it.
 pub fn luminance_time_stats(
     frames: &[f32],
     nframes: usize,
@@ -974,41 +1023,67 @@ pub fn luminance_time_stats(
         return Err(invalid(format!("quantiles: must be in [0, 1], got {q}")));
     }
     let nq = quantiles.len();
+    let network = sorting_network(nframes);
     let mut peak = vec![0.0f32; npixels];
     let mut mean = vec![0.0f32; npixels];
     let mut qout = vec![0.0f32; npixels * nq];
+    const T: usize = TIME_STATS_TILE;
     peak.par_chunks_mut(CHUNK)
         .zip(mean.par_chunks_mut(CHUNK))
         .zip(qout.par_chunks_mut(CHUNK * nq.max(1)))
         .enumerate()
         .for_each(|(k, ((pk, mn), qo))| {
             let (p0, len) = (k * CHUNK, pk.len());
-            // Gather the chunk's luminance frame by frame (streaming), then per pixel.
-            let mut lum = vec![0.0f32; len * nframes];
-            for f in 0..nframes {
-                let fr = &frames[(f * npixels + p0) * 3..(f * npixels + p0 + len) * 3];
-                for (i, px) in fr.chunks_exact(3).enumerate() {
-                    lum[i * nframes + f] = luminance(px);
+            // keys[f * T + i]: frame f of the tile's pixel i
+            let mut keys = vec![0i32; nframes * T];
+            let mut sums = [0.0f64; T];
+            for t0 in (0..len).step_by(T) {
+                let n = T.min(len - t0);
+                for f in 0..nframes {
+                    let at = (f * npixels + p0 + t0) * 3;
+                    let row = &mut keys[f * T..f * T + n];
+                    for (i, (key, px)) in row
+                        .iter_mut()
+                        .zip(frames[at..at + n * 3].chunks_exact(3))
+                        .enumerate()
+                    {
+                        // A NaN sample as +NaN: it sorts last whatever sign the arithmetic
+                        // gave it (numpy's order), so the statistics do not hang on the sign.
+                        let v = luminance(px);
+                        let v = if v.is_nan() { f32::NAN } else { v };
+                        // f64 sum in frame order (`Iterator::sum` starts from -0.0: v0 exactly)
+                        sums[i] = if f == 0 { v as f64 } else { sums[i] + v as f64 };
+                        *key = total_order_key(v);
+                    }
                 }
-            }
-            for (i, seq) in lum.chunks_exact_mut(nframes).enumerate() {
-                let sum: f64 = seq.iter().map(|&v| v as f64).sum();
-                mn[i] = (sum / nframes as f64) as f32;
-                seq.sort_unstable_by(|a, b| a.total_cmp(b));
-                pk[i] = seq[nframes - 1];
-                for (j, &q) in quantiles.iter().enumerate() {
-                    let pos = q * (nframes - 1) as f64;
-                    let lo = pos.floor() as usize;
-                    let hi = (lo + 1).min(nframes - 1);
-                    let t = pos - lo as f64;
-                    let (a, b) = (seq[lo] as f64, seq[hi] as f64);
-                    // numpy's _lerp: from the nearer end, exact at both.
-                    let v = if t >= 0.5 {
-                        b - (b - a) * (1.0 - t)
-                    } else {
-                        a + (b - a) * t
-                    };
-                    qo[i * nq + j] = v as f32;
+                for &(a, b) in &network {
+                    let (head, tail) = keys.split_at_mut(b * T);
+                    let (ra, rb) = (&mut head[a * T..a * T + n], &mut tail[..n]);
+                    for (x, y) in ra.iter_mut().zip(rb.iter_mut()) {
+                        let (u, v) = (*x, *y);
+                        *x = u.min(v);
+                        *y = u.max(v);
+                    }
+                }
+                for i in 0..n {
+                    let seq = |j: usize| from_total_order_key(keys[j * T + i]);
+                    let px = t0 + i;
+                    mn[px] = (sums[i] / nframes as f64) as f32;
+                    pk[px] = seq(nframes - 1);
+                    for (j, &q) in quantiles.iter().enumerate() {
+                        let pos = q * (nframes - 1) as f64;
+                        let lo = pos.floor() as usize;
+                        let hi = (lo + 1).min(nframes - 1);
+                        let t = pos - lo as f64;
+                        let (a, b) = (seq(lo) as f64, seq(hi) as f64);
+                        // numpy's _lerp: from the nearer end, exact at both.
+                        let v = if t >= 0.5 {
+                            b - (b - a) * (1.0 - t)
+                        } else {
+                            a + (b - a) * t
+                        };
+                        qo[px * nq + j] = v as f32;
+                    }
                 }
             }
         });
@@ -1486,6 +1561,161 @@ mod tests {
         let sat = [true, false, false, false];
         inp.saturated = Some(&sat);
         assert_eq!(shadow_frames(&inp).unwrap(), vec![false; 4]);
+    }
+
+    /// The kernel before its sorting network (a pdqsort per pixel): the reference. It sorted
+    /// a NaN luminance by the sign its arithmetic gave it (-NaN first, inf - inf either way);
+    /// here, as in the kernel, every NaN is +NaN, last, as numpy sorts it.
+    fn luminance_time_stats_sorted(
+        frames: &[f32],
+        nframes: usize,
+        npixels: usize,
+        quantiles: &[f64],
+    ) -> KernelResult<(Vec<f32>, Vec<f32>, Vec<f32>)> {
+        check_len("frames", frames.len(), nframes * npixels * 3)?;
+        if nframes == 0 {
+            return Err(invalid("frames: need at least one frame".into()));
+        }
+        if let Some(q) = quantiles.iter().find(|q| !(0.0..=1.0).contains(*q)) {
+            return Err(invalid(format!("quantiles: must be in [0, 1], got {q}")));
+        }
+        let nq = quantiles.len();
+        let mut peak = vec![0.0f32; npixels];
+        let mut mean = vec![0.0f32; npixels];
+        let mut qout = vec![0.0f32; npixels * nq];
+        peak.par_chunks_mut(CHUNK)
+            .zip(mean.par_chunks_mut(CHUNK))
+            .zip(qout.par_chunks_mut(CHUNK * nq.max(1)))
+            .enumerate()
+            .for_each(|(k, ((pk, mn), qo))| {
+                let (p0, len) = (k * CHUNK, pk.len());
+                // Gather the chunk's luminance frame by frame (streaming), then per pixel.
+                let mut lum = vec![0.0f32; len * nframes];
+                for f in 0..nframes {
+                    let fr = &frames[(f * npixels + p0) * 3..(f * npixels + p0 + len) * 3];
+                    for (i, px) in fr.chunks_exact(3).enumerate() {
+                        // (the kernel's one change: NaN as +NaN, sorted last)
+                        let v = luminance(px);
+                        lum[i * nframes + f] = if v.is_nan() { f32::NAN } else { v };
+                    }
+                }
+                for (i, seq) in lum.chunks_exact_mut(nframes).enumerate() {
+                    let sum: f64 = seq.iter().map(|&v| v as f64).sum();
+                    mn[i] = (sum / nframes as f64) as f32;
+                    seq.sort_unstable_by(|a, b| a.total_cmp(b));
+                    pk[i] = seq[nframes - 1];
+                    for (j, &q) in quantiles.iter().enumerate() {
+                        let pos = q * (nframes - 1) as f64;
+                        let lo = pos.floor() as usize;
+                        let hi = (lo + 1).min(nframes - 1);
+                        let t = pos - lo as f64;
+                        let (a, b) = (seq[lo] as f64, seq[hi] as f64);
+                        // numpy's _lerp: from the nearer end, exact at both.
+                        let v = if t >= 0.5 {
+                            b - (b - a) * (1.0 - t)
+                        } else {
+                            a + (b - a) * t
+                        };
+                        qo[i * nq + j] = v as f32;
+                    }
+                }
+            });
+        Ok((peak, mean, qout))
+    }
+
+    #[test]
+    fn sorting_network_sorts() {
+        // Every 0-1 sequence up to 14 elements (the 0-1 principle: then it sorts anything),
+        // and random sequences with ties up to 70.
+        for n in 0..=14usize {
+            let net = sorting_network(n);
+            assert!(net.iter().all(|&(a, b)| a < b && b < n));
+            for bits in 0u32..(1 << n) {
+                let mut v: Vec<u8> = (0..n).map(|i| ((bits >> i) & 1) as u8).collect();
+                for &(a, b) in &net {
+                    if v[a] > v[b] {
+                        v.swap(a, b);
+                    }
+                }
+                assert!(v.windows(2).all(|w| w[0] <= w[1]), "n {n} bits {bits:b}");
+            }
+        }
+        let mut state = 7u64;
+        for n in [15usize, 16, 17, 23, 24, 25, 31, 33, 48, 70] {
+            let net = sorting_network(n);
+            for _ in 0..200 {
+                let mut v: Vec<u64> = (0..n)
+                    .map(|_| {
+                        state = state
+                            .wrapping_mul(6364136223846793005)
+                            .wrapping_add(1442695040888963407);
+                        (state >> 59) % 9
+                    })
+                    .collect();
+                let mut want = v.clone();
+                want.sort();
+                for &(a, b) in &net {
+                    if v[a] > v[b] {
+                        v.swap(a, b);
+                    }
+                }
+                assert_eq!(v, want, "n {n}");
+            }
+        }
+    }
+
+    #[test]
+    fn time_stats_match_the_per_pixel_sort_bitwise() {
+        // Random radiance with the values that order differently: NaN, +-0, +-inf,
+        // negatives, ties; pixel counts across the tile and chunk boundaries.
+        let mut state = 11u64;
+        let mut next = move || {
+            state = state
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            state >> 11
+        };
+        let specials = [
+            f32::NAN,
+            -f32::NAN,
+            0.0,
+            -0.0,
+            f32::INFINITY,
+            f32::NEG_INFINITY,
+            1e-30,
+        ];
+        for (nframes, npixels) in [
+            (1usize, 5usize),
+            (2, 300),
+            (3, 257),
+            (5, 4097),
+            (24, 9000),
+            (37, 700),
+        ] {
+            let frames: Vec<f32> = (0..nframes * npixels * 3)
+                .map(|_| {
+                    let r = next();
+                    match r % 16 {
+                        0 => specials[(r / 16 % specials.len() as u64) as usize],
+                        1 => -((r % 1000) as f32) / 997.0,
+                        2 => 0.25,
+                        _ => (r % 100_000) as f32 / 7919.0,
+                    }
+                })
+                .collect();
+            let qs = [0.0, 0.05, 0.3, 0.5, 0.95, 1.0];
+            let got = luminance_time_stats(&frames, nframes, npixels, &qs).unwrap();
+            let want = luminance_time_stats_sorted(&frames, nframes, npixels, &qs).unwrap();
+            // (a NaN's sign out of an addition is the hardware's choice, in either version)
+            let bits = |v: &Vec<f32>| {
+                v.iter()
+                    .map(|x| if x.is_nan() { u32::MAX } else { x.to_bits() })
+                    .collect::<Vec<u32>>()
+            };
+            assert_eq!(bits(&got.0), bits(&want.0), "peak, {nframes} frames");
+            assert_eq!(bits(&got.1), bits(&want.1), "mean, {nframes} frames");
+            assert_eq!(bits(&got.2), bits(&want.2), "quantiles, {nframes} frames");
+        }
     }
 
     #[test]
