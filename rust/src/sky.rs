@@ -579,89 +579,24 @@ pub fn fit_normal_sky(
         }
         bounds[frames] = n;
     }
-    let channel = |c: usize| -> (Vec<f64>, Vec<f64>) {
-        let y: Vec<f64> = (0..n).map(|i| samples.colour[i * 3 + c]).collect();
-        let w_alb: Vec<f64> = (0..n).map(|i| samples.albedo[i * 3 + c]).collect();
-        // Row i of A is w_alb[i] * Y_i; of A1, that times profile[frame_i, c].
-        let a1 = |i: usize, j: usize| w_alb[i] * basis[i][j] * profile[samples.frame[i] * 3 + c];
-        let mut wts = vec![1.0; n];
-        let mut g = vec![0.0; k];
-        let mut r = vec![0.0; n];
-        for _ in 0..3 {
-            let mut lhs = vec![0.0; k * k];
-            let mut rhs = vec![0.0; k];
-            for i in 0..n {
-                let wi = wts[i];
-                if wi == 0.0 {
-                    continue;
-                }
-                let row: [f64; 9] = std::array::from_fn(|j| if j < k { a1(i, j) } else { 0.0 });
-                for p in 0..k {
-                    let wp = wi * row[p];
-                    for q in 0..k {
-                        lhs[p * k + q] += wp * row[q];
-                    }
-                    rhs[p] += wp * y[i];
-                }
-            }
-            let tr: f64 = (0..k).map(|p| lhs[p * k + p]).sum();
-            for p in 0..k {
-                lhs[p * k + p] += 1e-12 * tr;
-            }
-            if solve_small(&mut lhs, &mut rhs, k).is_none() {
-                rhs.iter_mut().for_each(|v| *v = f64::NAN);
-            }
-            g = rhs;
-            for i in 0..n {
-                r[i] = y[i] - (0..k).map(|j| a1(i, j) * g[j]).sum::<f64>();
-            }
-            let s = robust_sigma(&r);
-            if s.is_nan() || s <= 0.0 {
-                break;
-            }
-            for i in 0..n {
-                wts[i] = tukey(r[i], s);
-            }
-        }
-        let lam = ridge * w_alb.iter().map(|v| v * v).sum::<f64>() / n.max(1) as f64;
-        let mut coeffs = vec![0.0; frames * k];
-        let mut res = vec![0.0; n];
-        for f in 0..frames {
-            let prior: Vec<f64> = g.iter().map(|v| profile[f * 3 + c] * v).collect();
-            let (lo, hi) = (bounds[f], bounds[f + 1]);
-            if lo == hi {
-                coeffs[f * k..(f + 1) * k].copy_from_slice(&prior);
-                continue;
-            }
-            let mut lhs = vec![0.0; k * k];
-            let mut rhs = vec![0.0; k];
-            for i in lo..hi {
-                let row: [f64; 9] =
-                    std::array::from_fn(|j| if j < k { w_alb[i] * basis[i][j] } else { 0.0 });
-                for p in 0..k {
-                    let wp = wts[i] * row[p];
-                    for q in 0..k {
-                        lhs[p * k + q] += wp * row[q];
-                    }
-                    rhs[p] += wp * y[i];
-                }
-            }
-            for p in 0..k {
-                lhs[p * k + p] += lam;
-                rhs[p] += lam * prior[p];
-            }
-            if solve_small(&mut lhs, &mut rhs, k).is_none() {
-                rhs.iter_mut().for_each(|v| *v = f64::NAN);
-            }
-            for i in lo..hi {
-                let pred: f64 = (0..k).map(|j| w_alb[i] * basis[i][j] * rhs[j]).sum();
-                res[i] = y[i] - pred;
-            }
-            coeffs[f * k..(f + 1) * k].copy_from_slice(&rhs);
-        }
-        (coeffs, res)
+    let fit = SkyChannelFit {
+        samples,
+        profile,
+        basis: &basis,
+        bounds: &bounds,
+        frames,
+        ridge,
     };
-    let per_channel: Vec<(Vec<f64>, Vec<f64>)> = (0..3).into_par_iter().map(channel).collect();
+    // K as a constant: the normal equations in fixed-size arrays, the loops unrolled (the same
+    // operations in the same order as with K at run time: the same bits).
+    let per_channel: Vec<(Vec<f64>, Vec<f64>)> = (0..3)
+        .into_par_iter()
+        .map(|c| match k {
+            1 => fit.channel::<1>(c),
+            4 => fit.channel::<4>(c),
+            _ => fit.channel::<9>(c),
+        })
+        .collect();
     let mut coeffs = vec![0.0; frames * k * 3];
     for (c, (cf, _)) in per_channel.iter().enumerate() {
         for f in 0..frames {
@@ -675,6 +610,103 @@ pub fn fit_normal_sky(
         coeffs,
         residual_rms: robust_sigma_owned(all),
     })
+}
+
+/// One channel of [`fit_normal_sky`] (its samples' basis rows and frame bounds made once).
+struct SkyChannelFit<'a> {
+    samples: &'a SkySamples<'a>,
+    profile: &'a [f64],
+    basis: &'a [[f64; 9]],
+    bounds: &'a [usize],
+    frames: usize,
+    ridge: f64,
+}
+
+impl SkyChannelFit<'_> {
+    /// Channel `c`'s per-frame coefficients (F, K) and residuals (N,).
+    fn channel<const K: usize>(&self, c: usize) -> (Vec<f64>, Vec<f64>) {
+        let (samples, profile, basis) = (self.samples, self.profile, self.basis);
+        let n = samples.frame.len();
+        let y: Vec<f64> = (0..n).map(|i| samples.colour[i * 3 + c]).collect();
+        let w_alb: Vec<f64> = (0..n).map(|i| samples.albedo[i * 3 + c]).collect();
+        // Row i of A is w_alb[i] * Y_i; of A1, that times profile[frame_i, c].
+        let a1 = |i: usize, j: usize| w_alb[i] * basis[i][j] * profile[samples.frame[i] * 3 + c];
+        let mut wts = vec![1.0; n];
+        let mut g = vec![0.0; K];
+        let mut r = vec![0.0; n];
+        for _ in 0..3 {
+            let mut lhs = [[0.0; K]; K];
+            let mut rhs = [0.0; K];
+            for i in 0..n {
+                let wi = wts[i];
+                if wi == 0.0 {
+                    continue;
+                }
+                let row: [f64; K] = std::array::from_fn(|j| a1(i, j));
+                for p in 0..K {
+                    let wp = wi * row[p];
+                    for q in 0..K {
+                        lhs[p][q] += wp * row[q];
+                    }
+                    rhs[p] += wp * y[i];
+                }
+            }
+            let tr: f64 = (0..K).map(|p| lhs[p][p]).sum();
+            for (p, row) in lhs.iter_mut().enumerate() {
+                row[p] += 1e-12 * tr;
+            }
+            if solve_small(lhs.as_flattened_mut(), &mut rhs, K).is_none() {
+                rhs.iter_mut().for_each(|v| *v = f64::NAN);
+            }
+            g = rhs.to_vec();
+            for i in 0..n {
+                r[i] = y[i] - (0..K).map(|j| a1(i, j) * g[j]).sum::<f64>();
+            }
+            let s = robust_sigma(&r);
+            if s.is_nan() || s <= 0.0 {
+                break;
+            }
+            for i in 0..n {
+                wts[i] = tukey(r[i], s);
+            }
+        }
+        let lam = self.ridge * w_alb.iter().map(|v| v * v).sum::<f64>() / n.max(1) as f64;
+        let mut coeffs = vec![0.0; self.frames * K];
+        let mut res = vec![0.0; n];
+        for f in 0..self.frames {
+            let prior: [f64; K] = std::array::from_fn(|j| profile[f * 3 + c] * g[j]);
+            let (lo, hi) = (self.bounds[f], self.bounds[f + 1]);
+            if lo == hi {
+                coeffs[f * K..(f + 1) * K].copy_from_slice(&prior);
+                continue;
+            }
+            let mut lhs = [[0.0; K]; K];
+            let mut rhs = [0.0; K];
+            for i in lo..hi {
+                let row: [f64; K] = std::array::from_fn(|j| w_alb[i] * basis[i][j]);
+                for p in 0..K {
+                    let wp = wts[i] * row[p];
+                    for q in 0..K {
+                        lhs[p][q] += wp * row[q];
+                    }
+                    rhs[p] += wp * y[i];
+                }
+            }
+            for p in 0..K {
+                lhs[p][p] += lam;
+                rhs[p] += lam * prior[p];
+            }
+            if solve_small(lhs.as_flattened_mut(), &mut rhs, K).is_none() {
+                rhs.iter_mut().for_each(|v| *v = f64::NAN);
+            }
+            for i in lo..hi {
+                let pred: f64 = (0..K).map(|j| w_alb[i] * basis[i][j] * rhs[j]).sum();
+                res[i] = y[i] - pred;
+            }
+            coeffs[f * K..(f + 1) * K].copy_from_slice(&rhs);
+        }
+        (coeffs, res)
+    }
 }
 
 /// Per-pixel multiplier of a [`NormalSky`] (its own `scale` ignored) from the pixel's own
@@ -1715,6 +1747,199 @@ mod tests {
             assert_eq!(bits(&got.0), bits(&want.0), "peak, {nframes} frames");
             assert_eq!(bits(&got.1), bits(&want.1), "mean, {nframes} frames");
             assert_eq!(bits(&got.2), bits(&want.2), "quantiles, {nframes} frames");
+        }
+    }
+
+    /// `fit_normal_sky` with K at run time (before its const-K version): the reference.
+    fn fit_normal_sky_reference(
+        samples: &SkySamples<'_>,
+        profile: &[f64],
+        frames: usize,
+        order: usize,
+        ridge: f64,
+    ) -> KernelResult<NormalSkyFit> {
+        let k = sh_len(order)?;
+        let n = samples.frame.len();
+        check_len("colour", samples.colour.len(), n * 3)?;
+        check_len("albedo", samples.albedo.len(), n * 3)?;
+        check_len("normals", samples.normals.len(), n * 3)?;
+        check_len("profile", profile.len(), frames * 3)?;
+        if samples.frame.iter().any(|&f| f >= frames) {
+            return Err(invalid("frame: index beyond the frame count".into()));
+        }
+        if samples.frame.windows(2).any(|w| w[0] > w[1]) {
+            return Err(invalid(
+                "frame: samples must be frame-major (sorted)".into(),
+            ));
+        }
+        // Basis rows once for all channels.
+        let basis: Vec<[f64; 9]> = (0..n)
+            .map(|i| {
+                let q = &samples.normals[i * 3..i * 3 + 3];
+                sh_basis([q[0], q[1], q[2]], order)
+            })
+            .collect();
+        let mut bounds = vec![0usize; frames + 1];
+        {
+            let mut i = 0;
+            for (f, b) in bounds.iter_mut().enumerate().skip(1) {
+                while i < n && samples.frame[i] < f {
+                    i += 1;
+                }
+                *b = i;
+            }
+            bounds[frames] = n;
+        }
+        let channel = |c: usize| -> (Vec<f64>, Vec<f64>) {
+            let y: Vec<f64> = (0..n).map(|i| samples.colour[i * 3 + c]).collect();
+            let w_alb: Vec<f64> = (0..n).map(|i| samples.albedo[i * 3 + c]).collect();
+            // Row i of A is w_alb[i] * Y_i; of A1, that times profile[frame_i, c].
+            let a1 =
+                |i: usize, j: usize| w_alb[i] * basis[i][j] * profile[samples.frame[i] * 3 + c];
+            let mut wts = vec![1.0; n];
+            let mut g = vec![0.0; k];
+            let mut r = vec![0.0; n];
+            for _ in 0..3 {
+                let mut lhs = vec![0.0; k * k];
+                let mut rhs = vec![0.0; k];
+                for i in 0..n {
+                    let wi = wts[i];
+                    if wi == 0.0 {
+                        continue;
+                    }
+                    let row: [f64; 9] = std::array::from_fn(|j| if j < k { a1(i, j) } else { 0.0 });
+                    for p in 0..k {
+                        let wp = wi * row[p];
+                        for q in 0..k {
+                            lhs[p * k + q] += wp * row[q];
+                        }
+                        rhs[p] += wp * y[i];
+                    }
+                }
+                let tr: f64 = (0..k).map(|p| lhs[p * k + p]).sum();
+                for p in 0..k {
+                    lhs[p * k + p] += 1e-12 * tr;
+                }
+                if solve_small(&mut lhs, &mut rhs, k).is_none() {
+                    rhs.iter_mut().for_each(|v| *v = f64::NAN);
+                }
+                g = rhs;
+                for i in 0..n {
+                    r[i] = y[i] - (0..k).map(|j| a1(i, j) * g[j]).sum::<f64>();
+                }
+                let s = robust_sigma(&r);
+                if s.is_nan() || s <= 0.0 {
+                    break;
+                }
+                for i in 0..n {
+                    wts[i] = tukey(r[i], s);
+                }
+            }
+            let lam = ridge * w_alb.iter().map(|v| v * v).sum::<f64>() / n.max(1) as f64;
+            let mut coeffs = vec![0.0; frames * k];
+            let mut res = vec![0.0; n];
+            for f in 0..frames {
+                let prior: Vec<f64> = g.iter().map(|v| profile[f * 3 + c] * v).collect();
+                let (lo, hi) = (bounds[f], bounds[f + 1]);
+                if lo == hi {
+                    coeffs[f * k..(f + 1) * k].copy_from_slice(&prior);
+                    continue;
+                }
+                let mut lhs = vec![0.0; k * k];
+                let mut rhs = vec![0.0; k];
+                for i in lo..hi {
+                    let row: [f64; 9] =
+                        std::array::from_fn(|j| if j < k { w_alb[i] * basis[i][j] } else { 0.0 });
+                    for p in 0..k {
+                        let wp = wts[i] * row[p];
+                        for q in 0..k {
+                            lhs[p * k + q] += wp * row[q];
+                        }
+                        rhs[p] += wp * y[i];
+                    }
+                }
+                for p in 0..k {
+                    lhs[p * k + p] += lam;
+                    rhs[p] += lam * prior[p];
+                }
+                if solve_small(&mut lhs, &mut rhs, k).is_none() {
+                    rhs.iter_mut().for_each(|v| *v = f64::NAN);
+                }
+                for i in lo..hi {
+                    let pred: f64 = (0..k).map(|j| w_alb[i] * basis[i][j] * rhs[j]).sum();
+                    res[i] = y[i] - pred;
+                }
+                coeffs[f * k..(f + 1) * k].copy_from_slice(&rhs);
+            }
+            (coeffs, res)
+        };
+        let per_channel: Vec<(Vec<f64>, Vec<f64>)> = (0..3).into_par_iter().map(channel).collect();
+        let mut coeffs = vec![0.0; frames * k * 3];
+        for (c, (cf, _)) in per_channel.iter().enumerate() {
+            for f in 0..frames {
+                for j in 0..k {
+                    coeffs[(f * k + j) * 3 + c] = cf[f * k + j];
+                }
+            }
+        }
+        let all: Vec<f64> = per_channel.into_iter().flat_map(|(_, r)| r).collect();
+        Ok(NormalSkyFit {
+            coeffs,
+            residual_rms: robust_sigma_owned(all),
+        })
+    }
+
+    #[test]
+    fn fit_normal_sky_matches_the_run_time_k_version_bitwise() {
+        // Random shadow samples (frame-major, some frames empty, outliers), orders 0, 1, 2:
+        // the const-K fit gives the same bits as the version with K at run time.
+        let mut state = 5u64;
+        let mut next = move || {
+            state = state
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            ((state >> 11) as f64) / (1u64 << 53) as f64
+        };
+        let (frames, n) = (7usize, 3000usize);
+        let mut frame: Vec<usize> = (0..n)
+            .map(|_| ((next() * frames as f64) as usize).min(frames - 1))
+            .collect();
+        frame.retain(|&f| f != 3); // an empty frame
+        frame.sort();
+        let n = frame.len();
+        let mut normals = Vec::with_capacity(n * 3);
+        for _ in 0..n {
+            let v = [next() - 0.5, next() - 0.5, next() - 0.5];
+            let l = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
+            normals.extend(v.iter().map(|x| x / l));
+        }
+        let albedo: Vec<f64> = (0..n * 3).map(|_| 0.2 + next()).collect();
+        let colour: Vec<f64> = (0..n * 3)
+            .map(|_| {
+                if next() < 0.03 {
+                    5.0 * next()
+                } else {
+                    0.1 * next()
+                }
+            })
+            .collect();
+        let profile: Vec<f64> = (0..frames * 3).map(|_| 0.5 + next()).collect();
+        let samples = SkySamples {
+            colour: &colour,
+            albedo: &albedo,
+            normals: &normals,
+            frame: &frame,
+        };
+        for order in 0..=2 {
+            let got = fit_normal_sky(&samples, &profile, frames, order, 5.0).unwrap();
+            let want = fit_normal_sky_reference(&samples, &profile, frames, order, 5.0).unwrap();
+            let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<u64>>();
+            assert_eq!(bits(&got.coeffs), bits(&want.coeffs), "order {order}");
+            assert_eq!(
+                got.residual_rms.to_bits(),
+                want.residual_rms.to_bits(),
+                "order {order}"
+            );
         }
     }
 
