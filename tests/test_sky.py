@@ -293,3 +293,28 @@ def test_frame_term_at_matches_frame_term_on_its_pixels():
         want = est.frame_term(f).reshape(-1, 3)[idx]
         np.testing.assert_allclose(at(f), want, rtol=1e-6, atol=1e-9)
         np.testing.assert_allclose(at(f, rows), want[rows], rtol=1e-6, atol=1e-9)
+
+
+def test_noise_sigma_is_the_numpy_version_bitwise():
+    # `_noise_sigma`'s medians run in Rust; the result must be the NumPy version's to the bit
+    # (float32 medians of the horizontal differences, the mean of the two middle values for
+    # an even count): scenes with texture and noise, odd and even difference counts, masks,
+    # NaN and saturated samples, a mask with no horizontal pair.
+    from solargonio.sky import _noise_sigma, _noise_sigma_numpy
+
+    rng = np.random.default_rng(8)
+    for F, H, W in ((24, 40, 57), (3, 33, 40), (2, 5, 2)):
+        frames = (
+            rng.uniform(0.0, 1.0, (F, H, W, 3)) * rng.uniform(0.5, 1.5, (1, H, W, 1))
+            + rng.normal(0.0, 0.01, (F, H, W, 3))
+        ).astype(np.float32)
+        frames[:, 1, 1] = np.nan
+        frames[0, 1, :] = 1.0  # a clipped row: ties
+        for mask in (np.ones((H, W), bool), rng.uniform(size=(H, W)) < 0.6):
+            want = _noise_sigma_numpy(frames, mask)
+            got = _noise_sigma(frames, mask)
+            assert got == want and want > 0.0, (F, H, W, got, want)
+    lonely = np.zeros((6, 6), bool)
+    lonely[::2, ::2] = True  # no two horizontal neighbours
+    frames = rng.uniform(0.0, 1.0, (4, 6, 6, 3)).astype(np.float32)
+    assert _noise_sigma(frames, lonely) == _noise_sigma_numpy(frames, lonely) == 0

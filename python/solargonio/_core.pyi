@@ -385,6 +385,11 @@ def sky_shadow_frames(
 ) -> np.ndarray:
     """(F, H, W) bool attached/cast shadow frames (see solargonio.sky.shadow_frames)."""
 
+def sky_horizontal_mad(luminance: np.ndarray, mask: np.ndarray) -> float | None:
+    """Median absolute deviation (float32, as numpy.median) of the horizontal neighbour
+    differences of (K, H, W) float32 luminance images where the (H, W) bool mask holds at both
+    pixels, the finite ones; None when there is none."""
+
 def sky_time_stats(frames: np.ndarray, quantiles: list[float]) -> dict[str, np.ndarray]:
     """Per-pixel luminance over time of (F, H, W, 3) float32: peak, mean (H, W) float32 and
     quantiles (H, W, Q) float32 (linear interpolation, as numpy.quantile)."""

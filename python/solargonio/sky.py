@@ -162,6 +162,20 @@ def _noise_sigma(frames: np.ndarray, mask: np.ndarray) -> float:
     is the per-sample noise (difference / sqrt(2)), pooled over a few frames.
     """
     f_idx = np.linspace(0, frames.shape[0] - 1, min(4, frames.shape[0])).astype(int)
+    lum = np.stack([_luminance(frames[f]) for f in f_idx])
+    # The differences and their two medians in Rust (selection instead of numpy's partition
+    # of copies of ~4 M values at 1 MP, six calls per run): the same float32 medians as
+    # `_robust_sigma` of the concatenated differences (`_noise_sigma_numpy`, its test's
+    # reference), the same arithmetic after them.
+    mad = _core.sky_horizontal_mad(lum, np.ascontiguousarray(mask, dtype=bool))
+    if mad is None:
+        return 0.0
+    return float(1.4826 * np.float32(mad)) / np.sqrt(2.0)
+
+
+def _noise_sigma_numpy(frames: np.ndarray, mask: np.ndarray) -> float:
+    """`_noise_sigma` in NumPy (before its Rust core): the reference of its test."""
+    f_idx = np.linspace(0, frames.shape[0] - 1, min(4, frames.shape[0])).astype(int)
     both = mask[:, 1:] & mask[:, :-1]
     diffs = []
     for f in f_idx:

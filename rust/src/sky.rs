@@ -1031,6 +1031,58 @@ pub(crate) fn sorting_network(n: usize) -> Vec<(usize, usize)> {
     pairs
 }
 
+/// numpy's `median` of float32 values (no NaN): the middle order statistic, or for an even
+/// count the float32 mean of the two middle ones, `(lo + hi) / 2`.
+fn median_f32(v: &mut [f32]) -> f32 {
+    let n = v.len();
+    let (_, hi, _) = v.select_nth_unstable_by(n / 2, |a, b| a.total_cmp(b));
+    let hi = *hi;
+    if n % 2 == 1 {
+        return hi;
+    }
+    let lo = v[..n / 2].iter().copied().fold(f32::NEG_INFINITY, f32::max);
+    (lo + hi) / 2.0
+}
+
+/// The noise level's core (the Python `sky._noise_sigma`): over `images` luminance images
+/// (K, H, W) the horizontal neighbour differences `y[r, c + 1] - y[r, c]` where `mask` holds at
+/// both pixels, the finite ones; returns their median absolute deviation
+/// `median(|d - median(d)|)` as numpy computes it in float32 (selection instead of numpy's
+/// partition of copies: the same order statistics, the same bits), None when no difference
+/// is finite.
+pub fn horizontal_difference_mad(
+    lum: &[f32],
+    images: usize,
+    height: usize,
+    width: usize,
+    mask: &[bool],
+) -> KernelResult<Option<f32>> {
+    check_len("luminance", lum.len(), images * height * width)?;
+    check_len("mask", mask.len(), height * width)?;
+    let mut d: Vec<f32> = Vec::new();
+    for img in lum.chunks_exact((height * width).max(1)).take(images) {
+        for (row, m) in img
+            .chunks_exact(width.max(1))
+            .zip(mask.chunks_exact(width.max(1)))
+        {
+            for c in 0..width.saturating_sub(1) {
+                if m[c] && m[c + 1] {
+                    let v = row[c + 1] - row[c];
+                    if v.is_finite() {
+                        d.push(v);
+                    }
+                }
+            }
+        }
+    }
+    if d.is_empty() {
+        return Ok(None);
+    }
+    let med = median_f32(&mut d);
+    d.iter_mut().for_each(|x| *x = (*x - med).abs());
+    Ok(Some(median_f32(&mut d)))
+}
+
 /// Per-pixel luminance statistics over time of a stack (F, P, 3): `(peak, mean, quantiles)`
 /// with quantiles (P, Q) by numpy's default linear interpolation between order statistics.
 ///
@@ -1941,6 +1993,65 @@ mod tests {
                 "order {order}"
             );
         }
+    }
+
+    #[test]
+    fn horizontal_difference_mad_is_the_sorted_median_of_deviations() {
+        // Against medians by a full sort (numpy's definition: the mean of the two middle
+        // values for an even count, in float32), odd and even counts, NaN / inf samples and
+        // masked pixels left out, and no finite difference at all.
+        let mut state = 3u64;
+        let mut next = move || {
+            state = state
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            ((state >> 40) as f32) / (1u64 << 24) as f32
+        };
+        let sorted_median = |v: &mut Vec<f32>| {
+            v.sort_by(|a, b| a.total_cmp(b));
+            let n = v.len();
+            if n % 2 == 1 {
+                v[n / 2]
+            } else {
+                (v[n / 2 - 1] + v[n / 2]) / 2.0
+            }
+        };
+        for (images, h, w) in [(1usize, 3usize, 4usize), (4, 17, 9), (3, 20, 20), (2, 1, 1)] {
+            let lum: Vec<f32> = (0..images * h * w)
+                .map(|_| {
+                    let r = next();
+                    if r < 0.02 {
+                        f32::NAN
+                    } else if r < 0.03 {
+                        f32::INFINITY
+                    } else {
+                        (r * 1000.0).round() / 100.0
+                    }
+                })
+                .collect();
+            let mask: Vec<bool> = (0..h * w).map(|_| next() < 0.8).collect();
+            let mut d = Vec::new();
+            for k in 0..images {
+                for r in 0..h {
+                    for c in 0..w.saturating_sub(1) {
+                        let (i, j) = (k * h * w + r * w + c, r * w + c);
+                        let v = lum[i + 1] - lum[i];
+                        if mask[j] && mask[j + 1] && v.is_finite() {
+                            d.push(v);
+                        }
+                    }
+                }
+            }
+            let got = horizontal_difference_mad(&lum, images, h, w, &mask).unwrap();
+            if d.is_empty() {
+                assert!(got.is_none());
+                continue;
+            }
+            let med = sorted_median(&mut d.clone());
+            let mut dev: Vec<f32> = d.iter().map(|x| (x - med).abs()).collect();
+            assert_eq!(got.unwrap().to_bits(), sorted_median(&mut dev).to_bits());
+        }
+        assert!(horizontal_difference_mad(&[0.0; 5], 1, 2, 3, &[true; 6]).is_err());
     }
 
     #[test]

@@ -320,6 +320,30 @@ fn sky_time_stats<'py>(
     Ok(out)
 }
 
+/// Median absolute deviation (float32, numpy's median) of the horizontal neighbour
+/// differences of (K, H, W) float32 luminance images where the (H, W) mask holds at both
+/// pixels, the finite ones; None when there is none.
+#[pyfunction]
+fn sky_horizontal_mad(
+    py: Python<'_>,
+    luminance: PyReadonlyArrayDyn<'_, f32>,
+    mask: PyReadonlyArrayDyn<'_, bool>,
+) -> PyResult<Option<f32>> {
+    let shape = luminance.shape().to_vec();
+    if shape.len() != 3 {
+        return Err(PyValueError::new_err(format!(
+            "luminance: expected (K, H, W), got shape {shape:?}"
+        )));
+    }
+    check_shape("mask", mask.shape(), &shape[1..])?;
+    let (lu, ma) = (
+        contiguous("luminance", &luminance)?,
+        contiguous("mask", &mask)?,
+    );
+    py.allow_threads(|| sky::horizontal_difference_mad(lu, shape[0], shape[1], shape[2], ma))
+        .map_err(to_py_err)
+}
+
 /// Per-pixel colour sums over the valid samples of a stack: lit_sum (H, W, 3) over the
 /// frames with `n . s > min_cos`, all_sum (H, W, 3) and lit_count (H, W) int32.
 #[pyfunction]
@@ -532,6 +556,7 @@ pub(crate) fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(sky_fit_normal_model, m)?)?;
     m.add_function(wrap_pyfunction!(sky_shadow_frames, m)?)?;
     m.add_function(wrap_pyfunction!(sky_time_stats, m)?)?;
+    m.add_function(wrap_pyfunction!(sky_horizontal_mad, m)?)?;
     m.add_function(wrap_pyfunction!(sky_lit_colour_sums, m)?)?;
     m.add_function(wrap_pyfunction!(sky_own_colour_sums, m)?)?;
     m.add_function(wrap_pyfunction!(sky_apply_rounds, m)?)?;
