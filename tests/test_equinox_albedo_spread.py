@@ -66,3 +66,37 @@ def test_uncertainty_ranks_the_error_on_a_textured_scene(monkeypatch):
     # error) 0.39 -> 0.74. Bounds: clearly positive and clearly better than without the term.
     assert after > 0.6, (before, after)
     assert after > before + 0.2, (before, after)
+
+
+def test_height_weights_keep_the_noise_term_at_the_equinox():
+    from types import SimpleNamespace
+
+    from solargonio.outdoor import _height_weights
+
+    unc = np.array([[20.0, 2.0, np.nan]])
+    noise = np.array([[1.0, 2.0, np.nan]])
+    conf = 0.5 / (1.0 + (np.nan_to_num(unc, nan=90.0) / 5.0) ** 2)  # a halved prior pixel
+    # Without the equinox stage: the confidence itself.
+    assert np.allclose(_height_weights(conf, unc, None), conf)
+    eq = SimpleNamespace(result=SimpleNamespace(noise_uncertainty_deg=noise))
+    w = _height_weights(conf, unc, eq)
+    # The uncertainty term swapped for the noise's (the other factors, here 0.5, kept).
+    assert np.isclose(w[0, 0], 0.5 / (1.0 + (1.0 / 5.0) ** 2))
+    assert np.isclose(w[0, 1], conf[0, 1])
+    assert np.isclose(w[0, 2], conf[0, 2])  # unknown uncertainty: left as it was
+
+
+def test_noise_uncertainty_is_the_part_without_the_spread():
+    sc = composite_scene(40.0, "2026-03-20", 48, seed=7)
+    eq = equinox_stage(sc)
+    u, n = eq.uncertainty_deg, eq.noise_uncertainty_deg
+    fin = np.isfinite(u)
+    assert np.array_equal(fin, np.isfinite(n))
+    assert np.all(n[fin] <= u[fin] + 1e-4)
+    # On the curved two-fold pixels the texture's spread adds to the noise: measured on this
+    # 48 px scene (108 pixels) medians 6.1 -> 11.9 deg; bound 1.5x.
+    curved = fin & eq.ambiguous & ((eq.flags & albedo.EquinoxFlag.PLANAR) == 0)
+    assert np.median(u[curved]) > 1.5 * np.median(n[curved]), (
+        np.median(n[curved]),
+        np.median(u[curved]),
+    )

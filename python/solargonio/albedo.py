@@ -530,6 +530,9 @@ class EquinoxNormals:
     report: dict = field(default_factory=dict)
     #: Pixels whose normal is the level-ground prior's zenith (H, W) bool (see `_ground_prior`).
     ground: np.ndarray | None = None
+    #: The part of `uncertainty_deg` from the fit's noise alone (without the albedo's spread,
+    #: `_albedo_spread`) [degrees] (H, W): the pipeline's height solve weights by it.
+    noise_uncertainty_deg: np.ndarray | None = None
 
 
 def _robust_upper(values: np.ndarray, q: float) -> float:
@@ -2081,18 +2084,23 @@ def _solve(fit, m_, material, segment, p, up, ray, o, scale_segment=None) -> Equ
     spread = _albedo_spread(mag, albedo, good & ~planar & ~ground, segment, material)
     # A planar segment's r rests on the sky model's ratio: its relative error.
     spread = np.where(planar, sky_model_error, spread)
-    dr = np.hypot(np.sqrt(var_mag) / np.where(good, albedo, 1.0), spread * np.nan_to_num(r))
+    dr_noise = np.sqrt(var_mag) / np.where(good, albedo, 1.0)
+    dr = np.hypot(dr_noise, spread * np.nan_to_num(r))
     # n_p = sqrt(1 - r^2): d(angle) = dr / sqrt(1 - r^2) (capped at the sqrt behaviour
     # at the plane, sqrt(2 dr)), plus the in-plane direction's error dm/|m|.
-    dang = np.minimum(dr / np.maximum(np_, 1e-6), np.sqrt(2.0 * dr))
     ddir = np.sqrt(var_mag) / np.maximum(mag, 1e-12)
-    unc = np.degrees(np.hypot(dang, ddir))
+    unc, unc_noise = (
+        np.degrees(np.hypot(np.minimum(d / np.maximum(np_, 1e-6), np.sqrt(2.0 * d)), ddir))
+        for d in (dr, dr_noise)
+    )
     if ground.any():
         # The prior's error as far as the data see it: the in-plane direction's offset from
         # the zenith's and its own noise (a meridian tilt is invisible here, see _ground_prior).
         off = np.arccos(np.clip(mhat @ ((up - float(up @ p) * p) / u_perp_len), -1.0, 1.0))
         unc = np.where(ground, np.degrees(np.hypot(off, ddir)), unc)
+        unc_noise = np.where(ground, unc, unc_noise)
     unc[~good] = np.nan
+    unc_noise[~good] = np.nan
     flags[good & (unc > o["max_uncertainty_deg"])] |= np.uint16(EquinoxFlag.ILL_CONDITIONED)
 
     normals = np.where(ambiguous[..., None], n1, known)
@@ -2204,6 +2212,7 @@ def _solve(fit, m_, material, segment, p, up, ray, o, scale_segment=None) -> Equ
         resolution=res,
         report=report,
         ground=ground,
+        noise_uncertainty_deg=unc_noise.astype(np.float32),
     )
 
 

@@ -2774,7 +2774,7 @@ def _run(
             # 46, 8.1 -> 4.1 s CPU; the gradient misfit equal to 4 digits).
             solve = dict(
                 mask=lit_mask,
-                weights=np.nan_to_num(conf),
+                weights=_height_weights(conf, unc_deg, equinox),
                 camera=inp.camera,
                 tol=HEIGHT_TOLERANCE,
                 max_iterations=500,
@@ -3145,6 +3145,26 @@ def _ground_sky_estimate(frames, ground, saturated, sun_cam, irradiance, sky_rat
         reason="level ground: sky from each pixel's own sequence with the known up",
         noise_sigma=float(noise),
     )
+
+
+def _height_weights(conf, unc_deg, equinox):
+    """The height solve's weights (H, W): the confidence, except that at the equinox its
+    uncertainty term is the fit's noise alone (`EquinoxNormals.noise_uncertainty_deg`), not
+    the albedo's spread within a segment (`solargonio.albedo._albedo_spread`). That spread
+    ranks the normals' error (Spearman over the bench's seeds 7-11 at 40 N -0.40 -> -0.69) but,
+    as a weight, reshapes each object along its albedo's r: synth equinox height rms over seeds
+    7-11 40 N 15.2 -> 16.3 px, 65 N 23.5 -> 24.6 (bench/pbr/RESULTS.md, eq5)."""
+    w = np.nan_to_num(np.asarray(conf, np.float64))
+    noise = None if equinox is None else equinox.result.noise_uncertainty_deg
+    if noise is None:
+        return w.astype(np.float32)
+    unc = np.asarray(unc_deg, np.float64)
+    noise = np.asarray(noise, np.float64)
+    ok = np.isfinite(unc) & np.isfinite(noise)
+    swap = (1.0 + (np.where(ok, unc, 0.0) / 5.0) ** 2) / (
+        1.0 + (np.where(ok, noise, 0.0) / 5.0) ** 2
+    )
+    return np.where(ok, w * swap, w).astype(np.float32)
 
 
 def _open_ground(level: np.ndarray, mask: np.ndarray) -> np.ndarray:
