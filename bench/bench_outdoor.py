@@ -478,7 +478,8 @@ def _child(mode: str, *args: str) -> None:
         import solargonio.outdoor  # noqa: F401
 
         t, extra = 0.0, 0
-    print(f"RESULT {t} {_peak_rss_bytes()} {extra}")
+    ru = resource.getrusage(resource.RUSAGE_SELF)
+    print(f"RESULT {t} {_peak_rss_bytes()} {extra} {ru.ru_utime + ru.ru_stime}")
 
 
 def _peak_rss_bytes() -> int:
@@ -494,7 +495,7 @@ def _peak_rss_bytes() -> int:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
 
 
-def _spawn(mode: str, *args) -> tuple[float, int, int]:
+def _spawn(mode: str, *args) -> tuple[float, int, int, float]:
     res = subprocess.run(
         [sys.executable, __file__, "--child", mode, *map(str, args)],
         capture_output=True,
@@ -504,8 +505,8 @@ def _spawn(mode: str, *args) -> tuple[float, int, int]:
     line = [ln for ln in res.stdout.splitlines() if ln.startswith("RESULT")]
     if not line:
         raise RuntimeError(res.stderr[-3000:])
-    _, t, rss, extra = line[-1].split()
-    return float(t), int(rss), int(extra)
+    _, t, rss, extra, cpu = line[-1].split()
+    return float(t), int(rss), int(extra), float(cpu)
 
 
 def part2(repeat):
@@ -549,6 +550,10 @@ def part2(repeat):
         "decode_s (median)": t_dec,
         "run_s (median, all outputs written)": t_run,
         "run / decode": t_run / t_dec,
+        # the child process's CPU seconds (all threads; the machine is shared, so wall times
+        # move with the load far more than these)
+        "decode_cpu_s (median)": statistics.median(d[3] for d in dec),
+        "run_cpu_s (median)": statistics.median(r[3] for r in runs),
         "decode_peak_MB": max(d[1] for d in dec) / 2**20,
         "run_peak_MB": rss_run / 2**20,
         "interpreter_MB": base_rss / 2**20,
