@@ -54,3 +54,21 @@ def height_rms_px(height, truth) -> float:
     ok = np.isfinite(h) & np.isfinite(t)
     d = h[ok] - t[ok]
     return float(np.sqrt(np.mean((d - np.median(d)) ** 2)))
+
+
+def solstice_day(cam_from_enu, lat: float = 40.0, decl: float = 23.44, n_frames: int = 24):
+    """Sun directions (camera frame, rows) of one day at ``lat`` [deg N] and declination
+    ``decl`` [deg] above 8 deg of elevation, on the cone ``p . s = sin(decl)`` about the
+    celestial pole p, and the pole (camera frame); ``cam_from_enu`` (3, 3) maps ENU to camera."""
+    phi, dec = np.radians(lat), np.radians(decl)
+    pole = np.array([0.0, np.cos(phi), np.sin(phi)])  # ENU
+    east = np.array([1.0, 0.0, 0.0])
+    south_up = np.cross(pole, east)  # in the meridian plane, perpendicular to the pole
+    hours = np.linspace(-np.pi, np.pi, 721)
+    s = (
+        np.cos(dec) * (-np.cos(hours)[:, None] * south_up - np.sin(hours)[:, None] * east)
+        + np.sin(dec) * pole
+    )
+    s = s[s[:, 2] > np.sin(np.radians(8.0))]
+    s = s[np.linspace(0, len(s) - 1, n_frames).round().astype(int)]
+    return s @ np.asarray(cam_from_enu).T, np.asarray(cam_from_enu) @ pole

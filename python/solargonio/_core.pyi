@@ -139,7 +139,8 @@ def fit_normals_core(
     """Robust per-pixel normals with joint per-frame irradiance. intensity (F, H, W) or
     (F, H, W, C) float32; ambient (H, W[, C]) or (F, H, W[, C]) float32; sky_ratio (F,)
     and up_cam (3,) float64. Returns "normals", "n1", "n2" (H, W, 3), "albedo" (H, W[, C]),
-    "uncertainty_deg", "residual_rms", "confidence" (H, W) float32, "lit_count" uint16,
+    "uncertainty_deg", "residual_rms", "confidence" (H, W) float32, "weak_axis" (H, W, 3) and
+    "strong_uncertainty_deg" (H, W) float32 (NaN where two-fold or unknown), "lit_count" uint16,
     "ambiguous" bool, "flags" uint16 (H, W), "irradiance" (F,) float64,
     "irradiance_estimated", "irradiance_rounds", "noise_sigma", "albedo_prior", "pole",
     "path_offset_deg", "path_spread_deg", "path_condition"."""
@@ -155,6 +156,27 @@ def broad_highlight_counts_core(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Per pixel (rows, W) int32: valid bright frames and those of them with a separated
     specular above the level (the broad-highlight detection)."""
+
+def pool_weak_component_core(
+    normals: np.ndarray,  # (H, W, 3) float32
+    weak_axis: np.ndarray,  # (H, W, 3) float32
+    weak_sd_deg: np.ndarray,  # (H, W) float32
+    strong_sd_deg: np.ndarray,  # (H, W) float32
+    active: np.ndarray,  # (H, W) bool
+    *,
+    radius: int = 3,
+    strong_sigmas: float = 3.0,
+    strong_slope_deg: float = 1.5,
+    weak_sigmas: float = 2.0,
+    prior_deg: float = 0.5,
+    consistency_sigmas: float = 3.0,
+    min_neighbours: int = 6,
+    max_angle_deg: float = 30.0,
+    quadratic: bool = False,
+) -> dict[str, Any]:
+    """The weak normal component pooled over agreeing neighbours (see
+    `solargonio.normals.pool_weak_component`). Returns "normals" (H, W, 3), "weak_sd_deg",
+    "prior_share" (H, W) float32 and "neighbours" (H, W) uint16."""
 
 def broad_lobe_normals_core(
     luminance: np.ndarray,

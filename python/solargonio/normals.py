@@ -69,7 +69,9 @@ __all__ = [
     "PeakNormals",
     "fit_normals",
     "material_labels",
+    "pool_weak_component",
     "thesis_normals",
+    "WeakPool",
 ]
 
 
@@ -233,6 +235,14 @@ class NormalsFit:
     path_spread_deg: float
     #: ``sqrt(lambda_min/lambda_max)`` of ``sum s s^T``: 0 for a great circle.
     path_condition: float
+    #: The worst direction of ``uncertainty_deg`` (the weak axis): unit tangent vector at the
+    #: normal along which the unit normal's covariance is largest, float32 (H, W, 3); over one
+    #: day close to the celestial pole's tangent projection (see the module notes). NaN where
+    #: the pixel is two-fold or unknown.
+    weak_axis: np.ndarray | None = None
+    #: 1-sigma angular uncertainty across the weak axis [degrees], (H, W); NaN where
+    #: ``weak_axis`` is.
+    strong_uncertainty_deg: np.ndarray | None = None
 
     @property
     def valid(self) -> np.ndarray:
@@ -726,4 +736,137 @@ def fit_normals(
         path_offset_deg=float(d["path_offset_deg"]),
         path_spread_deg=float(d["path_spread_deg"]),
         path_condition=float(d["path_condition"]),
+        weak_axis=d["weak_axis"],
+        strong_uncertainty_deg=d["strong_uncertainty_deg"],
+    )
+
+
+@dataclass(frozen=True)
+class WeakPool:
+    """Result of `pool_weak_component`. Maps are (H, W[, 3]), camera frame."""
+
+    #: Unit normals with the weak component fused with the neighbours' (others copied),
+    #: float32 (H, W, 3), NaN where the input is.
+    normals: np.ndarray
+    #: 1-sigma sd along the weak axis after the fusion [degrees] (the input's where not
+    #: pooled), float32 (H, W).
+    weak_sd_deg: np.ndarray
+    #: The neighbours' weight in the fused weak component, in [0, 1) (0: not pooled, the
+    #: pixel's own reading), float32 (H, W).
+    prior_share: np.ndarray
+    #: Neighbours in the pool's final plane fit (0 where not pooled), uint16 (H, W).
+    neighbours: np.ndarray
+
+    @property
+    def pooled(self) -> np.ndarray:
+        """Pixels whose weak component took the neighbours' pool, (H, W) bool."""
+        return self.neighbours > 0
+
+
+def pool_weak_component(
+    normals,
+    weak_axis,
+    weak_sd_deg,
+    strong_sd_deg,
+    active=None,
+    *,
+    radius: int = 3,
+    strong_sigmas: float = 3.0,
+    strong_slope_deg: float = 1.5,
+    weak_sigmas: float = 2.0,
+    prior_deg: float = 0.5,
+    consistency_sigmas: float = 3.0,
+    min_neighbours: int = 6,
+    max_angle_deg: float = 30.0,
+    quadratic: bool = False,
+) -> WeakPool:
+    """The weak normal component pooled over the neighbours that agree (a piecewise-smooth prior).
+
+    Over one day ``p . s_f = sin(delta)`` for every sun direction, so a pixel's own data fix
+    its normal's component along the weak axis (close to the celestial pole's tangent
+    projection) far worse than across it; sensor noise goes mostly there. Per pixel, the
+    neighbours' weak components (read in the pixel's tangent plane) within a window are fitted
+    by a weighted plane in image position (weights = inverse variances along the axis; a
+    plane of normals stays a plane, a linear change is not flattened, a one-sided window at an
+    outline is not biased), and the plane's value at the pixel is fused with the pixel's own
+    reading by their variances. Only the weak component moves.
+
+    Parameters
+    ----------
+    normals : (H, W, 3) float
+        Unit normals, camera frame; NaN = unknown (copied, never pooled from).
+    weak_axis : (H, W, 3) float
+        Unit weak axis per pixel (`NormalsFit.weak_axis`); NaN: the pixel takes no part.
+    weak_sd_deg, strong_sd_deg : (H, W) float
+        1-sigma sd along and across the weak axis [degrees] (`NormalsFit.uncertainty_deg`,
+        `NormalsFit.strong_uncertainty_deg`).
+    active : (H, W) bool, optional
+        Pixels that take part (as pool and as source); default every usable pixel.
+    radius : int
+        Half-size of the square window [px] (1-32).
+    strong_sigmas, strong_slope_deg : float
+        A neighbour joins only if its strong component is within ``strong_sigmas`` combined
+        sd plus ``strong_slope_deg`` [degrees] per pixel of distance of the pixel's: creases
+        and outlines show in the component the data measure.
+    weak_sigmas : float
+        Neighbours off the fitted plane by more than this many sd are dropped and the plane
+        refitted (a crease along the weak axis, outliers).
+    prior_deg : float
+        The prior's own tolerance [degrees]: the weak component's sd about the local plane,
+        added to the pool's variance.
+    consistency_sigmas : float
+        A pixel whose own reading is farther than this many sd from the pool keeps it.
+    min_neighbours : int
+        Fewest neighbours for a pool.
+    max_angle_deg : float
+        Neighbours whose normal is farther than this [degrees] never take part.
+    quadratic : bool
+        A quadratic in image position as the local model instead of a plane: unbiased where
+        the surface curves, at about 4x the variance of the value at the pixel.
+
+    Returns
+    -------
+    WeakPool
+
+    Notes
+    -----
+    The pool's variance is ``(M^-1)_00`` of the weighted plane fit (``M = X^T W X``; exact for
+    independent pixel noise) plus ``prior_deg^2``; the fused variance
+    ``1 / (1 / v_own + 1 / v_pool)`` is the new weak sd, so a pixel's uncertainty drops only
+    by what its pooled neighbours justify. Errors the neighbours share (a sky left in all of
+    them) are not reduced. Every pixel is read from the input (one Jacobi sweep).
+    """
+    n = np.asarray(normals)
+    if n.ndim != 3 or n.shape[2] != 3:
+        raise InputError(f"normals: expected shape (H, W, 3), got {n.shape}")
+    h, w = n.shape[:2]
+    n = np.ascontiguousarray(n, dtype=np.float32)
+    wa = _optional(weak_axis, (h, w, 3), np.float32, "weak_axis")
+    sw = _optional(weak_sd_deg, (h, w), np.float32, "weak_sd_deg")
+    ss = _optional(strong_sd_deg, (h, w), np.float32, "strong_sd_deg")
+    if wa is None or sw is None or ss is None:
+        raise InputError("weak_axis, weak_sd_deg and strong_sd_deg are required")
+    act = np.ones((h, w), bool) if active is None else _optional(active, (h, w), bool, "active")
+    d = _call(
+        _core.pool_weak_component_core,
+        n,
+        wa,
+        sw,
+        ss,
+        act,
+        radius=int(radius),
+        strong_sigmas=float(strong_sigmas),
+        strong_slope_deg=float(strong_slope_deg),
+        weak_sigmas=float(weak_sigmas),
+        prior_deg=float(prior_deg),
+        consistency_sigmas=float(consistency_sigmas),
+        min_neighbours=int(min_neighbours),
+        max_angle_deg=float(max_angle_deg),
+        quadratic=bool(quadratic),
+    )
+    return WeakPool(
+        normals=d["normals"],
+        weak_sd_deg=d["weak_sd_deg"],
+        prior_share=d["prior_share"],
+        neighbours=d["neighbours"],
     )

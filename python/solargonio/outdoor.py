@@ -126,6 +126,12 @@ FLAG_LEVEL_GROUND_SKY = 8192
 #: Mitsuba renders; the data do not determine them, so the normal is unknown (NaN). Near a
 #: great circle the equinox stage decides them instead and this flag is not used.
 FLAG_PRIOR_ONLY = 16384
+#: The normal's weak component (along the fit's weak axis, `normals.NormalsFit.weak_axis`:
+#: over one day close to the pole's tangent direction, which a pixel's own data fix worst) is
+#: mostly its neighbours' (`normals.pool_weak_component`: the pool's weight above
+#: ``WEAK_POOL_FLAG_SHARE``): a piecewise-smooth prior, not the pixel's own measurement. Its
+#: uncertainty and confidence are the fused ones.
+FLAG_WEAK_POOLED = 32768
 
 FLAG_BITS = {
     "OUTSIDE": FLAG_OUTSIDE,
@@ -143,6 +149,7 @@ FLAG_BITS = {
     "GROUND_PRIOR": FLAG_GROUND_PRIOR,
     "LEVEL_GROUND_SKY": FLAG_LEVEL_GROUND_SKY,
     "PRIOR_ONLY": FLAG_PRIOR_ONLY,
+    "WEAK_POOLED": FLAG_WEAK_POOLED,
 }
 
 _LUMA = np.array([0.2126, 0.7152, 0.0722], dtype=np.float32)
@@ -1306,6 +1313,8 @@ def _merge_fits(base, new, where):
         "normals",
         "albedo",
         "uncertainty_deg",
+        "weak_axis",
+        "strong_uncertainty_deg",
         "lit_count",
         "n1",
         "n2",
@@ -2645,6 +2654,16 @@ def _run(
         flags[ground_prior_px & ~unknown] |= FLAG_GROUND_PRIOR
     if level_sky_px is not None:
         flags[level_sky_px & ~unknown] |= FLAG_LEVEL_GROUND_SKY
+    weak_pool_stats = None
+    if WEAK_POOL and fit is not None and equinox is None and not geometry.ambiguous:
+        # The weak component of each normal (the pole's direction, over one day) pooled over
+        # the neighbours that agree on the strong one (`_pool_weak_components`).
+        t_sub = time.perf_counter()
+        normals, unc_deg, pooled_px, weak_pool_stats = _pool_weak_components(
+            fit, normals, unc_deg, mask & ~unknown
+        )
+        flags[pooled_px] |= FLAG_WEAK_POOLED
+        weak_pool_stats["seconds"] = round(time.perf_counter() - t_sub, 4)
     conf = 1.0 / (1.0 + (np.nan_to_num(unc_deg, nan=90.0) / 5.0) ** 2)
     conf *= np.minimum(1.0, lit_count / (2.0 * min_lit))
     conf *= _model_fit_confidence(fit)
@@ -2682,6 +2701,7 @@ def _run(
         flag_counts={k: int(((flags & v) != 0).sum()) for k, v in FLAG_BITS.items()},
         median_confidence=float(np.nanmedian(conf[mask])) if mask.any() else None,
         median_uncertainty_deg=float(np.nanmedian(unc_deg[lit_mask])) if lit_mask.any() else None,
+        weak_pool=weak_pool_stats,
     )
 
     # The fit's (F, H, W) luminance and the unclipped-sample mask are done with: free them
@@ -4405,6 +4425,79 @@ def _grazing_only_evidence(normals, sun_cam, valid, albedo, known, local=False):
 
 #: Residual RMS, in units of the fit's typical residual, at which the model-fit term of the
 #: confidence is 0.5 (`_model_fit_confidence`).
+#: Pool each normal's weak component over its agreeing neighbours (`_pool_weak_components`).
+WEAK_POOL = True
+#: `normals.pool_weak_component`'s window half-size [px] and gates (see there). Measured on
+#: the 96 px bench, seeds 7-11 (bench/pbr/RESULTS.md, sol5).
+WEAK_POOL_RADIUS = 4
+WEAK_POOL_OPTIONS = dict(
+    strong_sigmas=3.0,
+    strong_slope_deg=1.5,
+    weak_sigmas=2.0,
+    prior_deg=0.5,
+    consistency_sigmas=3.0,
+    min_neighbours=6,
+    max_angle_deg=30.0,
+)
+#: A pooled pixel whose fused weak component is more than this share the neighbours' is
+#: flagged WEAK_POOLED.
+WEAK_POOL_FLAG_SHARE = 0.5
+
+
+def _pool_weak_components(fit, normals, unc_deg, known):
+    """The normals with each weak component pooled over the agreeing neighbours.
+
+    Over one day ``p . s_f = sin(delta)`` for every frame: a pixel's component along the
+    pole's tangent direction comes from a nearly constant regressor and carries most of its
+    sensor noise (lat 40 seed 8: the ground's per-pixel pole sd 3.75 deg, 2.32 without noise).
+    `normals.pool_weak_component` fuses it with a local plane fitted to the neighbours' weak
+    components (only those whose strong component agrees: creases and outlines stay), by
+    their variances. Only pixels with a unique fit and a known normal take part; unknown
+    pixels stay unknown. Returns ``(normals, uncertainty_deg, flagged, stats)``: the
+    uncertainty of a pooled pixel is ``max(fused weak sd, strong sd)``.
+    """
+    from solargonio.normals import pool_weak_component
+
+    weak = getattr(fit, "weak_axis", None)
+    strong = getattr(fit, "strong_uncertainty_deg", None)
+    none = np.zeros(known.shape, bool)
+    if weak is None or strong is None:
+        return normals, unc_deg, none, {"pooled_pixels": 0, "reason": "no weak axis"}
+    weak = np.asarray(weak, np.float32)
+    active = known & np.all(np.isfinite(weak), -1) & ~np.asarray(fit.ambiguous, bool)
+    if not active.any():
+        return normals, unc_deg, none, {"pooled_pixels": 0, "reason": "no unique pixel"}
+    pool = pool_weak_component(
+        normals,
+        weak,
+        np.asarray(fit.uncertainty_deg, np.float32),
+        np.asarray(strong, np.float32),
+        active,
+        radius=WEAK_POOL_RADIUS,
+        **WEAK_POOL_OPTIONS,
+    )
+    pooled = pool.pooled & active
+    unc = np.array(unc_deg, np.float32, copy=True)
+    unc[pooled] = np.maximum(pool.weak_sd_deg, np.asarray(strong, np.float32))[pooled]
+    out = np.where(pooled[..., None], pool.normals, normals).astype(np.float32)
+    flagged = pooled & (pool.prior_share > WEAK_POOL_FLAG_SHARE)
+    share = pool.prior_share[pooled]
+    stats = {
+        "pooled_pixels": int(pooled.sum()),
+        "flagged_pixels": int(flagged.sum()),
+        "candidates": int(active.sum()),
+        "median_prior_share": float(np.median(share)) if share.size else None,
+        "median_weak_sd_deg_before": float(np.median(np.asarray(fit.uncertainty_deg)[pooled]))
+        if pooled.any()
+        else None,
+        "median_weak_sd_deg_after": float(np.median(pool.weak_sd_deg[pooled]))
+        if pooled.any()
+        else None,
+        "radius_px": WEAK_POOL_RADIUS,
+    }
+    return out, unc, flagged, stats
+
+
 CONFIDENCE_RESIDUAL_SCALE = 3.0
 
 

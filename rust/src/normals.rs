@@ -40,6 +40,7 @@ use rayon::prelude::*;
 
 pub mod broad_lobe;
 mod fit_lanes;
+pub mod weak_pool;
 
 /// A 3-vector of doubles.
 pub type V3 = [f64; 3];
@@ -186,6 +187,37 @@ pub(crate) fn sym3_eigenvalues(a: &M3) -> [f64; 3] {
     let mut vals = [m[0][0], m[1][1], m[2][2]];
     vals.sort_by(|a, b| a.total_cmp(b));
     vals
+}
+
+/// Unit eigenvector of the symmetric `a` for its eigenvalue `lambda`, from the largest cross
+/// product of two rows of `a - lambda I` (no iterations); for a tangent covariance whose two
+/// tangent eigenvalues coincide (no weak axis), any unit tangent vector at `n` (`n x x`, or
+/// `n x y` when `n` is near x). NaN when `a` is not finite.
+pub(crate) fn top_eigenvector(a: &M3, lambda: f64, n: V3) -> V3 {
+    let r = [
+        [a[0][0] - lambda, a[0][1], a[0][2]],
+        [a[1][0], a[1][1] - lambda, a[1][2]],
+        [a[2][0], a[2][1], a[2][2] - lambda],
+    ];
+    let cands = [cross(r[0], r[1]), cross(r[0], r[2]), cross(r[1], r[2])];
+    let best = cands
+        .iter()
+        .copied()
+        .max_by(|x, y| norm(*x).total_cmp(&norm(*y)))
+        .unwrap();
+    let scale_ref = (a[0][0].abs() + a[1][1].abs() + a[2][2].abs()).max(1e-300);
+    if !scale_ref.is_finite() {
+        return [f64::NAN; 3];
+    }
+    if norm(best) > 1e-9 * scale_ref * scale_ref {
+        return normalize(best).unwrap_or([f64::NAN; 3]);
+    }
+    let x = if n[0].abs() < 0.9 {
+        [1.0, 0.0, 0.0]
+    } else {
+        [0.0, 1.0, 0.0]
+    };
+    normalize(cross(n, x)).unwrap_or([f64::NAN; 3])
 }
 
 /// Quantile of a slice by selection (`q` in [0, 1]); NaN for an empty slice.
@@ -1017,6 +1049,14 @@ pub struct FitOutput {
     pub albedo: Vec<f32>,
     /// 1-sigma angular uncertainty along the worst direction [deg], P.
     pub uncertainty_deg: Vec<f32>,
+    /// That worst direction (the weak axis): the unit tangent vector at the normal along
+    /// which the unit normal's covariance is largest, P*3; NaN where the pixel is
+    /// ambiguous or unknown. Over one day it is close to the celestial pole's tangent
+    /// projection (`p . s_f` is the same for every frame: see the module's notes).
+    pub weak_axis: Vec<f32>,
+    /// 1-sigma angular uncertainty across the weak axis (the tangent direction
+    /// `n x weak_axis`) [deg], P; NaN where `weak_axis` is.
+    pub strong_uncertainty_deg: Vec<f32>,
     /// Lit inlier frames, P.
     pub lit_count: Vec<u16>,
     /// Candidates: n1 on the pole's side (`n1 . pole >= 0`), n2 its mirror;
@@ -2354,6 +2394,9 @@ pub fn fit_normals(input: &FitInput<'_>, params: &FitParams) -> KernelResult<Fit
         ambiguous: bool,
         flags: u16,
         unc: f64,
+        /// The unit normal's weak axis and the sd across it [deg] (unique fits).
+        weak: V3,
+        unc_strong: f64,
         cov_perp: [[f64; 2]; 2],
         rms: f64,
         lit: u16,
@@ -2385,6 +2428,8 @@ pub fn fit_normals(input: &FitInput<'_>, params: &FitParams) -> KernelResult<Fit
             fit_flags::OUTSIDE_MASK
         },
         unc: f64::NAN,
+        weak: [f64::NAN; 3],
+        unc_strong: f64::NAN,
         cov_perp: [[f64::NAN; 2]; 2],
         rms: f64::NAN,
         lit: 0,
@@ -2485,6 +2530,12 @@ pub fn fit_normals(input: &FitInput<'_>, params: &FitParams) -> KernelResult<Fit
                     .sqrt()
                     .min(std::f64::consts::PI)
                     .to_degrees();
+                px.unc_strong = vals[1]
+                    .max(0.0)
+                    .sqrt()
+                    .min(std::f64::consts::PI)
+                    .to_degrees();
+                px.weak = top_eigenvector(&cov, vals[2], n);
             } else {
                 px.unc = 180.0;
             }
@@ -2658,6 +2709,8 @@ pub fn fit_normals(input: &FitInput<'_>, params: &FitParams) -> KernelResult<Fit
         normals: vec![f32::NAN; pixels * 3],
         albedo: vec![f32::NAN; pixels * channels],
         uncertainty_deg: vec![f32::NAN; pixels],
+        weak_axis: vec![f32::NAN; pixels * 3],
+        strong_uncertainty_deg: vec![f32::NAN; pixels],
         lit_count: vec![0; pixels],
         n1: vec![f32::NAN; pixels * 3],
         n2: vec![f32::NAN; pixels * 3],
@@ -2685,9 +2738,14 @@ pub fn fit_normals(input: &FitInput<'_>, params: &FitParams) -> KernelResult<Fit
         .zip(out.residual_rms.par_iter_mut())
         .zip(out.confidence.par_iter_mut())
         .zip(out.evidence.par_iter_mut())
+        .zip(out.weak_axis.par_chunks_mut(3))
+        .zip(out.strong_uncertainty_deg.par_iter_mut())
         .enumerate()
         .for_each(
-            |(p, ((((((((((nrm, o1), o2), alb), unc), lc), amb), fl), rms), conf), evid))| {
+            |(
+                p,
+                ((((((((((((nrm, o1), o2), alb), unc), lc), amb), fl), rms), conf), evid), wk), us),
+            )| {
                 let px = &pxs[p];
                 let px_states = &states[p * frames..(p + 1) * frames];
                 *fl = px.flags;
@@ -2840,6 +2898,12 @@ pub fn fit_normals(input: &FitInput<'_>, params: &FitParams) -> KernelResult<Fit
                     o2[k] = c2[k] as f32;
                 }
                 *unc = uncertainty as f32;
+                if !px.ambiguous && !*amb {
+                    for k in 0..3 {
+                        wk[k] = px.weak[k] as f32;
+                    }
+                    *us = px.unc_strong as f32;
+                }
                 let mut cf = 1.0 / (1.0 + (uncertainty / 5.0).powi(2));
                 if *amb {
                     cf *= 0.5;
@@ -3382,6 +3446,8 @@ mod tests {
             &out.normals,
             &out.albedo,
             &out.uncertainty_deg,
+            &out.weak_axis,
+            &out.strong_uncertainty_deg,
             &out.n1,
             &out.n2,
             &out.residual_rms,

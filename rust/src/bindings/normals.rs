@@ -7,6 +7,7 @@ use crate::bindings::common::{check_shape, contiguous, optional_shaped, to_numpy
 use crate::normals::broad_lobe::{
     broad_highlight_counts, broad_lobe_normals, BroadLobeInput, BroadLobeParams,
 };
+use crate::normals::weak_pool::{pool_weak_component, WeakPoolInput, WeakPoolParams};
 use crate::normals::{
     fit_normals, thesis_normals, AlbedoPrior, FitInput, FitParams, KdSource, SkyModel,
     ThesisParams, V3,
@@ -275,6 +276,11 @@ fn fit_normals_core<'py>(
         "uncertainty_deg",
         to_numpy(py, out.uncertainty_deg, &[h, w])?,
     )?;
+    d.set_item("weak_axis", to_numpy(py, out.weak_axis, &[h, w, 3])?)?;
+    d.set_item(
+        "strong_uncertainty_deg",
+        to_numpy(py, out.strong_uncertainty_deg, &[h, w])?,
+    )?;
     d.set_item("lit_count", to_numpy(py, out.lit_count, &[h, w])?)?;
     d.set_item("n1", to_numpy(py, out.n1, &[h, w, 3])?)?;
     d.set_item("n2", to_numpy(py, out.n2, &[h, w, 3])?)?;
@@ -397,7 +403,78 @@ fn broad_highlight_counts_core<'py>(
     ))
 }
 
+/// The weak normal component pooled over agreeing neighbours; see
+/// `solargonio.normals.pool_weak_component`. Returns a dict of "normals" (H, W, 3),
+/// "weak_sd_deg", "prior_share" (H, W) float32 and "neighbours" (H, W) uint16.
+#[pyfunction]
+#[pyo3(signature = (normals, weak_axis, weak_sd_deg, strong_sd_deg, active, *, radius=3,
+                    strong_sigmas=3.0, strong_slope_deg=1.5, weak_sigmas=2.0, prior_deg=0.5,
+                    consistency_sigmas=3.0, min_neighbours=6, max_angle_deg=30.0,
+                    quadratic=false))]
+#[allow(clippy::too_many_arguments)]
+fn pool_weak_component_core<'py>(
+    py: Python<'py>,
+    normals: PyReadonlyArrayDyn<'py, f32>,
+    weak_axis: PyReadonlyArrayDyn<'py, f32>,
+    weak_sd_deg: PyReadonlyArrayDyn<'py, f32>,
+    strong_sd_deg: PyReadonlyArrayDyn<'py, f32>,
+    active: PyReadonlyArrayDyn<'py, bool>,
+    radius: usize,
+    strong_sigmas: f64,
+    strong_slope_deg: f64,
+    weak_sigmas: f64,
+    prior_deg: f64,
+    consistency_sigmas: f64,
+    min_neighbours: usize,
+    max_angle_deg: f64,
+    quadratic: bool,
+) -> PyResult<Bound<'py, PyDict>> {
+    let shape = normals.shape().to_vec();
+    let (h, w) = match shape.as_slice() {
+        [h, w, 3] => (*h, *w),
+        _ => {
+            return Err(PyValueError::new_err(format!(
+                "normals: expected shape (H, W, 3), got {shape:?}"
+            )))
+        }
+    };
+    check_shape("weak_axis", weak_axis.shape(), &[h, w, 3])?;
+    check_shape("weak_sd_deg", weak_sd_deg.shape(), &[h, w])?;
+    check_shape("strong_sd_deg", strong_sd_deg.shape(), &[h, w])?;
+    check_shape("active", active.shape(), &[h, w])?;
+    let input = WeakPoolInput {
+        height: h,
+        width: w,
+        normals: contiguous("normals", &normals)?,
+        weak_axis: contiguous("weak_axis", &weak_axis)?,
+        weak_sd_deg: contiguous("weak_sd_deg", &weak_sd_deg)?,
+        strong_sd_deg: contiguous("strong_sd_deg", &strong_sd_deg)?,
+        active: contiguous("active", &active)?,
+    };
+    let params = WeakPoolParams {
+        radius,
+        strong_sigmas,
+        strong_slope_deg,
+        weak_sigmas,
+        prior_deg,
+        consistency_sigmas,
+        min_neighbours,
+        max_angle_deg,
+        quadratic,
+    };
+    let out = py
+        .allow_threads(|| pool_weak_component(&input, &params))
+        .map_err(to_py_err)?;
+    let d = PyDict::new(py);
+    d.set_item("normals", to_numpy(py, out.normals, &[h, w, 3])?)?;
+    d.set_item("weak_sd_deg", to_numpy(py, out.weak_sd_deg, &[h, w])?)?;
+    d.set_item("prior_share", to_numpy(py, out.prior_share, &[h, w])?)?;
+    d.set_item("neighbours", to_numpy(py, out.neighbours, &[h, w])?)?;
+    Ok(d)
+}
+
 pub(crate) fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add_function(wrap_pyfunction!(pool_weak_component_core, m)?)?;
     m.add_function(wrap_pyfunction!(broad_lobe_normals_core, m)?)?;
     m.add_function(wrap_pyfunction!(broad_highlight_counts_core, m)?)?;
     m.add_function(wrap_pyfunction!(thesis_normals_core, m)?)?;
