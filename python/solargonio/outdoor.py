@@ -3264,12 +3264,10 @@ def _ground_materials(
     sub = rg[::step]
     sub_labels = _cluster_chroma(sub.astype(np.float64), _GROUND_COLOUR_TOL, 10)
     means = np.stack([sub[sub_labels == k].mean(0) for k in np.unique(sub_labels)])
-    best = np.full(rg.shape[0], np.inf, np.float32)
-    colour = np.zeros(rg.shape[0], np.int32)
-    for k, c in enumerate(means):
-        d = ((rg - c) ** 2).sum(1)
-        closer = d < best
-        best[closer], colour[closer] = d[closer], k
+    # the nearest mean by scipy's vector quantiser (C; the per-mean NumPy loop took 0.4 s at 1 MP)
+    from scipy.cluster.vq import vq
+
+    colour, _ = vq(rg, means.astype(np.float32), check_finite=False)
     on_level = np.bincount(colour[level[ok]], minlength=len(means))
     counts = np.bincount(colour, minlength=len(means))
     ground_colours = on_level >= GROUND_MATERIAL_SHARE * np.maximum(counts, 1)
