@@ -318,3 +318,17 @@ def test_noise_sigma_is_the_numpy_version_bitwise():
     lonely[::2, ::2] = True  # no two horizontal neighbours
     frames = rng.uniform(0.0, 1.0, (4, 6, 6, 3)).astype(np.float32)
     assert _noise_sigma(frames, lonely) == _noise_sigma_numpy(frames, lonely) == 0
+
+
+def test_norm3_is_numpys_row_norm_bitwise():
+    # `sky._norm3` replaces np.linalg.norm(x, axis=-1) on (N, 3) float32 rows: the same bits
+    # (the other association of the three squares differs in ~10 % of rows, so this can fail).
+    from solargonio.sky import _norm3
+
+    rng = np.random.default_rng(2)
+    x = (rng.normal(size=(200_000, 3)) * rng.uniform(0, 10, (200_000, 1))).astype(np.float32)
+    x[:5] = [[np.nan, 1, 2], [np.inf, 0, 0], [0, 0, 0], [-0.0, 1e-30, 3e18], [1, 1, 1]]
+    want = np.linalg.norm(x, axis=-1)
+    got = _norm3(x)
+    assert got.dtype == want.dtype
+    assert np.array_equal(got, want, equal_nan=True)

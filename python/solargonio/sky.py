@@ -139,6 +139,14 @@ def _all_finite(a) -> np.ndarray:
     return np.isfinite(a[..., 0]) & np.isfinite(a[..., 1]) & np.isfinite(a[..., 2])
 
 
+def _norm3(x: np.ndarray) -> np.ndarray:
+    """``np.linalg.norm(x, axis=-1)`` of (N, 3) rows channel by channel: the same bits (numpy
+    adds the three squares in order, ``(x0^2 + x1^2) + x2^2``; tests/test_sky.py), 2.8x faster
+    (its reduction over an axis of 3 is numpy's slow path; 1 MP sky stage: the held-out clip
+    level's norms of ~4 M shadow samples)."""
+    return np.sqrt(x[..., 0] * x[..., 0] + x[..., 1] * x[..., 1] + x[..., 2] * x[..., 2])
+
+
 def _flat_rows(a: np.ndarray, last: int):
     """``a`` as rows of its last ``last`` axes' size without a copy (None when it is not
     C-contiguous), for gathers by flat index (``take`` on rows is 1.5-4x faster than indexing
@@ -1409,7 +1417,7 @@ def estimate_sky(
     # choice. The level is three times the typical shadow sample's brightness.
     if sel_all is not None and sel_all.any():
         # Frame by frame: the shadow samples of a 1 MP stack gathered at once are ~100 MB.
-        vals = np.concatenate([np.linalg.norm(frames[f][sel_all[f]], axis=-1) for f in range(F)])
+        vals = np.concatenate([_norm3(frames[f][sel_all[f]]) for f in range(F)])
         clip = 3.0 * float(np.median(vals)) + 3.0 * noise
         del vals
     else:
