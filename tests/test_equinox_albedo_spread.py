@@ -100,3 +100,16 @@ def test_noise_uncertainty_is_the_part_without_the_spread():
         np.median(n[curved]),
         np.median(u[curved]),
     )
+
+
+def test_spread_without_curved_segments():
+    # No curved pixel in a segment (a render where every segment is planar or the ground):
+    # zeros, no error; small parts alone take the cap (no segment of their material to go by).
+    segment = np.zeros((6, 6), np.int32)
+    material = np.zeros((6, 6), np.int32)
+    mag = np.full((6, 6), 0.3)
+    alb = np.full((6, 6), 0.5)
+    none = _albedo_spread(mag, alb, np.zeros((6, 6), bool), segment, material)
+    assert np.all(none == 0.0)
+    small = _albedo_spread(mag, alb, np.ones((6, 6), bool), segment, material)
+    assert np.all(small == ALBEDO_SPREAD_MAX)

@@ -1901,21 +1901,27 @@ def _albedo_spread(mag, albedo, curved, segment, material):
     envelope's own error: an albedo too high leaves no pixel above it) and at most
     `ALBEDO_SPREAD_MAX`. Small parts (segment 0) take their material's spread.
     """
-    out = np.zeros(mag.shape)
-    ratio = np.where(curved, mag / np.where(curved, albedo, 1.0), np.nan)
-    big = curved & (segment > 0)
+    out = np.zeros(mag.size)
+    seg_f, mat_f = segment.ravel(), material.ravel()
+    cur_f = np.asarray(curved, bool).ravel()
+    ratio = np.where(cur_f, mag.ravel() / np.where(cur_f, albedo.ravel(), 1.0), np.nan)
+    # Pixel indices per segment (one sort, no full-image pass per segment).
+    idx = np.flatnonzero(cur_f & (seg_f > 0))
+    idx = idx[np.argsort(seg_f[idx], kind="stable")]
+    starts = np.unique(seg_f[idx], return_index=True)[1]
     by_material = {}
-    for lab in np.unique(segment[big]):
-        sel = big & (segment == lab)
-        v = float(np.nanquantile(ratio[sel], ALBEDO_SPREAD_QUANTILE)) - 1.0
+    ends = np.append(starts[1:], idx.size)[: starts.size]
+    for i0, i1 in zip(starts, ends, strict=True):
+        members = idx[i0:i1]
+        v = float(np.nanquantile(ratio[members], ALBEDO_SPREAD_QUANTILE)) - 1.0
         v = min(max(v, ALBEDO_SPREAD_MIN), ALBEDO_SPREAD_MAX)
-        out[sel] = v
-        by_material.setdefault(int(np.bincount(material[sel].clip(0)).argmax()), []).append(v)
-    small = curved & (segment <= 0)
-    for k in np.unique(material[small]):
+        out[members] = v
+        by_material.setdefault(int(np.bincount(mat_f[members].clip(0)).argmax()), []).append(v)
+    small = np.flatnonzero(cur_f & (seg_f <= 0))
+    for k in np.unique(mat_f[small]):
         vals = by_material.get(int(k))
-        out[small & (material == k)] = float(np.median(vals)) if vals else ALBEDO_SPREAD_MAX
-    return out
+        out[small[mat_f[small] == k]] = float(np.median(vals)) if vals else ALBEDO_SPREAD_MAX
+    return out.reshape(mag.shape)
 
 
 def _solve(fit, m_, material, segment, p, up, ray, o, scale_segment=None) -> EquinoxNormals:
