@@ -4421,8 +4421,6 @@ def _grazing_only_evidence(normals, sun_cam, valid, albedo, known, local=False):
     return out
 
 
-#: Residual RMS, in units of the fit's typical residual, at which the model-fit term of the
-#: confidence is 0.5 (`_model_fit_confidence`).
 #: Pool each normal's weak component over its agreeing neighbours (`_pool_weak_components`).
 WEAK_POOL = True
 #: `normals.pool_weak_component`'s window half-size [px] and gates (see there). Measured on
@@ -4496,6 +4494,8 @@ def _pool_weak_components(fit, normals, unc_deg, known):
     return out, unc, flagged, stats
 
 
+#: Residual RMS, in units of the fit's typical residual, at which the model-fit term of the
+#: confidence is 0.5 (`_model_fit_confidence`).
 CONFIDENCE_RESIDUAL_SCALE = 3.0
 
 
