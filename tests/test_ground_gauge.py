@@ -16,6 +16,7 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
+from scenes import solstice_day
 from solargonio import normals as normals_mod
 from solargonio import outdoor
 
@@ -28,20 +29,8 @@ DECL = 23.44
 
 
 def _day(n_frames: int = 24) -> tuple[np.ndarray, np.ndarray]:
-    """Sun directions (camera frame) of a solstice day at 40 N above 8 deg, on the cone
-    ``p . s = sin(delta)`` about the celestial pole p, and the pole."""
-    phi, dec = np.radians(LAT), np.radians(DECL)
-    pole = np.array([0.0, np.cos(phi), np.sin(phi)])  # ENU
-    east = np.array([1.0, 0.0, 0.0])
-    south_up = np.cross(pole, east)  # in the meridian plane, perpendicular to the pole
-    hours = np.linspace(-np.pi, np.pi, 721)
-    s = (
-        np.cos(dec) * (-np.cos(hours)[:, None] * south_up - np.sin(hours)[:, None] * east)
-        + np.sin(dec) * pole
-    )
-    s = s[s[:, 2] > np.sin(np.radians(8.0))]
-    s = s[np.linspace(0, len(s) - 1, n_frames).round().astype(int)]
-    return s @ CAM_FROM_ENU.T, CAM_FROM_ENU @ pole
+    """Sun directions (camera frame) of a solstice day at 40 N above 8 deg, and the pole."""
+    return solstice_day(CAM_FROM_ENU, LAT, DECL, n_frames)
 
 
 def _turned(n: np.ndarray, deg: float, axis: np.ndarray) -> np.ndarray:
