@@ -166,13 +166,10 @@ def _lsq(dlum, sun, mask, valid):
 
 def _bench_scene(lat, date, size, seed=7, **scene_options):
     """The part-1 scene at ``lat`` on ``date``: every realism option on; ``seed`` draws the
-    texture, the body colours and the noise (the geometry is the same for every seed)."""
-    return synth.sun_path_scene(
-        latitude_deg=lat,
-        longitude_deg=0.0,
-        date=date,
+    texture, the body colours and the noise (the geometry is the same for every seed);
+    ``scene_options`` override or add `synth.sun_path_scene` options."""
+    options = dict(
         n_frames=24,
-        size=(size, size),
         texture=True,
         multicolor=True,
         material="shiny",
@@ -181,8 +178,10 @@ def _bench_scene(lat, date, size, seed=7, **scene_options):
         cast_shadows=True,
         airmass=True,
         noise=0.005,
-        seed=seed,
-        **scene_options,
+    )
+    options.update(scene_options)  # e.g. texture=False, coating=...
+    return synth.sun_path_scene(
+        latitude_deg=lat, longitude_deg=0.0, date=date, size=(size, size), seed=seed, **options
     )
 
 

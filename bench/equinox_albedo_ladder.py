@@ -38,8 +38,11 @@ import numpy as np
 os.environ.setdefault("SOLARGONIO_NO_PROGRESS", "1")
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "python"))
 
-from solargonio import albedo, synth  # noqa: E402
+from solargonio import albedo  # noqa: E402
 from solargonio.outdoor import input_from_scene, run_outdoor  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_outdoor import _bench_scene  # noqa: E402
 
 
 def _ang(a, b):
@@ -48,22 +51,7 @@ def _ang(a, b):
 
 def _scene(lat: float, seed: int, texture: bool):
     """The equinox scene of ``bench_outdoor.py`` (optionally without its texture)."""
-    return synth.sun_path_scene(
-        latitude_deg=lat,
-        longitude_deg=0.0,
-        date="2026-03-20",
-        n_frames=24,
-        size=(96, 96),
-        texture=texture,
-        multicolor=True,
-        material="shiny",
-        sky=True,
-        ground_bounce=True,
-        cast_shadows=True,
-        airmass=True,
-        noise=0.005,
-        seed=seed,
-    )
+    return _bench_scene(lat, "2026-03-20", 96, seed=seed, texture=texture)
 
 
 def _envelope(v) -> float:
