@@ -56,6 +56,24 @@ def height_rms_px(height, truth) -> float:
     return float(np.sqrt(np.mean((d - np.median(d)) ** 2)))
 
 
+#: Rows of camera_from_enu for a camera looking north, 30 deg down (OpenCV: x east, y down, z
+#: forward).
+_C30, _S30 = np.cos(np.radians(30.0)), np.sin(np.radians(30.0))
+CAM_NORTH_30_FROM_ENU = np.array([[1.0, 0.0, 0.0], [0.0, -_S30, -_C30], [0.0, _C30, -_S30]])
+
+
+def turned(n: np.ndarray, deg: float, axis: np.ndarray) -> np.ndarray:
+    """``n`` rotated by ``deg`` [deg] about ``axis`` (Rodrigues)."""
+    a = np.radians(deg)
+    k = axis / np.linalg.norm(axis)
+    return n * np.cos(a) + np.cross(k, n) * np.sin(a) + k * (k @ n) * (1 - np.cos(a))
+
+
+def angle_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Angle between unit vectors along the last axis [deg]."""
+    return np.degrees(np.arccos(np.clip(np.sum(a * b, -1), -1.0, 1.0)))
+
+
 def solstice_day(cam_from_enu, lat: float = 40.0, decl: float = 23.44, n_frames: int = 24):
     """Sun directions (camera frame, rows) of one day at ``lat`` [deg N] and declination
     ``decl`` [deg] above 8 deg of elevation, on the cone ``p . s = sin(decl)`` about the

@@ -16,13 +16,11 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
-from scenes import solstice_day
+from scenes import CAM_NORTH_30_FROM_ENU, angle_deg, solstice_day, turned
 from solargonio import normals as normals_mod
 from solargonio import outdoor
 
-# Camera looking north, 30 deg down (OpenCV: x east, y down, z forward); rows of camera_from_enu.
-_C, _S = np.cos(np.radians(30.0)), np.sin(np.radians(30.0))
-CAM_FROM_ENU = np.array([[1.0, 0.0, 0.0], [0.0, -_S, -_C], [0.0, _C, -_S]])
+CAM_FROM_ENU = CAM_NORTH_30_FROM_ENU  # looking north, 30 deg down
 UP = CAM_FROM_ENU @ np.array([0.0, 0.0, 1.0])
 LAT = 40.0
 DECL = 23.44
@@ -31,16 +29,6 @@ DECL = 23.44
 def _day(n_frames: int = 24) -> tuple[np.ndarray, np.ndarray]:
     """Sun directions (camera frame) of a solstice day at 40 N above 8 deg, and the pole."""
     return solstice_day(CAM_FROM_ENU, LAT, DECL, n_frames)
-
-
-def _turned(n: np.ndarray, deg: float, axis: np.ndarray) -> np.ndarray:
-    a = np.radians(deg)
-    k = axis / np.linalg.norm(axis)
-    return n * np.cos(a) + np.cross(k, n) * np.sin(a) + k * (k @ n) * (1 - np.cos(a))
-
-
-def _angle_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    return np.degrees(np.arccos(np.clip(np.sum(a * b, -1), -1.0, 1.0)))
 
 
 def _mean_direction(n: np.ndarray) -> np.ndarray:
@@ -74,7 +62,7 @@ def test_level_ground_gauge_reads_the_sky_left_and_not_a_sideways_tilt():
     a = rng.uniform(0.1, 0.3, (30, 30))
     w = np.cross(UP, pole)
     w /= np.linalg.norm(w)
-    n_level = _turned(UP, 3.0, np.cross(UP, w))  # 3 deg about the horizontal axis along the pole
+    n_level = turned(UP, 3.0, np.cross(UP, w))  # 3 deg about the horizontal axis along the pole
     m = a[..., None] * (n_level[None, None] + k_true * pole[None, None])
     m += a[..., None] * rng.normal(0.0, np.radians(0.5), m.shape)
     albedo = np.linalg.norm(m, axis=-1)
@@ -100,7 +88,7 @@ def test_gauge_takes_out_the_sky_the_level_ground_shows_and_the_shared_model_lef
     rng = np.random.default_rng(1)
     albedo = rng.uniform(0.12, 0.3, (H, W))
     normals = np.broadcast_to(UP, (H, W, 3)).copy()
-    facade_n = _turned(UP, 50.0, np.array([1.0, 0.0, 0.0]))  # toward the camera and south
+    facade_n = turned(UP, 50.0, np.array([1.0, 0.0, 0.0]))  # toward the camera and south
     normals[:8] = facade_n
     level = np.zeros((H, W), bool)
     level[10:] = True
@@ -111,8 +99,8 @@ def test_gauge_takes_out_the_sky_the_level_ground_shows_and_the_shared_model_lef
     sky_left[:8] = 0.5 * c
     lum = _frames(normals, albedo, sky_left, sun, E, 0.001)
     fit = _fit(lum, sun, E)
-    err_ground = _angle_deg(_mean_direction(np.asarray(fit.normals)[level]), UP)
-    err_facade = _angle_deg(_mean_direction(np.asarray(fit.normals)[shared]), facade_n)
+    err_ground = angle_deg(_mean_direction(np.asarray(fit.normals)[level]), UP)
+    err_facade = angle_deg(_mean_direction(np.asarray(fit.normals)[shared]), facade_n)
     assert err_ground > 2.5 and err_facade > 1.0, (err_ground, err_facade)
     # the day-mean sky term the pipeline removed: per unit albedo twice as much on the ground
     sky_term = np.repeat((albedo * np.where(shared, 0.1, 0.2))[..., None], 3, axis=-1)
@@ -124,11 +112,11 @@ def test_gauge_takes_out_the_sky_the_level_ground_shows_and_the_shared_model_lef
     )
     assert stats["applied"], stats
     n2 = np.asarray(fit2.normals)
-    bias_ground = _angle_deg(_mean_direction(n2[level]), UP)
-    bias_facade = _angle_deg(_mean_direction(n2[shared]), facade_n)
+    bias_ground = angle_deg(_mean_direction(n2[level]), UP)
+    bias_facade = angle_deg(_mean_direction(n2[shared]), facade_n)
     assert bias_ground < 0.2 and bias_facade < 0.2, (bias_ground, bias_facade)
     # the per-pixel scatter (noise) is the fit's: not made larger
-    assert _angle_deg(n2[level], UP).mean() < 1.0
+    assert angle_deg(n2[level], UP).mean() < 1.0
     other = ~(level | shared)
     np.testing.assert_array_equal(n2[other], np.asarray(fit.normals)[other])
     # the frames lose, in each lit frame, E_f times the sky added per unit irradiance; the
@@ -152,9 +140,9 @@ def test_gauge_refuses_a_tilt_larger_than_the_sky_removed():
     H, W = 20, 20
     albedo = np.full((H, W), 0.2)
     axis = np.cross(UP, pole)
-    n_tilt = _turned(UP, 25.0, axis)
+    n_tilt = turned(UP, 25.0, axis)
     if n_tilt @ pole < UP @ pole:
-        n_tilt = _turned(UP, -25.0, axis)
+        n_tilt = turned(UP, -25.0, axis)
     normals = np.broadcast_to(n_tilt, (H, W, 3)).copy()
     fit = _fit(_frames(normals, albedo, np.zeros((H, W)), sun, E, 0.001), sun, E)
     sky_term = np.full((H, W, 3), 0.2 * 0.15, np.float32)  # a sky/sun ratio of 0.15

@@ -17,27 +17,16 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import scenes
+from scenes import CAM_NORTH_30_FROM_ENU, angle_deg, turned
 from solargonio import normals as normals_mod
 from solargonio import outdoor
 from solargonio.errors import InputError
 from solargonio.outdoor import input_from_scene, run_outdoor
 
-# Camera looking north, 30 deg down (OpenCV: x east, y down, z forward); rows of camera_from_enu.
-_C, _S = np.cos(np.radians(30.0)), np.sin(np.radians(30.0))
-CAM_FROM_ENU = np.array([[1.0, 0.0, 0.0], [0.0, -_S, -_C], [0.0, _C, -_S]])
+CAM_FROM_ENU = CAM_NORTH_30_FROM_ENU  # looking north, 30 deg down
 UP = CAM_FROM_ENU @ np.array([0.0, 0.0, 1.0])
 SUN, POLE = scenes.solstice_day(CAM_FROM_ENU)
 E = 0.6 + 0.4 * np.sin(np.linspace(0.15, np.pi - 0.15, len(SUN)))  # a clear day's shape
-
-
-def _turned(n: np.ndarray, deg: float, axis: np.ndarray) -> np.ndarray:
-    a = np.radians(deg)
-    k = axis / np.linalg.norm(axis)
-    return n * np.cos(a) + np.cross(k, n) * np.sin(a) + k * (k @ n) * (1 - np.cos(a))
-
-
-def _angle_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    return np.degrees(np.arccos(np.clip(np.sum(a * b, -1), -1.0, 1.0)))
 
 
 def _render_and_fit(normals: np.ndarray, seed: int, noise: float = 0.004):
@@ -90,7 +79,7 @@ def test_weak_axis_is_where_the_error_is_and_pooling_cuts_it_honestly():
     inner[5:-5, 5:-5] = True
     weak_true = _tangent(POLE, UP)
     strong_true = np.cross(UP, weak_true)
-    axis_off = _angle_deg(np.abs(np.sum(fit.weak_axis * weak_true, -1))[..., None], np.ones(1))
+    axis_off = angle_deg(np.abs(np.sum(fit.weak_axis * weak_true, -1))[..., None], np.ones(1))
     assert np.median(axis_off[inner]) < 3.0, np.median(axis_off[inner])
     weak_before = _weak_error_deg(fit.normals, truth, weak_true)[inner]
     strong_before = _weak_error_deg(fit.normals, truth, strong_true)[inner]
@@ -123,7 +112,7 @@ def test_crease_stays_sharp(turn_axis, label):
     h, w = 40, 48
     weak_true = _tangent(POLE, UP)
     strong_true = np.cross(UP, weak_true)
-    right = _turned(UP, 30.0, weak_true if turn_axis == "weak" else strong_true)
+    right = turned(UP, 30.0, weak_true if turn_axis == "weak" else strong_true)
     truth = np.where((np.arange(w) < w // 2)[None, :, None], UP, right)
     truth = np.broadcast_to(truth, (h, w, 3)).copy()
     fit = _render_and_fit(truth, seed=2)
@@ -132,8 +121,8 @@ def test_crease_stays_sharp(turn_axis, label):
     crease[5:-5, w // 2 - 2 : w // 2 + 2] = True
     crease &= np.isfinite(fit.normals[..., 0])
     assert crease.sum() > 100
-    before = _angle_deg(fit.normals, truth)[crease]
-    after = _angle_deg(pool.normals, truth)[crease]
+    before = angle_deg(fit.normals, truth)[crease]
+    after = angle_deg(pool.normals, truth)[crease]
     assert after.mean() <= before.mean(), (label, before.mean(), after.mean())
     for side in (np.arange(w) < w // 2, np.arange(w) >= w // 2):
         sel = crease & side[None, :]
@@ -198,6 +187,6 @@ def test_pipeline_pools_flags_and_keeps_coverage(monkeypatch):
     assert stats["median_weak_sd_deg_after"] < stats["median_weak_sd_deg_before"]
     assert np.all(on.confidence[known_on] >= off.confidence[known_on] - 1e-6)
     sel = known_on & scene.mask
-    e_off = _angle_deg(off.normals[sel], scene.normals[sel]).mean()
-    e_on = _angle_deg(on.normals[sel], scene.normals[sel]).mean()
+    e_off = angle_deg(off.normals[sel], scene.normals[sel]).mean()
+    e_on = angle_deg(on.normals[sel], scene.normals[sel]).mean()
     assert e_on < e_off - 0.2, (e_off, e_on)
