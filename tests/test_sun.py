@@ -373,9 +373,12 @@ def test_pipeline_sun_and_clear_sky_without_pvlib_are_pvlib_bitwise():
     import sys
     from pathlib import Path
 
+    import solargonio
     from solargonio.outdoor import clear_sky_irradiance, clear_sky_ratio
 
-    env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[1] / "python"))
+    # the child imports the same solargonio as this process (the source tree with a dev build,
+    # or the installed package, whose source tree has no compiled extension)
+    env = dict(os.environ, PYTHONPATH=str(Path(solargonio.__file__).resolve().parents[1]))
     env.pop("PVLIB_USE_NUMBA", None)
     res = subprocess.run(
         [sys.executable, "-c", _NO_PVLIB_CHILD], capture_output=True, text=True, env=env
