@@ -109,6 +109,28 @@ impl<'py> FieldArrays<'py> {
     }
 }
 
+/// The frames' and the optional `extra` stack's data as writeable slices, `extra` checked
+/// against `extra_shape`.
+fn writable_stacks<'a>(
+    frames: &'a mut PyReadwriteArrayDyn<'_, f32>,
+    extra: &'a mut Option<PyReadwriteArrayDyn<'_, f32>>,
+    extra_shape: &[usize],
+) -> PyResult<(&'a mut [f32], Option<&'a mut [f32]>)> {
+    if let Some(e) = extra.as_ref() {
+        check_shape("extra", e.shape(), extra_shape)?;
+    }
+    let data = frames
+        .as_slice_mut()
+        .map_err(|_| PyValueError::new_err("frames: array must be C-contiguous and writeable"))?;
+    let extra_slice = match extra.as_mut() {
+        Some(e) => Some(e.as_slice_mut().map_err(|_| {
+            PyValueError::new_err("extra: array must be C-contiguous and writeable")
+        })?),
+        None => None,
+    };
+    Ok((data, extra_slice))
+}
+
 /// Subtract a sky field from a stack (F, H, W, 3) float32 in place.
 ///
 /// `sky` and `previous` are dicts: profile (F, 3), term (H, W, 3), and for the
@@ -138,18 +160,7 @@ fn sky_subtract<'py>(
         None => None,
     };
     let mut extra = extra;
-    if let Some(e) = &extra {
-        check_shape("extra", e.shape(), &[nf, h, w, 3])?;
-    }
-    let data = frames
-        .as_slice_mut()
-        .map_err(|_| PyValueError::new_err("frames: array must be C-contiguous and writeable"))?;
-    let extra_slice = match extra.as_mut() {
-        Some(e) => Some(e.as_slice_mut().map_err(|_| {
-            PyValueError::new_err("extra: array must be C-contiguous and writeable")
-        })?),
-        None => None,
-    };
+    let (data, extra_slice) = writable_stacks(&mut frames, &mut extra, &[nf, h, w, 3])?;
     let bound = match &prev_field {
         Some(p) => SkyBound::Residual(p),
         None => SkyBound::Light,
@@ -530,18 +541,7 @@ fn sky_apply_rounds<'py>(
         }
     };
     let mut extra = extra;
-    if let Some(e) = &extra {
-        check_shape("extra", e.shape(), &[nf, r1 - r0, w, 3])?;
-    }
-    let data = frames
-        .as_slice_mut()
-        .map_err(|_| PyValueError::new_err("frames: array must be C-contiguous and writeable"))?;
-    let extra_slice = match extra.as_mut() {
-        Some(e) => Some(e.as_slice_mut().map_err(|_| {
-            PyValueError::new_err("extra: array must be C-contiguous and writeable")
-        })?),
-        None => None,
-    };
+    let (data, extra_slice) = writable_stacks(&mut frames, &mut extra, &[nf, r1 - r0, w, 3])?;
     let out = py
         .allow_threads(|| {
             apply_sky_rounds(data, extra_slice, r0 * w..r1 * w, &rounds, colour.as_ref())
