@@ -10,7 +10,7 @@ prior's turn test. A sphere's top, whose direction also passes near the zenith's
 from __future__ import annotations
 
 import numpy as np
-from scenes import composite_scene
+from scenes import angle_deg, composite_scene
 from solargonio.outdoor import FLAG_GROUND_PRIOR, input_from_scene, run_outdoor
 
 GROUND = 3
@@ -21,7 +21,7 @@ def test_level_planar_segments_join_the_ground_at_65_north():
     sc = composite_scene(65.0, "2026-03-20", 96, seed=8)
     res = run_outdoor(input_from_scene(sc), mesh="none", html=False)
     fin = sc.mask & np.all(np.isfinite(res.normals), -1)
-    err = np.degrees(np.arccos(np.clip(np.sum(res.normals * sc.normals, -1), -1.0, 1.0)))
+    err = angle_deg(res.normals, sc.normals)
     prior = (res.flags & FLAG_GROUND_PRIOR) != 0
     info = res.stage("albedo").stats["ground_prior"]
     assert info["joined_planar"]["accepted"]

@@ -10,7 +10,7 @@ hold the bottom of the image, and report.json says the tilt is assumed, not meas
 from __future__ import annotations
 
 import numpy as np
-from scenes import composite_scene
+from scenes import angle_deg, composite_scene
 from solargonio.outdoor import FLAG_GROUND_PRIOR, input_from_scene, run_outdoor
 
 GROUND = 3
@@ -21,7 +21,7 @@ def test_level_ground_at_the_equator():
     sc = composite_scene(0.0, "2026-03-20", 64, seed=7)
     res = run_outdoor(input_from_scene(sc), mesh="none", html=False)
     fin = sc.mask & np.all(np.isfinite(res.normals), -1)
-    err = np.degrees(np.arccos(np.clip(np.sum(res.normals * sc.normals, -1), -1.0, 1.0)))
+    err = angle_deg(res.normals, sc.normals)
     ground = sc.mask & (sc.object_id == GROUND)
     # Measured: 27.8 % of the ground returned at 0.00 deg (synth's ground is level; the prior
     # gives the zenith). Bounds: 20 % and 1 deg.

@@ -2716,6 +2716,8 @@ def _run(
     integration = None
     height = None
     if lit_mask.sum() >= 2:
+        from scipy import ndimage
+
         from solargonio.integrate import integrate, integrate_on_ground
 
         # The level ground (found in the shadows stage, or set level by the equinox stage's
@@ -2734,8 +2736,6 @@ def _run(
             # ... grown through the pixels whose fitted normals are within HEIGHT_GROUND_GROW_DEG
             # of the up direction (the level test leaves much of the ground out where the sun
             # stays low: at lat 65 it found 1928 of ~3750 ground pixels).
-            from scipy import ndimage
-
             up_unit = inp.up_cam() / np.linalg.norm(inp.up_cam())
             near_level = lit_mask & (
                 np.nan_to_num(normals @ up_unit) > np.cos(np.radians(HEIGHT_GROUND_GROW_DEG))
@@ -2753,8 +2753,6 @@ def _run(
             # `_open_ground` dropped when they are in the ground's colours: the colour, not
             # the enclosure, now tells a cap from the ground (a level top in the ground's own
             # colour is then taken as ground).
-            from scipy import ndimage
-
             up_unit = inp.up_cam() / np.linalg.norm(inp.up_cam())
             missed = (
                 lit_mask
@@ -2774,8 +2772,6 @@ def _run(
             # The ground must outweigh what is set on it: where little of it was found level
             # (lat 65 solstice: 1928 px against one 4243 px piece of objects and undetected
             # ground), the rest is not an object on it, and one solve is better.
-            from scipy import ndimage
-
             pieces, n_pieces = ndimage.label(lit_mask & ~on_ground)
             largest = np.bincount(pieces.ravel())[1:].max() if n_pieces else 0
             split = bool(on_ground.sum() > largest)
